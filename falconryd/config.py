@@ -1,0 +1,717 @@
+"""Typed, validated settings: the one place every default is defined.
+
+Each section is a frozen dataclass; each field carries its doc, unit, range
+and (where it comes from the paper) the section it comes from, via `opt()`.
+`load_config(path)` reads YAML with duplicate keys rejected and no Python
+objects constructed, rejects unknown keys, checks every value and reports
+every problem of a file at once, each naming its key path:
+
+    planner.k_prime: expected a number in (0, 0.33], got 'fast'
+
+`render_yaml()` writes the commented default file (`etc/falconryd.yaml`),
+so the file and the code cannot drift apart; a test checks they agree.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import difflib
+import math
+import types
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+import yaml
+
+from falconryd.errors import ConfigError
+
+# --------------------------------------------------------------------------- fields
+
+
+@dataclass(frozen=True)
+class Check:
+    """Range and choice constraints of one field."""
+
+    lo: float | None = None
+    hi: float | None = None
+    lo_open: bool = False
+    hi_open: bool = False
+
+    def ok(self, x: float) -> bool:
+        if self.lo is not None and (x <= self.lo if self.lo_open else x < self.lo):
+            return False
+        return not (self.hi is not None and (x >= self.hi if self.hi_open else x > self.hi))
+
+    def describe(self) -> str:
+        if self.lo is None and self.hi is None:
+            return ""
+        lo = "-inf" if self.lo is None else f"{self.lo:g}"
+        hi = "inf" if self.hi is None else f"{self.hi:g}"
+        return f" in {'(' if self.lo_open or self.lo is None else '['}{lo}, {hi}" + (
+            ")" if self.hi_open or self.hi is None else "]"
+        )
+
+
+def opt(
+    default: Any,
+    doc: str,
+    *,
+    unit: str = "",
+    lo: float | None = None,
+    hi: float | None = None,
+    lo_open: bool = False,
+    hi_open: bool = False,
+    paper: str = "",
+) -> Any:
+    """A config field with its documentation and constraints."""
+    meta = {
+        "doc": doc,
+        "unit": unit,
+        "check": Check(lo, hi, lo_open, hi_open),
+        "paper": paper,
+    }
+    if isinstance(default, (list, dict)):
+        return field(default_factory=lambda: type(default)(default), metadata=meta)
+    return field(default=default, metadata=meta)
+
+
+def section(cls: type, doc: str) -> Any:
+    """A nested section field."""
+    return field(default_factory=cls, metadata={"doc": doc, "section": True})
+
+
+Vec3 = tuple[float, float, float]
+BodyRef = int | str  # a rigid body by NatNet id or by name
+
+# --------------------------------------------------------------------------- sections
+
+
+@dataclass(frozen=True)
+class BodySettings:
+    drone: BodyRef = opt(
+        "flapper", "the drone's rigid body, by name or NatNet id (authors' lab: 1)"
+    )
+    palm: BodyRef = opt("hand", "the wrist/palm device's rigid body (authors' lab: 2)")
+    chest: BodyRef = opt("chest", "the chest device's rigid body (authors' lab: 3)")
+
+
+@dataclass(frozen=True)
+class MocapSettings:
+    server_address: str = opt("127.0.0.1", "Motive's address; datagrams from elsewhere are dropped")
+    local_interface: str = opt(
+        "0.0.0.0", "local address of the NIC facing Motive (joins multicast there)"
+    )
+    multicast: bool = opt(True, "true: Motive streams multicast; false: unicast with keep-alives")
+    multicast_group: str = opt("239.255.42.99", "NatNet data multicast group")
+    command_port: int = opt(1510, "Motive's command port", lo=1, hi=65535)
+    data_port: int = opt(1511, "NatNet data port", lo=0, hi=65535)
+    natnet_version: str = opt(
+        "auto", "NatNet bitstream version: 'auto' (from SERVERINFO) or 'M.m', e.g. '4.1'"
+    )
+    up_axis: Literal["z", "y"] = opt("z", "Motive's up axis: 'y' (Motive default) or 'z'")
+    bodies: BodySettings = section(BodySettings, "rigid bodies")
+    palm_offset_m: Vec3 = opt(
+        (0.0, 0.0, 0.0), "palm centre relative to the wrist body, in the wrist body frame", unit="m"
+    )
+    chest_forward_axis: Vec3 = opt(
+        (1.0, 0.0, 0.0), "the chest body's axis that points where the user faces (body frame)"
+    )
+    silence_timeout_s: float = opt(
+        1.0, "no frame for this long: reconnect (and the bodies age)", unit="s", lo=0.05, hi=60
+    )
+    keepalive_period_s: float = opt(1.0, "unicast keep-alive period", unit="s", lo=0.1, hi=60)
+
+
+@dataclass(frozen=True)
+class TrackerSettings:
+    accel_noise_mps2: float = opt(
+        8.0,
+        "white-acceleration noise of the constant-velocity model",
+        unit="m/s²",
+        lo=0,
+        lo_open=True,
+    )
+    measurement_noise_m: float = opt(
+        0.002,
+        "position measurement std (floor for Motive's mean marker error)",
+        unit="m",
+        lo=0,
+        lo_open=True,
+    )
+    gate_sigma: float = opt(
+        5.0, "Mahalanobis gate: measurements further than this are outliers", lo=1
+    )
+    reset_after_rejects: int = opt(5, "re-initialise after this many rejects in a row", lo=1)
+    trusted_age_s: float = opt(
+        0.1, "a body older than this is not trusted", unit="s", lo=0, lo_open=True
+    )
+
+
+@dataclass(frozen=True)
+class UserSettings:
+    arm_length_m: float = opt(
+        0.65,
+        "r_p: the user's arm length (chest to palm, arm stretched)",
+        unit="m",
+        lo=0.3,
+        hi=1.2,
+        paper="§IV-E domain 3",
+    )
+    elbow_height_m: float | None = opt(
+        None,
+        "elbow height above the floor; null: chest height − 0.25 m",
+        unit="m",
+        lo=0.3,
+        hi=2.2,
+        paper="§IV-B",
+    )
+    eye_height_m: float | None = opt(
+        None,
+        "eye height above the floor; null: chest height + 0.30 m",
+        unit="m",
+        lo=0.5,
+        hi=2.5,
+        paper="§IV-B",
+    )
+
+
+@dataclass(frozen=True)
+class GestureSettings:
+    d_th_m: float = opt(
+        0.30,
+        "chest–hand distance above which the arm counts as stretched (APPROACH)",
+        unit="m",
+        lo=0.1,
+        hi=1.0,
+        paper="§III",
+    )
+    hysteresis_m: float = opt(
+        0.03,
+        "half-width of the band around d_th inside which the gesture keeps its value",
+        unit="m",
+        lo=0,
+        hi=0.2,
+    )
+    debounce_s: float = opt(0.1, "a new gesture must hold this long", unit="s", lo=0, hi=2)
+    anticipation_s: float = opt(
+        0.3,
+        "a bend predicted within this horizon (from d's rate) starts braking",
+        unit="s",
+        lo=0,
+        hi=2,
+    )
+
+
+@dataclass(frozen=True)
+class PlannerSettings:
+    kind: Literal["smooth", "paper"] = opt(
+        "smooth", "'smooth' (jerk-limited, default) or 'paper' (the paper's stepped goal)"
+    )
+    dt_s: float = opt(
+        0.1, "Δt: planner period (the 10 Hz tick)", unit="s", lo=0.01, hi=1, paper="§IV-D"
+    )
+    r_v_m: float = opt(
+        1.25,
+        "r_v: beyond it fly straight at constant speed",
+        unit="m",
+        lo=0.5,
+        hi=5,
+        paper="§IV-A, §IV-E",
+    )
+    r_s_m: float = opt(
+        0.30,
+        "r_s: a palm this close to the chest means hold still",
+        unit="m",
+        lo=0.1,
+        hi=1,
+        paper="§IV-E domain 4",
+    )
+    k_prime: float = opt(
+        0.2, "k': Weber-law gain, v = k'·d/Δt", lo=0, hi=0.33, lo_open=True, paper="§IV-D eq. 5"
+    )
+    k_prime_near: float = opt(
+        0.5,
+        "k' used within `k_prime_switch_m` of the palm",
+        lo=0,
+        hi=1,
+        lo_open=True,
+        paper="§V-B2",
+    )
+    k_prime_switch_m: float = opt(
+        0.3,
+        "distance to the palm below which k_prime_near applies",
+        unit="m",
+        lo=0,
+        hi=2,
+        paper="§V-B2",
+    )
+    v_max_mps: float = opt(
+        1.0, "speed cap of the approach", unit="m/s", lo=0, hi=2, lo_open=True, paper="§IV-D"
+    )
+    far_speed_mps: float = opt(
+        0.5,
+        "constant approach speed beyond r_v",
+        unit="m/s",
+        lo=0,
+        hi=2,
+        lo_open=True,
+        paper="§IV-E domain 1",
+    )
+    a_max_mps2: float = opt(
+        1.0, "smooth planner acceleration limit", unit="m/s²", lo=0, lo_open=True
+    )
+    j_max_mps3: float = opt(3.0, "smooth planner jerk limit", unit="m/s³", lo=0, lo_open=True)
+    kp_track: float = opt(
+        1.5,
+        "PC-side position gain on (p_ref − p) added to the velocity feed-forward",
+        unit="1/s",
+        lo=0,
+        hi=10,
+    )
+    k_accel_ff: float = opt(
+        0.25, "acceleration feed-forward k_a in v_ref + k_a·a_ref", unit="s", lo=0, hi=2
+    )
+    setpoint_rate_hz: float = opt(
+        50.0, "setpoint streaming rate (sampled from the 10 Hz plan)", unit="Hz", lo=1, hi=500
+    )
+    hover_above_palm_m: float = opt(
+        0.25, "height above the palm at which the final descent starts", unit="m", lo=0.05, hi=1
+    )
+    final_align_m: float = opt(
+        0.05,
+        "horizontal distance to the palm within which the final descent starts",
+        unit="m",
+        lo=0.005,
+        hi=0.5,
+        paper="authors' code: land within 0.05 m",
+    )
+    descent_speed_mps: float = opt(
+        0.15, "final descent speed onto the palm", unit="m/s", lo=0.01, hi=0.5
+    )
+    touchdown_height_m: float = opt(
+        0.03, "drone this close above the palm counts as touched down", unit="m", lo=0, hi=0.2
+    )
+    touchdown_speed_mps: float = opt(
+        0.3, "and slower than this relative to the palm", unit="m/s", lo=0, hi=2
+    )
+
+
+@dataclass(frozen=True)
+class FenceSettings:
+    min_m: Vec3 = opt((-3.0, -3.0, 0.0), "room fence, lower corner (world frame)", unit="m")
+    max_m: Vec3 = opt((3.0, 3.0, 2.5), "room fence, upper corner (world frame)", unit="m")
+
+
+@dataclass(frozen=True)
+class SafetySettings:
+    v_max_mps: float = opt(
+        1.0,
+        "hard speed cap on every command",
+        unit="m/s",
+        lo=0,
+        hi=3,
+        lo_open=True,
+        paper="§IV-D",
+    )
+    a_max_mps2: float = opt(3.0, "hard acceleration cap", unit="m/s²", lo=0, lo_open=True)
+    keep_out_radius_m: float = opt(
+        0.45, "no part of the flight enters this sphere around the chest", unit="m", lo=0.1, hi=2
+    )
+    corridor_radius_m: float = opt(
+        0.12, "radius of the vertical landing corridor above the palm", unit="m", lo=0.02, hi=0.5
+    )
+    corridor_speed_mps: float = opt(
+        0.3, "speed cap inside the landing corridor", unit="m/s", lo=0, lo_open=True
+    )
+    reaction_time_s: float = opt(
+        0.3,
+        "speed-and-separation: protective distance grows by closing speed × this",
+        unit="s",
+        lo=0,
+        hi=3,
+    )
+    fence: FenceSettings = section(FenceSettings, "room fence")
+    drone_stale_brake_s: float = opt(
+        0.1,
+        "drone pose older than this: brake and hover on the on-board estimate",
+        unit="s",
+        lo=0.01,
+        hi=5,
+    )
+    drone_stale_land_s: float = opt(
+        0.5,
+        "drone pose older than this: descend slowly and land in place",
+        unit="s",
+        lo=0.05,
+        hi=10,
+    )
+    user_stale_s: float = opt(0.2, "chest or palm older than this: STAY", unit="s", lo=0.01, hi=5)
+    link_timeout_s: float = opt(
+        1.0, "no telemetry for this long: the radio link counts as lost", unit="s", lo=0.1, hi=10
+    )
+
+
+@dataclass(frozen=True)
+class FlightSettings:
+    takeoff_height_m: float = opt(
+        1.0, "high-level takeoff height", unit="m", lo=0.2, hi=2.5, paper="authors' code: 1.0 m"
+    )
+    takeoff_duration_s: float = opt(
+        3.0, "high-level takeoff duration", unit="s", lo=0.5, hi=20, paper="authors' code: 3 s"
+    )
+    landing_duration_s: float = opt(
+        3.0, "high-level landing duration", unit="s", lo=0.5, hi=20, paper="authors' code: 3 s"
+    )
+    landing_speed_mps: float = opt(
+        0.3, "speed of a failsafe land in place", unit="m/s", lo=0.05, hi=1
+    )
+
+
+@dataclass(frozen=True)
+class CrazyflieParams:
+    estimator: int = opt(2, "stabilizer.estimator (2 = Kalman)", lo=1, hi=3)
+    controller: int = opt(1, "stabilizer.controller (1 = PID)", lo=0, hi=4)
+    ext_quat_std_dev: float = opt(0.06, "locSrv.extQuatStdDev", lo=0, lo_open=True)
+    ext_pos_std_dev: float = opt(0.01, "locSrv.extPosStdDev", unit="m", lo=0, lo_open=True)
+    pos_kp_xy: float = opt(1.0, "posCtlPid.xKp = yKp (authors: 1.0)", lo=0)
+    pos_kd_xy: float = opt(0.1, "posCtlPid.xKd = yKd (authors: 0.1)", lo=0)
+    pitch_kp: float = opt(52.0, "pid_attitude.pitch_kp (authors: 52)", lo=0)
+
+
+@dataclass(frozen=True)
+class RadioSettings:
+    uri: str = opt(
+        "radio://0/80/2M/E7E7E7E7E7",
+        "backend URI: radio://…, udp://HOST:PORT (Crazyflie CRTP), mavlink+udp://HOST:PORT, "
+        "mavlink+serial:///dev/ttyACM0?baud=921600",
+    )
+    connect_timeout_s: float = opt(10.0, "give up connecting after this", unit="s", lo=0.5, hi=120)
+    pose_rate_hz: float = opt(
+        100.0, "mocap pose forwarding rate to the on-board estimator", unit="Hz", lo=1, hi=100
+    )
+    mavlink_pose_rate_hz: float = opt(
+        50.0,
+        "pose forwarding rate for MAVLink vehicles (EKF2 wants 30–50 Hz)",
+        unit="Hz",
+        lo=1,
+        hi=100,
+    )
+    signing_key_file: str | None = opt(
+        None, "MAVLink: file holding the 32-byte signing key (hex); null: no signing"
+    )
+    crazyflie: CrazyflieParams = section(CrazyflieParams, "Crazyflie parameters set on connect")
+
+
+@dataclass(frozen=True)
+class DaemonSettings:
+    tick_hz: float = opt(10.0, "planner tick rate (1/Δt)", unit="Hz", lo=1, hi=1000, paper="§IV-D")
+    control_socket: str = opt("/run/falconryd/control.sock", "unix control socket path")
+    socket_mode: int = opt(
+        0o660, "control socket permissions (octal in YAML: 0660)", lo=0, hi=0o777
+    )
+    flightlog_dir: str = opt("/var/lib/falconryd/flights", "where flight logs are written")
+    shutdown_timeout_s: float = opt(
+        15.0, "on SIGTERM: land, and exit after at most this long", unit="s", lo=1, hi=300
+    )
+    log_level: Literal["debug", "info", "warning", "error"] = opt("info", "log verbosity")
+
+
+@dataclass(frozen=True)
+class Config:
+    """Every setting of falconryd."""
+
+    mocap: MocapSettings = section(MocapSettings, "motion capture (NatNet)")
+    tracker: TrackerSettings = section(TrackerSettings, "Kalman filter per body")
+    user: UserSettings = section(UserSettings, "the user's body")
+    gesture: GestureSettings = section(GestureSettings, "arm gesture, paper §III")
+    planner: PlannerSettings = section(PlannerSettings, "approach planning, paper §IV")
+    safety: SafetySettings = section(SafetySettings, "safety monitor (the last gate)")
+    flight: FlightSettings = section(FlightSettings, "takeoff and landing")
+    radio: RadioSettings = section(RadioSettings, "radio backend")
+    daemon: DaemonSettings = section(DaemonSettings, "service")
+
+
+# --------------------------------------------------------------------------- YAML
+
+
+class _StrictLoader(yaml.SafeLoader):
+    """SafeLoader that rejects duplicate keys (safe_load silently keeps the last)."""
+
+
+def _construct_mapping(loader: _StrictLoader, node: yaml.MappingNode, deep: bool = False) -> dict:
+    loader.flatten_mapping(node)
+    out: dict = {}
+    for key_node, value_node in node.value:
+        key = loader.construct_object(key_node, deep=deep)
+        if not isinstance(key, typing.Hashable):
+            raise yaml.constructor.ConstructorError(
+                None, None, f"unhashable key {key!r}", key_node.start_mark
+            )
+        if key in out:
+            line = key_node.start_mark.line + 1
+            raise yaml.constructor.ConstructorError(
+                None, None, f"duplicate key {key!r} (line {line})", key_node.start_mark
+            )
+        out[key] = loader.construct_object(value_node, deep=deep)
+    return out
+
+
+_StrictLoader.add_constructor(
+    yaml.resolver.BaseResolver.DEFAULT_MAPPING_TAG,
+    _construct_mapping,  # type: ignore[arg-type]
+)
+
+
+def parse_yaml(text: str, source: str = "config") -> Any:
+    """Parse YAML text strictly; raise ConfigError naming the line on any problem."""
+    try:
+        return yaml.load(text, Loader=_StrictLoader)
+    except yaml.YAMLError as exc:
+        raise ConfigError([f"YAML: {' '.join(str(exc).split())}"], source) from None
+
+
+# --------------------------------------------------------------------------- building
+
+
+def _describe_type(tp: Any) -> str:
+    origin = typing.get_origin(tp)
+    if tp is float:
+        return "a number"
+    if tp is int:
+        return "an integer"
+    if tp is bool:
+        return "true or false"
+    if tp is str:
+        return "a string"
+    if origin is Literal:
+        return "one of " + ", ".join(repr(a) for a in typing.get_args(tp))
+    if origin is tuple:
+        args = typing.get_args(tp)
+        return f"a list of {len(args)} numbers"
+    if origin in (typing.Union, types.UnionType):
+        return " or ".join(
+            "null" if a is type(None) else _describe_type(a) for a in typing.get_args(tp)
+        )
+    return str(tp)
+
+
+class _Bad(Exception):
+    pass
+
+
+def _coerce(tp: Any, value: Any, check: Check) -> Any:
+    origin = typing.get_origin(tp)
+    if origin in (typing.Union, types.UnionType):
+        for arg in typing.get_args(tp):
+            if arg is type(None):
+                if value is None:
+                    return None
+                continue
+            try:
+                return _coerce(arg, value, check)
+            except _Bad:
+                continue
+        raise _Bad
+    if origin is Literal:
+        if value in typing.get_args(tp):
+            return value
+        raise _Bad
+    if origin is tuple:
+        args = typing.get_args(tp)
+        if not isinstance(value, (list, tuple)) or len(value) != len(args):
+            raise _Bad
+        return tuple(_coerce(a, v, check) for a, v in zip(args, value, strict=True))
+    if tp is bool:
+        if isinstance(value, bool):
+            return value
+        raise _Bad
+    if tp is int:
+        if isinstance(value, bool) or not isinstance(value, int) or not check.ok(value):
+            raise _Bad
+        return value
+    if tp is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise _Bad
+        x = float(value)
+        if not math.isfinite(x) or not check.ok(x):
+            raise _Bad
+        return x
+    if tp is str:
+        if isinstance(value, str) and value:
+            return value
+        raise _Bad
+    raise _Bad
+
+
+def _build(cls: type, data: Any, path: str, problems: list[str]) -> Any:
+    if data is None:
+        data = {}
+    if not isinstance(data, dict):
+        problems.append(f"{path or '(top level)'}: expected a mapping of settings, got {data!r}")
+        return cls()
+    hints = typing.get_type_hints(cls)
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    for key in data:
+        if key not in fields:
+            where = f"{path}.{key}" if path else str(key)
+            near = difflib.get_close_matches(str(key), list(fields), n=1)
+            hint = f" (did you mean '{near[0]}'?)" if near else ""
+            problems.append(f"{where}: unknown key{hint}")
+    kwargs: dict[str, Any] = {}
+    for name, f in fields.items():
+        if name not in data:
+            continue
+        where = f"{path}.{name}" if path else name
+        value = data[name]
+        if f.metadata.get("section"):
+            kwargs[name] = _build(hints[name], value, where, problems)
+            continue
+        check: Check = f.metadata.get("check", Check())
+        try:
+            kwargs[name] = _coerce(hints[name], value, check)
+        except _Bad:
+            want = _describe_type(hints[name])
+            if typing.get_origin(hints[name]) not in (Literal,) and check.describe():
+                want += check.describe()
+            problems.append(f"{where}: expected {want}, got {value!r}")
+    try:
+        return cls(**kwargs)
+    except ValueError as exc:  # cross-field checks in __post_init__
+        problems.append(f"{path or '(top level)'}: {exc}")
+        return cls()
+
+
+def _cross_checks(cfg: Config) -> list[str]:
+    """Relations between settings that no single field can check."""
+    problems = []
+    p, s = cfg.planner, cfg.safety
+    if p.r_s_m >= cfg.user.arm_length_m:
+        problems.append(
+            f"planner.r_s_m: must be below user.arm_length_m ({cfg.user.arm_length_m}), "
+            f"got {p.r_s_m}"
+        )
+    if cfg.user.arm_length_m >= p.r_v_m:
+        problems.append(
+            f"user.arm_length_m: must be below planner.r_v_m ({p.r_v_m}), "
+            f"got {cfg.user.arm_length_m}"
+        )
+    if p.v_max_mps > s.v_max_mps:
+        problems.append(
+            f"planner.v_max_mps: must not exceed safety.v_max_mps ({s.v_max_mps}), "
+            f"got {p.v_max_mps}"
+        )
+    if s.drone_stale_land_s <= s.drone_stale_brake_s:
+        problems.append(
+            "safety.drone_stale_land_s: must exceed safety.drone_stale_brake_s "
+            f"({s.drone_stale_brake_s}), got {s.drone_stale_land_s}"
+        )
+    lo, hi = s.fence.min_m, s.fence.max_m
+    if any(a >= b for a, b in zip(lo, hi, strict=True)):
+        problems.append(f"safety.fence: min_m {lo} must be below max_m {hi} on every axis")
+    if s.keep_out_radius_m >= cfg.user.arm_length_m:
+        problems.append(
+            f"safety.keep_out_radius_m: must be below user.arm_length_m "
+            f"({cfg.user.arm_length_m}) or the palm is unreachable, got {s.keep_out_radius_m}"
+        )
+    return problems
+
+
+def config_from_mapping(data: Any, source: str = "config") -> Config:
+    """Build and validate a Config from parsed YAML; ConfigError lists every problem."""
+    problems: list[str] = []
+    cfg = _build(Config, data, "", problems)
+    if not problems:
+        problems = _cross_checks(cfg)
+    if problems:
+        raise ConfigError(problems, source)
+    return cfg
+
+
+def load_config(path: str | Path | None) -> Config:
+    """Load a config file (None: the defaults); ConfigError on any problem."""
+    if path is None:
+        return Config()
+    p = Path(path)
+    try:
+        text = p.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise ConfigError([f"file not found: {p}"], str(p)) from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ConfigError([f"cannot read {p}: {exc}"], str(p)) from None
+    return config_from_mapping(parse_yaml(text, str(p)), str(p))
+
+
+def replace(cfg: Any, **changes: Any) -> Any:
+    """A copy of a settings dataclass with dotted-path changes: replace(cfg, **{'planner.kind': 'paper'})."""
+    nested: dict[str, dict[str, Any]] = {}
+    flat: dict[str, Any] = {}
+    for key, value in changes.items():
+        head, _, rest = key.partition(".")
+        if rest:
+            nested.setdefault(head, {})[rest] = value
+        else:
+            flat[head] = value
+    for head, sub in nested.items():
+        flat[head] = replace(getattr(cfg, head), **sub)
+    return dataclasses.replace(cfg, **flat)
+
+
+def to_mapping(cfg: Any) -> dict[str, Any]:
+    """Plain dict of a settings dataclass (tuples as lists), for YAML and status output."""
+    out: dict[str, Any] = {}
+    for f in dataclasses.fields(cfg):
+        v = getattr(cfg, f.name)
+        if dataclasses.is_dataclass(v):
+            out[f.name] = to_mapping(v)
+        elif isinstance(v, tuple):
+            out[f.name] = list(v)
+        else:
+            out[f.name] = v
+    return out
+
+
+# --------------------------------------------------------------------------- rendering
+
+
+def _yaml_scalar(v: Any, name: str) -> str:
+    if name == "socket_mode" and isinstance(v, int):
+        return f"0{v:o}"  # YAML 1.1 octal, as PyYAML reads it
+    return (
+        yaml.safe_dump(v, default_flow_style=True, width=1000).strip().removesuffix("...").strip()
+    )
+
+
+def render_yaml(cfg: Config | None = None) -> str:
+    """The commented YAML of `cfg` (default: the defaults): what etc/falconryd.yaml holds."""
+    cfg = cfg or Config()
+    lines = [
+        "# falconryd configuration. Every key, its unit, default and (where it comes",
+        "# from the paper) the section. Generated by `falconryd config defaults`;",
+        "# validate edits with `falconryd check-config FILE`. Units: SI (m, s, rad, m/s).",
+        "",
+    ]
+
+    def walk(obj: Any, indent: int) -> None:
+        pad = "  " * indent
+        for f in dataclasses.fields(obj):
+            v = getattr(obj, f.name)
+            if f.metadata.get("section"):
+                lines.append(f"{pad}{f.name}:  # {f.metadata['doc']}")
+                walk(v, indent + 1)
+                continue
+            meta = f.metadata
+            note = meta.get("doc", "")
+            if meta.get("unit"):
+                note += f" [{meta['unit']}]"
+            note += f"; default {_yaml_scalar(f.default if f.default is not dataclasses.MISSING else v, f.name)}"
+            if meta.get("paper"):
+                note += f"; paper {meta['paper']}"
+            lines.append(f"{pad}# {note}")
+            lines.append(f"{pad}{f.name}: {_yaml_scalar(v, f.name)}")
+        if indent == 0:
+            lines.append("")
+
+    walk(cfg, 0)
+    return "\n".join(lines).rstrip() + "\n"
