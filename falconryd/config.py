@@ -644,7 +644,7 @@ def load_config(path: str | Path | None) -> Config:
 
 
 def replace(cfg: Any, **changes: Any) -> Any:
-    """A copy of a settings dataclass with dotted-path changes: replace(cfg, **{'planner.kind': 'paper'})."""
+    """A copy of settings with dotted-path changes: `replace(cfg, **{"planner.kind": "paper"})`."""
     nested: dict[str, dict[str, Any]] = {}
     flat: dict[str, Any] = {}
     for key, value in changes.items():
@@ -705,7 +705,8 @@ def render_yaml(cfg: Config | None = None) -> str:
             note = meta.get("doc", "")
             if meta.get("unit"):
                 note += f" [{meta['unit']}]"
-            note += f"; default {_yaml_scalar(f.default if f.default is not dataclasses.MISSING else v, f.name)}"
+            default = f.default if f.default is not dataclasses.MISSING else v
+            note += f"; default {_yaml_scalar(default, f.name)}"
             if meta.get("paper"):
                 note += f"; paper {meta['paper']}"
             lines.append(f"{pad}# {note}")
