@@ -716,3 +716,49 @@ def render_yaml(cfg: Config | None = None) -> str:
 
     walk(cfg, 0)
     return "\n".join(lines).rstrip() + "\n"
+
+
+def render_markdown() -> str:
+    """The configuration reference (docs/configuration.md), from the same metadata."""
+    out = [
+        "# Configuration reference",
+        "",
+        "Generated from `falconryd/config.py` by `falconryd config reference`;",
+        "do not edit by hand.",
+        "The shipped file `etc/falconryd.yaml` holds exactly these defaults. Unknown keys,",
+        "duplicate keys, wrong types and out-of-range values are errors that name the key;",
+        "`falconryd check-config FILE` reports them all at once.",
+        "",
+    ]
+
+    def walk(cls: type, prefix: str) -> None:
+        hints = typing.get_type_hints(cls)
+        rows = []
+        subs = []
+        for f in dataclasses.fields(cls):
+            if f.metadata.get("section"):
+                subs.append((f, hints[f.name]))
+                continue
+            meta = f.metadata
+            default = f.default if f.default is not dataclasses.MISSING else f.default_factory()  # type: ignore[misc]
+            want = _describe_type(hints[f.name]) + meta["check"].describe()
+            rows.append(
+                f"| `{f.name}` | {_yaml_scalar(default, f.name)} | {meta.get('unit', '')} "
+                f"| {want} | {meta['doc']} | {meta.get('paper', '')} |"
+            )
+        if rows:
+            out.extend(
+                [
+                    f"## `{prefix}`" if prefix else "## top level",
+                    "",
+                    "| key | default | unit | accepts | meaning | paper |",
+                    "|---|---|---|---|---|---|",
+                    *rows,
+                    "",
+                ]
+            )
+        for f, sub in subs:
+            walk(sub, f"{prefix}.{f.name}" if prefix else f.name)
+
+    walk(Config, "")
+    return "\n".join(out).rstrip() + "\n"

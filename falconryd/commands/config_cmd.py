@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from falconryd.config import load_config, render_yaml
+from falconryd.config import load_config, render_markdown, render_yaml
 from falconryd.errors import ConfigError
 
 
@@ -26,6 +26,11 @@ def _defaults(args: argparse.Namespace) -> int:
     return 0
 
 
+def _reference(args: argparse.Namespace) -> int:
+    sys.stdout.write(render_markdown())
+    return 0
+
+
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("check-config", help="validate a configuration file")
     p.add_argument("file", help="YAML file, e.g. etc/falconryd.yaml")
@@ -35,3 +40,5 @@ def register(sub: argparse._SubParsersAction) -> None:
     csub.required = True
     d = csub.add_parser("defaults", help="print the commented default configuration")
     d.set_defaults(func=_defaults)
+    r = csub.add_parser("reference", help="print the configuration reference (Markdown)")
+    r.set_defaults(func=_reference)
