@@ -1,0 +1,482 @@
+"""Sans-IO CRTP: setpoints, poses and actions to Crazyflie packets, and packets to telemetry.
+
+One datagram is one CRTP packet: header byte `(port << 4) | 0x0C | channel`
+then up to 30 payload bytes, little-endian (cflib's `udp://` wire format).
+The encoders produce exactly the bytes cflib 0.1.34's `Commander`,
+`Localization`, `HighLevelCommander` and `Supervisor` send for protocol
+version 12 (checked against cflib itself in tests/test_crtp_golden.py), so the
+lockstep simulation and the real backend put the same bytes on the wire.
+
+Nothing here touches a socket or a clock: every call takes `now` (s).
+"""
+
+from __future__ import annotations
+
+import math
+import struct
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from falconryd.errors import FalconrydError
+from falconryd.geometry import Quat, Vec, is_finite, quat_yaw, wrap_angle
+from falconryd.radio.base import Telemetry
+from falconryd.setpoint import ActionKind, RadioAction, Setpoint, SetpointKind
+
+# Ports (crtp.h / cflib CRTPPort)
+PORT_CONSOLE = 0x0
+PORT_PARAM = 0x2
+PORT_COMMANDER = 0x3
+PORT_MEM = 0x4
+PORT_LOG = 0x5
+PORT_LOCALIZATION = 0x6
+PORT_COMMANDER_GENERIC = 0x7
+PORT_SETPOINT_HL = 0x8
+PORT_SUPERVISOR = 0x9
+PORT_PLATFORM = 0xD
+PORT_LINKCTRL = 0xF
+
+MAX_PAYLOAD = 30
+
+# Generic commander (port 7) setpoint types, channel 0
+TYPE_STOP = 0
+TYPE_POSITION = 7
+TYPE_VELOCITY_WORLD = 8
+TYPE_HOVER = 10
+# channel 1 meta command
+META_NOTIFY_SETPOINT_STOP = 0
+# Localization generic channel (port 6/1)
+LOC_EXT_POSE = 8
+# High-level commander (port 8/0)
+HL_STOP = 3
+HL_GO_TO = 4
+HL_TAKEOFF_2 = 7
+HL_LAND_2 = 8
+HL_GO_TO_2 = 12
+HL_ALL_GROUPS = 0
+# Supervisor (port 9): channel 0 info, channel 1 command; replies set bit 7
+SUP_ARM = 0x01
+SUP_RECOVER = 0x02
+SUP_EMERGENCY_STOP = 0x03
+SUP_EMERGENCY_STOP_WATCHDOG = 0x04
+SUP_GET_STATE_BITFIELD = 0x0C
+SUP_BIT_ARMED = 1 << 1
+SUP_BIT_CAN_FLY = 1 << 3
+SUP_BIT_FLYING = 1 << 4
+SUP_BIT_LOCKED = 1 << 6
+SUP_BIT_CRASHED = 1 << 7
+# Log (port 5): channel 1 settings, channel 2 data
+LOG_CH_SETTINGS = 1
+LOG_CH_DATA = 2
+LOG_CMD_DELETE_BLOCK = 2
+LOG_CMD_START = 3
+LOG_CMD_CREATE_BLOCK_V2 = 6
+LOG_TYPE_FLOAT = 0x07
+# Param (port 2): channel 3 misc
+PARAM_CH_MISC = 3
+PARAM_MISC_SETBYNAME = 0
+
+# The block id this protocol uses for its telemetry log block (cflib numbers its own from 1).
+TELEMETRY_BLOCK_ID = 0x7A
+TELEMETRY_VARS = ("stateEstimate.x", "stateEstimate.y", "stateEstimate.z", "pm.vbat")
+
+# Supervisor's emergency-stop watchdog fires after 1 s without a keep-alive; 4 per second.
+WATCHDOG_PERIOD_S = 0.25
+BITFIELD_PERIOD_S = 0.2
+# Yaw hold for velocity setpoints: the firmware's velocity mode takes a yaw *rate*.
+YAW_HOLD_GAIN = 2.0  # (rad/s)/rad
+YAW_RATE_MAX_RPS = math.radians(90.0)
+
+_PARAM_TYPES: dict[str, tuple[int, str]] = {
+    "uint8_t": (0x08, "B"),
+    "uint16_t": (0x09, "H"),
+    "uint32_t": (0x0A, "L"),
+    "int8_t": (0x00, "b"),
+    "int16_t": (0x01, "h"),
+    "int32_t": (0x02, "i"),
+    "float": (0x06, "f"),
+}
+
+
+class CrtpError(FalconrydError):
+    """A CRTP packet cannot be built or parsed."""
+
+
+def header(port: int, channel: int) -> int:
+    """The CRTP header byte (bits 2–3 set, as cflib and the firmware do)."""
+    return ((port & 0x0F) << 4) | 0x0C | (channel & 0x03)
+
+
+def packet(port: int, channel: int, payload: bytes = b"") -> bytes:
+    """One CRTP packet as a datagram; CrtpError if the payload is too long."""
+    if len(payload) > MAX_PAYLOAD:
+        raise CrtpError(f"CRTP port {port} channel {channel}: payload {len(payload)} B > 30 B")
+    return bytes((header(port, channel),)) + payload
+
+
+def split(datagram: bytes) -> tuple[int, int, bytes]:
+    """(port, channel, payload) of a datagram; CrtpError if it is empty or too long."""
+    if not datagram:
+        raise CrtpError("empty CRTP datagram")
+    if len(datagram) > MAX_PAYLOAD + 1:
+        raise CrtpError(f"CRTP datagram of {len(datagram)} B (at most 31)")
+    h = datagram[0]
+    return (h >> 4) & 0x0F, h & 0x03, bytes(datagram[1:])
+
+
+# --- encoders (byte-identical to cflib 0.1.34, protocol version ≥ 12) -------------------------
+
+
+def position_setpoint(x: float, y: float, z: float, yaw_deg: float) -> bytes:
+    return packet(PORT_COMMANDER_GENERIC, 0, struct.pack("<Bffff", TYPE_POSITION, x, y, z, yaw_deg))
+
+
+def velocity_world_setpoint(vx: float, vy: float, vz: float, yawrate_deg: float) -> bytes:
+    payload = struct.pack("<Bffff", TYPE_VELOCITY_WORLD, vx, vy, vz, yawrate_deg)
+    return packet(PORT_COMMANDER_GENERIC, 0, payload)
+
+
+def hover_setpoint(vx: float, vy: float, yawrate_deg: float, z: float) -> bytes:
+    return packet(
+        PORT_COMMANDER_GENERIC, 0, struct.pack("<Bffff", TYPE_HOVER, vx, vy, yawrate_deg, z)
+    )
+
+
+def stop_setpoint() -> bytes:
+    return packet(PORT_COMMANDER_GENERIC, 0, struct.pack("<B", TYPE_STOP))
+
+
+def notify_setpoint_stop(remain_valid_ms: int = 0) -> bytes:
+    payload = struct.pack("<BI", META_NOTIFY_SETPOINT_STOP, remain_valid_ms)
+    return packet(PORT_COMMANDER_GENERIC, 1, payload)
+
+
+def extpose(position: Sequence[float], quaternion: Sequence[float]) -> bytes:
+    x, y, z = position
+    qx, qy, qz, qw = quaternion
+    payload = struct.pack("<Bfffffff", LOC_EXT_POSE, x, y, z, qx, qy, qz, qw)
+    return packet(PORT_LOCALIZATION, 1, payload)
+
+
+def hl_takeoff(height_m: float, duration_s: float, yaw_rad: float | None = 0.0) -> bytes:
+    use_current = yaw_rad is None
+    payload = struct.pack(
+        "<BBff?f",
+        HL_TAKEOFF_2,
+        HL_ALL_GROUPS,
+        height_m,
+        0.0 if use_current else yaw_rad,
+        use_current,
+        duration_s,
+    )
+    return packet(PORT_SETPOINT_HL, 0, payload)
+
+
+def hl_land(height_m: float, duration_s: float, yaw_rad: float | None = 0.0) -> bytes:
+    use_current = yaw_rad is None
+    payload = struct.pack(
+        "<BBff?f",
+        HL_LAND_2,
+        HL_ALL_GROUPS,
+        height_m,
+        0.0 if use_current else yaw_rad,
+        use_current,
+        duration_s,
+    )
+    return packet(PORT_SETPOINT_HL, 0, payload)
+
+
+def hl_go_to(
+    x: float,
+    y: float,
+    z: float,
+    yaw_rad: float,
+    duration_s: float,
+    relative: bool = False,
+    linear: bool = False,
+) -> bytes:
+    payload = struct.pack(
+        "<BBBBfffff", HL_GO_TO_2, HL_ALL_GROUPS, relative, linear, x, y, z, yaw_rad, duration_s
+    )
+    return packet(PORT_SETPOINT_HL, 0, payload)
+
+
+def hl_stop() -> bytes:
+    return packet(PORT_SETPOINT_HL, 0, struct.pack("<BB", HL_STOP, HL_ALL_GROUPS))
+
+
+def supervisor_arm(on: bool) -> bytes:
+    return packet(PORT_SUPERVISOR, 1, bytes((SUP_ARM, int(bool(on)))))
+
+
+def supervisor_emergency_stop() -> bytes:
+    return packet(PORT_SUPERVISOR, 1, bytes((SUP_EMERGENCY_STOP,)))
+
+
+def supervisor_watchdog() -> bytes:
+    return packet(PORT_SUPERVISOR, 1, bytes((SUP_EMERGENCY_STOP_WATCHDOG,)))
+
+
+def supervisor_bitfield_request() -> bytes:
+    return packet(PORT_SUPERVISOR, 0, bytes((SUP_GET_STATE_BITFIELD,)))
+
+
+def param_set_by_name(name: str, ctype: str, value: float) -> bytes:
+    """Set a parameter without its TOC id (cflib's `set_value_raw` format, param misc channel)."""
+    if ctype not in _PARAM_TYPES:
+        raise CrtpError(f"parameter {name}: unknown type {ctype!r}; known: {sorted(_PARAM_TYPES)}")
+    type_id, fmt = _PARAM_TYPES[ctype]
+    chars = name.replace(".", "\0").encode() + b"\0"
+    v = float(value) if fmt == "f" else int(value)
+    payload = struct.pack(f"<B{len(chars)}sB{fmt}", PARAM_MISC_SETBYNAME, chars, type_id, v)
+    return packet(PORT_PARAM, PARAM_CH_MISC, payload)
+
+
+def log_create_block(
+    block_id: int, var_ids: Sequence[int], fetch_type: int = LOG_TYPE_FLOAT
+) -> bytes:
+    """Create a log block of TOC variables (V2 ids), stored and fetched as `fetch_type`."""
+    payload = bytearray((LOG_CMD_CREATE_BLOCK_V2, block_id))
+    for ident in var_ids:
+        payload += bytes(((fetch_type << 4) | fetch_type, ident & 0xFF, (ident >> 8) & 0xFF))
+    return packet(PORT_LOG, LOG_CH_SETTINGS, bytes(payload))
+
+
+def log_start_block(block_id: int, period_ms: int) -> bytes:
+    period = max(1, min(255, round(period_ms / 10)))
+    return packet(PORT_LOG, LOG_CH_SETTINGS, bytes((LOG_CMD_START, block_id, period)))
+
+
+# --- the protocol object ------------------------------------------------------------------------
+
+
+@dataclass(frozen=True, slots=True)
+class CrtpParam:
+    """A firmware parameter the backend sets: full name, C type, value."""
+
+    name: str
+    ctype: str
+    value: float
+
+
+def crazyflie_params(settings: object) -> list[CrtpParam]:
+    """The parameters to set from `cfg.radio.crazyflie` (the authors' Flapper settings)."""
+    s = settings
+    return [
+        CrtpParam("stabilizer.estimator", "uint8_t", s.estimator),  # type: ignore[attr-defined]
+        CrtpParam("stabilizer.controller", "uint8_t", s.controller),  # type: ignore[attr-defined]
+        CrtpParam("locSrv.extQuatStdDev", "float", s.ext_quat_std_dev),  # type: ignore[attr-defined]
+        CrtpParam("locSrv.extPosStdDev", "float", s.ext_pos_std_dev),  # type: ignore[attr-defined]
+        CrtpParam("posCtlPid.xKp", "float", s.pos_kp_xy),  # type: ignore[attr-defined]
+        CrtpParam("posCtlPid.yKp", "float", s.pos_kp_xy),  # type: ignore[attr-defined]
+        CrtpParam("posCtlPid.xKd", "float", s.pos_kd_xy),  # type: ignore[attr-defined]
+        CrtpParam("posCtlPid.yKd", "float", s.pos_kd_xy),  # type: ignore[attr-defined]
+        CrtpParam("pid_attitude.pitch_kp", "float", s.pitch_kp),  # type: ignore[attr-defined]
+    ]
+
+
+class CrtpProtocol:
+    """Sans-IO Crazyflie link: what to send for each request, and telemetry from what comes back.
+
+    * `setpoint(sp, now)`: one generic-commander packet (VELOCITY gets a yaw
+      rate from a yaw hold on `sp.yaw_rad` against the last forwarded pose).
+    * `pose(p, q, t, now)`: one extpose packet, decimated to `pose_rate_hz`.
+    * `action(a, now)`: supervisor / high-level packets; a high-level phase is
+      preceded by notify-setpoint-stop and starts the emergency-stop watchdog
+      keep-alive, which then runs for the rest of the session (once armed, the
+      firmware's watchdog cannot be disarmed, and the streamed-setpoint
+      watchdog does not run while the high-level commander flies).
+    * `poll(now)`: watchdog keep-alives and supervisor state requests, due by `now`.
+    * `receive(datagram, now)`: supervisor replies, the telemetry log block,
+      anything heard at all (link health).
+    """
+
+    def __init__(self, pose_rate_hz: float = 100.0, link_timeout_s: float = 0.5) -> None:
+        self.pose_period_s = 1.0 / pose_rate_hz
+        self.link_timeout_s = link_timeout_s
+        self.tel = Telemetry()
+        self.tel.counters.update(
+            setpoints_sent=0,
+            poses_sent=0,
+            poses_skipped=0,
+            actions_sent=0,
+            rx=0,
+            rx_bad=0,
+            watchdog_sent=0,
+            link_losses=0,
+        )
+        self._next_pose_s = -math.inf
+        self._yaw_est: float | None = None
+        self._watchdog_next_s: float | None = None  # None: keep-alive not started
+        self._bitfield_next_s = -math.inf
+        self._bitfield: int | None = None
+        self._link_lost = False
+
+    # outgoing ----------------------------------------------------------------------------------
+
+    def setpoint(self, sp: Setpoint, now: float) -> list[bytes]:
+        """The packet for one streamed setpoint; CrtpError on a non-finite value."""
+        if not is_finite(sp.position, sp.velocity, sp.yaw_rad, sp.yaw_rate_rps):
+            raise CrtpError(f"setpoint {sp.kind.value}: non-finite value")
+        p, v = sp.position, sp.velocity
+        if sp.kind is SetpointKind.POSITION:
+            out = position_setpoint(p[0], p[1], p[2], math.degrees(sp.yaw_rad))
+        elif sp.kind is SetpointKind.VELOCITY:
+            rate = sp.yaw_rate_rps
+            if self._yaw_est is not None:
+                rate += YAW_HOLD_GAIN * wrap_angle(sp.yaw_rad - self._yaw_est)
+            rate = max(-YAW_RATE_MAX_RPS, min(YAW_RATE_MAX_RPS, rate))
+            out = velocity_world_setpoint(v[0], v[1], v[2], math.degrees(rate))
+        elif sp.kind is SetpointKind.HOVER:
+            out = hover_setpoint(v[0], v[1], math.degrees(sp.yaw_rate_rps), p[2])
+        else:
+            out = stop_setpoint()
+        self.tel.counters["setpoints_sent"] += 1
+        return [out]
+
+    def pose(self, position: Vec, quaternion: Quat, timestamp_s: float, now: float) -> list[bytes]:
+        """An extpose packet if one is due at `now` (≤ pose_rate_hz), else nothing."""
+        if not is_finite(position, quaternion):
+            raise CrtpError("pose: non-finite position or quaternion")
+        self._yaw_est = quat_yaw(np.asarray(quaternion, dtype=float))
+        if now < self._next_pose_s:
+            self.tel.counters["poses_skipped"] += 1
+            return []
+        # Absolute due times; a late pose restarts the grid rather than bunching.
+        self._next_pose_s = max(self._next_pose_s + self.pose_period_s, now)
+        if self._next_pose_s <= now:
+            self._next_pose_s = now + self.pose_period_s
+        self.tel.counters["poses_sent"] += 1
+        return [extpose(position, quaternion)]
+
+    def action(self, a: RadioAction, now: float) -> list[bytes]:
+        """The packets for one discrete action."""
+        k = a.kind
+        out: list[bytes]
+        if k is ActionKind.ARM:
+            out = [supervisor_arm(True)]
+        elif k is ActionKind.DISARM:
+            out = [supervisor_arm(False)]
+        elif k is ActionKind.EMERGENCY_STOP:
+            out = [supervisor_emergency_stop()]
+        elif k is ActionKind.STOP_MOTORS:
+            out = [hl_stop(), stop_setpoint()]
+        else:
+            # Hand over to the on-board high-level commander: the streamed setpoints must
+            # yield priority first, and from now on the emergency-stop watchdog is fed.
+            out = [notify_setpoint_stop(0)]
+            if k is ActionKind.TAKEOFF:
+                out.append(hl_takeoff(a.height_m, a.duration_s, a.yaw_rad))
+            elif k is ActionKind.LAND:
+                out.append(hl_land(a.height_m, a.duration_s, a.yaw_rad))
+            elif k is ActionKind.GOTO:
+                if a.position is None:
+                    raise CrtpError("GOTO action without a position")
+                x, y, z = (float(c) for c in a.position)
+                out.append(hl_go_to(x, y, z, a.yaw_rad, a.duration_s))
+            else:  # pragma: no cover - enum exhausted
+                raise CrtpError(f"unknown action {k}")
+            if self._watchdog_next_s is None:
+                out.append(supervisor_watchdog())
+                self.tel.counters["watchdog_sent"] += 1
+                self._watchdog_next_s = now + WATCHDOG_PERIOD_S
+        self.tel.counters["actions_sent"] += 1
+        return out
+
+    def configure(self, params: Sequence[CrtpParam]) -> list[bytes]:
+        """Set-by-name packets for `params` (no TOC needed: used by the lockstep simulation)."""
+        return [param_set_by_name(p.name, p.ctype, p.value) for p in params]
+
+    def telemetry_block(self, toc_ids: Mapping[str, int], period_ms: int = 100) -> list[bytes]:
+        """Create + start the telemetry log block, given the log TOC ids of TELEMETRY_VARS."""
+        missing = [n for n in TELEMETRY_VARS if n not in toc_ids]
+        if missing:
+            raise CrtpError(f"log TOC lacks {', '.join(missing)}")
+        ids = [toc_ids[n] for n in TELEMETRY_VARS]
+        return [
+            log_create_block(TELEMETRY_BLOCK_ID, ids),
+            log_start_block(TELEMETRY_BLOCK_ID, period_ms),
+        ]
+
+    def poll(self, now: float) -> list[bytes]:
+        """Keep-alives and state requests due by `now`; updates link health."""
+        out: list[bytes] = []
+        if self._watchdog_next_s is not None and now >= self._watchdog_next_s:
+            out.append(supervisor_watchdog())
+            self.tel.counters["watchdog_sent"] += 1
+            self._watchdog_next_s = max(self._watchdog_next_s + WATCHDOG_PERIOD_S, now)
+        if now >= self._bitfield_next_s:
+            out.append(supervisor_bitfield_request())
+            self._bitfield_next_s = now + BITFIELD_PERIOD_S
+        self.check_link(now)
+        return out
+
+    # incoming ----------------------------------------------------------------------------------
+
+    def check_link(self, now: float) -> bool:
+        """Mark the link lost after `link_timeout_s` of silence; True while it is up."""
+        up = self.tel.age(now) <= self.link_timeout_s
+        if not up and self.tel.last_rx_s is not None and not self._link_lost:
+            self._link_lost = True
+            self.tel.counters["link_losses"] += 1
+            self.tel.last_error = f"link lost: nothing heard for {self.tel.age(now):.2f} s"
+            self.tel.state = "link lost"
+        self.tel.connected = up
+        return up
+
+    def receive(self, datagram: bytes, now: float) -> None:
+        """Update telemetry from one packet; a bad packet is counted, never raised."""
+        try:
+            port, channel, payload = split(datagram)
+        except CrtpError:
+            self.tel.counters["rx_bad"] += 1
+            return
+        self.tel.counters["rx"] += 1
+        self.tel.last_rx_s = now
+        self.tel.connected = True
+        if self._link_lost:
+            self._link_lost = False
+            self.tel.last_error = None
+            self.tel.state = self._state_word()
+        try:
+            if port == PORT_SUPERVISOR and payload and payload[0] & 0x80:
+                self._supervisor_reply(payload)
+            elif (
+                port == PORT_LOG
+                and channel == LOG_CH_DATA
+                and payload[:1] == bytes((TELEMETRY_BLOCK_ID,))
+            ):
+                x, y, z, vbat = struct.unpack_from("<4f", payload, 4)
+                self.tel.position = np.array([x, y, z])
+                self.tel.battery_v = vbat
+        except (struct.error, IndexError):
+            self.tel.counters["rx_bad"] += 1
+
+    def _supervisor_reply(self, payload: bytes) -> None:
+        cmd = payload[0] & 0x7F
+        if cmd == SUP_GET_STATE_BITFIELD and len(payload) >= 3:
+            self._bitfield = int.from_bytes(payload[1:], "little")
+            self.tel.state = self._state_word()
+        elif cmd == SUP_ARM and len(payload) >= 3 and not payload[1]:
+            self.tel.last_error = "arming refused by the supervisor"
+
+    def _state_word(self) -> str:
+        b = self._bitfield
+        if b is None:
+            return "connected"
+        if b & SUP_BIT_LOCKED:
+            return "locked"
+        if b & SUP_BIT_FLYING:
+            return "flying"
+        if b & SUP_BIT_ARMED:
+            return "armed"
+        return "disarmed"
+
+    @property
+    def supervisor_bits(self) -> int | None:
+        """The last supervisor state bitfield heard (None before the first reply)."""
+        return self._bitfield
+
+    def telemetry(self) -> Telemetry:
+        return self.tel

@@ -1,0 +1,183 @@
+"""CrtpProtocol's packets are byte-identical to what cflib 0.1.34 itself sends."""
+
+from __future__ import annotations
+
+import math
+import struct
+
+import numpy as np
+import pytest
+from cflib.crazyflie.commander import Commander
+from cflib.crazyflie.high_level_commander import HighLevelCommander
+from cflib.crazyflie.localization import Localization
+from cflib.crazyflie.param import Param
+from cflib.crazyflie.supervisor import Supervisor
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from falconryd.radio import crtp
+from falconryd.radio.crtp import CrtpError, CrtpProtocol
+from falconryd.setpoint import ActionKind, RadioAction, Setpoint, SetpointKind
+
+
+class _Platform:
+    def get_protocol_version(self) -> int:
+        return 12
+
+
+class FakeCrazyflie:
+    """Just enough of cflib's Crazyflie for its senders: captures every packet as bytes."""
+
+    def __init__(self) -> None:
+        self.platform = _Platform()
+        self.sent: list[bytes] = []
+
+    def add_port_callback(self, port, cb) -> None:
+        pass
+
+    def send_packet(self, pk, expected_reply=(), resend=False, timeout=0.2) -> None:
+        self.sent.append(bytes((pk.header,)) + bytes(pk.data))
+
+
+@pytest.fixture
+def cf() -> FakeCrazyflie:
+    return FakeCrazyflie()
+
+
+def _one(cf: FakeCrazyflie) -> bytes:
+    assert len(cf.sent) == 1
+    return cf.sent.pop()
+
+
+floats = st.floats(-50, 50, allow_nan=False, width=32)
+
+
+@settings(max_examples=40, deadline=None)
+@given(x=floats, y=floats, z=floats, yaw=floats)
+def test_position_setpoint_matches_cflib(x, y, z, yaw) -> None:
+    cf = FakeCrazyflie()
+    Commander(cf).send_position_setpoint(x, y, z, yaw)
+    assert crtp.position_setpoint(x, y, z, yaw) == _one(cf)
+    sp = Setpoint(SetpointKind.POSITION, position=np.array([x, y, z]), yaw_rad=math.radians(yaw))
+    (got,) = CrtpProtocol().setpoint(sp, 0.0)
+    Commander(cf).send_position_setpoint(x, y, z, math.degrees(math.radians(yaw)))
+    assert got == _one(cf)
+
+
+@settings(max_examples=40, deadline=None)
+@given(vx=floats, vy=floats, vz=floats, rate=floats)
+def test_velocity_hover_stop_notify_match_cflib(vx, vy, vz, rate) -> None:
+    cf = FakeCrazyflie()
+    c = Commander(cf)
+    c.send_velocity_world_setpoint(vx, vy, vz, rate)
+    assert crtp.velocity_world_setpoint(vx, vy, vz, rate) == _one(cf)
+    c.send_hover_setpoint(vx, vy, rate, vz)
+    assert crtp.hover_setpoint(vx, vy, rate, vz) == _one(cf)
+    c.send_stop_setpoint()
+    assert crtp.stop_setpoint() == _one(cf)
+    c.send_notify_setpoint_stop(250)
+    assert crtp.notify_setpoint_stop(250) == _one(cf)
+
+
+@settings(max_examples=40, deadline=None)
+@given(p=st.tuples(floats, floats, floats), q=st.tuples(floats, floats, floats, floats))
+def test_extpose_matches_cflib(p, q) -> None:
+    cf = FakeCrazyflie()
+    Localization(cf).send_extpose(p, q)
+    assert crtp.extpose(p, q) == _one(cf)
+
+
+def test_high_level_and_supervisor_match_cflib(cf: FakeCrazyflie) -> None:
+    hl = HighLevelCommander(cf)
+    hl.takeoff(1.0, 3.0)
+    assert crtp.hl_takeoff(1.0, 3.0) == _one(cf)
+    hl.takeoff(0.7, 2.5, yaw=None)
+    assert crtp.hl_takeoff(0.7, 2.5, None) == _one(cf)
+    hl.land(1.12, 3.0, yaw=0.4)
+    assert crtp.hl_land(1.12, 3.0, 0.4) == _one(cf)
+    hl.go_to(0.1, -0.2, 0.05, 1.5, 0.5, relative=True)
+    assert crtp.hl_go_to(0.1, -0.2, 0.05, 1.5, 0.5, relative=True) == _one(cf)
+    hl.stop()
+    assert crtp.hl_stop() == _one(cf)
+    sup = Supervisor(cf)
+    sup.send_arming_request(True)
+    assert crtp.supervisor_arm(True) == _one(cf)
+    sup.send_arming_request(False)
+    assert crtp.supervisor_arm(False) == _one(cf)
+    sup.send_emergency_stop()
+    assert crtp.supervisor_emergency_stop() == _one(cf)
+    sup.send_emergency_stop_watchdog()
+    assert crtp.supervisor_watchdog() == _one(cf)
+
+
+def test_param_set_by_name_matches_cflib(cf: FakeCrazyflie) -> None:
+    p = Param.__new__(Param)  # set_value_raw only needs .cf
+    p.cf = cf
+    p.set_value_raw("locSrv.extQuatStdDev", 0x06, 0.06)
+    assert crtp.param_set_by_name("locSrv.extQuatStdDev", "float", 0.06) == _one(cf)
+    p.set_value_raw("stabilizer.estimator", 0x08, 2)
+    assert crtp.param_set_by_name("stabilizer.estimator", "uint8_t", 2) == _one(cf)
+
+
+def test_protocol_actions_hand_over_to_high_level(cf: FakeCrazyflie) -> None:
+    proto = CrtpProtocol()
+    out = proto.action(RadioAction(ActionKind.TAKEOFF, height_m=1.0, duration_s=3.0), 0.0)
+    c, hl, sup = Commander(cf), HighLevelCommander(cf), Supervisor(cf)
+    c.send_notify_setpoint_stop(0)
+    hl.takeoff(1.0, 3.0, yaw=0.0)
+    sup.send_emergency_stop_watchdog()
+    assert out == cf.sent
+    # watchdog keep-alive then runs on poll, at 4 Hz
+    sent = [d for t in np.arange(0.0, 2.01, 0.05) for d in proto.poll(float(t))]
+    assert sent.count(crtp.supervisor_watchdog()) == 8
+    assert proto.action(RadioAction(ActionKind.EMERGENCY_STOP), 2.0) == [
+        crtp.supervisor_emergency_stop()
+    ]
+
+
+def test_velocity_yaw_hold_turns_toward_the_requested_yaw() -> None:
+    proto = CrtpProtocol()
+    q_yaw0 = np.array([0.0, 0.0, 0.0, 1.0])
+    proto.pose(np.zeros(3), q_yaw0, 0.0, 0.0)
+    sp = Setpoint(SetpointKind.VELOCITY, velocity=np.array([0.2, 0.0, 0.0]), yaw_rad=0.3)
+    (pkt,) = proto.setpoint(sp, 0.0)
+    t, vx, _vy, _vz, rate = struct.unpack("<Bffff", pkt[1:])
+    assert t == crtp.TYPE_VELOCITY_WORLD and vx == pytest.approx(0.2)
+    assert rate == pytest.approx(math.degrees(crtp.YAW_HOLD_GAIN * 0.3), rel=1e-5)
+    sp = Setpoint(SetpointKind.VELOCITY, yaw_rad=-3.0)  # clamped, and the short way round
+    (pkt,) = proto.setpoint(sp, 0.0)
+    assert struct.unpack("<Bffff", pkt[1:])[4] == pytest.approx(-90.0)
+
+
+def test_pose_decimated_to_rate() -> None:
+    proto = CrtpProtocol(pose_rate_hz=50.0)
+    q = np.array([0.0, 0.0, 0.0, 1.0])
+    sent = sum(len(proto.pose(np.zeros(3), q, t, t)) for t in np.arange(0, 1.0, 1 / 120))
+    assert 49 <= sent <= 51
+
+
+def test_bad_input_is_named() -> None:
+    proto = CrtpProtocol()
+    with pytest.raises(CrtpError, match="non-finite"):
+        proto.setpoint(Setpoint(SetpointKind.POSITION, position=np.array([np.nan, 0, 0])), 0.0)
+    with pytest.raises(CrtpError, match="payload"):
+        crtp.packet(7, 0, bytes(31))
+    proto.receive(b"", 0.0)
+    proto.receive(bytes(40), 0.0)
+    proto.receive(bytes((crtp.header(crtp.PORT_SUPERVISOR, 0), 0x8C)), 0.0)  # short reply
+    assert proto.tel.counters["rx_bad"] == 2
+
+
+def test_receive_supervisor_and_link_loss() -> None:
+    proto = CrtpProtocol(link_timeout_s=0.5)
+    bits = crtp.SUP_BIT_ARMED | crtp.SUP_BIT_FLYING
+    reply = crtp.packet(crtp.PORT_SUPERVISOR, 0, bytes((0x8C,)) + bits.to_bytes(2, "little"))
+    proto.receive(reply, 1.0)
+    assert proto.tel.state == "flying" and proto.tel.connected
+    proto.poll(1.4)
+    assert proto.tel.connected
+    proto.poll(1.6)
+    assert not proto.tel.connected and proto.tel.state == "link lost"
+    assert proto.tel.counters["link_losses"] == 1
+    proto.receive(reply, 2.0)
+    assert proto.tel.connected and proto.tel.state == "flying"
