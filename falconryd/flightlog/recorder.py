@@ -1,0 +1,322 @@
+"""Flight recorder: every run writes one MCAP file of JSON messages.
+
+Each channel (topic) gets its own JSON schema, so the file opens in
+Foxglove with typed fields. Message time is the loop (or simulated) time in
+seconds, stored as the MCAP log time in nanoseconds.
+
+Crash safety: the writer closes the chunk in progress and flushes the file
+every `flush_period_s` of log time (and whenever a chunk fills), so a
+process that dies loses at most that much; `reader.load_log` reads such a
+file (no summary, torn last record) back as far as it got.
+"""
+
+from __future__ import annotations
+
+import enum
+import json
+import math
+from collections.abc import Mapping
+from pathlib import Path
+from typing import IO, Any
+
+import numpy as np
+from mcap.well_known import MessageEncoding, SchemaEncoding
+from mcap.writer import CompressionType, Writer
+
+from falconryd import __version__
+from falconryd.errors import FalconrydError
+
+
+class RecorderError(FalconrydError):
+    """The flight log cannot be written (bad path, closed recorder, bad message)."""
+
+
+# --------------------------------------------------------------------------- schemas
+
+_NUM = {"type": "number"}
+_STR = {"type": "string"}
+_BOOL = {"type": "boolean"}
+
+
+def _vec(n: int = 3, doc: str = "") -> dict:
+    s: dict[str, Any] = {
+        "type": ["array", "null"],
+        "items": {"type": "number"},
+        "minItems": n,
+        "maxItems": n,
+    }
+    if doc:
+        s["description"] = doc
+    return s
+
+
+def _num(doc: str) -> dict:
+    return {"type": ["number", "null"], "description": doc}
+
+
+def _obj(title: str, props: dict[str, dict]) -> dict:
+    return {
+        "$schema": "https://json-schema.org/draft/2020-12/schema",
+        "title": title,
+        "type": "object",
+        "properties": props,
+    }
+
+
+# The channels of interfaces.md; a channel not listed gets a schema inferred from its
+# first message. Producers may add fields (JSON schema allows extra properties).
+CHANNEL_SCHEMAS: dict[str, dict] = {
+    "/mocap/bodies": _obj(
+        "falconryd.MocapBody",
+        {
+            "body": {"type": ["string", "integer"], "description": "role, name or NatNet id"},
+            "x": _NUM,
+            "y": _NUM,
+            "z": _NUM,
+            "qx": _NUM,
+            "qy": _NUM,
+            "qz": _NUM,
+            "qw": _NUM,
+            "valid": _BOOL,
+        },
+    ),
+    "/scene": _obj(
+        "falconryd.Scene",
+        {
+            "chest": _vec(doc="filtered chest position, world Z-up [m]"),
+            "palm": _vec(doc="palm centre [m]"),
+            "drone": _vec(doc="drone position [m]"),
+            "drone_vel": _vec(doc="drone velocity [m/s]"),
+            "d": _num("chest–palm distance [m]"),
+            "r": _num("horizontal drone–chest distance [m]"),
+        },
+    ),
+    "/truth": _obj(
+        "falconryd.Truth",
+        {
+            "drone": _vec(doc="true drone position [m]"),
+            "drone_vel": _vec(doc="true drone velocity [m/s]"),
+            "drone_q": _vec(4, "true drone attitude, quaternion xyzw"),
+            "chest": _vec(doc="true chest position [m]"),
+            "palm": _vec(doc="true palm centre [m]"),
+            "facing": _vec(doc="unit facing direction of the user"),
+        },
+    ),
+    "/gesture": _obj(
+        "falconryd.Gesture",
+        {"gesture": _STR, "d": _num("chest–palm distance [m]"), "d_rate": _num("[m/s]")},
+    ),
+    "/flight/state": _obj(
+        "falconryd.FlightState",
+        {
+            "state": _STR,
+            "prev": {"type": ["string", "null"]},
+            "event": {"type": ["string", "null"]},
+        },
+    ),
+    "/planner/reference": _obj(
+        "falconryd.Reference",
+        {
+            "p": _vec(doc="reference position [m]"),
+            "v": _vec(doc="reference velocity [m/s]"),
+            "a": _vec(doc="reference acceleration [m/s²]"),
+            "kind": _STR,
+        },
+    ),
+    "/setpoint": _obj(
+        "falconryd.Setpoint",
+        {
+            "kind": _STR,
+            "position": _vec(),
+            "velocity": _vec(),
+            "yaw": _num("[rad]"),
+        },
+    ),
+    "/safety/intervention": _obj(
+        "falconryd.SafetyIntervention",
+        {"kind": _STR, "reason": _STR, "value": {}},
+    ),
+    "/radio/telemetry": _obj("falconryd.Telemetry", {}),
+    "/events": _obj("falconryd.Event", {"kind": _STR}),
+    "/run": _obj(
+        "falconryd.Run",
+        {
+            "scenario": {"type": ["string", "null"]},
+            "seed": {"type": ["integer", "null"]},
+            "planner": {"type": ["string", "null"]},
+            "backend": {"type": ["string", "null"]},
+            "config": {"type": "object"},
+        },
+    ),
+}
+
+
+def _infer(value: Any) -> dict:
+    """A permissive JSON schema for `value` (used for channels not in CHANNEL_SCHEMAS)."""
+    if isinstance(value, bool):
+        return _BOOL
+    if isinstance(value, (int, float, np.number)):
+        return _NUM
+    if isinstance(value, str):
+        return _STR
+    if isinstance(value, Mapping):
+        return {"type": "object", "properties": {str(k): _infer(v) for k, v in value.items()}}
+    if isinstance(value, (list, tuple, np.ndarray)):
+        return {"type": "array"}
+    return {}
+
+
+# --------------------------------------------------------------------------- encoding
+
+
+def _default(obj: Any) -> Any:
+    """JSON for what json.dumps does not know: numpy, enums, sets."""
+    if isinstance(obj, np.ndarray):
+        return obj.tolist()
+    if isinstance(obj, np.generic):
+        return obj.item()
+    if isinstance(obj, enum.Enum):
+        return obj.value
+    if isinstance(obj, (set, frozenset, tuple)):
+        return list(obj)
+    raise TypeError(f"cannot log a {type(obj).__name__}")
+
+
+def _finite(obj: Any) -> Any:
+    """`obj` with NaN/inf replaced by null (JSON has neither); numpy turned into lists."""
+    if isinstance(obj, float):
+        return obj if math.isfinite(obj) else None
+    if isinstance(obj, Mapping):
+        return {str(k): _finite(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_finite(v) for v in obj]
+    if isinstance(obj, (np.ndarray, np.generic)):
+        return _finite(obj.tolist())
+    if isinstance(obj, enum.Enum):
+        return _finite(obj.value)
+    return obj
+
+
+def encode(msg: Mapping[str, Any]) -> bytes:
+    """One message as compact JSON bytes (NaN → null, numpy → lists)."""
+    try:
+        return json.dumps(msg, default=_default, allow_nan=False, separators=(",", ":")).encode()
+    except ValueError:  # a NaN or inf somewhere: rare, so only then walk the message
+        return json.dumps(_finite(msg), default=_default, separators=(",", ":")).encode()
+
+
+# --------------------------------------------------------------------------- recorder
+
+
+class Recorder:
+    """Writes a flight log (MCAP, JSON channels).
+
+    `write(channel, t, msg)` is cheap (a few µs): it is called at mocap rate
+    from the control loop's process. Use as a context manager or call close().
+    """
+
+    def __init__(
+        self,
+        path: str | Path,
+        metadata: Mapping[str, Any] | None = None,
+        *,
+        flush_period_s: float = 0.5,
+        chunk_size: int = 256 * 1024,
+        compression: str = "zstd",
+    ) -> None:
+        self.path = Path(path)
+        self.flush_period_s = float(flush_period_s)
+        try:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            self._file: IO[bytes] | None = open(self.path, "wb")  # noqa: SIM115 (owned until close)
+        except OSError as exc:
+            raise RecorderError(f"cannot create flight log {self.path}: {exc}") from None
+        comp = {
+            "zstd": CompressionType.ZSTD,
+            "lz4": CompressionType.LZ4,
+            "none": CompressionType.NONE,
+        }
+        if compression not in comp:
+            raise RecorderError(f"flight log compression: expected one of {list(comp)}")
+        self._writer = Writer(self._file, chunk_size=chunk_size, compression=comp[compression])
+        self._writer.start(profile="", library=f"falconryd {__version__}")
+        self._channels: dict[str, int] = {}
+        self._last_flush_t: float | None = None
+        self.count = 0
+        if metadata:
+            self._writer.add_metadata(
+                "falconryd",
+                {
+                    str(k): v if isinstance(v, str) else json.dumps(_finite(v), default=_default)
+                    for k, v in metadata.items()
+                },
+            )
+        self._writer.flush()  # the header and metadata reach the disk at once
+
+    # -- writing
+
+    def _channel_id(self, channel: str, msg: Mapping[str, Any]) -> int:
+        if not channel or not isinstance(channel, str):
+            raise RecorderError(f"flight log channel must be a non-empty string, got {channel!r}")
+        schema = CHANNEL_SCHEMAS.get(channel) or _obj(
+            "falconryd" + channel.replace("/", "."), _infer(msg).get("properties", {})
+        )
+        sid = self._writer.register_schema(
+            name=schema["title"],
+            encoding=SchemaEncoding.JSONSchema,
+            data=json.dumps(schema).encode(),
+        )
+        cid = self._writer.register_channel(
+            topic=channel, message_encoding=MessageEncoding.JSON, schema_id=sid
+        )
+        self._channels[channel] = cid
+        return cid
+
+    def write(self, channel: str, t: float, msg: Mapping[str, Any]) -> None:
+        """Record `msg` (a JSON-able mapping) on `channel` at time `t` (s, ≥ 0)."""
+        if self._file is None:
+            raise RecorderError(f"flight log {self.path} is closed (write to {channel})")
+        if not (t >= 0.0 and math.isfinite(t)):  # also rejects NaN
+            raise RecorderError(f"flight log {channel}: time must be finite and ≥ 0, got {t!r}")
+        cid = self._channels.get(channel)
+        if cid is None:
+            cid = self._channel_id(channel, msg)
+        try:
+            data = encode(msg)
+        except TypeError as exc:
+            raise RecorderError(f"flight log {channel}: {exc}") from None
+        ns = int(t * 1e9)
+        self._writer.add_message(
+            channel_id=cid, log_time=ns, data=data, publish_time=ns, sequence=self.count
+        )
+        self.count += 1
+        if self._last_flush_t is None:
+            self._last_flush_t = t
+        elif t - self._last_flush_t >= self.flush_period_s:
+            self.flush()
+            self._last_flush_t = t
+
+    def flush(self) -> None:
+        """Close the chunk in progress and push it to the OS."""
+        if self._file is not None:
+            self._writer.flush()
+
+    def close(self) -> None:
+        """Write the summary and close the file (idempotent)."""
+        if self._file is None:
+            return
+        try:
+            self._writer.finish()
+        finally:
+            self._file.close()
+            self._file = None
+
+    @property
+    def closed(self) -> bool:
+        return self._file is None
+
+    def __enter__(self) -> Recorder:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
