@@ -421,6 +421,11 @@ class Response:
         return _I32.unpack(self.payload)[0] if len(self.payload) == 4 else None
 
     @property
+    def as_float(self) -> float | None:
+        """4-byte replies to 'FrameRate' and similar are float32."""
+        return _F32.unpack(self.payload)[0] if len(self.payload) == 4 else None
+
+    @property
     def text(self) -> str | None:
         end = self.payload.find(b"\0")
         if end < 0:
@@ -470,7 +475,7 @@ class Disconnect:
 
 @dataclass(frozen=True, slots=True)
 class UnrecognizedRequest:
-    pass
+    payload: bytes = b""  # Motive echoes a sender block here
 
 
 Message = (
@@ -635,11 +640,29 @@ def _dec_empty(cls: type) -> Callable[[_Reader, Version], Message]:
     return dec
 
 
-def _dec_text(r: _Reader, what: str) -> tuple[str, bytes]:
-    text = r.string(what)
-    trailer = r.buf[r.pos : r.end]
+def _rest(r: _Reader) -> bytes:
+    rest = r.buf[r.pos : r.end]
     r.pos = r.end
-    return text, trailer
+    return rest
+
+
+def _dec_text(r: _Reader, what: str) -> tuple[str, bytes]:
+    # Commands and messages are free text; NatNetLib sends binary bytes in some
+    # ("service20,-1,\r\x08..."), so undecodable bytes survive as surrogates.
+    p = r.pos
+    z = r.buf.find(b"\0", p, r.end)
+    if z < 0:
+        raise r.fail(f"unterminated {what} string")
+    text = r.buf[p:z].decode("utf-8", "surrogateescape")
+    r.pos = z + 1
+    return text, _rest(r)
+
+
+def _ctext(s: str, what: str) -> bytes:
+    b = s.encode("utf-8", "surrogateescape")
+    if b"\0" in b:
+        raise NatNetError(f"{what} {s!r} contains a NUL character")
+    return b + b"\0"
 
 
 def _try_sender(payload: bytes) -> Sender | None:
@@ -935,7 +958,7 @@ _DECODERS: dict[int, Callable[[_Reader, Version], Message]] = {
     MessageId.ECHOREQUEST: _dec_echorequest,
     MessageId.ECHORESPONSE: _dec_echoresponse,
     MessageId.DISCOVERY: _dec_discovery,
-    MessageId.UNRECOGNIZED_REQUEST: _dec_empty(UnrecognizedRequest),
+    MessageId.UNRECOGNIZED_REQUEST: lambda r, v: UnrecognizedRequest(_rest(r)),
 }
 
 
@@ -1167,13 +1190,13 @@ def _nothing(m: Any, version: Version) -> bytes:
 _ENCODERS: dict[type, tuple[int, Callable[[Any, Version], bytes]]] = {
     Connect: (MessageId.CONNECT, _raw("payload")),
     ServerInfo: (MessageId.SERVERINFO, _enc_serverinfo),
-    Request: (MessageId.REQUEST, lambda m, v: _cstr(m.command, "request command") + m.trailer),
+    Request: (MessageId.REQUEST, lambda m, v: _ctext(m.command, "request command") + m.trailer),
     Response: (MessageId.RESPONSE, _raw("payload")),
     RequestModelDef: (MessageId.REQUEST_MODELDEF, _nothing),
     ModelDef: (MessageId.MODELDEF, _enc_modeldef),
     RequestFrameOfData: (MessageId.REQUEST_FRAMEOFDATA, _nothing),
     FrameOfData: (MessageId.FRAMEOFDATA, _enc_frame),
-    MessageString: (MessageId.MESSAGESTRING, lambda m, v: _cstr(m.text, "message") + m.trailer),
+    MessageString: (MessageId.MESSAGESTRING, lambda m, v: _ctext(m.text, "message") + m.trailer),
     Disconnect: (MessageId.DISCONNECT, _nothing),
     KeepAlive: (MessageId.KEEPALIVE, _nothing),
     EchoRequest: (MessageId.ECHOREQUEST, lambda m, v: _U64.pack(m.timestamp)),
@@ -1182,7 +1205,7 @@ _ENCODERS: dict[type, tuple[int, Callable[[Any, Version], bytes]]] = {
         lambda m, v: _U64x2.pack(m.request_timestamp, m.server_timestamp),
     ),
     Discovery: (MessageId.DISCOVERY, _raw("payload")),
-    UnrecognizedRequest: (MessageId.UNRECOGNIZED_REQUEST, _nothing),
+    UnrecognizedRequest: (MessageId.UNRECOGNIZED_REQUEST, _raw("payload")),
 }
 
 
