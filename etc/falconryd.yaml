@@ -146,6 +146,10 @@ radio:  # radio backend
   mavlink_pose_rate_hz: 50.0
   # MAVLink: file holding the 32-byte signing key (hex); null: no signing; default null
   signing_key_file: null
+  # the backend reports the link lost after this long without a packet from the vehicle [s]; default 0.5
+  link_timeout_s: 0.5
+  # Crazyflie: read-write cache of the log/param TOCs (cflib); null: download every time; default /var/lib/falconryd/toc-cache
+  toc_cache_dir: /var/lib/falconryd/toc-cache
   crazyflie:  # Crazyflie parameters set on connect
     # stabilizer.estimator (2 = Kalman); default 2
     estimator: 2

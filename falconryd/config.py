@@ -401,6 +401,17 @@ class RadioSettings:
     signing_key_file: str | None = opt(
         None, "MAVLink: file holding the 32-byte signing key (hex); null: no signing"
     )
+    link_timeout_s: float = opt(
+        0.5,
+        "the backend reports the link lost after this long without a packet from the vehicle",
+        unit="s",
+        lo=0.1,
+        hi=5,
+    )
+    toc_cache_dir: str | None = opt(
+        "/var/lib/falconryd/toc-cache",
+        "Crazyflie: read-write cache of the log/param TOCs (cflib); null: download every time",
+    )
     crazyflie: CrazyflieParams = section(CrazyflieParams, "Crazyflie parameters set on connect")
 
 

@@ -1,0 +1,331 @@
+"""Crazyflie backend on real cflib: `radio://0/80/2M/E7E7E7E7E7` (Crazyradio) or `udp://HOST:PORT`.
+
+cflib owns the link (its driver, TOC download with a read-write cache,
+parameter writes); every packet we stream is built by the sans-IO
+`CrtpProtocol` (byte-identical to cflib's own senders) and handed to
+`Crazyflie.send_packet` by one sender thread, so no cflib call ever runs on
+the event loop. Packets heard from the vehicle come back from cflib's
+thread to the loop with `call_soon_threadsafe` and feed the protocol's
+telemetry; a silence longer than `radio.link_timeout_s` is a lost link
+(cflib's 10 Hz latency ping guarantees traffic on a healthy link).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+import math
+import os
+import threading
+import time
+from collections import deque
+from collections.abc import Callable
+from typing import TYPE_CHECKING, Any
+from urllib.parse import SplitResult
+
+import cflib.crtp
+from cflib.crazyflie import Crazyflie
+from cflib.crtp.crtpstack import CRTPPacket
+
+from falconryd.errors import BackendError
+from falconryd.geometry import Quat, Vec
+from falconryd.radio.base import Backend, Telemetry
+from falconryd.radio.crtp import TELEMETRY_VARS, CrtpError, CrtpProtocol, crazyflie_params
+from falconryd.setpoint import RadioAction, Setpoint
+
+if TYPE_CHECKING:
+    from falconryd.config import RadioSettings
+
+log = logging.getLogger(__name__)
+
+POLL_PERIOD_S = 0.05
+_drivers_ready = False
+_drivers_lock = threading.Lock()
+
+
+def _init_drivers() -> None:
+    global _drivers_ready
+    with _drivers_lock:
+        if not _drivers_ready:
+            cflib.crtp.init_drivers()
+            _drivers_ready = True
+
+
+class _QuietUnknownBlocks(logging.Filter):
+    """cflib's Log warns for every packet of a log block it did not create (ours)."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        msg = record.getMessage()
+        return "no LogEntry" not in msg and "No LogEntry" not in msg
+
+
+logging.getLogger("cflib.crazyflie.log").addFilter(_QuietUnknownBlocks())
+
+
+class _Sender(threading.Thread):
+    """The only thread that calls `Crazyflie.send_packet`: urgent first, then actions, then streams.
+
+    Streams (setpoint, pose) keep only their newest packet: a slow link drops
+    stale setpoints instead of queueing them.
+    """
+
+    def __init__(self, send: Callable[[bytes], None]) -> None:
+        super().__init__(name="falconryd-crtp-sender", daemon=True)
+        self._send = send
+        self._cond = threading.Condition()
+        self._urgent: deque[bytes] = deque()
+        self._fifo: deque[tuple[bytes, Callable[[], None] | None]] = deque()
+        self._streams: dict[str, bytes] = {}
+        self._closed = False
+        self.sent = 0
+        self.errors = 0
+
+    def urgent(self, data: bytes) -> None:
+        with self._cond:
+            self._urgent.append(data)
+            self._cond.notify()
+
+    def queue(self, data: bytes, done: Callable[[], None] | None = None) -> None:
+        with self._cond:
+            self._fifo.append((data, done))
+            self._cond.notify()
+
+    def stream(self, name: str, data: bytes) -> None:
+        with self._cond:
+            self._streams[name] = data
+            self._cond.notify()
+
+    def stop(self) -> None:
+        with self._cond:
+            self._closed = True
+            self._cond.notify()
+
+    def run(self) -> None:
+        while True:
+            done = None
+            with self._cond:
+                while not (self._urgent or self._fifo or self._streams or self._closed):
+                    self._cond.wait()
+                if self._urgent:
+                    data = self._urgent.popleft()
+                elif self._fifo:
+                    data, done = self._fifo.popleft()
+                elif self._streams:
+                    name = next(iter(self._streams))
+                    data = self._streams.pop(name)
+                else:
+                    return
+            try:
+                self._send(data)
+                self.sent += 1
+            except Exception as exc:  # a driver error must not kill the sender
+                self.errors += 1
+                log.warning("crazyradio: send failed: %s", exc)
+            if done is not None:
+                done()
+
+
+class CrazyradioBackend(Backend):
+    """A Crazyflie (Flapper) through cflib. Use as `async with open_backend(uri, settings)`."""
+
+    def __init__(
+        self, uri: SplitResult, settings: RadioSettings, clock: Callable[[], float] = time.monotonic
+    ) -> None:
+        super().__init__(uri, settings)
+        self.clock = clock
+        self.link_uri = uri.geturl()
+        self.proto = CrtpProtocol(settings.pose_rate_hz, settings.link_timeout_s)
+        self._cf: Any = None
+        self._sender: _Sender | None = None
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._poll_task: asyncio.Task[None] | None = None
+        self._closed = False
+
+    # --- lifetime -------------------------------------------------------------------------------
+
+    async def connect(self) -> None:
+        loop = self._loop = asyncio.get_running_loop()
+        timeout = self.settings.connect_timeout_s
+        cache = self._cache_dir()
+        await loop.run_in_executor(None, _init_drivers)
+        self._cf = cf = Crazyflie(rw_cache=cache)
+        ready: asyncio.Future[None] = loop.create_future()
+
+        def settle(exc: BaseException | None) -> None:
+            if not ready.done():
+                ready.set_exception(exc) if exc else ready.set_result(None)
+
+        def on_failed(uri: str, msg: str) -> None:
+            err = BackendError(f"radio.uri {self.link_uri!r}: connection failed: {msg.strip()}")
+            loop.call_soon_threadsafe(settle, err)
+
+        cf.fully_connected.add_callback(lambda uri: loop.call_soon_threadsafe(settle, None))
+        cf.connection_failed.add_callback(on_failed)
+        cf.connection_lost.add_callback(
+            lambda uri, msg: loop.call_soon_threadsafe(self._on_lost, str(msg))
+        )
+        cf.packet_received.add_callback(self._on_packet_thread)
+        # open_link returns at once for udp://, but the TOC download behind it never
+        # finishes on a silent peer: the timeout is ours.
+        await loop.run_in_executor(None, cf.open_link, self.link_uri)
+        try:
+            await asyncio.wait_for(ready, timeout)
+        except TimeoutError:
+            await self.close()
+            raise BackendError(
+                f"radio.uri {self.link_uri!r}: no Crazyflie answered within {timeout:g} s "
+                "(radio.connect_timeout_s); is it powered and on this channel/port?"
+            ) from None
+        except BackendError:
+            await self.close()
+            raise
+        self._sender = _Sender(self._send_now)
+        self._sender.start()
+        self.proto.tel.connected = True
+        self.proto.tel.state = "connected"
+        self._poll_task = asyncio.create_task(self._poll_loop(), name="crazyradio-poll")
+
+    def _cache_dir(self) -> str | None:
+        path = os.path.expanduser(self.settings.toc_cache_dir or "")
+        if not path:
+            return None
+        try:
+            os.makedirs(path, exist_ok=True)
+        except OSError as exc:
+            log.warning("crazyradio: TOC cache %s unusable (%s); downloading TOCs", path, exc)
+            return None
+        return path
+
+    async def configure(self) -> None:
+        """Write the Flapper's parameters and wait until the vehicle confirms each one."""
+        loop = asyncio.get_running_loop()
+        cf = self._cf
+        pending: dict[str, asyncio.Future[str]] = {}
+        for p in crazyflie_params(self.settings.crazyflie):
+            fut: asyncio.Future[str] = loop.create_future()
+            pending[p.name] = fut
+            group, name = p.name.split(".")
+
+            def cb(full: str, value: str, fut: asyncio.Future[str] = fut) -> None:
+                loop.call_soon_threadsafe(lambda: fut.done() or fut.set_result(value))
+
+            cf.param.add_update_callback(group=group, name=name, cb=cb)
+            try:
+                await loop.run_in_executor(None, cf.param.set_value, p.name, p.value)
+            except (KeyError, AttributeError) as exc:
+                raise BackendError(f"Crazyflie parameter {p.name}: cannot set ({exc})") from exc
+        try:
+            await asyncio.wait_for(
+                asyncio.gather(*pending.values()), self.settings.connect_timeout_s
+            )
+        except TimeoutError:
+            missing = [n for n, f in pending.items() if not f.done()]
+            raise BackendError(
+                f"Crazyflie parameters not confirmed: {', '.join(missing)}"
+            ) from None
+        for p in crazyflie_params(self.settings.crazyflie):
+            got = float(pending[p.name].result())
+            if not math.isclose(got, float(p.value), rel_tol=1e-5, abs_tol=1e-6):
+                raise BackendError(f"Crazyflie parameter {p.name}: wrote {p.value}, reads {got}")
+        ids = {n: cf.log.toc.get_element_id(n) for n in TELEMETRY_VARS}
+        if None in ids.values():
+            log.warning("crazyradio: log TOC lacks some of %s: no telemetry block", TELEMETRY_VARS)
+        else:
+            for data in self.proto.telemetry_block(ids, period_ms=100):
+                self._sender_or_fail().queue(data)
+
+    async def close(self) -> None:
+        if self._closed:
+            return
+        self._closed = True
+        if self._poll_task is not None:
+            self._poll_task.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await self._poll_task
+        loop = asyncio.get_running_loop()
+        if self._sender is not None:
+            self._sender.stop()
+            await loop.run_in_executor(None, self._sender.join, 2.0)
+        if self._cf is not None:
+            await loop.run_in_executor(None, self._cf.close_link)
+        self.proto.tel.connected = False
+        self.proto.tel.state = "disconnected"
+
+    # --- threads → loop -------------------------------------------------------------------------
+
+    def _send_now(self, data: bytes) -> None:
+        cf = self._cf
+        if cf is not None and cf.link is not None:
+            cf.send_packet(CRTPPacket(data[0], data[1:]))
+
+    def _on_packet_thread(self, pk: Any) -> None:
+        data = bytes((pk.header,)) + bytes(pk.data)
+        loop = self._loop
+        if loop is not None and not loop.is_closed():
+            with contextlib.suppress(RuntimeError):  # loop closing
+                loop.call_soon_threadsafe(self.proto.receive, data, self.clock())
+
+    def _on_lost(self, msg: str) -> None:
+        tel = self.proto.tel
+        tel.connected = False
+        tel.state = "link lost"
+        tel.last_error = f"link lost: {msg.splitlines()[0] if msg else 'driver error'}"
+
+    async def _poll_loop(self) -> None:
+        due = self.clock()
+        while True:
+            due += POLL_PERIOD_S
+            await asyncio.sleep(max(0.0, due - self.clock()))
+            now = self.clock()
+            if now - due > POLL_PERIOD_S:  # overrun: skip, don't bunch
+                due = now
+            for data in self.proto.poll(now):
+                self._sender_or_fail().queue(data)
+
+    def _sender_or_fail(self) -> _Sender:
+        if self._sender is None or self._closed:
+            raise BackendError(f"radio.uri {self.link_uri!r}: not connected")
+        return self._sender
+
+    # --- operations -----------------------------------------------------------------------------
+
+    async def perform(self, action: RadioAction) -> None:
+        sender = self._sender_or_fail()
+        if not self.proto.check_link(self.clock()):
+            raise BackendError(
+                f"{action.kind.value}: the link to {self.link_uri} is down "
+                f"({self.proto.tel.last_error or 'nothing heard'})"
+            )
+        try:
+            packets = self.proto.action(action, self.clock())
+        except CrtpError as exc:
+            raise BackendError(f"{action.kind.value}: {exc}") from exc
+        loop = asyncio.get_running_loop()
+        sent: asyncio.Future[None] = loop.create_future()
+        for i, data in enumerate(packets):
+            last = i == len(packets) - 1
+
+            def done(sent: asyncio.Future[None] = sent) -> None:
+                loop.call_soon_threadsafe(lambda: sent.done() or sent.set_result(None))
+
+            sender.queue(data, done if last else None)
+        await asyncio.wait_for(sent, 2.0)
+
+    def emergency_stop(self) -> None:
+        from falconryd.radio.crtp import supervisor_emergency_stop
+
+        if self._sender is not None:
+            self._sender.urgent(supervisor_emergency_stop())
+        self.proto.tel.counters["actions_sent"] += 1
+
+    def send_setpoint(self, setpoint: Setpoint) -> None:
+        for data in self.proto.setpoint(setpoint, self.clock()):
+            self._sender_or_fail().stream("setpoint", data)
+
+    def send_pose(self, position: Vec, quaternion: Quat, timestamp_s: float) -> None:
+        for data in self.proto.pose(position, quaternion, timestamp_s, self.clock()):
+            self._sender_or_fail().stream("pose", data)
+
+    def telemetry(self) -> Telemetry:
+        return self.proto.tel
