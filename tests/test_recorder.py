@@ -1,0 +1,220 @@
+"""The flight recorder: MCAP written with JSON-schema channels, read back by the mcap
+reader and by load_log, including the log of a writer that died mid-flight."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import numpy as np
+import pytest
+from mcap.reader import make_reader
+
+from falconryd.flightlog.reader import LogError, load_log
+from falconryd.flightlog.recorder import CHANNEL_SCHEMAS, Recorder, RecorderError
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _sample_log(path: Path) -> Path:
+    with Recorder(path, metadata={"scenario": "palm-landing", "seed": 7}) as rec:
+        rec.write("/run", 0.0, {"scenario": "palm-landing", "seed": 7, "planner": "smooth"})
+        for i in range(300):
+            t = i / 100
+            rec.write(
+                "/mocap/bodies",
+                t,
+                {
+                    "body": "drone",
+                    "x": t,
+                    "y": 2.0,
+                    "z": 1.0,
+                    "qx": 0.0,
+                    "qy": 0.0,
+                    "qz": 0.0,
+                    "qw": 1.0,
+                    "valid": True,
+                },
+            )
+            rec.write(
+                "/scene",
+                t,
+                {
+                    "chest": np.array([0.0, 0.0, 1.3]),
+                    "palm": [0.6, 0.0, 1.0],
+                    "drone": np.array([t, 2.0, 1.0]),
+                    "drone_vel": (1.0, 0.0, 0.0),
+                    "d": np.float32(0.5),
+                    "r": None,
+                },
+            )
+        rec.write("/flight/state", 1.5, {"state": "approach", "prev": "hover", "event": "gesture"})
+        rec.write("/custom/thing", 2.0, {"n": 3, "label": "x", "nested": {"a": [1, 2]}})
+    return path
+
+
+def test_mcap_reader_reads_every_channel_with_a_json_schema(tmp_path: Path) -> None:
+    path = _sample_log(tmp_path / "a.mcap")
+    with open(path, "rb") as f:
+        reader = make_reader(f)
+        summary = reader.get_summary()
+        assert summary is not None
+        topics = {c.topic: c for c in summary.channels.values()}
+        assert set(topics) == {"/run", "/mocap/bodies", "/scene", "/flight/state", "/custom/thing"}
+        for ch in topics.values():
+            assert ch.message_encoding == "json"
+            schema = summary.schemas[ch.schema_id]
+            assert schema.encoding == "jsonschema"
+            body = json.loads(schema.data)
+            assert body["type"] == "object"
+        # one schema per channel, the known ones from CHANNEL_SCHEMAS
+        assert len({c.schema_id for c in topics.values()}) == len(topics)
+        scene_schema = json.loads(summary.schemas[topics["/scene"].schema_id].data)
+        assert scene_schema == CHANNEL_SCHEMAS["/scene"]
+        custom = json.loads(summary.schemas[topics["/custom/thing"].schema_id].data)
+        assert custom["properties"]["n"] == {"type": "number"}
+        msgs = [(c.topic, m.log_time, json.loads(m.data)) for _, c, m in reader.iter_messages()]
+    assert summary.statistics.message_count == 1 + 300 + 300 + 1 + 1
+    scene = [m for topic, _, m in msgs if topic == "/scene"]
+    assert scene[10]["drone"] == pytest.approx([0.1, 2.0, 1.0])
+    assert scene[10]["d"] == pytest.approx(0.5)
+    state = next((t, m) for topic, t, m in msgs if topic == "/flight/state")
+    assert state == (1_500_000_000, {"state": "approach", "prev": "hover", "event": "gesture"})
+    meta = {m.name: m.metadata for m in make_reader(open(path, "rb")).iter_metadata()}  # noqa: SIM115
+    assert meta["falconryd"] == {"scenario": "palm-landing", "seed": "7"}
+
+
+def test_load_log_gives_arrays_per_channel(tmp_path: Path) -> None:
+    log = load_log(_sample_log(tmp_path / "b.mcap"))
+    assert not log.truncated and log.problem is None
+    scene = log.channel("/scene")
+    assert len(scene) == 300
+    assert scene.t[:3] == pytest.approx([0.0, 0.01, 0.02])
+    drone = scene.vec("drone")
+    assert drone.shape == (300, 3)
+    assert drone[150] == pytest.approx([1.5, 2.0, 1.0])
+    assert np.all(np.isnan(scene.scalar("r")))  # logged null
+    assert log.channel("/flight/state").strings("state") == ["approach"]
+    assert log.run["scenario"] == "palm-landing"
+    assert not log.channel("/nothing")
+    cols = log.channel("/custom/thing").columns()
+    assert cols == {"t": [2.0], "n": [3], "label": ["x"], "nested.a.x": [1], "nested.a.y": [2]}
+    assert log.t_range == (0.0, 2.99)
+
+
+def test_nan_becomes_null_and_numpy_is_accepted(tmp_path: Path) -> None:
+    path = tmp_path / "nan.mcap"
+    with Recorder(path) as rec:
+        rec.write("/scene", 0.0, {"drone": np.array([1.0, math.nan, 2.0]), "d": math.inf})
+        rec.write("/scene", 0.1, {"drone": [np.float64(1.0), np.int64(2), 3.0], "d": 0.2})
+    scene = load_log(path).channel("/scene")
+    assert scene.messages[0] == {"drone": [1.0, None, 2.0], "d": None}
+    v = scene.vec("drone")
+    assert np.isnan(v[0, 1]) and v[1] == pytest.approx([1, 2, 3])
+
+
+def test_bad_writes_are_refused_with_the_channel_named(tmp_path: Path) -> None:
+    rec = Recorder(tmp_path / "bad.mcap")
+    with pytest.raises(RecorderError, match=r"/scene.*time"):
+        rec.write("/scene", -1.0, {})
+    with pytest.raises(RecorderError, match=r"/scene.*time"):
+        rec.write("/scene", math.nan, {})
+    with pytest.raises(RecorderError, match="/x: cannot log a object"):
+        rec.write("/x", 0.0, {"o": object()})
+    rec.write("/ok", 0.0, {"a": 1})
+    rec.close()
+    rec.close()  # idempotent
+    with pytest.raises(RecorderError, match="closed"):
+        rec.write("/ok", 1.0, {"a": 1})
+    assert len(load_log(tmp_path / "bad.mcap").channel("/ok")) == 1
+    with pytest.raises(RecorderError, match="cannot create flight log"):
+        Recorder(tmp_path / "bad.mcap" / "inside")
+
+
+def test_not_a_log_is_named(tmp_path: Path) -> None:
+    p = tmp_path / "junk.mcap"
+    p.write_bytes(b"hello world, not mcap at all")
+    with pytest.raises(LogError, match=r"junk\.mcap"):
+        load_log(p)
+    with pytest.raises(LogError, match="not found"):
+        load_log(tmp_path / "missing.mcap")
+
+
+def test_every_cut_of_a_log_reads_back_as_far_as_it_got(tmp_path: Path) -> None:
+    """A log cut anywhere (writer killed mid-write) loads; more bytes never give fewer messages."""
+    full = tmp_path / "full.mcap"
+    with Recorder(full, flush_period_s=0.2) as rec:
+        for i in range(400):
+            rec.write("/scene", i / 100, {"drone": [i / 100, 0.0, 1.0], "d": 0.5})
+    data = full.read_bytes()
+    counts = []
+    for frac in np.linspace(0.05, 0.999, 25):
+        cut = tmp_path / "cut.mcap"
+        cut.write_bytes(data[: int(len(data) * frac)])
+        log = load_log(cut)
+        assert log.truncated
+        n = len(log.channel("/scene"))
+        if n:  # what it kept is correct and in order
+            assert log.channel("/scene").vec("drone")[:, 0] == pytest.approx(np.arange(n) / 100)
+        counts.append(n)
+    assert counts == sorted(counts)
+    assert counts[-1] >= 300  # flushed every 0.2 s: the last cut loses at most one chunk
+
+
+CRASHER = textwrap.dedent(
+    """
+    import os, signal, sys
+    from falconryd.flightlog.recorder import Recorder
+    rec = Recorder(sys.argv[1], flush_period_s=0.5)
+    for i in range(1000):
+        rec.write("/scene", i / 100, {"drone": [i / 100, 0.0, 1.0]})
+    print("written", flush=True)
+    os.kill(os.getpid(), signal.SIGKILL)
+    """
+)
+
+
+def test_log_of_a_killed_writer_reads_back(tmp_path: Path) -> None:
+    path = tmp_path / "crash.mcap"
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    proc = subprocess.run(
+        [sys.executable, "-c", CRASHER, str(path)], capture_output=True, env=env, timeout=60
+    )
+    assert proc.returncode == -signal.SIGKILL, proc.stderr.decode()
+    assert b"written" in proc.stdout
+    log = load_log(path)
+    assert log.truncated
+    scene = log.channel("/scene")
+    # 10 s of log time, flushed every 0.5 s: at most the last half second is lost
+    assert len(scene) >= 950
+    assert scene.t[-1] >= 9.49
+    assert scene.vec("drone")[:, 0] == pytest.approx(scene.t)
+
+
+def test_write_is_cheap(tmp_path: Path) -> None:
+    import time
+
+    with Recorder(tmp_path / "speed.mcap") as rec:
+        msg = {
+            "body": "drone",
+            "x": 1.0,
+            "y": 2.0,
+            "z": 3.0,
+            "qx": 0.0,
+            "qy": 0.0,
+            "qz": 0.0,
+            "qw": 1.0,
+            "valid": True,
+        }
+        t0 = time.perf_counter()
+        for i in range(5000):
+            rec.write("/mocap/bodies", i / 120, msg)
+        per_write = (time.perf_counter() - t0) / 5000
+    # 120 + 50 + 10 Hz of writes must stay a small share of the 10 Hz loop's process
+    assert per_write < 200e-6
