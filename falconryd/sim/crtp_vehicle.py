@@ -105,6 +105,13 @@ LOG_VARS: tuple[tuple[str, str], ...] = (
 )
 
 
+def _require_finite(floats: bytes) -> None:
+    """ValueError if any little-endian float32 in `floats` is NaN or infinite (a bad packet)."""
+    n = len(floats) // 4
+    if n and not all(math.isfinite(v) for v in struct.unpack_from(f"<{n}f", floats)):
+        raise ValueError("non-finite value")
+
+
 def _toc(entries: list[tuple[str, str]]) -> list[TocEntry]:
     out = []
     for i, (full, ctype) in enumerate(entries):
@@ -344,6 +351,9 @@ class CrtpVehicle:
         if full == "stateEstimate.z":
             return float(est[2])
         if full == "stateEstimate.yaw":
+            eyaw = getattr(f, "estimate_yaw", None)
+            if eyaw is not None:
+                return math.degrees(eyaw)
             q = np.asarray(f.quaternion, dtype=float)
             x, y, z, w = q
             return math.degrees(math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z)))
@@ -366,6 +376,7 @@ class CrtpVehicle:
 
     def _commander_generic(self, ch: int, p: bytes, now: float) -> list[bytes]:
         f = self.flapper
+        _require_finite(p[1:17] if ch == 0 else b"")
         if ch == 1:
             if p[0] == crtp.META_NOTIFY_SETPOINT_STOP:
                 (_, remain) = struct.unpack("<BI", p[:5])
@@ -401,6 +412,7 @@ class CrtpVehicle:
     def _localization(self, ch: int, p: bytes, now: float) -> list[bytes]:
         if ch == 1 and p[0] == crtp.LOC_EXT_POSE:
             vals = struct.unpack("<Bfffffff", p[:29])
+            _require_finite(p[1:29])
             self.flapper.external_pose(np.array(vals[1:4]), np.array(vals[4:8]))
             self.counters["extpose"] += 1
             self.extpose_times.append(now)
@@ -416,6 +428,8 @@ class CrtpVehicle:
     def _high_level(self, ch: int, p: bytes, now: float) -> list[bytes]:
         f = self.flapper
         cmd = p[0]
+        floats = {crtp.HL_GO_TO: p[3:23], crtp.HL_GO_TO_2: p[4:24]}.get(cmd, p[2:10] + p[11:15])
+        _require_finite(floats)
         if cmd in (crtp.HL_TAKEOFF_2, crtp.HL_LAND_2):
             _, _, height, yaw, use_current, duration = struct.unpack("<BBff?f", p[:15])
             go = f.hl_takeoff if cmd == crtp.HL_TAKEOFF_2 else f.hl_land
