@@ -1,0 +1,681 @@
+"""The metrics of DESIGN.md §8, computed from a flight log.
+
+`compute_metrics(log_or_path)` returns one JSON-able dict with the §8 keys
+(plus a few of context). Definitions and their exact reading are in
+`docs/metrics.md`; the short version:
+
+* drone position p: `/truth` drone when the log has it (simulation), else
+  `/scene` drone; velocity: the logged `drone_vel`, else d p/dt.
+* p_ref(t): the newest `/planner/reference` at or before t; for the paper
+  planner held (the goal between updates), otherwise advanced with its own
+  v and a (p + vτ + ½aτ², τ ≤ 0.15 s) so a 50 Hz smooth reference is not
+  penalised for being sampled.
+* APPROACH samples: flight state in `approach_states` and t ≥ approach onset
+  (first time d > d_th while the state is approach).
+* Everything that needs derivatives, spectra or moving averages is computed
+  on a uniform 100 Hz grid (linear interpolation of the log).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from falconryd.config import Config, config_from_mapping
+from falconryd.errors import ConfigError
+from falconryd.flightlog.reader import ChannelData, FlightLog, load_log, nan_to_none
+from falconryd.geometry import quat_tilt
+
+GRID_HZ = 100.0
+LAG_MAX_S = 2.0
+LAG_STEP_S = 0.01
+RIPPLE_WINDOW_S = 0.5
+RIPPLE_MIN_SPEED_MPS = 0.1
+RIPPLE_BAND_HZ = (8.0, 12.0)
+STAY_SETTLE_BAND_M = 0.02
+STAY_MIN_S = 1.0  # a STAY shorter than this has no "final value" to compare with
+REF_EXTRAPOLATE_MAX_S = 0.15
+TOUCHDOWN_GUARD_S = 0.25  # derivatives stop this long before touchdown (contact spike)
+LANDING_SUCCESS_M = 0.05
+TTC_MIN_CLOSING_MPS = 0.05
+
+APPROACH_STATES = ("approach",)
+STAY_STATES = ("stay",)
+LANDED_STATES = ("landed_on_palm",)
+# States in which the drone is not flying: violations are not counted there.
+GROUND_STATES = (
+    "idle",
+    "init",
+    "ready",
+    "disarmed",
+    "armed",
+    "landed",
+    "landed_on_palm",
+    "stopped",
+    "emergency",
+    "estop",
+    "emergency_stop",
+    "fault",
+)
+
+KEYS = (
+    "rmse_m",
+    "rmse_ideal_m",
+    "lag_s",
+    "ripple_mps",
+    "ripple_band_share",
+    "stay_overshoot_m",
+    "stay_settle_s",
+    "min_chest_distance_m",
+    "violations",
+    "landed",
+    "landing_error_m",
+    "landing_success",
+    "time_to_land_s",
+    "speed_law_rel_err",
+    "peak_speed_mps",
+    "peak_accel_mps2",
+    "rms_tilt_rad",
+    "rms_jerk_mps3",
+    "min_ttc_s",
+)
+
+
+# --------------------------------------------------------------------------- helpers
+
+
+def _norm(a: np.ndarray) -> np.ndarray:
+    return np.sqrt(np.sum(a * a, axis=-1))
+
+
+def _hnorm(a: np.ndarray) -> np.ndarray:
+    return np.sqrt(a[..., 0] ** 2 + a[..., 1] ** 2)
+
+
+def _interp_vec(t_new: np.ndarray, t: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """Linear interpolation of an (N, k) series (NaN rows dropped); NaN outside its span."""
+    ok = np.all(np.isfinite(x), axis=1)
+    out = np.full((len(t_new), x.shape[1]), np.nan)
+    if ok.sum() == 0:
+        return out
+    t, x = t[ok], x[ok]
+    inside = (t_new >= t[0]) & (t_new <= t[-1])
+    for k in range(x.shape[1]):
+        out[inside, k] = np.interp(t_new[inside], t, x[:, k])
+    return out
+
+
+def _moving_average(x: np.ndarray, window_s: float, hz: float) -> np.ndarray:
+    """Centred moving average over `window_s` (trapezoid weights: exact over whole periods)."""
+    n = round(window_s * hz)
+    if n < 1 or len(x) == 0:
+        return x.copy()
+    w = np.ones(n + 1)
+    w[0] = w[-1] = 0.5
+    num = np.convolve(x, w, mode="same")
+    den = np.convolve(np.ones_like(x), w, mode="same")  # shorter windows at the ends
+    return num / den
+
+
+def _state_at(times: np.ndarray, st_t: np.ndarray, states: list[str | None]) -> list[str | None]:
+    """The flight state in force at each time (None before the first state message)."""
+    if len(st_t) == 0:
+        return [None] * len(times)
+    idx = np.searchsorted(st_t, times, side="right") - 1
+    return [states[i] if i >= 0 else None for i in idx]
+
+
+def _episodes(mask: np.ndarray) -> list[tuple[int, int]]:
+    """[start, end) index ranges where `mask` is True."""
+    if len(mask) == 0:
+        return []
+    m = np.concatenate([[False], mask, [False]]).astype(int)
+    d = np.diff(m)
+    return list(zip(np.flatnonzero(d == 1), np.flatnonzero(d == -1), strict=True))
+
+
+def _r(x: float | None, nd: int = 4) -> float | None:
+    x = nan_to_none(x)
+    return None if x is None else round(x, nd)
+
+
+@dataclass
+class Settings:
+    """The numbers the metrics need, from the run's config (or the defaults)."""
+
+    d_th: float
+    r_v: float
+    r_p: float
+    r_s: float
+    dt: float
+    k_prime: float
+    k_prime_near: float
+    k_switch: float
+    v_max_plan: float
+    far_speed: float
+    v_max: float
+    keep_out: float
+    fence_min: np.ndarray
+    fence_max: np.ndarray
+
+    @classmethod
+    def from_config(cls, cfg: Config) -> Settings:
+        p = cfg.planner
+        return cls(
+            d_th=cfg.gesture.d_th_m,
+            r_v=p.r_v_m,
+            r_p=cfg.user.arm_length_m,
+            r_s=p.r_s_m,
+            dt=p.dt_s,
+            k_prime=p.k_prime,
+            k_prime_near=p.k_prime_near,
+            k_switch=p.k_prime_switch_m,
+            v_max_plan=p.v_max_mps,
+            far_speed=p.far_speed_mps,
+            v_max=cfg.safety.v_max_mps,
+            keep_out=cfg.safety.keep_out_radius_m,
+            fence_min=np.array(cfg.safety.fence.min_m, float),
+            fence_max=np.array(cfg.safety.fence.max_m, float),
+        )
+
+
+def config_of(log: FlightLog) -> tuple[Config, str | None]:
+    """The Config recorded in `/run` (defaults when absent or unreadable, with the reason)."""
+    data = log.run.get("config")
+    if not isinstance(data, dict):
+        return Config(), "no config in /run: defaults used"
+    try:
+        return config_from_mapping(data, "/run config"), None
+    except ConfigError as exc:
+        return Config(), f"/run config unreadable ({exc}): defaults used"
+
+
+def intended_speed(d: np.ndarray, r: np.ndarray, s: Settings) -> np.ndarray:
+    """v(d) the paper prescribes (§IV-D eq. 5, §IV-E, §V-B2).
+
+    d: drone–palm distance (3-D), r: horizontal drone–chest distance.
+    Beyond r_v the constant far speed; inside, k'·d/Δt (k'_near within the
+    switch distance of the palm), capped at the planner's v_max.
+    """
+    k = np.where(d <= s.k_switch, s.k_prime_near, s.k_prime)
+    v = np.minimum(k * d / s.dt, s.v_max_plan)
+    return np.where(r > s.r_v, s.far_speed, v)
+
+
+# --------------------------------------------------------------------------- log view
+
+
+@dataclass
+class Track:
+    """A trajectory on the log's sample times and on a uniform grid."""
+
+    t: np.ndarray
+    p: np.ndarray
+    v: np.ndarray
+
+
+class _View:
+    """The pieces of a log the metrics use, aligned and cleaned."""
+
+    def __init__(
+        self,
+        log: FlightLog,
+        settings: Settings,
+        approach_states: Iterable[str],
+        stay_states: Iterable[str],
+        landed_states: Iterable[str],
+        ground_states: Iterable[str],
+    ) -> None:
+        self.log = log
+        self.s = settings
+        self.approach_states = {x.lower() for x in approach_states}
+        self.stay_states = {x.lower() for x in stay_states}
+        self.landed_states = {x.lower() for x in landed_states}
+        self.ground_states = {x.lower() for x in ground_states}
+        truth = log.channel("/truth")
+        scene = log.channel("/scene")
+        src: ChannelData = truth if truth.has("drone") else scene
+        self.source = "truth" if src is truth and truth.has("drone") else "scene"
+        p = src.vec("drone")
+        ok = np.all(np.isfinite(p), axis=1)
+        t, p = src.t[ok], p[ok]
+        t, keep = np.unique(t, return_index=True)  # repeated times: first wins
+        p = p[keep]
+        v = src.vec("drone_vel")[ok][keep] if src.has("drone_vel") else None
+        if v is None or not np.all(np.isfinite(v)):
+            v = np.gradient(p, t, axis=0) if len(t) > 1 else np.zeros_like(p)
+        self.drone = Track(t, p, v)
+        # user bodies: truth when the log has them, else the tracker's view
+        self.chest = self._body("chest")
+        self.palm = self._body("palm")
+        st = log.channel("/flight/state")
+        self.st_t = st.t
+        self.states = [None if s is None else s.lower() for s in st.strings("state")]
+        ref = log.channel("/planner/reference")
+        rp = ref.vec("p")
+        rok = np.all(np.isfinite(rp), axis=1)
+        self.ref_t = ref.t[rok]
+        self.ref_p = rp[rok]
+        self.ref_v = np.nan_to_num(ref.vec("v")[rok])
+        self.ref_a = np.nan_to_num(ref.vec("a")[rok])
+        kinds = [k for k in ref.strings("kind") if k]
+        self.planner = (kinds[0] if kinds else None) or log.run.get("planner")
+        # uniform grid over the drone's track
+        if len(t) > 1:
+            n = math.floor((t[-1] - t[0]) * GRID_HZ + 1e-6) + 1
+            self.grid = t[0] + np.arange(n) / GRID_HZ
+        else:
+            self.grid = t.copy()
+        self.gp = _interp_vec(self.grid, t, p)
+        self.gv = _interp_vec(self.grid, t, v)
+        self.g_state = _state_at(self.grid, self.st_t, self.states)
+        self.onset = self._onset()
+        self.touchdown = self._touchdown()
+
+    def _body(self, name: str) -> tuple[np.ndarray, np.ndarray]:
+        for ch in (self.log.channel("/truth"), self.log.channel("/scene")):
+            if ch.has(name):
+                x = ch.vec(name)
+                ok = np.all(np.isfinite(x), axis=1)
+                return ch.t[ok], x[ok]
+        return np.zeros(0), np.zeros((0, 3))
+
+    def at(self, body: tuple[np.ndarray, np.ndarray], times: np.ndarray) -> np.ndarray:
+        return _interp_vec(times, body[0], body[1])
+
+    def hand_distance(self) -> tuple[np.ndarray, np.ndarray]:
+        """(t, d): chest–palm distance, from /gesture, else /scene, else the bodies."""
+        for name in ("/gesture", "/scene"):
+            ch = self.log.channel(name)
+            if ch.has("d"):
+                d = ch.scalar("d")
+                ok = np.isfinite(d)
+                return ch.t[ok], d[ok]
+        t = self.chest[0]
+        if len(t) == 0:
+            return np.zeros(0), np.zeros(0)
+        return t, _norm(self.at(self.palm, t) - self.chest[1])
+
+    def _onset(self) -> float | None:
+        td, d = self.hand_distance()
+        if len(td) == 0 or len(self.st_t) == 0:
+            return None
+        times = np.union1d(td, self.st_t)
+        states = _state_at(times, self.st_t, self.states)
+        idx = np.searchsorted(td, times, side="right") - 1
+        for k, tk in enumerate(times):
+            if states[k] in self.approach_states and idx[k] >= 0 and d[idx[k]] > self.s.d_th:
+                return float(tk)
+        return None
+
+    def _touchdown(self) -> float | None:
+        for tk, s in zip(self.st_t, self.states, strict=True):
+            if s in self.landed_states:
+                return float(tk)
+        return None
+
+    def approach_mask(self, times: np.ndarray) -> np.ndarray:
+        if self.onset is None:
+            return np.zeros(len(times), bool)
+        states = _state_at(times, self.st_t, self.states)
+        return np.array([s in self.approach_states for s in states], bool) & (times >= self.onset)
+
+    def flying_mask(self, times: np.ndarray) -> np.ndarray:
+        if len(self.st_t) == 0:
+            return np.ones(len(times), bool)  # no state channel: judge the whole log
+        states = _state_at(times, self.st_t, self.states)
+        return np.array([s is not None and s not in self.ground_states for s in states], bool)
+
+    def motion_window(self, times: np.ndarray) -> np.ndarray:
+        """Approach onset to touchdown (minus the contact guard), or to the end of the log."""
+        if self.onset is None:
+            return np.zeros(len(times), bool)
+        end = np.inf if self.touchdown is None else self.touchdown - TOUCHDOWN_GUARD_S
+        return (times >= self.onset) & (times <= end)
+
+    def reference_at(self, times: np.ndarray, hold: bool) -> np.ndarray:
+        """p_ref at each time (the first reference before the reference starts)."""
+        idx = np.clip(np.searchsorted(self.ref_t, times, side="right") - 1, 0, None)
+        p = self.ref_p[idx]
+        if hold:
+            return p
+        tau = np.clip(times - self.ref_t[idx], 0.0, REF_EXTRAPOLATE_MAX_S)[:, None]
+        return p + self.ref_v[idx] * tau + 0.5 * self.ref_a[idx] * tau * tau
+
+
+# --------------------------------------------------------------------------- metrics
+
+
+def _tracking(v: _View) -> dict[str, Any]:
+    out: dict[str, Any] = {"rmse_m": None, "lag_s": None}
+    if len(v.ref_t) == 0:
+        return out
+    m = v.approach_mask(v.drone.t) & (v.drone.t >= v.ref_t[0])
+    if not m.any():
+        return out
+    t, p = v.drone.t[m], v.drone.p[m]
+    hold = v.planner == "paper"
+    e = p - v.reference_at(t, hold)
+    out["rmse_m"] = _r(math.sqrt(float(np.mean(np.sum(e * e, axis=1)))))
+    taus = np.arange(0.0, LAG_MAX_S + LAG_STEP_S / 2, LAG_STEP_S)
+    costs = []
+    for tau in taus:
+        e = p - v.reference_at(t - tau, hold)
+        costs.append(float(np.mean(np.sum(e * e, axis=1))))
+    out["lag_s"] = _r(float(taus[int(np.argmin(costs))]), 3)
+    return out
+
+
+def _ideal_path(v: _View) -> np.ndarray | None:
+    """The common ideal path on the grid (see docs/metrics.md), NaN before the onset."""
+    if v.onset is None or len(v.palm[0]) == 0 or len(v.chest[0]) == 0:
+        return None
+    g = v.grid
+    palm, chest = v.at(v.palm, g), v.at(v.chest, g)
+    out = np.full((len(g), 3), np.nan)
+    i0 = int(np.searchsorted(g, v.onset))
+    if i0 >= len(g):
+        return None
+    x = v.gp[i0].copy()
+    dt = 1.0 / GRID_HZ
+    s = v.s
+    end = np.inf if v.touchdown is None else v.touchdown
+    for i in range(i0, len(g)):
+        out[i] = x
+        if g[i] >= end or not np.all(np.isfinite(palm[i])) or not np.all(np.isfinite(chest[i])):
+            continue
+        if v.g_state[i] not in v.approach_states:
+            continue  # STAY (and anything else): the ideal drone holds still
+        to = palm[i] - x
+        d = float(np.linalg.norm(to))
+        r = float(np.hypot(*(x - chest[i])[:2]))
+        r_palm = float(np.hypot(*(palm[i] - chest[i])[:2]))
+        if r_palm <= s.r_s or d < 1e-6:
+            continue  # domain 4: the palm is too close to the chest, wait
+        speed = float(intended_speed(np.array([d]), np.array([r]), s)[0])
+        x = x + to / d * min(speed * dt, d)
+        # domain 3: never inside the arm's circle except where the palm is: slide along it
+        rel = (x - chest[i])[:2]
+        rh = float(np.hypot(*rel))
+        r_min = min(s.r_p, r_palm)
+        if 1e-9 < rh < r_min:
+            x[:2] = chest[i][:2] + rel / rh * r_min
+    return out
+
+
+def _rmse_ideal(v: _View) -> float | None:
+    ideal = _ideal_path(v)
+    if ideal is None:
+        return None
+    m = v.approach_mask(v.grid) & np.all(np.isfinite(ideal), axis=1)
+    m &= np.all(np.isfinite(v.gp), axis=1)
+    if not m.any():
+        return None
+    e = v.gp[m] - ideal[m]
+    return _r(math.sqrt(float(np.mean(np.sum(e * e, axis=1)))))
+
+
+def _ripple(v: _View) -> dict[str, Any]:
+    out: dict[str, Any] = {"ripple_mps": None, "ripple_band_share": None}
+    if len(v.grid) < 3:
+        return out
+    speed = _norm(v.gv)
+    resid = speed - _moving_average(speed, RIPPLE_WINDOW_S, GRID_HZ)
+    m = v.approach_mask(v.grid) & (speed > RIPPLE_MIN_SPEED_MPS)
+    if not m.any():
+        return out
+    out["ripple_mps"] = _r(math.sqrt(float(np.mean(resid[m] ** 2))))
+    idx = np.flatnonzero(m)
+    seg = np.where(m, resid, 0.0)[idx[0] : idx[-1] + 1]
+    if len(seg) >= 64:
+        spec = np.abs(np.fft.rfft(seg * np.hanning(len(seg)))) ** 2
+        f = np.fft.rfftfreq(len(seg), 1.0 / GRID_HZ)
+        total = float(spec[f > 0].sum())
+        band = float(spec[(f >= RIPPLE_BAND_HZ[0]) & (f <= RIPPLE_BAND_HZ[1])].sum())
+        out["ripple_band_share"] = _r(band / total, 3) if total > 0 else None
+    return out
+
+
+def _stay(v: _View) -> dict[str, Any]:
+    out: dict[str, Any] = {"stay_overshoot_m": None, "stay_settle_s": None}
+    overs, settles = [], []
+    tr = v.drone
+    for k in range(1, len(v.states)):
+        if not (v.states[k] in v.stay_states and v.states[k - 1] in v.approach_states):
+            continue
+        t_s = float(v.st_t[k])
+        t_e = float(v.st_t[k + 1]) if k + 1 < len(v.st_t) else float(tr.t[-1])
+        if t_e - t_s < STAY_MIN_S:
+            continue
+        m = (tr.t >= t_s) & (tr.t <= t_e)
+        if m.sum() < 3:
+            continue
+        t, p = tr.t[m], tr.p[m]
+        p_s = _interp_vec(np.array([t_s]), tr.t, tr.p)[0]
+        v_s = _interp_vec(np.array([t_s]), tr.t, tr.v)[0]
+        sp = float(np.linalg.norm(v_s))
+        if sp > 1e-3:
+            proj = (p - p_s) @ (v_s / sp)
+            overs.append(float(proj.max() - proj[-1]))
+        else:
+            overs.append(0.0)  # not moving when told to stay: nothing to overshoot
+        outside = np.flatnonzero(_norm(p - p[-1]) > STAY_SETTLE_BAND_M)
+        if len(outside) == 0:
+            settles.append(0.0)
+        else:
+            j = min(outside[-1] + 1, len(t) - 1)
+            settles.append(float(t[j] - t_s))
+    if overs:
+        out["stay_overshoot_m"] = _r(max(overs))
+        out["stay_settle_s"] = _r(max(settles), 3)
+    return out
+
+
+def _violations(v: _View) -> list[dict[str, Any]]:
+    tr, s = v.drone, v.s
+    fly = v.flying_mask(tr.t)
+    found: list[dict[str, Any]] = []
+
+    def add(kind: str, mask: np.ndarray, value: np.ndarray, worst: Any) -> None:
+        for a, b in _episodes(mask & fly):
+            found.append({"kind": kind, "t": _r(tr.t[a], 3), "value": _r(worst(value[a:b]))})
+
+    if len(v.chest[0]):
+        dist = _norm(tr.p - v.at(v.chest, tr.t))
+        ok = np.isfinite(dist)
+        add("keep_out", ok & (np.where(ok, dist, np.inf) < s.keep_out), dist, np.nanmin)
+    speed = _norm(tr.v)
+    add("speed", speed > s.v_max, speed, np.max)
+    below = np.clip(s.fence_min - tr.p, 0, None)
+    above = np.clip(tr.p - s.fence_max, 0, None)
+    outside = _norm(np.maximum(below, above))
+    add("fence", outside > 0, outside, np.max)
+    found.sort(key=lambda x: (x["t"], x["kind"]))
+    return found
+
+
+def _landing(v: _View, violations: list) -> dict[str, Any]:
+    out: dict[str, Any] = {
+        "landed": v.touchdown is not None,
+        "landing_error_m": None,
+        "landing_success": False,
+        "time_to_land_s": None,
+    }
+    if v.touchdown is None:
+        return out
+    t = np.array([v.touchdown])
+    p = _interp_vec(t, v.drone.t, v.drone.p)[0]
+    palm = v.at(v.palm, t)[0]
+    err = float(np.hypot(*(p - palm)[:2]))
+    out["landing_error_m"] = _r(err)
+    out["landing_success"] = bool(math.isfinite(err) and err < LANDING_SUCCESS_M and not violations)
+    if v.onset is not None:
+        out["time_to_land_s"] = _r(v.touchdown - v.onset, 3)
+    return out
+
+
+def _speed_law(v: _View) -> float | None:
+    if len(v.palm[0]) == 0 or len(v.chest[0]) == 0:
+        return None
+    t, p = v.drone.t, v.drone.p
+    d = _norm(p - v.at(v.palm, t))
+    r = _hnorm(p - v.at(v.chest, t))
+    want = intended_speed(d, r, v.s)
+    m = v.approach_mask(t) & (r > v.s.r_p) & (r <= v.s.r_v) & (want >= RIPPLE_MIN_SPEED_MPS)
+    m &= np.isfinite(d) & np.isfinite(r)
+    if not m.any():
+        return None
+    rel = (_norm(v.drone.v[m]) - want[m]) / want[m]
+    return _r(math.sqrt(float(np.mean(rel * rel))))
+
+
+def _tilt(v: _View) -> np.ndarray | None:
+    """(t, tilt) of the drone from /truth or /scene drone_q, else its /mocap/bodies rows."""
+    for name in ("/truth", "/scene"):
+        ch = v.log.channel(name)
+        if ch.has("drone_q"):
+            q = ch.vec("drone_q", 4)
+            ok = np.all(np.isfinite(q), axis=1)
+            return np.stack([ch.t[ok], np.array([quat_tilt(x) for x in q[ok]])], axis=1)
+    ch = v.log.channel("/mocap/bodies")
+    if not ch:
+        return None
+    cfg_bodies = (v.log.run.get("config") or {}).get("mocap", {}).get("bodies", {})
+    names = {"drone", "flapper", "1", str(cfg_bodies.get("drone", "flapper"))}
+    rows = [i for i, b in enumerate(ch.strings("body")) if b in names]
+    if not rows:
+        return None
+    q = np.stack([ch.scalar(k)[rows] for k in ("qx", "qy", "qz", "qw")], axis=1)
+    ok = np.all(np.isfinite(q), axis=1)
+    qn = q[ok] / _norm(q[ok])[:, None]
+    return np.stack([ch.t[rows][ok], np.array([quat_tilt(x) for x in qn])], axis=1)
+
+
+def _dynamics(v: _View) -> dict[str, Any]:
+    out: dict[str, Any] = {
+        "peak_speed_mps": None,
+        "peak_accel_mps2": None,
+        "rms_tilt_rad": None,
+        "rms_jerk_mps3": None,
+        "min_ttc_s": None,
+    }
+    g = v.grid
+    w = v.motion_window(g) & np.all(np.isfinite(v.gv), axis=1)
+    if not w.any():
+        return out
+    gv = np.nan_to_num(v.gv)
+    sm = np.stack([_moving_average(gv[:, k], 0.05, GRID_HZ) for k in range(3)], axis=1)
+    acc = np.gradient(sm, axis=0) * GRID_HZ
+    acc_s = np.stack([_moving_average(acc[:, k], 0.05, GRID_HZ) for k in range(3)], axis=1)
+    jerk = np.gradient(acc_s, axis=0) * GRID_HZ
+    out["peak_speed_mps"] = _r(float(_norm(v.gv[w]).max()))
+    out["peak_accel_mps2"] = _r(float(_norm(acc[w]).max()))
+    if len(v.chest[0]):
+        chest = v.at(v.chest, g)
+        r = _hnorm(v.gp - chest)
+        wj = w & (r <= v.s.r_v)
+        if wj.any():
+            out["rms_jerk_mps3"] = _r(math.sqrt(float(np.mean(np.sum(jerk[wj] ** 2, axis=1)))))
+        rel = v.gp - chest
+        dist = _norm(rel)
+        cv = np.gradient(np.nan_to_num(chest), axis=0) * GRID_HZ
+        closing = -np.sum(rel * (v.gv - cv), axis=1) / np.maximum(dist, 1e-9)
+        wc = w & np.isfinite(closing) & (closing > TTC_MIN_CLOSING_MPS)
+        if wc.any():
+            out["min_ttc_s"] = _r(float(np.min(dist[wc] / closing[wc])), 3)
+    tilt = _tilt(v)
+    if tilt is not None and len(tilt):
+        wt = v.motion_window(tilt[:, 0])
+        if wt.any():
+            out["rms_tilt_rad"] = _r(math.sqrt(float(np.mean(tilt[wt, 1] ** 2))))
+    return out
+
+
+def key_times(log: FlightLog, cfg: Config | None = None) -> dict[str, float | None]:
+    """Times the paper marks in its figures: approach onset, deceleration start
+    (entering r ≤ r_v), the k' switch (palm within the switch distance), touchdown."""
+    cfg = cfg or config_of(log)[0]
+    v = _View(log, Settings.from_config(cfg), APPROACH_STATES, STAY_STATES, LANDED_STATES, ())
+    out: dict[str, float | None] = {
+        "approach_onset_s": v.onset,
+        "decel_start_s": None,
+        "k_switch_s": None,
+        "touchdown_s": v.touchdown,
+    }
+    if v.onset is None or len(v.chest[0]) == 0:
+        return out
+    t, p = v.drone.t, v.drone.p
+    after = t >= v.onset
+    r = _hnorm(p - v.at(v.chest, t))
+    idx = np.flatnonzero(after & (r <= v.s.r_v))
+    if len(idx):
+        out["decel_start_s"] = float(t[idx[0]])
+    if len(v.palm[0]):
+        d = _norm(p - v.at(v.palm, t))
+        idx = np.flatnonzero(after & (d <= v.s.k_switch))
+        if len(idx):
+            out["k_switch_s"] = float(t[idx[0]])
+    return out
+
+
+def compute_metrics(
+    log: FlightLog | str | Path,
+    cfg: Config | None = None,
+    *,
+    approach_states: Iterable[str] = APPROACH_STATES,
+    stay_states: Iterable[str] = STAY_STATES,
+    landed_states: Iterable[str] = LANDED_STATES,
+    ground_states: Iterable[str] = GROUND_STATES,
+) -> dict[str, Any]:
+    """Every DESIGN §8 metric of one run, as a JSON-able dict (None where undefined).
+
+    `cfg`: the settings to judge against (default: the config recorded in /run).
+    """
+    if not isinstance(log, FlightLog):
+        log = load_log(log)
+    note = None
+    if cfg is None:
+        cfg, note = config_of(log)
+    view = _View(
+        log,
+        Settings.from_config(cfg),
+        approach_states,
+        stay_states,
+        landed_states,
+        ground_states,
+    )
+    out: dict[str, Any] = {}
+    out.update(_tracking(view))
+    out["rmse_ideal_m"] = _rmse_ideal(view)
+    out.update(_ripple(view))
+    out.update(_stay(view))
+    if len(view.chest[0]) and len(view.drone.t):
+        out["min_chest_distance_m"] = _r(
+            float(np.nanmin(_norm(view.drone.p - view.at(view.chest, view.drone.t))))
+        )
+    else:
+        out["min_chest_distance_m"] = None
+    out["violations"] = _violations(view)
+    out.update(_landing(view, out["violations"]))
+    out["speed_law_rel_err"] = _speed_law(view)
+    out.update(_dynamics(view))
+    result = {k: out.get(k) for k in KEYS}
+    result.update(
+        {
+            "approach_onset_s": _r(view.onset, 3),
+            "touchdown_s": _r(view.touchdown, 3),
+            "planner": view.planner,
+            "source": view.source,
+            "scenario": log.run.get("scenario"),
+            "seed": log.run.get("seed"),
+            "truncated_log": log.truncated,
+        }
+    )
+    if note:
+        result["note"] = note
+    return result
