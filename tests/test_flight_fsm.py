@@ -1,0 +1,133 @@
+"""The flight state table: every (state, event) pair, legal and illegal."""
+
+from __future__ import annotations
+
+import pytest
+
+from falconryd.errors import FalconrydError
+from falconryd.fsm.flight import (
+    TRANSITIONS,
+    Event,
+    FlightError,
+    FlightMachine,
+    FlightState,
+    legal_events,
+)
+
+S, E = FlightState, Event
+
+# The intended table, written out independently of the module's construction loops.
+EXPECTED = {
+    S.IDLE: {E.START: S.TAKEOFF, E.ESTOP: S.ESTOP},
+    S.TAKEOFF: {
+        E.AIRBORNE: S.STAY,
+        E.STOP: S.LANDING,
+        E.LAND: S.LANDING,
+        E.FAULT: S.FAILSAFE,
+        E.ESTOP: S.ESTOP,
+    },
+    S.STAY: {
+        E.STRETCH: S.APPROACH,
+        E.STOP: S.LANDING,
+        E.LAND: S.LANDING,
+        E.FAULT: S.FAILSAFE,
+        E.ESTOP: S.ESTOP,
+    },
+    S.APPROACH: {
+        E.BEND: S.STAY,
+        E.ALIGNED: S.FINAL,
+        E.STOP: S.LANDING,
+        E.LAND: S.LANDING,
+        E.FAULT: S.FAILSAFE,
+        E.ESTOP: S.ESTOP,
+    },
+    S.FINAL: {
+        E.BEND: S.STAY,
+        E.MISALIGNED: S.APPROACH,
+        E.TOUCHDOWN: S.LANDED_ON_PALM,
+        E.STOP: S.LANDING,
+        E.LAND: S.LANDING,
+        E.FAULT: S.FAILSAFE,
+        E.ESTOP: S.ESTOP,
+    },
+    S.LANDED_ON_PALM: {E.START: S.TAKEOFF, E.STOP: S.IDLE, E.LAND: S.IDLE, E.ESTOP: S.ESTOP},
+    S.LANDING: {E.LAND: S.LANDING, E.LANDED: S.IDLE, E.FAULT: S.FAILSAFE, E.ESTOP: S.ESTOP},
+    S.FAILSAFE: {
+        E.FAULT: S.FAILSAFE,
+        E.RECOVERED: S.STAY,
+        E.LANDED: S.IDLE,
+        E.STOP: S.LANDING,
+        E.LAND: S.LANDING,
+        E.ESTOP: S.ESTOP,
+    },
+    S.ESTOP: {E.RESET: S.IDLE},
+}
+
+PAIRS = [(s, e) for s in FlightState for e in Event]
+
+
+def test_table_is_exactly_the_intended_one():
+    got = {(s, e): n for (s, e), n in TRANSITIONS.items()}
+    want = {(s, e): n for s, row in EXPECTED.items() for e, n in row.items()}
+    assert got == want
+
+
+@pytest.mark.parametrize(("state", "event"), PAIRS, ids=[f"{s.value}-{e.value}" for s, e in PAIRS])
+def test_every_pair(state: FlightState, event: Event):
+    m = FlightMachine(state)
+    want = EXPECTED[state].get(event)
+    assert m.can(event) is (want is not None)
+    if want is None:
+        with pytest.raises(FlightError) as info:
+            m.handle(event)
+        msg = str(info.value)
+        assert repr(event.value) in msg and repr(state.value) in msg
+        assert info.value.event == event.value and info.value.state is state
+        assert m.state is state  # unchanged
+    else:
+        tr = m.handle(event.value)  # strings work too
+        assert (tr.prev, tr.event, tr.state) == (state, event, want)
+        assert m.state is want
+
+
+def test_unknown_event_is_a_named_error_and_changes_nothing():
+    m = FlightMachine(S.STAY)
+    with pytest.raises(FlightError, match="'fly' is not allowed in state 'stay'"):
+        m.handle("fly")
+    assert m.state is S.STAY and not m.can("fly")
+
+
+def test_error_is_a_falconryd_error_and_lists_legal_events():
+    m = FlightMachine(S.ESTOP)
+    with pytest.raises(FalconrydError, match=r"allowed: reset"):
+        m.handle(E.START)
+
+
+def test_estop_is_latched_until_reset():
+    m = FlightMachine(S.APPROACH)
+    m.handle(E.ESTOP)
+    for e in Event:
+        if e is not E.RESET:
+            assert not m.can(e)
+    assert m.handle(E.RESET).state is S.IDLE
+
+
+def test_every_state_is_reachable_from_idle():
+    seen, todo = {S.IDLE}, [S.IDLE]
+    while todo:
+        s = todo.pop()
+        for e in legal_events(s):
+            n = TRANSITIONS[(s, Event(e))]
+            if n not in seen:
+                seen.add(n)
+                todo.append(n)
+    assert seen == set(FlightState)
+
+
+def test_palm_landing_then_relaunch_or_stop():
+    m = FlightMachine()
+    for e in (E.START, E.AIRBORNE, E.STRETCH, E.ALIGNED, E.TOUCHDOWN):
+        m.handle(e)
+    assert m.state is S.LANDED_ON_PALM
+    assert not m.can(E.STRETCH) and not m.can(E.BEND)  # gestures don't relaunch
+    assert m.handle(E.START).state is S.TAKEOFF
