@@ -1,0 +1,183 @@
+"""CrazyradioBackend on real cflib, through its udp:// driver, against the simulated Crazyflie."""
+
+from __future__ import annotations
+
+import asyncio
+import os
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from falconryd.config import Config, replace
+from falconryd.errors import BackendError
+from falconryd.radio.base import open_backend
+from falconryd.setpoint import ActionKind, RadioAction, Setpoint, SetpointKind
+from falconryd.sim.crtp_vehicle import CrtpVehicle, serve_crtp
+from falconryd.sim.flapper import Flapper
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+class Sim:
+    """A Flapper stepped in real time by the CRTP server that serves it."""
+
+    def __init__(self) -> None:
+        self.flapper = Flapper(seed=3)
+        self.vehicle = CrtpVehicle(self.flapper)
+        self.t0 = time.monotonic()
+        self.server = None
+
+    def clock(self) -> float:
+        return time.monotonic() - self.t0
+
+    async def start(self):
+        self.server = await serve_crtp(
+            self.vehicle, port=0, clock=self.clock, advance=self.flapper.step_to
+        )
+        return self
+
+    def settings(self, tmp_path: Path, **over):
+        host, port = self.server.address
+        keys = {
+            "radio.uri": f"udp://{host}:{port}",
+            "radio.toc_cache_dir": str(tmp_path / "toc"),
+            "radio.connect_timeout_s": 5.0,
+        }
+        keys.update(over)
+        return replace(Config(), **keys).radio
+
+
+@pytest.fixture
+async def sim():
+    s = await Sim().start()
+    yield s
+    await s.server.close()
+
+
+async def _mocap(backend, flapper: Flapper, rate_hz: float = 120.0) -> None:
+    """Stand-in for the mocap loop: the drone's true pose at the mocap rate."""
+    period = 1.0 / rate_hz
+    due = time.monotonic()
+    while True:
+        backend.send_pose(flapper.position, flapper.quaternion, time.monotonic())
+        due += period
+        await asyncio.sleep(max(0.0, due - time.monotonic()))
+
+
+async def test_connect_configure_and_toc_cache(sim: Sim, tmp_path: Path) -> None:
+    settings = sim.settings(tmp_path)
+    t0 = time.monotonic()
+    async with open_backend(settings.uri, settings) as b:
+        assert time.monotonic() - t0 < 3.0
+        assert b.telemetry().connected
+        for _ in range(50):  # telemetry log block at 10 Hz
+            if b.telemetry().battery_v is not None:
+                break
+            await asyncio.sleep(0.02)
+        assert b.telemetry().battery_v == pytest.approx(sim.flapper.battery_v, abs=0.05)
+    cf = Config().radio.crazyflie
+    assert sim.vehicle.params["stabilizer.estimator"] == cf.estimator
+    assert sim.flapper.params_set["posCtlPid.xKp"] == pytest.approx(cf.pos_kp_xy)
+    assert sim.vehicle.params["locSrv.extQuatStdDev"] == pytest.approx(cf.ext_quat_std_dev)
+    assert len(list((tmp_path / "toc").glob("*.json"))) == 2  # log + param TOCs cached
+    toc_reads = sim.vehicle.counters["rx"]
+    async with open_backend(settings.uri, settings):
+        pass
+    # the second connection read the TOCs from the cache: far fewer packets
+    assert sim.vehicle.counters["rx"] - toc_reads < toc_reads
+
+
+@pytest.mark.realtime
+async def test_fly_takeoff_setpoints_land(sim: Sim, tmp_path: Path) -> None:
+    settings = sim.settings(tmp_path)
+    f = sim.flapper
+    async with open_backend(settings.uri, settings) as b:
+        mocap = asyncio.create_task(_mocap(b, f))
+        await b.perform(RadioAction(ActionKind.ARM))
+        await asyncio.sleep(0.1)
+        assert f.armed
+        n0, t0 = sim.vehicle.counters["extpose"], time.monotonic()
+        await b.perform(RadioAction(ActionKind.TAKEOFF, height_m=0.6, duration_s=1.5))
+        await asyncio.sleep(1.8)
+        rate = (sim.vehicle.counters["extpose"] - n0) / (time.monotonic() - t0)
+        assert f.flying and f.position[2] == pytest.approx(0.6, abs=0.1)
+        target = np.array([0.3, 0.0, 0.6])
+        for _ in range(100):  # 2 s of position setpoints at 50 Hz
+            b.send_setpoint(Setpoint(SetpointKind.POSITION, position=target))
+            await asyncio.sleep(0.02)
+        assert f.position[0] > 0.15  # on its way (position mode lags ~1/Kp)
+        assert f.setpoint_source == "crtp"
+        await b.perform(RadioAction(ActionKind.LAND, height_m=0.0, duration_s=1.5))
+        await asyncio.sleep(2.2)
+        assert not f.flying and f.position[2] < 0.05 and not f.locked
+        tel = b.telemetry()
+        assert tel.connected and tel.state == "armed"
+        assert np.allclose(tel.position, f.estimate_position, atol=0.05)
+        mocap.cancel()
+    # mocap at 120 Hz, forwarded at <= 100 Hz (pose_rate_hz), all reaching the estimator
+    assert 85 <= rate <= 101
+    assert sim.clock() - f.last_pose_t < 3.0
+    assert sim.vehicle.counters["rx_bad"] == 0
+
+
+async def test_lost_link_noticed_within_1_s(sim: Sim, tmp_path: Path) -> None:
+    settings = sim.settings(tmp_path)
+    async with open_backend(settings.uri, settings) as b:
+        await asyncio.sleep(0.3)
+        assert b.telemetry().connected
+        sim.server.silent = True  # radio silence
+        t0 = time.monotonic()
+        while b.telemetry().connected and time.monotonic() - t0 < 2.0:
+            await asyncio.sleep(0.01)
+        noticed = time.monotonic() - t0
+        assert noticed <= 1.0
+        tel = b.telemetry()
+        assert tel.state == "link lost" and "link lost" in (tel.last_error or "")
+        with pytest.raises(BackendError, match="down"):
+            await b.perform(RadioAction(ActionKind.TAKEOFF, height_m=1.0, duration_s=3.0))
+        sim.server.silent = False  # the link comes back
+        await asyncio.sleep(0.5)
+        assert b.telemetry().connected
+
+
+async def test_connect_timeout_on_a_silent_peer(tmp_path: Path) -> None:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as silent:
+        silent.bind(("127.0.0.1", 0))
+        port = silent.getsockname()[1]
+        settings = replace(
+            Config(),
+            **{
+                "radio.uri": f"udp://127.0.0.1:{port}",
+                "radio.connect_timeout_s": 0.5,
+                "radio.toc_cache_dir": None,
+            },
+        ).radio
+        t0 = time.monotonic()
+        with pytest.raises(BackendError, match=r"no Crazyflie answered within 0.5 s"):
+            async with open_backend(settings.uri, settings):
+                pass
+        # 0.5 s timeout + closing cflib's link (its udp receive thread polls at 1 s)
+        assert time.monotonic() - t0 < 3.5
+
+
+def test_missing_cflib_is_a_clear_error() -> None:
+    code = (
+        "import sys; sys.modules['cflib'] = None\n"
+        "from falconryd.radio.base import backend_class\n"
+        "from falconryd.errors import BackendError\n"
+        "try:\n"
+        "    backend_class('radio://0/80/2M/E7E7E7E7E7')\n"
+        "except BackendError as e:\n"
+        "    print(e)\n"
+    )
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    out = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=60
+    )
+    assert out.returncode == 0, out.stderr
+    assert "needs cflib" in out.stdout and "falconryd[crazyradio]" in out.stdout
