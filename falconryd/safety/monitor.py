@@ -1,0 +1,374 @@
+"""The safety monitor: the last gate before the radio. Small on purpose.
+
+Two jobs, both pure:
+
+* `assess(scene, telemetry, now)` turns faults into one ranked failsafe
+  action, the most severe active one winning (as PX4's failsafe framework):
+
+  ====================  ==========================================  ==============
+  fault                 condition                                   action
+  ====================  ==========================================  ==============
+  drone_lost            drone pose older than `drone_stale_land_s`  LAND (in place)
+  drone_stale           drone pose older than `drone_stale_brake_s` BRAKE (hover on
+                                                                    the on-board
+                                                                    estimate)
+  not_finite            NaN/inf in the drone's pose                 HOLD
+  link_lost             no telemetry for `link_timeout_s`           HOLD (the backend
+                                                                    reconnects; the
+                                                                    firmware watchdog
+                                                                    acts on board)
+  user_stale            chest or palm missing/untrusted/stale       STAY
+  ====================  ==========================================  ==============
+
+* `filter(sp, scene, now)` makes any setpoint safe: speed ≤ v_max, change
+  of commanded velocity ≤ a_max, the room fence, and a keep-out sphere
+  around the chest with a speed-and-separation term in the spirit of
+  ISO/TS 15066: the drone may close on the chest only as fast as
+  (separation − protective distance) / reaction time allows, and the
+  protective distance grows with the user's possible motion during the age
+  of the chest data (ISO 13855 walking speed) and with the chest's own
+  closing speed. The only way in is the landing corridor: a narrow vertical
+  cylinder above a trusted palm, flown at `corridor_speed_mps` at most.
+
+  VELOCITY: the drone, flying the command for the reaction time, must not
+  enter the protective sphere (or, if already inside, must not close on
+  the chest) and must stay inside the fence. POSITION: the target must be
+  outside the sphere and inside the fence, and its implied speed (target
+  distance × on-board position gain) within v_max — the target is pulled
+  toward the drone. Anything not finite becomes HOVER.
+"""
+
+from __future__ import annotations
+
+import enum
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from falconryd.config import Config
+from falconryd.geometry import Vec, horizontal_distance, is_finite, norm
+from falconryd.radio.base import Telemetry
+from falconryd.scene import Scene
+from falconryd.setpoint import Setpoint, SetpointKind
+
+# ISO 13855 approach speed of a walking person (m/s): how far the user may have
+# moved toward the drone during the age of the chest data.
+HUMAN_SPEED_MPS = 1.6
+# Slack for float rounding in the geometric guarantees (m).
+_EPS = 1e-6
+# Any setpoint number beyond this is hostile; it is bounded before any geometry.
+_BIG = 1e4
+
+
+class Action(enum.IntEnum):
+    """Failsafe actions, ranked: the larger wins."""
+
+    NONE = 0
+    STAY = 1  # do not approach: hold position (user unseen)
+    HOLD = 2  # hover in place on the on-board estimate
+    BRAKE = 3  # brake and hover on the on-board estimate (drone pose stale)
+    LAND = 4  # descend slowly and land in place (drone pose lost)
+
+
+@dataclass(frozen=True, slots=True)
+class Fault:
+    kind: str
+    action: Action
+    reason: str
+    value: float | None = None
+
+
+@dataclass(frozen=True, slots=True)
+class Assessment:
+    action: Action
+    faults: tuple[Fault, ...]
+
+    @property
+    def worst(self) -> Fault | None:
+        return max(self.faults, key=lambda f: f.action) if self.faults else None
+
+
+class SafetyMonitor:
+    """Fault ranking and the setpoint gate. Counts and logs every intervention."""
+
+    def __init__(self, cfg: Config) -> None:
+        s = cfg.safety
+        self.s = s
+        self.v_max = s.v_max_mps
+        self.a_max = s.a_max_mps2
+        self.keep_out = s.keep_out_radius_m
+        self.horizon = max(s.reaction_time_s, 0.05)
+        self.pos_gain = max(cfg.radio.crazyflie.pos_kp_xy, 1e-3)
+        self.r_s = cfg.planner.r_s_m
+        self.fmin = np.array(s.fence.min_m, dtype=float)
+        self.fmax = np.array(s.fence.max_m, dtype=float)
+        self.interventions = 0
+        self._events: list[dict] = []
+        self._last_v: Vec | None = None
+        self._last_t: float | None = None
+
+    # --- faults ----------------------------------------------------------------
+
+    def assess(self, scene: Scene, telemetry: Telemetry | None, now: float) -> Assessment:
+        """Every active fault and the action that wins."""
+        s = self.s
+        faults: list[Fault] = []
+        d = scene.drone
+        if d is None:
+            faults.append(Fault("drone_lost", Action.LAND, "no drone pose", None))
+        else:
+            age = d.age_s
+            if not (math.isfinite(age) and is_finite(d.position, d.velocity, d.quaternion)):
+                faults.append(Fault("not_finite", Action.HOLD, "drone pose not finite", None))
+            if not math.isfinite(age) or age > s.drone_stale_land_s:
+                faults.append(Fault("drone_lost", Action.LAND, "drone pose lost", age))
+            elif age > s.drone_stale_brake_s or not d.trusted:
+                faults.append(Fault("drone_stale", Action.BRAKE, "drone pose stale", age))
+        if telemetry is not None:
+            link_age = telemetry.age(now)
+            if link_age > s.link_timeout_s:
+                faults.append(Fault("link_lost", Action.HOLD, "radio link silent", link_age))
+        for role in ("chest", "palm"):
+            b = getattr(scene, role)
+            if b is None:
+                faults.append(Fault("user_stale", Action.STAY, f"no {role}", None))
+            elif not b.trusted or not (b.age_s <= s.user_stale_s):
+                faults.append(Fault("user_stale", Action.STAY, f"{role} stale", b.age_s))
+            elif not is_finite(b.position, b.velocity):
+                faults.append(Fault("not_finite", Action.STAY, f"{role} not finite", None))
+        action = max((f.action for f in faults), default=Action.NONE)
+        return Assessment(action, tuple(faults))
+
+    # --- the gate ------------------------------------------------------------------
+
+    def protective_radius(self, scene: Scene, drone: Vec) -> float:
+        """Keep-out radius grown by the user's possible motion (data age, closing speed)."""
+        c = scene.chest
+        if c is None:
+            return self.keep_out
+        age = c.age_s if math.isfinite(c.age_s) else 1.0
+        r = self.keep_out + HUMAN_SPEED_MPS * min(max(age, 0.0), 1.0)
+        rel = drone - c.position
+        n = norm(rel)
+        if n > 1e-9 and is_finite(c.velocity):
+            closing = float(np.dot(c.velocity, rel)) / n  # chest moving toward the drone
+            r += max(0.0, min(closing, 3.0)) * self.horizon
+        return r
+
+    def in_corridor(self, scene: Scene, p: Vec) -> bool:
+        """Inside the landing corridor: over a trusted palm that is not against the chest."""
+        palm, chest = scene.palm, scene.chest
+        if palm is None or chest is None or not palm.trusted or not is_finite(palm.position):
+            return False
+        if horizontal_distance(palm.position, chest.position) <= self.r_s:
+            return False
+        return (
+            horizontal_distance(p, palm.position) <= self.s.corridor_radius_m
+            and float(p[2]) >= float(palm.position[2]) - 0.05
+        )
+
+    def filter(self, sp: Setpoint | None, scene: Scene, now: float) -> Setpoint | None:
+        """A safe version of `sp` (None passes through: the on-board commander flies)."""
+        if sp is None or sp.kind in (SetpointKind.HOVER, SetpointKind.STOP):
+            self._remember(None, now)
+            return sp
+        drone = scene.drone
+        if drone is None or not is_finite(drone.position) or np.any(np.abs(drone.position) > _BIG):
+            return self._intervene("no_pose", "no finite drone pose: hover", now, None)
+        fields = (sp.position, sp.velocity, sp.acceleration, sp.yaw_rad, sp.yaw_rate_rps)
+        if not is_finite(*fields):
+            return self._intervene("not_finite", "setpoint not finite: hover", now, None)
+        if scene.chest is not None and not is_finite(scene.chest.position):
+            return self._intervene("not_finite", "chest not finite: hover", now, None)
+        # Finite but absurd numbers (1e300) would overflow the geometry: bound them first.
+        sp = Setpoint(
+            sp.kind,
+            position=np.clip(sp.position, -_BIG, _BIG),
+            velocity=np.clip(sp.velocity, -_BIG, _BIG),
+            acceleration=np.clip(sp.acceleration, -_BIG, _BIG),
+            yaw_rad=sp.yaw_rad,
+            yaw_rate_rps=sp.yaw_rate_rps,
+        )
+        if sp.kind is SetpointKind.VELOCITY:
+            return self._filter_velocity(sp, scene, drone.position, now)
+        return self._filter_position(sp, scene, drone.position, now)
+
+    def _filter_velocity(self, sp: Setpoint, scene: Scene, p: Vec, now: float) -> Setpoint:
+        v = np.array(sp.velocity, dtype=float)
+        reasons: list[tuple[str, str, float]] = []
+        corridor = self.in_corridor(scene, p)
+        cap = self.s.corridor_speed_mps if corridor else self.v_max
+        v = self._clamp_speed(v, cap, reasons)
+        # acceleration: limit the change from the previous command
+        if self._last_v is not None and self._last_t is not None:
+            dt = min(max(now - self._last_t, 0.0), 0.5)
+            dv = v - self._last_v
+            lim = self.a_max * max(dt, 1e-3)
+            if norm(dv) > lim + _EPS:
+                reasons.append(("accel", "acceleration clamped", norm(dv) / max(dt, 1e-3)))
+                v = self._last_v + dv * (lim / norm(dv))
+        T = self.horizon
+        # fence: the command flown for T must stay inside the box
+        for i in range(3):
+            hi = (self.fmax[i] - p[i]) / T
+            lo = (self.fmin[i] - p[i]) / T
+            if v[i] > hi:
+                reasons.append(("fence", f"fence: axis {'xyz'[i]} toward max", float(p[i])))
+                v[i] = hi
+            elif v[i] < lo:
+                reasons.append(("fence", f"fence: axis {'xyz'[i]} toward min", float(p[i])))
+                v[i] = lo
+        # keep-out with speed and separation
+        if scene.chest is not None and not corridor:
+            c = scene.chest.position
+            rel = p - c
+            dist = norm(rel)
+            R = self.protective_radius(scene, p)
+            n = rel / dist if dist > 1e-9 else np.array([1.0, 0.0, 0.0])
+            closing = -float(np.dot(v, n))
+            allowed = (dist - R) / T if dist >= R else 0.0
+            if closing > allowed + _EPS:
+                reasons.append(("keep_out", "closing on the chest", dist))
+                v = v + (closing - allowed) * n
+            if dist < R:
+                # inside: never close; back out, gently
+                v = v + min(self.v_max, (R - dist) / T) * 0.5 * n
+        v = self._clamp_speed(v, cap, reasons)
+        if not self._velocity_ok(v, scene, p, corridor):
+            reasons.append(("fallback", "no safe velocity found: stop", norm(v)))
+            v = np.zeros(3)
+        out = Setpoint(
+            SetpointKind.VELOCITY,
+            position=np.array(sp.position, dtype=float),
+            velocity=v,
+            acceleration=np.array(sp.acceleration, dtype=float),
+            yaw_rad=sp.yaw_rad,
+            yaw_rate_rps=sp.yaw_rate_rps,
+        )
+        self._record(reasons, now)
+        self._remember(v, now)
+        return out
+
+    def _velocity_ok(self, v: Vec, scene: Scene, p: Vec, corridor: bool) -> bool:
+        """The guarantees the velocity filter promises (checked, never assumed)."""
+        cap = self.s.corridor_speed_mps if corridor else self.v_max
+        if not is_finite(v) or norm(v) > cap + 1e-9:
+            return False
+        q = p + v * self.horizon
+        inside = np.all(p >= self.fmin - _EPS) and np.all(p <= self.fmax + _EPS)
+        if inside and not (np.all(q >= self.fmin - 1e-6) and np.all(q <= self.fmax + 1e-6)):
+            return False
+        if scene.chest is None or corridor:
+            return True
+        c = scene.chest.position
+        R = self.protective_radius(scene, p)
+        dist = norm(p - c)
+        if dist >= R:
+            return norm(q - c) >= R - 1e-6
+        n = (p - c) / dist if dist > 1e-9 else np.array([1.0, 0.0, 0.0])
+        return float(np.dot(v, n)) >= -1e-9
+
+    def _filter_position(self, sp: Setpoint, scene: Scene, p: Vec, now: float) -> Setpoint:
+        reasons: list[tuple[str, str, float]] = []
+        target = np.array(sp.position, dtype=float)
+        corridor = self.in_corridor(scene, p) and self.in_corridor(scene, target)
+        cap = self.s.corridor_speed_mps if corridor else self.v_max
+        # implied speed: the on-board position loop flies at gain × distance
+        reach = cap / self.pos_gain
+        step = target - p
+        if norm(step) > reach + _EPS:
+            reasons.append(("speed", "target too far: pulled toward the drone", norm(step)))
+            target = p + step * (reach / norm(step))
+        clipped = np.clip(target, self.fmin, self.fmax)
+        if not np.array_equal(clipped, target):
+            reasons.append(
+                ("fence", "target outside the fence: clipped", float(norm(target - clipped)))
+            )
+            target = clipped
+        if scene.chest is not None and not corridor:
+            c = scene.chest.position
+            R = self.protective_radius(scene, p)
+            rel = target - c
+            dist = norm(rel)
+            if dist < R:
+                reasons.append(("keep_out", "target inside keep-out: pushed out", dist))
+                n = rel / dist if dist > 1e-9 else _away(p, c)
+                target = c + n * (R + 1e-3)
+        if not self._position_ok(target, scene, p, corridor, cap):
+            reasons.append(("fallback", "no safe target found: hold the drone's position", 0.0))
+            target = p.copy()
+        self._record(reasons, now)
+        self._remember(None, now)
+        return Setpoint(
+            SetpointKind.POSITION,
+            position=target,
+            velocity=np.zeros(3),
+            acceleration=np.zeros(3),
+            yaw_rad=sp.yaw_rad,
+            yaw_rate_rps=sp.yaw_rate_rps,
+        )
+
+    def _position_ok(self, target: Vec, scene: Scene, p: Vec, corridor: bool, cap: float) -> bool:
+        if norm(target - p) * self.pos_gain > cap + 1e-6:
+            return False
+        if not (np.all(target >= self.fmin - _EPS) and np.all(target <= self.fmax + _EPS)):
+            return False
+        if scene.chest is None or corridor:
+            return True
+        return norm(target - scene.chest.position) >= self.protective_radius(scene, p) - 1e-6
+
+    # --- bookkeeping ------------------------------------------------------------
+
+    def _clamp_speed(self, v: Vec, cap: float, reasons: list) -> Vec:
+        s = norm(v)
+        if s > cap:
+            reasons.append(("speed", "speed clamped", s))
+            return v * (cap / s)
+        return v
+
+    def _remember(self, v: Vec | None, now: float) -> None:
+        self._last_v = None if v is None else v.copy()
+        self._last_t = now
+
+    def _intervene(self, kind: str, reason: str, now: float, value: float | None) -> Setpoint:
+        self._record([(kind, reason, value)], now)
+        self._remember(None, now)
+        return Setpoint(SetpointKind.HOVER)
+
+    def _record(self, reasons: list[tuple[str, str, float | None]], now: float) -> None:
+        if not reasons:
+            return
+        self.interventions += 1
+        kinds = []
+        for kind, reason, value in reasons:
+            if kind in kinds:
+                continue
+            kinds.append(kind)
+            val = value if value is None or math.isfinite(value) else None
+            self._events.append(
+                {"t": now, "kind": "safety", "intervention": kind, "reason": reason, "value": val}
+            )
+
+    def record_fault(self, fault: Fault, now: float) -> None:
+        """Log a failsafe action taking over (called by the Pilot on a new fault)."""
+        self.interventions += 1
+        self._events.append(
+            {
+                "t": now,
+                "kind": "safety",
+                "intervention": fault.kind,
+                "reason": f"{fault.reason}: {fault.action.name.lower()}",
+                "value": fault.value if fault.value is None or math.isfinite(fault.value) else None,
+            }
+        )
+
+    def drain_events(self) -> list[dict]:
+        out, self._events = self._events, []
+        return out
+
+
+def _away(p: Vec, c: Vec) -> Vec:
+    rel = p - c
+    n = norm(rel)
+    return rel / n if n > 1e-9 else np.array([1.0, 0.0, 0.0])

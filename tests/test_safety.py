@@ -1,0 +1,294 @@
+"""The safety monitor: properties under hypothesis, faults → actions, the most severe wins."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from falconryd.config import Config, replace
+from falconryd.geometry import horizontal_distance, norm
+from falconryd.radio.base import Telemetry
+from falconryd.safety.monitor import Action, SafetyMonitor
+from falconryd.scene import BodyState, Scene
+from falconryd.setpoint import Setpoint, SetpointKind
+
+CFG = Config()
+S = CFG.safety
+Q = np.array([0.0, 0.0, 0.0, 1.0])
+T = S.reaction_time_s
+FMIN, FMAX = np.array(S.fence.min_m), np.array(S.fence.max_m)
+
+
+def body(p, v=(0.0, 0.0, 0.0), age=0.01, trusted=True, q=Q) -> BodyState:
+    return BodyState(np.asarray(p, float), np.asarray(v, float), np.asarray(q, float), age, trusted)
+
+
+def nominal(now=10.0, **over) -> Scene:
+    parts = {
+        "chest": body([0.0, 0.0, 1.3]),
+        "palm": body([0.6, 0.0, 1.05]),
+        "drone": body([1.5, 0.0, 1.3]),
+    }
+    parts.update(over)
+    return Scene(now, parts["chest"], parts["palm"], parts["drone"])
+
+
+def link(now=10.0) -> Telemetry:
+    return Telemetry(connected=True, last_rx_s=now - 0.01)
+
+
+# --- strategies ------------------------------------------------------------------------
+
+coord = st.floats(-4.0, 4.0, allow_nan=False)
+pos = st.tuples(coord, coord, st.floats(-0.5, 3.0, allow_nan=False)).map(np.array)
+small_v = st.tuples(*[st.floats(-2.0, 2.0)] * 3).map(np.array)
+hostile = st.one_of(
+    st.floats(allow_nan=True, allow_infinity=True),
+    st.floats(-100.0, 100.0),
+    st.sampled_from([0.0, 1e300, -1e300, float("nan"), float("inf")]),
+)
+hostile_vec = st.tuples(hostile, hostile, hostile).map(np.array)
+ages = st.floats(0.0, 0.5)
+
+
+@st.composite
+def scenes(draw):
+    chest = draw(pos)
+    near = draw(st.booleans())
+    # half of the drones near the chest, where keep-out matters
+    if near:
+        off = draw(st.tuples(*[st.floats(-1.0, 1.0)] * 3).map(np.array))
+        drone = chest + off
+    else:
+        drone = draw(pos)
+    palm = chest + draw(st.tuples(*[st.floats(-0.8, 0.8)] * 3).map(np.array))
+    if draw(st.booleans()):  # sometimes put the drone in the landing corridor
+        drone = palm + np.array([draw(st.floats(-0.15, 0.15)), 0.0, draw(st.floats(0.0, 0.4))])
+    return Scene(
+        10.0,
+        body(chest, draw(small_v), draw(ages)),
+        body(palm, draw(small_v), draw(ages), draw(st.booleans())),
+        body(drone, draw(small_v), draw(ages)),
+    )
+
+
+def corridor(scene: Scene, p) -> bool:
+    """Independent statement of the landing corridor."""
+    palm, chest = scene.palm, scene.chest
+    return (
+        palm.trusted
+        and horizontal_distance(palm.position, chest.position) > CFG.planner.r_s_m
+        and horizontal_distance(p, palm.position) <= S.corridor_radius_m
+        and p[2] >= palm.position[2] - 0.05
+    )
+
+
+def in_fence(p, tol=1e-6) -> bool:
+    return bool(np.all(p >= FMIN - tol) and np.all(p <= FMAX + tol))
+
+
+# --- properties --------------------------------------------------------------------------
+
+
+@settings(max_examples=300, deadline=None)
+@given(scenes(), hostile_vec, st.floats(0.0, 0.2))
+def test_velocity_outputs_are_always_safe(scene, v, dt):
+    mon = SafetyMonitor(CFG)
+    mon.filter(Setpoint(SetpointKind.VELOCITY, velocity=np.zeros(3)), scene, 10.0 - dt)
+    out = mon.filter(Setpoint(SetpointKind.VELOCITY, velocity=v), scene, 10.0)
+    if out.kind is SetpointKind.HOVER:
+        assert not np.all(np.isfinite(v))  # only a non-finite command is replaced by HOVER
+        return
+    assert out.kind is SetpointKind.VELOCITY
+    w = out.velocity
+    assert np.all(np.isfinite(w))
+    p, c = scene.drone.position, scene.chest.position
+    in_corr = corridor(scene, p)
+    assert norm(w) <= (S.corridor_speed_mps if in_corr else S.v_max_mps) + 1e-9
+    q = p + w * T
+    if in_fence(p):
+        assert in_fence(q)
+    if not in_corr:
+        if norm(p - c) >= S.keep_out_radius_m:
+            assert norm(q - c) >= S.keep_out_radius_m - 1e-6
+        else:  # already inside (the user stepped in): never close on the chest
+            assert np.dot(w, p - c) >= -1e-9
+
+
+@settings(max_examples=300, deadline=None)
+@given(scenes(), hostile_vec)
+def test_position_outputs_are_always_safe(scene, target):
+    mon = SafetyMonitor(CFG)
+    out = mon.filter(Setpoint(SetpointKind.POSITION, position=target), scene, 10.0)
+    if out.kind is SetpointKind.HOVER:
+        assert not np.all(np.isfinite(target))
+        return
+    g = out.position
+    p, c = scene.drone.position, scene.chest.position
+    assert np.all(np.isfinite(g))
+    in_corr = corridor(scene, p) and corridor(scene, g)
+    cap = S.corridor_speed_mps if in_corr else S.v_max_mps
+    assert norm(g - p) * CFG.radio.crazyflie.pos_kp_xy <= cap + 1e-6
+    if in_fence(p):
+        assert in_fence(g)
+    if not in_corr and norm(p - c) >= S.keep_out_radius_m and in_fence(p):
+        assert norm(g - c) >= S.keep_out_radius_m - 1e-6
+
+
+@settings(max_examples=100, deadline=None)
+@given(scenes(), hostile_vec, hostile)
+def test_nan_anywhere_in_a_setpoint_becomes_hover(scene, v, yaw):
+    mon = SafetyMonitor(CFG)
+    sp = Setpoint(SetpointKind.VELOCITY, velocity=np.zeros(3), acceleration=v, yaw_rad=yaw)
+    out = mon.filter(sp, scene, 10.0)
+    finite = bool(np.all(np.isfinite(v))) and math.isfinite(yaw)
+    assert (out.kind is SetpointKind.HOVER) is (not finite)
+
+
+def test_non_finite_drone_pose_becomes_hover():
+    mon = SafetyMonitor(CFG)
+    s = nominal(drone=body([float("nan"), 0.0, 1.0]))
+    out = mon.filter(Setpoint(SetpointKind.VELOCITY, velocity=np.ones(3)), s, 10.0)
+    assert out.kind is SetpointKind.HOVER and mon.interventions == 1
+
+
+# --- the clamps, by example ---------------------------------------------------------------
+
+
+def test_speed_is_clamped_along_its_direction_and_logged():
+    mon = SafetyMonitor(CFG)
+    s = nominal(drone=body([2.0, 2.0, 1.3]))
+    out = mon.filter(Setpoint(SetpointKind.VELOCITY, velocity=np.array([0.0, 3.0, 0.0])), s, 10.0)
+    assert out.velocity == pytest.approx([0.0, S.v_max_mps, 0.0])
+    ev = mon.drain_events()
+    assert mon.interventions == 1 and ev[0]["intervention"] == "speed" and ev[0]["value"] == 3.0
+
+
+def test_acceleration_is_limited_between_commands():
+    mon = SafetyMonitor(CFG)
+    s = nominal(drone=body([2.0, 2.0, 1.3]))
+    mon.filter(Setpoint(SetpointKind.VELOCITY, velocity=np.zeros(3)), s, 10.0)
+    out = mon.filter(Setpoint(SetpointKind.VELOCITY, velocity=np.array([0.0, 1.0, 0])), s, 10.02)
+    assert out.velocity[1] == pytest.approx(S.a_max_mps2 * 0.02)
+
+
+def test_closing_on_the_chest_is_allowed_only_as_fast_as_the_separation_allows():
+    mon = SafetyMonitor(CFG)
+    d0 = 0.7
+    s = nominal(drone=body([d0, 0.0, 1.3]), palm=body([0.6, 1.0, 1.05]))
+    out = mon.filter(Setpoint(SetpointKind.VELOCITY, velocity=np.array([-1.0, 0, 0])), s, 10.0)
+    r_prot = mon.protective_radius(s, s.drone.position)
+    assert -out.velocity[0] == pytest.approx((d0 - r_prot) / T)
+    assert r_prot > S.keep_out_radius_m  # grown by the chest data's age
+
+
+def test_protective_distance_grows_with_data_age_and_chest_closing_speed():
+    mon = SafetyMonitor(CFG)
+    p = np.array([1.0, 0.0, 1.3])
+    fresh = mon.protective_radius(nominal(chest=body([0, 0, 1.3], age=0.0)), p)
+    old = mon.protective_radius(nominal(chest=body([0, 0, 1.3], age=0.2)), p)
+    walking = mon.protective_radius(nominal(chest=body([0, 0, 1.3], v=(1.0, 0, 0), age=0.0)), p)
+    assert fresh == pytest.approx(S.keep_out_radius_m)
+    assert old == pytest.approx(S.keep_out_radius_m + 1.6 * 0.2)
+    assert walking == pytest.approx(S.keep_out_radius_m + 1.0 * T)
+
+
+def test_inside_the_keep_out_the_drone_backs_out():
+    mon = SafetyMonitor(CFG)
+    s = nominal(drone=body([0.3, 0.0, 1.3]), palm=body([0.0, 0.6, 1.05]))
+    out = mon.filter(Setpoint(SetpointKind.VELOCITY, velocity=np.zeros(3)), s, 10.0)
+    assert out.velocity[0] > 0.0
+
+
+def test_the_landing_corridor_lets_the_drone_descend_slowly_onto_a_palm_near_the_chest():
+    mon = SafetyMonitor(CFG)
+    palm = body([0.40, 0.0, 1.05])
+    s = nominal(drone=body([0.41, 0.0, 1.15]), palm=palm)
+    assert norm(s.drone.position - s.chest.position) < mon.protective_radius(s, s.drone.position)
+    out = mon.filter(Setpoint(SetpointKind.VELOCITY, velocity=np.array([0, 0, -1.0])), s, 10.0)
+    assert out.velocity == pytest.approx([0, 0, -S.corridor_speed_mps])
+    # an untrusted palm opens no corridor: the same command may not close on the chest
+    s2 = nominal(drone=s.drone, palm=body([0.40, 0.0, 1.05], trusted=False))
+    out2 = mon.filter(Setpoint(SetpointKind.VELOCITY, velocity=np.array([0, 0, -1.0])), s2, 10.1)
+    rel = s.drone.position - s.chest.position
+    assert np.dot(out2.velocity, rel) >= -1e-9
+
+
+def test_position_target_is_pulled_toward_the_drone_and_out_of_keep_out():
+    mon = SafetyMonitor(CFG)
+    s = nominal(drone=body([1.5, 0.0, 1.3]))
+    out = mon.filter(Setpoint(SetpointKind.POSITION, position=np.array([0.0, 0, 1.3])), s, 10.0)
+    assert norm(out.position - s.drone.position) <= S.v_max_mps + 1e-9
+    assert norm(out.position - s.chest.position) >= S.keep_out_radius_m
+    out = mon.filter(Setpoint(SetpointKind.POSITION, position=np.array([9.0, 0, 1.3])), s, 10.1)
+    assert out.position[0] <= S.fence.max_m[0]
+
+
+def test_hover_and_none_pass_through():
+    mon = SafetyMonitor(CFG)
+    assert mon.filter(None, nominal(), 10.0) is None
+    assert mon.filter(Setpoint(SetpointKind.HOVER), nominal(), 10.0).kind is SetpointKind.HOVER
+    assert mon.interventions == 0
+
+
+# --- faults and their ranking ---------------------------------------------------------------
+
+FAULT_CASES = [
+    ("nominal", {}, Action.NONE, None),
+    ("drone_stale", {"drone": body([1.5, 0, 1.3], age=0.2)}, Action.BRAKE, "drone_stale"),
+    ("drone_untrusted", {"drone": body([1.5, 0, 1.3], trusted=False)}, Action.BRAKE, "drone_stale"),
+    ("drone_lost", {"drone": body([1.5, 0, 1.3], age=0.8)}, Action.LAND, "drone_lost"),
+    ("drone_none", {"drone": None}, Action.LAND, "drone_lost"),
+    ("drone_nan", {"drone": body([float("nan"), 0, 1.3])}, Action.HOLD, "not_finite"),
+    ("chest_stale", {"chest": body([0, 0, 1.3], age=0.5)}, Action.STAY, "user_stale"),
+    ("palm_lost", {"palm": None}, Action.STAY, "user_stale"),
+    ("palm_untrusted", {"palm": body([0.6, 0, 1.05], trusted=False)}, Action.STAY, "user_stale"),
+]
+
+
+@pytest.mark.parametrize(
+    ("name", "over", "action", "kind"), FAULT_CASES, ids=[c[0] for c in FAULT_CASES]
+)
+def test_each_fault_maps_to_its_action(name, over, action, kind):
+    a = SafetyMonitor(CFG).assess(nominal(**over), link(), 10.0)
+    assert a.action is action
+    assert (a.worst.kind if a.worst else None) == kind
+
+
+def test_link_lost_holds():
+    a = SafetyMonitor(CFG).assess(nominal(), Telemetry(connected=False, last_rx_s=8.0), 10.0)
+    assert a.action is Action.HOLD and a.worst.kind == "link_lost"
+
+
+@settings(max_examples=200, deadline=None)
+@given(
+    st.sampled_from([0.01, 0.2, 0.8]),
+    st.booleans(),
+    st.sampled_from([0.01, 0.5]),
+    st.sampled_from([0.0, 5.0]),
+)
+def test_the_most_severe_fault_wins(drone_age, nan, chest_age, link_age):
+    drone = body([float("nan") if nan else 1.5, 0, 1.3], age=drone_age)
+    scene = nominal(drone=drone, chest=body([0, 0, 1.3], age=chest_age))
+    a = SafetyMonitor(CFG).assess(scene, Telemetry(last_rx_s=10.0 - link_age), 10.0)
+    expected = [Action.NONE]
+    if drone_age > S.drone_stale_land_s:
+        expected.append(Action.LAND)
+    elif drone_age > S.drone_stale_brake_s:
+        expected.append(Action.BRAKE)
+    if nan or link_age > S.link_timeout_s:
+        expected.append(Action.HOLD)
+    if chest_age > S.user_stale_s:
+        expected.append(Action.STAY)
+    assert a.action is max(expected)
+    assert {f.action for f in a.faults} == set(expected) - {Action.NONE}
+
+
+def test_thresholds_follow_the_config():
+    cfg = replace(CFG, **{"safety.drone_stale_brake_s": 0.3, "safety.drone_stale_land_s": 1.0})
+    a = SafetyMonitor(cfg).assess(nominal(drone=body([1.5, 0, 1.3], age=0.2)), link(), 10.0)
+    assert a.action is Action.NONE
