@@ -440,3 +440,38 @@ def test_truncated_log_still_gives_metrics(tmp_path: Path) -> None:
     m = compute_metrics(cut)
     assert m["truncated_log"] is True
     assert m["peak_speed_mps"] == pytest.approx(0.2, abs=1e-3)
+
+
+def test_log_metrics_command(tmp_path: Path) -> None:
+    import subprocess
+    import sys
+
+    path = write_log(
+        tmp_path / "cli.mcap",
+        duration=4.0,
+        drone=lambda t: ref(t - 0.5),
+        drone_vel=lambda t: ref_v(t - 0.5),
+        reference=ref,
+        reference_v=ref_v,
+        d=lambda t: 0.6,
+    )
+    root = Path(__file__).resolve().parents[1]
+    proc = subprocess.run(
+        [sys.executable, "-m", "falconryd", "log", "metrics", str(path), "--json"],
+        capture_output=True,
+        text=True,
+        cwd=root,
+        timeout=60,
+    )
+    assert proc.returncode == 0, proc.stderr
+    m = json.loads(proc.stdout)
+    assert set(KEYS) <= set(m) and m["lag_s"] == pytest.approx(0.5, abs=0.01)
+    table = subprocess.run(
+        [sys.executable, "-m", "falconryd", "log", "metrics", str(path)],
+        capture_output=True,
+        text=True,
+        cwd=root,
+        timeout=60,
+    )
+    assert table.returncode == 0
+    assert "lag_s" in table.stdout and "0.5" in table.stdout

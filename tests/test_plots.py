@@ -38,3 +38,17 @@ def test_a_log_without_a_drone_is_refused_by_name(tmp_path: Path) -> None:
     path = write_log(tmp_path / "empty.mcap", duration=0.0, drone=lambda t: (1, 0, 1))
     with pytest.raises(FalconrydError, match="no drone trajectory"):
         plot_log(path, tmp_path / "out")
+
+
+def test_plot_command(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    from falconryd.cli import main
+
+    log = palm_landing_flight(tmp_path / "f.mcap")
+    assert main(["plot", str(log), "--out", str(tmp_path / "figs")]) == 0
+    assert sorted(p.name for p in (tmp_path / "figs").iterdir()) == [
+        "distances.png",
+        "speed.png",
+        "trajectory.png",
+    ]
+    assert main(["plot", str(log)]) == 0  # default: next to the log
+    assert (tmp_path / "f-plots" / "speed.png").is_file()

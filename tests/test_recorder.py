@@ -218,3 +218,46 @@ def test_write_is_cheap(tmp_path: Path) -> None:
         per_write = (time.perf_counter() - t0) / 5000
     # 120 + 50 + 10 Hz of writes must stay a small share of the 10 Hz loop's process
     assert per_write < 200e-6
+
+
+def test_export_writes_one_csv_per_channel(tmp_path: Path) -> None:
+    import csv
+
+    from falconryd.cli import main
+
+    log = _sample_log(tmp_path / "e.mcap")
+    assert main(["log", "export", str(log), "--csv", str(tmp_path / "csv")]) == 0
+    names = sorted(p.name for p in (tmp_path / "csv").iterdir())
+    assert names == [
+        "custom_thing.csv",
+        "flight_state.csv",
+        "mocap_bodies.csv",
+        "run.csv",
+        "scene.csv",
+    ]
+    with open(tmp_path / "csv" / "scene.csv", newline="") as f:
+        rows = list(csv.DictReader(f))
+    assert len(rows) == 300
+    assert list(rows[0])[:8] == [
+        "t",
+        "chest.x",
+        "chest.y",
+        "chest.z",
+        "palm.x",
+        "palm.y",
+        "palm.z",
+        "drone.x",
+    ]
+    assert float(rows[150]["t"]) == 1.5 and float(rows[150]["drone.x"]) == 1.5
+    assert rows[0]["r"] == ""  # null → empty cell
+
+
+def test_log_info_and_a_missing_file(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    from falconryd.cli import main
+
+    log = _sample_log(tmp_path / "i.mcap")
+    assert main(["log", "info", str(log)]) == 0
+    out = capsys.readouterr().out
+    assert "/scene" in out and "300 messages" in out and "100.0 Hz" in out
+    assert main(["log", "info", str(tmp_path / "nope.mcap")]) == 2
+    assert "flight log not found" in capsys.readouterr().err

@@ -203,7 +203,7 @@ def load_log(path: str | Path) -> FlightLog:
     for topic, items in rows.items():
         items.sort(key=lambda x: x[0])  # stable: equal times keep their order
         out[topic] = ChannelData(
-            topic, np.array([ns * 1e-9 for ns, _ in items]), [m for _, m in items]
+            topic, np.array([ns / 1e9 for ns, _ in items]), [m for _, m in items]
         )
     return FlightLog(p, out, metadata, truncated, problem)
 

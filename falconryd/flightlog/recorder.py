@@ -285,7 +285,7 @@ class Recorder:
             data = encode(msg)
         except TypeError as exc:
             raise RecorderError(f"flight log {channel}: {exc}") from None
-        ns = int(t * 1e9)
+        ns = round(t * 1e9)
         self._writer.add_message(
             channel_id=cid, log_time=ns, data=data, publish_time=ns, sequence=self.count
         )

@@ -1,0 +1,128 @@
+"""`falconryd log info|metrics|export FILE` and `falconryd plot FILE`."""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import sys
+from pathlib import Path
+from typing import Any
+
+from falconryd.flightlog.reader import FlightLog, load_log
+
+
+def export_csv(log: FlightLog, out_dir: str | Path) -> list[Path]:
+    """One CSV per channel (`/mocap/bodies` → `mocap_bodies.csv`), flattened columns."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    written = []
+    for name, ch in sorted(log.channels.items()):
+        cols = ch.columns()
+        path = out / ((name.strip("/").replace("/", "_") or "root") + ".csv")
+        with open(path, "w", newline="", encoding="utf-8") as f:
+            w = csv.writer(f)
+            w.writerow(cols)
+            for row in zip(*cols.values(), strict=True):
+                w.writerow("" if x is None else x for x in row)
+        written.append(path)
+    return written
+
+
+def _fmt(v: Any) -> str:
+    if v is None:
+        return "—"
+    if isinstance(v, bool):
+        return "yes" if v else "no"
+    if isinstance(v, float):
+        return f"{v:.4g}"
+    return str(v)
+
+
+def format_metrics(m: dict[str, Any]) -> str:
+    """The metrics as an aligned two-column table."""
+    lines = []
+    width = max(len(k) for k in m)
+    for k, v in m.items():
+        if k == "violations":
+            lines.append(f"{k:<{width}}  {len(v)}")
+            for x in v[:20]:
+                lines.append(f"{'':<{width}}    {x['kind']} at t={x['t']} s, value {x['value']}")
+            if len(v) > 20:
+                lines.append(f"{'':<{width}}    … {len(v) - 20} more")
+        else:
+            lines.append(f"{k:<{width}}  {_fmt(v)}")
+    return "\n".join(lines)
+
+
+def _metrics(args: argparse.Namespace) -> int:
+    from falconryd.flightlog.metrics import compute_metrics
+
+    log = load_log(args.file)
+    m = compute_metrics(log)
+    if args.json:
+        print(json.dumps(m))
+    else:
+        print(format_metrics(m))
+    if log.truncated:
+        print(
+            f"note: {args.file} ends early ({log.problem}); metrics cover what was recorded",
+            file=sys.stderr,
+        )
+    return 0
+
+
+def _export(args: argparse.Namespace) -> int:
+    log = load_log(args.file)
+    for p in export_csv(log, args.csv):
+        print(p)
+    return 0
+
+
+def _info(args: argparse.Namespace) -> int:
+    log = load_log(args.file)
+    span = log.t_range
+    print(
+        f"{log.path}: {sum(len(c) for c in log.channels.values())} messages"
+        + (f", t = {span[0]:.3f} … {span[1]:.3f} s" if span else "")
+    )
+    for name, ch in sorted(log.channels.items()):
+        rate = (len(ch) - 1) / (ch.t[-1] - ch.t[0]) if len(ch) > 1 and ch.t[-1] > ch.t[0] else 0
+        print(f"  {name:<22} {len(ch):>7} messages  {rate:7.1f} Hz")
+    run = log.run
+    if run:
+        keys = ("scenario", "seed", "planner", "backend")
+        print("  run: " + ", ".join(f"{k}={run.get(k)}" for k in keys if k in run))
+    if log.truncated:
+        print(f"  truncated: {log.problem}")
+    return 0
+
+
+def _plot(args: argparse.Namespace) -> int:
+    from falconryd.flightlog.plots import plot_log
+
+    out = args.out or str(Path(args.file).with_suffix("")) + "-plots"
+    for p in plot_log(args.file, out):
+        print(p)
+    return 0
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    lg = sub.add_parser("log", help="flight log tools (MCAP)")
+    lsub = lg.add_subparsers(dest="log_command", metavar="ACTION")
+    lsub.required = True
+    m = lsub.add_parser("metrics", help="the DESIGN §8 metrics of a flight log")
+    m.add_argument("file", help="flight log (.mcap)")
+    m.add_argument("--json", action="store_true", help="one JSON object with the metric keys")
+    m.set_defaults(func=_metrics)
+    e = lsub.add_parser("export", help="export a flight log as one CSV per channel")
+    e.add_argument("file", help="flight log (.mcap)")
+    e.add_argument("--csv", required=True, metavar="DIR", help="directory for the CSV files")
+    e.set_defaults(func=_export)
+    i = lsub.add_parser("info", help="channels, message counts and rates of a flight log")
+    i.add_argument("file", help="flight log (.mcap)")
+    i.set_defaults(func=_info)
+    p = sub.add_parser("plot", help="the paper's figures from a flight log (needs matplotlib)")
+    p.add_argument("file", help="flight log (.mcap)")
+    p.add_argument("--out", metavar="DIR", help="output directory (default: FILE-plots/)")
+    p.set_defaults(func=_plot)
