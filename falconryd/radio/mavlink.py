@@ -1,0 +1,277 @@
+"""MAVLink 2 backend (PX4-style vehicles): `MavlinkProtocol` inside asyncio transports.
+
+URIs:
+    mavlink+udp://HOST:PORT        send to the vehicle at HOST:PORT (it answers the sender)
+    mavlink+udp://:PORT            listen on PORT and answer whoever streams to it (PX4 SITL)
+    mavlink+serial:///dev/ttyACM0?baud=921600   (pyserial, imported only here)
+
+The protocol object holds all the wire logic; this module only moves bytes
+and time: one task polls it at `POLL_HZ` on absolute deadlines (heartbeat,
+command retries, OFFBOARD requests, link health), datagrams are fed to it as
+they arrive, and `perform` awaits the COMMAND_ACK of what it sent. The
+signing key comes from the file `radio.signing_key_file` names.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+import time
+from typing import Any
+from urllib.parse import SplitResult, parse_qs
+
+from falconryd.errors import BackendError
+from falconryd.geometry import Quat, Vec
+from falconryd.radio import mavlink_codec as mc
+from falconryd.radio.base import Backend, Telemetry
+from falconryd.radio.mavlink_codec import mavlink2, read_signing_key
+from falconryd.radio.mavlink_protocol import MavlinkProtocol
+from falconryd.setpoint import ActionKind, RadioAction, Setpoint
+from falconryd.ticker import Schedule
+
+log = logging.getLogger(__name__)
+M = mavlink2
+POLL_HZ = 50.0
+ACK_WAIT_S = 3.0  # outer bound; the protocol itself gives up after its retries
+PARAM_WAIT_S = 2.0
+
+_ACTION_COMMANDS: dict[ActionKind, int] = {
+    ActionKind.ARM: M.MAV_CMD_COMPONENT_ARM_DISARM,
+    ActionKind.DISARM: M.MAV_CMD_COMPONENT_ARM_DISARM,
+    ActionKind.STOP_MOTORS: M.MAV_CMD_COMPONENT_ARM_DISARM,
+    ActionKind.TAKEOFF: M.MAV_CMD_NAV_TAKEOFF,
+    ActionKind.LAND: M.MAV_CMD_NAV_LAND,
+    ActionKind.EMERGENCY_STOP: M.MAV_CMD_DO_FLIGHTTERMINATION,
+}
+
+
+class _Udp(asyncio.DatagramProtocol):
+    def __init__(self, backend: MavlinkBackend) -> None:
+        self.backend = backend
+
+    def datagram_received(self, data: bytes, addr: tuple[str, int]) -> None:
+        self.backend._on_bytes(data, addr)
+
+    def error_received(self, exc: Exception) -> None:
+        # e.g. ECONNREFUSED when nothing listens yet: counted; the link timeout reports it.
+        self.backend.proto.counters[f"udp_error_{type(exc).__name__}"] += 1
+
+
+class MavlinkBackend(Backend):
+    """A PX4-style vehicle over MAVLink 2 (see the module docstring)."""
+
+    def __init__(self, uri: SplitResult, settings: Any, *, clock: Any = time.monotonic) -> None:
+        super().__init__(uri, settings)
+        self.clock = clock
+        key = None
+        if settings.signing_key_file:
+            key = read_signing_key(settings.signing_key_file)
+        self.proto = MavlinkProtocol(
+            pose_rate_hz=settings.mavlink_pose_rate_hz,
+            pose_message=getattr(settings, "mavlink_pose_message", "odometry"),
+            link_timeout_s=getattr(settings, "link_timeout_s", 0.5),
+            pos_std_m=settings.crazyflie.ext_pos_std_dev,
+            att_std_rad=settings.crazyflie.ext_quat_std_dev,
+            signing_key=key,
+            on_command_result=self._on_command_result,
+            stream=uri.scheme == "mavlink+serial",
+        )
+        self._transport: asyncio.DatagramTransport | None = None
+        self._serial: Any = None
+        self._remote: tuple[str, int] | None = None
+        self._task: asyncio.Task[None] | None = None
+        self._waiters: dict[int, list[asyncio.Future[int | None]]] = {}
+        self._heard = asyncio.Event()
+        self._changed = asyncio.Event()
+        self._was_connected = False
+
+    # ------------------------------------------------------------------ transport
+
+    def _now(self) -> float:
+        return self.clock()
+
+    def _on_bytes(self, data: bytes, addr: tuple[str, int] | None = None) -> None:
+        if addr is not None and self._remote is None:
+            self._remote = addr  # listening mode: answer the first vehicle that streams to us
+        now = self._now()
+        self.proto.receive(data, now)
+        if self.proto.counters.get("heartbeats_rx"):
+            self._heard.set()
+        self._changed.set()
+
+    def _send(self, datagrams: list[bytes]) -> None:
+        for d in datagrams:
+            if self._serial is not None:
+                try:
+                    self._serial.write(d)
+                except Exception as exc:  # a serial error must not escape a streaming call
+                    self.proto.counters["serial_write_errors"] += 1
+                    self.proto.telemetry.last_error = f"serial write: {exc}"
+            elif self._remote is not None and self._transport and not self._transport.is_closing():
+                self._transport.sendto(d, self._remote)
+
+    async def connect(self) -> None:
+        loop = asyncio.get_running_loop()
+        uri = self.uri
+        where = uri.geturl()
+        if uri.scheme == "mavlink+udp":
+            host, port = uri.hostname or "", uri.port
+            if port is None:
+                raise BackendError(f"radio.uri {where!r}: needs a port (mavlink+udp://HOST:PORT)")
+            if host in ("", "0.0.0.0"):
+                local: tuple[str, int] = ("0.0.0.0", port)
+                self._remote = None
+            else:
+                local = ("0.0.0.0" if host not in ("127.0.0.1", "localhost") else "127.0.0.1", 0)
+                self._remote = (host, port)
+            try:
+                transport, _ = await loop.create_datagram_endpoint(
+                    lambda: _Udp(self), local_addr=local
+                )
+            except OSError as exc:
+                raise BackendError(f"radio.uri {where!r}: cannot open UDP socket: {exc}") from exc
+            self._transport = transport  # type: ignore[assignment]
+        else:
+            self._open_serial(where)
+        self._task = loop.create_task(self._run(), name="mavlink-backend")
+        timeout = self.settings.connect_timeout_s
+        try:
+            await asyncio.wait_for(self._heard.wait(), timeout)
+        except TimeoutError:
+            await self.close()
+            raise BackendError(
+                f"radio.uri {where!r}: no HEARTBEAT from a MAVLink vehicle within {timeout:g} s"
+            ) from None
+        log.info("MAVLink vehicle %s: connected, mode %s", where, self.proto.mode)
+
+    def _open_serial(self, where: str) -> None:
+        try:
+            import serial  # pyserial, optional
+        except ImportError as exc:
+            raise BackendError(
+                f"radio.uri {where!r}: mavlink+serial:// needs pyserial (pip install pyserial)"
+            ) from exc
+        query = parse_qs(self.uri.query)
+        try:
+            baud = int(query.get("baud", ["921600"])[0])
+        except ValueError:
+            raise BackendError(f"radio.uri {where!r}: baud must be an integer") from None
+        try:
+            self._serial = serial.Serial(self.uri.path, baud, timeout=0, write_timeout=0)
+        except Exception as exc:
+            raise BackendError(f"radio.uri {where!r}: cannot open {self.uri.path}: {exc}") from exc
+        loop = asyncio.get_running_loop()
+
+        def readable() -> None:
+            try:
+                data = self._serial.read(self._serial.in_waiting or 1)
+            except Exception as exc:
+                self.proto.telemetry.last_error = f"serial read: {exc}"
+                return
+            if data:
+                self._on_bytes(data)
+
+        loop.add_reader(self._serial.fileno(), readable)
+
+    async def _run(self) -> None:
+        sched = Schedule(1.0 / POLL_HZ, self._now())
+        while True:
+            await asyncio.sleep(max(0.0, sched.deadline() - self._now()))
+            now = self._now()
+            if sched.due(now) is None:
+                continue
+            self._send(self.proto.poll(now))
+            connected = self.proto.telemetry.connected
+            if self._was_connected and not connected:
+                log.warning("MAVLink: %s", self.proto.telemetry.last_error)
+            self._was_connected = connected
+            self._changed.set()
+
+    async def close(self) -> None:
+        if self._task is not None:
+            self._task.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await self._task
+            self._task = None
+        if self._transport is not None:
+            self._transport.close()
+            self._transport = None
+        if self._serial is not None:
+            with contextlib.suppress(Exception):
+                asyncio.get_running_loop().remove_reader(self._serial.fileno())
+                self._serial.close()
+            self._serial = None
+        for futs in self._waiters.values():
+            for fut in futs:
+                if not fut.done():
+                    fut.set_result(None)
+        self._waiters.clear()
+
+    # ------------------------------------------------------------------ commands
+
+    def _on_command_result(self, command: int, result: int | None) -> None:
+        for fut in self._waiters.pop(command, []):
+            if not fut.done():
+                fut.set_result(result)
+
+    def _waiter(self, command: int) -> asyncio.Future[int | None]:
+        fut: asyncio.Future[int | None] = asyncio.get_running_loop().create_future()
+        self._waiters.setdefault(command, []).append(fut)
+        return fut
+
+    async def _await_command(self, command: int, fut: asyncio.Future[int | None]) -> None:
+        try:
+            result = await asyncio.wait_for(fut, ACK_WAIT_S)
+        except TimeoutError:
+            result = None
+        name = mc.command_name(command)
+        if result is None:
+            raise BackendError(f"MAVLink {name}: no COMMAND_ACK from the vehicle")
+        if result != M.MAV_RESULT_ACCEPTED:
+            raise BackendError(f"MAVLink {name}: refused by the vehicle ({mc.result_name(result)})")
+
+    async def configure(self) -> None:
+        """Tell the vehicle's EKF2 the mocap noise (EKF2_EVP_NOISE, EKF2_EVA_NOISE)."""
+        cf = self.settings.crazyflie
+        params = {"EKF2_EVP_NOISE": cf.ext_pos_std_dev, "EKF2_EVA_NOISE": cf.ext_quat_std_dev}
+        self._send(self.proto.configure(params, self._now()))
+        await self._await_params(params)
+
+    async def _await_params(self, params: dict[str, float]) -> None:
+        loop = asyncio.get_running_loop()
+        deadline = loop.time() + PARAM_WAIT_S
+        while any(f"PARAM_SET {n}" in self.proto.pending() for n in params):
+            left = deadline - loop.time()
+            if left <= 0:
+                break
+            self._changed.clear()
+            with contextlib.suppress(TimeoutError):
+                await asyncio.wait_for(self._changed.wait(), left)
+        missing = [n for n, v in params.items() if abs(self.proto.params.get(n, v + 1) - v) > 1e-6]
+        if missing:
+            raise BackendError(f"MAVLink: the vehicle did not confirm parameter(s) {missing}")
+
+    async def perform(self, action: RadioAction) -> None:
+        """Send one action and wait for its COMMAND_ACK; BackendError on refusal or silence."""
+        command = _ACTION_COMMANDS.get(action.kind)
+        datagrams = self.proto.action(action, self._now())
+        if command is None:
+            self._send(datagrams)
+            return
+        fut = self._waiter(command)  # before sending: the ACK must find its waiter
+        self._send(datagrams)
+        await self._await_command(command, fut)
+
+    def emergency_stop(self) -> None:
+        self._send(self.proto.emergency_stop(self._now()))
+
+    def send_setpoint(self, setpoint: Setpoint) -> None:
+        self._send(self.proto.setpoint(setpoint, self._now()))
+
+    def send_pose(self, position: Vec, quaternion: Quat, timestamp_s: float) -> None:
+        self._send(self.proto.pose(position, quaternion, timestamp_s, self._now()))
+
+    def telemetry(self) -> Telemetry:
+        self.proto.update_state(self._now())
+        return self.proto.telemetry

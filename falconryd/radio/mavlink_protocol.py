@@ -1,0 +1,489 @@
+"""The MAVLink backend's wire logic, sans-IO: setpoints, poses and actions in, datagrams out.
+
+`MavlinkProtocol` never touches a socket or a clock: every method takes
+`now` (loop or simulated seconds) and returns the datagrams to send, so the
+asyncio backend (`radio/mavlink.py`) and the lockstep simulation share it.
+
+- World frame (ENU, Z up) → MAVLink local NED here and only here, through
+  `geometry.enu_to_ned` / `yaw_enu_to_ned` / `quat_enu_to_ned`.
+- Setpoints: SET_POSITION_TARGET_LOCAL_NED, position + velocity
+  feed-forward + yaw (type mask 0x09C0) for POSITION, velocity + yaw for
+  VELOCITY, position + yaw at the held point for HOVER.
+- OFFBOARD with setpoints streaming first: once a setpoint has been sent,
+  the protocol asks for OFFBOARD (MAV_CMD_DO_SET_MODE) only after
+  `OFFBOARD_MIN_SETPOINTS` setpoints spanning `OFFBOARD_MIN_STREAM_S`,
+  and asks again if the vehicle leaves OFFBOARD while we still stream
+  (never after a LAND / TAKEOFF / DISARM of ours).
+- Mocap pose: ODOMETRY (quaternion, covariance) or VISION_POSITION_ESTIMATE,
+  stamped with the capture time, decimated to `mavlink_pose_rate_hz` on
+  absolute due times.
+- Commands: COMMAND_LONG with retries (`confirmation` counts them) until
+  COMMAND_ACK or `COMMAND_RETRIES` timeouts; each outcome goes to
+  `on_command_result(command, result | None)` (None: no ACK).
+- Heartbeat at 1 Hz; the link counts as lost when nothing came from the
+  vehicle for `link_timeout_s`; `telemetry` is kept current.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import Counter
+from dataclasses import dataclass
+from typing import Any, Literal
+
+import numpy as np
+
+from falconryd.errors import BackendError
+from falconryd.geometry import (
+    Quat,
+    Vec,
+    enu_to_ned,
+    ned_to_enu,
+    quat_enu_to_ned,
+    quat_to_euler,
+    xyzw_to_wxyz,
+    yaw_enu_to_ned,
+)
+from falconryd.radio import mavlink_codec as mc
+from falconryd.radio.base import Telemetry
+from falconryd.radio.mavlink_codec import MavCodec, OnCommandResult, mavlink2
+from falconryd.setpoint import ActionKind, RadioAction, Setpoint, SetpointKind
+
+M = mavlink2
+FORCE_MAGIC = 21196
+NAN = float("nan")
+
+COMMAND_TIMEOUT_S = 0.25  # resend a COMMAND_LONG not acknowledged within this
+COMMAND_RETRIES = 4  # sends in all before giving up
+PARAM_TIMEOUT_S = 0.25
+OFFBOARD_MIN_SETPOINTS = 5
+OFFBOARD_MIN_STREAM_S = 0.2
+OFFBOARD_RETRY_S = 1.0  # at most one OFFBOARD request per this long
+# Mode the vehicle is in once it accepts a command (until its next HEARTBEAT says so itself).
+_MODE_AFTER = {22: "AUTO.TAKEOFF", 21: "AUTO.LAND"}
+HEARTBEAT_PERIOD_S = 1.0
+
+PoseMessage = Literal["odometry", "vision_position_estimate"]
+
+
+@dataclass(slots=True)
+class _Pending:
+    """A command or parameter write waiting for its acknowledgement."""
+
+    key: tuple[str, Any]
+    build: Any  # (confirmation) -> message
+    sent_s: float
+    attempts: int
+    timeout_s: float
+
+
+class MavlinkProtocol:
+    """Sans-IO MAVLink 2 ground side of one vehicle (see the module docstring)."""
+
+    def __init__(
+        self,
+        *,
+        pose_rate_hz: float = 50.0,
+        pose_message: PoseMessage = "odometry",
+        link_timeout_s: float = 1.0,
+        pos_std_m: float = 0.01,
+        att_std_rad: float = 0.06,
+        signing_key: bytes | None = None,
+        system_id: int = 255,
+        component_id: int = M.MAV_COMP_ID_ONBOARD_COMPUTER,
+        target_system: int = 1,
+        target_component: int = 1,
+        on_command_result: OnCommandResult | None = None,
+        unix_offset_s: float | None = None,
+        stream: bool = False,
+    ) -> None:
+        if pose_message not in ("odometry", "vision_position_estimate"):
+            raise BackendError(
+                f"MAVLink pose message {pose_message!r}: odometry or vision_position_estimate"
+            )
+        self.codec = MavCodec(
+            system_id,
+            component_id,
+            signing_key=signing_key,
+            allow_unsigned=(),
+            unix_offset_s=unix_offset_s,
+            stream=stream,
+        )
+        self.pose_period_s = 1.0 / pose_rate_hz
+        self.pose_message = pose_message
+        self.link_timeout_s = link_timeout_s
+        self.pos_var = pos_std_m**2
+        self.att_var = att_std_rad**2
+        self.target_system = target_system
+        self.target_component = target_component
+        self.on_command_result = on_command_result
+        self.telemetry = Telemetry()
+        self.counters: Counter[str] = Counter()
+        self.telemetry.counters = self.counters  # type: ignore[assignment]
+        self.armed = False
+        self.mode = "unknown"  # PX4 mode name from the vehicle's HEARTBEAT
+        self.landed_state: int | None = None
+        self.vehicle_attitude: tuple[float, float, float] | None = None  # ENU roll, pitch, yaw
+        self.params: dict[str, float] = {}  # PARAM_VALUEs heard
+        self.results: dict[int, int | None] = {}  # command → last result (None: timed out)
+        self._pending: dict[tuple[str, Any], _Pending] = {}
+        self._next_heartbeat = -math.inf
+        self._next_pose = -math.inf
+        self._stream_first_s: float | None = None  # first setpoint of the current stream
+        self._stream_count = 0
+        self._last_setpoint_s = -math.inf
+        self._want_offboard = False
+        self._last_offboard_request = -math.inf
+        self._hover_point: Vec | None = None
+        self._last_yaw = 0.0
+        self._last_seq: int | None = None
+        self._rx_ok = 0.0  # exponentially weighted packet counts, for link quality
+        self._rx_lost = 0.0
+        self._was_connected = False
+
+    # ------------------------------------------------------------------ helpers
+
+    def _pack(self, msg: Any, now: float) -> bytes:
+        return self.codec.pack(msg, now)
+
+    def _boot_ms(self, now: float) -> int:
+        return int(now * 1000) & 0xFFFFFFFF
+
+    def _command(self, now: float, command: int, *params: float, key: Any = None) -> list[bytes]:
+        """Send COMMAND_LONG now and track it for retries until its ACK."""
+        p = [*params, *([0.0] * (7 - len(params)))]
+
+        def build(confirmation: int) -> Any:
+            return M.MAVLink_command_long_message(
+                self.target_system, self.target_component, command, confirmation, *p
+            )
+
+        k = ("cmd", command)
+        self._pending[k] = _Pending(k, build, now, 1, COMMAND_TIMEOUT_S)
+        self.counters["commands_sent"] += 1
+        return [self._pack(build(0), now)]
+
+    def _param_set(self, now: float, name: str, value: float) -> list[bytes]:
+        """PARAM_SET, tracked until the vehicle echoes PARAM_VALUE."""
+
+        def build(_confirmation: int) -> Any:
+            return M.MAVLink_param_set_message(
+                self.target_system,
+                self.target_component,
+                name.encode(),
+                float(value),
+                M.MAV_PARAM_TYPE_REAL32,
+            )
+
+        k = ("param", name)
+        self._pending[k] = _Pending(k, build, now, 1, PARAM_TIMEOUT_S)
+        return [self._pack(build(0), now)]
+
+    def pending(self) -> list[str]:
+        """What still waits for an acknowledgement (names, for status and errors)."""
+        return [
+            mc.command_name(k[1]) if k[0] == "cmd" else f"PARAM_SET {k[1]}" for k in self._pending
+        ]
+
+    # ------------------------------------------------------------------ outgoing
+
+    def setpoint(self, sp: Setpoint, now: float) -> list[bytes]:
+        """SET_POSITION_TARGET_LOCAL_NED for one setpoint (plus OFFBOARD when due)."""
+        if sp.kind is SetpointKind.STOP:
+            self._end_stream()
+            return self._command(now, M.MAV_CMD_COMPONENT_ARM_DISARM, 0.0, FORCE_MAGIC)
+        vel = np.zeros(3)
+        if sp.kind is SetpointKind.POSITION:
+            pos, vel, mask = sp.position, sp.velocity, mc.MASK_POSITION_VELOCITY_YAW
+            self._hover_point = None
+        elif sp.kind is SetpointKind.VELOCITY:
+            pos, vel, mask = np.zeros(3), sp.velocity, mc.MASK_VELOCITY_YAW
+            self._hover_point = None
+        else:  # HOVER: hold where the vehicle says it is when the hover began
+            if self._hover_point is None:
+                self._hover_point = (
+                    self.telemetry.position.copy()
+                    if self.telemetry.position is not None
+                    else np.asarray(sp.position, dtype=float)
+                )
+            pos, mask = self._hover_point, mc.MASK_POSITION_YAW
+        if not (
+            np.all(np.isfinite(pos)) and np.all(np.isfinite(vel)) and math.isfinite(sp.yaw_rad)
+        ):
+            self.counters["setpoints_rejected"] += 1
+            raise BackendError(f"MAVLink setpoint with a non-finite value: {sp}")
+        p, v = enu_to_ned(pos), enu_to_ned(vel)
+        self._last_yaw = sp.yaw_rad
+        msg = M.MAVLink_set_position_target_local_ned_message(
+            self._boot_ms(now),
+            self.target_system,
+            self.target_component,
+            M.MAV_FRAME_LOCAL_NED,
+            mask,
+            *map(float, p),
+            *map(float, v),
+            0.0,
+            0.0,
+            0.0,
+            yaw_enu_to_ned(sp.yaw_rad),
+            0.0,
+        )
+        out = [self._pack(msg, now)]
+        self.counters["setpoints_sent"] += 1
+        if self._stream_first_s is None or now - self._last_setpoint_s > 0.5:
+            self._stream_first_s, self._stream_count = now, 0  # a new stream starts
+        self._stream_count += 1
+        self._last_setpoint_s = now
+        self._want_offboard = True
+        out += self._maybe_offboard(now)
+        return out
+
+    def _end_stream(self) -> None:
+        self._want_offboard = False
+        self._stream_first_s = None
+        self._hover_point = None
+
+    def _maybe_offboard(self, now: float) -> list[bytes]:
+        if not self._want_offboard or self.mode == "OFFBOARD":
+            return []
+        if ("cmd", M.MAV_CMD_DO_SET_MODE) in self._pending:
+            return []
+        if now - self._last_offboard_request < OFFBOARD_RETRY_S:
+            return []  # asked recently (refused, or the vehicle fell back to hold): not every tick
+        if now - self._last_setpoint_s > 0.5 or self._stream_first_s is None:
+            return []  # the stream stopped: PX4 would refuse
+        if (
+            self._stream_count < OFFBOARD_MIN_SETPOINTS
+            or now - self._stream_first_s < OFFBOARD_MIN_STREAM_S
+        ):
+            return []
+        self.counters["offboard_requests"] += 1
+        self._last_offboard_request = now
+        return self._command(
+            now,
+            M.MAV_CMD_DO_SET_MODE,
+            float(M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED),
+            float(mc.PX4_MAIN_OFFBOARD),
+            0.0,
+        )
+
+    def pose(self, position: Vec, quaternion: Quat, t: float, now: float) -> list[bytes]:
+        """The drone's mocap pose (world frame, captured at `t`) for the vehicle's EKF."""
+        if now < self._next_pose - 1e-4:
+            return []
+        self._next_pose += self.pose_period_s
+        if self._next_pose <= now:  # fell behind (or first pose): restart the due times here
+            self._next_pose = now + self.pose_period_s
+        if not (np.all(np.isfinite(position)) and np.all(np.isfinite(quaternion))):
+            self.counters["poses_rejected"] += 1
+            return []
+        p = enu_to_ned(np.asarray(position, dtype=float))
+        q = quat_enu_to_ned(np.asarray(quaternion, dtype=float))
+        usec = max(0, int(t * 1e6))
+        if self.pose_message == "odometry":
+            cov = [NAN] * 21
+            cov[0] = cov[6] = cov[11] = self.pos_var  # upper-triangular 6×6: x, y, z variances
+            cov[15] = cov[18] = cov[20] = self.att_var  # roll, pitch, yaw variances
+            msg = M.MAVLink_odometry_message(
+                usec,
+                M.MAV_FRAME_LOCAL_NED,
+                M.MAV_FRAME_BODY_FRD,
+                *map(float, p),
+                list(xyzw_to_wxyz(q)),
+                NAN,
+                NAN,
+                NAN,
+                NAN,
+                NAN,
+                NAN,
+                cov,
+                [NAN] * 21,
+                0,
+                M.MAV_ESTIMATOR_TYPE_MOCAP,
+                100,
+            )
+        else:
+            roll, pitch, yaw = quat_to_euler(q)
+            cov = [0.0] * 21
+            cov[0] = cov[6] = cov[11] = self.pos_var
+            cov[15] = cov[18] = cov[20] = self.att_var
+            msg = M.MAVLink_vision_position_estimate_message(
+                usec, *map(float, p), roll, pitch, yaw, cov, 0
+            )
+        self.counters["poses_sent"] += 1
+        return [self._pack(msg, now)]
+
+    def action(self, a: RadioAction, now: float) -> list[bytes]:
+        """The datagrams of one discrete action (commands are tracked until acknowledged)."""
+        k = a.kind
+        if k is ActionKind.ARM:
+            return self._command(now, M.MAV_CMD_COMPONENT_ARM_DISARM, 1.0)
+        if k is ActionKind.DISARM:
+            self._end_stream()
+            return self._command(now, M.MAV_CMD_COMPONENT_ARM_DISARM, 0.0)
+        if k is ActionKind.TAKEOFF:
+            self._end_stream()
+            out: list[bytes] = []
+            z = self.telemetry.position[2] if self.telemetry.position is not None else 0.0
+            if a.duration_s > 0:  # the climb rate that makes PX4's takeoff last duration_s
+                speed = max(0.05, (a.height_m - float(z)) / a.duration_s)
+                out += self._param_set(now, "MPC_TKO_SPEED", speed)
+            # param7: altitude; our vehicle's home sits at altitude 0, so absolute z (ENU).
+            out += self._command(now, M.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, NAN, NAN, NAN, a.height_m)
+            return out
+        if k is ActionKind.LAND:
+            self._end_stream()
+            out = []
+            if a.duration_s > 0 and self.telemetry.position is not None:
+                speed = max(0.05, (float(self.telemetry.position[2]) - a.height_m) / a.duration_s)
+                out += self._param_set(now, "MPC_LAND_SPEED", speed)
+            out += self._command(now, M.MAV_CMD_NAV_LAND, 0, 0, 0, NAN, NAN, NAN, a.height_m)
+            return out
+        if k is ActionKind.GOTO:
+            if a.position is None:
+                raise BackendError("GOTO action without a position")
+            sp = Setpoint(SetpointKind.POSITION, position=a.position, yaw_rad=a.yaw_rad)
+            return self.setpoint(sp, now)
+        if k is ActionKind.STOP_MOTORS:
+            self._end_stream()
+            return self._command(now, M.MAV_CMD_COMPONENT_ARM_DISARM, 0.0, FORCE_MAGIC)
+        if k is ActionKind.EMERGENCY_STOP:
+            return self.emergency_stop(now)
+        raise BackendError(f"MAVLink backend: unsupported action {k}")
+
+    def emergency_stop(self, now: float) -> list[bytes]:
+        """Flight termination now (motors off, latched), tracked like any command."""
+        self._end_stream()
+        self.counters["emergency_stops"] += 1
+        return self._command(now, M.MAV_CMD_DO_FLIGHTTERMINATION, 1.0)
+
+    def configure(self, params: dict[str, float], now: float) -> list[bytes]:
+        """PARAM_SETs, each tracked until echoed."""
+        out: list[bytes] = []
+        for name, value in params.items():
+            out += self._param_set(now, name, value)
+        return out
+
+    # ------------------------------------------------------------------ incoming
+
+    def receive(self, datagram: bytes, now: float) -> None:
+        """Take one datagram from the vehicle; telemetry and pending commands update."""
+        for msg in self.codec.parse(datagram):
+            if msg.get_srcSystem() != self.target_system:
+                self.counters["rx_other_system"] += 1
+                continue
+            self._count_seq(msg)
+            self.telemetry.last_rx_s = now
+            t = msg.get_type()
+            self.counters[f"rx_{t.lower()}"] += 1
+            if t == "HEARTBEAT":
+                if msg.autopilot == M.MAV_AUTOPILOT_INVALID:
+                    continue
+                self.armed = bool(msg.base_mode & M.MAV_MODE_FLAG_SAFETY_ARMED)
+                self.mode = mc.px4_mode_name(msg.custom_mode)
+                self.counters["heartbeats_rx"] += 1
+            elif t == "COMMAND_ACK":
+                self._on_ack(int(msg.command), int(msg.result))
+            elif t == "PARAM_VALUE":
+                name = str(msg.param_id)
+                self.params[name] = float(msg.param_value)
+                self._pending.pop(("param", name), None)
+            elif t == "LOCAL_POSITION_NED":
+                self.telemetry.position = ned_to_enu([msg.x, msg.y, msg.z])
+            elif t == "ATTITUDE":
+                self.vehicle_attitude = (float(msg.roll), float(msg.pitch), float(msg.yaw))
+            elif t == "SYS_STATUS":
+                if msg.voltage_battery not in (0, 0xFFFF):
+                    self.telemetry.battery_v = msg.voltage_battery / 1000.0
+            elif t == "EXTENDED_SYS_STATE":
+                self.landed_state = int(msg.landed_state)
+        if self.codec.errors:
+            self.counters["rx_errors"] = sum(self.codec.errors.values())
+        self.update_state(now)
+
+    def _count_seq(self, msg: Any) -> None:
+        seq = msg.get_seq()
+        lost = 0 if self._last_seq is None else (seq - self._last_seq - 1) % 256
+        self._last_seq = seq
+        decay = 0.98
+        self._rx_ok = self._rx_ok * decay + 1.0
+        self._rx_lost = self._rx_lost * decay + lost
+        self.telemetry.link_quality = self._rx_ok / (self._rx_ok + self._rx_lost)
+        if lost:
+            self.counters["rx_lost_packets"] += lost
+
+    def _on_ack(self, command: int, result: int) -> None:
+        if result == M.MAV_RESULT_IN_PROGRESS:
+            p = self._pending.get(("cmd", command))
+            if p is not None:
+                p.attempts = 0  # the vehicle is on it: keep waiting, do not resend soon
+            return
+        if self._pending.pop(("cmd", command), None) is None:
+            self.counters["acks_unexpected"] += 1
+            return
+        self.results[command] = result
+        if result == M.MAV_RESULT_ACCEPTED:
+            if command == M.MAV_CMD_DO_SET_MODE and self._want_offboard:
+                self.mode = "OFFBOARD"
+            elif command in _MODE_AFTER:
+                self.mode = _MODE_AFTER[command]
+        else:
+            self.telemetry.last_error = f"{mc.command_name(command)}: {mc.result_name(result)}"
+            if command == M.MAV_CMD_DO_SET_MODE:
+                self.counters["offboard_refused"] += 1
+        if self.on_command_result is not None:
+            self.on_command_result(command, result)
+
+    def update_state(self, now: float) -> None:
+        """Link health and the `telemetry.state` word, as of `now`."""
+        tel = self.telemetry
+        connected = tel.age(now) < self.link_timeout_s
+        if self._was_connected and not connected:
+            self.counters["link_losses"] += 1
+            tel.last_error = f"link lost: nothing from the vehicle for {tel.age(now):.2f} s"
+        self._was_connected = connected
+        tel.connected = connected
+        if not connected:
+            tel.state = "lost" if tel.last_rx_s is not None else "disconnected"
+        elif not self.armed:
+            tel.state = "disarmed"
+        elif self.landed_state in (None, M.MAV_LANDED_STATE_ON_GROUND):
+            tel.state = "armed"
+        else:
+            tel.state = "flying"
+
+    # ------------------------------------------------------------------ periodic
+
+    def poll(self, now: float) -> list[bytes]:
+        """Heartbeat, command retries and timeouts, OFFBOARD requests and link health due by now."""
+        out: list[bytes] = []
+        if now >= self._next_heartbeat:
+            self._next_heartbeat = (
+                now + HEARTBEAT_PERIOD_S
+                if now - self._next_heartbeat > HEARTBEAT_PERIOD_S
+                else self._next_heartbeat + HEARTBEAT_PERIOD_S
+            )
+            hb = M.MAVLink_heartbeat_message(
+                M.MAV_TYPE_ONBOARD_CONTROLLER, M.MAV_AUTOPILOT_INVALID, 0, 0, M.MAV_STATE_ACTIVE, 3
+            )
+            out.append(self._pack(hb, now))
+        for key, p in list(self._pending.items()):
+            if now - p.sent_s < p.timeout_s:
+                continue
+            if p.attempts >= COMMAND_RETRIES:
+                del self._pending[key]
+                what = mc.command_name(key[1]) if key[0] == "cmd" else f"PARAM_SET {key[1]}"
+                self.telemetry.last_error = f"{what}: no acknowledgement after {p.attempts} tries"
+                self.counters["commands_timed_out"] += 1
+                if key[0] == "cmd":
+                    self.results[key[1]] = None
+                    if self.on_command_result is not None:
+                        self.on_command_result(key[1], None)
+                continue
+            p.attempts += 1
+            p.sent_s = now
+            self.counters["retries"] += 1
+            out.append(self._pack(p.build(p.attempts - 1), now))
+        out += self._maybe_offboard(now)
+        self.update_state(now)
+        return out
