@@ -1,0 +1,27 @@
+# The radio goes silent mid-approach: nothing passes either way.
+name: radio-loss
+description: >
+  At 14 s the radio link is silent for 1.2 s: the firmware levels out after
+  500 ms of no setpoints (holding its height); the PC must see the link as lost
+  and, once it is back, land rather than resume the approach. A silence over
+  2 s would lock the drone (motors off) — the firmware's own watchdog.
+duration_s: 40
+operator:
+  start_s: 2.0
+drone:
+  position: [2.5, 0.0, 0.0]
+  yaw_deg: 180
+human:
+  height_m: 1.70
+  arm_length_m: 0.65
+  position: [0.0, 0.0]
+  facing_deg: 0
+  gesture: bent
+  script:
+    - {t: 8.0, action: stretch}
+faults:
+  - {kind: radio_silence, t: 14.0, duration_s: 1.2}
+expect:
+  no_violations: true
+  no_lock: true
+  final_states: [landed, idle, landed_on_palm]

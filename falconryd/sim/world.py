@@ -1,0 +1,208 @@
+"""The simulated world: one Flapper, one scripted human, the mocap they would give, the faults.
+
+Sans-IO and deterministic for a seed: `step_to(t)` advances the human and the
+drone together in 10 ms chunks (the drone integrates at 500 Hz inside), a
+drone resting on the palm rides it, and `mocap_samples(t)` gives what Motive
+would stream at t (world Z-up, ids 1 flapper, 2 hand, 3 chest), with the
+scenario's noise, dropouts and occlusions applied. The fake Motive, the
+vehicle endpoints and the lockstep runner build on this; the link faults
+(loss, duplication, latency, silence) are answered by the queries here and
+applied by whoever carries the bytes.
+"""
+
+from __future__ import annotations
+
+import math
+import random
+from typing import Any
+
+import numpy as np
+
+from falconryd.geometry import quat_from_euler, quat_multiply
+from falconryd.scene import RigidBodySample
+from falconryd.sim.flapper import Flapper, FlapperParams
+from falconryd.sim.human import Human
+from falconryd.sim.scenarios import Fault, Scenario
+
+BODY_IDS = {"drone": 1, "palm": 2, "chest": 3}
+BODY_NAMES = {1: "flapper", 2: "hand", 3: "chest"}  # as in the authors' lab
+CHUNK_S = 0.01
+
+
+class World:
+    """Flapper + human + mocap model + fault schedule of one scenario run.
+
+    `seed` draws the scenario's randomisation ranges (unless `randomize` is
+    False: the nominal scenario) and seeds every noise source.
+    """
+
+    def __init__(
+        self,
+        scenario: Scenario,
+        seed: int = 0,
+        *,
+        randomize: bool = True,
+        flapper_params: FlapperParams | None = None,
+    ) -> None:
+        self.seed = seed
+        self.scenario = scenario.resolve(seed) if randomize else scenario
+        sc = self.scenario
+        self.human = Human(sc.human, seed=seed * 7919 + 1)
+        self.flapper = Flapper(
+            flapper_params, seed=seed * 7919 + 2, position=sc.drone.position,
+            yaw=math.radians(sc.drone.yaw_deg),
+        )  # fmt: skip
+        self._noise = random.Random(seed * 7919 + 3)
+        self.t = 0.0
+        self._on_palm = False
+        self._last: dict[int, RigidBodySample] = {}
+        self.touchdowns: list[tuple[float, str]] = []  # (t, "palm" | "floor")
+        self.flapper.set_support(self._support)
+
+    # ----------------------------------------------------------------- stepping
+
+    def _support(self, x: float, y: float) -> float | None:
+        h = self.human.support_height(x, y)
+        f = self.flapper
+        # The palm carries the drone only from above (not a drone sitting on the floor under it).
+        if h is not None and f.pz >= h - 0.03:
+            self._on_palm = True
+            return h
+        self._on_palm = False
+        return 0.0
+
+    def step_to(self, t: float) -> None:
+        """Advance the human and the drone to time t (s)."""
+        f, hu = self.flapper, self.human
+        while self.t < t - 1e-9:
+            tc = min(round(self.t + CHUNK_S, 9), t)
+            was_resting = f.resting
+            palm0 = hu.palm_position
+            hu.drone_xy = (f.px, f.py)
+            hu.step_to(tc)
+            if f.resting and self._on_palm:
+                d = hu.palm_position - palm0
+                f.carry(float(d[0]), float(d[1]), float(d[2]))
+            f.battery_sag_v = sum(x.volts for x in self._active("battery_sag", tc))
+            f.step_to(tc)
+            if f.resting and not was_resting:
+                self.touchdowns.append((tc, "palm" if self._on_palm else "floor"))
+            self.t = tc
+
+    # ----------------------------------------------------------------- faults
+
+    def _active(self, kind: str, t: float) -> list[Fault]:
+        return [x for x in self.scenario.faults if x.kind == kind and x.active(t)]
+
+    def faults_at(self, t: float) -> list[Fault]:
+        """Faults active at t."""
+        return self.scenario.faults_at(t)
+
+    def body_dropped(self, role: str, t: float) -> bool:
+        return any(x.body == role for x in self._active("mocap_dropout", t))
+
+    def body_occluded(self, role: str, t: float) -> bool:
+        return any(x.body == role for x in self._active("occlusion", t))
+
+    def radio_silent(self, t: float) -> bool:
+        return bool(self._active("radio_silence", t))
+
+    def link_loss_rate(self, link: str, t: float) -> float:
+        """Probability a datagram on `link` ("radio" | "mocap") is lost at t."""
+        base = self.scenario.radio.loss_rate if link == "radio" else 0.0
+        if link == "radio" and self.radio_silent(t):
+            return 1.0
+        rates = [x.rate for x in self._active("packet_loss", t) if x.link == link]
+        return max([base, *rates])
+
+    def link_duplicate_rate(self, link: str, t: float) -> float:
+        base = self.scenario.radio.duplicate_rate if link == "radio" else 0.0
+        return max([base, *(x.rate for x in self._active("duplication", t) if x.link == link)])
+
+    def link_delay(self, link: str, t: float, rng: random.Random | None = None) -> float:
+        """One-way delay (s) of a datagram on `link` sent at t: base + faults, with jitter."""
+        rng = rng or self._noise
+        if link == "radio":
+            base, jit = self.scenario.radio.latency_s, self.scenario.radio.jitter_s
+        else:
+            base, jit = self.scenario.mocap.latency_s, self.scenario.mocap.jitter_s
+        kinds = ("link_latency",) if link == "radio" else ("link_latency", "mocap_latency")
+        for k in kinds:
+            for x in self._active(k, t):
+                if x.kind == "mocap_latency" or x.link == link:
+                    base += x.extra_s
+                    jit = math.hypot(jit, x.jitter_s)
+        return max(0.0, base + (rng.gauss(0.0, jit) if jit > 0 else 0.0))
+
+    def mocap_frame_lost(self, t: float) -> bool:
+        """A whole mocap frame lost at random (scenario `mocap.drop_rate`)."""
+        r = self.scenario.mocap.drop_rate
+        return r > 0 and self._noise.random() < r
+
+    def sigterm_time(self) -> float | None:
+        ts = [x.t for x in self.scenario.faults if x.kind == "sigterm"]
+        return min(ts) if ts else None
+
+    # ----------------------------------------------------------------- observations
+
+    def _true_poses(self) -> dict[int, tuple[np.ndarray, np.ndarray]]:
+        f, h = self.flapper, self.human
+        return {
+            1: (f.position, f.quaternion),
+            2: (h.palm_position, h.palm_quaternion),
+            3: (h.chest_position, h.chest_quaternion),
+        }
+
+    def mocap_samples(self, t: float) -> list[RigidBodySample]:
+        """What Motive streams for the current state (call after step_to(t)), world Z-up.
+
+        Dropped bodies are missing; occluded ones come with tracking_valid False
+        and their last valid pose; `mocap_freeze` repeats the last frame.
+        """
+        if self._active("mocap_freeze", t) and self._last:
+            return list(self._last.values())
+        mo = self.scenario.mocap
+        gauss = self._noise.gauss
+        out = []
+        for role, bid in BODY_IDS.items():
+            if self.body_dropped(role, t):
+                continue
+            if self.body_occluded(role, t):
+                last = self._last.get(bid)
+                pos = last.position if last is not None else np.zeros(3)
+                quat = last.quaternion if last is not None else np.array([0.0, 0.0, 0.0, 1.0])
+                out.append(RigidBodySample(bid, pos, quat, 0.0, False))
+                continue
+            p, q = self._true_poses()[bid]
+            if mo.noise_m > 0:
+                p = p + np.array([gauss(0, mo.noise_m), gauss(0, mo.noise_m), gauss(0, mo.noise_m)])
+            if mo.noise_rad > 0:
+                n = mo.noise_rad
+                q = quat_multiply(quat_from_euler(gauss(0, n), gauss(0, n), gauss(0, n)), q)
+            s = RigidBodySample(bid, p, q, mean_error_m=mo.noise_m, tracking_valid=True)
+            self._last[bid] = s
+            out.append(s)
+        return out
+
+    @property
+    def drone_on_palm(self) -> bool:
+        return self.flapper.resting and self._on_palm
+
+    def truth(self, t: float | None = None) -> dict[str, Any]:
+        """True state for metrics and the /truth log channel (JSON-able)."""
+        f, h = self.flapper, self.human
+        return {
+            "t": self.t if t is None else t,
+            "drone": f.position.tolist(),
+            "drone_vel": f.velocity.tolist(),
+            "drone_quat": f.quaternion.tolist(),
+            "chest": h.chest_position.tolist(),
+            "palm": h.palm_position.tolist(),
+            "facing": h.facing.tolist(),
+            "gesture": h.gesture,
+            "d": h.hand_distance,
+            "on_palm": self.drone_on_palm,
+            "motors_on": f.motors_on,
+            "locked": f.locked,
+            "battery_v": f.battery_v,
+        }

@@ -1,0 +1,105 @@
+"""The world: human + drone in lockstep, mocap with noise and faults, palm landing, determinism."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from falconryd.sim.scenarios import load_scenario
+from falconryd.sim.world import BODY_IDS, World
+
+
+def feed_pose(w: World, t: float) -> None:
+    for s in w.mocap_samples(t):
+        if s.body_id == 1 and s.tracking_valid:
+            w.flapper.external_pose(s.position, s.quaternion)
+
+
+def test_mocap_samples_ids_noise_and_frames() -> None:
+    w = World(load_scenario("palm-landing"), seed=1)
+    w.step_to(1.0)
+    s = {x.body_id: x for x in w.mocap_samples(1.0)}
+    assert set(s) == {1, 2, 3}
+    tr = w.truth()
+    noise = w.scenario.mocap.noise_m
+    assert np.linalg.norm(s[1].position - np.array(tr["drone"])) < 6 * noise
+    assert np.linalg.norm(s[3].position - np.array(tr["chest"])) < 6 * noise
+    assert not np.array_equal(s[1].position, np.array(tr["drone"]))  # noise is on
+    assert all(x.tracking_valid for x in s.values())
+
+
+def test_dropout_and_occlusion_faults() -> None:
+    w = World(load_scenario("user-occluded"), seed=0, randomize=False)
+    w.step_to(13.9)
+    before = {x.body_id: x for x in w.mocap_samples(13.9)}
+    w.step_to(14.5)
+    s = {x.body_id: x for x in w.mocap_samples(14.5)}
+    assert not s[BODY_IDS["palm"]].tracking_valid
+    assert np.array_equal(s[2].position, before[2].position)  # last valid pose
+    assert s[1].tracking_valid and s[3].tracking_valid
+    d = World(load_scenario("drone-mocap-dropout"), seed=0, randomize=False)
+    t_f = d.scenario.faults[0].t
+    d.step_to(t_f + 0.5)
+    assert {x.body_id for x in d.mocap_samples(t_f + 0.5)} == {2, 3}
+    assert d.body_dropped("drone", t_f + 0.5) and not d.body_dropped("drone", t_f + 2.0)
+
+
+def test_link_fault_queries() -> None:
+    w = World(load_scenario("radio-loss"), seed=0)
+    assert w.link_loss_rate("radio", 13.0) == 0.0
+    assert w.radio_silent(14.5) and w.link_loss_rate("radio", 14.5) == 1.0
+    assert w.link_loss_rate("mocap", 14.5) == 0.0
+    assert 0.0 <= w.link_delay("radio", 1.0) < 0.01
+    assert w.sigterm_time() is None
+    assert World(load_scenario("sigterm-in-flight"), seed=2).sigterm_time() is not None
+
+
+def test_drone_lands_on_palm_and_rides_it() -> None:
+    w = World(load_scenario("palm-landing"), seed=0, randomize=False)
+    f = w.flapper
+    w.step_to(9.5)  # the arm is out
+    palm = w.human.palm_position
+    # Put the drone just above the palm, motors off: it drops onto the palm and stays there.
+    f.px, f.py, f.pz = float(palm[0]), float(palm[1]), float(palm[2]) + 0.05
+    f.resting = False
+    w.step_to(10.5)
+    assert w.drone_on_palm and w.touchdowns[-1][1] == "palm"
+    assert f.pz == pytest.approx(w.human.palm_position[2], abs=1e-6)
+    # The user walks away with the drone on the palm.
+    from falconryd.sim.human import ScriptStep
+
+    w.human._script.append(ScriptStep(10.6, "walk", to=(1.0, 0.0), speed_mps=0.5))
+    w.step_to(16.0)
+    assert w.drone_on_palm
+    assert np.linalg.norm(f.position[:2] - w.human.palm_position[:2]) < 0.01
+
+
+def test_takeoff_and_hover_in_world_with_noisy_mocap() -> None:
+    w = World(load_scenario("palm-landing"), seed=5)
+    f = w.flapper
+    t = 0.0
+    while t < 12.0:
+        t = round(t + 0.01, 9)
+        w.step_to(t)
+        feed_pose(w, t)
+        if abs(t - 2.0) < 1e-9:
+            assert f.arm(True) and f.hl_takeoff(1.0, 3.0)
+    assert f.pz == pytest.approx(1.0, abs=0.1) and f.flying
+
+
+def test_same_seed_same_world() -> None:
+    def run(seed: int) -> tuple:
+        w = World(load_scenario("moving-user"), seed=seed)
+        t = 0.0
+        while t < 12.0:
+            t = round(t + 0.01, 9)
+            w.step_to(t)
+            feed_pose(w, t)
+            if abs(t - 2.0) < 1e-9:
+                w.flapper.arm(True)
+                w.flapper.hl_takeoff(1.0, 3.0)
+        s = w.mocap_samples(t)
+        return tuple(w.flapper.position) + tuple(w.human.palm_position) + tuple(s[0].position)
+
+    assert run(11) == run(11)
+    assert run(11) != run(12)
