@@ -475,3 +475,37 @@ def test_log_metrics_command(tmp_path: Path) -> None:
     )
     assert table.returncode == 0
     assert "lag_s" in table.stdout and "0.5" in table.stdout
+
+
+@pytest.mark.parametrize("where", ["drone_quat", "mocap"])
+def test_tilt_from_the_worlds_truth_or_the_mocap_bodies(tmp_path: Path, where: str) -> None:
+    from falconryd.flightlog.recorder import Recorder
+
+    tilt = 0.2
+    q = [0.0, math.sin(tilt / 2), 0.0, math.cos(tilt / 2)]  # pitched by 0.2 rad
+    path = tmp_path / "q.mcap"
+    with Recorder(path) as rec:
+        rec.write("/flight/state", 0.0, {"state": "approach"})
+        for i in range(300):
+            t = i / 100
+            truth = {"drone": [2.0 - 0.1 * t, 0.0, 1.0], "chest": [0, 0, 1.3], "palm": [0.6, 0, 1]}
+            if where == "drone_quat":
+                truth["drone_quat"] = q
+            else:
+                rec.write(
+                    "/mocap/bodies", t, {"body": "hand", "qx": 0.7, "qy": 0.0, "qz": 0.0, "qw": 0.7}
+                )
+                rec.write(
+                    "/mocap/bodies",
+                    t,
+                    {
+                        "body": "flapper",
+                        "qx": 2 * q[0],
+                        "qy": 2 * q[1],
+                        "qz": 2 * q[2],
+                        "qw": 2 * q[3],
+                    },
+                )  # not unit
+            rec.write("/truth", t, truth)
+            rec.write("/gesture", t, {"d": 0.6})
+    assert compute_metrics(path)["rms_tilt_rad"] == pytest.approx(tilt, abs=1e-6)

@@ -534,26 +534,42 @@ def _speed_law(v: _View) -> float | None:
     return _r(math.sqrt(float(np.mean(rel * rel))))
 
 
-def _tilt(v: _View) -> np.ndarray | None:
-    """(t, tilt) of the drone from /truth or /scene drone_q, else its /mocap/bodies rows."""
+QUAT_FIELDS = ("drone_q", "drone_quat")
+
+
+def drone_attitude(log: FlightLog) -> tuple[np.ndarray, np.ndarray] | None:
+    """(t, unit quaternions xyzw) of the drone: `/truth` or `/scene` `drone_q`/`drone_quat`,
+    else the drone's `/mocap/bodies` rows; None when the log has no attitude."""
     for name in ("/truth", "/scene"):
-        ch = v.log.channel(name)
-        if ch.has("drone_q"):
-            q = ch.vec("drone_q", 4)
-            ok = np.all(np.isfinite(q), axis=1)
-            return np.stack([ch.t[ok], np.array([quat_tilt(x) for x in q[ok]])], axis=1)
-    ch = v.log.channel("/mocap/bodies")
-    if not ch:
+        ch = log.channel(name)
+        for key in QUAT_FIELDS:
+            if ch.has(key):
+                q = ch.vec(key, 4)
+                t = ch.t
+                break
+        else:
+            continue
+        break
+    else:
+        ch = log.channel("/mocap/bodies")
+        cfg_bodies = (log.run.get("config") or {}).get("mocap", {}).get("bodies", {})
+        names = {"drone", "flapper", "1", str(cfg_bodies.get("drone", "flapper"))}
+        rows = [i for i, b in enumerate(ch.strings("body")) if b in names]
+        if not rows:
+            return None
+        q = np.stack([ch.scalar(k)[rows] for k in ("qx", "qy", "qz", "qw")], axis=1)
+        t = ch.t[rows]
+    n = _norm(q)
+    ok = np.all(np.isfinite(q), axis=1) & (n > 1e-9)
+    return t[ok], q[ok] / n[ok][:, None]
+
+
+def _tilt(v: _View) -> np.ndarray | None:
+    """(t, tilt) rows of the drone's attitude."""
+    att = drone_attitude(v.log)
+    if att is None:
         return None
-    cfg_bodies = (v.log.run.get("config") or {}).get("mocap", {}).get("bodies", {})
-    names = {"drone", "flapper", "1", str(cfg_bodies.get("drone", "flapper"))}
-    rows = [i for i, b in enumerate(ch.strings("body")) if b in names]
-    if not rows:
-        return None
-    q = np.stack([ch.scalar(k)[rows] for k in ("qx", "qy", "qz", "qw")], axis=1)
-    ok = np.all(np.isfinite(q), axis=1)
-    qn = q[ok] / _norm(q[ok])[:, None]
-    return np.stack([ch.t[rows][ok], np.array([quat_tilt(x) for x in qn])], axis=1)
+    return np.stack([att[0], np.array([quat_tilt(x) for x in att[1]])], axis=1)
 
 
 def _dynamics(v: _View) -> dict[str, Any]:

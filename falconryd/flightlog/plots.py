@@ -23,6 +23,7 @@ from falconryd.flightlog.metrics import (
     _interp_vec,
     _View,
     config_of,
+    drone_attitude,
     intended_speed,
     key_times,
 )
@@ -43,20 +44,11 @@ def _pyplot() -> Any:
     return plt
 
 
-def _yaw_series(log: FlightLog, view: _View) -> tuple[np.ndarray, np.ndarray] | None:
+def _yaw_series(log: FlightLog) -> tuple[np.ndarray, np.ndarray] | None:
     """(t, yaw) of the drone: its attitude when logged, else the commanded yaw."""
-    for name in ("/truth", "/scene"):
-        ch = log.channel(name)
-        if ch.has("drone_q"):
-            q = ch.vec("drone_q", 4)
-            ok = np.all(np.isfinite(q), axis=1)
-            return ch.t[ok], np.array([quat_yaw(x / np.linalg.norm(x)) for x in q[ok]])
-    ch = log.channel("/mocap/bodies")
-    rows = [i for i, b in enumerate(ch.strings("body")) if b in {"drone", "flapper", "1"}]
-    if rows:
-        q = np.stack([ch.scalar(k)[rows] for k in ("qx", "qy", "qz", "qw")], axis=1)
-        ok = np.all(np.isfinite(q), axis=1) & (np.linalg.norm(q, axis=1) > 0)
-        return ch.t[rows][ok], np.array([quat_yaw(x / np.linalg.norm(x)) for x in q[ok]])
+    att = drone_attitude(log)
+    if att is not None and len(att[0]):
+        return att[0], np.array([quat_yaw(x) for x in att[1]])
     sp = log.channel("/setpoint")
     if sp.has("yaw"):
         y = sp.scalar("yaw")
@@ -131,7 +123,7 @@ def plot_log(log: FlightLog | str | Path, out_dir: str | Path) -> list[Path]:
                     linewidth=1.5,
                     label="target at APPROACH",
                 )
-    yaw = _yaw_series(log, view)
+    yaw = _yaw_series(log)
     if yaw is not None and len(yaw[0]):
         ta = np.arange(t0, t[-1], 1.0)
         ya = np.interp(ta, yaw[0], np.unwrap(yaw[1]))

@@ -97,6 +97,7 @@ CHANNEL_SCHEMAS: dict[str, dict] = {
             "drone": _vec(doc="true drone position [m]"),
             "drone_vel": _vec(doc="true drone velocity [m/s]"),
             "drone_q": _vec(4, "true drone attitude, quaternion xyzw"),
+            "drone_quat": _vec(4, "true drone attitude, quaternion xyzw (sim World.truth)"),
             "chest": _vec(doc="true chest position [m]"),
             "palm": _vec(doc="true palm centre [m]"),
             "facing": _vec(doc="unit facing direction of the user"),
