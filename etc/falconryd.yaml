@@ -35,6 +35,10 @@ mocap:  # motion capture (NatNet)
   # unicast keep-alive period [s]; default 1.0
   keepalive_period_s: 1.0
 tracker:  # Kalman filter per body
+  # Kalman motion model: 'ca' constant acceleration (jerk noise), 'cv' constant velocity; default ca
+  model: ca
+  # white-jerk noise of the constant-acceleration model [m/s³]; default 4.0
+  jerk_noise_mps3: 4.0
   # white-acceleration noise of the constant-velocity model [m/s²]; default 8.0
   accel_noise_mps2: 8.0
   # position measurement std (floor for Motive's mean marker error) [m]; default 0.002

@@ -126,6 +126,17 @@ class MocapSettings:
 
 @dataclass(frozen=True)
 class TrackerSettings:
+    model: Literal["ca", "cv"] = opt(
+        "ca",
+        "Kalman motion model: 'ca' constant acceleration (jerk noise), 'cv' constant velocity",
+    )
+    jerk_noise_mps3: float = opt(
+        4.0,
+        "white-jerk noise of the constant-acceleration model",
+        unit="m/s³",
+        lo=0,
+        lo_open=True,
+    )
     accel_noise_mps2: float = opt(
         8.0,
         "white-acceleration noise of the constant-velocity model",

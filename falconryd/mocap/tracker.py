@@ -1,0 +1,245 @@
+"""Kalman tracking of the chest, palm (wrist) and drone bodies, with filterpy.
+
+One filter per body: constant acceleration (`tracker.model: ca`, state
+p, v, a; Q the discrete white-jerk noise `tracker.jerk_noise_mps3`) or
+constant velocity (`cv`, state p, v; Q the white-acceleration noise
+`tracker.accel_noise_mps2`). CA is the default: on a hand-like curved path
+with 0.5 mm noise its velocity error is about half that of CV (the CV model
+lags every centripetal acceleration). The time step comes from the frames'
+own timestamps (so receive jitter does not enter the model); R is the larger
+of `tracker.measurement_noise_m` and Motive's mean marker error, squared. A measurement
+whose Mahalanobis distance exceeds `tracker.gate_sigma` is rejected; after
+`tracker.reset_after_rejects` rejects in a row the filter restarts at the
+measurement (the body really moved, e.g. a re-identified rigid body).
+`tracking_valid = 0` and gaps only predict. A repeated or backwards frame
+number is ignored, except a large backwards jump, which is a Motive restart.
+
+Sans-IO: `ingest(frame)` and `scene(now)` take time as values.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass
+
+import numpy as np
+from filterpy.common import Q_discrete_white_noise
+from filterpy.kalman import KalmanFilter
+
+from falconryd.config import MocapSettings, TrackerSettings
+from falconryd.geometry import Vec, quat_continuous, quat_rotate
+from falconryd.scene import BodyState, MocapFrame, RigidBodySample, Scene
+
+ROLES = ("chest", "palm", "drone")
+RESTART_BACKWARDS_FRAMES = 60  # a backwards jump this large means Motive restarted
+MAX_GAP_S = 1.0  # longer than this without a measurement: restart the filter at the next one
+MAX_EXTRAPOLATION_S = 0.5  # scene() predicts ahead at most this far
+
+
+@dataclass
+class _Track:
+    """One body's filter and bookkeeping."""
+
+    kf: KalmanFilter | None = None
+    t: float = 0.0  # frame timestamp of the last accepted measurement (server clock)
+    received_s: float = -math.inf  # local time of that measurement
+    quaternion: np.ndarray | None = None
+    updates: int = 0
+    rejects_in_row: int = 0
+    rejects: int = 0
+    resets: int = 0
+    invalid: int = 0
+    rate_hz: float = 0.0
+    last_d: float = 0.0  # last Mahalanobis distance
+
+
+class Tracker:
+    """Filters every role's rigid body and hands out a `Scene`."""
+
+    def __init__(self, mocap: MocapSettings, tracker: TrackerSettings) -> None:
+        self.mocap = mocap
+        self.cfg = tracker
+        self.body_ids: dict[str, int] = {}
+        self._n = 9 if tracker.model == "ca" else 6
+        self._tracks: dict[str, _Track] = {r: _Track() for r in ROLES}
+        self._last_frame: int | None = None
+        self.frames_ignored = 0
+        self.frames = 0
+        self.restarts = 0
+        self._palm_offset = np.array(mocap.palm_offset_m, dtype=float)
+        axis = np.array(mocap.chest_forward_axis, dtype=float)
+        n = float(np.linalg.norm(axis))
+        self._forward_axis = axis / n if n > 1e-9 else np.array([1.0, 0.0, 0.0])
+
+    # ------------------------------------------------------------------ input
+
+    def set_body_ids(self, roles: Mapping[str, int]) -> None:
+        """Which NatNet id each role has, e.g. {"drone": 1, "palm": 2, "chest": 3}."""
+        unknown = set(roles) - set(ROLES)
+        if unknown:
+            raise ValueError(f"unknown body role(s) {sorted(unknown)}; roles are {ROLES}")
+        changed = {r for r in roles if self.body_ids.get(r) != roles[r]}
+        self.body_ids.update({r: int(i) for r, i in roles.items()})
+        for r in changed:  # a different body now plays this role: forget the old one
+            self._tracks[r] = _Track()
+
+    def ingest(self, frame: MocapFrame) -> None:
+        """One mocap frame (world frame). Repeated or backwards frames are ignored."""
+        last = self._last_frame
+        if last is not None and frame.frame_number <= last:
+            if last - frame.frame_number < RESTART_BACKWARDS_FRAMES:
+                self.frames_ignored += 1
+                return
+            self.restarts += 1  # Motive restarted: its frame numbers and clock start again
+            for r in ROLES:
+                self._tracks[r] = _Track(resets=self._tracks[r].resets + 1)
+        self._last_frame = frame.frame_number
+        self.frames += 1
+        for role, body_id in self.body_ids.items():
+            sample = frame.body(body_id)
+            if sample is None:
+                continue
+            tr = self._tracks[role]
+            if not sample.tracking_valid:
+                tr.invalid += 1
+                continue
+            self._measure(tr, sample, frame.timestamp_s, frame.received_s)
+
+    def _measure(self, tr: _Track, s: RigidBodySample, t: float, received_s: float) -> None:
+        z = np.asarray(s.position, dtype=float)
+        r_std = max(self.cfg.measurement_noise_m, s.mean_error_m)
+        dt = t - tr.t
+        if tr.kf is None or dt > MAX_GAP_S or dt < -MAX_GAP_S:
+            if tr.kf is not None:
+                tr.resets += 1
+            tr.kf = self._new_filter(z, r_std)
+            self._accept(tr, s, t, received_s, dt=None)
+            return
+        if dt <= 0.0:  # same instant (or out of order within a frame): nothing new
+            return
+        kf = tr.kf
+        kf.F = _transition(dt, self._n)
+        if self._n == 9:
+            kf.Q = Q_discrete_white_noise(
+                dim=3, dt=dt, var=self.cfg.jerk_noise_mps3**2, block_size=3, order_by_dim=False
+            )
+        else:
+            kf.Q = Q_discrete_white_noise(
+                dim=2, dt=dt, var=self.cfg.accel_noise_mps2**2, block_size=3, order_by_dim=False
+            )
+        kf.R = np.eye(3) * r_std**2
+        x0, p0 = kf.x.copy(), kf.P.copy()
+        kf.predict()
+        y = z - kf.x[:3]
+        S = kf.P[:3, :3] + kf.R
+        try:
+            d = math.sqrt(max(0.0, float(y @ np.linalg.solve(S, y))))
+        except np.linalg.LinAlgError:
+            d = math.inf
+        tr.last_d = d
+        if d > self.cfg.gate_sigma:
+            tr.rejects += 1
+            tr.rejects_in_row += 1
+            # As if never received: the next measurement predicts over the whole interval.
+            kf.x, kf.P = x0, p0
+            if tr.rejects_in_row >= self.cfg.reset_after_rejects:
+                tr.resets += 1
+                tr.kf = self._new_filter(z, r_std)
+                self._accept(tr, s, t, received_s, dt=None)
+            return
+        kf.update(z)
+        self._accept(tr, s, t, received_s, dt=dt)
+
+    def _accept(
+        self, tr: _Track, s: RigidBodySample, t: float, received_s: float, dt: float | None
+    ) -> None:
+        if dt is not None and received_s > tr.received_s:
+            inst = 1.0 / max(received_s - tr.received_s, 1e-4)
+            tr.rate_hz = inst if tr.rate_hz == 0.0 else 0.9 * tr.rate_hz + 0.1 * inst
+        tr.t = t
+        tr.received_s = received_s
+        tr.updates += 1
+        tr.rejects_in_row = 0
+        tr.quaternion = quat_continuous(np.asarray(s.quaternion, dtype=float), tr.quaternion)
+
+    def _new_filter(self, z: Vec, r_std: float) -> KalmanFilter:
+        n = self._n
+        kf = KalmanFilter(dim_x=n, dim_z=3)
+        kf.x = np.concatenate([z, np.zeros(n - 3)])
+        kf.H = np.hstack([np.eye(3), np.zeros((3, n - 3))])
+        # Unknown velocity (and acceleration) at start: wide priors (people and drones
+        # move < 3 m/s and accelerate < 10 m/s² here).
+        kf.P = np.diag([r_std**2] * 3 + [2.0**2] * 3 + [5.0**2] * (n - 6))
+        kf.R = np.eye(3) * r_std**2
+        return kf
+
+    # ------------------------------------------------------------------ output
+
+    def body(self, role: str, now: float) -> BodyState | None:
+        """The filtered body of a role at `now` (loop clock), predicted ahead from its last fix."""
+        tr = self._tracks[role]
+        if tr.kf is None or tr.quaternion is None:
+            return None
+        age = max(0.0, now - tr.received_s)
+        x = _transition(min(age, MAX_EXTRAPOLATION_S), self._n) @ tr.kf.x
+        p = np.array(x[:3], dtype=float)
+        v = np.array(x[3:6], dtype=float)
+        trusted = tr.updates >= 3 and age <= self.cfg.trusted_age_s
+        return BodyState(p, v, tr.quaternion.copy(), age, trusted)
+
+    def scene(self, now: float) -> Scene:
+        """Chest, palm (wrist + configured offset) and drone at `now`."""
+        chest = self.body("chest", now)
+        wrist = self.body("palm", now)
+        drone = self.body("drone", now)
+        palm = wrist
+        if wrist is not None and np.any(self._palm_offset):
+            p = wrist.position + quat_rotate(wrist.quaternion, self._palm_offset)
+            palm = BodyState(p, wrist.velocity, wrist.quaternion, wrist.age_s, wrist.trusted)
+        extras = {
+            f"{r}_age_s": b.age_s
+            for r, b in (("chest", chest), ("palm", palm), ("drone", drone))
+            if b is not None
+        }
+        return Scene(now, chest, palm, drone, extras)
+
+    def chest_forward(self, now: float) -> Vec | None:
+        """Unit horizontal vector the user faces (the chest's forward axis in the world)."""
+        chest = self.body("chest", now)
+        if chest is None:
+            return None
+        f = quat_rotate(chest.quaternion, self._forward_axis)
+        f[2] = 0.0
+        n = float(np.linalg.norm(f))
+        return f / n if n > 1e-6 else None
+
+    def stats(self, now: float) -> dict:
+        """JSON-able counters per role."""
+        out: dict = {
+            "frames": self.frames,
+            "frames_ignored": self.frames_ignored,
+            "restarts": self.restarts,
+        }
+        for role in ROLES:
+            tr = self._tracks[role]
+            out[role] = {
+                "id": self.body_ids.get(role),
+                "updates": tr.updates,
+                "rejects": tr.rejects,
+                "resets": tr.resets,
+                "invalid": tr.invalid,
+                "rate_hz": round(tr.rate_hz, 2),
+                "age_s": None if tr.kf is None else round(max(0.0, now - tr.received_s), 4),
+                "mahalanobis": round(tr.last_d, 3),
+            }
+        return out
+
+
+def _transition(dt: float, n: int) -> np.ndarray:
+    F = np.eye(n)
+    F[0, 3] = F[1, 4] = F[2, 5] = dt
+    if n == 9:
+        F[3, 6] = F[4, 7] = F[5, 8] = dt
+        F[0, 6] = F[1, 7] = F[2, 8] = 0.5 * dt * dt
+    return F
