@@ -261,3 +261,61 @@ def test_log_info_and_a_missing_file(tmp_path: Path, capsys: pytest.CaptureFixtu
     assert "/scene" in out and "300 messages" in out and "100.0 Hz" in out
     assert main(["log", "info", str(tmp_path / "nope.mcap")]) == 2
     assert "flight log not found" in capsys.readouterr().err
+
+
+def test_messages_of_the_core_types_round_trip_through_a_log(tmp_path: Path) -> None:
+    from falconryd.config import Config, config_from_mapping, replace
+    from falconryd.flightlog.messages import (
+        mocap_msgs,
+        reference_msg,
+        run_msg,
+        scene_msg,
+        setpoint_msg,
+    )
+    from falconryd.flightlog.metrics import config_of
+    from falconryd.scene import BodyState, MocapFrame, RigidBodySample, Scene
+    from falconryd.setpoint import Setpoint, SetpointKind
+
+    def body(p, v):
+        return BodyState(
+            np.array(p, float), np.array(v, float), np.array([0, 0, 0, 1.0]), 0.01, True
+        )
+
+    scene = Scene(
+        3.0,
+        body([0, 0, 1.3], [0, 0, 0]),
+        body([0.6, 0, 1.0], [0.1, 0, 0]),
+        body([2.0, 0.5, 1.0], [-0.5, 0, 0]),
+    )
+    frame = MocapFrame(
+        7, 1.0, 1.001, (RigidBodySample(1, np.array([1.0, 2, 3]), np.array([0, 0, 0.6, 0.8])),)
+    )
+    cfg = replace(Config(), **{"planner.kind": "paper", "safety.v_max_mps": 1.2})
+    path = tmp_path / "core.mcap"
+    with Recorder(path) as rec:
+        rec.write("/run", 0.0, run_msg(cfg, scenario="palm-landing", seed=4, backend="crazyradio"))
+        rec.write("/scene", 3.0, scene_msg(scene))
+        for m in mocap_msgs(frame, {1: "drone"}):
+            rec.write("/mocap/bodies", 1.0, m)
+        rec.write(
+            "/setpoint",
+            3.0,
+            setpoint_msg(Setpoint(SetpointKind.POSITION, np.array([1.0, 2, 3]), yaw_rad=0.5)),
+        )
+        ref = reference_msg((np.zeros(3), np.ones(3), np.zeros(3)), "paper")
+        assert ref is not None and reference_msg(None, "paper") is None
+        rec.write("/planner/reference", 3.0, ref)
+    log = load_log(path)
+    assert config_of(log) == (cfg, None)  # the whole config survives JSON
+    assert config_from_mapping(log.run["config"]).safety.v_max_mps == 1.2
+    assert log.run["planner"] == "paper" and log.run["seed"] == 4
+    s = log.channel("/scene")
+    assert s.vec("drone")[0] == pytest.approx([2.0, 0.5, 1.0])
+    assert s.scalar("d")[0] == pytest.approx(math.hypot(0.6, 0.3))
+    assert s.scalar("r")[0] == pytest.approx(math.hypot(2.0, 0.5))
+    assert s.messages[0]["trusted"] == {"chest": True, "palm": True, "drone": True}
+    mb = log.channel("/mocap/bodies").messages[0]
+    assert mb["body"] == "drone" and mb["qz"] == pytest.approx(0.6) and mb["frame"] == 7
+    sp = log.channel("/setpoint").messages[0]
+    assert sp["kind"] == "position" and sp["yaw"] == 0.5
+    assert log.channel("/planner/reference").vec("v")[0] == pytest.approx([1, 1, 1])
