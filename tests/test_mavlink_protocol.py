@@ -1,0 +1,169 @@
+"""The sans-IO MAVLink backend protocol alone, its bytes decoded by an independent parser."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from falconryd.errors import BackendError
+from falconryd.geometry import quat_from_yaw
+from falconryd.radio import mavlink_protocol as mp
+from falconryd.radio.mavlink_codec import MavCodec, mavlink2, read_signing_key, signing_timestamp
+from falconryd.radio.mavlink_protocol import MavlinkProtocol
+from falconryd.setpoint import ActionKind, RadioAction, Setpoint, SetpointKind
+
+M = mavlink2
+
+
+def decode(datagrams: list[bytes]) -> list:
+    """Decode with a fresh, independent pymavlink parser (not the protocol's own)."""
+    parser = M.MAVLink(None)
+    out = []
+    for d in datagrams:
+        out += parser.parse_buffer(d) or []
+    return out
+
+
+def vehicle_packet(msg, seq_codec: MavCodec | None = None) -> bytes:
+    return (seq_codec or MavCodec(1, 1)).pack(msg, 0.0)
+
+
+def test_position_setpoint_is_ned_with_velocity_feed_forward_and_yaw() -> None:
+    proto = MavlinkProtocol()
+    sp = Setpoint(
+        SetpointKind.POSITION,
+        position=np.array([1.0, 2.0, 3.0]),
+        velocity=np.array([0.1, 0.2, 0.3]),
+        yaw_rad=0.0,  # facing +X = east
+    )
+    (m,) = decode(proto.setpoint(sp, 1.0))
+    assert m.get_type() == "SET_POSITION_TARGET_LOCAL_NED"
+    assert m.coordinate_frame == M.MAV_FRAME_LOCAL_NED and m.type_mask == 0x09C0
+    assert (m.x, m.y, m.z) == pytest.approx((2.0, 1.0, -3.0))
+    assert (m.vx, m.vy, m.vz) == pytest.approx((0.2, 0.1, -0.3))
+    assert m.yaw == pytest.approx(math.pi / 2)  # east is 90° from north
+    assert (m.target_system, m.target_component) == (1, 1)
+
+
+def test_velocity_and_hover_setpoints() -> None:
+    proto = MavlinkProtocol()
+    (v,) = decode(
+        proto.setpoint(Setpoint(SetpointKind.VELOCITY, velocity=np.array([0, 1.0, 0])), 0)
+    )
+    assert v.type_mask == 0x09C7 and (v.vx, v.vy, v.vz) == pytest.approx((1.0, 0.0, 0.0))
+    lpn = M.MAVLink_local_position_ned_message(0, 0.5, 0.25, -1.0, 0, 0, 0)
+    proto.receive(vehicle_packet(lpn), 0.1)
+    np.testing.assert_allclose(proto.telemetry.position, [0.25, 0.5, 1.0])
+    (h,) = decode(proto.setpoint(Setpoint(SetpointKind.HOVER), 0.2))
+    assert h.type_mask == 0x09F8 and (h.x, h.y, h.z) == pytest.approx((0.5, 0.25, -1.0))
+    with pytest.raises(BackendError, match="non-finite"):
+        proto.setpoint(Setpoint(SetpointKind.POSITION, position=np.array([0, math.nan, 0])), 0.3)
+
+
+def test_offboard_is_requested_only_after_setpoints_stream() -> None:
+    proto = MavlinkProtocol()
+    sp = Setpoint(SetpointKind.POSITION, position=np.array([0, 0, 1.0]))
+    kinds = []
+    for k in range(10):
+        kinds.append([m.get_type() for m in decode(proto.setpoint(sp, k * 0.05))])
+    first = next(i for i, ks in enumerate(kinds) if "COMMAND_LONG" in ks)
+    assert first >= mp.OFFBOARD_MIN_SETPOINTS - 1 and first * 0.05 >= mp.OFFBOARD_MIN_STREAM_S
+    cmds = [m for ks in kinds for m in ks if m == "COMMAND_LONG"]
+    assert len(cmds) == 1  # one request in flight at a time
+
+
+def test_pose_decimated_to_the_configured_rate_with_capture_time() -> None:
+    proto = MavlinkProtocol(pose_rate_hz=50.0)
+    sent = []
+    for k in range(240):  # 120 Hz mocap for 2 s
+        t = k / 120.0
+        sent += proto.pose(np.array([1.0, 2.0, 3.0]), quat_from_yaw(0.0), t - 0.004, t)
+    msgs = decode(sent)
+    assert 99 <= len(msgs) <= 101
+    m = msgs[0]
+    assert m.get_type() == "ODOMETRY" and m.time_usec == 0  # captured at t=-0.004 → clamped
+    assert msgs[10].time_usec > 0
+    assert (m.x, m.y, m.z) == pytest.approx((2.0, 1.0, -3.0))
+    assert m.estimator_type == M.MAV_ESTIMATOR_TYPE_MOCAP
+    assert m.pose_covariance[0] == pytest.approx(0.01**2)
+
+
+def test_command_retries_then_times_out_with_a_named_error() -> None:
+    results = []
+    proto = MavlinkProtocol(on_command_result=lambda c, r: results.append((c, r)))
+    first = decode(proto.action(RadioAction(ActionKind.ARM), 0.0))
+    assert first[0].command == M.MAV_CMD_COMPONENT_ARM_DISARM and first[0].param1 == 1.0
+    resent = []
+    for k in range(1, 200):
+        resent += [m for m in decode(proto.poll(k * 0.01)) if m.get_type() == "COMMAND_LONG"]
+    assert [m.confirmation for m in resent] == [1, 2, 3]
+    assert results == [(M.MAV_CMD_COMPONENT_ARM_DISARM, None)]
+    assert "MAV_CMD_COMPONENT_ARM_DISARM" in proto.telemetry.last_error
+    assert proto.pending() == []
+
+
+def test_ack_stops_the_retries() -> None:
+    results = []
+    proto = MavlinkProtocol(on_command_result=lambda c, r: results.append((c, r)))
+    proto.action(RadioAction(ActionKind.LAND, height_m=0.0, duration_s=2.0), 0.0)
+    ack = M.MAVLink_command_ack_message(M.MAV_CMD_NAV_LAND, M.MAV_RESULT_DENIED)
+    proto.receive(vehicle_packet(ack), 0.1)
+    assert results == [(M.MAV_CMD_NAV_LAND, M.MAV_RESULT_DENIED)]
+    later = [m for k in range(1, 100) for m in decode(proto.poll(k * 0.01))]
+    assert not any(m.get_type() == "COMMAND_LONG" for m in later)
+    assert "MAV_RESULT_DENIED" in proto.telemetry.last_error
+
+
+def test_heartbeat_1hz_and_link_loss_after_timeout() -> None:
+    proto = MavlinkProtocol(link_timeout_s=0.5)
+    beats = [m for k in range(300) for m in decode(proto.poll(k * 0.01))]
+    assert sum(m.get_type() == "HEARTBEAT" for m in beats) == 3  # t = 0, 1, 2
+    hb = M.MAVLink_heartbeat_message(
+        M.MAV_TYPE_QUADROTOR, M.MAV_AUTOPILOT_PX4, 0x81, 6 << 16, M.MAV_STATE_ACTIVE, 3
+    )
+    proto.receive(vehicle_packet(hb), 3.0)
+    assert proto.telemetry.connected and proto.armed and proto.mode == "OFFBOARD"
+    proto.poll(3.49)
+    assert proto.telemetry.connected
+    proto.poll(3.5)
+    assert not proto.telemetry.connected and proto.telemetry.state == "lost"
+    assert proto.counters["link_losses"] == 1 and "link lost" in proto.telemetry.last_error
+
+
+def test_link_quality_counts_lost_sequence_numbers() -> None:
+    proto = MavlinkProtocol()
+    codec = MavCodec(1, 1)
+    hb = M.MAVLink_heartbeat_message(2, 12, 0, 0, 3, 3)
+    for k in range(20):
+        d = codec.pack(hb, 0.0)
+        if k % 4 != 3:  # every fourth packet lost on the way
+            proto.receive(d, k * 0.01)
+    assert proto.counters["rx_lost_packets"] == 4
+    assert 0.6 < proto.telemetry.link_quality < 0.9
+
+
+def test_packets_from_another_system_and_garbage_are_ignored() -> None:
+    proto = MavlinkProtocol()
+    lpn = M.MAVLink_local_position_ned_message(0, 9.0, 9.0, -9.0, 0, 0, 0)
+    proto.receive(MavCodec(7, 1).pack(lpn, 0.0), 0.0)
+    proto.receive(b"\xfd\x09garbage", 0.0)
+    assert proto.telemetry.position is None and proto.telemetry.last_rx_s is None
+    assert proto.counters["rx_other_system"] == 1
+
+
+def test_signing_key_file(tmp_path) -> None:
+    good = tmp_path / "key"
+    good.write_text(bytes(range(32)).hex() + "\n")
+    assert read_signing_key(good) == bytes(range(32))
+    short = tmp_path / "short"
+    short.write_text("abcd")
+    with pytest.raises(BackendError, match=r"short.*64 hex digits"):
+        read_signing_key(short)
+    with pytest.raises(BackendError, match="missing"):
+        read_signing_key(tmp_path / "missing")
+
+
+def test_signing_timestamp_units() -> None:
+    assert signing_timestamp(1420070400.0 + 1.0) == 100_000  # 10 µs ticks since 2015
