@@ -198,12 +198,17 @@ def _finite(obj: Any) -> Any:
     return obj
 
 
+# Built once: json.dumps with options constructs a new encoder on every call.
+_STRICT = json.JSONEncoder(default=_default, allow_nan=False, separators=(",", ":"))
+_LENIENT = json.JSONEncoder(default=_default, separators=(",", ":"))
+
+
 def encode(msg: Mapping[str, Any]) -> bytes:
     """One message as compact JSON bytes (NaN → null, numpy → lists)."""
     try:
-        return json.dumps(msg, default=_default, allow_nan=False, separators=(",", ":")).encode()
+        return _STRICT.encode(msg).encode()
     except ValueError:  # a NaN or inf somewhere: rare, so only then walk the message
-        return json.dumps(_finite(msg), default=_default, separators=(",", ":")).encode()
+        return _LENIENT.encode(_finite(msg)).encode()
 
 
 # --------------------------------------------------------------------------- recorder
