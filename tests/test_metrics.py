@@ -509,3 +509,50 @@ def test_tilt_from_the_worlds_truth_or_the_mocap_bodies(tmp_path: Path, where: s
             rec.write("/truth", t, truth)
             rec.write("/gesture", t, {"d": 0.6})
     assert compute_metrics(path)["rms_tilt_rad"] == pytest.approx(tilt, abs=1e-6)
+
+
+def test_a_real_hover_flight_logs_and_reads_back_without_false_violations(
+    tmp_path: Path, shared_data: Path
+) -> None:
+    """The authors' clean takeoff–hover–land (Nimble+, mocap ~100 Hz), logged as a run would
+    log it: read back exactly; no false violation from real mocap noise and timing."""
+    import csv
+
+    from falconryd.flightlog.recorder import Recorder
+
+    stem = shared_data / "flapper-flights" / "2025-02-28-13-49-18"
+    with open(f"{stem}.poses.csv", newline="") as f:
+        poses = [r for r in csv.DictReader(f) if r["body"] == "flapper"]
+    with open(f"{stem}.events.csv", newline="") as f:
+        states = [r for r in csv.DictReader(f) if r["kind"] == "state"]
+    path = tmp_path / "real.mcap"
+    with Recorder(path) as rec:
+        rec.write("/flight/state", 0.0, {"state": "idle"})
+        for r in states:
+            rec.write("/flight/state", float(r["t"]), {"state": r["value"].lower()})
+        for r in poses:
+            p = [float(r[k]) for k in ("x", "y", "z")]
+            q = {k: float(r[k]) for k in ("qx", "qy", "qz", "qw")}
+            rec.write("/mocap/bodies", float(r["t_recv"]), {"body": "flapper", **q, "valid": True})
+            rec.write("/scene", float(r["t_recv"]), {"drone": p})
+    log = load_log(path)
+    drone = log.channel("/scene").vec("drone")
+    assert len(drone) == len(poses) == 9771
+    assert drone[5000] == pytest.approx([float(poses[5000][k]) for k in ("x", "y", "z")])
+    m = compute_metrics(log)
+    assert m["source"] == "scene"
+    assert m["landed"] is False and m["approach_onset_s"] is None
+    # no fence or keep-out; the receive times bunch (frames 60 ms late, then 6 within 2 ms),
+    # which makes the ~0.7 m/s climb of the takeoff look faster: at most a few % over 1 m/s,
+    # and never while hovering
+    st = {r["value"]: float(r["t"]) for r in states}
+    for v in m["violations"]:
+        assert v["kind"] == "speed" and st["TAKEOFF"] <= v["t"] < st["HOVER"], v
+        assert v["value"] < 1.1
+    # the hover really is at ~1.0 m: the log's view of it, not an empty channel
+    t = log.channel("/scene").t
+    hover = (t > st["HOVER"] + 2.0) & (
+        t < float(next(r["t"] for r in states if r["value"] == "LAND"))
+    )
+    assert np.mean(drone[hover, 2]) == pytest.approx(1.0, abs=0.1)
+    assert np.std(drone[hover, 2]) < 0.05

@@ -40,6 +40,7 @@ RIPPLE_BAND_HZ = (8.0, 12.0)
 STAY_SETTLE_BAND_M = 0.02
 STAY_MIN_S = 1.0  # a STAY shorter than this has no "final value" to compare with
 REF_EXTRAPOLATE_MAX_S = 0.15
+DERIVATIVE_SPAN_S = 0.05  # ± this around each sample when velocity must be derived
 TOUCHDOWN_GUARD_S = 0.25  # derivatives stop this long before touchdown (contact spike)
 LANDING_SUCCESS_M = 0.05
 TTC_MIN_CLOSING_MPS = 0.05
@@ -56,6 +57,7 @@ GROUND_STATES = (
     "armed",
     "landed",
     "landed_on_palm",
+    "stop",
     "stopped",
     "emergency",
     "estop",
@@ -107,6 +109,23 @@ def _interp_vec(t_new: np.ndarray, t: np.ndarray, x: np.ndarray) -> np.ndarray:
     inside = (t_new >= t[0]) & (t_new <= t[-1])
     for k in range(x.shape[1]):
         out[inside, k] = np.interp(t_new[inside], t, x[:, k])
+    return out
+
+
+def _derivative(t: np.ndarray, x: np.ndarray, h: float = DERIVATIVE_SPAN_S) -> np.ndarray:
+    """dx/dt as (x(t+h) − x(t−h)) / 2h on interpolated values (one-sided at the ends).
+
+    Not np.gradient on the samples: real mocap receive times jitter (bursts of
+    datagrams µs apart), and a difference over such a step is pure noise.
+    """
+    if len(t) < 2:
+        return np.zeros_like(x)
+    lo = np.clip(t - h, t[0], t[-1])
+    hi = np.clip(t + h, t[0], t[-1])
+    span = np.maximum(hi - lo, 1e-9)
+    out = np.empty_like(x)
+    for k in range(x.shape[1]):
+        out[:, k] = (np.interp(hi, t, x[:, k]) - np.interp(lo, t, x[:, k])) / span
     return out
 
 
@@ -248,7 +267,7 @@ class _View:
         p = p[keep]
         v = src.vec("drone_vel")[ok][keep] if src.has("drone_vel") else None
         if v is None or not np.all(np.isfinite(v)):
-            v = np.gradient(p, t, axis=0) if len(t) > 1 else np.zeros_like(p)
+            v = _derivative(t, p)
         self.drone = Track(t, p, v)
         # user bodies: truth when the log has them, else the tracker's view
         self.chest = self._body("chest")
