@@ -116,6 +116,13 @@ def test_invalid_repeated_and_backwards_frames() -> None:
     trk.ingest(MocapFrame(3, 0.025, 2.0, (RigidBodySample(1, np.array([1.0, 2.0, 1.0]), IDQ),)))
     assert trk.stats(2.0)["restarts"] == 1
     assert np.allclose(trk.body("drone", 2.0).position, [1.0, 2.0, 1.0])
+    # A restart whose frame numbers are close to the old ones is told by the clock going back.
+    for k in range(4, 10):
+        trk.ingest(
+            MocapFrame(k, k / RATE + 5.0, 2.0 + k / RATE, (RigidBodySample(1, np.zeros(3), IDQ),))
+        )
+    trk.ingest(MocapFrame(2, 0.01, 2.2, (RigidBodySample(1, np.ones(3), IDQ),)))
+    assert trk.stats(2.2)["restarts"] == 2
 
 
 def test_scene_palm_offset_chest_forward_and_quaternion_continuity() -> None:

@@ -33,6 +33,7 @@ from falconryd.scene import BodyState, MocapFrame, RigidBodySample, Scene
 
 ROLES = ("chest", "palm", "drone")
 RESTART_BACKWARDS_FRAMES = 60  # a backwards jump this large means Motive restarted
+RESTART_CLOCK_BACK_S = 0.5  # ... or its frame clock going back this much
 MAX_GAP_S = 1.0  # longer than this without a measurement: restart the filter at the next one
 MAX_EXTRAPOLATION_S = 0.5  # scene() predicts ahead at most this far
 
@@ -64,6 +65,7 @@ class Tracker:
         self._n = 9 if tracker.model == "ca" else 6
         self._tracks: dict[str, _Track] = {r: _Track() for r in ROLES}
         self._last_frame: int | None = None
+        self._last_timestamp = -math.inf
         self.frames_ignored = 0
         self.frames = 0
         self.restarts = 0
@@ -84,17 +86,27 @@ class Tracker:
         for r in changed:  # a different body now plays this role: forget the old one
             self._tracks[r] = _Track()
 
+    def reset(self) -> None:
+        """Forget every track (e.g. Motive restarted); body ids stay."""
+        for r in ROLES:
+            self._tracks[r] = _Track(resets=self._tracks[r].resets + 1)
+        self._last_frame = None
+        self._last_timestamp = -math.inf
+
     def ingest(self, frame: MocapFrame) -> None:
         """One mocap frame (world frame). Repeated or backwards frames are ignored."""
         last = self._last_frame
         if last is not None and frame.frame_number <= last:
-            if last - frame.frame_number < RESTART_BACKWARDS_FRAMES:
+            # Motive restarted when its frame numbers jump far back or its clock went back;
+            # otherwise it is a duplicate or a reordered datagram.
+            clock_back = frame.timestamp_s < self._last_timestamp - RESTART_CLOCK_BACK_S
+            if last - frame.frame_number < RESTART_BACKWARDS_FRAMES and not clock_back:
                 self.frames_ignored += 1
                 return
-            self.restarts += 1  # Motive restarted: its frame numbers and clock start again
-            for r in ROLES:
-                self._tracks[r] = _Track(resets=self._tracks[r].resets + 1)
+            self.restarts += 1
+            self.reset()
         self._last_frame = frame.frame_number
+        self._last_timestamp = frame.timestamp_s
         self.frames += 1
         for role, body_id in self.body_ids.items():
             sample = frame.body(body_id)
