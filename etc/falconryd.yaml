@@ -148,6 +148,8 @@ radio:  # radio backend
   pose_rate_hz: 100.0
   # pose forwarding rate for MAVLink vehicles (EKF2 wants 30–50 Hz) [Hz]; default 50.0
   mavlink_pose_rate_hz: 50.0
+  # MAVLink message carrying the mocap pose (EKF2 fuses both; ODOMETRY keeps the quaternion); default odometry
+  mavlink_pose_message: odometry
   # MAVLink: file holding the 32-byte signing key (hex); null: no signing; default null
   signing_key_file: null
   # the backend reports the link lost after this long without a packet from the vehicle [s]; default 0.5

@@ -409,6 +409,10 @@ class RadioSettings:
         lo=1,
         hi=100,
     )
+    mavlink_pose_message: Literal["odometry", "vision_position_estimate"] = opt(
+        "odometry",
+        "MAVLink message carrying the mocap pose (EKF2 fuses both; ODOMETRY keeps the quaternion)",
+    )
     signing_key_file: str | None = opt(
         None, "MAVLink: file holding the 32-byte signing key (hex); null: no signing"
     )
