@@ -78,7 +78,9 @@ def write_log(
     return path
 
 
-def palm_landing_flight(path: Path, planner: str = "paper", seed: int = 0) -> Path:
+def palm_landing_flight(
+    path: Path, planner: str = "paper", seed: int = 0, stay: tuple[float, float] | None = None
+) -> Path:
     """A whole kinematic palm landing (takeoff, hover, approach with the paper's stepped
     goal, final descent, touchdown) logged like a simulated run: /truth, /scene,
     /gesture, /flight/state, /planner/reference, /setpoint, /mocap/bodies."""
@@ -108,6 +110,11 @@ def palm_landing_flight(path: Path, planner: str = "paper", seed: int = 0) -> Pa
                 elif state == "takeoff" and t >= 3.5:
                     set_state("hover")
                 elif state == "hover" and t >= 5.0:
+                    set_state("approach")
+                elif stay and state == "approach" and stay[0] <= t < stay[1]:
+                    set_state("stay")
+                    goal = p.copy()
+                elif stay and state == "stay" and t >= stay[1]:
                     set_state("approach")
                 if state == "takeoff":
                     goal = np.array([2.4, 0.9, min(1.0, (t - 0.5) / 3.0)])
@@ -140,9 +147,9 @@ def palm_landing_flight(path: Path, planner: str = "paper", seed: int = 0) -> Pa
                     )
                     if p[2] - palm[2] < 0.02 and np.hypot(*(palm - p)[:2]) < 0.05:
                         set_state("landed_on_palm")
-                d_hand = float(np.linalg.norm(palm - chest))
+                d_hand = 0.2 if state == "stay" else float(np.linalg.norm(palm - chest))
                 rec.write("/gesture", t, {"gesture": "approach", "d": d_hand, "d_rate": 0.0})
-            if state in ("takeoff", "hover", "approach"):
+            if state in ("takeoff", "hover", "approach", "stay"):
                 a = k_v * (k_p * (goal - p) - v)
                 v = v + a * dt
                 p = p + v * dt

@@ -52,3 +52,11 @@ def test_plot_command(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
     ]
     assert main(["plot", str(log)]) == 0  # default: next to the log
     assert (tmp_path / "f-plots" / "speed.png").is_file()
+
+
+def test_stay_is_shaded_and_phases_labelled(tmp_path: Path) -> None:
+    plain = plot_log(palm_landing_flight(tmp_path / "a.mcap"), tmp_path / "a")
+    stay = plot_log(palm_landing_flight(tmp_path / "b.mcap", stay=(7.0, 9.0)), tmp_path / "b")
+    shade = (1.0, 0.976, 0.85)  # gold at alpha 0.15 over white
+    assert _share(mpimg.imread(plain[1]), shade, 0.01) < 1e-3
+    assert _share(mpimg.imread(stay[1]), shade, 0.01) > 0.02

@@ -69,6 +69,27 @@ def _vlines(ax: Any, kt: dict[str, float | None]) -> None:
             ax.axvline(kt[key], color=color, linestyle=style, linewidth=1.2, label=label)
 
 
+def _phases(view: _View) -> list[tuple[float, str]]:
+    """(start time, state) of every APPROACH and STAY phase."""
+    out = []
+    prev = None
+    for ts, st in zip(view.st_t, view.states, strict=True):
+        if st != prev and st in ("approach", "stay"):
+            out.append((float(ts), st))
+        prev = st
+    return out
+
+
+def _shade_stays(ax: Any, view: _View, t_end: float) -> None:
+    starts = [(float(ts), st) for ts, st in zip(view.st_t, view.states, strict=True)]
+    labelled = False
+    for i, (ts, st) in enumerate(starts):
+        if st == "stay":
+            te = starts[i + 1][0] if i + 1 < len(starts) else t_end
+            ax.axvspan(ts, te, color="gold", alpha=0.15, label=None if labelled else "STAY")
+            labelled = True
+
+
 def _title(log: FlightLog, what: str) -> str:
     run = log.run
     bits = [what]
@@ -157,6 +178,22 @@ def plot_log(log: FlightLog | str | Path, out_dir: str | Path) -> list[Path]:
     if okp.any():
         ax.plot(palm[okp & w, 0], palm[okp & w, 1], color="tab:green", linewidth=1)
         ax.scatter(*palm[okp][-1, :2], marker="*", s=120, color="tab:green", label="palm")
+    # label where each APPROACH / STAY began, numbered in order (paper Fig. 13)
+    counts: dict[str, int] = {}
+    for ts, state in _phases(view):
+        if ts < t0:
+            continue
+        counts[state] = counts.get(state, 0) + 1
+        at = _interp_vec(np.array([ts]), t, p)[0]
+        if np.all(np.isfinite(at)):
+            ax.annotate(
+                f"{state.upper()} {counts[state]}",
+                at[:2],
+                textcoords="offset points",
+                xytext=(6, 6) if state == "approach" else (6, -12),
+                fontsize=7,
+                color="dimgray",
+            )
     ax.set_aspect("equal", adjustable="datalim")
     ax.set_xlabel("x [m]")
     ax.set_ylabel("y [m]")
@@ -191,6 +228,7 @@ def plot_log(log: FlightLog | str | Path, out_dir: str | Path) -> list[Path]:
             linewidth=1,
             label="intended v(d)",
         )
+    _shade_stays(ax, view, t[-1])
     _vlines(ax, kt)
     ax.axhline(s.v_max, color="red", linewidth=0.6, alpha=0.5)
     ax.set_xlabel("t [s]")
