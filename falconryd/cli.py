@@ -19,6 +19,7 @@ from falconryd.errors import FalconrydError
 COMMAND_MODULES = [
     "falconryd.commands.config_cmd",
     "falconryd.flightlog.cli",
+    "falconryd.mocap.cli",
 ]
 
 

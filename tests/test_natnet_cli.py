@@ -1,0 +1,69 @@
+"""`falconryd mocap decode` and `falconryd mocap listen` as a user runs them."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+from tests.test_receiver import start_motive
+
+CMD = [sys.executable, "-m", "falconryd", "mocap"]
+
+
+def _run(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run([*CMD, *args], capture_output=True, text=True, timeout=60)
+
+
+def test_decode_capture_json(shared_data: Path) -> None:
+    r = _run("decode", str(shared_data / "natnet-captures" / "traffic.pcapng"), "--json")
+    assert r.returncode == 0, r.stderr
+    lines = [json.loads(x) for x in r.stdout.splitlines()]
+    assert len(lines) == 550
+    frames = [x for x in lines if x["message"]["type"] == "FrameOfData"]
+    assert len(frames) == 518
+    assert frames[0]["version"] == "3.0"  # taken from the session's SERVERINFO
+    assert frames[0]["message"]["frame_number"] == 162734
+    assert frames[0]["message"]["rigid_bodies"][0]["id"] == 2
+
+
+def test_decode_single_datagram_and_errors(shared_data: Path, tmp_path: Path) -> None:
+    r = _run("decode", str(shared_data / "natnet-captures" / "mocapframe_packet_v3.bin"))
+    assert r.returncode == 0 and "FRAME #162734" in r.stdout
+    bad = tmp_path / "bad.bin"
+    bad.write_bytes(b"\x07\x00\x05\x00abc")
+    r = _run("decode", str(bad))
+    assert r.returncode == 1 and "header says 5 payload bytes" in r.stdout
+    r = _run("decode", str(tmp_path / "missing.bin"))
+    assert r.returncode == 2 and "cannot read" in r.stderr and "Traceback" not in r.stderr
+    r = _run("decode", str(bad), "--version", "7.7")
+    assert r.returncode == 2 and "not supported" in r.stderr
+
+
+async def test_listen_json_against_a_server() -> None:
+    motive, port = await start_motive(multicast=False)
+
+    async def stream() -> None:
+        while True:
+            if motive.client is not None:
+                motive.send_frame()
+            await asyncio.sleep(1 / 120)
+
+    streamer = asyncio.create_task(stream())
+    proc = await asyncio.create_subprocess_exec(
+        *CMD, "listen", "--server", "127.0.0.1", "--unicast", "--interface", "127.0.0.1",
+        "--command-port", str(port), "--up-axis", "z", "--json", "--frames", "3",
+        "--duration", "20",
+        stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.PIPE,
+    )  # fmt: skip
+    out, err = await asyncio.wait_for(proc.communicate(), 30)
+    streamer.cancel()
+    motive.transport.close()
+    assert proc.returncode == 0, err.decode()
+    objs = [json.loads(x) for x in out.decode().splitlines()]
+    assert len(objs) >= 3
+    names = {b["id"]: b["name"] for b in objs[-1]["bodies"]}
+    assert names == {1: "flapper", 2: "hand", 3: "chest"}
+    assert objs[-1]["bodies"][1]["z"] == -0.2  # Z-up as configured: no conversion
