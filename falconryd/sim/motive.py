@@ -11,7 +11,9 @@ What it answers, as Motive does:
   multicast flag and group);
 * REQUEST_MODELDEF → MODELDEF with rigid bodies `flapper` 1, `hand` 2,
   `chest` 3 (the authors' lab);
-* ECHOREQUEST → ECHORESPONSE; KEEPALIVE (a unicast client's heartbeat);
+* ECHOREQUEST → ECHORESPONSE; KEEPALIVE (a unicast client's heartbeat: frames
+  then also go to the socket that sends it; otherwise unicast frames go to the
+  client's address at the advertised data port);
   REQUEST_FRAMEOFDATA → the newest frame;
 * REQUEST "Bitstream,M.m" → switch the bitstream version (3.0–4.2), reply 0;
   "FrameRate" → the rate as float32; anything else → reply 1 (failure).
@@ -84,6 +86,7 @@ class MotiveServer:
         self.frame_number = 0
         self.last_frame: bytes | None = None
         self.clients: dict[Addr, float] = {}  # unicast: address → last heard (s)
+        self.keepalive_addrs: dict[Addr, float] = {}  # unicast: sockets that send keep-alives
         self.counters: dict[str, int] = {"rx": 0, "rx_bad": 0, "frames": 0, "requests": 0}
 
     # --- commands -------------------------------------------------------------------------------
@@ -122,8 +125,10 @@ class MotiveServer:
             reply = self.server_info()
         elif isinstance(msg, natnet.KeepAlive):
             self.clients[addr] = now
+            self.keepalive_addrs[addr] = now
         elif isinstance(msg, natnet.Disconnect):
             self.clients.pop(addr, None)
+            self.keepalive_addrs.pop(addr, None)
         elif isinstance(msg, natnet.RequestModelDef):
             reply = self.model_def()
         elif isinstance(msg, natnet.EchoRequest):
@@ -206,14 +211,17 @@ class MotiveServer:
         if s.multicast:
             return [(s.multicast_group, s.data_port)]
         out: dict[Addr, None] = {}
-        for addr, heard in list(self.clients.items()):
-            if now - heard > UNICAST_CLIENT_TIMEOUT_S:
-                del self.clients[addr]
-                continue
-            # Motive streams back to where the client's CONNECT/KEEPALIVE came from; clients
-            # that instead listen on the advertised data port get it there too.
-            out[addr] = None
+        for table in (self.clients, self.keepalive_addrs):
+            for addr, heard in list(table.items()):
+                if now - heard > UNICAST_CLIENT_TIMEOUT_S:
+                    del table[addr]
+        # Frames go to each client's advertised data port, and to any socket that keeps the
+        # session alive (a data socket). Never to a bare command socket: a client waiting
+        # there for MODELDEF must not get a frame instead.
+        for addr in self.clients:
             out[(addr[0], s.data_port)] = None
+        for addr in self.keepalive_addrs:
+            out[addr] = None
         return list(out)
 
 
@@ -308,6 +316,7 @@ class MotiveService:
                 continue
             t = self.clock()
             if self.drop is not None and self.drop(t):
+                self.core.frame_number += 1  # lost on the network: a gap in the numbers
                 continue
             data = self.core.frame(self.source(t), t)
             hold = self.delay(t) if self.delay is not None else 0.0
