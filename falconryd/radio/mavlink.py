@@ -69,8 +69,8 @@ class MavlinkBackend(Backend):
             key = read_signing_key(settings.signing_key_file)
         self.proto = MavlinkProtocol(
             pose_rate_hz=settings.mavlink_pose_rate_hz,
-            pose_message=getattr(settings, "mavlink_pose_message", "odometry"),
-            link_timeout_s=getattr(settings, "link_timeout_s", 0.5),
+            pose_message=settings.mavlink_pose_message,
+            link_timeout_s=settings.link_timeout_s,
             pos_std_m=settings.crazyflie.ext_pos_std_dev,
             att_std_rad=settings.crazyflie.ext_quat_std_dev,
             signing_key=key,
