@@ -227,6 +227,7 @@ def test_violations_on_the_ground_do_not_count_and_clean_flight_has_none(tmp_pat
     m = compute_metrics(path)
     # the jump at t = 2 has a huge numerical speed, but in "landed_on_palm" → uncounted
     assert [v for v in m["violations"] if v["t"] < 1.99] == []
+    assert m["min_chest_distance_m"] == pytest.approx(math.hypot(2.0, 0.3), abs=1e-3)
     path = write_log(
         tmp_path / "clean.mcap",
         duration=4.0,

@@ -308,13 +308,18 @@ class _View:
         return _interp_vec(times, body[0], body[1])
 
     def hand_distance(self) -> tuple[np.ndarray, np.ndarray]:
-        """(t, d): chest–palm distance, from /gesture, else /scene, else the bodies."""
+        """(t, d): chest–palm distance from /gesture or /scene (whichever has more samples:
+        /gesture may be logged on changes only), else from the bodies."""
+        best: tuple[np.ndarray, np.ndarray] | None = None
         for name in ("/gesture", "/scene"):
             ch = self.log.channel(name)
             if ch.has("d"):
                 d = ch.scalar("d")
                 ok = np.isfinite(d)
-                return ch.t[ok], d[ok]
+                if best is None or ok.sum() > len(best[0]):
+                    best = ch.t[ok], d[ok]
+        if best is not None:
+            return best
         t = self.chest[0]
         if len(t) == 0:
             return np.zeros(0), np.zeros(0)
@@ -689,12 +694,12 @@ def compute_metrics(
     out["rmse_ideal_m"] = _rmse_ideal(view)
     out.update(_ripple(view))
     out.update(_stay(view))
+    out["min_chest_distance_m"] = None
     if len(view.chest[0]) and len(view.drone.t):
-        out["min_chest_distance_m"] = _r(
-            float(np.nanmin(_norm(view.drone.p - view.at(view.chest, view.drone.t))))
-        )
-    else:
-        out["min_chest_distance_m"] = None
+        dist = _norm(view.drone.p - view.at(view.chest, view.drone.t))
+        dist = dist[view.flying_mask(view.drone.t) & np.isfinite(dist)]
+        if len(dist):
+            out["min_chest_distance_m"] = _r(float(dist.min()))
     out["violations"] = _violations(view)
     out.update(_landing(view, out["violations"]))
     out["speed_law_rel_err"] = _speed_law(view)
