@@ -49,7 +49,9 @@ class FlapperParams:
     """Physical and firmware numbers of the Nimble+ (DESIGN §7; hover thrust from the flights)."""
 
     mass_kg: float = 0.103
-    drag: tuple[float, float, float] = (4.2, 1.8, 0.3)  # B, s⁻¹, body-yaw x/y and world z
+    # B, s⁻¹, body-yaw x/y and world z. DESIGN §7 gives B_x 4.2; 3.2 makes the paper's planner
+    # lag 1.1 s as measured on hardware (4.2 gives 1.33 s): see docs/simulator.md.
+    drag: tuple[float, float, float] = (3.2, 1.8, 0.3)
     pitch_wn: float = 40.0  # dihedral servo (pitch), rad/s
     pitch_zeta: float = 0.63
     roll_wn: float = 35.0  # flapping-amplitude roll, rad/s
@@ -62,7 +64,7 @@ class FlapperParams:
     battery_ref_v: float = 7.9
     battery_load_sag_v: float = 0.2  # drop while flapping
     battery_drain_vps: float = 0.003  # per second of flapping
-    turbulence_mps2: tuple[float, float, float] = (0.25, 0.25, 0.12)  # OU std per axis
+    turbulence_mps2: tuple[float, float, float] = (0.12, 0.12, 0.08)  # OU std per axis
     turbulence_tau_s: float = 0.4
     est_gain_pos: float = 20.0  # estimator correction, 1/s (continuous-equivalent)
     est_gain_vel: float = 100.0  # 1/s²
