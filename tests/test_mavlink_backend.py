@@ -216,3 +216,31 @@ async def test_missing_port_is_a_clear_error() -> None:
     with pytest.raises(BackendError, match="needs a port"):
         async with open_backend("mavlink+udp://127.0.0.1", radio("mavlink+udp://127.0.0.1")):
             pass
+
+
+async def test_listen_mode_answers_the_vehicle_that_streams_to_it() -> None:
+    """mavlink+udp://:PORT, PX4 SITL style: the vehicle streams to us first."""
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    f = Flapper(seed=2)
+    t0 = time.monotonic()
+    vehicle = MavlinkVehicle(f)
+    server = await serve_mavlink(
+        vehicle,
+        "127.0.0.1",
+        0,
+        clock=lambda: time.monotonic() - t0,
+        step=f.step_to,
+        remote=("127.0.0.1", port),
+    )
+    try:
+        uri = f"mavlink+udp://:{port}"
+        async with open_backend(uri, radio(uri)) as backend:
+            feeder = asyncio.create_task(feed_poses(backend, f))
+            await asyncio.sleep(0.2)
+            await backend.perform(RadioAction(ActionKind.ARM))
+            feeder.cancel()
+            assert vehicle.armed and backend.telemetry().state == "armed"
+    finally:
+        await server.close()

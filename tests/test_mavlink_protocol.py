@@ -2,10 +2,13 @@
 
 from __future__ import annotations
 
+import itertools
 import math
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from falconryd.errors import BackendError
 from falconryd.geometry import quat_from_yaw
@@ -167,3 +170,18 @@ def test_signing_key_file(tmp_path) -> None:
 
 def test_signing_timestamp_units() -> None:
     assert signing_timestamp(1420070400.0 + 1.0) == 100_000  # 10 µs ticks since 2015
+
+
+@settings(max_examples=40, deadline=None)
+@given(cuts=st.lists(st.integers(0, 400), max_size=12))
+def test_serial_byte_stream_is_reassembled_across_chunks(cuts: list[int]) -> None:
+    """mavlink+serial: packets split anywhere between reads still decode, none lost."""
+    vehicle = MavCodec(1, 1)
+    msgs = [M.MAVLink_local_position_ned_message(k, 0.1 * k, 0, -1.0, 0, 0, 0) for k in range(6)]
+    stream = b"".join(vehicle.pack(m, 0.0) for m in msgs)
+    proto = MavlinkProtocol(stream=True)
+    edges = sorted({0, len(stream), *(c % (len(stream) + 1) for c in cuts)})
+    for a, b in itertools.pairwise(edges):
+        proto.receive(stream[a:b], 0.0)
+    assert proto.counters["rx_local_position_ned"] == 6
+    assert proto.telemetry.position[1] == pytest.approx(0.5)

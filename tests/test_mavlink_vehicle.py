@@ -13,7 +13,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from falconryd.geometry import quat_from_yaw
+from falconryd.geometry import quat_from_euler
 from falconryd.radio.mavlink_codec import MavCodec, mavlink2
 from falconryd.radio.mavlink_protocol import MavlinkProtocol
 from falconryd.setpoint import ActionKind, RadioAction, Setpoint, SetpointKind
@@ -237,13 +237,16 @@ def test_truncated_packet_is_dropped_and_does_not_poison_the_next() -> None:
 
 
 @pytest.mark.parametrize("message", ["odometry", "vision_position_estimate"])
-def test_pose_reaches_the_estimator_in_the_world_frame(message: str) -> None:
+@pytest.mark.parametrize("rpy", [(0.0, 0.0, 0.7), (0.2, -0.3, 2.5), (-0.4, 0.1, -1.9)])
+def test_pose_reaches_the_estimator_in_the_world_frame(
+    message: str, rpy: tuple[float, float, float]
+) -> None:
     f = Flapper(seed=0)
     seen: list[tuple[np.ndarray, np.ndarray]] = []
     f.external_pose = lambda p, q: seen.append((np.asarray(p), np.asarray(q)))  # type: ignore[method-assign]
     veh = MavlinkVehicle(f)
     proto = MavlinkProtocol(pose_message=message)  # type: ignore[arg-type]
-    p, q = np.array([1.0, 2.0, 3.0]), quat_from_yaw(0.7)
+    p, q = np.array([1.0, 2.0, 3.0]), quat_from_euler(*rpy)
     for d in proto.pose(p, q, 12.5, 0.0):
         veh.receive(d, 0.0)
     assert len(seen) == 1

@@ -75,6 +75,7 @@ class _Pending:
     sent_s: float
     attempts: int
     timeout_s: float
+    params: tuple[float, ...] = ()
 
 
 class MavlinkProtocol:
@@ -159,7 +160,7 @@ class MavlinkProtocol:
             )
 
         k = ("cmd", command)
-        self._pending[k] = _Pending(k, build, now, 1, COMMAND_TIMEOUT_S)
+        self._pending[k] = _Pending(k, build, now, 1, COMMAND_TIMEOUT_S, tuple(p))
         self.counters["commands_sent"] += 1
         return [self._pack(build(0), now)]
 
@@ -418,12 +419,18 @@ class MavlinkProtocol:
             if p is not None:
                 p.attempts = 0  # the vehicle is on it: keep waiting, do not resend soon
             return
-        if self._pending.pop(("cmd", command), None) is None:
+        sent = self._pending.pop(("cmd", command), None)
+        if sent is None:
             self.counters["acks_unexpected"] += 1
             return
         self.results[command] = result
+        # Until the next HEARTBEAT says so itself, an accepted command's effect is known.
         if result == M.MAV_RESULT_ACCEPTED:
-            if command == M.MAV_CMD_DO_SET_MODE and self._want_offboard:
+            if command == M.MAV_CMD_COMPONENT_ARM_DISARM:
+                self.armed = sent.params[0] >= 0.5
+            elif command == M.MAV_CMD_DO_FLIGHTTERMINATION:
+                self.armed = False
+            elif command == M.MAV_CMD_DO_SET_MODE and self._want_offboard:
                 self.mode = "OFFBOARD"
             elif command in _MODE_AFTER:
                 self.mode = _MODE_AFTER[command]
