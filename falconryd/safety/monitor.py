@@ -168,6 +168,13 @@ class SafetyMonitor:
             and float(p[2]) >= float(palm.position[2]) - 0.05
         )
 
+    def _near_keep_out(self, scene: Scene, p: Vec) -> bool:
+        """Within reach of the protective sphere in one reaction time at full speed."""
+        c = scene.chest
+        if c is None:
+            return False
+        return norm(p - c.position) < self.protective_radius(scene, p) + self.v_max * self.horizon
+
     def filter(self, sp: Setpoint | None, scene: Scene, now: float) -> Setpoint | None:
         """A safe version of `sp` (None passes through: the on-board commander flies)."""
         if sp is None or sp.kind in (SetpointKind.HOVER, SetpointKind.STOP):
@@ -197,7 +204,8 @@ class SafetyMonitor:
     def _filter_velocity(self, sp: Setpoint, scene: Scene, p: Vec, now: float) -> Setpoint:
         v = np.array(sp.velocity, dtype=float)
         reasons: list[tuple[str, str, float]] = []
-        corridor = self.in_corridor(scene, p)
+        # The corridor only matters where the keep-out would bite: near the protective sphere.
+        corridor = self.in_corridor(scene, p) and self._near_keep_out(scene, p)
         cap = self.s.corridor_speed_mps if corridor else self.v_max
         v = self._clamp_speed(v, cap, reasons)
         # acceleration: limit the change from the previous command
@@ -272,7 +280,11 @@ class SafetyMonitor:
     def _filter_position(self, sp: Setpoint, scene: Scene, p: Vec, now: float) -> Setpoint:
         reasons: list[tuple[str, str, float]] = []
         target = np.array(sp.position, dtype=float)
-        corridor = self.in_corridor(scene, p) and self.in_corridor(scene, target)
+        corridor = (
+            self.in_corridor(scene, p)
+            and self.in_corridor(scene, target)
+            and self._near_keep_out(scene, p)
+        )
         cap = self.s.corridor_speed_mps if corridor else self.v_max
         # implied speed: the on-board position loop flies at gain × distance
         reach = cap / self.pos_gain

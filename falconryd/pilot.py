@@ -1,0 +1,412 @@
+"""The Pilot: gesture, flight state machine, planner and safety monitor in one sans-IO object.
+
+The daemon (and the lockstep simulation) call it with the scene and `now`:
+
+* `command(name, now)` — operator commands; illegal ones raise `FlightError`;
+* `tick(scene, telemetry, now)` at 10 Hz — returns the discrete `RadioAction`s
+  to perform now (ARM + TAKEOFF on start, LAND, STOP_MOTORS on touchdown,
+  EMERGENCY_STOP ...);
+* `setpoint(scene, now)` at `planner.setpoint_rate_hz` — the planned reference
+  sampled at `now`, through the safety monitor; None while the on-board
+  high-level commander flies (takeoff, land) or the drone sits on the ground
+  or the palm.
+
+Events (`drain_events()`), each a dict with "t" and "kind":
+  {"kind": "state", "state", "prev", "event"},
+  {"kind": "gesture", "gesture", "d", "d_rate", "reason"},
+  {"kind": "safety", "intervention", "reason", "value"}.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+
+from falconryd.config import Config
+from falconryd.fsm.flight import OPERATOR_COMMANDS, Event, FlightError, FlightMachine, FlightState
+from falconryd.fsm.gesture import Gesture, GestureDetector, GestureReading
+from falconryd.geometry import (
+    Vec,
+    horizontal,
+    horizontal_distance,
+    is_finite,
+    norm,
+    quat_normalize,
+    quat_rotate,
+    quat_yaw,
+)
+from falconryd.planner.domains import Domain, Geometry, Mode, PlanInput
+from falconryd.planner.paper import PaperPlanner
+from falconryd.planner.smooth import SmoothPlanner
+from falconryd.radio.base import Telemetry
+from falconryd.safety.monitor import Action, Assessment, SafetyMonitor
+from falconryd.scene import Scene, finite_or_none
+from falconryd.setpoint import ActionKind, RadioAction, Setpoint, SetpointKind
+
+S = FlightState
+# After the takeoff duration, let the on-board commander settle this long (s).
+TAKEOFF_SETTLE_S = 0.5
+# After takeoff, hover this long in STAY before an APPROACH is honoured: the
+# PC-side tracking settles (velocity-mode thrust offset) before nearing a person.
+HOVER_SETTLE_S = 1.5
+# A relaunch from the palm climbs at least this far above it (m).
+RELAUNCH_CLIMB_M = 0.3
+# `stop`: the return leg ends this close (horizontally) to the takeoff point (m),
+# or after this long (s), whichever comes first; then the on-board land.
+RETURN_DONE_M = 0.10
+RETURN_TIMEOUT_S = 30.0
+# Landed on the ground: this close above the landing height and this slow.
+GROUND_HEIGHT_M = 0.05
+GROUND_SPEED_MPS = 0.1
+# A fault must stay cleared this long before the flight resumes (STAY).
+RECOVER_S = 0.5
+# FINAL: aligned when the altitude is within this of the hover point (m).
+ALIGN_HEIGHT_M = 0.08
+
+_AIRBORNE = (S.TAKEOFF, S.STAY, S.APPROACH, S.FINAL, S.LANDING, S.FAILSAFE)
+_PLANNED = (S.STAY, S.APPROACH, S.FINAL)
+
+
+class Pilot:
+    """The interaction core. Pure: no sockets, no clocks."""
+
+    def __init__(self, cfg: Config) -> None:
+        self.cfg = cfg
+        self.fsm = FlightMachine()
+        self.geo = Geometry.from_config(cfg)
+        self.gesture = GestureDetector(cfg.gesture, cfg.safety.user_stale_s)
+        self.planner: SmoothPlanner | PaperPlanner = (
+            PaperPlanner(cfg) if cfg.planner.kind == "paper" else SmoothPlanner(cfg)
+        )
+        self.safety = SafetyMonitor(cfg)
+        self._events: list[dict] = []
+        self._actions: list[RadioAction] = []
+        self._entered = 0.0
+        self._scene: Scene | None = None
+        self._reading: GestureReading | None = None
+        self._assessment: Assessment | None = None
+        self._takeoff_point: Vec | None = None
+        self._return = False  # LANDING: flying back to the takeoff point first
+        self._hl_land_until: float | None = None  # on-board land in progress until then
+        self._failsafe: Action = Action.NONE
+        self._clear_since: float | None = None
+        self._last_fault: str | None = None
+        self._planning = False  # the planner owns the setpoints
+        self._settle_until: float | None = None
+
+    # --- public API --------------------------------------------------------------
+
+    @property
+    def state(self) -> FlightState:
+        return self.fsm.state
+
+    def command(self, name: str, now: float) -> None:
+        """An operator command: start | stop | land | estop | reset."""
+        if name not in OPERATOR_COMMANDS:
+            raise FlightError(name, self.state)
+        self._fire(Event(name), now)
+
+    def tick(self, scene: Scene, telemetry: Telemetry | None, now: float) -> list[RadioAction]:
+        """The 10 Hz tick; returns the discrete actions to perform now."""
+        self._scene = scene
+        reading = self.gesture.update(scene, now)
+        if self._reading is None or reading.gesture is not self._reading.gesture:
+            self._events.append(
+                {
+                    "t": now,
+                    "kind": "gesture",
+                    "gesture": reading.gesture.value,
+                    "d": finite_or_none(reading.d),
+                    "d_rate": finite_or_none(reading.d_rate),
+                    "reason": reading.reason,
+                }
+            )
+        self._reading = reading
+        if self.state in _AIRBORNE:
+            self._check_faults(scene, telemetry, now)
+        self._advance(scene, reading, now)
+        self._plan(scene, reading, now)
+        out, self._actions = self._actions, []
+        return out
+
+    def setpoint(self, scene: Scene, now: float) -> Setpoint | None:
+        """The setpoint to stream now, through the safety monitor (None: don't stream)."""
+        st = self.state
+        if st is S.FAILSAFE and self._failsafe in (Action.HOLD, Action.BRAKE):
+            return self.safety.filter(Setpoint(SetpointKind.HOVER), scene, now)
+        if not self._planning or self._hl_land_until is not None:
+            return None
+        d = scene.drone
+        if d is None or not is_finite(d.position) or d.age_s > self.cfg.safety.drone_stale_brake_s:
+            # Between ticks, a stale drone pose brakes at once; the tick escalates.
+            return self.safety.filter(Setpoint(SetpointKind.HOVER), scene, now)
+        yaw = quat_yaw(d.quaternion) if is_finite(d.quaternion) else None
+        sp = self.planner.setpoint(d.position, now, yaw)
+        return self.safety.filter(sp, scene, now)
+
+    def reference(self) -> tuple[Vec, Vec, Vec] | None:
+        """The planner's (p, v, a) for the log, while it flies."""
+        return self.planner.reference() if self._planning else None
+
+    def drain_events(self) -> list[dict]:
+        """State changes, gesture changes and safety interventions since the last call."""
+        out = self._events + self.safety.drain_events()
+        self._events = []
+        return sorted(out, key=lambda e: e["t"])
+
+    def status(self) -> dict[str, Any]:
+        """JSON-able summary for `falconryd status`."""
+        r = self._reading
+        sc = self._scene
+        return {
+            "state": self.state.value,
+            "gesture": r.gesture.value if r else None,
+            "bend_anticipated": bool(r and r.bend_anticipated),
+            "d": finite_or_none(r.d) if r else None,
+            "r": finite_or_none(sc.drone_chest_distance) if sc else None,
+            "domain": _domain_name(getattr(self.planner, "domain", None)),
+            "planner": self.planner.kind,
+            "failsafe": self._failsafe.name.lower(),
+            "last_fault": self._last_fault,
+            "interventions": self.safety.interventions,
+        }
+
+    # --- state machine ----------------------------------------------------------
+
+    def _fire(self, event: Event, now: float) -> None:
+        tr = self.fsm.handle(event)  # raises FlightError, state unchanged
+        self._entered = now
+        self._events.append(
+            {
+                "t": now,
+                "kind": "state",
+                "state": tr.state.value,
+                "prev": tr.prev.value,
+                "event": tr.event.value,
+            }
+        )
+        self._on_enter(tr.prev, event, tr.state, now)
+
+    def _on_enter(self, prev: FlightState, event: Event, st: FlightState, now: float) -> None:
+        fl = self.cfg.flight
+        drone = self._drone_pos()
+        if st is not S.FAILSAFE:
+            self._failsafe = Action.NONE
+        if st is S.TAKEOFF:
+            self._hl_land_until = None
+            height = fl.takeoff_height_m
+            if prev is S.LANDED_ON_PALM and drone is not None:
+                height = max(height, float(drone[2]) + RELAUNCH_CLIMB_M)
+            elif drone is not None:
+                self._takeoff_point = drone.copy()
+            self._actions += [
+                RadioAction(ActionKind.ARM),
+                RadioAction(ActionKind.TAKEOFF, height_m=height, duration_s=fl.takeoff_duration_s),
+            ]
+            self._planning = False
+        elif st is S.STAY and prev in (S.TAKEOFF, S.FAILSAFE):
+            self._reset_planner(now)
+            self._settle_until = now + HOVER_SETTLE_S
+        elif st is S.LANDED_ON_PALM:
+            self._planning = False
+            self._actions.append(RadioAction(ActionKind.STOP_MOTORS))
+        elif st is S.LANDING:
+            if event is Event.STOP and self._takeoff_point is not None and drone is not None:
+                self._return = True
+                if not self._planning:
+                    self._reset_planner(now)
+            else:
+                self._land_in_place(now)
+        elif st is S.IDLE:
+            self._planning = False
+            self._hl_land_until = None
+            if prev is S.LANDED_ON_PALM or prev is S.LANDING or prev is S.FAILSAFE:
+                self._actions += [RadioAction(ActionKind.STOP_MOTORS)]
+            if prev is not S.ESTOP:
+                self._actions.append(RadioAction(ActionKind.DISARM))
+            self.gesture.reset()
+        elif st is S.ESTOP:
+            self._planning = False
+            self._hl_land_until = None
+            self._actions.append(RadioAction(ActionKind.EMERGENCY_STOP))
+
+    def _reset_planner(self, now: float) -> None:
+        d = self._scene.drone if self._scene else None
+        if d is None or not is_finite(d.position):
+            return
+        v = d.velocity if is_finite(d.velocity) else np.zeros(3)
+        yaw = quat_yaw(d.quaternion) if is_finite(d.quaternion) else 0.0
+        self.planner.reset(d.position, v, now, yaw)
+        self._planning = True
+
+    def _land_in_place(self, now: float, slow: bool = False) -> None:
+        """Hand over to the on-board commander: land where the drone is."""
+        self._return = False
+        self._planning = False
+        ground = float(self._takeoff_point[2]) if self._takeoff_point is not None else 0.0
+        ground = max(ground, self.cfg.safety.fence.min_m[2])
+        drone = self._drone_pos()
+        height = float(drone[2]) - ground if drone is not None else self.cfg.flight.takeoff_height_m
+        fl = self.cfg.flight
+        duration = fl.landing_duration_s
+        if slow:
+            duration = max(duration, max(height, 0.0) / fl.landing_speed_mps)
+        self._actions.append(RadioAction(ActionKind.LAND, height_m=ground, duration_s=duration))
+        self._hl_land_until = now + duration
+
+    # --- each tick ----------------------------------------------------------------
+
+    def _check_faults(self, scene: Scene, telemetry: Telemetry | None, now: float) -> None:
+        a = self.safety.assess(scene, telemetry, now)
+        self._assessment = a
+        if a.action >= Action.HOLD:
+            self._clear_since = None
+            worst = a.worst
+            assert worst is not None
+            if self.state is S.LANDING and self._hl_land_until is not None:
+                return  # already landing on board: that is the safe action
+            if self.state is not S.FAILSAFE or a.action > self._failsafe:
+                self._last_fault = worst.kind
+                self.safety.record_fault(worst, now)
+                self._fire(Event.FAULT, now)
+                self._failsafe = a.action
+                self._planning = False
+                if a.action is Action.LAND:
+                    self._land_in_place(now, slow=True)
+        elif self.state is S.FAILSAFE and self._failsafe is not Action.LAND:
+            if self._clear_since is None:
+                self._clear_since = now
+            elif now - self._clear_since >= RECOVER_S:
+                self._clear_since = None
+                self._fire(Event.RECOVERED, now)
+
+    def _advance(self, scene: Scene, reading: GestureReading, now: float) -> None:
+        st = self.state
+        stay_forced = self._assessment is not None and self._assessment.action >= Action.STAY
+        go = reading.gesture is Gesture.APPROACH and not stay_forced
+        if st is S.TAKEOFF:
+            if now - self._entered >= self.cfg.flight.takeoff_duration_s + TAKEOFF_SETTLE_S:
+                self._fire(Event.AIRBORNE, now)
+        elif st is S.STAY:
+            settling = self._settle_until is not None and now < self._settle_until
+            if go and not settling:
+                self._fire(Event.STRETCH, now)
+        elif st is S.APPROACH:
+            if not go:
+                self._fire(Event.BEND, now)
+            elif self._aligned(scene):
+                self._fire(Event.ALIGNED, now)
+        elif st is S.FINAL:
+            if not go:
+                self._fire(Event.BEND, now)
+            elif self._touchdown(scene):
+                self._fire(Event.TOUCHDOWN, now)
+            elif self._misaligned(scene):
+                self._fire(Event.MISALIGNED, now)
+        elif st in (S.LANDING, S.FAILSAFE):
+            if self._return and st is S.LANDING:
+                p = self._drone_pos()
+                tp = self._takeoff_point
+                if (
+                    p is None
+                    or tp is None
+                    or horizontal_distance(p, tp) < RETURN_DONE_M
+                    or now - self._entered > RETURN_TIMEOUT_S
+                ):
+                    self._land_in_place(now)
+            elif self._hl_land_until is not None and self._on_ground(scene, now):
+                self._fire(Event.LANDED, now)
+
+    def _plan(self, scene: Scene, reading: GestureReading, now: float) -> None:
+        if not self._planning:
+            return
+        d = scene.drone
+        if d is None or not is_finite(d.position, d.velocity):
+            return
+        st = self.state
+        chest = _pos(scene.chest)
+        palm = _pos(scene.palm)
+        facing_v = chest_facing(scene, self.cfg.mocap.chest_forward_axis)
+        if st is S.LANDING and self._return:
+            assert self._takeoff_point is not None
+            goal = np.array([*self._takeoff_point[:2], float(d.position[2])])
+            inp = PlanInput(Mode.GOTO, d.position, d.velocity, chest, palm, facing_v, goal)
+        elif st is S.APPROACH and chest is not None and palm is not None:
+            mode = Mode.BRAKE if reading.bend_anticipated else Mode.APPROACH
+            inp = PlanInput(mode, d.position, d.velocity, chest, palm, facing_v)
+        elif st is S.FINAL and palm is not None:
+            inp = PlanInput(Mode.FINAL, d.position, d.velocity, chest, palm, facing_v)
+        else:
+            inp = PlanInput(Mode.STAY, d.position, d.velocity, chest, palm, facing_v)
+        self.planner.tick(inp, now)
+
+    # --- predicates ---------------------------------------------------------------
+
+    def _drone_pos(self) -> Vec | None:
+        d = self._scene.drone if self._scene else None
+        return d.position.copy() if d is not None and is_finite(d.position) else None
+
+    def _aligned(self, scene: Scene) -> bool:
+        d, palm, chest = scene.drone, scene.palm, scene.chest
+        if d is None or palm is None or chest is None:
+            return False
+        if self.geo.domain(d.position, chest.position, palm.position) is Domain.HOLD:
+            return False
+        hover = self.geo.hover_point(chest.position, palm.position)
+        return (
+            self.geo.aligned(d.position, palm.position)
+            and abs(float(d.position[2]) - float(hover[2])) <= ALIGN_HEIGHT_M
+        )
+
+    def _misaligned(self, scene: Scene) -> bool:
+        d, palm = scene.drone, scene.palm
+        if d is None or palm is None:
+            return True
+        return horizontal_distance(d.position, palm.position) > self.cfg.safety.corridor_radius_m
+
+    def _touchdown(self, scene: Scene) -> bool:
+        """Resting on the palm: just above it, within the corridor, slow relative to it."""
+        d, palm = scene.drone, scene.palm
+        if d is None or palm is None:
+            return False
+        p = self.cfg.planner
+        dz = float(d.position[2]) - float(palm.position[2])
+        rel = norm(d.velocity - palm.velocity)
+        return (
+            dz <= p.touchdown_height_m
+            and horizontal_distance(d.position, palm.position) <= self.cfg.safety.corridor_radius_m
+            and rel <= p.touchdown_speed_mps
+        )
+
+    def _on_ground(self, scene: Scene, now: float) -> bool:
+        assert self._hl_land_until is not None
+        if now >= self._hl_land_until + TAKEOFF_SETTLE_S:
+            return True
+        d = scene.drone
+        if d is None or self._takeoff_point is None:
+            return False
+        return (
+            float(d.position[2]) - float(self._takeoff_point[2]) <= GROUND_HEIGHT_M
+            and d.speed <= GROUND_SPEED_MPS
+        )
+
+
+def _pos(b: Any) -> Vec | None:
+    return b.position if b is not None and is_finite(b.position) else None
+
+
+def chest_facing(scene: Scene, forward_axis: tuple[float, float, float]) -> Vec | None:
+    """Unit horizontal direction the user faces: the chest body's forward axis in the world."""
+    c = scene.chest
+    if c is None or not is_finite(c.quaternion) or norm(c.quaternion) < 1e-6:
+        return None
+    f = quat_rotate(quat_normalize(c.quaternion), np.asarray(forward_axis, dtype=float))
+    f = horizontal(f)
+    n = norm(f)
+    return f / n if n > 1e-6 and math.isfinite(n) else None
+
+
+def _domain_name(d: Domain | None) -> str | None:
+    return d.name.lower() if d is not None else None

@@ -1,0 +1,292 @@
+"""The default planner: a jerk-limited reference, tracked on the PC with feed-forward.
+
+Same domain geometry as the paper (`domains.py`), but instead of a goal
+that jumps every Δt the planner keeps a continuous reference state
+(p_ref, v_ref, a_ref). `ruckig` advances it in fixed steps of the
+setpoint period toward the live target, with hard limits on speed,
+acceleration and jerk; the Weber law v = k'·d/Δt enters as the speed
+limit, re-evaluated on every step from the reference's own distance to the
+palm, so the speed falls smoothly instead of in 10 Hz stairs. The tick
+(10 Hz) only moves the target and the mode; `setpoint(now)` samples.
+
+Output is a VELOCITY setpoint v_ref + k_a·a_ref + K_p·(p_ref − p): the
+Flapper firmware's velocity loop has feed-forward but its position loop
+does not (DESIGN §7), so commanding velocity removes the ≈ 1/Kp lag of
+position setpoints, while the small PC-side K_p term removes drift.
+
+STAY (and an anticipated bend) switch ruckig to its velocity interface with
+target velocity zero: the reference brakes to rest from its current state
+within the jerk limit, and the rest point is then held — no overshoot,
+because the reference never reverses.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from ruckig import (
+    ControlInterface,
+    InputParameter,
+    OutputParameter,
+    Result,
+    Ruckig,
+    RuckigError,
+    Synchronization,
+)
+
+from falconryd.config import Config
+from falconryd.geometry import Vec, norm, wrap_angle
+from falconryd.planner.domains import Domain, Geometry, Mode, PlanInput, chest_yaw, final_target
+from falconryd.setpoint import Setpoint, SetpointKind
+
+# Floor of the per-axis share of a limit (ruckig limits are per axis; the
+# share follows the direction of travel so the 3-D norm stays at the limit).
+_AXIS_FLOOR = 0.08
+_AXIS_FLOOR_ACCEL = 0.5
+# Below this speed and acceleration the reference counts as at rest.
+_REST_V, _REST_A = 1e-3, 1e-2
+# PC-side yaw loop: rate = gain × yaw error, capped (rad/s).
+YAW_GAIN, YAW_RATE_MAX = 2.0, 1.5
+# PC-side integral gain on (p_ref − p) (1/s²) and its bound (m/s): the firmware's
+# velocity loop holds a small steady offset (thrust base, drag); this removes it.
+KI_TRACK, I_MAX_MPS, I_STILL_MPS = 2.0, 0.3, 0.15
+# Adaptive velocity feed-forward gain g in g·v_ref: the firmware's velocity loop
+# reaches only part of a commanded speed against the body drag (its KFF does not
+# cancel it all; ~75 % in the simulator), which would show as a steady lag. The
+# along-track tracking error adapts g while the reference moves; because the
+# correction scales with v_ref it vanishes as the reference stops, so it cannot
+# cause the overshoot a position integrator would. Rate (1/(m·s)) and bounds.
+FF_ADAPT_RATE, FF_GAIN_MIN, FF_GAIN_MAX, FF_MOVING_MPS = 4.0, 0.8, 1.8, 0.1
+# Inside r_v the speed limit is at most this times the far-domain speed.
+WEBER_CAP_FACTOR = 1.0
+# More than this many missed steps at once (a stalled loop): jump, do not replay.
+_MAX_CATCHUP_STEPS = 50
+
+
+class SmoothPlanner:
+    """ruckig reference re-planned toward the live target; velocity feed-forward output."""
+
+    kind = "smooth"
+
+    def __init__(self, cfg: Config) -> None:
+        p = cfg.planner
+        self.geo = Geometry.from_config(cfg)
+        self.step_s = 1.0 / p.setpoint_rate_hz
+        self.a_max = p.a_max_mps2
+        self.j_max = p.j_max_mps3
+        self.kp = p.kp_track
+        self.ka = p.k_accel_ff
+        self.descent_speed = p.descent_speed_mps
+        self.final_lateral = 0.5 * cfg.safety.corridor_speed_mps
+        self._otg = Ruckig(3, self.step_s)
+        self._inp = InputParameter(3)
+        self._out = OutputParameter(3)
+        self.p: Vec | None = None
+        self.v = np.zeros(3)
+        self.a = np.zeros(3)
+        self.t = 0.0
+        self.yaw = 0.0
+        self.mode: Mode | None = None
+        self.domain: Domain | None = None
+        self._target = np.zeros(3)
+        self._limit = 0.0  # speed limit (m/s); re-evaluated per step in the Weber domains
+        self._weber = False
+        self._cap = WEBER_CAP_FACTOR * self.geo.far_speed  # speed cap inside r_v
+        self._lateral = False  # FINAL: separate limits on the horizontal and the descent
+        self._around = False
+        self._i = np.zeros(3)  # integral of the tracking error, as a velocity (m/s)
+        self._t_sp: float | None = None
+        self.ff_gain = 1.0  # adapted velocity feed-forward gain (a property of the vehicle)
+        self.errors = 0  # ruckig calculation failures (the reference then holds its state)
+
+    # --- lifecycle -----------------------------------------------------------
+
+    def reset(self, p: Vec, v: Vec, now: float, yaw: float = 0.0) -> None:
+        """Start the reference at the drone's state (after takeoff, after a failsafe)."""
+        self.p = np.array(p, dtype=float)
+        self.v = np.where(np.isfinite(v), np.asarray(v, dtype=float), 0.0)
+        self.a = np.zeros(3)
+        self.t = now
+        self.yaw = yaw
+        self.mode = None
+        self._i = np.zeros(3)
+        self._t_sp = None
+        self._target = self.p.copy()
+        self._limit = 0.0
+        self._otg.reset()
+
+    # --- the 10 Hz tick: move the target -----------------------------------
+
+    def tick(self, inp: PlanInput, now: float) -> None:
+        """Update mode, target and limits from this tick's scene."""
+        if self.p is None:
+            self.reset(inp.drone, inp.drone_vel, now)
+        assert self.p is not None
+        self.advance(now)
+        self.mode = inp.mode
+        self.yaw = chest_yaw(inp.drone, inp.chest, self.yaw)
+        self._weber = self._lateral = False
+        self.domain = None
+        if inp.mode is Mode.GOTO:
+            assert inp.goal is not None
+            self._target, self._limit = np.asarray(inp.goal, dtype=float), self.geo.far_speed
+        elif inp.mode is Mode.FINAL:
+            assert inp.palm is not None
+            self._target, self._limit = final_target(inp.palm), self.final_lateral
+            self._lateral = True
+        elif inp.mode is Mode.APPROACH:
+            assert inp.chest is not None and inp.palm is not None
+            # Plan from where the reference is, so the geometry sees the commanded path.
+            aim = self.geo.aim(self.p, inp.chest, inp.palm, inp.facing, self._around)
+            self._around = aim.domain is Domain.AROUND
+            self.domain = aim.domain
+            if aim.domain is Domain.HOLD:
+                self.mode = Mode.BRAKE  # domain 4: come to rest and wait
+            else:
+                self._target = aim.target
+                self._limit = aim.speed_limit
+                # Weber speed law tracks the reference's own distance on every step.
+                self._weber = aim.domain in (Domain.WEBER, Domain.CIRCLE)
+
+    # --- sampling -------------------------------------------------------------
+
+    def advance(self, now: float) -> None:
+        """Step the reference forward to `now` in fixed steps of the setpoint period."""
+        if self.p is None:
+            return
+        n = math.floor((now - self.t) / self.step_s + 1e-9)
+        if n <= 0:
+            return
+        if n > _MAX_CATCHUP_STEPS:
+            self.t = now - _MAX_CATCHUP_STEPS * self.step_s
+            n = _MAX_CATCHUP_STEPS
+        for _ in range(n):
+            self._step()
+            self.t += self.step_s
+
+    def _step(self) -> None:
+        assert self.p is not None
+        inp = self._inp
+        inp.current_position = self.p.tolist()
+        inp.current_velocity = self.v.tolist()
+        inp.current_acceleration = self.a.tolist()
+        if self.mode in (None, Mode.STAY, Mode.BRAKE):
+            if norm(self.v) < _REST_V and norm(self.a) < _REST_A:
+                self.v[:] = 0.0
+                self.a[:] = 0.0
+                return
+            inp.control_interface = ControlInterface.Velocity
+            inp.target_velocity = [0.0, 0.0, 0.0]
+            inp.target_acceleration = [0.0, 0.0, 0.0]
+            share = _shares(self.v)
+            inp.max_velocity = [max(self.geo.v_max, abs(x) + 1e-3) for x in self.v]
+            inp.max_acceleration = (self.a_max * share).tolist()
+            inp.max_jerk = (self.j_max * share).tolist()
+        else:
+            delta = self._target - self.p
+            limit = self._limit
+            if self._weber:
+                # Inside r_v the Weber law is a limit that never exceeds the speed the
+                # drone arrived with (§IV-A: slow down near a person, never speed up).
+                limit = min(self.geo.weber_speed(norm(delta)), self._cap)
+            limit = max(min(limit, self.geo.v_max), 0.0)
+            inp.control_interface = ControlInterface.Position
+            inp.target_position = self._target.tolist()
+            inp.target_velocity = [0.0, 0.0, 0.0]
+            inp.target_acceleration = [0.0, 0.0, 0.0]
+            if self._lateral:
+                vmax = np.array([limit, limit, self.descent_speed])
+                share = np.ones(3)
+            else:
+                vmax = limit * _shares(delta)
+                # Acceleration and jerk shares are floored higher than speed: an axis whose
+                # speed is above its (small) share must still brake briskly, or it overshoots.
+                share = _shares(delta, _AXIS_FLOOR_ACCEL)
+            # ruckig brakes a velocity above its limit itself, within a and j.
+            inp.max_velocity = np.maximum(vmax, 1e-4).tolist()
+            inp.max_acceleration = (self.a_max * share).tolist()
+            inp.max_jerk = (self.j_max * share).tolist()
+        res = self._update(inp)
+        if res not in (Result.Working, Result.Finished):
+            self.errors += 1
+            self._fallback_step()
+            return
+        out = self._out
+        p, v, a = (
+            np.array(x, dtype=float)
+            for x in (out.new_position, out.new_velocity, out.new_acceleration)
+        )
+        if not (np.all(np.isfinite(p)) and np.all(np.isfinite(v)) and np.all(np.isfinite(a))):
+            self.errors += 1
+            return
+        self.p, self.v, self.a = p, v, a
+
+    def _update(self, inp: InputParameter) -> Result:
+        """One ruckig step; if time synchronisation fails, retry per axis unsynchronised."""
+        for sync in (Synchronization.Time, Synchronization.No):
+            inp.synchronization = sync
+            try:
+                return self._otg.update(inp, self._out)
+            except RuckigError:
+                self._otg.reset()
+        return Result.Error
+
+    def _fallback_step(self) -> None:
+        """ruckig gave up (rare numerical corner): brake at a_max, no jerk limit, this step."""
+        assert self.p is not None
+        dt = self.step_s
+        s = norm(self.v)
+        dv = min(s, self.a_max * dt)
+        v = self.v - (self.v / s) * dv if s > 0 else self.v
+        self.p = self.p + 0.5 * (self.v + v) * dt
+        self.a = (v - self.v) / dt
+        self.v = v
+
+    def setpoint(self, drone: Vec, now: float, drone_yaw: float | None = None) -> Setpoint | None:
+        """The reference at `now`, as a velocity command with feed-forward and position trim."""
+        if self.p is None:
+            return None
+        self.advance(now)
+        err = self.p - drone
+        if self._t_sp is not None and 0.0 < now - self._t_sp <= 0.2:
+            dt = now - self._t_sp
+            speed = norm(self.v)
+            if speed > FF_MOVING_MPS:
+                along = float(np.dot(err, self.v)) / speed
+                g = self.ff_gain + FF_ADAPT_RATE * along * dt
+                self.ff_gain = min(max(g, FF_GAIN_MIN), FF_GAIN_MAX)
+            # Conditional integration: only on axes where the reference is nearly still,
+            # so a transient lag while moving does not wind the integrator up.
+            still = np.abs(self.v) < I_STILL_MPS
+            di = np.where(still, KI_TRACK * err * dt, 0.0)
+            self._i = np.clip(self._i + di, -I_MAX_MPS, I_MAX_MPS)
+        self._t_sp = now
+        v_cmd = self.ff_gain * self.v + self.ka * self.a + self.kp * err + self._i
+        rate = 0.0
+        if drone_yaw is not None and math.isfinite(drone_yaw):
+            rate = max(
+                -YAW_RATE_MAX, min(YAW_RATE_MAX, YAW_GAIN * wrap_angle(self.yaw - drone_yaw))
+            )
+        return Setpoint(
+            SetpointKind.VELOCITY,
+            position=self.p.copy(),
+            velocity=v_cmd,
+            acceleration=self.a.copy(),
+            yaw_rad=self.yaw,
+            yaw_rate_rps=rate,
+        )
+
+    def reference(self) -> tuple[Vec, Vec, Vec] | None:
+        """(p_ref, v_ref, a_ref) now."""
+        if self.p is None:
+            return None
+        return self.p.copy(), self.v.copy(), self.a.copy()
+
+
+def _shares(direction: Vec, floor: float = _AXIS_FLOOR) -> Vec:
+    """Per-axis shares |u_i| of a unit direction, floored, so a straight move keeps the norm."""
+    n = norm(direction)
+    if n < 1e-9 or not math.isfinite(n):
+        return np.ones(3)
+    return np.maximum(np.abs(direction) / n, floor)

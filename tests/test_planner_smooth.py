@@ -1,0 +1,303 @@
+"""Smooth planner: limits, braking without overshoot, domains, closed loop on the Flapper."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from falconryd.config import Config, replace
+from falconryd.geometry import horizontal_distance, norm, yaw_towards
+from falconryd.pilot import Pilot
+from falconryd.planner.domains import Domain, Geometry, Mode, PlanInput, facing_cos
+from falconryd.planner.paper import PaperPlanner
+from falconryd.planner.smooth import SmoothPlanner
+from falconryd.radio.base import Telemetry
+from falconryd.scene import BodyState, Scene
+from falconryd.setpoint import ActionKind, SetpointKind
+from falconryd.sim.flapper import Flapper
+
+CFG = Config()
+P = CFG.planner
+CHEST = np.array([0.0, 0.0, 1.3])
+PALM = np.array([0.6, 0.0, 1.05])
+FACING = np.array([1.0, 0.0, 0.0])
+DT = 1.0 / P.setpoint_rate_hz
+
+
+def at(r: float, bearing_deg: float, z: float = 1.3) -> np.ndarray:
+    b = math.radians(bearing_deg)
+    return np.array([r * math.cos(b), r * math.sin(b), z])
+
+
+def run_ref(pl: SmoothPlanner, mode=Mode.APPROACH, palm=PALM, t0=0.0, seconds=10.0, facing=FACING):
+    """Drive the planner with the drone on its reference (perfect tracking); sample at 50 Hz."""
+    out = []
+    n = int(seconds / DT)
+    for k in range(n):
+        t = t0 + k * DT
+        if k % 5 == 0:
+            pl.tick(PlanInput(mode, pl.p.copy(), pl.v.copy(), CHEST, palm, facing), t)
+        sp = pl.setpoint(pl.p.copy(), t)
+        out.append((t, pl.p.copy(), pl.v.copy(), pl.a.copy(), sp, pl.domain))
+    return out
+
+
+def planner_at(p, v=(0.0, 0.0, 0.0), cfg=CFG) -> SmoothPlanner:
+    pl = SmoothPlanner(cfg)
+    pl.reset(np.asarray(p, float), np.asarray(v, float), 0.0)
+    return pl
+
+
+def test_limits_hold_in_every_domain():
+    pl = planner_at(at(2.6, 15, z=1.1))
+    rows = run_ref(pl, seconds=12.0)
+    seen = set()
+    for _, _, v, a, _, dom in rows:
+        seen.add(dom)
+        assert norm(v) <= P.v_max_mps + 1e-6
+        assert norm(a) <= P.a_max_mps2 * 1.05
+        if dom is Domain.FAR:
+            assert norm(v) <= P.far_speed_mps + 1e-3
+    assert {Domain.FAR, Domain.WEBER} <= seen
+    # it ends at rest over the palm
+    assert norm(rows[-1][1] - Geometry.from_config(CFG).hover_point(CHEST, PALM)) < 0.01
+    assert norm(rows[-1][2]) < 0.01
+
+
+def test_weber_domain_speed_never_exceeds_the_law():
+    g = Geometry.from_config(CFG)
+    pl = planner_at(at(1.2, 5))
+    hover = g.hover_point(CHEST, PALM)
+    for _, p, v, _, _, dom in run_ref(pl, seconds=6.0):
+        d = norm(hover - p)
+        # near the palm the law (v = 5·d) would brake harder than a_max allows: a limit, not a path
+        if dom is Domain.WEBER and d > 0.2:
+            assert norm(v) <= g.weber_speed(d) + 0.02
+
+
+def test_reference_is_continuous_when_the_target_jumps():
+    pl = planner_at(at(1.1, 0))
+    rows = run_ref(pl, seconds=1.0)
+    rows += run_ref(pl, palm=np.array([0.0, 0.6, 1.05]), t0=1.0, seconds=2.0)  # user turns
+    v = np.array([r[2] for r in rows])
+    assert np.max(np.linalg.norm(np.diff(v, axis=0), axis=1)) <= P.a_max_mps2 * DT * 1.05
+
+
+@pytest.mark.parametrize("mode", [Mode.STAY, Mode.BRAKE])
+def test_stay_brakes_to_rest_without_reversing(mode):
+    v0 = np.array([-0.5, 0.0, 0.0])
+    pl = planner_at(at(1.5, 0), v0)
+    rows = run_ref(pl, mode=mode, seconds=3.0)
+    x = np.array([r[1][0] for r in rows])
+    assert all(np.dot(r[2], v0) >= -1e-9 for r in rows)  # never moves back
+    assert np.all(np.diff(x) <= 1e-12)
+    assert norm(rows[-1][2]) == 0.0 and norm(rows[-1][3]) == 0.0
+    # stops within the jerk-limited braking distance of 0.5 m/s
+    assert 1.5 - x[-1] < 0.5**2 / (2 * P.a_max_mps2) + 0.5 * 0.5 / P.j_max_mps3 + 0.05
+
+
+def test_hold_domain_comes_to_rest_and_waits():
+    pl = planner_at(at(1.0, 0), (-0.3, 0.0, 0.0))
+    rows = run_ref(pl, palm=np.array([0.15, 0.0, 1.1]), seconds=3.0)
+    assert rows[-1][5] is Domain.HOLD and norm(rows[-1][2]) < 1e-6
+
+
+def test_circle_keeps_its_radius_and_turns_toward_the_palm():
+    pl = planner_at(at(P.r_s_m + 0.35, 70))  # inside r_p = 0.65, off to the side
+    rows = run_ref(pl, seconds=6.0)
+    circle = [r for r in rows if r[5] is Domain.CIRCLE]
+    assert len(circle) > 20
+    for _, p, _, _, _, _ in circle[10:]:
+        assert horizontal_distance(p, CHEST) == pytest.approx(CFG.user.arm_length_m, abs=0.06)
+    # no radial velocity toward the chest while on the circle (before the hand-over to the palm)
+    for _, p, v, _, _, _ in (r for r in circle if math.degrees(math.atan2(r[1][1], r[1][0])) > 5):
+        inward = -np.dot(v[:2], (p - CHEST)[:2]) / horizontal_distance(p, CHEST)
+        assert inward <= 0.05
+    b = [math.degrees(math.atan2(r[1][1], r[1][0])) for r in circle]
+    assert b[-1] < b[0]
+
+
+def test_output_is_velocity_feed_forward_plus_position_trim():
+    pl = planner_at(at(2.0, 0))
+    pl.tick(PlanInput(Mode.APPROACH, pl.p, pl.v, CHEST, PALM, FACING), 0.0)
+    pl.advance(0.4)
+    p_ref, v_ref, a_ref = pl.reference()
+    drone = p_ref + np.array([0.05, -0.02, 0.01])
+    sp = pl.setpoint(drone, 0.4)
+    assert sp.kind is SetpointKind.VELOCITY
+    want = v_ref + P.k_accel_ff * a_ref + P.kp_track * (p_ref - drone)
+    assert sp.velocity == pytest.approx(want)
+    assert sp.yaw_rad == pytest.approx(yaw_towards(drone, CHEST), abs=0.05)
+
+
+def test_yaw_rate_turns_toward_the_chest():
+    pl = planner_at(at(2.0, 90))
+    pl.tick(PlanInput(Mode.STAY, at(2.0, 90), np.zeros(3), CHEST, PALM, FACING), 0.0)
+    sp = pl.setpoint(at(2.0, 90), 0.02, drone_yaw=0.0)  # facing +x; chest is at −y
+    assert sp.yaw_rad == pytest.approx(-math.pi / 2) and sp.yaw_rate_rps < 0
+
+
+def test_altitude_stays_inside_the_band():
+    lo, hi = Geometry.from_config(CFG).band(CHEST)
+    pl = planner_at(at(2.5, 10, z=lo))
+    for _, p, _, _, _, _ in run_ref(pl, palm=np.array([0.6, 0.0, 0.6]), seconds=10.0):
+        assert lo - 1e-6 <= p[2] <= hi + 1e-6
+
+
+def first_order(kind: str, start, seconds=25.0, palm=PALM, facing=FACING):
+    """Either planner on a drone with a first-order velocity lag (the firmware's loops, roughly)."""
+    cfg = replace(CFG, **{"planner.kind": kind})
+    pl = SmoothPlanner(cfg) if kind == "smooth" else PaperPlanner(cfg)
+    p, v = np.asarray(start, float), np.zeros(3)
+    pl.reset(p, v, 0.0)
+    path = []
+    for k in range(int(seconds / DT)):
+        t = k * DT
+        if k % 5 == 0:
+            pl.tick(PlanInput(Mode.APPROACH, p, v, CHEST, palm, facing), t)
+        sp = pl.setpoint(p, t)
+        vc = sp.velocity if sp.kind is SetpointKind.VELOCITY else 1.0 * (sp.position - p)
+        v = v + (vc - v) * DT / 0.15
+        p = p + v * DT
+        path.append(p.copy())
+    return path
+
+
+@pytest.mark.parametrize("kind", ["smooth", "paper"])
+@pytest.mark.parametrize("bearing", [150, 180, -165])
+def test_never_approaches_from_behind(kind, bearing):
+    path = first_order(kind, at(2.2, bearing), seconds=40.0)
+    for p in path:
+        if facing_cos(p, CHEST, FACING) < -0.05:
+            assert horizontal_distance(p, CHEST) > P.r_v_m
+    # and it does get round to the front, over the palm
+    assert facing_cos(path[-1], CHEST, FACING) > 0.5
+    assert horizontal_distance(path[-1], PALM) < 0.1
+
+
+# --- closed loop on the simulated Flapper firmware ----------------------------------------------
+
+
+def body(p, v=(0.0, 0.0, 0.0), q=(0.0, 0.0, 0.0, 1.0)) -> BodyState:
+    return BodyState(np.asarray(p, float), np.asarray(v, float), np.asarray(q, float), 0.0, True)
+
+
+def fly(kind: str, palm_fn, seconds: float, seed: int = 1):
+    """The Pilot on `Flapper` in lockstep: 500 Hz physics, 100 Hz mocap, 50 Hz setpoints."""
+    cfg = replace(CFG, **{"planner.kind": kind})
+    pilot = Pilot(cfg)
+    fl = Flapper(seed=seed, position=(2.5, 0.3, 0.0), yaw=math.pi)
+    for name, val in (("posCtlPid.xKp", 1.0), ("posCtlPid.yKp", 1.0)):
+        fl.set_param(name, val)
+    for name, val in (("posCtlPid.xKd", 0.1), ("posCtlPid.yKd", 0.1)):
+        fl.set_param(name, val)
+    held = {"palm": palm_fn(0.0)}
+    fl.set_support(
+        lambda x, y: (
+            float(held["palm"][2])
+            if math.hypot(x - held["palm"][0], y - held["palm"][1]) < 0.08
+            else 0.0
+        )
+    )
+    tel = Telemetry(connected=True, last_rx_s=0.0)
+    rows, prev, dt = [], held["palm"], 0.002
+    for k in range(int(seconds / dt)):
+        t = k * dt
+        fl.step_to(t)
+        palm = palm_fn(t)
+        held["palm"] = palm
+        scene = Scene(
+            t,
+            body(CHEST),
+            body(palm, (palm - prev) / dt),
+            body(fl.position, fl.velocity, fl.quaternion),
+        )
+        prev = palm
+        tel.last_rx_s = t
+        if k % 5 == 0:
+            fl.external_pose(fl.position, fl.quaternion)
+        if k == 100:
+            pilot.command("start", t)
+        if k % 50 == 0:
+            for a in pilot.tick(scene, tel, t):
+                if a.kind is ActionKind.ARM:
+                    fl.arm(True)
+                elif a.kind is ActionKind.TAKEOFF:
+                    fl.hl_takeoff(a.height_m, a.duration_s)
+                elif a.kind is ActionKind.STOP_MOTORS:
+                    fl.setpoint_stop()
+        if k % 10 == 0:
+            sp = pilot.setpoint(scene, t)
+            if sp is not None and sp.kind is SetpointKind.VELOCITY:
+                fl.setpoint_velocity_world(*sp.velocity, math.degrees(sp.yaw_rate_rps))
+            elif sp is not None and sp.kind is SetpointKind.POSITION:
+                fl.setpoint_position(*sp.position, math.degrees(sp.yaw_rad))
+            ref = pilot.reference()
+            rows.append(
+                (
+                    t,
+                    pilot.state.value,
+                    fl.position,
+                    fl.velocity,
+                    None if ref is None else ref[0],
+                    palm,
+                )
+            )
+    return rows, pilot
+
+
+def lag_and_rmse(rows):
+    app = [r for r in rows if r[1] == "approach" and r[4] is not None]
+    t = np.array([r[0] for r in app])
+    p = np.array([r[2] for r in app])
+    ref = np.array([r[4] for r in app])
+    rmse = float(np.sqrt(np.mean(np.sum((p - ref) ** 2, axis=1))))
+    errs = []
+    for tau in np.arange(0.0, 2.0001, 0.02):
+        shifted = np.array([np.interp(t - tau, t, ref[:, i]) for i in range(3)]).T
+        m = t - tau >= t[0]
+        errs.append((float(np.mean(np.sum((p[m] - shifted[m]) ** 2, axis=1))), float(tau)))
+    return min(errs)[1], rmse
+
+
+@pytest.fixture(scope="module")
+def flights():
+    palm = lambda t: PALM  # noqa: E731
+    return {kind: fly(kind, palm, 24.0) for kind in ("smooth", "paper")}
+
+
+def test_closed_loop_smooth_beats_the_paper(flights):
+    (rows_s, pilot_s), (rows_p, _) = flights["smooth"], flights["paper"]
+    lag_s, rmse_s = lag_and_rmse(rows_s)
+    lag_p, rmse_p = lag_and_rmse(rows_p)
+    assert lag_s <= 0.2 and rmse_s <= 0.05
+    assert lag_p >= 0.5 and lag_s < lag_p and rmse_s < rmse_p
+    assert pilot_s.planner.errors == 0
+
+
+@pytest.mark.parametrize("kind", ["smooth", "paper"])
+def test_closed_loop_lands_on_the_palm(flights, kind):
+    rows, _ = flights[kind]
+    landed = [r for r in rows if r[1] == "landed_on_palm"]
+    assert landed, f"{kind} did not land"
+    err = horizontal_distance(landed[0][2], landed[0][5])
+    assert err <= (0.03 if kind == "smooth" else 0.05)
+    assert min(norm(r[2] - CHEST) for r in rows) > CFG.safety.keep_out_radius_m
+
+
+def test_closed_loop_stay_has_no_overshoot():
+    def bend(t):  # mid-approach the arm bends over 0.5 s
+        s = min(max((t - 7.0) / 0.5, 0.0), 1.0)
+        return PALM + s * np.array([-0.45, 0.0, 0.15])
+
+    rows, _ = fly("smooth", bend, 11.0)
+    i = next(
+        k for k in range(1, len(rows)) if rows[k - 1][1] == "approach" and rows[k][1] == "stay"
+    )
+    p0, v0 = rows[i][2], rows[i][3]
+    assert norm(v0) > 0.05  # it was still moving when STAY came
+    u = v0 / norm(v0)
+    x = [float(np.dot(r[2] - p0, u)) for r in rows[i:]]
+    assert max(x) - x[-1] <= 0.02
