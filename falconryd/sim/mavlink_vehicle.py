@@ -270,9 +270,10 @@ class MavlinkVehicle:
         if self._armed and not self.armed:  # the Flapper's supervisor stopped it (estop, lock)
             self._armed = False
         if not self.armed:
-            if self.mode in (MODE_TAKEOFF, MODE_LAND, MODE_OFFBOARD, MODE_LOITER):
+            # PX4 may sit in OFFBOARD or hold while disarmed (and take off once armed);
+            # a takeoff or landing ends with the motors.
+            if self.mode in (MODE_TAKEOFF, MODE_LAND):
                 self._set_mode(MODE_READY, now, "disarmed")
-            self._target = None
             return
         if self.mode == MODE_TAKEOFF and now >= self._phase_end:
             self._enter_hold(now, "takeoff done", streamed=False)
