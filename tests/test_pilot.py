@@ -1,0 +1,268 @@
+"""The Pilot: commands, the flight from takeoff to the palm and back, faults, status and events."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from falconryd.config import Config, replace
+from falconryd.fsm.flight import FlightError, FlightState
+from falconryd.pilot import HOVER_SETTLE_S, TAKEOFF_SETTLE_S, Pilot
+from falconryd.radio.base import Telemetry
+from falconryd.scene import BodyState, Scene
+from falconryd.setpoint import ActionKind, SetpointKind
+
+S = FlightState
+CFG = Config()
+CHEST = np.array([0.0, 0.0, 1.3])
+STRETCHED = np.array([0.6, 0.0, 1.05])
+BENT = np.array([0.15, 0.0, 1.2])
+GROUND = np.array([2.0, 0.2, 0.0])
+AIR = np.array([2.0, 0.2, 1.0])
+
+
+def body(p, v=(0.0, 0.0, 0.0), age=0.01, trusted=True) -> BodyState:
+    return BodyState(
+        np.asarray(p, float), np.asarray(v, float), np.array([0, 0, 0, 1.0]), age, trusted
+    )
+
+
+def scene(t, drone=AIR, palm=STRETCHED, drone_age=0.01, palm_ok=True, drone_v=(0, 0, 0)):
+    d = None if drone is None else body(drone, drone_v, drone_age)
+    return Scene(t, body(CHEST), body(palm, trusted=palm_ok), d)
+
+
+def tel(t) -> Telemetry:
+    return Telemetry(connected=True, last_rx_s=t)
+
+
+def kinds(actions) -> list[ActionKind]:
+    return [a.kind for a in actions]
+
+
+class Run:
+    """A Pilot ticked on a 10 Hz clock, with scenes supplied by the test."""
+
+    def __init__(self, cfg: Config = CFG) -> None:
+        self.p = Pilot(cfg)
+        self.t = 0.0
+
+    def tick(self, **kw):
+        self.t = round(self.t + 0.1, 6)
+        return self.p.tick(scene(self.t, **kw), tel(self.t), self.t)
+
+    def until(self, state: FlightState, limit: float = 20.0, **kw) -> list:
+        acts = []
+        end = self.t + limit
+        while self.p.state is not state:
+            assert self.t < end, f"stuck in {self.p.state.value}"
+            acts += self.tick(**kw)
+        return acts
+
+    def airborne(self, palm=BENT):
+        self.tick(drone=GROUND, palm=palm)
+        self.p.command("start", self.t)
+        acts = self.tick(drone=GROUND, palm=palm)
+        assert kinds(acts) == [ActionKind.ARM, ActionKind.TAKEOFF]
+        self.until(S.STAY, drone=AIR, palm=palm)
+
+
+def test_start_arms_and_takes_off_then_stays():
+    r = Run()
+    r.tick(drone=GROUND)
+    r.p.command("start", r.t)
+    acts = r.tick(drone=GROUND)
+    assert kinds(acts) == [ActionKind.ARM, ActionKind.TAKEOFF]
+    assert acts[1].height_m == CFG.flight.takeoff_height_m
+    assert acts[1].duration_s == CFG.flight.takeoff_duration_s
+    assert r.p.state is S.TAKEOFF and r.p.setpoint(scene(r.t), r.t) is None
+    r.until(S.STAY, drone=AIR, palm=BENT)
+    assert r.t >= CFG.flight.takeoff_duration_s + TAKEOFF_SETTLE_S
+    sp = r.p.setpoint(scene(r.t, palm=BENT), r.t)
+    assert sp is not None and sp.kind is SetpointKind.VELOCITY
+
+
+@pytest.mark.parametrize(
+    ("state", "name"),
+    [(S.IDLE, "stop"), (S.IDLE, "land"), (S.IDLE, "reset"), (S.STAY, "start"), (S.STAY, "reset")],
+)
+def test_illegal_command_names_event_and_state_and_changes_nothing(state, name):
+    r = Run()
+    if state is S.STAY:
+        r.airborne()
+    with pytest.raises(FlightError, match=f"'{name}' is not allowed in state '{state.value}'"):
+        r.p.command(name, r.t)
+    assert r.p.state is state
+
+
+def test_unknown_command_is_refused():
+    with pytest.raises(FlightError, match="'jump'"):
+        Pilot(CFG).command("jump", 0.0)
+
+
+def test_gesture_drives_stay_and_approach_after_the_hover_settles():
+    r = Run()
+    r.airborne()
+    t_stay = r.t
+    r.until(S.APPROACH, palm=STRETCHED)
+    assert r.t >= t_stay + HOVER_SETTLE_S - 0.1
+    r.until(S.STAY, palm=BENT)
+    r.until(S.APPROACH, palm=STRETCHED)
+    # an unseen palm means STAY at once
+    r.tick(palm=STRETCHED, palm_ok=False)
+    assert r.p.state is S.STAY
+
+
+def test_approach_final_touchdown_then_relaunch_from_the_palm():
+    r = Run()
+    r.airborne()
+    r.until(S.APPROACH, palm=STRETCHED)
+    hover = STRETCHED + np.array([0.0, 0.0, 0.25])
+    r.until(S.FINAL, drone=hover + np.array([0.02, 0.0, 0.0]))
+    sp = r.p.setpoint(scene(r.t, drone=hover), r.t)
+    assert sp.kind is SetpointKind.VELOCITY
+    acts = r.until(S.LANDED_ON_PALM, drone=STRETCHED + np.array([0.01, 0.0, 0.01]))
+    assert ActionKind.STOP_MOTORS in kinds(acts)
+    assert r.p.setpoint(scene(r.t, drone=STRETCHED), r.t) is None
+    r.tick(drone=STRETCHED, palm=BENT)  # gestures don't relaunch
+    assert r.p.state is S.LANDED_ON_PALM
+    r.p.command("start", r.t)
+    acts = r.tick(drone=STRETCHED)
+    assert kinds(acts) == [ActionKind.ARM, ActionKind.TAKEOFF]
+    assert acts[1].height_m >= STRETCHED[2] + 0.3
+
+
+def test_final_aborts_on_a_bend_or_when_the_palm_moves_away():
+    r = Run()
+    r.airborne()
+    r.until(S.APPROACH, palm=STRETCHED)
+    hover = STRETCHED + np.array([0.0, 0.0, 0.25])
+    r.until(S.FINAL, drone=hover)
+    r.tick(drone=hover, palm=STRETCHED + np.array([0.0, 0.3, 0.0]))
+    assert r.p.state is S.APPROACH
+    r.until(S.FINAL, drone=hover)
+    r.until(S.STAY, drone=hover, palm=BENT)
+
+
+def test_palm_landing_then_stop_disarms():
+    r = Run()
+    r.airborne()
+    r.until(S.APPROACH, palm=STRETCHED)
+    r.until(S.FINAL, drone=STRETCHED + np.array([0.0, 0.0, 0.25]))
+    r.until(S.LANDED_ON_PALM, drone=STRETCHED)
+    r.p.command("stop", r.t)
+    acts = r.tick(drone=STRETCHED)
+    assert r.p.state is S.IDLE and ActionKind.DISARM in kinds(acts)
+
+
+def test_land_hands_over_to_the_onboard_commander_in_place():
+    r = Run()
+    r.airborne()
+    r.p.command("land", r.t)
+    acts = r.tick(palm=BENT)
+    assert kinds(acts) == [ActionKind.LAND] and acts[0].height_m == 0.0
+    assert r.p.setpoint(scene(r.t), r.t) is None  # the high-level commander flies
+    acts = r.until(S.IDLE, drone=GROUND, palm=BENT)
+    assert kinds(acts) == [ActionKind.STOP_MOTORS, ActionKind.DISARM]
+
+
+def test_stop_flies_back_to_the_takeoff_point_then_lands():
+    r = Run()
+    r.airborne()
+    away = AIR + np.array([-1.0, 0.5, 0.0])
+    r.tick(drone=away, palm=BENT)
+    r.p.command("stop", r.t)
+    acts = r.tick(drone=away, palm=BENT)
+    assert r.p.state is S.LANDING and acts == []
+    sp = r.p.setpoint(scene(r.t, drone=away, palm=BENT), r.t + 0.5)
+    r.p.tick(scene(r.t + 0.5, drone=away, palm=BENT), tel(r.t + 0.5), r.t + 0.5)
+    sp = r.p.setpoint(scene(r.t + 1.0, drone=away, palm=BENT), r.t + 1.0)
+    # heading back toward the takeoff point (GROUND's x/y), at the same altitude
+    home = GROUND[:2] - away[:2]
+    assert float(np.dot(sp.velocity[:2], home)) > 0
+    r.t += 1.0
+    acts = r.until(S.LANDING, drone=AIR, palm=BENT)  # already landing: a no-op wait
+    acts = r.tick(drone=AIR, palm=BENT)
+    assert ActionKind.LAND in kinds(acts)
+
+
+def test_estop_latches_until_reset():
+    r = Run()
+    r.airborne()
+    r.p.command("estop", r.t)
+    assert kinds(r.tick(palm=BENT)) == [ActionKind.EMERGENCY_STOP]
+    assert r.p.setpoint(scene(r.t), r.t) is None
+    with pytest.raises(FlightError):
+        r.p.command("start", r.t)
+    r.p.command("reset", r.t)
+    assert r.p.state is S.IDLE
+
+
+def test_stale_drone_pose_brakes_and_hovers_then_recovers():
+    r = Run()
+    r.airborne()
+    r.tick(palm=BENT, drone_age=0.2)
+    assert r.p.state is S.FAILSAFE and r.p.status()["failsafe"] == "brake"
+    assert r.p.setpoint(scene(r.t, drone_age=0.2), r.t).kind is SetpointKind.HOVER
+    r.until(S.STAY, palm=BENT)
+    assert r.p.status()["last_fault"] == "drone_stale"
+
+
+def test_lost_drone_pose_lands_in_place_slowly_and_escalation_wins():
+    r = Run()
+    r.airborne()
+    r.tick(palm=BENT, drone_age=0.2)
+    acts = r.tick(palm=BENT, drone_age=0.8)
+    assert r.p.state is S.FAILSAFE and kinds(acts) == [ActionKind.LAND]
+    assert acts[0].duration_s >= AIR[2] / CFG.flight.landing_speed_mps - 1e-9
+    # a landing in place does not resume when the pose comes back
+    for _ in range(10):
+        r.tick(palm=BENT)
+    assert r.p.state in (S.FAILSAFE, S.IDLE)
+    r.until(S.IDLE, drone=GROUND, palm=BENT)
+
+
+def test_between_ticks_a_stale_pose_hovers_at_once():
+    r = Run()
+    r.airborne()
+    sp = r.p.setpoint(scene(r.t, drone_age=0.15, palm=BENT), r.t + 0.02)
+    assert sp.kind is SetpointKind.HOVER
+
+
+def test_setpoints_go_through_the_safety_monitor():
+    r = Run(replace(CFG, **{"safety.v_max_mps": 0.5, "planner.v_max_mps": 0.5}))
+    r.airborne()
+    # the drone is far from its reference: the trim alone would ask for > v_max
+    sp = r.p.setpoint(scene(r.t, drone=AIR + np.array([3.0, 0.0, 0.0]), palm=BENT), r.t)
+    assert np.linalg.norm(sp.velocity) <= 0.5 + 1e-9
+    assert r.p.status()["interventions"] >= 1
+
+
+def test_status_and_events_are_json():
+    r = Run()
+    r.airborne()
+    r.until(S.APPROACH, palm=STRETCHED)
+    st = r.p.status()
+    json.dumps(st)
+    assert st["state"] == "approach" and st["planner"] == "smooth" and st["gesture"] == "approach"
+    assert st["d"] == pytest.approx(np.linalg.norm(STRETCHED - CHEST))
+    ev = r.p.drain_events()
+    json.dumps(ev)
+    states = [(e["prev"], e["state"], e["event"]) for e in ev if e["kind"] == "state"]
+    assert states == [
+        ("idle", "takeoff", "start"),
+        ("takeoff", "stay", "airborne"),
+        ("stay", "approach", "stretch"),
+    ]
+    assert any(e["kind"] == "gesture" for e in ev)
+    assert r.p.drain_events() == []
+    assert r.p.reference() is not None
+
+
+def test_paper_planner_is_selectable():
+    r = Run(replace(CFG, **{"planner.kind": "paper"}))
+    r.airborne()
+    sp = r.p.setpoint(scene(r.t, palm=BENT), r.t)
+    assert sp.kind is SetpointKind.POSITION and r.p.status()["planner"] == "paper"
