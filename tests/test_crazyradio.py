@@ -94,7 +94,7 @@ async def test_connect_configure_and_toc_cache(sim: Sim, tmp_path: Path) -> None
 
 @pytest.mark.realtime
 async def test_fly_takeoff_setpoints_land(sim: Sim, tmp_path: Path) -> None:
-    settings = sim.settings(tmp_path)
+    settings = sim.settings(tmp_path, **{"radio.pose_rate_hz": 50.0})
     f = sim.flapper
     async with open_backend(settings.uri, settings) as b:
         mocap = asyncio.create_task(_mocap(b, f))
@@ -119,10 +119,36 @@ async def test_fly_takeoff_setpoints_land(sim: Sim, tmp_path: Path) -> None:
         assert tel.connected and tel.state == "armed"
         assert np.allclose(tel.position, f.estimate_position, atol=0.05)
         mocap.cancel()
-    # mocap at 120 Hz, forwarded at <= 100 Hz (pose_rate_hz), all reaching the estimator
-    assert 85 <= rate <= 101
+        await asyncio.sleep(0.05)
+        sent = b.telemetry().counters["poses_sent"]
+    # mocap at 120 Hz, forwarded at pose_rate_hz, reaching the estimator (the sender keeps
+    # only the newest pose, so a busy moment may replace one or two)
+    assert 45 <= rate <= 51
+    assert 0.97 * sent <= sim.vehicle.counters["extpose"] <= sent
     assert sim.clock() - f.last_pose_t < 3.0
     assert sim.vehicle.counters["rx_bad"] == 0
+
+
+async def test_emergency_stop_goes_first(sim: Sim, tmp_path: Path) -> None:
+    settings = sim.settings(tmp_path)
+    f = sim.flapper
+    async with open_backend(settings.uri, settings) as b:
+        mocap = asyncio.create_task(_mocap(b, f))
+        await b.perform(RadioAction(ActionKind.ARM))
+        await b.perform(RadioAction(ActionKind.TAKEOFF, height_m=0.5, duration_s=1.0))
+        await asyncio.sleep(0.6)
+        assert f.flying and not f.locked
+        for _ in range(20):  # a burst of setpoints queued behind it must not delay it
+            b.send_setpoint(Setpoint(SetpointKind.POSITION, position=np.array([0, 0, 0.5])))
+        b.emergency_stop()
+        await asyncio.sleep(0.1)
+        assert f.locked and not f.armed
+        for _ in range(100):
+            if b.telemetry().state == "locked":
+                break
+            await asyncio.sleep(0.02)
+        assert b.telemetry().state == "locked"
+        mocap.cancel()
 
 
 async def test_lost_link_noticed_within_1_s(sim: Sim, tmp_path: Path) -> None:

@@ -181,3 +181,16 @@ def test_receive_supervisor_and_link_loss() -> None:
     assert proto.tel.counters["link_losses"] == 1
     proto.receive(reply, 2.0)
     assert proto.tel.connected and proto.tel.state == "flying"
+
+
+def test_hover_holds_the_point_where_it_began() -> None:
+    proto = CrtpProtocol()
+    q = np.array([0.0, 0.0, 0.0, 1.0])
+    proto.pose(np.array([0.4, -0.1, 1.0]), q, 0.0, 0.0)
+    (a,) = proto.setpoint(Setpoint(SetpointKind.HOVER), 0.0)  # bare HOVER, as the core sends
+    proto.pose(np.array([0.5, -0.1, 0.9]), q, 0.1, 0.1)
+    (b,) = proto.setpoint(Setpoint(SetpointKind.HOVER), 0.1)
+    assert a == b == crtp.position_setpoint(0.4, -0.1, 1.0, 0.0)
+    proto.setpoint(Setpoint(SetpointKind.VELOCITY), 0.2)  # leaving HOVER re-latches next time
+    (c,) = proto.setpoint(Setpoint(SetpointKind.HOVER), 0.3)
+    assert c == crtp.position_setpoint(0.5, -0.1, 0.9, 0.0)

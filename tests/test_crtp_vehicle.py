@@ -88,8 +88,16 @@ def test_takeoff_setpoints_land(link: Link) -> None:
 
     link.run(10.0, vel)
     assert f.velocity[0] < -0.1
+    began = f.position.copy()
+
+    def hover(lk: Link) -> None:  # a bare HOVER, as the core sends it
+        lk.send(lk.proto.setpoint(Setpoint(SetpointKind.HOVER), lk.t))
+
+    link.run(13.0, hover)
+    assert np.linalg.norm(f.velocity) < 0.1  # stopped, close to where the hover began
+    assert np.linalg.norm(f.position - began) < 0.25 and f.position[2] > 0.8
     link.act(ActionKind.LAND, height_m=0.0, duration_s=3.0)
-    link.run(14.0)
+    link.run(17.0)
     assert not f.flying and f.position[2] < 0.05 and not f.locked
     # telemetry came back through the log block and the supervisor bitfield
     tel = link.proto.tel

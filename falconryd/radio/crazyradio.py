@@ -32,7 +32,7 @@ from falconryd.errors import BackendError
 from falconryd.geometry import Quat, Vec
 from falconryd.radio.base import Backend, Telemetry
 from falconryd.radio.crtp import TELEMETRY_VARS, CrtpError, CrtpProtocol, crazyflie_params
-from falconryd.setpoint import RadioAction, Setpoint
+from falconryd.setpoint import ActionKind, RadioAction, Setpoint
 
 if TYPE_CHECKING:
     from falconryd.config import RadioSettings
@@ -292,6 +292,9 @@ class CrazyradioBackend(Backend):
 
     async def perform(self, action: RadioAction) -> None:
         sender = self._sender_or_fail()
+        if action.kind is ActionKind.EMERGENCY_STOP:
+            self.emergency_stop()
+            return
         if not self.proto.check_link(self.clock()):
             raise BackendError(
                 f"{action.kind.value}: the link to {self.link_uri} is down "
@@ -313,11 +316,10 @@ class CrazyradioBackend(Backend):
         await asyncio.wait_for(sent, 2.0)
 
     def emergency_stop(self) -> None:
-        from falconryd.radio.crtp import supervisor_emergency_stop
-
+        # Ahead of everything queued, and even when the link looks down: it costs nothing.
         if self._sender is not None:
-            self._sender.urgent(supervisor_emergency_stop())
-        self.proto.tel.counters["actions_sent"] += 1
+            for data in self.proto.action(RadioAction(ActionKind.EMERGENCY_STOP), self.clock()):
+                self._sender.urgent(data)
 
     def send_setpoint(self, setpoint: Setpoint) -> None:
         for data in self.proto.setpoint(setpoint, self.clock()):

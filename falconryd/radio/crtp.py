@@ -280,7 +280,8 @@ class CrtpProtocol:
     """Sans-IO Crazyflie link: what to send for each request, and telemetry from what comes back.
 
     * `setpoint(sp, now)`: one generic-commander packet (VELOCITY gets a yaw
-      rate from a yaw hold on `sp.yaw_rad` against the last forwarded pose).
+      rate from a yaw hold on `sp.yaw_rad` against the last forwarded pose;
+      HOVER is a position setpoint at the point latched when the hover began).
     * `pose(p, q, t, now)`: one extpose packet, decimated to `pose_rate_hz`.
     * `action(a, now)`: supervisor / high-level packets; a high-level phase is
       preceded by notify-setpoint-stop and starts the emergency-stop watchdog
@@ -308,6 +309,8 @@ class CrtpProtocol:
         )
         self._next_pose_s = -math.inf
         self._yaw_est: float | None = None
+        self._pose_p: Vec | None = None
+        self._hover: tuple[Vec, float] | None = None  # latched hold point and yaw
         self._watchdog_next_s: float | None = None  # None: keep-alive not started
         self._bitfield_next_s = -math.inf
         self._bitfield: int | None = None
@@ -329,9 +332,19 @@ class CrtpProtocol:
             rate = max(-YAW_RATE_MAX_RPS, min(YAW_RATE_MAX_RPS, rate))
             out = velocity_world_setpoint(v[0], v[1], v[2], math.degrees(rate))
         elif sp.kind is SetpointKind.HOVER:
-            out = hover_setpoint(v[0], v[1], math.degrees(sp.yaw_rate_rps), p[2])
+            # Hold where the vehicle is when the hover begins (the core sends a bare HOVER):
+            # a position setpoint at the latched on-board estimate, else the last mocap pose.
+            if self._hover is None:
+                est = self.tel.position if self.tel.position is not None else self._pose_p
+                point = np.array(est if est is not None else p, dtype=float)
+                yaw = self._yaw_est if self._yaw_est is not None else sp.yaw_rad
+                self._hover = (point, yaw)
+            point, yaw = self._hover
+            out = position_setpoint(point[0], point[1], point[2], math.degrees(yaw))
         else:
             out = stop_setpoint()
+        if sp.kind is not SetpointKind.HOVER:
+            self._hover = None
         self.tel.counters["setpoints_sent"] += 1
         return [out]
 
@@ -340,6 +353,7 @@ class CrtpProtocol:
         if not is_finite(position, quaternion):
             raise CrtpError("pose: non-finite position or quaternion")
         self._yaw_est = quat_yaw(np.asarray(quaternion, dtype=float))
+        self._pose_p = np.array(position, dtype=float)
         if now < self._next_pose_s:
             self.tel.counters["poses_skipped"] += 1
             return []
