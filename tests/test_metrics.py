@@ -11,8 +11,9 @@ import pytest
 from _synthlog import write_log
 
 from falconryd.config import Config, replace, to_mapping
-from falconryd.flightlog.metrics import KEYS, Settings, compute_metrics, intended_speed, key_times
+from falconryd.flightlog.metrics import KEYS, compute_metrics, key_times, planned_speed
 from falconryd.flightlog.reader import load_log
+from falconryd.planner.domains import Domain, Geometry
 
 
 def ref(t: float) -> tuple[float, float, float]:
@@ -283,22 +284,22 @@ def test_not_landed(tmp_path: Path) -> None:
 
 @pytest.mark.parametrize("factor", [1.0, 1.2])
 def test_speed_law_relative_error(tmp_path: Path, factor: float) -> None:
-    """The drone flies straight at the palm at `factor` × the intended v(d)."""
-    s = Settings.from_config(Config())
+    """The drone flies straight at the palm, at the hover height, at `factor` × the law."""
+    geo = Geometry.from_config(Config())
     chest, palm = np.array([0.0, 0.0, 1.2]), np.array([0.65, 0.0, 1.2])
-    # integrate x' = -factor·v(d) from 1.3 m out (r ≤ r_v = 1.25 soon after the start)
-    dt, xs, vs = 0.001, [1.30], []
+    z = geo.cruise_z(chest, palm)  # 1.45: the law's d runs to the hover point
+    dt, xs, vs = 0.001, [1.40], []
     for _ in range(3000):
-        x = xs[-1]
-        v = factor * float(intended_speed(np.array([x - 0.65]), np.array([x]), s)[0])
+        x = np.array([xs[-1], 0.0, z])
+        v = factor * float(planned_speed(geo, x[None], chest[None], palm[None])[0][0])
         vs.append(v)
-        xs.append(x - v * dt)
+        xs.append(xs[-1] - v * dt)
     xs_a, vs_a = np.array(xs[:-1]), np.array(vs)
     ts = np.arange(len(xs_a)) * dt
     path = write_log(
         tmp_path / "law.mcap",
         duration=2.9,
-        drone=lambda t: (float(np.interp(t, ts, xs_a)), 0.0, 1.2),
+        drone=lambda t: (float(np.interp(t, ts, xs_a)), 0.0, z),
         drone_vel=lambda t: (-float(np.interp(t, ts, vs_a)), 0.0, 0.0),
         chest=lambda t: chest,
         palm=lambda t: palm,
@@ -308,12 +309,21 @@ def test_speed_law_relative_error(tmp_path: Path, factor: float) -> None:
     assert m["speed_law_rel_err"] == pytest.approx(factor - 1.0, abs=0.01)
 
 
-def test_intended_speed_domains() -> None:
-    s = Settings.from_config(Config())
-    d = np.array([2.0, 0.5, 0.4, 0.25, 0.05])
-    r = np.array([2.0, 1.2, 1.0, 0.9, 0.7])
-    # far: 0.5 m/s; k' = 0.2: 2d capped at 1.0; within 0.3 m of the palm k' = 0.5: 5d
-    assert intended_speed(d, r, s) == pytest.approx([0.5, 1.0, 0.8, 1.0, 0.25])
+def test_planned_speed_is_the_papers_law() -> None:
+    geo = Geometry.from_config(Config())
+    chest, palm = np.array([0.0, 0.0, 1.3]), np.array([0.65, 0.0, 1.0])
+    hover_z = geo.cruise_z(chest, palm)
+    assert hover_z == pytest.approx(1.25)
+    dx = np.array([2.0, 0.4, 0.25, 0.1])
+    drone = np.stack([0.65 + dx, np.zeros(4), np.full(4, hover_z)], axis=1)
+    speed, doms = planned_speed(geo, drone, np.tile(chest, (4, 1)), np.tile(palm, (4, 1)))
+    # far: 0.5 m/s; k' = 0.2 → 2d = 0.8; within 0.3 m k' = 0.5 → 5d, capped at 1.0 → 1.0, 0.5
+    assert speed == pytest.approx([0.5, 0.8, 1.0, 0.5])
+    assert doms == [Domain.FAR, Domain.WEBER, Domain.WEBER, Domain.WEBER]
+    behind = planned_speed(
+        geo, np.array([[-1.0, 0.0, 1.25]]), chest[None], palm[None], np.array([[1.0, 0.0, 0.0]])
+    )
+    assert behind[1] == [Domain.AROUND] and behind[0][0] == pytest.approx(0.5)
 
 
 def test_accel_jerk_tilt_and_time_to_collision(tmp_path: Path) -> None:
@@ -380,47 +390,40 @@ def test_scene_is_used_without_truth(tmp_path: Path) -> None:
 
 
 def test_ideal_path_rmse_is_zero_for_a_drone_that_flies_it(tmp_path: Path) -> None:
-    """A drone that flies the ideal law exactly (straight at a static palm) scores ~0;
-    one that starts 0.1 m off to the side does not."""
-    s = Settings.from_config(Config())
-    palm = np.array([0.65, 0.0, 1.0])
-    x = np.array([2.4, 0.0, 1.0])
+    """A drone that flies the geometry's path at its law (static user) scores ~0;
+    one 0.1 m to the side of it does not."""
+    geo = Geometry.from_config(Config())
+    chest, palm = np.array([0.0, 0.0, 1.3]), np.array([0.65, 0.2, 1.0])
+    x = np.array([2.4, -0.6, 1.0])
     xs = []
-    for _ in range(601):
+    for _ in range(801):
         xs.append(x.copy())
-        to = palm - x
+        aim = geo.aim(x, chest, palm, None)
+        to = aim.target - x
         d = float(np.linalg.norm(to))
-        r = float(np.hypot(x[0], x[1]))
-        v = float(intended_speed(np.array([d]), np.array([r]), s)[0])
         if d > 1e-9:
-            x = x + to / d * min(v * 0.01, d)
+            x = x + to / d * min(aim.speed_limit * 0.01, d)
     xs_a = np.array(xs)
     ts = np.arange(len(xs_a)) * 0.01
-    path = write_log(
-        tmp_path / "ideal.mcap",
-        duration=6.0,
-        drone=lambda t: [float(np.interp(t, ts, xs_a[:, k])) for k in range(3)],
-        palm=lambda t: palm,
-        chest=lambda t: (0.0, 0.0, 1.3),
-    )
-    assert compute_metrics(path)["rmse_ideal_m"] == pytest.approx(0.0, abs=2e-3)
-    path = write_log(
-        tmp_path / "side.mcap",
-        duration=6.0,
-        drone=lambda t: [
-            float(np.interp(t, ts, xs_a[:, k])) + (0.1 if k == 1 else 0.0) for k in range(3)
-        ],
-        palm=lambda t: palm,
-        chest=lambda t: (0.0, 0.0, 1.3),
-    )
-    assert compute_metrics(path)["rmse_ideal_m"] > 0.03
+    assert np.hypot(*(xs_a[-1] - palm)[:2]) < 0.01  # it got there, along the domains
+
+    def flown(off: float):
+        return lambda t: [
+            float(np.interp(t, ts, xs_a[:, k])) + (off if k == 2 else 0.0) for k in range(3)
+        ]
+
+    kw = dict(duration=8.0, palm=lambda t: palm, chest=lambda t: chest)
+    on = write_log(tmp_path / "ideal.mcap", drone=flown(0.0), **kw)
+    assert compute_metrics(on)["rmse_ideal_m"] == pytest.approx(0.0, abs=3e-3)
+    off = write_log(tmp_path / "side.mcap", drone=flown(0.1), **kw)
+    assert compute_metrics(off)["rmse_ideal_m"] > 0.03
 
 
 def test_key_times_for_the_figures(tmp_path: Path) -> None:
     path = write_log(
         tmp_path / "kt.mcap",
         duration=6.0,
-        drone=lambda t: (2.5 - 0.4 * t, 0.0, 1.0),
+        drone=lambda t: (2.5 - 0.4 * t, 0.0, 1.25),  # at the hover height: d = dx
         palm=lambda t: (0.6, 0.0, 1.0),
         states=[(0.0, "hover"), (1.0, "approach")],
         d=lambda t: 0.6,

@@ -30,6 +30,7 @@ from falconryd.config import Config, config_from_mapping
 from falconryd.errors import ConfigError
 from falconryd.flightlog.reader import ChannelData, FlightLog, load_log, nan_to_none
 from falconryd.geometry import quat_tilt
+from falconryd.planner.domains import Domain, Geometry
 
 GRID_HZ = 100.0
 LAG_MAX_S = 2.0
@@ -214,16 +215,34 @@ def config_of(log: FlightLog) -> tuple[Config, str | None]:
         return Config(), f"/run config unreadable ({exc}): defaults used"
 
 
-def intended_speed(d: np.ndarray, r: np.ndarray, s: Settings) -> np.ndarray:
-    """v(d) the paper prescribes (§IV-D eq. 5, §IV-E, §V-B2).
-
-    d: drone–palm distance (3-D), r: horizontal drone–chest distance.
-    Beyond r_v the constant far speed; inside, k'·d/Δt (k'_near within the
-    switch distance of the palm), capped at the planner's v_max.
-    """
-    k = np.where(d <= s.k_switch, s.k_prime_near, s.k_prime)
-    v = np.minimum(k * d / s.dt, s.v_max_plan)
-    return np.where(r > s.r_v, s.far_speed, v)
+def planned_speed(
+    geo: Geometry,
+    drone: np.ndarray,
+    chest: np.ndarray,
+    palm: np.ndarray,
+    facing: np.ndarray | None = None,
+) -> tuple[np.ndarray, list[Domain | None]]:
+    """The speed the paper's law allows at each sample, and the domain, from the planners'
+    own geometry (`planner.domains.Geometry.aim`): the far speed beyond r_v, k'·d/Δt
+    (k'_near near the palm) capped at v_max inside, d measured to the hover point."""
+    n = len(drone)
+    speed = np.full(n, np.nan)
+    doms: list[Domain | None] = [None] * n
+    around = False
+    for i in range(n):
+        f = None if facing is None else facing[i]
+        if not (
+            np.all(np.isfinite(drone[i]))
+            and np.all(np.isfinite(chest[i]))
+            and np.all(np.isfinite(palm[i]))
+        ):
+            continue
+        if f is not None and not np.all(np.isfinite(f)):
+            f = None
+        aim = geo.aim(drone[i], chest[i], palm[i], f, around)
+        around = aim.domain is Domain.AROUND
+        speed[i], doms[i] = aim.speed_limit, aim.domain
+    return speed, doms
 
 
 # --------------------------------------------------------------------------- log view
@@ -244,14 +263,16 @@ class _View:
     def __init__(
         self,
         log: FlightLog,
-        settings: Settings,
+        cfg: Config,
         approach_states: Iterable[str],
         stay_states: Iterable[str],
         landed_states: Iterable[str],
         ground_states: Iterable[str],
     ) -> None:
         self.log = log
-        self.s = settings
+        self.cfg = cfg
+        self.s = Settings.from_config(cfg)
+        self.geo = Geometry.from_config(cfg)
         self.approach_states = {x.lower() for x in approach_states}
         self.stay_states = {x.lower() for x in stay_states}
         self.landed_states = {x.lower() for x in landed_states}
@@ -272,6 +293,7 @@ class _View:
         # user bodies: truth when the log has them, else the tracker's view
         self.chest = self._body("chest")
         self.palm = self._body("palm")
+        self.facing = self._body("facing")  # sim truth only; None → assume in front
         st = log.channel("/flight/state")
         self.st_t = st.t
         self.states = [None if s is None else s.lower() for s in st.strings("state")]
@@ -306,6 +328,19 @@ class _View:
 
     def at(self, body: tuple[np.ndarray, np.ndarray], times: np.ndarray) -> np.ndarray:
         return _interp_vec(times, body[0], body[1])
+
+    def facing_at(self, times: np.ndarray) -> np.ndarray | None:
+        return self.at(self.facing, times) if len(self.facing[0]) else None
+
+    def law(self, times: np.ndarray, drone: np.ndarray) -> tuple[np.ndarray, list]:
+        """`planned_speed` along a drone track."""
+        return planned_speed(
+            self.geo,
+            drone,
+            self.at(self.chest, times),
+            self.at(self.palm, times),
+            self.facing_at(times),
+        )
 
     def hand_distance(self) -> tuple[np.ndarray, np.ndarray]:
         """(t, d): chest–palm distance from /gesture or /scene (whichever has more samples:
@@ -400,35 +435,28 @@ def _ideal_path(v: _View) -> np.ndarray | None:
     if v.onset is None or len(v.palm[0]) == 0 or len(v.chest[0]) == 0:
         return None
     g = v.grid
-    palm, chest = v.at(v.palm, g), v.at(v.chest, g)
+    palm, chest, facing = v.at(v.palm, g), v.at(v.chest, g), v.facing_at(g)
     out = np.full((len(g), 3), np.nan)
     i0 = int(np.searchsorted(g, v.onset))
     if i0 >= len(g):
         return None
     x = v.gp[i0].copy()
     dt = 1.0 / GRID_HZ
-    s = v.s
     end = np.inf if v.touchdown is None else v.touchdown
+    around = False
     for i in range(i0, len(g)):
         out[i] = x
         if g[i] >= end or not np.all(np.isfinite(palm[i])) or not np.all(np.isfinite(chest[i])):
             continue
         if v.g_state[i] not in v.approach_states:
             continue  # STAY (and anything else): the ideal drone holds still
-        to = palm[i] - x
-        d = float(np.linalg.norm(to))
-        r = float(np.hypot(*(x - chest[i])[:2]))
-        r_palm = float(np.hypot(*(palm[i] - chest[i])[:2]))
-        if r_palm <= s.r_s or d < 1e-6:
-            continue  # domain 4: the palm is too close to the chest, wait
-        speed = float(intended_speed(np.array([d]), np.array([r]), s)[0])
-        x = x + to / d * min(speed * dt, d)
-        # domain 3: never inside the arm's circle except where the palm is: slide along it
-        rel = (x - chest[i])[:2]
-        rh = float(np.hypot(*rel))
-        r_min = min(s.r_p, r_palm)
-        if 1e-9 < rh < r_min:
-            x[:2] = chest[i][:2] + rel / rh * r_min
+        f = None if facing is None or not np.all(np.isfinite(facing[i])) else facing[i]
+        aim = v.geo.aim(x, chest[i], palm[i], f, around)
+        around = aim.domain is Domain.AROUND
+        to = aim.target - x
+        dist = float(np.linalg.norm(to))
+        if dist > 1e-9:
+            x = x + to / dist * min(aim.speed_limit * dt, dist)
     return out
 
 
@@ -546,15 +574,16 @@ def _landing(v: _View, violations: list) -> dict[str, Any]:
 def _speed_law(v: _View) -> float | None:
     if len(v.palm[0]) == 0 or len(v.chest[0]) == 0:
         return None
-    t, p = v.drone.t, v.drone.p
-    d = _norm(p - v.at(v.palm, t))
-    r = _hnorm(p - v.at(v.chest, t))
-    want = intended_speed(d, r, v.s)
-    m = v.approach_mask(t) & (r > v.s.r_p) & (r <= v.s.r_v) & (want >= RIPPLE_MIN_SPEED_MPS)
-    m &= np.isfinite(d) & np.isfinite(r)
+    t = v.drone.t
+    m = v.approach_mask(t)
     if not m.any():
         return None
-    rel = (_norm(v.drone.v[m]) - want[m]) / want[m]
+    want, doms = v.law(t[m], v.drone.p[m])
+    weber = np.array([d is Domain.WEBER for d in doms], bool)
+    keep = weber & np.isfinite(want) & (want >= RIPPLE_MIN_SPEED_MPS)
+    if not keep.any():
+        return None
+    rel = (_norm(v.drone.v[m][keep]) - want[keep]) / want[keep]
     return _r(math.sqrt(float(np.mean(rel * rel))))
 
 
@@ -638,9 +667,10 @@ def _dynamics(v: _View) -> dict[str, Any]:
 
 def key_times(log: FlightLog, cfg: Config | None = None) -> dict[str, float | None]:
     """Times the paper marks in its figures: approach onset, deceleration start
-    (entering r ≤ r_v), the k' switch (palm within the switch distance), touchdown."""
+    (entering r ≤ r_v), the k' switch (hover point over the palm within the switch
+    distance, as the planner measures d), touchdown."""
     cfg = cfg or config_of(log)[0]
-    v = _View(log, Settings.from_config(cfg), APPROACH_STATES, STAY_STATES, LANDED_STATES, ())
+    v = _View(log, cfg, APPROACH_STATES, STAY_STATES, LANDED_STATES, ())
     out: dict[str, float | None] = {
         "approach_onset_s": v.onset,
         "decel_start_s": None,
@@ -656,7 +686,17 @@ def key_times(log: FlightLog, cfg: Config | None = None) -> dict[str, float | No
     if len(idx):
         out["decel_start_s"] = float(t[idx[0]])
     if len(v.palm[0]):
-        d = _norm(p - v.at(v.palm, t))
+        # the planner's d: to the hover point over the palm (planner.domains)
+        chest, palm = v.at(v.chest, t), v.at(v.palm, t)
+        hover = np.array(
+            [
+                v.geo.hover_point(c, q)
+                if np.all(np.isfinite(c)) and np.all(np.isfinite(q))
+                else np.full(3, np.nan)
+                for c, q in zip(chest, palm, strict=True)
+            ]
+        ).reshape(-1, 3)
+        d = _norm(p - hover)
         idx = np.flatnonzero(after & (d <= v.s.k_switch))
         if len(idx):
             out["k_switch_s"] = float(t[idx[0]])
@@ -683,7 +723,7 @@ def compute_metrics(
         cfg, note = config_of(log)
     view = _View(
         log,
-        Settings.from_config(cfg),
+        cfg,
         approach_states,
         stay_states,
         landed_states,

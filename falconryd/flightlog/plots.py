@@ -24,7 +24,6 @@ from falconryd.flightlog.metrics import (
     _View,
     config_of,
     drone_attitude,
-    intended_speed,
     key_times,
 )
 from falconryd.flightlog.reader import FlightLog, load_log
@@ -109,7 +108,7 @@ def plot_log(log: FlightLog | str | Path, out_dir: str | Path) -> list[Path]:
         log = load_log(log)
     cfg, _ = config_of(log)
     s = Settings.from_config(cfg)
-    view = _View(log, s, ("approach",), ("stay",), ("landed_on_palm",), ())
+    view = _View(log, cfg, ("approach",), ("stay",), ("landed_on_palm",), ())
     if len(view.drone.t) < 2:
         raise FalconrydError(f"{log.path}: no drone trajectory to plot (/truth or /scene drone)")
     kt = key_times(log, cfg)
@@ -216,17 +215,17 @@ def plot_log(log: FlightLog | str | Path, out_dir: str | Path) -> list[Path]:
         label="3-D speed",
     )
     if okp.any() and ok.any():
-        d = np.linalg.norm(p - palm, axis=1)
-        r = np.hypot(*(p - chest)[:, :2].T)
-        want = intended_speed(d, r, s)
         m = view.approach_mask(t)
+        want = np.full(len(t), np.nan)
+        if m.any():
+            want[m] = view.law(t[m], p[m])[0]
         ax.plot(
             t[w],
-            np.where(m, want, np.nan)[w],
+            want[w],
             color="orange",
             linestyle="--",
             linewidth=1,
-            label="intended v(d)",
+            label="planned speed limit (law)",
         )
     _shade_stays(ax, view, t[-1])
     _vlines(ax, kt)
