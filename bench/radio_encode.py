@@ -92,7 +92,54 @@ def bench_mavlink(n: int) -> dict[str, float]:
     return out
 
 
-BENCHES: list[Callable[[int], dict[str, float]]] = [bench_mavlink]
+def bench_crtp(n: int) -> dict[str, float]:
+    """CrtpProtocol: generic-commander setpoints and extpose; "cflib send" is the backend's
+    real path: a cflib CRTPPacket handed to cflib's own UdpDriver.send_packet."""
+    from cflib.crtp.crtpstack import CRTPPacket
+    from cflib.crtp.udpdriver import UdpDriver
+
+    from falconryd.radio.crtp import CrtpProtocol
+
+    pos = Setpoint(SetpointKind.POSITION, position=np.array([0.5, 0.2, 1.1]), yaw_rad=0.3)
+    vel = Setpoint(SetpointKind.VELOCITY, velocity=np.array([0.2, 0.0, 0.1]), yaw_rad=0.3)
+    p, q = np.array([0.5, 0.2, 1.1]), quat_from_yaw(0.3)
+    out: dict[str, float] = {}
+    tx, rx = udp_pair()
+    driver = UdpDriver()
+    driver.socket = tx  # what connect() would set; no receive thread needed to send
+
+    def cflib_send(datagrams: list[bytes]) -> None:
+        for d in datagrams:
+            with contextlib.suppress(BlockingIOError):
+                driver.send_packet(CRTPPacket(d[0], d[1:]))
+
+    try:
+        proto = CrtpProtocol(pose_rate_hz=100.0)
+        proto.pose(p, q, 0.0, 0.0)  # a yaw estimate for the velocity yaw hold
+        out["crtp setpoint position encode"] = per_call_us(lambda k: proto.setpoint(pos, k), n)
+        out["crtp setpoint velocity encode"] = per_call_us(lambda k: proto.setpoint(vel, k), n)
+        out["crtp setpoint position encode+send"] = per_call_us(
+            lambda k: _send_all(tx, proto.setpoint(pos, k)), n
+        )
+        out["crtp setpoint position encode+cflib send"] = per_call_us(
+            lambda k: cflib_send(proto.setpoint(pos, k)), n
+        )
+        # 20 ms steps at pose_rate_hz=100: every call encodes (no decimation skips).
+        out["crtp pose extpose encode"] = per_call_us(
+            lambda k: proto.pose(p, q, k * 0.02, k * 0.02 + 1.0), n
+        )
+        proto = CrtpProtocol(pose_rate_hz=100.0)
+        out["crtp pose extpose encode+cflib send"] = per_call_us(
+            lambda k: cflib_send(proto.pose(p, q, k * 0.02, k * 0.02)), n
+        )
+    finally:
+        driver.socket = None
+        tx.close()
+        rx.close()
+    return out
+
+
+BENCHES: list[Callable[[int], dict[str, float]]] = [bench_mavlink, bench_crtp]
 
 
 def main() -> None:
