@@ -18,6 +18,7 @@ from falconryd.errors import FalconrydError
 
 COMMAND_MODULES = [
     "falconryd.commands.config_cmd",
+    "falconryd.commands.service_cmd",
     "falconryd.flightlog.cli",
     "falconryd.mocap.cli",
 ]

@@ -1,0 +1,199 @@
+"""`falconryd run` (the service) and its control CLI: start, stop, land, estop, reset, status.
+
+Every subcommand takes `--socket PATH` (default: `daemon.control_socket` of
+`--config FILE`, else /run/falconryd/control.sock). A daemon that is not
+running gives one line on stderr and exit 1; a refused command likewise.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from typing import Any
+
+from falconryd.config import Config, load_config, replace
+from falconryd.control import ControlError, request
+
+FLIGHT_COMMANDS = {
+    "start": "take off and begin the interaction",
+    "stop": "fly back to the takeoff point, land and disarm",
+    "land": "land where it is now",
+    "estop": "cut the motors NOW (latched until `reset`)",
+    "reset": "clear a latched emergency stop (back to idle, disarmed)",
+}
+
+
+def _socket(args: argparse.Namespace) -> str:
+    if args.socket:
+        return args.socket
+    cfg = load_config(args.config) if args.config else Config()
+    return cfg.daemon.control_socket
+
+
+def _add_common(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--socket", metavar="PATH", help="control socket (default from the config)")
+    p.add_argument("--config", metavar="FILE", help="read daemon.control_socket from this file")
+
+
+# ---------------------------------------------------------------------- run
+
+
+def _run(args: argparse.Namespace) -> int:
+    from falconryd.daemon import run_daemon
+    from falconryd.logs import setup_logging
+
+    cfg = load_config(args.config)
+    if args.socket:
+        cfg = replace(cfg, **{"daemon.control_socket": args.socket})
+    setup_logging(cfg.daemon.log_level)
+    return run_daemon(cfg)
+
+
+# ---------------------------------------------------------------------- client
+
+
+def _call(path: str, cmd: str, **extra: Any) -> dict[str, Any] | None:
+    """The daemon's response, or None after printing one line (not running, refused)."""
+    try:
+        resp = request(path, cmd, **extra)
+    except ControlError as exc:
+        print(f"falconryd: {exc}", file=sys.stderr)
+        return None
+    if not resp.get("ok"):
+        print(f"falconryd: {cmd} refused: {resp.get('error', 'no reason given')}", file=sys.stderr)
+        return None
+    return resp
+
+
+def _flight(args: argparse.Namespace) -> int:
+    resp = _call(_socket(args), args.command)
+    if resp is None:
+        return 1
+    r = resp.get("result") or {}
+    if args.json:
+        print(json.dumps(r))
+    elif isinstance(r, dict) and "state" in r:
+        print(f"{args.command}: {r.get('prev', '?')} → {r['state']}")
+    else:
+        print(f"{args.command}: ok")
+    return 0
+
+
+def _fmt(x: Any, unit: str = "", digits: int = 2) -> str:
+    if x is None:
+        return "–"
+    if isinstance(x, float):
+        return f"{x:.{digits}f}{(' ' + unit) if unit else ''}"
+    return f"{x}{(' ' + unit) if unit else ''}"
+
+
+def render_status(st: dict[str, Any]) -> str:
+    """A readable table of a `status` result."""
+    lines = []
+
+    def row(key: str, value: str) -> None:
+        lines.append(f"{key:<14}{value}")
+
+    dist = st.get("distances") or {}
+    row(
+        "state",
+        f"{st.get('state')}  (planner {st.get('planner')}, failsafe {st.get('failsafe')}, "
+        f"domain {_fmt(st.get('domain'))})",
+    )
+    row(
+        "gesture",
+        f"{_fmt(st.get('gesture'))}   d {_fmt(dist.get('d_hand_m'), 'm')}   "
+        f"r {_fmt(dist.get('r_drone_chest_m'), 'm')}   "
+        f"drone–palm {_fmt(dist.get('drone_palm_m'), 'm')}",
+    )
+    link = st.get("link") or {}
+    health = "healthy" if link.get("healthy") else "NOT healthy"
+    row(
+        "link",
+        f"{'connected' if link.get('connected') else 'disconnected'}, {health}, "
+        f"age {_fmt(link.get('age_s'), 's', 3)}, vehicle {_fmt(link.get('vehicle'))}, "
+        f"battery {_fmt(link.get('battery_v'), 'V')}",
+    )
+    mocap = st.get("mocap") or {}
+    row(
+        "mocap",
+        f"{_fmt(mocap.get('state'))}, frame age {_fmt(mocap.get('frame_age_s'), 's', 3)}, "
+        f"latency {_fmt(mocap.get('latency_s'), 's', 4)}, frames {_fmt(mocap.get('frames'))}",
+    )
+    for role, b in (st.get("bodies") or {}).items():
+        trust = "trusted" if b.get("trusted") else "untrusted"
+        row(
+            f"  {role}",
+            f"id {_fmt(b.get('id'))} ({b.get('ref')})  {_fmt(b.get('rate_hz'), 'Hz', 1)}  "
+            f"age {_fmt(b.get('age_s'), 's', 3)}  {trust}",
+        )
+    row("last fault", f"{_fmt(st.get('last_fault'))}   interventions {st.get('interventions')}")
+    d = st.get("daemon") or {}
+    tick = d.get("tick") or {}
+    ready = "ready" if d.get("ready") else "waiting for " + ", ".join(d.get("waiting_for") or [])
+    row(
+        "daemon",
+        f"{ready}, pid {d.get('pid')}, uptime {_fmt(d.get('uptime_s'), 's', 1)}, "
+        f"ticks {tick.get('ticks', 0)} (overruns {tick.get('overruns', 0)})"
+        + (f", STOPPING: {d['stopping']}" if d.get("stopping") else ""),
+    )
+    return "\n".join(lines)
+
+
+def _status(args: argparse.Namespace) -> int:
+    path = _socket(args)
+    while True:
+        resp = _call(path, "status")
+        if resp is None:
+            return 1
+        result = resp.get("result") or {}
+        if args.json:
+            print(json.dumps(result), flush=True)
+        else:
+            if args.watch is not None and sys.stdout.isatty():
+                sys.stdout.write("\x1b[H\x1b[2J")  # clear the screen between refreshes
+            print(render_status(result), flush=True)
+        if args.watch is None:
+            return 0
+        try:
+            time.sleep(args.watch)
+        except KeyboardInterrupt:
+            return 0
+        if not args.json and not sys.stdout.isatty():
+            print(flush=True)
+
+
+def _positive(text: str) -> float:
+    try:
+        x = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected seconds, got {text!r}") from None
+    if not x > 0:
+        raise argparse.ArgumentTypeError(f"expected a positive number of seconds, got {text!r}")
+    return x
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    r = sub.add_parser("run", help="run the service (systemd: Type=notify)")
+    r.add_argument("--config", metavar="FILE", help="configuration file (default: built-in)")
+    r.add_argument("--socket", metavar="PATH", help="override daemon.control_socket")
+    r.set_defaults(func=_run)
+    for name, help_text in FLIGHT_COMMANDS.items():
+        p = sub.add_parser(name, help=help_text)
+        _add_common(p)
+        p.add_argument("--json", action="store_true", help="print the daemon's reply as JSON")
+        p.set_defaults(func=_flight)
+    s = sub.add_parser("status", help="flight state, gesture, distances, link and mocap health")
+    _add_common(s)
+    s.add_argument("--json", action="store_true", help="one JSON object (per refresh)")
+    s.add_argument(
+        "--watch",
+        nargs="?",
+        const=1.0,
+        type=_positive,
+        metavar="SECONDS",
+        help="refresh every SECONDS (default 1) until Ctrl-C",
+    )
+    s.set_defaults(func=_status)
