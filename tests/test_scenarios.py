@@ -6,6 +6,7 @@ from pathlib import Path
 
 import pytest
 
+from falconryd.config import parse_yaml
 from falconryd.sim.scenarios import ScenarioError, build_scenario, list_scenarios, load_scenario
 
 REQUIRED = {
@@ -87,3 +88,15 @@ def test_scenario_file_by_path(tmp_path: Path) -> None:
     sc = load_scenario(p)
     assert sc.drone.position == (1.0, 0.5, 0.0) and sc.operator.start_s == 1.5
     assert 0.6 <= sc.resolve(1).human.arm_length_m <= 0.7
+
+
+def test_documented_schema_example_loads(shared_data) -> None:
+    """The full example in docs/scenarios.md is a valid scenario (docs and parser agree)."""
+    text = (Path(__file__).resolve().parents[1] / "docs" / "scenarios.md").read_text()
+    block = text.split("```yaml\n")[2].split("```")[0]
+    sc = build_scenario(parse_yaml(block), "docs/scenarios.md")
+    assert sc.name == "palm-landing" and len(sc.faults) == 10
+    assert [s.action for s in sc.human.script] == [
+        "stretch", "bend", "reach", "walk", "turn", "face_drone", "stand",
+    ]  # fmt: skip
+    assert sc.human.replay is not None and sc.operator.commands == ((30.0, "land"),)
