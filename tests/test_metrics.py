@@ -560,3 +560,26 @@ def test_a_real_hover_flight_logs_and_reads_back_without_false_violations(
     )
     assert np.mean(drone[hover, 2]) == pytest.approx(1.0, abs=0.1)
     assert np.std(drone[hover, 2]) < 0.05
+
+
+def test_hover_wander_late_in_a_stay_is_not_overshoot(tmp_path: Path) -> None:
+    """A clean stop, then the hover wanders ±3 cm from 4 s into the STAY: overshoot ~0."""
+
+    def pos(t: float):
+        if t < 3.0:
+            return (1.0 + 0.3 * t, 0.5, 1.0)
+        tau = t - 3.0
+        x = 1.9 + 0.3 * 0.2 * (1 - math.exp(-tau / 0.2))  # first order: no overshoot
+        if tau > 4.0:
+            x += 0.03 * math.sin(2 * math.pi * 0.3 * (tau - 4.0))
+        return (x, 0.5, 1.0)
+
+    path = write_log(
+        tmp_path / "wander.mcap",
+        duration=10.0,
+        drone=pos,
+        states=[(0.0, "approach"), (3.0, "stay")],
+    )
+    m = compute_metrics(path)
+    assert m["stay_overshoot_m"] == pytest.approx(0.0, abs=2e-3)
+    assert m["stay_settle_s"] < 0.5

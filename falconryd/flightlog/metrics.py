@@ -40,6 +40,8 @@ RIPPLE_MIN_SPEED_MPS = 0.1
 RIPPLE_BAND_HZ = (8.0, 12.0)
 STAY_SETTLE_BAND_M = 0.02
 STAY_MIN_S = 1.0  # a STAY shorter than this has no "final value" to compare with
+STAY_WINDOW_S = 3.0  # the response to the switch; later hover wander is not overshoot
+STAY_FINAL_S = 0.5  # the final value: mean over the window's last this
 REF_EXTRAPOLATE_MAX_S = 0.15
 DERIVATIVE_SPAN_S = 0.05  # ± this around each sample when velocity must be derived
 TOUCHDOWN_GUARD_S = 0.25  # derivatives stop this long before touchdown (contact spike)
@@ -494,6 +496,12 @@ def _ripple(v: _View) -> dict[str, Any]:
 
 
 def _stay(v: _View) -> dict[str, Any]:
+    """Overshoot and settling after each APPROACH → STAY switch (docs/metrics.md).
+
+    Judged over the response window (the STAY, at most STAY_WINDOW_S) against the
+    final value = mean of the along-track advance over the window's last
+    STAY_FINAL_S: a hover wanders by a few cm, and that wander is not overshoot.
+    """
     out: dict[str, Any] = {"stay_overshoot_m": None, "stay_settle_s": None}
     overs, settles = [], []
     tr = v.drone
@@ -504,6 +512,7 @@ def _stay(v: _View) -> dict[str, Any]:
         t_e = float(v.st_t[k + 1]) if k + 1 < len(v.st_t) else float(tr.t[-1])
         if t_e - t_s < STAY_MIN_S:
             continue
+        t_e = min(t_e, t_s + STAY_WINDOW_S)
         m = (tr.t >= t_s) & (tr.t <= t_e)
         if m.sum() < 3:
             continue
@@ -511,12 +520,14 @@ def _stay(v: _View) -> dict[str, Any]:
         p_s = _interp_vec(np.array([t_s]), tr.t, tr.p)[0]
         v_s = _interp_vec(np.array([t_s]), tr.t, tr.v)[0]
         sp = float(np.linalg.norm(v_s))
-        if sp > 1e-3:
-            proj = (p - p_s) @ (v_s / sp)
-            overs.append(float(proj.max() - proj[-1]))
-        else:
-            overs.append(0.0)  # not moving when told to stay: nothing to overshoot
-        outside = np.flatnonzero(_norm(p - p[-1]) > STAY_SETTLE_BAND_M)
+        if sp <= 1e-3:  # not moving when told to stay: nothing to overshoot or settle
+            overs.append(0.0)
+            settles.append(0.0)
+            continue
+        u = (p - p_s) @ (v_s / sp)
+        final = float(np.mean(u[t >= t_e - STAY_FINAL_S]))
+        overs.append(max(float(u.max()) - final, 0.0))
+        outside = np.flatnonzero(np.abs(u - final) > STAY_SETTLE_BAND_M)
         if len(outside) == 0:
             settles.append(0.0)
         else:
