@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import socket
 import struct
 import subprocess
 import sys
@@ -129,6 +130,25 @@ async def test_unicast_stream_rate_and_dropped_frames() -> None:
         assert lost == pytest.approx(0.1, abs=0.03)
     finally:
         transport.close()
+        await svc.close()
+
+
+async def test_multicast_on_a_chosen_interface() -> None:
+    settings = MotiveSettings(multicast_interface="127.0.0.1", data_port=15711, command_port=0)
+    svc = await serve_motive(samples, settings)
+    rx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        rx.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        rx.bind(("", 15711))
+        mreq = socket.inet_aton("239.255.42.99") + socket.inet_aton("127.0.0.1")
+        rx.setsockopt(socket.IPPROTO_IP, socket.IP_ADD_MEMBERSHIP, mreq)
+        rx.setblocking(False)
+        loop = asyncio.get_running_loop()
+        data, addr = await asyncio.wait_for(loop.sock_recvfrom(rx, 65536), 2.0)
+        assert addr[0] == "127.0.0.1"  # from the server's address: passes a source filter
+        assert isinstance(natnet.decode(data), natnet.FrameOfData)
+    finally:
+        rx.close()
         await svc.close()
 
 

@@ -64,7 +64,9 @@ class MotiveSettings:
     bodies: Mapping[str, int] = field(default_factory=lambda: dict(DEFAULT_BODIES))
     multicast: bool = True
     multicast_group: str = "239.255.42.99"
-    multicast_interface: str | None = None  # local address to send multicast from
+    # Local address to send multicast from; None: the default route's NIC (then the datagrams'
+    # source is that NIC's address, not 127.0.0.1).
+    multicast_interface: str | None = None
     command_port: int = 1510
     data_port: int = 1511
     clock_hz: int = 10_000_000  # HighResClockFrequency, ticks per second
@@ -286,10 +288,14 @@ class MotiveService:
         if s.multicast:
             sock.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_TTL, 1)
             sock.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_LOOP, 1)
-            if s.multicast_interface:  # else the kernel's default route picks the NIC
+            if s.multicast_interface:
+                # Send on that interface, from its address (receivers that filter on the
+                # server address see it; they must join the group on that interface).
                 iface = socket.inet_aton(s.multicast_interface)
                 sock.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_IF, iface)
-            sock.bind(("", 0))
+                sock.bind((s.multicast_interface, 0))
+            else:  # the kernel's default route picks the NIC, as for a client joining on 0.0.0.0
+                sock.bind(("", 0))
         else:
             sock.bind((self.host, 0))
         self.data_sock = sock
