@@ -583,3 +583,20 @@ def test_hover_wander_late_in_a_stay_is_not_overshoot(tmp_path: Path) -> None:
     m = compute_metrics(path)
     assert m["stay_overshoot_m"] == pytest.approx(0.0, abs=2e-3)
     assert m["stay_settle_s"] < 0.5
+
+
+def test_empty_and_tiny_logs_give_nulls_not_errors(tmp_path: Path) -> None:
+    from falconryd.flightlog.recorder import Recorder
+
+    with Recorder(tmp_path / "empty.mcap"):
+        pass
+    m = compute_metrics(tmp_path / "empty.mcap")
+    assert m["rmse_m"] is None and m["violations"] == [] and m["landed"] is False
+    with Recorder(tmp_path / "two.mcap") as rec:  # shorter than every smoothing window
+        rec.write("/flight/state", 0.0, {"state": "approach"})
+        rec.write("/gesture", 0.0, {"d": 0.5})
+        rec.write("/scene", 0.0, {"drone": [1, 2, 1]})
+        rec.write("/scene", 0.01, {"drone": [1, 2, 1.001]})
+    m = compute_metrics(tmp_path / "two.mcap")
+    assert m["peak_speed_mps"] == pytest.approx(0.1, abs=1e-6)
+    json.dumps(m)

@@ -139,8 +139,11 @@ def _moving_average(x: np.ndarray, window_s: float, hz: float) -> np.ndarray:
         return x.copy()
     w = np.ones(n + 1)
     w[0] = w[-1] = 0.5
-    num = np.convolve(x, w, mode="same")
-    den = np.convolve(np.ones_like(x), w, mode="same")  # shorter windows at the ends
+    # centred slice of the full convolution ("same" returns the kernel's length when the
+    # kernel is the longer one); dividing by the weights present: shorter windows at the ends
+    a = (len(w) - 1) // 2
+    num = np.convolve(x, w)[a : a + len(x)]
+    den = np.convolve(np.ones_like(x), w)[a : a + len(x)]
     return num / den
 
 
