@@ -100,3 +100,10 @@ def test_documented_schema_example_loads(shared_data) -> None:
         "stretch", "bend", "reach", "walk", "turn", "face_drone", "stand",
     ]  # fmt: skip
     assert sc.human.replay is not None and sc.operator.commands == ((30.0, "land"),)
+
+
+def test_replay_of_a_missing_flight_names_the_key(tmp_path: Path, monkeypatch) -> None:
+    monkeypatch.setenv("FALCONRYD_DATA", str(tmp_path))
+    raw = {"name": "r", "human": {"replay": {"flight": "2025-02-28-15-28-16"}}}
+    with pytest.raises(ScenarioError, match=r"human\.replay\.flight: recorded flight .* not found"):
+        build_scenario(raw, "r.yaml")

@@ -103,3 +103,53 @@ def test_same_seed_same_world() -> None:
 
     assert run(11) == run(11)
     assert run(11) != run(12)
+
+
+def _custom(faults: list, **top) -> World:
+    from falconryd.sim.scenarios import build_scenario
+
+    raw = {"name": "custom", "human": {"gesture": "stretched"}, "faults": faults, **top}
+    return World(build_scenario(raw, "custom.yaml"), seed=4)
+
+
+def test_battery_sag_fault_lowers_voltage_and_costs_thrust() -> None:
+    w = _custom([{"kind": "battery_sag", "t": 8.0, "volts": 0.8}])
+    f = w.flapper
+    t, pwm = 0.0, {}
+    while t < 14.0:
+        t = round(t + 0.01, 9)
+        w.step_to(t)
+        feed_pose(w, t)
+        if abs(t - 1.0) < 1e-9:
+            f.arm(True)
+            f.hl_takeoff(1.0, 2.0)
+        if abs(t - 7.9) < 1e-9:
+            pwm["before"], v_before = f.thrust_pwm, f.battery_v
+    assert f.battery_v == pytest.approx(v_before - 0.8, abs=0.05)
+    assert f.thrust_pwm > pwm["before"] * 1.05  # the integrators found the extra thrust
+    assert f.pz == pytest.approx(1.0, abs=0.1)
+
+
+def test_mocap_freeze_drop_rate_and_delays() -> None:
+    w = _custom(
+        [
+            {"kind": "mocap_freeze", "t": 1.0, "duration_s": 0.5},
+            {"kind": "mocap_latency", "t": 2.0, "duration_s": 1.0, "extra_s": 0.05},
+            {"kind": "packet_loss", "link": "mocap", "t": 2.0, "duration_s": 1.0, "rate": 0.3},
+        ],
+        mocap={"drop_rate": 0.2},
+    )
+    w.step_to(0.99)
+    a = w.mocap_samples(0.99)
+    w.step_to(1.2)
+    b = w.mocap_samples(1.2)
+    assert all(np.array_equal(x.position, y.position) for x, y in zip(a, b, strict=True))
+    w.step_to(1.6)
+    assert not np.array_equal(w.mocap_samples(1.6)[2].position, a[2].position)
+    lost = sum(w.mocap_frame_lost(0.0) for _ in range(2000))
+    assert 300 < lost < 500
+    base = w.scenario.mocap.latency_s
+    assert w.link_delay("mocap", 2.5) == pytest.approx(base + 0.05, abs=0.004)
+    assert w.link_delay("mocap", 3.5) == pytest.approx(base, abs=0.004)
+    assert w.link_loss_rate("mocap", 2.5) == pytest.approx(0.3)
+    assert w.link_loss_rate("radio", 2.5) == 0.0
