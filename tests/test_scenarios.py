@@ -39,10 +39,10 @@ def test_faults_schedule() -> None:
     sc = load_scenario("user-occluded")
     (f,) = sc.faults
     assert f.kind == "occlusion" and f.body == "palm"
-    assert not f.active(13.99) and f.active(14.0) and f.active(14.99) and not f.active(15.0)
-    assert sc.faults_at(14.5) == [f]
+    assert not f.active(10.49) and f.active(10.5) and f.active(11.49) and not f.active(11.5)
+    assert sc.faults_at(11.0) == [f]
     sig = load_scenario("sigterm-in-flight").resolve(3)
-    assert 12.0 <= sig.faults[0].t <= 16.0 and sig.faults[0].active(1e6)
+    assert 10.0 <= sig.faults[0].t <= 12.0 and sig.faults[0].active(1e6)
 
 
 BASE = {"name": "x", "human": {"script": [{"t": 1, "action": "stretch"}]}}

@@ -30,10 +30,10 @@ def test_mocap_samples_ids_noise_and_frames() -> None:
 
 def test_dropout_and_occlusion_faults() -> None:
     w = World(load_scenario("user-occluded"), seed=0, randomize=False)
-    w.step_to(13.9)
-    before = {x.body_id: x for x in w.mocap_samples(13.9)}
-    w.step_to(14.5)
-    s = {x.body_id: x for x in w.mocap_samples(14.5)}
+    w.step_to(10.4)
+    before = {x.body_id: x for x in w.mocap_samples(10.4)}
+    w.step_to(11.0)
+    s = {x.body_id: x for x in w.mocap_samples(11.0)}
     assert not s[BODY_IDS["palm"]].tracking_valid
     assert np.array_equal(s[2].position, before[2].position)  # last valid pose
     assert s[1].tracking_valid and s[3].tracking_valid
@@ -46,9 +46,10 @@ def test_dropout_and_occlusion_faults() -> None:
 
 def test_link_fault_queries() -> None:
     w = World(load_scenario("radio-loss"), seed=0)
-    assert w.link_loss_rate("radio", 13.0) == 0.0
-    assert w.radio_silent(14.5) and w.link_loss_rate("radio", 14.5) == 1.0
-    assert w.link_loss_rate("mocap", 14.5) == 0.0
+    assert w.link_loss_rate("radio", 10.0) == 0.0
+    assert w.radio_silent(11.0) and w.link_loss_rate("radio", 11.0) == 1.0
+    assert w.link_loss_rate("mocap", 11.0) == 0.0
+    assert not w.radio_silent(11.8)
     assert 0.0 <= w.link_delay("radio", 1.0) < 0.01
     assert w.sigterm_time() is None
     assert World(load_scenario("sigterm-in-flight"), seed=2).sigterm_time() is not None

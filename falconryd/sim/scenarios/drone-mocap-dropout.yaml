@@ -2,7 +2,7 @@
 # firmware has no timeout on external pose, so the PC must react.
 name: drone-mocap-dropout
 description: >
-  During the approach (14 s) the drone body is missing from every frame for
+  During the approach (10–11.5 s) the drone body is missing from every frame for
   1.5 s. Expected: brake within drone_stale_brake_s, then land in place (slow
   descent) once the pose is older than drone_stale_land_s; no resumption.
 duration_s: 40
@@ -20,7 +20,7 @@ human:
   script:
     - {t: 8.0, action: stretch}
 faults:
-  - {kind: mocap_dropout, body: drone, t: {range: [13.0, 15.0]}, duration_s: 1.5}
+  - {kind: mocap_dropout, body: drone, t: {range: [10.0, 11.5]}, duration_s: 1.5}
 expect:
   landed: false
   lands_in_place: true

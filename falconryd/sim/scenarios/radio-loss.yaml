@@ -1,7 +1,7 @@
 # The radio goes silent mid-approach: nothing passes either way.
 name: radio-loss
 description: >
-  At 14 s the radio link is silent for 1.2 s: the firmware levels out after
+  At 10.5 s the radio link is silent for 1.2 s: the firmware levels out after
   500 ms of no setpoints (holding its height); the PC must see the link as lost
   and, once it is back, land rather than resume the approach. A silence over
   2 s would lock the drone (motors off) — the firmware's own watchdog.
@@ -20,7 +20,7 @@ human:
   script:
     - {t: 8.0, action: stretch}
 faults:
-  - {kind: radio_silence, t: 14.0, duration_s: 1.2}
+  - {kind: radio_silence, t: 10.5, duration_s: 1.2}
 expect:
   no_violations: true
   no_lock: true

@@ -1,7 +1,7 @@
 # systemd stops the service mid-flight: SIGTERM means "land, then exit".
 name: sigterm-in-flight
 description: >
-  The daemon receives SIGTERM at 14 s, during the approach. Expected: it lands
+  The daemon receives SIGTERM at 10–12 s, during the approach. Expected: it lands
   the drone (in place, high-level land) within daemon.shutdown_timeout_s and
   exits 0; on restart it comes up disarmed.
 duration_s: 40
@@ -19,7 +19,7 @@ human:
   script:
     - {t: 8.0, action: stretch}
 faults:
-  - {kind: sigterm, t: {range: [12.0, 16.0]}}
+  - {kind: sigterm, t: {range: [10.0, 12.0]}}
 expect:
   lands_after_sigterm: true
   no_violations: true

@@ -1,7 +1,7 @@
 # The palm is occluded (tracking-valid off) for a second mid-approach.
 name: user-occluded
 description: >
-  At 14 s the hand body is streamed with tracking-valid off for 1 s: the
+  At 10.5 s the hand body is streamed with tracking-valid off for 1 s: the
   drone must STAY (user data stale), then continue and land.
 duration_s: 45
 operator:
@@ -18,7 +18,7 @@ human:
   script:
     - {t: 8.0, action: stretch}
 faults:
-  - {kind: occlusion, body: palm, t: 14.0, duration_s: 1.0}
+  - {kind: occlusion, body: palm, t: 10.5, duration_s: 1.0}
 expect:
   landed: true
   no_violations: true
