@@ -107,3 +107,19 @@ def test_replay_of_a_missing_flight_names_the_key(tmp_path: Path, monkeypatch) -
     raw = {"name": "r", "human": {"replay": {"flight": "2025-02-28-15-28-16"}}}
     with pytest.raises(ScenarioError, match=r"human\.replay\.flight: recorded flight .* not found"):
         build_scenario(raw, "r.yaml")
+
+
+def test_every_builtin_resolves_for_a_50_seed_battery(shared_data) -> None:
+    from falconryd.sim.world import World
+
+    for name in list_scenarios():
+        sc = load_scenario(name)
+        starts = set()
+        for seed in range(50):
+            w = World(sc, seed=seed)
+            r = w.scenario
+            assert 0.4 <= r.human.arm_length_m <= 0.9 and r.duration_s > r.operator.start_s
+            assert w.flapper.pz == pytest.approx(r.drone.position[2])
+            starts.add((r.drone.position, r.human.arm_length_m, tuple(f.t for f in r.faults)))
+        randomized = "range" in str(sc.raw)
+        assert (len(starts) > 1) == randomized, name

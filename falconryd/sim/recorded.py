@@ -11,6 +11,7 @@ replay a real person's chest motion.
 from __future__ import annotations
 
 import csv
+import functools
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -84,8 +85,16 @@ class RecordedFlight:
 
 
 def load_flight(name: str) -> RecordedFlight:
-    """Read `<name>.poses.csv` and `<name>.events.csv`; RecordingError names what is wrong."""
-    path = flight_path(name)
+    """Read `<name>.poses.csv` and `<name>.events.csv`; RecordingError names what is wrong.
+
+    Cached per file (seed batteries resolve a replay scenario many times): treat the result
+    as read-only.
+    """
+    return _load(flight_path(name))
+
+
+@functools.lru_cache(maxsize=8)
+def _load(path: Path) -> RecordedFlight:
     cols: dict[str, list[list[float]]] = {}
     try:
         with path.open(newline="") as fh:
