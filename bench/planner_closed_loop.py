@@ -20,7 +20,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from falconryd.config import Config, replace
-from falconryd.geometry import quat_from_yaw
+from falconryd.geometry import quat_from_yaw, wrap_angle
 from falconryd.pilot import Pilot
 from falconryd.radio.base import Telemetry
 from falconryd.scene import BodyState, Scene
@@ -95,7 +95,9 @@ def fly(kind: str, palm_fn, start=(2.5, 0.3, 0.0), t_end=40.0, seed=1, log_every
             if sp is not None:
                 if sp.kind is SetpointKind.VELOCITY:
                     v = sp.velocity
-                    fl.setpoint_velocity_world(v[0], v[1], v[2], math.degrees(sp.yaw_rate_rps))
+                    # as the CRTP backend does: feed-forward plus a yaw hold on yaw_rad
+                    rate = sp.yaw_rate_rps + 2.0 * wrap_angle(sp.yaw_rad - fl.estimate_yaw)
+                    fl.setpoint_velocity_world(v[0], v[1], v[2], math.degrees(rate))
                 elif sp.kind is SetpointKind.POSITION:
                     p = sp.position
                     fl.setpoint_position(p[0], p[1], p[2], math.degrees(sp.yaw_rad))

@@ -62,6 +62,8 @@ GROUND_HEIGHT_M = 0.05
 GROUND_SPEED_MPS = 0.1
 # A fault must stay cleared this long before the flight resumes (STAY).
 RECOVER_S = 0.5
+# Touchdown: within this multiple of `planner.final_align_m` of the palm centre.
+TOUCHDOWN_XY_FACTOR = 0.6
 # FINAL: aligned when the altitude is within this of the hover point (m).
 ALIGN_HEIGHT_M = 0.08
 
@@ -95,6 +97,9 @@ class Pilot:
         self._last_fault: str | None = None
         self._planning = False  # the planner owns the setpoints
         self._settle_until: float | None = None
+        # Touchdown counts only this close to the palm centre (horizontally): the motors stop
+        # over the palm, never beside it.
+        self._touch_xy = cfg.planner.final_align_m * TOUCHDOWN_XY_FACTOR
 
     # --- public API --------------------------------------------------------------
 
@@ -361,10 +366,13 @@ class Pilot:
         )
 
     def _misaligned(self, scene: Scene) -> bool:
+        """Off the palm: out of the corridor, or down at palm level but not over it."""
         d, palm = scene.drone, scene.palm
         if d is None or palm is None:
             return True
-        return horizontal_distance(d.position, palm.position) > self.cfg.safety.corridor_radius_m
+        off = horizontal_distance(d.position, palm.position)
+        low = float(d.position[2]) - float(palm.position[2]) <= self.cfg.planner.touchdown_height_m
+        return off > self.cfg.safety.corridor_radius_m or (low and off > self._touch_xy)
 
     def _touchdown(self, scene: Scene) -> bool:
         """Resting on the palm: just above it, within the corridor, slow relative to it."""
@@ -376,7 +384,7 @@ class Pilot:
         rel = norm(d.velocity - palm.velocity)
         return (
             dz <= p.touchdown_height_m
-            and horizontal_distance(d.position, palm.position) <= self.cfg.safety.corridor_radius_m
+            and horizontal_distance(d.position, palm.position) <= self._touch_xy
             and rel <= p.touchdown_speed_mps
         )
 

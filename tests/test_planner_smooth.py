@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from falconryd.config import Config, replace
-from falconryd.geometry import horizontal_distance, norm, yaw_towards
+from falconryd.geometry import horizontal_distance, norm, quat_yaw, wrap_angle, yaw_towards
 from falconryd.pilot import Pilot
 from falconryd.planner.domains import Domain, Geometry, Mode, PlanInput, facing_cos
 from falconryd.planner.paper import PaperPlanner
@@ -132,11 +132,14 @@ def test_output_is_velocity_feed_forward_plus_position_trim():
     assert sp.yaw_rad == pytest.approx(yaw_towards(drone, CHEST), abs=0.05)
 
 
-def test_yaw_rate_turns_toward_the_chest():
-    pl = planner_at(at(2.0, 90))
-    pl.tick(PlanInput(Mode.STAY, at(2.0, 90), np.zeros(3), CHEST, PALM, FACING), 0.0)
-    sp = pl.setpoint(at(2.0, 90), 0.02, drone_yaw=0.0)  # facing +x; chest is at −y
-    assert sp.yaw_rad == pytest.approx(-math.pi / 2) and sp.yaw_rate_rps < 0
+def test_yaw_rate_feed_forward_follows_the_bearing_to_the_chest():
+    # moving tangentially at 0.3 m/s, 1.0 m from the chest: the bearing turns at 0.3 rad/s
+    pl = planner_at(at(1.0, 0), (0.0, 0.3, 0.0))
+    pl.tick(PlanInput(Mode.STAY, at(1.0, 0), np.zeros(3), CHEST, PALM, FACING), 0.0)
+    sp = pl.setpoint(at(1.0, 0), 0.02)
+    assert sp.yaw_rad == pytest.approx(math.pi)
+    assert sp.yaw_rate_rps == pytest.approx(0.3 * float(np.dot(pl.v, [0, 1, 0])) / 0.3, rel=0.05)
+    assert sp.yaw_rate_rps > 0
 
 
 def test_altitude_stays_inside_the_band():
@@ -231,7 +234,9 @@ def fly(kind: str, palm_fn, seconds: float, seed: int = 1):
         if k % 10 == 0:
             sp = pilot.setpoint(scene, t)
             if sp is not None and sp.kind is SetpointKind.VELOCITY:
-                fl.setpoint_velocity_world(*sp.velocity, math.degrees(sp.yaw_rate_rps))
+                # as the CRTP backend does: feed-forward plus a yaw hold on yaw_rad
+                rate = sp.yaw_rate_rps + 2.0 * wrap_angle(sp.yaw_rad - fl.estimate_yaw)
+                fl.setpoint_velocity_world(*sp.velocity, math.degrees(rate))
             elif sp is not None and sp.kind is SetpointKind.POSITION:
                 fl.setpoint_position(*sp.position, math.degrees(sp.yaw_rad))
             ref = pilot.reference()
@@ -243,6 +248,7 @@ def fly(kind: str, palm_fn, seconds: float, seed: int = 1):
                     fl.velocity,
                     None if ref is None else ref[0],
                     palm,
+                    fl.quaternion,
                 )
             )
     return rows, pilot
@@ -265,7 +271,7 @@ def lag_and_rmse(rows):
 @pytest.fixture(scope="module")
 def flights():
     palm = lambda t: PALM  # noqa: E731
-    return {kind: fly(kind, palm, 24.0) for kind in ("smooth", "paper")}
+    return {kind: fly(kind, palm, 34.0) for kind in ("smooth", "paper")}
 
 
 def test_closed_loop_smooth_beats_the_paper(flights):
@@ -285,6 +291,10 @@ def test_closed_loop_lands_on_the_palm(flights, kind):
     err = horizontal_distance(landed[0][2], landed[0][5])
     assert err <= (0.03 if kind == "smooth" else 0.05)
     assert min(norm(r[2] - CHEST) for r in rows) > CFG.safety.keep_out_radius_m
+    # facing the chest throughout the approach
+    app = [r for r in rows if r[1] == "approach"]
+    off = [abs(wrap_angle(quat_yaw(r[6]) - yaw_towards(r[2], CHEST))) for r in app]
+    assert np.percentile(off, 95) < 0.25
 
 
 def test_closed_loop_stay_has_no_overshoot():

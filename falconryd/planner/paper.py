@@ -12,6 +12,7 @@ as the paper measured.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -58,10 +59,12 @@ class PaperPlanner:
         """The Δt update: compute and latch the new goal."""
         g = self.geo
         pc = inp.drone
+        if inp.mode is Mode.BRAKE:
+            inp = dataclasses.replace(inp, mode=Mode.APPROACH)  # no anticipation: nothing added
         first = inp.mode is not self._mode
         self._mode = inp.mode
         self.yaw = chest_yaw(pc, inp.chest, self.yaw)
-        if inp.mode in (Mode.STAY, Mode.BRAKE):
+        if inp.mode is Mode.STAY:
             # §V-C: "in the STAY state the drone maintained its current position".
             if first or self.goal is None:
                 self.goal = pc.copy()

@@ -36,7 +36,7 @@ from ruckig import (
 )
 
 from falconryd.config import Config
-from falconryd.geometry import Vec, norm, wrap_angle
+from falconryd.geometry import Vec, horizontal_distance, norm
 from falconryd.planner.domains import Domain, Geometry, Mode, PlanInput, chest_yaw, final_target
 from falconryd.setpoint import Setpoint, SetpointKind
 
@@ -46,11 +46,11 @@ _AXIS_FLOOR = 0.08
 _AXIS_FLOOR_ACCEL = 0.5
 # Below this speed and acceleration the reference counts as at rest.
 _REST_V, _REST_A = 1e-3, 1e-2
-# PC-side yaw loop: rate = gain × yaw error, capped (rad/s).
-YAW_GAIN, YAW_RATE_MAX = 2.0, 1.5
+# Cap of the yaw-rate feed-forward (rad/s).
+YAW_RATE_MAX = 1.5
 # PC-side integral gain on (p_ref − p) (1/s²) and its bound (m/s): the firmware's
 # velocity loop holds a small steady offset (thrust base, drag); this removes it.
-KI_TRACK, I_MAX_MPS, I_STILL_MPS = 2.0, 0.3, 0.15
+KI_TRACK, I_MAX_MPS, I_STILL_MPS = np.array([0.5, 0.5, 1.5]), 0.3, 0.05
 # Adaptive velocity feed-forward gain g in g·v_ref: the firmware's velocity loop
 # reaches only part of a commanded speed against the body drag (its KFF does not
 # cancel it all; ~75 % in the simulator), which would show as a steady lag. The
@@ -58,6 +58,9 @@ KI_TRACK, I_MAX_MPS, I_STILL_MPS = 2.0, 0.3, 0.15
 # correction scales with v_ref it vanishes as the reference stops, so it cannot
 # cause the overshoot a position integrator would. Rate (1/(m·s)) and bounds.
 FF_ADAPT_RATE, FF_GAIN_MIN, FF_GAIN_MAX, FF_MOVING_MPS = 4.0, 0.8, 1.8, 0.1
+# FINAL: below this height above the palm (m) the descent continues only within
+# FINAL_NEAR_TOL × final_align of the palm centre.
+FINAL_NEAR_M, FINAL_NEAR_TOL = 0.12, 0.6
 # Inside r_v the speed limit is at most this times the far-domain speed.
 WEBER_CAP_FACTOR = 1.0
 # More than this many missed steps at once (a stalled loop): jump, do not replay.
@@ -90,6 +93,8 @@ class SmoothPlanner:
         self.mode: Mode | None = None
         self.domain: Domain | None = None
         self._target = np.zeros(3)
+        self._chest: Vec | None = None
+        self._descend = True  # FINAL: descending (over the palm) or holding height (off it)
         self._limit = 0.0  # speed limit (m/s); re-evaluated per step in the Weber domains
         self._weber = False
         self._cap = WEBER_CAP_FACTOR * self.geo.far_speed  # speed cap inside r_v
@@ -126,6 +131,7 @@ class SmoothPlanner:
         self.advance(now)
         self.mode = inp.mode
         self.yaw = chest_yaw(inp.drone, inp.chest, self.yaw)
+        self._chest = None if inp.chest is None else np.array(inp.chest, dtype=float)
         self._weber = self._lateral = False
         self.domain = None
         if inp.mode is Mode.GOTO:
@@ -133,7 +139,20 @@ class SmoothPlanner:
             self._target, self._limit = np.asarray(inp.goal, dtype=float), self.geo.far_speed
         elif inp.mode is Mode.FINAL:
             assert inp.palm is not None
-            self._target, self._limit = final_target(inp.palm), self.final_lateral
+            # Descend only while the drone is over the palm; drifted off, hold the height and
+            # re-centre first (hysteresis: pause beyond final_align, resume within 70 % of it).
+            off = horizontal_distance(inp.drone, inp.palm)
+            tol = self.geo.final_align
+            if float(inp.drone[2]) - float(inp.palm[2]) < FINAL_NEAR_M:
+                tol *= FINAL_NEAR_TOL  # the last centimetres: stricter, so it lands centred
+            if off > tol:
+                self._descend = False
+            elif off < 0.7 * tol:
+                self._descend = True
+            target = final_target(inp.palm)
+            if not self._descend:
+                target[2] = max(float(inp.drone[2]), float(self.p[2]))  # hold where it is
+            self._target, self._limit = target, self.final_lateral
             self._lateral = True
         elif inp.mode is Mode.APPROACH:
             assert inp.chest is not None and inp.palm is not None
@@ -251,23 +270,30 @@ class SmoothPlanner:
         err = self.p - drone
         if self._t_sp is not None and 0.0 < now - self._t_sp <= 0.2:
             dt = now - self._t_sp
-            speed = norm(self.v)
-            if speed > FF_MOVING_MPS:
-                along = float(np.dot(err, self.v)) / speed
+            speed = math.hypot(self.v[0], self.v[1])
+            if speed > FF_MOVING_MPS:  # horizontal motion only: the drag deficit is horizontal
+                along = float(err[0] * self.v[0] + err[1] * self.v[1]) / speed
                 g = self.ff_gain + FF_ADAPT_RATE * along * dt
                 self.ff_gain = min(max(g, FF_GAIN_MIN), FF_GAIN_MAX)
-            # Conditional integration: only on axes where the reference is nearly still,
-            # so a transient lag while moving does not wind the integrator up.
-            still = np.abs(self.v) < I_STILL_MPS
+            # Conditional integration. Vertically always: the offset there is the firmware's
+            # velocity-mode thrust offset, present at any speed. Horizontally only while the
+            # reference is nearly still, so the lag of a moving reference cannot wind it up.
+            still = np.array([math.hypot(self.v[0], self.v[1]) < I_STILL_MPS] * 2 + [True])
             di = np.where(still, KI_TRACK * err * dt, 0.0)
             self._i = np.clip(self._i + di, -I_MAX_MPS, I_MAX_MPS)
         self._t_sp = now
-        v_cmd = self.ff_gain * self.v + self.ka * self.a + self.kp * err + self._i
+        ff = self.v * np.array([self.ff_gain, self.ff_gain, 1.0])
+        v_cmd = ff + self.ka * self.a + self.kp * err + self._i
+        # Yaw toward the chest from where the drone is; the rate is the feed-forward of
+        # that bearing as the reference moves (the backend closes the yaw loop on yaw_rad).
         rate = 0.0
-        if drone_yaw is not None and math.isfinite(drone_yaw):
-            rate = max(
-                -YAW_RATE_MAX, min(YAW_RATE_MAX, YAW_GAIN * wrap_angle(self.yaw - drone_yaw))
-            )
+        if self._chest is not None:
+            self.yaw = chest_yaw(drone, self._chest, self.yaw)
+            d = self._chest - drone
+            r2 = float(d[0] ** 2 + d[1] ** 2)
+            if r2 > 0.01:
+                rate = float(-d[0] * self.v[1] + d[1] * self.v[0]) / r2
+                rate = max(-YAW_RATE_MAX, min(YAW_RATE_MAX, rate))
         return Setpoint(
             SetpointKind.VELOCITY,
             position=self.p.copy(),
