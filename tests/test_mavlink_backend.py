@@ -118,10 +118,15 @@ async def test_pose_forwarding_reaches_the_estimator_at_the_configured_rate(sim:
     uri = sim.uri
     async with open_backend(uri, radio(uri, mavlink_pose_rate_hz=40.0)) as backend:
         feeder = asyncio.create_task(feed_poses(backend, sim.flapper, hz=120.0))
-        await asyncio.sleep(1.6)
+        await asyncio.sleep(2.1)
         feeder.cancel()
-        rate = sim.vehicle.pose_rate_hz(sim.clock(), window_s=1.0)
-        assert 36.0 <= rate <= 44.0
+        await asyncio.sleep(0.05)
+        # 120 Hz mocap decimated to 40 Hz. Never above the rate; below it only by the loop
+        # stalls of this shared machine (a stalled loop's burst of stale frames is, rightly,
+        # forwarded as one pose). The exact rate under jitter is tested sans-IO.
+        rate = sim.vehicle.pose_rate_hz(sim.clock(), window_s=1.5)
+        assert 30.0 <= rate <= 41.0
+        assert len(sim.vehicle.pose_times) == backend.proto.counters["poses_sent"]
         # ... and the estimator took them: it knows where the drone is.
         assert sim.flapper.last_pose_t > sim.clock() - 0.2
 

@@ -77,6 +77,19 @@ def test_offboard_is_requested_only_after_setpoints_stream() -> None:
     assert len(cmds) == 1  # one request in flight at a time
 
 
+@pytest.mark.parametrize(("mocap_hz", "rate_hz"), [(120.0, 50.0), (100.0, 50.0), (120.0, 40.0)])
+def test_pose_decimation_holds_the_rate_under_arrival_jitter(mocap_hz: float, rate_hz: float):
+    rng = np.random.default_rng(3)
+    proto = MavlinkProtocol(pose_rate_hz=rate_hz)
+    times = []
+    for k in range(int(10 * mocap_hz)):  # 10 s of frames 0-3 ms late, due times amid the jitter
+        now = k / mocap_hz + (0.0015 if k == 0 else rng.uniform(0.0, 0.003))
+        if proto.pose(np.zeros(3), quat_from_yaw(0.0), now, now):
+            times.append(now)
+    assert abs(len(times) - 10 * rate_hz) <= 2
+    assert min(np.diff(times)) >= 0.5 / rate_hz  # never a burst
+
+
 def test_pose_decimated_to_the_configured_rate_with_capture_time() -> None:
     proto = MavlinkProtocol(pose_rate_hz=50.0)
     sent = []

@@ -27,7 +27,7 @@ asyncio backend (`radio/mavlink.py`) and the lockstep simulation share it.
 from __future__ import annotations
 
 import math
-from collections import Counter
+from collections import Counter, deque
 from dataclasses import dataclass
 from typing import Any, Literal
 
@@ -76,6 +76,7 @@ class _Pending:
     attempts: int
     timeout_s: float
     params: tuple[float, ...] = ()
+    urgent: bool = False  # sent at once, ahead of the queue (emergency stop)
 
 
 class MavlinkProtocol:
@@ -127,9 +128,14 @@ class MavlinkProtocol:
         self.vehicle_attitude: tuple[float, float, float] | None = None  # ENU roll, pitch, yaw
         self.params: dict[str, float] = {}  # PARAM_VALUEs heard
         self.results: dict[int, int | None] = {}  # command → last result (None: timed out)
+        # In flight: at most one ordinary command or parameter write at a time (plus urgent
+        # ones), so the vehicle sees ARM before TAKEOFF even when datagrams overtake each
+        # other; the rest wait in order in the queue and go out from poll().
         self._pending: dict[tuple[str, Any], _Pending] = {}
+        self._queue: deque[_Pending] = deque()
         self._next_heartbeat = -math.inf
         self._next_pose = -math.inf
+        self._last_pose_s = -math.inf
         self._stream_first_s: float | None = None  # first setpoint of the current stream
         self._stream_count = 0
         self._last_setpoint_s = -math.inf
@@ -150,8 +156,27 @@ class MavlinkProtocol:
     def _boot_ms(self, now: float) -> int:
         return int(now * 1000) & 0xFFFFFFFF
 
-    def _command(self, now: float, command: int, *params: float, key: Any = None) -> list[bytes]:
-        """Send COMMAND_LONG now and track it for retries until its ACK."""
+    def _submit(self, entry: _Pending, now: float) -> list[bytes]:
+        """Send `entry` now if nothing ordinary is in flight (or it is urgent), else queue it."""
+        busy = any(not p.urgent for p in self._pending.values())
+        if busy and not entry.urgent:
+            self._queue.append(entry)
+            return []
+        entry.sent_s = now
+        self._pending[entry.key] = entry
+        if entry.key[0] == "cmd":
+            self.counters["commands_sent"] += 1
+        return [self._pack(entry.build(0), now)]
+
+    def _start_queued(self, now: float) -> list[bytes]:
+        if self._queue and not any(not p.urgent for p in self._pending.values()):
+            return self._submit(self._queue.popleft(), now)
+        return []
+
+    def _command(
+        self, now: float, command: int, *params: float, urgent: bool = False
+    ) -> list[bytes]:
+        """COMMAND_LONG, tracked for retries until its ACK (queued behind earlier ones)."""
         p = [*params, *([0.0] * (7 - len(params)))]
 
         def build(confirmation: int) -> Any:
@@ -160,9 +185,8 @@ class MavlinkProtocol:
             )
 
         k = ("cmd", command)
-        self._pending[k] = _Pending(k, build, now, 1, COMMAND_TIMEOUT_S, tuple(p))
-        self.counters["commands_sent"] += 1
-        return [self._pack(build(0), now)]
+        entry = _Pending(k, build, now, 1, COMMAND_TIMEOUT_S, tuple(p), urgent)
+        return self._submit(entry, now)
 
     def _param_set(self, now: float, name: str, value: float) -> list[bytes]:
         """PARAM_SET, tracked until the vehicle echoes PARAM_VALUE."""
@@ -177,14 +201,15 @@ class MavlinkProtocol:
             )
 
         k = ("param", name)
-        self._pending[k] = _Pending(k, build, now, 1, PARAM_TIMEOUT_S)
-        return [self._pack(build(0), now)]
+        return self._submit(_Pending(k, build, now, 1, PARAM_TIMEOUT_S), now)
 
     def pending(self) -> list[str]:
-        """What still waits for an acknowledgement (names, for status and errors)."""
-        return [
-            mc.command_name(k[1]) if k[0] == "cmd" else f"PARAM_SET {k[1]}" for k in self._pending
-        ]
+        """What still waits for an acknowledgement, in flight then queued (for status, errors)."""
+        keys = [*self._pending, *(e.key for e in self._queue)]
+        return [mc.command_name(k[1]) if k[0] == "cmd" else f"PARAM_SET {k[1]}" for k in keys]
+
+    def _waiting_for(self, key: tuple[str, Any]) -> bool:
+        return key in self._pending or any(e.key == key for e in self._queue)
 
     # ------------------------------------------------------------------ outgoing
 
@@ -247,7 +272,7 @@ class MavlinkProtocol:
     def _maybe_offboard(self, now: float) -> list[bytes]:
         if not self._want_offboard or self.mode == "OFFBOARD":
             return []
-        if ("cmd", M.MAV_CMD_DO_SET_MODE) in self._pending:
+        if self._waiting_for(("cmd", M.MAV_CMD_DO_SET_MODE)):
             return []
         if now - self._last_offboard_request < OFFBOARD_RETRY_S:
             return []  # asked recently (refused, or the vehicle fell back to hold): not every tick
@@ -270,8 +295,12 @@ class MavlinkProtocol:
 
     def pose(self, position: Vec, quaternion: Quat, t: float, now: float) -> list[bytes]:
         """The drone's mocap pose (world frame, captured at `t`) for the vehicle's EKF."""
-        if now < self._next_pose - 1e-4:
+        # Due times k·P apart; a frame up to P/2 before its due time counts (mocap frames
+        # jitter around the due times when the rates divide), but never two within P/2.
+        half = 0.5 * self.pose_period_s
+        if now < self._next_pose - half or now - self._last_pose_s < half:
             return []
+        self._last_pose_s = now
         self._next_pose += self.pose_period_s
         if self._next_pose <= now:  # fell behind (or first pose): restart the due times here
             self._next_pose = now + self.pose_period_s
@@ -353,10 +382,16 @@ class MavlinkProtocol:
         raise BackendError(f"MAVLink backend: unsupported action {k}")
 
     def emergency_stop(self, now: float) -> list[bytes]:
-        """Flight termination now (motors off, latched), tracked like any command."""
+        """Flight termination now, ahead of everything (motors off, latched); queued commands
+        are dropped (their waiters get None)."""
         self._end_stream()
         self.counters["emergency_stops"] += 1
-        return self._command(now, M.MAV_CMD_DO_FLIGHTTERMINATION, 1.0)
+        dropped, self._queue = self._queue, deque()
+        for e in dropped:
+            self.counters["commands_cancelled"] += 1
+            if e.key[0] == "cmd" and self.on_command_result is not None:
+                self.on_command_result(e.key[1], None)
+        return self._command(now, M.MAV_CMD_DO_FLIGHTTERMINATION, 1.0, urgent=True)
 
     def configure(self, params: dict[str, float], now: float) -> list[bytes]:
         """PARAM_SETs, each tracked until echoed."""
@@ -404,8 +439,17 @@ class MavlinkProtocol:
 
     def _count_seq(self, msg: Any) -> None:
         seq = msg.get_seq()
-        lost = 0 if self._last_seq is None else (seq - self._last_seq - 1) % 256
-        self._last_seq = seq
+        step = 1 if self._last_seq is None else (seq - self._last_seq) % 256
+        if step == 0:  # a duplicate
+            lost = 0
+        elif step > 128:  # a late packet, overtaken by a newer one: it was counted lost
+            lost = 0
+            if self.counters["rx_lost_packets"] > 0:
+                self.counters["rx_lost_packets"] -= 1
+                self._rx_lost = max(0.0, self._rx_lost - 1.0)
+        else:
+            lost = step - 1
+            self._last_seq = seq
         decay = 0.98
         self._rx_ok = self._rx_ok * decay + 1.0
         self._rx_lost = self._rx_lost * decay + lost
@@ -491,6 +535,7 @@ class MavlinkProtocol:
             p.sent_s = now
             self.counters["retries"] += 1
             out.append(self._pack(p.build(p.attempts - 1), now))
+        out += self._start_queued(now)
         out += self._maybe_offboard(now)
         self.update_state(now)
         return out
