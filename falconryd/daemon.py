@@ -344,7 +344,10 @@ class Daemon:
         except (asyncio.CancelledError, _Shutdown):
             raise
         except Exception as exc:
-            log.exception("task %r failed", name)
+            if isinstance(exc, FalconrydError):  # a named, expected failure: one clear line
+                log.error("task %r failed: %s", name, exc)
+            else:
+                log.exception("task %r failed", name)
             self.failed.append(name)
             self.exit_code = 1
             if name in ("tick", "actions", "setpoints", "radio"):
@@ -353,6 +356,10 @@ class Daemon:
                 raise
             self.request_stop(f"task {name} failed: {exc!r}")
             await asyncio.Event().wait()  # let the supervisor land us, then cancel
+
+    @property
+    def forced(self) -> bool:
+        return self._force.is_set()
 
     def request_stop(self, reason: str) -> None:
         if self.stop_reason is None:
@@ -399,10 +406,6 @@ class Daemon:
                 tg.create_task(self._supervisor())
         except* _Shutdown:
             pass
-        except* BackendError as eg:
-            for exc in eg.exceptions:
-                log.error("%s", exc)
-            self.exit_code = 1
         except* Exception:
             self.exit_code = 1  # already logged by _guard
         finally:
@@ -418,4 +421,10 @@ class Daemon:
 
 def run_daemon(cfg: Config) -> int:
     """Run the service until it is stopped; the process exit code."""
-    return asyncio.run(Daemon(cfg).run())
+    daemon = Daemon(cfg)
+    code = asyncio.run(daemon.run())
+    if daemon.forced:
+        # Forced: do not wait for library threads (cflib's link, executors) to wind down.
+        logging.shutdown()
+        os._exit(code)
+    return code

@@ -155,7 +155,7 @@ async def test_ticker_stuck_tick_is_unhealthy():
 async def test_ticker_real_time_generous_bounds(hz):
     """Real clock: 200 ticks, the last on the grid (no drift), lateness within generous bounds."""
     period = 1.0 / hz
-    n = 200 if hz == 100.0 else 25  # 10 Hz: 2.5 s of real time is enough to see drift
+    n = 200 if hz == 100.0 else 12  # 10 Hz: 1.2 s of real time (200 ticks: simulated above)
     ticker = Ticker(period, spin_s=0.002)
     ticks = []
     t0 = time.monotonic() + 0.01

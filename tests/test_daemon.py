@@ -1,0 +1,307 @@
+"""`falconryd run` as a real process against the simulated world's real UDP endpoints.
+
+The world process (fake Motive over NatNet, a Crazyflie over CRTP/UDP) is the
+peer; the daemon gets a temp control socket and a test NOTIFY_SOCKET, and we
+check what systemd would see: READY / STATUS / WATCHDOG / STOPPING, pings
+that stop while the tick is stalled, SIGTERM landing then exit 0 in time.
+"""
+
+from __future__ import annotations
+
+import itertools
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from falconryd.control import request
+
+ROOT = Path(__file__).resolve().parents[1]
+WORLD_SCRIPT = """
+import sys
+from falconryd.sim.scenarios import load_scenario
+from falconryd.sim.world_process import WorldOptions, run_world
+natnet, crtp, mav = (int(x) for x in sys.argv[2:5])
+opts = WorldOptions(natnet_port=natnet, crtp_port=crtp, mavlink_port=mav, duration_s=300.0)
+raise SystemExit(run_world(load_scenario(sys.argv[1]), 0, opts))
+"""
+SHUTDOWN_TIMEOUT_S = 8.0
+
+
+def free_udp_port() -> int:
+    """A UDP port (and the one above it, NatNet's data port) that are free right now."""
+    for _ in range(50):
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+            s.bind(("127.0.0.1", 0))
+            port = s.getsockname()[1]
+        if port < 65535:
+            try:
+                with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s2:
+                    s2.bind(("127.0.0.1", port + 1))
+                return port
+            except OSError:
+                continue
+    raise RuntimeError("no free UDP port pair")
+
+
+@pytest.fixture(scope="module")
+def world(tmp_path_factory):
+    ports = [free_udp_port() for _ in range(3)]
+    proc = subprocess.Popen(
+        [sys.executable, "-c", WORLD_SCRIPT, "palm-landing", *map(str, ports)],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.DEVNULL,
+        text=True,
+        cwd=ROOT,
+    )
+    line = proc.stdout.readline()
+    if not line:
+        proc.kill()
+        pytest.fail("the world process did not start")
+    info = json.loads(line)
+    assert info["ready"]
+    yield {"natnet": ports[0], "crtp": ports[1]}
+    proc.send_signal(signal.SIGTERM)
+    try:
+        proc.wait(10)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+
+
+class Notify:
+    """A test NOTIFY_SOCKET: collects (monotonic time, message) pairs."""
+
+    def __init__(self, path: Path) -> None:
+        self.path = path
+        self.sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+        self.sock.bind(str(path))
+        self.sock.setblocking(False)
+        self.messages: list[tuple[float, str]] = []
+
+    def poll(self) -> list[tuple[float, str]]:
+        while True:
+            try:
+                data = self.sock.recv(4096)
+            except BlockingIOError:
+                return self.messages
+            self.messages.append((time.monotonic(), data.decode()))
+
+    def wait_for(self, text: str, timeout: float) -> float:
+        end = time.monotonic() + timeout
+        while time.monotonic() < end:
+            for t, m in self.poll():
+                if text in m.split("\n"):
+                    return t
+            time.sleep(0.02)
+        raise AssertionError(f"no {text!r} within {timeout} s; got {self.messages}")
+
+    def times(self, text: str) -> list[float]:
+        return [t for t, m in self.poll() if text in m.split("\n")]
+
+    def close(self) -> None:
+        self.sock.close()
+
+
+class DaemonProc:
+    def __init__(self, tmp: Path, world: dict | None, *, connect_timeout_s: float = 5.0) -> None:
+        self.tmp = tmp
+        self.socket = tmp / "run" / "control.sock"
+        natnet = world["natnet"] if world else free_udp_port()
+        crtp = world["crtp"] if world else free_udp_port()
+        cfg = tmp / "falconryd.yaml"
+        cfg.write_text(
+            f"""
+mocap:
+  server_address: 127.0.0.1
+  command_port: {natnet}
+  multicast: false
+  up_axis: y
+radio:
+  uri: udp://127.0.0.1:{crtp}
+  connect_timeout_s: {connect_timeout_s}
+daemon:
+  control_socket: {self.socket}
+  flightlog_dir: {tmp / "flights"}
+  shutdown_timeout_s: {SHUTDOWN_TIMEOUT_S}
+"""
+        )
+        self.notify = Notify(tmp / "notify.sock")
+        env = {
+            **os.environ,
+            "NOTIFY_SOCKET": str(self.notify.path),
+            "WATCHDOG_USEC": "600000",  # pings every 0.3 s
+            "FALCONRYD_TEST_HOOKS": "1",
+            "HOME": str(tmp),
+        }
+        env.pop("JOURNAL_STREAM", None)
+        self.stderr = open(tmp / "daemon.err", "w+")  # noqa: SIM115
+        self.proc = subprocess.Popen(
+            [sys.executable, "-m", "falconryd", "run", "--config", str(cfg)],
+            stdout=self.stderr,
+            stderr=self.stderr,
+            env=env,
+            cwd=ROOT,
+        )
+
+    def log(self) -> str:
+        self.stderr.flush()
+        return (self.tmp / "daemon.err").read_text()
+
+    def call(self, cmd: str, **kw):
+        return request(self.socket, cmd, **kw)
+
+    def wait_state(self, states: set[str], timeout: float) -> dict:
+        end = time.monotonic() + timeout
+        st: dict = {}
+        while time.monotonic() < end:
+            st = self.call("status")["result"]
+            if st["state"] in states:
+                return st
+            time.sleep(0.1)
+        raise AssertionError(f"state {st.get('state')} not in {states}\n{self.log()[-3000:]}")
+
+    def terminate_and_wait(self, timeout: float) -> tuple[int, float]:
+        t0 = time.monotonic()
+        self.proc.send_signal(signal.SIGTERM)
+        rc = self.proc.wait(timeout)
+        return rc, time.monotonic() - t0
+
+    def close(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.kill()
+            self.proc.wait(5)
+        self.notify.close()
+        self.stderr.close()
+
+
+@pytest.fixture
+def daemon_factory(tmp_path):
+    made = []
+
+    def make(world, **kw) -> DaemonProc:
+        sub = tmp_path / f"d{len(made)}"
+        sub.mkdir()
+        d = DaemonProc(sub, world, **kw)
+        made.append(d)
+        return d
+
+    yield make
+    for d in made:
+        d.close()
+
+
+def test_ready_status_watchdog_stall_and_sigterm(world, daemon_factory):
+    d = daemon_factory(world)
+    t_ready = d.notify.wait_for("READY=1", 20)
+    msgs = [m for _, m in d.notify.poll()]
+    assert any(m.startswith("STATUS=starting") for m in msgs)
+    ready_msg = next(m for m in msgs if "READY=1" in m)
+    assert "mocap streaming" in ready_msg and "radio connected" in ready_msg
+
+    # `falconryd status` answers, through the real CLI, as JSON and as a table
+    cli = [sys.executable, "-m", "falconryd", "status", "--socket", str(d.socket)]
+    out = subprocess.run([*cli, "--json"], capture_output=True, text=True, timeout=20)
+    assert out.returncode == 0, out.stderr
+    st = json.loads(out.stdout)
+    assert st["state"] == "idle"  # comes up disarmed
+    assert st["daemon"]["ready"] is True and st["mocap"]["state"] == "streaming"
+    assert st["link"]["connected"] is True
+    assert st["bodies"]["drone"]["id"] == 1 and st["bodies"]["chest"]["trusted"]
+    table = subprocess.run(cli, capture_output=True, text=True, timeout=20)
+    assert table.returncode == 0 and "idle" in table.stdout and "chest" in table.stdout
+
+    # the socket carries the configured mode (0660)
+    assert (d.socket.stat().st_mode & 0o777) == 0o660
+
+    # watchdog pings at about WATCHDOG_USEC / 2 while healthy
+    time.sleep(1.2)
+    pings = [t for t in d.notify.times("WATCHDOG=1") if t > t_ready]
+    assert len(pings) >= 3
+    assert max(b - a for a, b in itertools.pairwise(pings)) < 0.55
+
+    # a stalled tick stops the pings; they resume when it recovers
+    assert d.call("_stall", seconds=2.0)["ok"]
+    t_stall = time.monotonic()
+    time.sleep(2.6)
+    during = [t for t in d.notify.times("WATCHDOG=1") if t_stall + 0.7 < t < t_stall + 1.9]
+    assert during == [], "WATCHDOG=1 sent while the tick loop was stalled"
+    time.sleep(0.6)
+    after = [t for t in d.notify.times("WATCHDOG=1") if t > t_stall + 2.1]
+    assert after, "pings did not resume after the stall"
+    st = d.call("status")["result"]
+    assert st["daemon"]["tick"]["overruns"] >= 1  # the stall is counted, ticks skipped
+
+    # SIGTERM on the ground: STOPPING=1, exit 0 well within the bound
+    rc, took = d.terminate_and_wait(SHUTDOWN_TIMEOUT_S + 5)
+    assert rc == 0, d.log()[-3000:]
+    assert took < SHUTDOWN_TIMEOUT_S
+    d.notify.wait_for("STOPPING=1", 1)
+    assert not d.socket.exists()
+    assert "<" not in d.log().split("\n")[0][:3]  # not under journald: no priority prefix
+
+
+def test_estop_reset_then_sigterm_in_flight_lands_and_exits_0(world, daemon_factory):
+    d = daemon_factory(world)
+    d.notify.wait_for("READY=1", 20)
+    reply = d.call("start")
+    assert reply["ok"] and reply["result"]["state"] == "takeoff"
+    again = d.call("start")  # illegal now: an error response, the daemon carries on
+    assert again["ok"] is False and "start" in again["error"]
+    # estop cuts the motors at once and latches until reset
+    e = d.call("estop")
+    assert e["ok"] and e["result"]["state"] == "estop" and e["result"]["sent"] is True
+    assert d.call("start")["ok"] is False
+    r = d.call("reset")
+    assert r["ok"] and r["result"]["state"] == "idle"
+    time.sleep(1.0)  # the simulated drone falls and settles
+    assert d.call("start")["ok"]
+    d.wait_state({"stay", "approach", "final"}, 15)
+    rc, took = d.terminate_and_wait(SHUTDOWN_TIMEOUT_S + 5)
+    log = d.log()
+    assert rc == 0, log[-3000:]
+    assert took <= SHUTDOWN_TIMEOUT_S + 1.0
+    assert "EMERGENCY STOP" in log
+    assert "→ landing (land)" in log and "landing → idle" in log, log[-3000:]
+    assert "radio: land" in log and "radio: disarm" in log
+
+
+def test_second_signal_forces_exit_after_a_last_safe_command(world, daemon_factory):
+    d = daemon_factory(world)
+    d.notify.wait_for("READY=1", 20)
+    assert d.call("start")["ok"]
+    d.wait_state({"stay", "approach", "final"}, 15)
+    t0 = time.monotonic()
+    d.proc.send_signal(signal.SIGTERM)
+    time.sleep(0.3)
+    d.proc.send_signal(signal.SIGINT)
+    rc = d.proc.wait(10)
+    took = time.monotonic() - t0
+    log = d.log()
+    assert rc == 0, log[-3000:]
+    assert took < 5.0
+    assert "forcing exit" in log and "last safe command: on-board land in place sent" in log
+    assert "landing → idle" not in log  # it did not wait for the landing
+
+
+def test_no_radio_peer_not_ready_then_exit_1_with_one_clear_line(daemon_factory):
+    d = daemon_factory(None, connect_timeout_s=1.0)
+    end = time.monotonic() + 10
+    while not d.socket.exists() and time.monotonic() < end:
+        time.sleep(0.05)
+    st = d.call("status")["result"]
+    assert st["daemon"]["ready"] is False
+    assert set(st["daemon"]["waiting_for"]) == {"mocap", "radio"}
+    refused = d.call("start")
+    assert refused["ok"] is False and "not ready" in refused["error"]
+    rc = d.proc.wait(15)
+    log = d.log()
+    assert rc == 1
+    assert "task 'radio' failed: radio.uri 'udp://127.0.0.1:" in log
+    assert "Traceback" not in log.split("task 'radio' failed")[1].split("\n")[1]
+    assert d.notify.times("READY=1") == []
