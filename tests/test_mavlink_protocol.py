@@ -198,3 +198,24 @@ def test_serial_byte_stream_is_reassembled_across_chunks(cuts: list[int]) -> Non
         proto.receive(stream[a:b], 0.0)
     assert proto.counters["rx_local_position_ned"] == 6
     assert proto.telemetry.position[1] == pytest.approx(0.5)
+
+
+def test_commands_go_one_at_a_time_in_order_and_estop_jumps_the_queue() -> None:
+    results = []
+    proto = MavlinkProtocol(on_command_result=lambda c, r: results.append((c, r)))
+    first = decode(proto.action(RadioAction(ActionKind.ARM), 0.0))
+    held = proto.action(RadioAction(ActionKind.TAKEOFF, height_m=1.0, duration_s=3.0), 0.0)
+    assert [m.command for m in first] == [M.MAV_CMD_COMPONENT_ARM_DISARM] and held == []
+    assert proto.pending() == [
+        "MAV_CMD_COMPONENT_ARM_DISARM",
+        "PARAM_SET MPC_TKO_SPEED",
+        "MAV_CMD_NAV_TAKEOFF",
+    ]
+    ack = M.MAVLink_command_ack_message(M.MAV_CMD_COMPONENT_ARM_DISARM, M.MAV_RESULT_ACCEPTED)
+    proto.receive(vehicle_packet(ack), 0.05)
+    (param,) = [m for m in decode(proto.poll(0.06)) if m.get_type() != "HEARTBEAT"]
+    assert param.get_type() == "PARAM_SET" and param.param_id == "MPC_TKO_SPEED"
+    stop = decode(proto.emergency_stop(0.07))  # not behind the PARAM_SET still in flight
+    assert [m.command for m in stop] == [M.MAV_CMD_DO_FLIGHTTERMINATION]
+    assert (M.MAV_CMD_NAV_TAKEOFF, None) in results  # dropped from the queue, its waiter told
+    assert "MAV_CMD_NAV_TAKEOFF" not in proto.pending()
