@@ -250,3 +250,19 @@ def test_lpf2p_passes_dc_and_attenuates_nyquist() -> None:
     f.reset()
     ys = [f.apply((-1.0) ** k) for k in range(200)]
     assert max(abs(y) for y in ys[-20:]) < 0.01
+
+
+def test_non_finite_inputs_are_dropped_not_flown() -> None:
+    f = airborne()
+    nan = float("nan")
+    f.setpoint_position(nan, 0.0, 1.0, 0.0)
+    f.setpoint_velocity_world(0.0, float("inf"), 0.0, 0.0)
+    assert not f.hl_goto(0.0, 0.0, nan, 0.0, 2.0)
+    assert not f.hl_land(0.0, nan)
+    assert not f.hl_land(0.0, -1.0)
+    assert not f.set_param("posCtlPid.xKp", nan)
+    f.external_pose((nan, 0.0, 1.0), None)
+    assert f.rejected == 6  # the negative duration is refused, not counted as non-finite
+    fly(f, f.t + 2.0)
+    assert np.all(np.isfinite(f.position)) and f.pz == pytest.approx(1.0, abs=0.08)
+    assert f.hl_state == "flying"  # the planner still holds the hover

@@ -151,6 +151,7 @@ class Flapper:
         self.battery_sag_v = 0.0  # extra sag (a scenario fault)
         self._flap_time = 0.0
         self.events: list[tuple[float, str]] = []  # (t, what): lock, emergency stop, ...
+        self.rejected = 0  # inputs dropped as non-finite
 
     # ----------------------------------------------------------------- truth and estimate
 
@@ -225,7 +226,17 @@ class Flapper:
     # ----------------------------------------------------------------- firmware inputs
 
     def _stream(self, sp: FwSetpoint) -> None:
+        vals = (sp.x, sp.y, sp.z, sp.vx, sp.vy, sp.vz, sp.yaw_deg, sp.yaw_rate_dps)
+        if not all(math.isfinite(v) for v in vals):
+            self.rejected += 1  # a NaN would poison the controller for good: drop it
+            return
         self.commander.set_streamed(sp, self.t)
+
+    def _finite(self, *vals: float | None) -> bool:
+        ok = all(v is None or math.isfinite(v) for v in vals)
+        if not ok:
+            self.rejected += 1
+        return ok
 
     def setpoint_position(self, x: float, y: float, z: float, yaw_deg: float) -> None:
         """CRTP generic position setpoint (position error only in the PID controller)."""
@@ -277,10 +288,14 @@ class Flapper:
 
     def hl_takeoff(self, height: float, duration_s: float, yaw_rad: float | None = None) -> bool:
         """High-level takeoff to absolute `height` over `duration_s`; False when not allowed."""
+        if not self._finite(height, duration_s, yaw_rad) or duration_s <= 0:
+            return False
         return self.commander.planner.takeoff(self._est4(), height, duration_s, yaw_rad, self.t)
 
     def hl_land(self, height: float, duration_s: float, yaw_rad: float | None = None) -> bool:
         """High-level land to absolute `height`; motors stop when the segment ends."""
+        if not self._finite(height, duration_s, yaw_rad) or duration_s <= 0:
+            return False
         return self.commander.planner.land(self._est4(), height, duration_s, yaw_rad, self.t)
 
     def hl_goto(
@@ -293,6 +308,8 @@ class Flapper:
         relative: bool = False,
     ) -> bool:
         """High-level go_to (7th-order segment from the current goal); only while flying."""
+        if not self._finite(x, y, z, yaw_rad, duration_s) or duration_s <= 0:
+            return False
         return self.commander.planner.go_to(
             self._est4(), (x, y, z, yaw_rad), duration_s, relative, self.t
         )
@@ -323,6 +340,8 @@ class Flapper:
 
     def set_param(self, name: str, value: float) -> bool:
         """A firmware parameter write; gains take effect at once. False if unknown to the model."""
+        if not self._finite(float(value)):
+            return False
         self.params_set[name] = float(value)
         attr = PARAM_GAINS.get(name)
         if attr is None:
@@ -334,6 +353,7 @@ class Flapper:
         """Mocap pose for the on-board estimator (extpose), fused at the current time."""
         mx, my, mz = (float(c) for c in position)
         if not (math.isfinite(mx) and math.isfinite(my) and math.isfinite(mz)):
+            self.rejected += 1
             return
         dt = self.t - self.last_pose_t
         dt = 0.01 if not math.isfinite(dt) else min(max(dt, 0.002), 0.05)
