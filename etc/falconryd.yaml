@@ -118,8 +118,8 @@ safety:  # safety monitor (the last gate)
   # speed-and-separation: protective distance grows by closing speed × this [s]; default 0.3
   reaction_time_s: 0.3
   fence:  # room fence
-    # room fence, lower corner (world frame) [m]; default [-3.0, -3.0, 0.0]
-    min_m: [-3.0, -3.0, 0.0]
+    # room fence, lower corner (world frame); z a little below the floor, so that a drone resting on it (mocap noise, ground-plane calibration) is not outside [m]; default [-3.0, -3.0, -0.1]
+    min_m: [-3.0, -3.0, -0.1]
     # room fence, upper corner (world frame) [m]; default [3.0, 3.0, 2.5]
     max_m: [3.0, 3.0, 2.5]
   # drone pose older than this: brake and hover on the on-board estimate [s]; default 0.1

@@ -21,6 +21,7 @@ COMMAND_MODULES = [
     "falconryd.commands.service_cmd",
     "falconryd.flightlog.cli",
     "falconryd.mocap.cli",
+    "falconryd.sim.cli",
 ]
 
 

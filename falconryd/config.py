@@ -311,7 +311,12 @@ class PlannerSettings:
 
 @dataclass(frozen=True)
 class FenceSettings:
-    min_m: Vec3 = opt((-3.0, -3.0, 0.0), "room fence, lower corner (world frame)", unit="m")
+    min_m: Vec3 = opt(
+        (-3.0, -3.0, -0.1),
+        "room fence, lower corner (world frame); z a little below the floor, so that a drone "
+        "resting on it (mocap noise, ground-plane calibration) is not outside",
+        unit="m",
+    )
     max_m: Vec3 = opt((3.0, 3.0, 2.5), "room fence, upper corner (world frame)", unit="m")
 
 

@@ -1,0 +1,155 @@
+"""`falconryd world`, `falconryd sim`, `falconryd scenarios` and `falconryd compare`."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+from typing import Any
+
+from falconryd.errors import FalconrydError
+from falconryd.sim.scenarios import Scenario, list_scenarios, load_scenario
+
+
+def _scenario(args: argparse.Namespace) -> Scenario:
+    if getattr(args, "scenario_file", None):
+        return load_scenario(Path(args.scenario_file))
+    return load_scenario(args.scenario)
+
+
+def _version(text: str) -> tuple[int, int]:
+    try:
+        major, minor = (int(x) for x in text.split("."))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected M.m such as 4.1, got {text!r}") from None
+    return major, minor
+
+
+def _port(text: str) -> int:
+    try:
+        p = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a port number, got {text!r}") from None
+    if not 0 <= p <= 65535:
+        raise argparse.ArgumentTypeError(f"port {p} is outside 0..65535")
+    return p
+
+
+def _add_scenario_args(p: argparse.ArgumentParser) -> None:
+    g = p.add_mutually_exclusive_group()
+    g.add_argument(
+        "--scenario", default="palm-landing", help="built-in scenario (see `falconryd scenarios`)"
+    )
+    g.add_argument("--scenario-file", metavar="FILE", help="a scenario YAML file")
+    p.add_argument("--seed", type=int, default=0, help="randomisation and noise seed (default 0)")
+
+
+# ------------------------------------------------------------------ world
+
+
+def _world(args: argparse.Namespace) -> int:
+    from falconryd.sim.world_process import WorldOptions, run_world
+
+    opts = WorldOptions(
+        host=args.host,
+        natnet_port=args.natnet_port,
+        crtp_port=args.crtp_port,
+        mavlink_port=args.mavlink_port,
+        multicast=args.multicast,
+        natnet_version=args.natnet_version,
+        up_axis=args.up_axis,
+        rate_hz=args.rate_hz,
+        truth_log=Path(args.truth_log) if args.truth_log else None,
+        duration_s=args.duration,
+    )
+    return run_world(_scenario(args), args.seed, opts)
+
+
+# ------------------------------------------------------------------ sim
+
+
+def _sim(args: argparse.Namespace) -> int:
+    from falconryd.sim.runner import run_lockstep_cli, run_realtime_cli
+
+    if args.lockstep:
+        return run_lockstep_cli(args, _scenario(args))
+    return run_realtime_cli(args, _scenario(args))
+
+
+def _scenarios(args: argparse.Namespace) -> int:
+    rows = []
+    for name in list_scenarios():
+        sc = load_scenario(name)
+        rows.append({"name": name, "duration_s": sc.duration_s, "description": sc.description})
+    if args.json:
+        print(json.dumps(rows))
+        return 0
+    width = max(len(r["name"]) for r in rows)
+    for r in rows:
+        desc = " ".join(str(r["description"]).split())
+        print(f"{r['name']:<{width}}  {desc[:100]}")
+    return 0
+
+
+def _compare(args: argparse.Namespace) -> int:
+    from falconryd.sim.compare import run_compare_cli
+
+    return run_compare_cli(args)
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    w = sub.add_parser(
+        "world", help="run the simulated room (fake Motive + CRTP and MAVLink drone) in real time"
+    )
+    _add_scenario_args(w)
+    w.add_argument("--host", default="127.0.0.1", help="address to listen on (default 127.0.0.1)")
+    w.add_argument("--natnet-port", type=_port, default=1510, help="Motive command port (1510)")
+    w.add_argument("--crtp-port", type=_port, default=19850, help="Crazyflie CRTP/UDP port")
+    w.add_argument("--mavlink-port", type=_port, default=14560, help="MAVLink/UDP port")
+    w.add_argument("--multicast", action="store_true", help="stream multicast (else unicast)")
+    w.add_argument("--natnet-version", type=_version, default=(4, 1), help="NatNet M.m (4.1)")
+    w.add_argument("--up-axis", choices=("y", "z"), default="y", help="Motive up axis (y)")
+    w.add_argument("--rate-hz", type=float, default=120.0, help="mocap frame rate (120)")
+    w.add_argument("--truth-log", metavar="FILE", help="also record the true state (MCAP)")
+    w.add_argument("--duration", type=float, help="stop after this many seconds")
+    w.set_defaults(func=_world)
+
+    s = sub.add_parser(
+        "sim", help="the simulated palm landing: world + real daemon, driven as an operator would"
+    )
+    _add_scenario_args(s)
+    s.add_argument("--backend", choices=("crazyradio", "mavlink"), default="crazyradio")
+    s.add_argument("--planner", choices=("smooth", "paper"), default="smooth")
+    s.add_argument("--lockstep", action="store_true", help="one process on simulated time (fast)")
+    s.add_argument("--json", action="store_true", help="print one JSON object with the metrics")
+    s.add_argument("--out", metavar="DIR", help="where to keep the flight log and plots")
+    s.add_argument("--no-plots", action="store_true", help="skip rendering the plots")
+    s.add_argument("--quiet", action="store_true", help="no live progress")
+    s.set_defaults(func=_sim)
+
+    sc = sub.add_parser("scenarios", help="list the built-in scenarios")
+    sc.add_argument("--json", action="store_true")
+    sc.set_defaults(func=_scenarios)
+
+    c = sub.add_parser(
+        "compare", help="paper vs smooth planner on the same scenarios and seeds, side by side"
+    )
+    c.add_argument("--seeds", type=int, default=5, help="seeds per scenario (default 5)")
+    c.add_argument(
+        "--scenarios", default="palm-landing,stay-approach,moving-user",
+        help="comma-separated scenario names",
+    )  # fmt: skip
+    c.add_argument("--backend", choices=("crazyradio", "mavlink"), default="crazyradio")
+    c.add_argument("--json", action="store_true")
+    c.add_argument("--write", metavar="FILE", help="write the results page (docs/results.md)")
+    c.set_defaults(func=_compare)
+
+
+def fail(msg: str) -> FalconrydError:
+    """A user-facing error for the sim commands."""
+    return FalconrydError(msg)
+
+
+def eprint(*a: Any) -> None:
+    print(*a, file=sys.stderr, flush=True)

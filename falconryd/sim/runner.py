@@ -1,0 +1,312 @@
+"""Drivers of `falconryd sim`: lockstep in one process, or world + daemon as real processes.
+
+The real-time driver does what an operator does in the lab: it starts the
+world (standing in for Motive and the drone) and the daemon as separate
+processes on loopback, waits for the daemon to come up, sends `start`
+through the control socket, watches `status` while the flight goes on, and
+finally stops the daemon with SIGTERM (which lands it if it still flies).
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import select
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+from falconryd.errors import FalconrydError
+from falconryd.flightlog.cli import format_metrics
+from falconryd.flightlog.metrics import compute_metrics
+from falconryd.sim.scenarios import Scenario
+
+READY_TIMEOUT_S = 30.0
+LANDED_HOLD_S = 2.0
+
+
+def _out_dir(args: argparse.Namespace, sc: Scenario) -> Path:
+    if args.out:
+        out = Path(args.out)
+    else:
+        stamp = time.strftime("%Y%m%d-%H%M%S")
+        out = Path("runs") / f"{stamp}-{sc.name}-{args.planner}-{args.backend}-s{args.seed}"
+    out.mkdir(parents=True, exist_ok=True)
+    return out
+
+
+def _plots(log: Path, out: Path, args: argparse.Namespace) -> list[Path]:
+    if args.no_plots:
+        return []
+    try:
+        from falconryd.flightlog.plots import plot_log
+
+        return plot_log(log, out)
+    except ImportError as exc:  # matplotlib is the optional `plot` extra
+        print(f"falconryd: plots skipped ({exc}; pip install 'falconryd[plot]')", file=sys.stderr)
+        return []
+
+
+def _finish(
+    args: argparse.Namespace, metrics: dict[str, Any], log: Path, plots: list[Path], extra: dict
+) -> int:
+    if args.json:
+        print(json.dumps({**metrics, **extra, "log": str(log), "plots": [str(p) for p in plots]}))
+    else:
+        print()
+        print(format_metrics(metrics))
+        print()
+        for k, v in extra.items():
+            print(f"{k}: {v}")
+        print(f"flight log: {log}")
+        for p in plots:
+            print(f"plot: {p}")
+    ok = extra.get("passed", True)
+    return 0 if ok else 1
+
+
+def _progress_line(t: float, st: dict[str, Any]) -> str:
+    """One line of live progress from a status reply (missing values print as -)."""
+
+    def num(v: Any, unit: str) -> str:
+        return f"{v:5.2f}{unit}" if isinstance(v, (int, float)) else "   - " + unit
+
+    dist = st.get("distances") or {}
+    d = st.get("d", dist.get("d_hand_m"))
+    r = st.get("r", dist.get("r_drone_chest_m"))
+    to_palm = dist.get("drone_palm_m")
+    return (
+        f"t={t:6.2f}s  {st.get('state') or '?':<15} {st.get('gesture') or '-':<9} "
+        f"d={num(d, 'm')}  r={num(r, 'm')}  to palm={num(to_palm, 'm')}"
+    )
+
+
+# ------------------------------------------------------------------ lockstep
+
+
+def run_lockstep_cli(args: argparse.Namespace, sc: Scenario) -> int:
+    from falconryd.sim.lockstep import Lockstep
+
+    out = _out_dir(args, sc)
+    log = out / "flight.mcap"
+    live = not (args.quiet or args.json)
+
+    def progress(t: float, st: dict[str, Any]) -> None:
+        print(_progress_line(t, st), file=sys.stderr, flush=True)
+
+    run = Lockstep(sc, seed=args.seed, planner=args.planner, backend=args.backend, log_path=log)
+    wall0 = time.monotonic()
+    result = run.run(progress if live else None)
+    wall = time.monotonic() - wall0
+    plots = _plots(log, out, args)
+    extra = {
+        "scenario": sc.name,
+        "planner": result.planner,
+        "backend": result.backend,
+        "seed": args.seed,
+        "final_state": result.final_state,
+        "sim_time_s": round(result.sim_time_s, 2),
+        "speedup": round(result.sim_time_s / wall, 1) if wall > 0 else None,
+        "checks": result.checks,
+        "passed": result.passed,
+    }
+    return _finish(args, result.metrics, log, plots, extra)
+
+
+# ------------------------------------------------------------------ real time
+
+
+def _free_port(pair: bool = False) -> int:
+    """A free UDP port on loopback (and the next one too, when `pair`)."""
+    for _ in range(200):
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+            s.bind(("127.0.0.1", 0))
+            port = s.getsockname()[1]
+        if not pair or port >= 65535:
+            if not pair:
+                return port
+            continue
+        try:
+            with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s2:
+                s2.bind(("127.0.0.1", port + 1))
+            return port
+        except OSError:
+            continue
+    raise FalconrydError("no free UDP port pair on 127.0.0.1")
+
+
+def _read_ready(proc: subprocess.Popen[str], timeout_s: float) -> dict[str, Any]:
+    """The world's one-line JSON ready report (FalconrydError if it dies or stays silent)."""
+    assert proc.stdout is not None
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if proc.poll() is not None:
+            raise FalconrydError(f"the world process exited early (code {proc.returncode})")
+        readable, _, _ = select.select([proc.stdout], [], [], 0.1)
+        if not readable:
+            continue
+        line = proc.stdout.readline()
+        with contextlib.suppress(json.JSONDecodeError):
+            msg = json.loads(line)
+            if isinstance(msg, dict) and msg.get("ready"):
+                return msg
+    raise FalconrydError(f"the world process did not report ready within {timeout_s:.0f} s")
+
+
+def daemon_config(
+    sc: Scenario, ready: dict[str, Any], backend: str, planner: str, workdir: Path
+) -> dict[str, Any]:
+    """The daemon configuration that points it at the world's endpoints."""
+    host, natnet_port = ready["natnet"]
+    if backend == "crazyradio":
+        uri = f"udp://{ready['crtp'][0]}:{ready['crtp'][1]}"
+    else:
+        uri = f"mavlink+udp://{ready['mavlink'][0]}:{ready['mavlink'][1]}"
+    return {
+        "mocap": {
+            "server_address": host,
+            "local_interface": "127.0.0.1",
+            "multicast": bool(ready.get("multicast", False)),
+            "command_port": int(natnet_port),
+            "data_port": int(natnet_port) + 1,
+            "up_axis": "y",
+        },
+        "user": {"arm_length_m": float(sc.human.arm_length_m)},
+        "planner": {"kind": planner},
+        "radio": {"uri": uri, "connect_timeout_s": 20.0},
+        "daemon": {
+            "control_socket": str(workdir / "control.sock"),
+            "flightlog_dir": str(workdir / "flights"),
+            "shutdown_timeout_s": 15.0,
+        },
+    }
+
+
+def _status(sock: Path) -> dict[str, Any] | None:
+    from falconryd.control import request
+
+    try:
+        return request(sock, "status", timeout_s=2.0)
+    except FalconrydError:
+        return None
+
+
+def _body(resp: dict[str, Any] | None) -> dict[str, Any]:
+    if not resp:
+        return {}
+    inner = resp.get("result", resp)
+    return inner if isinstance(inner, dict) else {}
+
+
+def _stop(proc: subprocess.Popen[Any], timeout_s: float) -> int | None:
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGTERM)
+    try:
+        return proc.wait(timeout_s)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.wait(5)
+        return None
+
+
+def run_realtime_cli(args: argparse.Namespace, sc: Scenario) -> int:
+    from falconryd.control import request
+
+    out = _out_dir(args, sc)
+    live = not (args.quiet or args.json)
+    resolved = sc.resolve(args.seed)
+    work = Path(tempfile.mkdtemp(prefix="falconryd-sim-"))
+    natnet_port = _free_port(pair=True)
+    world_cmd = [
+        sys.executable, "-m", "falconryd", "world",
+        "--seed", str(args.seed),
+        "--natnet-port", str(natnet_port),
+        "--crtp-port", str(_free_port()),
+        "--mavlink-port", str(_free_port()),
+        "--truth-log", str(out / "truth.mcap"),
+    ]  # fmt: skip
+    world_cmd += (
+        ["--scenario-file", args.scenario_file] if args.scenario_file else ["--scenario", sc.name]
+    )
+    world_log = (out / "world.log").open("w")
+    daemon_log = (out / "daemon.log").open("w")
+    world = subprocess.Popen(world_cmd, stdout=subprocess.PIPE, stderr=world_log, text=True)
+    daemon: subprocess.Popen[Any] | None = None
+    daemon_rc: int | None = None
+    try:
+        ready = _read_ready(world, READY_TIMEOUT_S)
+        t0 = float(ready["t0_monotonic"])
+        cfg_path = work / "falconryd.yaml"
+        cfg_path.write_text(
+            yaml.safe_dump(daemon_config(resolved, ready, args.backend, args.planner, work))
+        )
+        sock = work / "control.sock"
+        daemon_cmd = [sys.executable, "-m", "falconryd", "run", "--config", str(cfg_path)]
+        daemon = subprocess.Popen(daemon_cmd, stdout=daemon_log, stderr=subprocess.STDOUT)
+        deadline = time.monotonic() + READY_TIMEOUT_S
+        while _status(sock) is None:
+            if daemon.poll() is not None:
+                raise FalconrydError(f"the daemon exited early (code {daemon.returncode})")
+            if time.monotonic() > deadline:
+                raise FalconrydError("the daemon did not answer on its control socket in time")
+            time.sleep(0.1)
+        if live:
+            print(f"world and daemon up ({args.backend} backend, {args.planner} planner)",
+                  file=sys.stderr)  # fmt: skip
+        started = False
+        landed_since: float | None = None
+        sigterm_t = min((f.t for f in resolved.faults if f.kind == "sigterm"), default=None)
+        sent_sigterm = False
+        last_print = -1.0
+        while True:
+            t = time.monotonic() - t0
+            if t > resolved.duration_s or daemon.poll() is not None:
+                break
+            if not started and t >= resolved.operator.start_s:
+                # Refused while the daemon is not ready yet (no mocap, no link): ask again.
+                started = bool(request(sock, "start", timeout_s=5.0).get("ok"))
+            if sigterm_t is not None and not sent_sigterm and t >= sigterm_t:
+                daemon.send_signal(signal.SIGTERM)
+                sent_sigterm = True
+            st = _body(_status(sock))
+            if live and t - last_print >= 0.5 and st:
+                print(_progress_line(t, st), file=sys.stderr, flush=True)
+                last_print = t
+            if st.get("state") == "landed_on_palm":
+                landed_since = landed_since if landed_since is not None else t
+                if t - landed_since >= LANDED_HOLD_S:
+                    break
+            time.sleep(0.1)
+        daemon_rc = _stop(daemon, 30.0)
+    finally:
+        if daemon is not None and daemon.poll() is None:
+            daemon_rc = _stop(daemon, 30.0)
+        _stop(world, 10.0)
+        world_log.close()
+        daemon_log.close()
+    logs = sorted((work / "flights").glob("*.mcap"))
+    if not logs:
+        raise FalconrydError(
+            f"the daemon wrote no flight log in {work / 'flights'}; see {out / 'daemon.log'}"
+        )
+    log = out / "flight.mcap"
+    log.write_bytes(logs[-1].read_bytes())
+    metrics = compute_metrics(log)
+    plots = _plots(log, out, args)
+    extra = {
+        "scenario": sc.name,
+        "planner": args.planner,
+        "backend": args.backend,
+        "seed": args.seed,
+        "daemon_exit": daemon_rc,
+        "passed": bool(metrics.get("landed")) or not resolved.expect.get("landed", False),
+    }
+    return _finish(args, metrics, log, plots, extra)

@@ -1,0 +1,48 @@
+"""Lockstep: the real core against the simulated world on simulated time, bytes and all."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from falconryd.flightlog.reader import load_log
+from falconryd.sim.lockstep import Lockstep, run_scenario
+
+
+@pytest.mark.parametrize("backend", ["crazyradio", "mavlink"])
+def test_palm_landing_on_each_backend(backend: str, tmp_path: Path) -> None:
+    run = Lockstep("palm-landing", seed=3, backend=backend, log_path=tmp_path / "f.mcap")
+    r = run.run()
+    assert r.final_state == "landed_on_palm", r.events[-5:]
+    assert r.passed, r.checks
+    m = r.metrics
+    assert m["landed"] and not m["violations"]
+    assert m["landing_error_m"] < 0.05
+    # Every datagram went through the codecs: the vehicle decoded real setpoints and poses.
+    counters = run.protocol.telemetry() if backend == "crazyradio" else run.protocol.telemetry
+    assert counters.counters["setpoints_sent"] > 100
+    assert run.motive.counters["frames"] > 1000
+    log = load_log(tmp_path / "f.mcap")
+    for channel in ("/truth", "/scene", "/flight/state", "/setpoint", "/planner/reference"):
+        assert len(log.channel(channel).t) > 0, channel
+
+
+def test_same_seed_same_flight(tmp_path: Path) -> None:
+    a = run_scenario("palm-landing", seed=11, log_path=tmp_path / "a.mcap")
+    b = run_scenario("palm-landing", seed=11, log_path=tmp_path / "b.mcap")
+    c = run_scenario("palm-landing", seed=12, log_path=tmp_path / "c.mcap")
+    keys = ("rmse_m", "lag_s", "landing_error_m", "time_to_land_s", "min_chest_distance_m")
+    assert [a.metrics[k] for k in keys] == [b.metrics[k] for k in keys]
+    assert [a.metrics[k] for k in keys] != [c.metrics[k] for k in keys]
+
+
+def test_lockstep_is_faster_than_real_time(tmp_path: Path) -> None:
+    import time
+
+    t0 = time.process_time()
+    r = run_scenario("palm-landing", seed=1, log_path=tmp_path / "f.mcap")
+    cpu = time.process_time() - t0
+    # A loose floor, measured in CPU time so a busy machine does not flake it;
+    # the real figure is in bench/lockstep_speed.py.
+    assert r.sim_time_s / cpu > 2.0
