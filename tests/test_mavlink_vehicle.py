@@ -308,3 +308,12 @@ def test_message_interval_and_parameters() -> None:
     assert veh.params["MPC_LAND_SPEED"] == 0.25
     assert proto.params == {"MPC_LAND_SPEED": 0.25}
     assert proto.pending() == ["PARAM_SET NOT_A_PARAM"]
+
+
+def test_disarm_after_the_kill_is_accepted_even_while_still_falling() -> None:
+    ls = Lockstep()
+    ls.takeoff()
+    ls.act(ActionKind.STOP_MOTORS)
+    assert ls.flapper.flying  # motors off, not yet down
+    ls.act(ActionKind.DISARM)
+    assert ls.results[-1] == (M.MAV_CMD_COMPONENT_ARM_DISARM, M.MAV_RESULT_ACCEPTED)

@@ -427,6 +427,8 @@ class MavlinkVehicle:
                 if self.mode in (MODE_TAKEOFF, MODE_LAND):
                     self._set_mode(MODE_READY, now, "armed")
                 return ok
+            if not self.armed:
+                return ok  # already disarmed (motors may still be spinning down)
             if f.flying and not force:
                 return denied  # PX4 refuses to disarm in the air without the kill magic
             if f.flying:
