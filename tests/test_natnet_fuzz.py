@@ -1,8 +1,13 @@
 """The decoder is total: random bytes, truncations, bit flips and forged counts give a message
-or a NatNetError — never another exception, a hang or a huge allocation. 10 400 cases in all."""
+or a NatNetError — never another exception, a hang or a huge allocation.
+
+Cases: 3000 random datagrams + 1500 random payloads behind a valid header + 1500
+truncations + 2400 bit-flipped and 2000 count-forged real or generated packets = 10 400.
+"""
 
 from __future__ import annotations
 
+import random
 import struct
 from pathlib import Path
 
@@ -102,37 +107,42 @@ def test_truncations(seed: tuple[bytes, nn.Version], cut: int, fix_header: bool)
     _total(short, version)
 
 
-@settings(max_examples=2400, **CFG)
+# Flips and forged counts: each hypothesis example drives BATCH mutations of its seed from one
+# drawn integer (decoding is ~70 µs, hypothesis' own cost per example ~1 ms): 600 × 4 + 500 × 4.
+BATCH = 4
+
+
+@settings(max_examples=600, **CFG)
 @given(seed=st.sampled_from(SEEDS), bits=st.integers(0, 2**64 - 1))
 def test_bit_flips(seed: tuple[bytes, nn.Version], bits: int) -> None:
     data, version = seed
-    b = bytearray(data)
-    body = len(b) - 4
-    for k in range(1 + bits % 4):  # 1 to 4 flips, positions drawn from the same integer
-        f = (bits >> (2 + 15 * k)) & 0x7FFF
-        if body > 0:
-            i = 4 + (f >> 3) % body
-            b[i] ^= 1 << (f & 7)
-    _total(bytes(b), version)
+    body = len(data) - 4
+    rng = random.Random(bits)
+    for _ in range(BATCH):
+        b = bytearray(data)
+        for _ in range(rng.randint(1, 4)):
+            if body > 0:
+                f = rng.getrandbits(32)
+                b[4 + (f >> 3) % body] ^= 1 << (f & 7)
+        _total(bytes(b), version)
 
 
-@settings(max_examples=2000, **CFG)
-@given(
-    seed=st.sampled_from(SEEDS),
-    where=st.integers(0, 10_000),
-    value=st.one_of(
-        st.sampled_from([-1, -(2**31), 2**31 - 1, 2**24, 10**6, 65535, 0, 1, 2, 38, 26]),
-        st.integers(-(2**31), 2**31 - 1),
-    ),
-)
-def test_forged_counts(seed: tuple[bytes, nn.Version], where: int, value: int) -> None:
+FORGED = [-1, -(2**31), 2**31 - 1, 2**24, 10**6, 65535, 0, 1, 2, 38, 26]
+
+
+@settings(max_examples=500, **CFG)
+@given(seed=st.sampled_from(SEEDS), bits=st.integers(0, 2**64 - 1))
+def test_forged_counts(seed: tuple[bytes, nn.Version], bits: int) -> None:
     data, version = seed
     if len(data) < 8:
         return
-    b = bytearray(data)
-    i = 4 + where % (len(b) - 7)
-    b[i : i + 4] = struct.pack("<i", value)
-    _total(bytes(b), version)
+    rng = random.Random(bits)
+    for _ in range(BATCH):
+        b = bytearray(data)
+        i = 4 + rng.randrange(len(b) - 7)  # any offset: counts sit at unaligned places too
+        value = rng.choice(FORGED) if rng.random() < 0.6 else rng.randint(-(2**31), 2**31 - 1)
+        b[i : i + 4] = struct.pack("<i", value)
+        _total(bytes(b), version)
 
 
 def test_seeds_are_valid() -> None:

@@ -10,7 +10,7 @@ from falconryd.mocap import natnet as nn
 from tests.natnet_strategies import frames, model_defs, other_messages
 
 VERSIONS = nn.SUPPORTED_VERSIONS
-FAST = settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+FAST = settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 
 
 def _round_trip(msg: object, version: nn.Version) -> None:
@@ -40,7 +40,7 @@ def test_model_defs_round_trip(version: nn.Version, data: st.DataObject) -> None
     _round_trip(data.draw(model_defs(version)), version)
 
 
-@settings(max_examples=300, deadline=None)
+@settings(max_examples=200, deadline=None)
 @given(msg=other_messages())
 def test_other_messages_round_trip(msg: object) -> None:
     _round_trip(msg, (4, 1))

@@ -26,6 +26,7 @@ Hot repeated records (rigid bodies, markers) are NamedTuples filled with
 
 from __future__ import annotations
 
+import functools
 import math
 import struct
 from collections.abc import Callable
@@ -200,8 +201,9 @@ class AnalogDevice(NamedTuple):
 # --------------------------------------------------------------------------- messages
 
 
-@dataclass(frozen=True, slots=True)
-class FrameOfData:
+class FrameOfData(NamedTuple):
+    """One FRAMEOFDATA (a NamedTuple: cheap to build, 50 µs matter at 360 Hz)."""
+
     frame_number: int
     marker_sets: tuple[MarkerSet, ...] = ()
     legacy_markers: tuple[Vec3, ...] = ()
@@ -548,24 +550,54 @@ class _Reader:
         return p
 
     def unpack(self, st: struct.Struct, what: str) -> tuple[Any, ...]:
-        return st.unpack_from(self.buf, self.need(st.size, what))
+        p = self.pos
+        if p + st.size > self.end:
+            self.need(st.size, what)  # raises with the message
+        self.pos = p + st.size
+        return st.unpack_from(self.buf, p)
 
     def i32(self, what: str) -> int:
-        return _I32.unpack_from(self.buf, self.need(4, what))[0]
+        p = self.pos
+        if p + 4 > self.end:
+            self.need(4, what)
+        self.pos = p + 4
+        return _I32.unpack_from(self.buf, p)[0]
 
     def count(self, what: str, item_min: int) -> int:
         """A count, checked against the bytes left before anything is allocated."""
         at = self.pos
-        n = _I32.unpack_from(self.buf, self.need(4, f"{what} count"))[0]
-        if n < 0:
-            raise self.fail(f"negative {what} count {n}", at)
-        if n * item_min > self.end - self.pos:
-            raise self.fail(
-                f"{what} count {n} needs at least {n * item_min} bytes, "
-                f"only {self.end - self.pos} left",
-                at,
-            )
+        if at + 4 > self.end:
+            self.need(4, what + " count")
+        n = _I32.unpack_from(self.buf, at)[0]
+        self.pos = at + 4
+        if n < 0 or n * item_min > self.end - self.pos:
+            raise self._bad_count(what, n, item_min, at)
         return n
+
+    def section(self, what: str, item_min: int, sized: bool) -> tuple[int, int]:
+        """A section's count and (4.1+) byte count, both checked; returns (count, size or -1)."""
+        n = self.count(what, item_min)
+        if not sized:
+            return n, -1
+        at = self.pos
+        if at + 4 > self.end:
+            self.need(4, what + " byte count")
+        size = _I32.unpack_from(self.buf, at)[0]
+        self.pos = at + 4
+        if size < 0 or size > self.end - self.pos:
+            raise self.fail(
+                f"{what} byte count {size} out of range ({self.end - self.pos} left)", at
+            )
+        return n, size
+
+    def _bad_count(self, what: str, n: int, item_min: int, at: int) -> NatNetError:
+        if n < 0:
+            return self.fail(f"negative {what} count {n}", at)
+        return self.fail(
+            f"{what} count {n} needs at least {n * item_min} bytes, "
+            f"only {self.end - self.pos} left",
+            at,
+        )
 
     def string(self, what: str) -> str:
         p = self.pos
@@ -579,34 +611,25 @@ class _Reader:
             raise self.fail(f"{what} is not UTF-8 ({exc.reason})", p + exc.start) from None
 
     def records(self, st: struct.Struct, n: int, make: Callable[..., Any], what: str) -> tuple:
-        p = self.need(st.size * n, what)
-        return tuple(map(make, st.iter_unpack(self.mv[p : p + st.size * n])))
+        if not n:
+            return ()
+        k = st.size * n
+        p = self.pos
+        if p + k > self.end:
+            self.need(k, what)
+        self.pos = p + k
+        return tuple(map(make, st.iter_unpack(self.mv[p : p + k])))
 
-    def section_size(self, sized: bool, what: str) -> int | None:
-        """The 4.1+ byte count that follows a section's count; checked against what is left."""
-        if not sized:
-            return None
-        at = self.pos
-        size = self.i32(f"{what} byte count")
-        if size < 0 or size > self.end - self.pos:
-            raise self.fail(
-                f"{what} byte count {size} out of range ({self.end - self.pos} left)", at
-            )
-        return size
-
-    def check_size(self, start: int, size: int | None, what: str) -> None:
-        if size is not None and self.pos - start != size:
+    def end_section(self, start: int, size: int, what: str) -> None:
+        if size >= 0 and self.pos - start != size:
             raise self.fail(
                 f"{what} byte count says {size}, content is {self.pos - start} bytes", start - 4
             )
 
 
-def _make_rb(t: tuple) -> RigidBody:
-    return RigidBody._make(t)
-
-
-def _make_lm(t: tuple) -> LabeledMarker:
-    return LabeledMarker._make(t)
+# C-level constructors for the hot records (no Python frame per rigid body or marker).
+_make_rb = functools.partial(tuple.__new__, RigidBody)
+_make_lm = functools.partial(tuple.__new__, LabeledMarker)
 
 
 # --------------------------------------------------------------------------- decode
@@ -616,7 +639,8 @@ def decode(data: bytes, version: Version = (4, 1)) -> Message:
     """One datagram → one message; raises NatNetError (only) on anything malformed."""
     if not isinstance(data, bytes | bytearray | memoryview):
         raise NatNetError(f"expected bytes, got {type(data).__name__}")
-    data = bytes(data)
+    if type(data) is not bytes:
+        data = bytes(data)
     if len(data) < 4:
         raise NatNetError(f"datagram of {len(data)} bytes is shorter than the 4-byte header", 0)
     msg_id, n_bytes = _HEADER.unpack_from(data, 0)
@@ -742,96 +766,144 @@ def _dec_echoresponse(r: _Reader, version: Version) -> EchoResponse:
 # ---- FRAMEOFDATA
 
 
-def _dec_frame(r: _Reader, version: Version) -> FrameOfData:
-    check_version(version)
-    sized = _sized(version)
-    frame_number = r.i32("frame number")
+_OK_VERSIONS = frozenset(SUPPORTED_VERSIONS)
 
-    n = r.count("marker set", 5)
-    size = r.section_size(sized, "marker set section")
-    start = r.pos
-    marker_sets = []
+
+def _marker_sets(r: _Reader, n: int) -> tuple[MarkerSet, ...]:
+    out = []
     for _ in range(n):
         name = r.string("marker set name")
         m = r.count("marker", 12)
-        marker_sets.append(MarkerSet(name, r.records(_VEC3, m, tuple, "marker set markers")))
-    r.check_size(start, size, "marker set section")
+        out.append(MarkerSet(name, r.records(_VEC3, m, tuple, "marker set markers")))
+    return tuple(out)
 
-    n = r.count("legacy marker", 12)
-    size = r.section_size(sized, "legacy marker section")
-    start = r.pos
-    legacy = r.records(_VEC3, n, tuple, "legacy markers")
-    r.check_size(start, size, "legacy marker section")
 
-    n = r.count("rigid body", _RB.size)
-    size = r.section_size(sized, "rigid body section")
-    start = r.pos
-    rigid_bodies = r.records(_RB, n, _make_rb, "rigid bodies")
-    r.check_size(start, size, "rigid body section")
-
-    n = r.count("skeleton", 8)
-    size = r.section_size(sized, "skeleton section")
-    start = r.pos
-    skeletons = []
+def _skeletons(r: _Reader, n: int) -> tuple[Skeleton, ...]:
+    out = []
     for _ in range(n):
         sid = r.i32("skeleton id")
         m = r.count("skeleton rigid body", _RB.size)
-        skeletons.append(Skeleton(sid, r.records(_RB, m, _make_rb, "skeleton rigid bodies")))
-    r.check_size(start, size, "skeleton section")
-
-    assets: list[Asset] = []
-    if sized:
-        n = r.count("asset", 12)
-        size = r.section_size(sized, "asset section")
-        start = r.pos
-        for _ in range(n):
-            aid = r.i32("asset id")
-            m = r.count("asset rigid body", _RB.size)
-            rbs = r.records(_RB, m, _make_rb, "asset rigid bodies")
-            m = r.count("asset marker", _LM.size)
-            assets.append(Asset(aid, rbs, r.records(_LM, m, _make_lm, "asset markers")))
-        r.check_size(start, size, "asset section")
-
-    n = r.count("labeled marker", _LM.size)
-    size = r.section_size(sized, "labeled marker section")
-    start = r.pos
-    labeled = r.records(_LM, n, _make_lm, "labeled markers")
-    r.check_size(start, size, "labeled marker section")
-
-    force_plates = _dec_analog(r, sized, "force plate")
-    devices = _dec_analog(r, sized, "device")
-
-    if sized:
-        tc, sub, ts, mid, rec, tx, ps, pf, params = r.unpack(_SUFFIX41, "frame suffix")
-    else:
-        tc, sub, ts, mid, rec, tx, params = r.unpack(_SUFFIX3, "frame suffix")
-        ps = pf = 0
-    at = r.pos
-    tag = r.i32("end-of-data tag")
-    if tag != 0:
-        raise NatNetError(f"end-of-data tag is {tag}, expected 0", at)
-    return FrameOfData(
-        frame_number, tuple(marker_sets), legacy, rigid_bodies, tuple(skeletons), tuple(assets),
-        labeled, force_plates, devices, tc, sub, ts, mid, rec, tx, ps, pf, params,
-    )  # fmt: skip
+        out.append(Skeleton(sid, r.records(_RB, m, _make_rb, "skeleton rigid bodies")))
+    return tuple(out)
 
 
-def _dec_analog(r: _Reader, sized: bool, what: str) -> tuple[AnalogDevice, ...]:
-    n = r.count(what, 8)
-    size = r.section_size(sized, f"{what} section")
-    start = r.pos
+def _assets(r: _Reader, n: int) -> tuple[Asset, ...]:
     out = []
     for _ in range(n):
-        did = r.i32(f"{what} id")
-        nch = r.count(f"{what} channel", 4)
-        chans = []
-        for _ in range(nch):
-            nf = r.count(f"{what} channel frame", 4)
-            p = r.need(4 * nf, f"{what} channel samples")
-            chans.append(struct.unpack_from(f"<{nf}f", r.buf, p) if nf else ())
-        out.append(AnalogDevice(did, tuple(chans)))
-    r.check_size(start, size, f"{what} section")
+        aid = r.i32("asset id")
+        m = r.count("asset rigid body", _RB.size)
+        rbs = r.records(_RB, m, _make_rb, "asset rigid bodies")
+        m = r.count("asset marker", _LM.size)
+        out.append(Asset(aid, rbs, r.records(_LM, m, _make_lm, "asset markers")))
     return tuple(out)
+
+
+def _analog(what: str) -> Callable[[_Reader, int], tuple[AnalogDevice, ...]]:
+    def items(r: _Reader, n: int) -> tuple[AnalogDevice, ...]:
+        out = []
+        for _ in range(n):
+            did = r.i32(f"{what} id")
+            nch = r.count(f"{what} channel", 4)
+            chans = []
+            for _ in range(nch):
+                nf = r.count(f"{what} channel frame", 4)
+                p = r.need(4 * nf, f"{what} channel samples")
+                chans.append(struct.unpack_from(f"<{nf}f", r.buf, p) if nf else ())
+            out.append(AnalogDevice(did, tuple(chans)))
+        return tuple(out)
+
+    return items
+
+
+# The frame's sections in order: (name, smallest item in bytes, how to read the items) — a
+# (struct, constructor) pair for fixed-size records, a function for the others, None for a
+# section this version does not have.
+_Section = tuple[str, int, Any]
+_SECTIONS_41: tuple[_Section, ...] = (
+    ("marker set", 5, _marker_sets),
+    ("legacy marker", 12, (_VEC3, tuple)),
+    ("rigid body", _RB.size, (_RB, _make_rb)),
+    ("skeleton", 8, _skeletons),
+    ("asset", 12, _assets),
+    ("labeled marker", _LM.size, (_LM, _make_lm)),
+    ("force plate", 8, _analog("force plate")),
+    ("device", 8, _analog("device")),
+)
+_SECTIONS_3 = tuple((w, m, None if w == "asset" else k) for w, m, k in _SECTIONS_41)
+_SUFFIX41_TAG = struct.Struct("<IIdQQQIIhi")
+_SUFFIX3_TAG = struct.Struct("<IIdQQQhi")
+
+
+def _dec_frame(r: _Reader, version: Version) -> FrameOfData:
+    # One flat loop with the bounds checks inline: this runs for every frame at up to 360 Hz.
+    if version not in _OK_VERSIONS:
+        check_version(version)
+    sized = version >= (4, 1)
+    buf, end, mv = r.buf, r.end, r.mv
+    i32 = _I32.unpack_from
+    pos = r.pos
+    if pos + 4 > end:
+        r.need(4, "frame number")
+    vals: list[Any] = [i32(buf, pos)[0]]
+    pos += 4
+    hdr = 8 if sized else 4
+    i32x2 = _I32x2.unpack_from
+    for what, item_min, kind in _SECTIONS_41 if sized else _SECTIONS_3:
+        if kind is None:
+            vals.append(())
+            continue
+        at = pos
+        if pos + hdr > end:
+            r.pos = pos
+            r.need(hdr, what + " section header")
+        if sized:
+            n, size = i32x2(buf, pos)
+            pos += 8
+            if size < 0 or size > end - pos:
+                raise NatNetError(f"{what} byte count {size} out of range ({end - pos} left)", at)
+            if not n and not size:  # the usual empty section
+                vals.append(())
+                continue
+        else:
+            n = i32(buf, pos)[0]
+            pos += 4
+            size = -1
+        if n < 0 or n * item_min > end - pos:
+            r.pos = pos
+            raise r._bad_count(what, n, item_min, at)
+        if not n:
+            vals.append(())
+        elif type(kind) is tuple:
+            st, make = kind
+            k = st.size * n
+            vals.append(tuple(map(make, st.iter_unpack(mv[pos : pos + k]))))
+            pos += k
+        else:
+            r.pos = pos
+            vals.append(kind(r, n))
+            pos = r.pos
+        if size >= 0 and pos - at - 8 != size:
+            raise NatNetError(
+                f"{what} section byte count says {size}, content is {pos - at - 8} bytes", at
+            )
+    st = _SUFFIX41_TAG if sized else _SUFFIX3_TAG
+    if pos + st.size > end:
+        r.pos = pos
+        r.need(st.size, "frame suffix and end-of-data tag")
+    t = st.unpack_from(buf, pos)
+    pos += st.size
+    if t[-1] != 0:
+        raise NatNetError(f"end-of-data tag is {t[-1]}, expected 0", pos - 4)
+    if sized:
+        vals.extend(t[:-1])
+    else:
+        vals.extend(t[:6])
+        vals += (0, 0, t[6])
+    r.pos = pos
+    return _new_frame(FrameOfData, vals)
+
+
+_new_frame = tuple.__new__
 
 
 # ---- MODELDEF
@@ -845,17 +917,21 @@ def _dec_modeldef(r: _Reader, version: Version) -> ModelDef:
     for _ in range(n):
         at = r.pos
         type_id = r.i32("description type")
-        size = r.section_size(sized, "description")
+        size = -1
+        if sized:
+            size = r.i32("description byte count")
+            if size < 0 or size > r.end - r.pos:
+                raise NatNetError(f"description byte count {size} out of range", r.pos - 4)
         start = r.pos
         dec = _DESC_DECODERS.get(type_id)
         if dec is None:
-            if size is None:
+            if size < 0:
                 raise NatNetError(f"unknown description type {type_id}", at)
             p = r.need(size, "description")
             out.append(UnknownDescription(type_id, r.buf[p : p + size]))
             continue
         out.append(dec(r, version))
-        r.check_size(start, size, f"{DescriptionType(type_id).name.lower()} description")
+        r.end_section(start, size, f"{DescriptionType(type_id).name.lower()} description")
     return ModelDef(tuple(out))
 
 
@@ -1265,36 +1341,38 @@ class FastFrameDecoder:
             raise NatNetError("frame truncated", n) from None
 
     def _decode_sized(self, data: bytes, n: int, frame_number: int) -> FastFrame:
-        unpack = _I32x2.unpack_from
-        pos = 8
-        for what in ("marker set", "legacy marker"):
-            count, size = unpack(data, pos)
-            if count < 0 or size < 0 or pos + 8 + size > n:
-                raise NatNetError(f"{what} section count {count} / size {size} out of range", pos)
-            pos += 8 + size
-        count, size = unpack(data, pos)
+        # Every section header is (count, byte count); a negative value or one running past
+        # the end raises (struct.error past the end becomes NatNetError in decode()).
+        u2 = _I32x2.unpack_from
+        c1, s1 = u2(data, 8)  # marker sets
+        pos = 16 + s1
+        c2, s2 = u2(data, pos)  # legacy markers
+        pos += 8 + s2
+        count, size = u2(data, pos)  # rigid bodies
+        if c1 < 0 or s1 < 0 or c2 < 0 or s2 < 0 or count < 0 or size != 38 * count:
+            raise NatNetError("frame section header out of range", pos)
         pos += 8
-        if count < 0 or size != 38 * count or pos + size > n:
-            raise NatNetError(f"rigid body count {count} / size {size} inconsistent", pos - 8)
+        if pos + size > n:
+            raise NatNetError(f"rigid body section of {size} bytes runs past the end", pos)
+        flat = _rb_block(count).unpack_from(data, pos) if count else ()
         bodies = [
-            FastBody(t[0], t[1:4], t[4:8], t[8], bool(t[9] & 1))
-            for t in _RB.iter_unpack(memoryview(data)[pos : pos + size])
-        ]
+            _new_body(FastBody, (flat[i], flat[i + 1 : i + 4], flat[i + 4 : i + 8], flat[i + 8],
+                                 flat[i + 9] & 1 == 1))
+            for i in range(0, 10 * count, 10)
+        ]  # fmt: skip
         pos += size
-        for what in ("skeleton", "asset", "labeled marker", "force plate", "device"):
-            count, size = unpack(data, pos)
-            if count < 0 or size < 0 or pos + 8 + size > n:
-                raise NatNetError(f"{what} section count {count} / size {size} out of range", pos)
-            pos += 8 + size
-        if pos + _SUFFIX41.size + 4 != n:
-            raise NatNetError(
-                f"frame suffix expected {_SUFFIX41.size + 4} bytes, {n - pos} left", pos
-            )
-        _tc, _sub, ts, mid, rec, tx, _ps, _pf, params = _SUFFIX41.unpack_from(data, pos)
-        if _I32.unpack_from(data, n - 4)[0] != 0:
+        for _ in range(5):  # skeletons, assets, labeled markers, force plates, devices
+            c, sz = u2(data, pos)
+            if c < 0 or sz < 0:
+                raise NatNetError(f"frame section count {c} / size {sz} out of range", pos)
+            pos += 8 + sz
+        if pos + 54 != n:  # suffix 50 bytes + end tag
+            raise NatNetError(f"frame suffix expected 54 bytes, {n - pos} left", pos)
+        _tc, _sub, ts, mid, rec, tx, _ps, _pf, params, tag = _SUFFIX41_TAG.unpack_from(data, pos)
+        if tag != 0:
             raise NatNetError("end-of-data tag is not 0", n - 4)
         self.stamps = (mid, rec, tx)
-        return FastFrame(frame_number, ts, bodies, params)
+        return _new_body(FastFrame, (frame_number, ts, bodies, params))
 
     def _decode_walk(self, data: bytes, n: int, frame_number: int) -> FastFrame:
         # 3.x/4.0 have no byte counts: walk the sections before and after the rigid bodies.
@@ -1331,6 +1409,13 @@ class FastFrameDecoder:
 
 
 _FAST_HEAD = struct.Struct("<HHi")
+_new_body = tuple.__new__
+
+
+@functools.lru_cache(maxsize=256)
+def _rb_block(n: int) -> struct.Struct:
+    """One precompiled struct for n consecutive rigid bodies."""
+    return struct.Struct("<" + "iffffffffh" * n)
 
 
 # --------------------------------------------------------------------------- output
@@ -1339,7 +1424,8 @@ _FAST_HEAD = struct.Struct("<HHi")
 def to_jsonable(obj: Any) -> Any:
     """A message as plain JSON-able data (for `falconryd mocap decode --json`)."""
     if isinstance(obj, tuple) and hasattr(obj, "_asdict"):
-        d = {k: to_jsonable(v) for k, v in obj._asdict().items()}
+        d = {"type": type(obj).__name__} if isinstance(obj, _MESSAGE_TYPES) else {}
+        d.update({k: to_jsonable(v) for k, v in obj._asdict().items()})
         for prop in ("tracking_valid", "model_id", "marker_id"):
             if hasattr(obj, prop):
                 d[prop] = getattr(obj, prop)
