@@ -109,7 +109,9 @@ class Notify:
 
 
 class DaemonProc:
-    def __init__(self, tmp: Path, world: dict | None, *, connect_timeout_s: float = 5.0) -> None:
+    def __init__(
+        self, tmp: Path, world: dict | None, *, connect_timeout_s: float = 5.0, journal=False
+    ) -> None:
         self.tmp = tmp
         self.socket = tmp / "run" / "control.sock"
         natnet = world["natnet"] if world else free_udp_port()
@@ -140,6 +142,8 @@ daemon:
             "HOME": str(tmp),
         }
         env.pop("JOURNAL_STREAM", None)
+        if journal:
+            env["JOURNAL_STREAM"] = "8:12345"  # what systemd sets when stderr is the journal
         self.stderr = open(tmp / "daemon.err", "w+")  # noqa: SIM115
         self.proc = subprocess.Popen(
             [sys.executable, "-m", "falconryd", "run", "--config", str(cfg)],
@@ -290,7 +294,7 @@ def test_second_signal_forces_exit_after_a_last_safe_command(world, daemon_facto
 
 
 def test_no_radio_peer_not_ready_then_exit_1_with_one_clear_line(daemon_factory):
-    d = daemon_factory(None, connect_timeout_s=1.0)
+    d = daemon_factory(None, connect_timeout_s=1.0, journal=True)
     end = time.monotonic() + 10
     while not d.socket.exists() and time.monotonic() < end:
         time.sleep(0.05)
@@ -305,3 +309,8 @@ def test_no_radio_peer_not_ready_then_exit_1_with_one_clear_line(daemon_factory)
     assert "task 'radio' failed: radio.uri 'udp://127.0.0.1:" in log
     assert "Traceback" not in log.split("task 'radio' failed")[1].split("\n")[1]
     assert d.notify.times("READY=1") == []
+    # under journald: every line starts with its syslog priority, no timestamp of ours
+    lines = [ln for ln in log.splitlines() if ln]
+    assert all(ln[:3] in {"<3>", "<4>", "<6>", "<7>"} for ln in lines), lines[:5]
+    assert any(ln.startswith("<3>falconryd.daemon: ERROR task 'radio' failed") for ln in lines)
+    assert not any(ln[3:5] == "20" for ln in lines)  # no "2026-..." stamp

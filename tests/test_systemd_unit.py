@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import logging
 import os
 import re
 import shutil
@@ -14,6 +15,7 @@ from pathlib import Path
 import pytest
 
 from falconryd.config import Config
+from falconryd.logs import JournalFormatter, syslog_priority, under_journal
 from falconryd.systemd import Notifier, watchdog_loop
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -212,3 +214,33 @@ async def test_watchdog_loop_pings_only_while_healthy(notify_socket):
     task.cancel()
     with pytest.raises(asyncio.CancelledError):
         await task
+
+
+# ---------------------------------------------------------------------- journald logging
+
+
+def _record(level: int, msg: str, exc: bool = False) -> logging.LogRecord:
+    exc_info = None
+    if exc:
+        try:
+            raise ValueError("boom")
+        except ValueError:
+            exc_info = sys.exc_info()
+    return logging.LogRecord("falconryd.x", level, __file__, 1, msg, None, exc_info)
+
+
+def test_journal_lines_carry_priority_and_no_timestamp():
+    f = JournalFormatter(journal=True)
+    assert f.format(_record(logging.WARNING, "mocap lost")) == "<4>falconryd.x: WARNING mocap lost"
+    assert f.format(_record(logging.INFO, "up")).startswith("<6>")
+    assert f.format(_record(logging.DEBUG, "x")).startswith("<7>")
+    lines = f.format(_record(logging.ERROR, "task failed", exc=True)).splitlines()
+    assert len(lines) > 3 and all(ln.startswith("<3>falconryd.x: ERROR ") for ln in lines)
+    assert lines[-1].endswith("ValueError: boom")
+    assert syslog_priority(logging.CRITICAL) == 2 and syslog_priority(logging.WARNING + 1) == 4
+
+
+def test_terminal_lines_carry_a_timestamp():
+    line = JournalFormatter(journal=False).format(_record(logging.INFO, "up"))
+    assert re.match(r"\d{4}-\d\d-\d\d \d\d:\d\d:\d\d\.\d{3} falconryd.x: INFO up$", line)
+    assert under_journal({"JOURNAL_STREAM": "8:1"}) and not under_journal({})

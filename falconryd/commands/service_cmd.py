@@ -41,12 +41,12 @@ def _add_common(p: argparse.ArgumentParser) -> None:
 
 
 def _run(args: argparse.Namespace) -> int:
+    cfg = load_config(args.config)  # before the heavy imports: a bad file fails fast
+    if args.socket:
+        cfg = replace(cfg, **{"daemon.control_socket": args.socket})
     from falconryd.daemon import run_daemon
     from falconryd.logs import setup_logging
 
-    cfg = load_config(args.config)
-    if args.socket:
-        cfg = replace(cfg, **{"daemon.control_socket": args.socket})
     setup_logging(cfg.daemon.log_level)
     return run_daemon(cfg)
 
@@ -143,6 +143,13 @@ def render_status(st: dict[str, Any]) -> str:
 
 
 def _status(args: argparse.Namespace) -> int:
+    try:
+        return _status_loop(args)
+    except KeyboardInterrupt:  # Ctrl-C ends --watch: a normal end
+        return 0 if args.watch is not None else 130
+
+
+def _status_loop(args: argparse.Namespace) -> int:
     path = _socket(args)
     while True:
         resp = _call(path, "status")
@@ -157,10 +164,7 @@ def _status(args: argparse.Namespace) -> int:
             print(render_status(result), flush=True)
         if args.watch is None:
             return 0
-        try:
-            time.sleep(args.watch)
-        except KeyboardInterrupt:
-            return 0
+        time.sleep(args.watch)
         if not args.json and not sys.stdout.isatty():
             print(flush=True)
 
