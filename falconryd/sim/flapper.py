@@ -28,7 +28,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from falconryd.geometry import Quat, Vec, quat_from_euler, quat_yaw
+from falconryd.geometry import Quat, Vec, quat_from_euler
 from falconryd.sim.firmware import (
     ABS,
     DISABLE,
@@ -368,7 +368,8 @@ class Flapper:
         self.evy += kv * iy
         self.evz += kv * iz
         if quaternion is not None:
-            yaw = quat_yaw(np.asarray(quaternion, dtype=float))
+            qx, qy, qz, qw = (float(c) for c in quaternion)
+            yaw = math.atan2(2.0 * (qw * qz + qx * qy), 1.0 - 2.0 * (qy * qy + qz * qz))
             if math.isfinite(yaw):
                 self.eyaw = yaw
         self.last_pose_t = self.t

@@ -18,7 +18,6 @@ from typing import Any
 
 import numpy as np
 
-from falconryd.geometry import quat_from_euler, quat_multiply
 from falconryd.scene import RigidBodySample
 from falconryd.sim.flapper import Flapper, FlapperParams
 from falconryd.sim.human import Human
@@ -27,6 +26,21 @@ from falconryd.sim.scenarios import Fault, Scenario
 BODY_IDS = {"drone": 1, "palm": 2, "chest": 3}
 BODY_NAMES = {1: "flapper", 2: "hand", 3: "chest"}  # as in the authors' lab
 CHUNK_S = 0.01
+
+
+def _perturb(q: np.ndarray, rx: float, ry: float, rz: float) -> np.ndarray:
+    """q rotated by the small world-frame rotation vector (rx, ry, rz) rad; scalar (hot path)."""
+    ax, ay, az = 0.5 * rx, 0.5 * ry, 0.5 * rz
+    aw = math.sqrt(max(0.0, 1.0 - ax * ax - ay * ay - az * az))
+    bx, by, bz, bw = (float(c) for c in q)
+    return np.array(
+        [
+            aw * bx + ax * bw + ay * bz - az * by,
+            aw * by - ax * bz + ay * bw + az * bx,
+            aw * bz + ax * by - ay * bx + az * bw,
+            aw * bw - ax * bx - ay * by - az * bz,
+        ]
+    )
 
 
 class World:
@@ -53,6 +67,7 @@ class World:
             yaw=math.radians(sc.drone.yaw_deg),
         )  # fmt: skip
         self._noise = random.Random(seed * 7919 + 3)
+        self._mocap_rng = np.random.default_rng(seed * 7919 + 4)  # batched draws: hot path
         self.t = 0.0
         self._on_palm = False
         self._last: dict[int, RigidBodySample] = {}
@@ -92,7 +107,10 @@ class World:
     # ----------------------------------------------------------------- faults
 
     def _active(self, kind: str, t: float) -> list[Fault]:
-        return [x for x in self.scenario.faults if x.kind == kind and x.active(t)]
+        faults = self.scenario.faults
+        if not faults:  # the common case, on the hot path
+            return []
+        return [x for x in faults if x.kind == kind and x.active(t)]
 
     def faults_at(self, t: float) -> list[Fault]:
         """Faults active at t."""
@@ -159,26 +177,29 @@ class World:
         Dropped bodies are missing; occluded ones come with tracking_valid False
         and their last valid pose; `mocap_freeze` repeats the last frame.
         """
-        if self._active("mocap_freeze", t) and self._last:
+        faulty = bool(self.scenario.faults)
+        if faulty and self._active("mocap_freeze", t) and self._last:
             return list(self._last.values())
         mo = self.scenario.mocap
-        gauss = self._noise.gauss
+        z = self._mocap_rng.standard_normal(18)
+        zp = z[:9] * mo.noise_m
+        zq = (z[9:] * mo.noise_rad).tolist()
+        poses = self._true_poses()
         out = []
-        for role, bid in BODY_IDS.items():
-            if self.body_dropped(role, t):
+        for k, (role, bid) in enumerate(BODY_IDS.items()):
+            if faulty and self.body_dropped(role, t):
                 continue
-            if self.body_occluded(role, t):
+            if faulty and self.body_occluded(role, t):
                 last = self._last.get(bid)
                 pos = last.position if last is not None else np.zeros(3)
                 quat = last.quaternion if last is not None else np.array([0.0, 0.0, 0.0, 1.0])
                 out.append(RigidBodySample(bid, pos, quat, 0.0, False))
                 continue
-            p, q = self._true_poses()[bid]
+            p, q = poses[bid]
             if mo.noise_m > 0:
-                p = p + np.array([gauss(0, mo.noise_m), gauss(0, mo.noise_m), gauss(0, mo.noise_m)])
+                p = p + zp[3 * k : 3 * k + 3]
             if mo.noise_rad > 0:
-                n = mo.noise_rad
-                q = quat_multiply(quat_from_euler(gauss(0, n), gauss(0, n), gauss(0, n)), q)
+                q = _perturb(q, zq[3 * k], zq[3 * k + 1], zq[3 * k + 2])
             s = RigidBodySample(bid, p, q, mean_error_m=mo.noise_m, tracking_valid=True)
             self._last[bid] = s
             out.append(s)
