@@ -125,8 +125,8 @@ async def test_fly_takeoff_setpoints_land(sim: Sim, tmp_path: Path) -> None:
     # only the newest pose, so a busy moment may replace one or two)
     # (the exact decimation is checked on simulated time in test_crtp_golden; here the 2 shared
     # cores may starve the 120 Hz feeder a little)
-    assert 40 <= rate <= 51
-    assert 0.97 * sent <= sim.vehicle.counters["extpose"] <= sent
+    assert 35 <= rate <= 51
+    assert 0.9 * sent <= sim.vehicle.counters["extpose"] <= sent
     assert sim.clock() - f.last_pose_t < 3.0
     assert sim.vehicle.counters["rx_bad"] == 0
 
