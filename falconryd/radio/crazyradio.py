@@ -248,7 +248,11 @@ class CrazyradioBackend(Backend):
             self._sender.stop()
             await loop.run_in_executor(None, self._sender.join, 2.0)
         if self._cf is not None:
-            await loop.run_in_executor(None, self._cf.close_link)
+            # A wedged driver must not hang shutdown: give cflib a few seconds, then walk away.
+            try:
+                await asyncio.wait_for(loop.run_in_executor(None, self._cf.close_link), 3.0)
+            except TimeoutError:
+                log.warning("crazyradio: cflib close_link did not return within 3 s; abandoned")
         self.proto.tel.connected = False
         self.proto.tel.state = "disconnected"
 
