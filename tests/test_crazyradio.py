@@ -80,6 +80,10 @@ async def test_connect_configure_and_toc_cache(sim: Sim, tmp_path: Path) -> None
                 break
             await asyncio.sleep(0.02)
         assert b.telemetry().battery_v == pytest.approx(sim.flapper.battery_v, abs=0.05)
+        with pytest.raises(BackendError, match="non-finite"):
+            b.send_setpoint(Setpoint(SetpointKind.POSITION, position=np.array([np.nan, 0, 1])))
+    with pytest.raises(BackendError, match="not connected"):
+        b.send_pose(np.zeros(3), np.array([0.0, 0.0, 0.0, 1.0]), 0.0)
     cf = Config().radio.crazyflie
     assert sim.vehicle.params["stabilizer.estimator"] == cf.estimator
     assert sim.flapper.params_set["posCtlPid.xKp"] == pytest.approx(cf.pos_kp_xy)

@@ -326,12 +326,22 @@ class CrazyradioBackend(Backend):
                 self._sender.urgent(data)
 
     def send_setpoint(self, setpoint: Setpoint) -> None:
-        for data in self.proto.setpoint(setpoint, self.clock()):
-            self._sender_or_fail().stream("setpoint", data)
+        sender = self._sender_or_fail()
+        try:
+            packets = self.proto.setpoint(setpoint, self.clock())
+        except CrtpError as exc:
+            raise BackendError(f"setpoint not sent: {exc}") from exc
+        for data in packets:
+            sender.stream("setpoint", data)
 
     def send_pose(self, position: Vec, quaternion: Quat, timestamp_s: float) -> None:
-        for data in self.proto.pose(position, quaternion, timestamp_s, self.clock()):
-            self._sender_or_fail().stream("pose", data)
+        sender = self._sender_or_fail()
+        try:
+            packets = self.proto.pose(position, quaternion, timestamp_s, self.clock())
+        except CrtpError as exc:
+            raise BackendError(f"pose not forwarded: {exc}") from exc
+        for data in packets:
+            sender.stream("pose", data)
 
     def telemetry(self) -> Telemetry:
         return self.proto.tel
