@@ -166,6 +166,10 @@ class CrazyradioBackend(Backend):
             lambda uri, msg: loop.call_soon_threadsafe(self._on_lost, str(msg))
         )
         cf.packet_received.add_callback(self._on_packet_thread)
+        # radio:// only (the udp driver reports none): cflib's 0–100 link quality
+        cf.link_statistics.link_quality_updated.add_callback(
+            lambda q: loop.call_soon_threadsafe(self._on_quality, float(q))
+        )
         # open_link returns at once for udp://, but the TOC download behind it never
         # finishes on a silent peer: the timeout is ours.
         await loop.run_in_executor(None, cf.open_link, self.link_uri)
@@ -269,6 +273,9 @@ class CrazyradioBackend(Backend):
         if loop is not None and not loop.is_closed():
             with contextlib.suppress(RuntimeError):  # loop closing
                 loop.call_soon_threadsafe(self.proto.receive, data, self.clock())
+
+    def _on_quality(self, percent: float) -> None:
+        self.proto.tel.link_quality = max(0.0, min(1.0, percent / 100.0))
 
     def _on_lost(self, msg: str) -> None:
         tel = self.proto.tel
