@@ -120,3 +120,19 @@ def test_replay_follows_the_recorded_chest(shared_data) -> None:
     assert h.chest_position[:2] == pytest.approx(want[:2], abs=1e-6)
     # A real walk: the chest moved by metres over the recording.
     assert np.ptp(tr.position[:, 1]) > 3.0
+
+
+def test_walk_a_path_without_stopping_at_corners() -> None:
+    path = ((1.0, 0.0), (1.0, 1.0), (0.0, 1.0))
+    spec = HumanSpec(tremor_m=0.0, sway_m=0.0,
+                     script=[ScriptStep(0.0, "walk", path=path, speed_mps=0.8)])  # fmt: skip
+    h = Human(spec)
+    trace = []
+    for k in range(1, 801):
+        h.step_to(k * 0.01)
+        trace.append((h.chest_position[:2].copy(), h.speed))
+    near_corner = [v for p, v in trace if np.hypot(p[0] - 1.0, p[1] - 1.0) < 0.15]
+    assert near_corner and min(near_corner) > 0.7  # rounds the corner at walking speed
+    assert h.chest_position[:2] == pytest.approx([0.0, 1.0], abs=0.02)
+    assert h.speed == 0.0
+    assert max(v for _p, v in trace) <= 0.8 + 1e-9

@@ -97,7 +97,7 @@ def test_documented_schema_example_loads(shared_data) -> None:
     sc = build_scenario(parse_yaml(block), "docs/scenarios.md")
     assert sc.name == "palm-landing" and len(sc.faults) == 10
     assert [s.action for s in sc.human.script] == [
-        "stretch", "bend", "reach", "walk", "turn", "face_drone", "stand",
+        "stretch", "bend", "reach", "walk", "walk", "turn", "face_drone", "stand",
     ]  # fmt: skip
     assert sc.human.replay is not None and sc.operator.commands == ((30.0, "land"),)
 

@@ -48,6 +48,7 @@ class ScriptStep:
     action: str
     duration_s: float | None = None  # gesture change duration
     to: tuple[float, float] | None = None  # walk target (chest, floor plane)
+    path: tuple[tuple[float, float], ...] = ()  # walk through these in order (instead of `to`)
     speed_mps: float = 1.0
     facing_deg: float | None = None  # turn target
     rate_dps: float = 120.0
@@ -114,6 +115,7 @@ class Human:
         self._script = sorted(spec.script, key=lambda s: s.t)
         self._next = 0
         self._walk_to: tuple[float, float] | None = None
+        self._walk_queue: list[tuple[float, float]] = []
         self._walk_speed = 0.0
         self._turn_to: float | None = None
         self._turn_rate = math.radians(120.0)
@@ -223,7 +225,8 @@ class Human:
             g = self.g_for_distance(step.d_m)
             self._start_gesture(STRETCHED if g >= 0.5 else BENT, step.duration_s, t, goal=g)
         elif a == "walk":
-            self._walk_to = step.to
+            self._walk_queue = list(step.path) if step.path else []
+            self._walk_to = self._walk_queue.pop(0) if self._walk_queue else step.to
             self._walk_speed = min(step.speed_mps, 1.5)
             self._face_drone = False
         elif a == "turn":
@@ -270,9 +273,15 @@ class Human:
         if self._walk_to is not None:
             ex, ey = self._walk_to[0] - self.x, self._walk_to[1] - self.y
             dist = math.hypot(ex, ey)
-            # Slow down to stop at the waypoint: v ≤ sqrt(2·a·dist).
-            target_speed = min(self._walk_speed, math.sqrt(2 * s.accel_mps2 * dist))
-            if dist < 0.01:
+            if self._walk_queue and dist < 0.1:  # a path: round the corner, keep walking
+                self._walk_to = self._walk_queue.pop(0)
+                ex, ey = self._walk_to[0] - self.x, self._walk_to[1] - self.y
+                dist = math.hypot(ex, ey)
+            # Slow down to stop at the last waypoint: v ≤ sqrt(2·a·dist).
+            target_speed = self._walk_speed
+            if not self._walk_queue:
+                target_speed = min(target_speed, math.sqrt(2 * s.accel_mps2 * dist))
+            if dist < 0.01 and not self._walk_queue:
                 self._walk_to = None
                 target_speed = 0.0
             else:

@@ -199,7 +199,7 @@ def _script(ctx: _Ctx, items: Any, path: str) -> list[ScriptStep]:
     if not isinstance(items, list):
         raise ctx.fail(path, "expected a list of steps")
     out = []
-    keys = ("t", "action", "duration_s", "to", "speed_mps", "facing_deg", "rate_dps", "d_m")
+    keys = ("t", "action", "duration_s", "to", "path", "speed_mps", "facing_deg", "rate_dps", "d_m")
     for i, it in enumerate(items):
         p = f"{path}[{i}]"
         m = ctx.mapping(it, p, keys)
@@ -207,8 +207,16 @@ def _script(ctx: _Ctx, items: Any, path: str) -> list[ScriptStep]:
         if action not in ACTIONS:
             raise ctx.fail(f"{p}.action", f"expected one of {', '.join(ACTIONS)}, got {action!r}")
         to = ctx.vec(m, "to", p, (2,), None) if "to" in m else None  # type: ignore[arg-type]
-        if action == "walk" and to is None:
-            raise ctx.fail(p, "a walk needs 'to: [x, y]'")
+        path: list[tuple[float, float]] = []
+        if "path" in m:
+            pts = ctx.value(m["path"], f"{p}.path")
+            if not isinstance(pts, list) or not pts:
+                raise ctx.fail(f"{p}.path", "expected a list of [x, y] points")
+            path = [
+                ctx.vec({f"path[{j}]": pt}, f"path[{j}]", p, (2,), ()) for j, pt in enumerate(pts)
+            ]  # type: ignore[misc]
+        if action == "walk" and to is None and not path:
+            raise ctx.fail(p, "a walk needs 'to: [x, y]' or 'path: [[x, y], ...]'")
         if action == "reach" and "d_m" not in m:
             raise ctx.fail(p, "a reach needs 'd_m' (chest–palm distance)")
         out.append(
@@ -219,6 +227,7 @@ def _script(ctx: _Ctx, items: Any, path: str) -> list[ScriptStep]:
                 if "duration_s" in m
                 else None,
                 to=to,
+                path=tuple(path),
                 speed_mps=ctx.num(m, "speed_mps", p, 1.0, lo=0.05, hi=1.5),
                 facing_deg=ctx.num(m, "facing_deg", p) if "facing_deg" in m else None,
                 rate_dps=ctx.num(m, "rate_dps", p, 120.0, lo=1, hi=720),

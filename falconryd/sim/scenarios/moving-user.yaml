@@ -19,8 +19,8 @@ human:
     - {t: 8.0, action: stretch}
     - {t: 11.0, action: walk, to: [0.3, 1.2], speed_mps: {range: [0.4, 0.8]}}
     - {t: 13.0, action: face_drone, rate_dps: 60}
-    - {t: 18.0, action: walk, to: [-0.4, 0.2], speed_mps: {range: [0.4, 1.0]}}
-    - {t: 24.0, action: walk, to: [0.2, -0.6], speed_mps: {range: [0.3, 0.6]}}
+    - {t: 18.0, action: walk, path: [[-0.4, 0.6], [-0.4, -0.2], [0.2, -0.6]],
+       speed_mps: {range: [0.4, 1.0]}}
 expect:
   landed: true
   max_landing_error_m: 0.05
