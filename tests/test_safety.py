@@ -107,16 +107,16 @@ def test_velocity_outputs_are_always_safe(scene, v, dt):
     w = out.velocity
     assert np.all(np.isfinite(w))
     p, c = scene.drone.position, scene.chest.position
-    in_corr = corridor(scene, p)
-    assert norm(w) <= (S.corridor_speed_mps if in_corr else S.v_max_mps) + 1e-9
+    assert norm(w) <= S.v_max_mps + 1e-9
     q = p + w * T
     if in_fence(p):
         assert in_fence(q)
-    if not in_corr:
-        if norm(p - c) >= S.keep_out_radius_m:
-            assert norm(q - c) >= S.keep_out_radius_m - 1e-6
-        else:  # already inside (the user stepped in): never close on the chest
-            assert np.dot(w, p - c) >= -1e-9
+    if norm(p - c) >= S.keep_out_radius_m:
+        kept_out = norm(q - c) >= S.keep_out_radius_m - 1e-6
+    else:  # already inside (the user stepped in): never close on the chest
+        kept_out = np.dot(w, p - c) >= -1e-9
+    if not kept_out:  # the only way in: slowly, down the corridor over the palm
+        assert corridor(scene, p) and norm(w) <= S.corridor_speed_mps + 1e-9
 
 
 @settings(max_examples=300, deadline=None)
@@ -131,12 +131,12 @@ def test_position_outputs_are_always_safe(scene, target):
     p, c = scene.drone.position, scene.chest.position
     assert np.all(np.isfinite(g))
     in_corr = corridor(scene, p) and corridor(scene, g)
-    cap = S.corridor_speed_mps if in_corr else S.v_max_mps
-    assert norm(g - p) * CFG.radio.crazyflie.pos_kp_xy <= cap + 1e-6
+    implied = norm(g - p) * CFG.radio.crazyflie.pos_kp_xy
+    assert implied <= S.v_max_mps + 1e-6
     if in_fence(p):
         assert in_fence(g)
-    if not in_corr and norm(p - c) >= S.keep_out_radius_m and in_fence(p):
-        assert norm(g - c) >= S.keep_out_radius_m - 1e-6
+    if norm(p - c) >= S.keep_out_radius_m and norm(g - c) < S.keep_out_radius_m - 1e-6:
+        assert in_corr and implied <= S.corridor_speed_mps + 1e-6
 
 
 @settings(max_examples=100, deadline=None)
@@ -292,3 +292,20 @@ def test_thresholds_follow_the_config():
     cfg = replace(CFG, **{"safety.drone_stale_brake_s": 0.3, "safety.drone_stale_land_s": 1.0})
     a = SafetyMonitor(cfg).assess(nominal(drone=body([1.5, 0, 1.3], age=0.2)), link(), 10.0)
     assert a.action is Action.NONE
+
+
+def test_near_the_user_the_drone_stays_below_eye_level():
+    mon = SafetyMonitor(CFG)
+    ceiling = 1.3 + 0.30 + 0.2  # derived eye height (chest + 0.30) + the looming margin
+    near = nominal(drone=body([1.0, 0.0, 1.7]))
+    out = mon.filter(Setpoint(SetpointKind.VELOCITY, velocity=np.array([0, 0, 1.0])), near, 10.0)
+    assert 1.7 + out.velocity[2] * T <= ceiling + 1e-9
+    out = mon.filter(Setpoint(SetpointKind.POSITION, position=np.array([1.0, 0, 2.4])), near, 10.1)
+    assert out.position[2] == pytest.approx(ceiling)
+    # far from the user only the room fence applies
+    far = nominal(drone=body([2.8, 2.8, 1.7]))
+    mon2 = SafetyMonitor(CFG)
+    out = mon2.filter(
+        Setpoint(SetpointKind.POSITION, position=np.array([2.8, 2.8, 2.4])), far, 10.0
+    )
+    assert out.position[2] == pytest.approx(2.4)

@@ -30,6 +30,9 @@ Two jobs, both pure:
   closing speed. The only way in is the landing corridor: a narrow vertical
   cylinder above a trusted palm, flown at `corridor_speed_mps` at most.
 
+  Near the user (within r_v) the fence gets a ceiling at eye level + 0.2 m:
+  the top of the altitude band, so the drone never looms over the head.
+
   VELOCITY: the drone, flying the command for the reaction time, must not
   enter the protective sphere (or, if already inside, must not close on
   the chest) and must stay inside the fence. POSITION: the target must be
@@ -55,6 +58,8 @@ from falconryd.setpoint import Setpoint, SetpointKind
 # ISO 13855 approach speed of a walking person (m/s): how far the user may have
 # moved toward the drone during the age of the chest data.
 HUMAN_SPEED_MPS = 1.6
+# Near the user the ceiling is eye level plus this (m): the top of the altitude band.
+LOOM_MARGIN_M = 0.2
 # Slack for float rounding in the geometric guarantees (m).
 _EPS = 1e-6
 # Any setpoint number beyond this is hostile; it is bounded before any geometry.
@@ -103,6 +108,8 @@ class SafetyMonitor:
         self.r_s = cfg.planner.r_s_m
         self.fmin = np.array(s.fence.min_m, dtype=float)
         self.fmax = np.array(s.fence.max_m, dtype=float)
+        self.eye_height = cfg.user.eye_height_m
+        self.near_r = cfg.planner.r_v_m
         self.interventions = 0
         self._events: list[dict] = []
         self._last_v: Vec | None = None
@@ -168,6 +175,21 @@ class SafetyMonitor:
             and float(p[2]) >= float(palm.position[2]) - 0.05
         )
 
+    def box(self, scene: Scene, p: Vec) -> tuple[Vec, Vec]:
+        """The allowed box: the room fence, with a ceiling over the user's head when near.
+
+        Within r_v of the chest the drone stays below eye level + `LOOM_MARGIN_M` (the top
+        of the altitude band): it never looms over the person.
+        """
+        hi = self.fmax
+        c = scene.chest
+        if c is not None and horizontal_distance(p, c.position) < self.near_r:
+            eye = self.eye_height if self.eye_height is not None else float(c.position[2]) + 0.30
+            ceiling = max(eye + LOOM_MARGIN_M, float(self.fmin[2]) + 0.1)
+            if ceiling < hi[2]:
+                hi = np.array([hi[0], hi[1], ceiling])
+        return self.fmin, hi
+
     def _near_keep_out(self, scene: Scene, p: Vec) -> bool:
         """Within reach of the protective sphere in one reaction time at full speed."""
         c = scene.chest
@@ -217,10 +239,11 @@ class SafetyMonitor:
                 reasons.append(("accel", "acceleration clamped", norm(dv) / max(dt, 1e-3)))
                 v = self._last_v + dv * (lim / norm(dv))
         T = self.horizon
+        bmin, bmax = self.box(scene, p)
         # fence: the command flown for T must stay inside the box
         for i in range(3):
-            hi = (self.fmax[i] - p[i]) / T
-            lo = (self.fmin[i] - p[i]) / T
+            hi = (bmax[i] - p[i]) / T
+            lo = (bmin[i] - p[i]) / T
             if v[i] > hi:
                 reasons.append(("fence", f"fence: axis {'xyz'[i]} toward max", float(p[i])))
                 v[i] = hi
@@ -264,8 +287,9 @@ class SafetyMonitor:
         if not is_finite(v) or norm(v) > cap + 1e-9:
             return False
         q = p + v * self.horizon
-        inside = np.all(p >= self.fmin - _EPS) and np.all(p <= self.fmax + _EPS)
-        if inside and not (np.all(q >= self.fmin - 1e-6) and np.all(q <= self.fmax + 1e-6)):
+        bmin, bmax = self.box(scene, p)
+        inside = np.all(p >= bmin - _EPS) and np.all(p <= bmax + _EPS)
+        if inside and not (np.all(q >= bmin - 1e-6) and np.all(q <= bmax + 1e-6)):
             return False
         if scene.chest is None or corridor:
             return True
@@ -292,7 +316,8 @@ class SafetyMonitor:
         if norm(step) > reach + _EPS:
             reasons.append(("speed", "target too far: pulled toward the drone", norm(step)))
             target = p + step * (reach / norm(step))
-        clipped = np.clip(target, self.fmin, self.fmax)
+        bmin, bmax = self.box(scene, p)
+        clipped = np.clip(target, bmin, bmax)
         if not np.array_equal(clipped, target):
             reasons.append(
                 ("fence", "target outside the fence: clipped", float(norm(target - clipped)))
@@ -324,7 +349,8 @@ class SafetyMonitor:
     def _position_ok(self, target: Vec, scene: Scene, p: Vec, corridor: bool, cap: float) -> bool:
         if norm(target - p) * self.pos_gain > cap + 1e-6:
             return False
-        if not (np.all(target >= self.fmin - _EPS) and np.all(target <= self.fmax + _EPS)):
+        bmin, bmax = self.box(scene, p)
+        if not (np.all(target >= bmin - _EPS) and np.all(target <= bmax + _EPS)):
             return False
         if scene.chest is None or corridor:
             return True
