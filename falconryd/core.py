@@ -41,7 +41,7 @@ ROLES = ("drone", "palm", "chest")
 # Decimation tolerance: a frame up to this fraction of a period early still counts as due,
 # so mocap at exactly the forwarding rate is not halved by arrival jitter.
 EARLY_FRACTION = 0.2
-SCENE_LOG_RATE_HZ = 100.0
+SCENE_LOG_RATE_HZ = 250.0  # metrics want ≥ 100 Hz: every frame of a 120 Hz stream
 RECENT_EVENTS = 20
 # States in which nothing is flying and `shutdown` has nothing to land.
 _AT_REST = (FlightState.IDLE, FlightState.ESTOP, FlightState.LANDING)
@@ -59,9 +59,10 @@ class _Decimator:
         self.next_s = -math.inf
 
     def due(self, t: float) -> bool:
-        if t < self.next_s - EARLY_FRACTION * self.period:
+        if t < self.next_s:
             return False
-        # stay on a grid, but never build up credit after a gap
+        # Follow a grid (at most one per period on average), never closer than
+        # (1 - EARLY_FRACTION) periods, and build no credit after a gap.
         self.next_s = max(self.next_s + self.period, t + (1.0 - EARLY_FRACTION) * self.period)
         return True
 
