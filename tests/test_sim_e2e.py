@@ -1,0 +1,37 @@
+"""`falconryd sim` end to end, in real time: world and daemon as real processes on loopback.
+
+The world process stands in for Motive (real NatNet over UDP) and for the drone
+(real CRTP for cflib's udp:// driver, real MAVLink 2); the daemon is the one
+systemd would run. The driver sends `start` over the control socket and the
+flight must end on the palm.
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+
+@pytest.mark.realtime
+@pytest.mark.parametrize("backend", ["crazyradio", "mavlink"])
+def test_sim_lands_on_the_palm(backend: str, tmp_path: Path) -> None:
+    out = tmp_path / "run"
+    r = subprocess.run(
+        [
+            sys.executable, "-m", "falconryd", "sim", "--backend", backend, "--seed", "2",
+            "--out", str(out), "--json", "--no-plots",
+        ],
+        capture_output=True, text=True, timeout=150,
+    )  # fmt: skip
+    assert r.returncode == 0, r.stderr[-3000:] + (out / "daemon.log").read_text()[-3000:]
+    m = json.loads(r.stdout.strip().splitlines()[-1])
+    assert m["landed"] is True
+    assert m["landing_error_m"] < 0.05
+    assert m["daemon_exit"] == 0
+    assert not [v for v in m["violations"] if v["kind"] == "keep_out"]
+    assert Path(m["log"]).is_file()
+    assert (out / "truth.mcap").is_file()
