@@ -1,6 +1,6 @@
 """Closed-loop comparison of the two planners on the simulated Flapper (lockstep, no sockets).
 
-Run: python3 bench/planner_closed_loop.py
+Run: python3 bench/planner_closed_loop.py [SEED ...]
 Flies the paper's scenario — a static user, the palm stretched forward, the
 drone 2.5 m away — with the Pilot's planner and safety gate directly on
 `falconryd.sim.flapper.Flapper`, perfect mocap at 100 Hz, and prints the
@@ -180,20 +180,22 @@ def main() -> None:
         s = min(max((t - 7.0) / 0.5, 0.0), 1.0)
         return np.array([0.6 - 0.45 * s, 0.0, 1.05 + 0.15 * s])
 
+    seeds = [int(a) for a in sys.argv[1:]] or [1]
     for kind in ("paper", "smooth"):
-        rows, pilot = fly(kind, static)
-        lag, rmse = lag_and_rmse(rows)
-        err, t_land = landing(rows)
-        rows2, _ = fly(kind, bend_once, t_end=20.0)
-        out[kind] = {
-            "lag_s": lag,
-            "rmse_m": rmse,
-            "ripple_mps": ripple(rows),
-            "stay_overshoot_m": stay_overshoot(rows2),
-            "landing_error_m": err,
-            "t_touchdown_s": t_land,
-            "interventions": pilot.safety.interventions,
-        }
+        for seed in seeds:
+            rows, pilot = fly(kind, static, seed=seed)
+            lag, rmse = lag_and_rmse(rows)
+            err, t_land = landing(rows)
+            rows2, _ = fly(kind, bend_once, t_end=20.0, seed=seed)
+            out[f"{kind}/seed{seed}"] = {
+                "lag_s": lag,
+                "rmse_m": rmse,
+                "ripple_mps": ripple(rows),
+                "stay_overshoot_m": stay_overshoot(rows2),
+                "landing_error_m": err,
+                "t_touchdown_s": t_land,
+                "interventions": pilot.safety.interventions,
+            }
     print(json.dumps(out, indent=1))
 
 

@@ -82,6 +82,7 @@ class SmoothPlanner:
         self.ka = p.k_accel_ff
         self.descent_speed = p.descent_speed_mps
         self.final_lateral = 0.5 * cfg.safety.corridor_speed_mps
+        self.corridor_speed = 0.95 * cfg.safety.corridor_speed_mps
         self._otg = Ruckig(3, self.step_s)
         self._inp = InputParameter(3)
         self._out = OutputParameter(3)
@@ -284,6 +285,12 @@ class SmoothPlanner:
         self._t_sp = now
         ff = self.v * np.array([self.ff_gain, self.ff_gain, 1.0])
         v_cmd = ff + self.ka * self.a + self.kp * err + self._i
+        # Stay inside what the safety monitor allows, so it has nothing to clamp in normal
+        # flight: the corridor's speed over the palm, v_max elsewhere.
+        cap = self.corridor_speed if self.mode is Mode.FINAL else self.geo.v_max
+        s = norm(v_cmd)
+        if s > cap:
+            v_cmd = v_cmd * (cap / s)
         # Yaw toward the chest from where the drone is; the rate is the feed-forward of
         # that bearing as the reference moves (the backend closes the yaw loop on yaw_rad).
         rate = 0.0
