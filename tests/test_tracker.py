@@ -152,6 +152,19 @@ def test_scene_palm_offset_chest_forward_and_quaternion_continuity() -> None:
     assert Tracker(MocapSettings(), TrackerSettings()).scene(0.0).drone is None
 
 
+def test_non_finite_samples_never_reach_the_filter() -> None:
+    trk = tracker()
+    for k in range(10):
+        trk.ingest(frame(k, np.array([0.0, 0.0, 1.0])))
+    trk.ingest(frame(10, np.array([np.nan, 0.0, 1.0])))
+    trk.ingest(frame(11, np.array([0.0, 0.0, 1.0]), q=np.zeros(4)))
+    trk.ingest(frame(12, np.array([0.0, 0.0, 1.0]), q=np.array([0.0, 0.0, 0.0, 2.0])))
+    b = trk.body("drone", 12 / RATE)
+    assert np.all(np.isfinite(b.position)) and np.allclose(b.position, [0, 0, 1], atol=1e-3)
+    assert np.allclose(b.quaternion, [0, 0, 0, 1])  # normalised
+    assert trk.stats(0.1)["drone"]["invalid"] == 2
+
+
 def test_unknown_role_is_refused() -> None:
     with pytest.raises(ValueError, match="unknown body role"):
         tracker().set_body_ids({"wing": 4})

@@ -113,8 +113,8 @@ class Tracker:
             if sample is None:
                 continue
             tr = self._tracks[role]
-            if not sample.tracking_valid:
-                tr.invalid += 1
+            if not sample.tracking_valid or not _finite_pose(sample):
+                tr.invalid += 1  # never let a NaN into the filter: it would poison it for good
                 continue
             self._measure(tr, sample, frame.timestamp_s, frame.received_s)
 
@@ -173,7 +173,8 @@ class Tracker:
         tr.received_s = received_s
         tr.updates += 1
         tr.rejects_in_row = 0
-        tr.quaternion = quat_continuous(np.asarray(s.quaternion, dtype=float), tr.quaternion)
+        q = np.asarray(s.quaternion, dtype=float)
+        tr.quaternion = quat_continuous(q / math.sqrt(float(q @ q)), tr.quaternion)
 
     def _new_filter(self, z: Vec, r_std: float) -> KalmanFilter:
         n = self._n
@@ -246,6 +247,11 @@ class Tracker:
                 "mahalanobis": round(tr.last_d, 3),
             }
         return out
+
+
+def _finite_pose(s: RigidBodySample) -> bool:
+    q = np.asarray(s.quaternion, dtype=float)
+    return bool(np.all(np.isfinite(s.position)) and np.all(np.isfinite(q)) and q @ q > 1e-12)
 
 
 def _transition(dt: float, n: int) -> np.ndarray:
