@@ -366,6 +366,13 @@ class Daemon:
             self.stop_reason = reason
         self._stop.set()
 
+    def _healthy(self, now: float) -> bool:
+        """For the watchdog: the tick loop is healthy; before it first runs (connecting),
+        the event loop running this check is the proof of life."""
+        if self.tick.last_tick_s is None and self.tick.busy_since_s is None:
+            return self.backend is None and self.stop_reason is None
+        return self.tick.healthy(now)
+
     def _on_signal(self, signame: str) -> None:
         self._signals += 1
         if self._signals == 1:
@@ -399,9 +406,7 @@ class Daemon:
                 tg.create_task(self._guard("mocap", self.receiver.run()))
                 tg.create_task(self._guard("radio", self._radio()))
                 tg.create_task(self._guard("ready", self._ready()))
-                tg.create_task(
-                    self._guard("watchdog", watchdog_loop(self.notifier, self.tick.healthy))
-                )
+                tg.create_task(self._guard("watchdog", watchdog_loop(self.notifier, self._healthy)))
                 tg.create_task(self._guard("status", self._status_loop()))
                 tg.create_task(self._supervisor())
         except* _Shutdown:

@@ -309,6 +309,7 @@ def test_no_radio_peer_not_ready_then_exit_1_with_one_clear_line(daemon_factory)
     assert "task 'radio' failed: radio.uri 'udp://127.0.0.1:" in log
     assert "Traceback" not in log.split("task 'radio' failed")[1].split("\n")[1]
     assert d.notify.times("READY=1") == []
+    assert d.notify.times("WATCHDOG=1"), "no proof of life while connecting"
     # under journald: every line starts with its syslog priority, no timestamp of ours
     lines = [ln for ln in log.splitlines() if ln]
     assert all(ln[:3] in {"<3>", "<4>", "<6>", "<7>"} for ln in lines), lines[:5]
