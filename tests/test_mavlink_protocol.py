@@ -219,3 +219,19 @@ def test_commands_go_one_at_a_time_in_order_and_estop_jumps_the_queue() -> None:
     assert [m.command for m in stop] == [M.MAV_CMD_DO_FLIGHTTERMINATION]
     assert (M.MAV_CMD_NAV_TAKEOFF, None) in results  # dropped from the queue, its waiter told
     assert "MAV_CMD_NAV_TAKEOFF" not in proto.pending()
+
+
+def test_a_forged_future_timestamp_does_not_lock_out_the_genuine_sender() -> None:
+    """pymavlink alone records the timestamp before checking the signature; we check first."""
+    key = bytes(range(32))
+    vehicle = MavCodec(1, 1, signing_key=key, unix_offset_s=1.7e9)
+    genuine = MavCodec(255, 190, signing_key=key, unix_offset_s=1.7e9)
+    forger = MavCodec(255, 190, signing_key=bytes(32), unix_offset_s=1.7e9 + 3600.0)
+    cmd = M.MAVLink_command_long_message(1, 1, 400, 0, 1, 0, 0, 0, 0, 0, 0)
+    assert len(vehicle.parse(genuine.pack(cmd, 1.0))) == 1
+    assert vehicle.parse(forger.pack(cmd, 1.0)) == []  # wrong key, an hour ahead
+    assert len(vehicle.parse(genuine.pack(cmd, 1.1))) == 1
+    replay = genuine.pack(cmd, 1.2)
+    assert len(vehicle.parse(replay)) == 1
+    assert vehicle.parse(replay) == []
+    assert vehicle.errors["bad signature"] == 2

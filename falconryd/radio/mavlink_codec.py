@@ -15,6 +15,8 @@ glued to the next datagram.
 
 from __future__ import annotations
 
+import hashlib
+import hmac
 import time
 from collections import Counter
 from collections.abc import Callable, Iterable
@@ -54,6 +56,33 @@ def read_signing_key(path: str | Path) -> bytes:
     return key
 
 
+class _MAVLink(mavlink2.MAVLink):
+    """pymavlink's MAVLink with the signature checked before the timestamp is trusted.
+
+    pymavlink records a packet's timestamp for its stream before verifying the
+    signature, so one forged packet with a far-future timestamp makes every
+    genuine packet after it look replayed (a one-datagram denial of service on
+    a signed link). The MAVLink 2 signing spec checks the signature first.
+    """
+
+    def check_signature(self, msgbuf: bytearray, srcSystem: int, srcComponent: int) -> bool:
+        s = self.signing
+        assert s.secret_key is not None
+        expected = hashlib.sha256(s.secret_key + bytes(msgbuf[:-6])).digest()[:6]
+        if not hmac.compare_digest(expected, bytes(msgbuf[-6:])):
+            return False
+        stream = (msgbuf[-13], srcSystem, srcComponent)  # (link id, system, component)
+        stamp = int.from_bytes(msgbuf[-12:-6], "little")
+        last = s.stream_timestamps.get(stream)
+        if last is not None and stamp <= last:
+            return False  # replayed (or reordered) packet
+        if last is None and stamp + 60 * 100_000 < s.timestamp:
+            return False  # a new stream more than a minute in the past
+        s.stream_timestamps[stream] = stamp
+        s.timestamp = max(s.timestamp, stamp)
+        return True
+
+
 class MavCodec:
     """One MAVLink 2 endpoint's packer and parser (sequence numbers, signing, error counts)."""
 
@@ -70,7 +99,7 @@ class MavCodec:
     ) -> None:
         self._out: list[bytes] = []
         self.stream = stream  # a byte stream (serial) keeps partial packets for the next chunk
-        self.mav = mavlink2.MAVLink(self, system_id, component_id)
+        self.mav = _MAVLink(self, system_id, component_id)
         self.mav.robust_parsing = True
         self.errors: Counter[str] = Counter()
         self.signed = signing_key is not None
