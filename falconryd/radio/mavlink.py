@@ -185,6 +185,8 @@ class MavlinkBackend(Backend):
             connected = self.proto.telemetry.connected
             if self._was_connected and not connected:
                 log.warning("MAVLink: %s", self.proto.telemetry.last_error)
+            elif connected and not self._was_connected:
+                log.info("MAVLink: link up (mode %s)", self.proto.mode)
             self._was_connected = connected
             self._changed.set()
 
