@@ -834,11 +834,18 @@ _SUFFIX41_TAG = struct.Struct("<IIdQQQIIhi")
 _SUFFIX3_TAG = struct.Struct("<IIdQQQhi")
 
 
+_SECTIONS_41X = tuple(
+    (w, m, k[0], k[1], None) if type(k) is tuple else (w, m, None, None, k)
+    for w, m, k in _SECTIONS_41
+)
+
+
 def _dec_frame(r: _Reader, version: Version) -> FrameOfData:
-    # One flat loop with the bounds checks inline: this runs for every frame at up to 360 Hz.
+    # Flat loops with the bounds checks inline: this runs for every frame at up to 360 Hz.
     if version not in _OK_VERSIONS:
         check_version(version)
-    sized = version >= (4, 1)
+    if version >= (4, 1):
+        return _dec_frame_sized(r)
     buf, end, mv = r.buf, r.end, r.mv
     i32 = _I32.unpack_from
     pos = r.pos
@@ -846,28 +853,16 @@ def _dec_frame(r: _Reader, version: Version) -> FrameOfData:
         r.need(4, "frame number")
     vals: list[Any] = [i32(buf, pos)[0]]
     pos += 4
-    hdr = 8 if sized else 4
-    i32x2 = _I32x2.unpack_from
-    for what, item_min, kind in _SECTIONS_41 if sized else _SECTIONS_3:
+    for what, item_min, kind in _SECTIONS_3:
         if kind is None:
             vals.append(())
             continue
         at = pos
-        if pos + hdr > end:
+        if pos + 4 > end:
             r.pos = pos
-            r.need(hdr, what + " section header")
-        if sized:
-            n, size = i32x2(buf, pos)
-            pos += 8
-            if size < 0 or size > end - pos:
-                raise NatNetError(f"{what} byte count {size} out of range ({end - pos} left)", at)
-            if not n and not size:  # the usual empty section
-                vals.append(())
-                continue
-        else:
-            n = i32(buf, pos)[0]
-            pos += 4
-            size = -1
+            r.need(4, what + " count")
+        n = i32(buf, pos)[0]
+        pos += 4
         if n < 0 or n * item_min > end - pos:
             r.pos = pos
             raise r._bad_count(what, n, item_min, at)
@@ -882,19 +877,59 @@ def _dec_frame(r: _Reader, version: Version) -> FrameOfData:
             r.pos = pos
             vals.append(kind(r, n))
             pos = r.pos
-        if size >= 0 and pos - at - 8 != size:
-            raise NatNetError(
-                f"{what} section byte count says {size}, content is {pos - at - 8} bytes", at
-            )
-    st = _SUFFIX41_TAG if sized else _SUFFIX3_TAG
-    if pos + st.size > end:
+    return _frame_suffix(r, pos, vals, _SUFFIX3_TAG)
+
+
+def _dec_frame_sized(r: _Reader) -> FrameOfData:
+    """4.1+: every section is (count, byte count, items); the byte count bounds the items."""
+    buf, end, mv = r.buf, r.end, r.mv
+    pos = r.pos
+    if pos + 4 > end:
+        r.need(4, "frame number")
+    vals: list[Any] = [_I32.unpack_from(buf, pos)[0]]
+    append = vals.append
+    pos += 4
+    i32x2 = _I32x2.unpack_from
+    what, at = "marker set", pos
+    try:
+        for what, item_min, st, make, items in _SECTIONS_41X:
+            at = pos
+            n, size = i32x2(buf, pos)
+            pos += 8
+            if not n and not size:  # the usual empty section
+                append(())
+                continue
+            if size < 0 or size > end - pos:
+                raise NatNetError(f"{what} byte count {size} out of range ({end - pos} left)", at)
+            if n < 0 or n * item_min > size:
+                r.pos = pos
+                raise r._bad_count(what, n, item_min, at)
+            if st is not None:
+                k = st.size * n
+                append(tuple(map(make, st.iter_unpack(mv[pos : pos + k]))))
+                pos += k
+            else:
+                r.pos = pos
+                append(items(r, n))
+                pos = r.pos
+            if pos - at - 8 != size:
+                raise NatNetError(
+                    f"{what} section byte count says {size}, content is {pos - at - 8} bytes", at
+                )
+    except struct.error:  # only the section header read can run past the end
+        raise NatNetError(f"truncated {what} section header ({end - at} bytes left)", at) from None
+    return _frame_suffix(r, pos, vals, _SUFFIX41_TAG)
+
+
+def _frame_suffix(r: _Reader, pos: int, vals: list[Any], st: struct.Struct) -> FrameOfData:
+    if pos + st.size > r.end:
         r.pos = pos
         r.need(st.size, "frame suffix and end-of-data tag")
-    t = st.unpack_from(buf, pos)
+    t = st.unpack_from(r.buf, pos)
     pos += st.size
     if t[-1] != 0:
         raise NatNetError(f"end-of-data tag is {t[-1]}, expected 0", pos - 4)
-    if sized:
+    if st is _SUFFIX41_TAG:
         vals.extend(t[:-1])
     else:
         vals.extend(t[:6])
