@@ -63,6 +63,7 @@ class Tracker:
         self.cfg = tracker
         self.body_ids: dict[str, int] = {}
         self._n = 9 if tracker.model == "ca" else 6
+        self._models: dict[float, tuple[np.ndarray, np.ndarray]] = {}
         self._tracks: dict[str, _Track] = {r: _Track() for r in ROLES}
         self._last_frame: int | None = None
         self._last_timestamp = -math.inf
@@ -131,15 +132,7 @@ class Tracker:
         if dt <= 0.0:  # same instant (or out of order within a frame): nothing new
             return
         kf = tr.kf
-        kf.F = _transition(dt, self._n)
-        if self._n == 9:
-            kf.Q = Q_discrete_white_noise(
-                dim=3, dt=dt, var=self.cfg.jerk_noise_mps3**2, block_size=3, order_by_dim=False
-            )
-        else:
-            kf.Q = Q_discrete_white_noise(
-                dim=2, dt=dt, var=self.cfg.accel_noise_mps2**2, block_size=3, order_by_dim=False
-            )
+        kf.F, kf.Q = self._model(dt)
         kf.R = np.eye(3) * r_std**2
         x0, p0 = kf.x.copy(), kf.P.copy()
         kf.predict()
@@ -175,6 +168,21 @@ class Tracker:
         tr.rejects_in_row = 0
         q = np.asarray(s.quaternion, dtype=float)
         tr.quaternion = quat_continuous(q / math.sqrt(float(q @ q)), tr.quaternion)
+
+    def _model(self, dt: float) -> tuple[np.ndarray, np.ndarray]:
+        """F and Q for a time step; cached, since Motive's frame period barely varies."""
+        key = round(dt, 6)
+        fq = self._models.get(key)
+        if fq is None:
+            if len(self._models) > 256:
+                self._models.clear()
+            if self._n == 9:
+                var, dim = self.cfg.jerk_noise_mps3**2, 3
+            else:
+                var, dim = self.cfg.accel_noise_mps2**2, 2
+            Q = Q_discrete_white_noise(dim=dim, dt=key, var=var, block_size=3, order_by_dim=False)
+            fq = self._models[key] = (_transition(key, self._n), Q)
+        return fq
 
     def _new_filter(self, z: Vec, r_std: float) -> KalmanFilter:
         n = self._n
