@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import os
 import socket
 import sys
 import time
@@ -249,3 +250,49 @@ async def test_listen_mode_answers_the_vehicle_that_streams_to_it() -> None:
             assert vehicle.armed and backend.telemetry().state == "armed"
     finally:
         await server.close()
+
+
+async def test_serial_link_over_a_pty() -> None:
+    """mavlink+serial:// through pyserial: the vehicle sits on the other end of a pseudo-tty."""
+    master, slave = os.openpty()
+    os.set_blocking(master, False)
+    f = Flapper(seed=4)
+    t0 = time.monotonic()
+
+    def clock() -> float:
+        return time.monotonic() - t0
+
+    vehicle = MavlinkVehicle(f, stream=True)
+    loop = asyncio.get_running_loop()
+
+    def readable() -> None:
+        with contextlib.suppress(BlockingIOError):
+            now = clock()
+            f.step_to(now)
+            for reply in vehicle.receive(os.read(master, 4096), now):
+                os.write(master, reply)
+
+    async def telemetry() -> None:
+        while True:
+            now = clock()
+            f.step_to(now)
+            for d in vehicle.poll(now):
+                os.write(master, d)
+            await asyncio.sleep(0.01)
+
+    loop.add_reader(master, readable)
+    task = asyncio.create_task(telemetry())
+    uri = f"mavlink+serial://{os.ttyname(slave)}?baud=921600"
+    try:
+        async with open_backend(uri, radio(uri)) as backend:
+            feeder = asyncio.create_task(feed_poses(backend, f))
+            await asyncio.sleep(0.2)
+            await backend.perform(RadioAction(ActionKind.ARM))
+            feeder.cancel()
+            assert vehicle.armed and backend.telemetry().connected
+            assert vehicle.params["EKF2_EVA_NOISE"] == pytest.approx(0.06)
+    finally:
+        task.cancel()
+        loop.remove_reader(master)
+        os.close(master)
+        os.close(slave)

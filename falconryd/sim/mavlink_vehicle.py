@@ -121,7 +121,9 @@ class MavlinkVehicle:
         component_id: int = 1,
         params: dict[str, float] | None = None,
         unix_offset_s: float | None = None,
+        stream: bool = False,
     ) -> None:
+        """`stream=True` for a byte stream (serial) instead of one packet set per datagram."""
         self.flapper = flapper
         self.system_id = system_id
         self.component_id = component_id
@@ -131,6 +133,7 @@ class MavlinkVehicle:
             signing_key=signing_key,
             allow_unsigned=UNSIGNED_OK,
             unix_offset_s=unix_offset_s,
+            stream=stream,
         )
         self.params = dict(DEFAULT_PARAMS)
         if params:
