@@ -637,23 +637,28 @@ _make_lm = functools.partial(tuple.__new__, LabeledMarker)
 
 def decode(data: bytes, version: Version = (4, 1)) -> Message:
     """One datagram → one message; raises NatNetError (only) on anything malformed."""
-    if not isinstance(data, bytes | bytearray | memoryview):
-        raise NatNetError(f"expected bytes, got {type(data).__name__}")
     if type(data) is not bytes:
+        if not isinstance(data, bytearray | memoryview):
+            raise NatNetError(f"expected bytes, got {type(data).__name__}")
         data = bytes(data)
-    if len(data) < 4:
-        raise NatNetError(f"datagram of {len(data)} bytes is shorter than the 4-byte header", 0)
+    n = len(data)
+    if n < 4:
+        raise NatNetError(f"datagram of {n} bytes is shorter than the 4-byte header", 0)
     msg_id, n_bytes = _HEADER.unpack_from(data, 0)
-    if n_bytes != len(data) - 4:
-        raise NatNetError(f"header says {n_bytes} payload bytes, datagram has {len(data) - 4}", 2)
-    handler = _DECODERS.get(msg_id)
-    if handler is None:
-        raise NatNetError(f"unknown message id {msg_id}", 0)
-    r = _Reader(data, 4, len(data))
-    msg = handler(r, version)
-    if r.pos != r.end:
+    if n_bytes != n - 4:
+        raise NatNetError(f"header says {n_bytes} payload bytes, datagram has {n - 4}", 2)
+    if msg_id == 7 and version >= (4, 1) and version in _OK_VERSIONS:
+        msg, pos = _dec_frame_sized(data, n)  # the hot path, without a _Reader
+    else:
+        handler = _DECODERS.get(msg_id)
+        if handler is None:
+            raise NatNetError(f"unknown message id {msg_id}", 0)
+        r = _Reader(data, 4, n)
+        msg = handler(r, version)
+        pos = r.pos
+    if pos != n:
         name = MessageId(msg_id).name
-        raise NatNetError(f"{r.end - r.pos} unexpected bytes after the {name} content", r.pos)
+        raise NatNetError(f"{n - pos} unexpected bytes after the {name} content", pos)
     return msg
 
 
@@ -845,7 +850,8 @@ def _dec_frame(r: _Reader, version: Version) -> FrameOfData:
     if version not in _OK_VERSIONS:
         check_version(version)
     if version >= (4, 1):
-        return _dec_frame_sized(r)
+        frame, r.pos = _dec_frame_sized(r.buf, r.end)
+        return frame
     buf, end, mv = r.buf, r.end, r.mv
     i32 = _I32.unpack_from
     pos = r.pos
@@ -880,15 +886,18 @@ def _dec_frame(r: _Reader, version: Version) -> FrameOfData:
     return _frame_suffix(r, pos, vals, _SUFFIX3_TAG)
 
 
-def _dec_frame_sized(r: _Reader) -> FrameOfData:
-    """4.1+: every section is (count, byte count, items); the byte count bounds the items."""
-    buf, end, mv = r.buf, r.end, r.mv
-    pos = r.pos
-    if pos + 4 > end:
-        r.need(4, "frame number")
-    vals: list[Any] = [_I32.unpack_from(buf, pos)[0]]
+def _dec_frame_sized(buf: bytes, end: int) -> tuple[FrameOfData, int]:
+    """4.1+: every section is (count, byte count, items); the byte count bounds the items.
+
+    Works on the datagram directly (a _Reader only for the rare variable-size sections and
+    for errors); returns the frame and the offset after it.
+    """
+    if end < 8:
+        raise NatNetError(f"truncated frame number: need 4 bytes, {end - 4} left", 4)
+    mv = memoryview(buf)
+    vals: list[Any] = [_I32.unpack_from(buf, 4)[0]]
     append = vals.append
-    pos += 4
+    pos = 8
     i32x2 = _I32x2.unpack_from
     what, at = "marker set", pos
     try:
@@ -902,14 +911,13 @@ def _dec_frame_sized(r: _Reader) -> FrameOfData:
             if size < 0 or size > end - pos:
                 raise NatNetError(f"{what} byte count {size} out of range ({end - pos} left)", at)
             if n < 0 or n * item_min > size:
-                r.pos = pos
-                raise r._bad_count(what, n, item_min, at)
+                raise _Reader(buf, pos, end)._bad_count(what, n, item_min, at)
             if st is not None:
                 k = st.size * n
                 append(tuple(map(make, st.iter_unpack(mv[pos : pos + k]))))
                 pos += k
             else:
-                r.pos = pos
+                r = _Reader(buf, pos, end)
                 append(items(r, n))
                 pos = r.pos
             if pos - at - 8 != size:
@@ -918,7 +926,14 @@ def _dec_frame_sized(r: _Reader) -> FrameOfData:
                 )
     except struct.error:  # only the section header read can run past the end
         raise NatNetError(f"truncated {what} section header ({end - at} bytes left)", at) from None
-    return _frame_suffix(r, pos, vals, _SUFFIX41_TAG)
+    if pos + 54 > end:
+        raise NatNetError(f"truncated frame suffix: need 54 bytes, {end - pos} left", pos)
+    t = _SUFFIX41_TAG.unpack_from(buf, pos)
+    pos += 54
+    if t[-1] != 0:
+        raise NatNetError(f"end-of-data tag is {t[-1]}, expected 0", pos - 4)
+    vals.extend(t[:-1])
+    return _new_frame(FrameOfData, vals), pos
 
 
 def _frame_suffix(r: _Reader, pos: int, vals: list[Any], st: struct.Struct) -> FrameOfData:
