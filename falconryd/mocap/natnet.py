@@ -647,6 +647,8 @@ def decode(data: bytes, version: Version = (4, 1)) -> Message:
     msg_id, n_bytes = _HEADER.unpack_from(data, 0)
     if n_bytes != n - 4:
         raise NatNetError(f"header says {n_bytes} payload bytes, datagram has {n - 4}", 2)
+    if type(version) is not tuple:
+        version = tuple(version)  # type: ignore[assignment]
     if msg_id == 7 and version >= (4, 1) and version in _OK_VERSIONS:
         msg, pos = _dec_frame_sized(data, n)  # the hot path, without a _Reader
     else:
@@ -1093,6 +1095,8 @@ _DECODERS: dict[int, Callable[[_Reader, Version], Message]] = {
 
 def encode(msg: Message, version: Version = (4, 1)) -> bytes:
     """One message → its datagram; raises NatNetError if it cannot be represented."""
+    if type(version) is not tuple:
+        version = tuple(version)  # type: ignore[assignment]
     entry = _ENCODERS.get(type(msg))
     if entry is None:
         raise NatNetError(f"cannot encode {type(msg).__name__}: not a NatNet message")
