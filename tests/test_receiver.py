@@ -49,6 +49,9 @@ class FakeMotive(asyncio.DatagramProtocol):
             )
         elif isinstance(msg, nn.RequestModelDef):
             reply = nn.ModelDef(tuple(nn.RigidBodyDescription(n, i) for n, i in BODIES.items()))
+        elif isinstance(msg, nn.Request) and msg.command.startswith("Bitstream,"):
+            self.version = nn.parse_version(msg.command.split(",")[1])  # as Motive 3+ does
+            reply = nn.Response.of_int(0)
         if reply is not None:
             self.transport.sendto(nn.encode(reply, self.version), addr)
 
@@ -251,6 +254,19 @@ def test_newest_frame_wins_without_a_queue() -> None:
         motive.transport.close()
 
     asyncio.run(main())
+
+
+async def test_configured_bitstream_version_is_requested() -> None:
+    motive, port = await start_motive(multicast=False, version=(4, 1))
+    got: list[MocapFrame] = []
+    rx = MocapReceiver(settings(port, natnet_version="4.2"), got.append)
+    async with running(rx):
+        await asyncio.wait_for(rx.ready.wait(), 3.0)
+        assert motive.version == (4, 2) and rx.version == (4, 2)
+        motive.send_frame()  # now in the 4.2 layout
+        await until(lambda: len(got) == 1)
+        assert rx.counters["malformed"] == 0
+    motive.transport.close()
 
 
 def test_bad_version_setting_is_named() -> None:
