@@ -269,6 +269,37 @@ async def test_configured_bitstream_version_is_requested() -> None:
     motive.transport.close()
 
 
+async def test_against_the_project_fake_motive_y_up_round_trip() -> None:
+    """falconryd.sim.motive streams world poses as Motive does (Y-up); we get the world back."""
+    from falconryd.geometry import quat_from_euler
+    from falconryd.scene import RigidBodySample
+    from falconryd.sim.motive import MotiveSettings, serve_motive
+
+    q = quat_from_euler(0.1, -0.2, 0.7)
+    poses = {1: np.array([0.5, -1.0, 1.2]), 2: np.array([0.1, 0.4, 1.1]), 3: np.array([0, 0, 1.4])}
+
+    def source(t: float) -> list[RigidBodySample]:
+        return [RigidBodySample(i, p, q) for i, p in poses.items()]
+
+    ms = MotiveSettings(up_axis="y", multicast=False, command_port=0, data_port=_free_port())
+    service = await serve_motive(source, ms)
+    got: list[MocapFrame] = []
+    rx = MocapReceiver(settings(service.command_address[1], up_axis="y"), got.append)
+    try:
+        async with running(rx):
+            await asyncio.wait_for(rx.ready.wait(), 3.0)
+            assert rx.body_ids == {"flapper": 1, "hand": 2, "chest": 3}
+            await until(lambda: len(got) >= 5)
+    finally:
+        await service.close()
+    f = got[-1]
+    for i, p in poses.items():
+        b = f.body(i)
+        assert np.allclose(b.position, p, atol=1e-6)
+        assert abs(float(np.dot(b.quaternion, q))) == pytest.approx(1.0, abs=1e-6)
+    assert rx.counters["malformed"] == 0 and rx.counters["foreign"] == 0
+
+
 def test_bad_version_setting_is_named() -> None:
     with pytest.raises(nn.NatNetError, match="version"):
         MocapReceiver(dataclasses.replace(MocapSettings(), natnet_version="9.9"), print)
