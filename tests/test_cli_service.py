@@ -13,11 +13,23 @@ from pathlib import Path
 
 import pytest
 
+from falconryd.cli import main
 from falconryd.config import config_from_mapping
 from falconryd.daemon import Daemon
 
 ROOT = Path(__file__).resolve().parents[1]
 CLI = [sys.executable, "-m", "falconryd"]
+
+
+def inproc(capsys, *args: str) -> subprocess.CompletedProcess:
+    """The CLI's main() in this process (argparse errors included), output captured."""
+    capsys.readouterr()
+    try:
+        rc = main(list(args))
+    except SystemExit as exc:
+        rc = int(exc.code or 0)
+    out = capsys.readouterr()
+    return subprocess.CompletedProcess(args, rc, out.out, out.err)
 
 
 def cli(*args: str, timeout: float = 20) -> subprocess.CompletedProcess:
@@ -110,28 +122,28 @@ def test_status_json_and_table(served):
     assert "waiting for" in table.stdout
 
 
-def test_commands_and_refusals(served):
+def test_commands_and_refusals(served, capsys):
     s = str(served.socket)
-    start = cli("start", "--socket", s)
+    start = inproc(capsys, "start", "--socket", s)
     assert start.returncode == 1
     assert "start refused" in one_line_error(start) and "not ready" in start.stderr
-    land = cli("land", "--socket", s)  # not legal on the ground
+    land = inproc(capsys, "land", "--socket", s)  # not legal on the ground
     assert land.returncode == 1 and "land refused" in one_line_error(land)
-    estop = cli("estop", "--socket", s)
+    estop = inproc(capsys, "estop", "--socket", s)
     assert estop.returncode == 0, estop.stderr
     assert estop.stdout.strip() == "estop: idle → estop"
     assert served.daemon.core.pilot.state.value == "estop"
-    reset = cli("reset", "--socket", s, "--json")
+    reset = inproc(capsys, "reset", "--socket", s, "--json")
     assert reset.returncode == 0
     assert json.loads(reset.stdout)["state"] == "idle"
-    stop = cli("stop", "--socket", s)
+    stop = inproc(capsys, "stop", "--socket", s)
     assert stop.returncode == 1 and "stop refused" in stop.stderr
 
 
-def test_socket_from_config_file(served, tmp_path):
+def test_socket_from_config_file(served, tmp_path, capsys):
     cfg = tmp_path / "f.yaml"
     cfg.write_text(f"daemon:\n  control_socket: {served.socket}\n")
-    proc = cli("status", "--json", "--config", str(cfg))
+    proc = inproc(capsys, "status", "--json", "--config", str(cfg))
     assert proc.returncode == 0 and json.loads(proc.stdout)["state"] == "idle"
 
 
@@ -168,13 +180,13 @@ def test_status_watch_ends_with_exit_1_when_the_daemon_goes(served):
     assert "Traceback" not in err and "falconryd is not running" in err
 
 
-def test_bad_arguments_and_config_errors(tmp_path):
-    bad = cli("status", "--watch", "0")
+def test_bad_arguments_and_config_errors(tmp_path, capsys):
+    bad = inproc(capsys, "status", "--watch", "0")
     assert bad.returncode == 2 and "positive number of seconds" in bad.stderr
-    missing = cli("run", "--config", str(tmp_path / "missing.yaml"))
+    missing = inproc(capsys, "run", "--config", str(tmp_path / "missing.yaml"))
     assert missing.returncode == 2
     assert "file not found" in missing.stderr and "Traceback" not in missing.stderr
     typo = tmp_path / "typo.yaml"
     typo.write_text("daemon:\n  tick_hz: fast\n")
-    wrong = cli("run", "--config", str(typo))
+    wrong = inproc(capsys, "run", "--config", str(typo))
     assert wrong.returncode == 2 and "daemon.tick_hz" in wrong.stderr

@@ -137,7 +137,7 @@ daemon:
         env = {
             **os.environ,
             "NOTIFY_SOCKET": str(self.notify.path),
-            "WATCHDOG_USEC": "600000",  # pings every 0.3 s
+            "WATCHDOG_USEC": "400000",  # pings every 0.2 s
             "FALCONRYD_TEST_HOOKS": "1",
             "HOME": str(tmp),
         }
@@ -224,19 +224,19 @@ def test_ready_status_watchdog_stall_and_sigterm(world, daemon_factory):
     assert (d.socket.stat().st_mode & 0o777) == 0o660
 
     # watchdog pings at about WATCHDOG_USEC / 2 while healthy
-    time.sleep(1.2)
+    time.sleep(0.8)
     pings = [t for t in d.notify.times("WATCHDOG=1") if t > t_ready]
     assert len(pings) >= 3
-    assert max(b - a for a, b in itertools.pairwise(pings)) < 0.55
+    assert max(b - a for a, b in itertools.pairwise(pings)) < 0.4
 
     # a stalled tick stops the pings; they resume when it recovers
-    assert d.call("_stall", seconds=2.0)["ok"]
+    assert d.call("_stall", seconds=1.6)["ok"]
     t_stall = time.monotonic()
-    time.sleep(2.6)
-    during = [t for t in d.notify.times("WATCHDOG=1") if t_stall + 0.7 < t < t_stall + 1.9]
+    time.sleep(2.0)
+    during = [t for t in d.notify.times("WATCHDOG=1") if t_stall + 0.7 < t < t_stall + 1.5]
     assert during == [], "WATCHDOG=1 sent while the tick loop was stalled"
-    time.sleep(0.6)
-    after = [t for t in d.notify.times("WATCHDOG=1") if t > t_stall + 2.1]
+    time.sleep(0.4)
+    after = [t for t in d.notify.times("WATCHDOG=1") if t > t_stall + 1.7]
     assert after, "pings did not resume after the stall"
     st = d.call("status")["result"]
     assert st["daemon"]["tick"]["overruns"] >= 1  # the stall is counted, ticks skipped
