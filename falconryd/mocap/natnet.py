@@ -32,6 +32,7 @@ import struct
 from collections.abc import Callable
 from dataclasses import dataclass, fields, is_dataclass
 from enum import IntEnum
+from itertools import repeat
 from typing import Any, NamedTuple
 
 from falconryd.errors import FalconrydError
@@ -610,7 +611,8 @@ class _Reader:
         except UnicodeDecodeError as exc:
             raise self.fail(f"{what} is not UTF-8 ({exc.reason})", p + exc.start) from None
 
-    def records(self, st: struct.Struct, n: int, make: Callable[..., Any], what: str) -> tuple:
+    def records(self, st: struct.Struct, n: int, make: type | None, what: str) -> tuple:
+        """n fixed-size records as `make` NamedTuples (None: plain tuples)."""
         if not n:
             return ()
         k = st.size * n
@@ -618,7 +620,8 @@ class _Reader:
         if p + k > self.end:
             self.need(k, what)
         self.pos = p + k
-        return tuple(map(make, st.iter_unpack(self.mv[p : p + k])))
+        it = st.iter_unpack(self.mv[p : p + k])
+        return tuple(it) if make is None else tuple(map(_tuple_new, repeat(make), it))
 
     def end_section(self, start: int, size: int, what: str) -> None:
         if size >= 0 and self.pos - start != size:
@@ -627,9 +630,9 @@ class _Reader:
             )
 
 
-# C-level constructors for the hot records (no Python frame per rigid body or marker).
-_make_rb = functools.partial(tuple.__new__, RigidBody)
-_make_lm = functools.partial(tuple.__new__, LabeledMarker)
+# Hot records are built with tuple.__new__(cls, values) mapped in C: no Python frame per
+# rigid body or marker (NamedTuple's own __new__ is Python code).
+_tuple_new = tuple.__new__
 
 
 # --------------------------------------------------------------------------- decode
@@ -781,7 +784,7 @@ def _marker_sets(r: _Reader, n: int) -> tuple[MarkerSet, ...]:
     for _ in range(n):
         name = r.string("marker set name")
         m = r.count("marker", 12)
-        out.append(MarkerSet(name, r.records(_VEC3, m, tuple, "marker set markers")))
+        out.append(MarkerSet(name, r.records(_VEC3, m, None, "marker set markers")))
     return tuple(out)
 
 
@@ -790,7 +793,7 @@ def _skeletons(r: _Reader, n: int) -> tuple[Skeleton, ...]:
     for _ in range(n):
         sid = r.i32("skeleton id")
         m = r.count("skeleton rigid body", _RB.size)
-        out.append(Skeleton(sid, r.records(_RB, m, _make_rb, "skeleton rigid bodies")))
+        out.append(Skeleton(sid, r.records(_RB, m, RigidBody, "skeleton rigid bodies")))
     return tuple(out)
 
 
@@ -799,9 +802,9 @@ def _assets(r: _Reader, n: int) -> tuple[Asset, ...]:
     for _ in range(n):
         aid = r.i32("asset id")
         m = r.count("asset rigid body", _RB.size)
-        rbs = r.records(_RB, m, _make_rb, "asset rigid bodies")
+        rbs = r.records(_RB, m, RigidBody, "asset rigid bodies")
         m = r.count("asset marker", _LM.size)
-        out.append(Asset(aid, rbs, r.records(_LM, m, _make_lm, "asset markers")))
+        out.append(Asset(aid, rbs, r.records(_LM, m, LabeledMarker, "asset markers")))
     return tuple(out)
 
 
@@ -828,11 +831,11 @@ def _analog(what: str) -> Callable[[_Reader, int], tuple[AnalogDevice, ...]]:
 _Section = tuple[str, int, Any]
 _SECTIONS_41: tuple[_Section, ...] = (
     ("marker set", 5, _marker_sets),
-    ("legacy marker", 12, (_VEC3, tuple)),
-    ("rigid body", _RB.size, (_RB, _make_rb)),
+    ("legacy marker", 12, (_VEC3, None)),
+    ("rigid body", _RB.size, (_RB, RigidBody)),
     ("skeleton", 8, _skeletons),
     ("asset", 12, _assets),
-    ("labeled marker", _LM.size, (_LM, _make_lm)),
+    ("labeled marker", _LM.size, (_LM, LabeledMarker)),
     ("force plate", 8, _analog("force plate")),
     ("device", 8, _analog("device")),
 )
@@ -879,7 +882,8 @@ def _dec_frame(r: _Reader, version: Version) -> FrameOfData:
         elif type(kind) is tuple:
             st, make = kind
             k = st.size * n
-            vals.append(tuple(map(make, st.iter_unpack(mv[pos : pos + k]))))
+            it = st.iter_unpack(mv[pos : pos + k])
+            vals.append(tuple(it) if make is None else tuple(map(_tuple_new, repeat(make), it)))
             pos += k
         else:
             r.pos = pos
@@ -916,7 +920,8 @@ def _dec_frame_sized(buf: bytes, end: int) -> tuple[FrameOfData, int]:
                 raise _Reader(buf, pos, end)._bad_count(what, n, item_min, at)
             if st is not None:
                 k = st.size * n
-                append(tuple(map(make, st.iter_unpack(mv[pos : pos + k]))))
+                it = st.iter_unpack(mv[pos : pos + k])
+                append(tuple(it) if make is None else tuple(map(_tuple_new, repeat(make), it)))
                 pos += k
             else:
                 r = _Reader(buf, pos, end)
@@ -1001,7 +1006,7 @@ def _dec_rb_desc(r: _Reader, version: Version) -> RigidBodyDescription:
         rotation = r.unpack(_QUAT, "rigid body rotation offset")
     named = version >= (4, 0)
     n = r.count("rigid body marker", 16 + (1 if named else 0))
-    positions = r.records(_VEC3, n, tuple, "rigid body marker offsets")
+    positions = r.records(_VEC3, n, None, "rigid body marker offsets")
     p = r.need(4 * n, "rigid body marker labels")
     labels = struct.unpack_from(f"<{n}i", r.buf, p) if n else ()
     names = tuple(r.string("rigid body marker name") for _ in range(n)) if named else ("",) * n
