@@ -100,6 +100,7 @@ class Daemon:
         self._force = asyncio.Event()
         self._actions: asyncio.Queue[RadioAction] = asyncio.Queue()
         self._stall_s = 0.0
+        self._crash_task: str | None = None
         self._body_ids: dict[str, int] = {}
         self._signals = 0
 
@@ -134,6 +135,7 @@ class Daemon:
         }
         if self.test_hooks:
             cmds["_stall"] = self._stall
+            cmds["_crash"] = self._crash
         return cmds
 
     # ------------------------------------------------------------------ commands
@@ -171,6 +173,19 @@ class Daemon:
         """Test hook: the next tick hangs for `seconds` (the watchdog must notice)."""
         self._stall_s = float(req.get("seconds", 5.0))
         return {"stalling_s": self._stall_s}
+
+    def _crash(self, req: dict[str, Any]) -> dict[str, Any]:
+        """Test hook: the named task ("status" or "tick") raises at its next run."""
+        task = str(req.get("task", "status"))
+        if task not in ("status", "tick"):
+            raise CommandError(f"_crash: task must be 'status' or 'tick', got {task!r}")
+        self._crash_task = task
+        return {"crashing": task}
+
+    def _maybe_crash(self, task: str) -> None:
+        if self._crash_task == task:
+            self._crash_task = None
+            raise RuntimeError(f"test hook: task {task!r} crashed on purpose")
 
     def _waiting_for(self) -> list[str]:
         out = []
@@ -220,6 +235,7 @@ class Daemon:
             stall, self._stall_s = self._stall_s, 0.0
             log.warning("test hook: stalling the tick for %.1f s", stall)
             await asyncio.sleep(stall)
+        self._maybe_crash("tick")
         assert self.backend is not None
         for action in self.core.on_tick(tick.fired_s, self.backend.telemetry()):
             self._queue_action(action)
@@ -291,6 +307,7 @@ class Daemon:
         last = ""
         while True:
             await asyncio.sleep(STATUS_PERIOD_S)
+            self._maybe_crash("status")
             if self.receiver is not None and self.receiver.ready.is_set():
                 self._sync_bodies()
             line = self._status_line()

@@ -293,6 +293,22 @@ def test_second_signal_forces_exit_after_a_last_safe_command(world, daemon_facto
     assert "landing → idle" not in log  # it did not wait for the landing
 
 
+def test_a_failing_task_is_logged_and_lands_the_drone_then_exit_1(world, daemon_factory):
+    d = daemon_factory(world)
+    d.notify.wait_for("READY=1", 20)
+    assert d.call("start")["ok"]
+    d.wait_state({"stay", "approach", "final"}, 15)
+    assert d.call("_crash", task="status")["ok"]
+    rc = d.proc.wait(SHUTDOWN_TIMEOUT_S + 5)
+    log = d.log()
+    assert rc == 1, log[-3000:]
+    assert "ERROR task 'status' failed" in log
+    assert "ERROR Traceback (most recent call last):" in log  # with its traceback
+    assert "RuntimeError: test hook: task 'status' crashed on purpose" in log
+    assert "→ landing (land)" in log and "landing → idle" in log  # safe state first
+    assert "radio: disarm" in log
+
+
 def test_no_radio_peer_not_ready_then_exit_1_with_one_clear_line(daemon_factory):
     d = daemon_factory(None, connect_timeout_s=1.0, journal=True)
     end = time.monotonic() + 10
