@@ -149,13 +149,13 @@ class Lockstep:
         if backend == "crazyradio":
             self.protocol = CrtpProtocol(
                 pose_rate_hz=self.cfg.radio.pose_rate_hz,
-                link_timeout_s=self.cfg.safety.link_timeout_s,
+                link_timeout_s=self.cfg.radio.link_timeout_s,
             )
             self.vehicle = CrtpVehicle(self.world.flapper)
         elif backend == "mavlink":
             self.protocol = MavlinkProtocol(
                 pose_rate_hz=self.cfg.radio.mavlink_pose_rate_hz,
-                link_timeout_s=self.cfg.safety.link_timeout_s,
+                link_timeout_s=self.cfg.radio.link_timeout_s,
             )
             self.vehicle = MavlinkVehicle(self.world.flapper)
         else:

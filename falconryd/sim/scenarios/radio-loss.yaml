@@ -1,10 +1,12 @@
 # The radio goes silent mid-approach: nothing passes either way.
 name: radio-loss
 description: >
-  At 10.5 s the radio link is silent for 1.2 s: the firmware levels out after
+  At 10.5 s the radio link is silent for 0.8 s: the firmware levels out after
   500 ms of no setpoints (holding its height); the PC must see the link as lost
-  and, once it is back, land rather than resume the approach. A silence over
-  2 s would lock the drone (motors off) — the firmware's own watchdog.
+  (radio.link_timeout_s, 0.5 s) and, once it is back, land rather than resume
+  the approach. A silence over 1 s would cut the motors: the emergency-stop
+  watchdog the backend feeds from the first high-level phase on (and over 2 s
+  the setpoint watchdog would lock the drone).
 duration_s: 40
 operator:
   start_s: 2.0
@@ -20,7 +22,7 @@ human:
   script:
     - {t: 8.0, action: stretch}
 faults:
-  - {kind: radio_silence, t: 10.5, duration_s: 1.2}
+  - {kind: radio_silence, t: 10.5, duration_s: 0.8}
 expect:
   no_violations: true
   no_lock: true

@@ -1,0 +1,37 @@
+"""The lockstep scenario battery: every built-in scenario against its own pass criteria.
+
+Each scenario file carries `expect:` (landed on the palm, safely held, landed
+in place, no keep-out / speed / fence violation, the failsafe taken …);
+`falconryd.sim.lockstep.evaluate` turns those into named checks. A scenario
+passes when every check holds.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from falconryd.sim.lockstep import run_scenario
+from falconryd.sim.scenarios import list_scenarios
+
+
+@pytest.mark.parametrize("name", list_scenarios())
+def test_scenario_meets_its_expectations(name: str, tmp_path: Path) -> None:
+    r = run_scenario(name, seed=0, log_path=tmp_path / "f.mcap")
+    failed = {k: v for k, v in r.checks.items() if not v}
+    assert r.checks, f"{name} declares no expectations"
+    assert not failed, (failed, r.final_state, r.metrics.get("violations"), r.events[-6:])
+    assert not r.metrics["violations"], r.metrics["violations"]
+
+
+@pytest.mark.parametrize("name", ["stay-approach", "radio-loss", "drone-mocap-dropout"])
+def test_scenario_on_mavlink(name: str, tmp_path: Path) -> None:
+    r = run_scenario(name, seed=1, backend="mavlink", log_path=tmp_path / "f.mcap")
+    assert r.passed, ({k: v for k, v in r.checks.items() if not v}, r.final_state)
+
+
+@pytest.mark.parametrize("seed", [4, 5])
+def test_paper_planner_also_lands_safely(seed: int, tmp_path: Path) -> None:
+    r = run_scenario("palm-landing", seed=seed, planner="paper", log_path=tmp_path / "f.mcap")
+    assert r.metrics["landed"] and not r.metrics["violations"]
