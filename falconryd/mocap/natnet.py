@@ -895,24 +895,75 @@ def _dec_frame(r: _Reader, version: Version) -> FrameOfData:
 def _dec_frame_sized(buf: bytes, end: int) -> tuple[FrameOfData, int]:
     """4.1+: every section is (count, byte count, items); the byte count bounds the items.
 
-    Works on the datagram directly (a _Reader only for the rare variable-size sections and
-    for errors); returns the frame and the offset after it.
+    Works on the datagram directly (a _Reader only for variable-size sections and errors);
+    returns the frame and the offset after it. Pairs of empty sections — the usual marker
+    sets + legacy markers, skeletons + assets, force plates + devices — are one comparison.
     """
     if end < 8:
         raise NatNetError(f"truncated frame number: need 4 bytes, {end - 4} left", 4)
     mv = memoryview(buf)
-    vals: list[Any] = [_I32.unpack_from(buf, 4)[0]]
-    append = vals.append
-    pos = 8
-    i32x2 = _I32x2.unpack_from
-    what, at = "marker set", pos
+    frame_number = _I32.unpack_from(buf, 4)[0]
+    if buf.startswith(_ZERO16, 8):
+        head: list[Any] = [(), ()]
+        pos = 24
+    else:
+        head, pos = _sections41(buf, 8, end, mv, _SECTIONS_41X[0:2])
+    # rigid bodies: fixed 38-byte records, inline (the section the daemon lives on)
+    if pos + 8 > end:
+        raise NatNetError(f"truncated rigid body section header ({end - pos} bytes left)", pos)
+    n, size = _I32x2.unpack_from(buf, pos)
+    if n < 0 or size != 38 * n or size > end - pos - 8:
+        _sections41(buf, pos, end, mv, _SECTIONS_41X[2:3])  # raises the precise error
+        raise NatNetError(f"rigid body section count {n} / size {size} inconsistent", pos)
+    pos += 8
+    rbs = tuple(map(_tuple_new, repeat(RigidBody), _RB.iter_unpack(mv[pos : pos + size])))
+    pos += size
+    if buf.startswith(_ZERO16, pos):
+        mid: list[Any] = [(), ()]
+        pos += 16
+    else:
+        mid, pos = _sections41(buf, pos, end, mv, _SECTIONS_41X[3:5])
+    # labeled markers: fixed 26-byte records, inline
+    if pos + 8 > end:
+        raise NatNetError(f"truncated labeled marker section header ({end - pos} bytes left)", pos)
+    n, size = _I32x2.unpack_from(buf, pos)
+    if n < 0 or size != 26 * n or size > end - pos - 8:
+        _sections41(buf, pos, end, mv, _SECTIONS_41X[5:6])  # raises the precise error
+        raise NatNetError(f"labeled marker section count {n} / size {size} inconsistent", pos)
+    pos += 8
+    lms = tuple(map(_tuple_new, repeat(LabeledMarker), _LM.iter_unpack(mv[pos : pos + size])))
+    pos += size
+    if buf.startswith(_ZERO16, pos):
+        tail: list[Any] = [(), ()]
+        pos += 16
+    else:
+        tail, pos = _sections41(buf, pos, end, mv, _SECTIONS_41X[6:8])
+    if pos + 54 > end:
+        raise NatNetError(f"truncated frame suffix: need 54 bytes, {end - pos} left", pos)
+    t = _SUFFIX41_TAG.unpack_from(buf, pos)
+    pos += 54
+    if t[-1] != 0:
+        raise NatNetError(f"end-of-data tag is {t[-1]}, expected 0", pos - 4)
+    vals = (frame_number, *head, rbs, *mid, lms, *tail, *t[:-1])
+    return _new_frame(FrameOfData, vals), pos
+
+
+_ZERO16 = bytes(16)
+
+
+def _sections41(
+    buf: bytes, pos: int, end: int, mv: memoryview, specs: tuple
+) -> tuple[list[Any], int]:
+    """Consecutive 4.1+ sections: (count, byte count, items) each, every bound checked."""
+    out: list[Any] = []
+    what, at = specs[0][0], pos
     try:
-        for what, item_min, st, make, items in _SECTIONS_41X:
+        for what, item_min, st, make, items in specs:
             at = pos
-            n, size = i32x2(buf, pos)
+            n, size = _I32x2.unpack_from(buf, pos)
             pos += 8
-            if not n and not size:  # the usual empty section
-                append(())
+            if not n and not size:
+                out.append(())
                 continue
             if size < 0 or size > end - pos:
                 raise NatNetError(f"{what} byte count {size} out of range ({end - pos} left)", at)
@@ -921,26 +972,19 @@ def _dec_frame_sized(buf: bytes, end: int) -> tuple[FrameOfData, int]:
             if st is not None:
                 k = st.size * n
                 it = st.iter_unpack(mv[pos : pos + k])
-                append(tuple(it) if make is None else tuple(map(_tuple_new, repeat(make), it)))
+                out.append(tuple(it) if make is None else tuple(map(_tuple_new, repeat(make), it)))
                 pos += k
             else:
                 r = _Reader(buf, pos, end)
-                append(items(r, n))
+                out.append(items(r, n))
                 pos = r.pos
             if pos - at - 8 != size:
                 raise NatNetError(
                     f"{what} section byte count says {size}, content is {pos - at - 8} bytes", at
                 )
-    except struct.error:  # only the section header read can run past the end
+    except struct.error:  # only a section header read can run past the end
         raise NatNetError(f"truncated {what} section header ({end - at} bytes left)", at) from None
-    if pos + 54 > end:
-        raise NatNetError(f"truncated frame suffix: need 54 bytes, {end - pos} left", pos)
-    t = _SUFFIX41_TAG.unpack_from(buf, pos)
-    pos += 54
-    if t[-1] != 0:
-        raise NatNetError(f"end-of-data tag is {t[-1]}, expected 0", pos - 4)
-    vals.extend(t[:-1])
-    return _new_frame(FrameOfData, vals), pos
+    return out, pos
 
 
 def _frame_suffix(r: _Reader, pos: int, vals: list[Any], st: struct.Struct) -> FrameOfData:
