@@ -575,22 +575,6 @@ class _Reader:
             raise self._bad_count(what, n, item_min, at)
         return n
 
-    def section(self, what: str, item_min: int, sized: bool) -> tuple[int, int]:
-        """A section's count and (4.1+) byte count, both checked; returns (count, size or -1)."""
-        n = self.count(what, item_min)
-        if not sized:
-            return n, -1
-        at = self.pos
-        if at + 4 > self.end:
-            self.need(4, what + " byte count")
-        size = _I32.unpack_from(self.buf, at)[0]
-        self.pos = at + 4
-        if size < 0 or size > self.end - self.pos:
-            raise self.fail(
-                f"{what} byte count {size} out of range ({self.end - self.pos} left)", at
-            )
-        return n, size
-
     def _bad_count(self, what: str, n: int, item_min: int, at: int) -> NatNetError:
         if n < 0:
             return self.fail(f"negative {what} count {n}", at)
@@ -988,6 +972,7 @@ def _sections41(
 
 
 def _frame_suffix(r: _Reader, pos: int, vals: list[Any], st: struct.Struct) -> FrameOfData:
+    """3.x/4.0 suffix (no precision timestamp) and the end-of-data tag."""
     if pos + st.size > r.end:
         r.pos = pos
         r.need(st.size, "frame suffix and end-of-data tag")
@@ -995,11 +980,8 @@ def _frame_suffix(r: _Reader, pos: int, vals: list[Any], st: struct.Struct) -> F
     pos += st.size
     if t[-1] != 0:
         raise NatNetError(f"end-of-data tag is {t[-1]}, expected 0", pos - 4)
-    if st is _SUFFIX41_TAG:
-        vals.extend(t[:-1])
-    else:
-        vals.extend(t[:6])
-        vals += (0, 0, t[6])
+    vals.extend(t[:6])
+    vals += (0, 0, t[6])
     r.pos = pos
     return _new_frame(FrameOfData, vals)
 
