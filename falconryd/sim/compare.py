@@ -26,6 +26,7 @@ SUMMARY_KEYS = (
     ("rmse_m", "RMSE to reference [m]", "mean"),
     ("rmse_ideal_m", "RMSE to ideal path [m]", "mean"),
     ("ripple_mps", "speed ripple [m/s]", "mean"),
+    ("ripple_10hz_mps", "ripple at the 10 Hz update rate [m/s]", "mean"),
     ("stay_overshoot_m", "STAY overshoot [m]", "max"),
     ("landing_error_m", "landing error [m]", "max"),
     ("time_to_land_s", "time to land [s]", "mean"),
@@ -46,6 +47,10 @@ def fly(job: tuple[str, int, str, str]) -> dict[str, Any]:
             log_path=Path(tmp) / "f.mcap",
         )  # fmt: skip
     m = dict(r.metrics)
+    # The part of the ripple at the goal-update rate (8–12 Hz): what the paper's Fig. 10 shows.
+    ripple, share = m.get("ripple_mps"), m.get("ripple_band_share")
+    if isinstance(ripple, (int, float)) and isinstance(share, (int, float)):
+        m["ripple_10hz_mps"] = ripple * math.sqrt(max(share, 0.0))
     return {
         "scenario": scenario,
         "seed": seed,
