@@ -88,8 +88,8 @@ planner:  # approach planning, paper §IV
   a_max_mps2: 0.8
   # smooth planner jerk limit [m/s³]; default 1.5
   j_max_mps3: 1.5
-  # PC-side position gain on (p_ref − p) added to the velocity feed-forward [1/s]; default 2.5
-  kp_track: 2.5
+  # PC-side position gain on (p_ref − p) added to the velocity feed-forward [1/s]; default 4.0
+  kp_track: 4.0
   # acceleration feed-forward k_a in v_ref + k_a·a_ref [s]; default 0.25
   k_accel_ff: 0.25
   # setpoint streaming rate (sampled from the 10 Hz plan) [Hz]; default 50.0

@@ -275,7 +275,7 @@ class PlannerSettings:
     )
     j_max_mps3: float = opt(1.5, "smooth planner jerk limit", unit="m/s³", lo=0, lo_open=True)
     kp_track: float = opt(
-        2.5,
+        4.0,
         "PC-side position gain on (p_ref − p) added to the velocity feed-forward",
         unit="1/s",
         lo=0,

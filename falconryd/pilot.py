@@ -63,7 +63,7 @@ GROUND_SPEED_MPS = 0.1
 # A fault must stay cleared this long before the flight resumes (STAY).
 RECOVER_S = 0.5
 # Touchdown: within this multiple of `planner.final_align_m` of the palm centre.
-TOUCHDOWN_XY_FACTOR = 0.6
+TOUCHDOWN_XY_FACTOR = 0.45
 # FINAL: aligned when the altitude is within this of the hover point (m).
 ALIGN_HEIGHT_M = 0.08
 

@@ -12,7 +12,7 @@ from hypothesis import strategies as st
 from falconryd.config import Config, replace
 from falconryd.geometry import horizontal_distance, norm
 from falconryd.radio.base import Telemetry
-from falconryd.safety.monitor import Action, SafetyMonitor
+from falconryd.safety.monitor import RESPONSE_S, Action, SafetyMonitor
 from falconryd.scene import BodyState, Scene
 from falconryd.setpoint import Setpoint, SetpointKind
 
@@ -106,17 +106,49 @@ def test_velocity_outputs_are_always_safe(scene, v, dt):
     assert out.kind is SetpointKind.VELOCITY
     w = out.velocity
     assert np.all(np.isfinite(w))
-    p, c = scene.drone.position, scene.chest.position
+    p, c, vc = scene.drone.position, scene.chest.position, scene.chest.velocity
     assert norm(w) <= S.v_max_mps + 1e-9
     q = p + w * T
     if in_fence(p):
         assert in_fence(q)
-    if norm(p - c) >= S.keep_out_radius_m:
-        kept_out = norm(q - c) >= S.keep_out_radius_m - 1e-6
+    if norm(vc) > S.v_max_mps / 2:
+        return  # a user charging faster than the drone can flee: best effort only (below)
+    if norm(p - c) >= S.keep_out_radius_m:  # relative to where the chest will be
+        kept_out = norm(q - (c + vc * T)) >= S.keep_out_radius_m - 1e-6
     else:  # already inside (the user stepped in): never close on the chest
-        kept_out = np.dot(w, p - c) >= -1e-9
+        kept_out = np.dot(w - vc, p - c) >= -1e-9
     if not kept_out:  # the only way in: slowly, down the corridor over the palm
         assert corridor(scene, p) and norm(w) <= S.corridor_speed_mps + 1e-9
+
+
+def test_a_user_walking_into_the_drone_pushes_it_away():
+    mon = SafetyMonitor(CFG)
+    far_palm = body([0.0, 0.6, 1.05])
+    s = nominal(
+        drone=body([0.7, 0.0, 1.3]), chest=body([0.0, 0.0, 1.3], v=(0.5, 0, 0)), palm=far_palm
+    )
+    out = mon.filter(Setpoint(SetpointKind.VELOCITY, velocity=np.zeros(3)), s, 10.0)
+    # a hover closes at the user's 0.5 m/s; that grows the protective distance past the
+    # separation, so the drone must recede faster than the user walks
+    r_sep = mon.separation_radius(s, s.drone.position)
+    assert r_sep == pytest.approx(mon.base_radius(s) + 0.5 * RESPONSE_S) and r_sep > 0.7
+    assert out.velocity[0] > 0.5
+    s = nominal(
+        drone=body([0.55, 0.0, 1.3]), chest=body([0.0, 0.0, 1.3], v=(0.8, 0, 0)), palm=far_palm
+    )
+    out = mon.filter(Setpoint(SetpointKind.VELOCITY, velocity=np.zeros(3)), s, 10.1)
+    assert out.velocity[0] > 0.4  # it backs away from the walking user
+
+
+def test_a_user_faster_than_v_max_gets_a_full_speed_escape():
+    mon = SafetyMonitor(CFG)
+    s = nominal(
+        drone=body([0.5, 0.0, 1.3]),
+        chest=body([0.0, 0.0, 1.3], v=(3.0, 0, 0)),
+        palm=body([0.0, 0.6, 1.05]),
+    )
+    out = mon.filter(Setpoint(SetpointKind.VELOCITY, velocity=np.zeros(3)), s, 10.0)
+    assert out.velocity == pytest.approx([S.v_max_mps, 0.0, 0.0])
 
 
 @settings(max_examples=300, deadline=None)
@@ -309,3 +341,14 @@ def test_near_the_user_the_drone_stays_below_eye_level():
         Setpoint(SetpointKind.POSITION, position=np.array([2.8, 2.8, 2.4])), far, 10.0
     )
     assert out.position[2] == pytest.approx(2.4)
+
+
+def test_over_the_palm_the_user_may_not_walk_into_the_drone_fast():
+    mon = SafetyMonitor(CFG)
+    # drone hovering in the corridor over the palm; the user steps forward at 0.6 m/s
+    s = nominal(drone=body([0.6, 0.0, 1.2]), chest=body([0.0, 0.0, 1.3], v=(0.6, 0, 0)))
+    assert mon.in_corridor(s, s.drone.position)
+    out = mon.filter(Setpoint(SetpointKind.VELOCITY, velocity=np.zeros(3)), s, 10.0)
+    rel = s.drone.position - s.chest.position
+    closing = -np.dot(out.velocity - s.chest.velocity, rel / norm(rel))
+    assert closing <= S.corridor_speed_mps + 1e-9 and out.velocity[0] > 0.0

@@ -60,9 +60,11 @@ KI_TRACK, I_MAX_MPS, I_STILL_MPS = np.array([0.5, 0.5, 1.5]), 0.3, 0.05
 FF_ADAPT_RATE, FF_GAIN_MIN, FF_GAIN_MAX, FF_MOVING_MPS = 4.0, 0.8, 1.8, 0.1
 # FINAL: below this height above the palm (m) the descent continues only within
 # FINAL_NEAR_TOL × final_align of the palm centre.
-FINAL_NEAR_M, FINAL_NEAR_TOL = 0.12, 0.6
+FINAL_NEAR_M, FINAL_NEAR_TOL = 0.12, 0.4
 # Inside r_v the speed limit is at most this times the far-domain speed.
 WEBER_CAP_FACTOR = 1.0
+# Tracking error beyond which the reference is re-anchored at the drone (m).
+RESYNC_M = 0.15
 # More than this many missed steps at once (a stalled loop): jump, do not replay.
 _MAX_CATCHUP_STEPS = 50
 
@@ -104,6 +106,7 @@ class SmoothPlanner:
         self._i = np.zeros(3)  # integral of the tracking error, as a velocity (m/s)
         self._t_sp: float | None = None
         self.ff_gain = 1.0  # adapted velocity feed-forward gain (a property of the vehicle)
+        self.resyncs = 0  # re-anchorings of the reference at the drone
         self.errors = 0  # ruckig calculation failures (the reference then holds its state)
 
     # --- lifecycle -----------------------------------------------------------
@@ -130,6 +133,16 @@ class SmoothPlanner:
             self.reset(inp.drone, inp.drone_vel, now)
         assert self.p is not None
         self.advance(now)
+        if norm(self.p - inp.drone) > RESYNC_M:
+            # The drone is far off its reference (the safety monitor pushed it away from a
+            # user walking into it, a gust): re-anchor at the drone, or the reference would
+            # run on alone and the trim would yank the drone back along a stale path.
+            self.p = np.array(inp.drone, dtype=float)
+            self.v = np.where(np.isfinite(inp.drone_vel), np.asarray(inp.drone_vel, float), 0.0)
+            self.a = np.zeros(3)
+            self._i = np.zeros(3)
+            self._otg.reset()
+            self.resyncs += 1
         self.mode = inp.mode
         self.yaw = chest_yaw(inp.drone, inp.chest, self.yaw)
         self._chest = None if inp.chest is None else np.array(inp.chest, dtype=float)

@@ -60,6 +60,11 @@ from falconryd.setpoint import Setpoint, SetpointKind
 HUMAN_SPEED_MPS = 1.6
 # Near the user the ceiling is eye level plus this (m): the top of the altitude band.
 LOOM_MARGIN_M = 0.2
+# How long the drone may keep closing at its actual speed before a new velocity
+# command takes hold (s): the firmware's velocity loop (~0.12 s), radio and mocap
+# latency, and the stopping time. Tuned on the moving-user scenario (a user walking
+# into the drone after turning a corner): 0.25 s left a 5 cm keep-out violation.
+RESPONSE_S = 0.6
 # Slack for float rounding in the geometric guarantees (m).
 _EPS = 1e-6
 # Any setpoint number beyond this is hostile; it is bounded before any geometry.
@@ -149,13 +154,41 @@ class SafetyMonitor:
 
     # --- the gate ------------------------------------------------------------------
 
-    def protective_radius(self, scene: Scene, drone: Vec) -> float:
-        """Keep-out radius grown by the user's possible motion (data age, closing speed)."""
+    def base_radius(self, scene: Scene) -> float:
+        """Keep-out radius grown by how far the user may have moved since the chest was seen."""
         c = scene.chest
         if c is None:
             return self.keep_out
         age = c.age_s if math.isfinite(c.age_s) else 1.0
-        r = self.keep_out + HUMAN_SPEED_MPS * min(max(age, 0.0), 1.0)
+        return self.keep_out + HUMAN_SPEED_MPS * min(max(age, 0.0), 1.0)
+
+    def separation_radius(self, scene: Scene, p: Vec) -> float:
+        """For VELOCITY commands: the base radius plus what the drone still closes while it
+        responds (its actual closing speed relative to the chest × `RESPONSE_S`)."""
+        r = self.base_radius(scene)
+        c, d = scene.chest, scene.drone
+        if c is None or d is None or not is_finite(d.velocity):
+            return r
+        rel = p - c.position
+        dist = norm(rel)
+        if dist < 1e-9:
+            return r
+        vd = np.clip(np.asarray(d.velocity, dtype=float), -5.0, 5.0)
+        closing = -float(np.dot(vd - self._chest_velocity(scene), rel)) / dist
+        return r + max(0.0, closing) * RESPONSE_S
+
+    def _chest_velocity(self, scene: Scene) -> Vec:
+        c = scene.chest
+        if c is None or not is_finite(c.velocity):
+            return np.zeros(3)
+        return np.clip(np.asarray(c.velocity, dtype=float), -3.0, 3.0)
+
+    def protective_radius(self, scene: Scene, drone: Vec) -> float:
+        """For POSITION targets: the base radius plus the chest's closing speed × T."""
+        c = scene.chest
+        r = self.base_radius(scene)
+        if c is None:
+            return r
         rel = drone - c.position
         n = norm(rel)
         if n > 1e-9 and is_finite(c.velocity):
@@ -250,25 +283,36 @@ class SafetyMonitor:
             elif v[i] < lo:
                 reasons.append(("fence", f"fence: axis {'xyz'[i]} toward min", float(p[i])))
                 v[i] = lo
-        # keep-out with speed and separation
-        if scene.chest is not None and not corridor:
-            c = scene.chest.position
+        # keep-out, speed and separation: the closing speed relative to the (moving) chest
+        # may not exceed (separation − R)/T, i.e. separation ≥ R + closing·T
+        if scene.chest is not None:
+            c, vc = scene.chest.position, self._chest_velocity(scene)
             rel = p - c
             dist = norm(rel)
-            R = self.protective_radius(scene, p)
+            R = self.base_radius(scene)
             n = rel / dist if dist > 1e-9 else np.array([1.0, 0.0, 0.0])
-            closing = -float(np.dot(v, n))
-            allowed = (dist - R) / T if dist >= R else 0.0
+            closing = -float(np.dot(v - vc, n))
+            R = self.separation_radius(scene, p)
+            if corridor:  # over the palm: no distance rule, but only a slow relative approach
+                allowed = self.s.corridor_speed_mps
+            elif dist >= R:
+                allowed = (dist - R) / T
+            else:  # inside (the user stepped in): recede, gently
+                allowed = -min(self.v_max, (R - dist) / T) * 0.5
             if closing > allowed + _EPS:
                 reasons.append(("keep_out", "closing on the chest", dist))
                 v = v + (closing - allowed) * n
-            if dist < R:
-                # inside: never close; back out, gently
-                v = v + min(self.v_max, (R - dist) / T) * 0.5 * n
         v = self._clamp_speed(v, cap, reasons)
         if not self._velocity_ok(v, scene, p, corridor):
-            reasons.append(("fallback", "no safe velocity found: stop", norm(v)))
-            v = np.zeros(3)
+            # No command meets every rule (a user faster than v_max): stop, or if even that
+            # closes on the chest, get away from it at full speed.
+            stop = np.zeros(3)
+            away = self.v_max * _away(p, scene.chest.position) if scene.chest else stop
+            # the escape, too, stays inside the box
+            lo, hi = (bmin - p) / T, (bmax - p) / T
+            away = np.clip(away, np.minimum(lo, 0.0), np.maximum(hi, 0.0))
+            v = stop if self._velocity_ok(stop, scene, p, corridor) else away
+            reasons.append(("fallback", "no fully safe velocity: best effort", norm(v)))
         out = Setpoint(
             SetpointKind.VELOCITY,
             position=np.array(sp.position, dtype=float),
@@ -291,15 +335,18 @@ class SafetyMonitor:
         inside = np.all(p >= bmin - _EPS) and np.all(p <= bmax + _EPS)
         if inside and not (np.all(q >= bmin - 1e-6) and np.all(q <= bmax + 1e-6)):
             return False
-        if scene.chest is None or corridor:
+        if scene.chest is None:
             return True
-        c = scene.chest.position
-        R = self.protective_radius(scene, p)
+        c, vc = scene.chest.position, self._chest_velocity(scene)
+        if corridor:
+            n = _away(p, c)
+            return -float(np.dot(v - vc, n)) <= self.s.corridor_speed_mps + 1e-9
+        R = self.separation_radius(scene, p)
         dist = norm(p - c)
-        if dist >= R:
-            return norm(q - c) >= R - 1e-6
+        if dist >= R:  # flown for T, still outside the sphere around where the chest will be
+            return norm(q - (c + vc * self.horizon)) >= R - 1e-6
         n = (p - c) / dist if dist > 1e-9 else np.array([1.0, 0.0, 0.0])
-        return float(np.dot(v, n)) >= -1e-9
+        return float(np.dot(v - vc, n)) >= -1e-9
 
     def _filter_position(self, sp: Setpoint, scene: Scene, p: Vec, now: float) -> Setpoint:
         reasons: list[tuple[str, str, float]] = []
