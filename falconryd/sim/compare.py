@@ -122,10 +122,14 @@ def table(summary: dict[str, dict[str, dict[str, Any]]]) -> str:
 
 
 def run_compare(
-    scenarios: list[str], seeds: int, backend: str = "crazyradio", workers: int | None = None
+    scenarios: list[str],
+    seeds: int,
+    backend: str = "crazyradio",
+    workers: int | None = None,
+    planners: tuple[str, ...] = PLANNERS,
 ) -> list[dict[str, Any]]:
     """Every (scenario, seed, planner) flight, in parallel worker processes."""
-    jobs = [(sc, seed, pl, backend) for sc in scenarios for seed in range(seeds) for pl in PLANNERS]
+    jobs = [(sc, seed, pl, backend) for sc in scenarios for seed in range(seeds) for pl in planners]
     workers = workers or max(1, min(len(jobs), os.cpu_count() or 1))
     if workers == 1:
         return [fly(j) for j in jobs]
