@@ -10,6 +10,7 @@ import pytest
 from falconryd.config import Config, replace
 from falconryd.fsm.flight import FlightError, FlightState
 from falconryd.pilot import HOVER_SETTLE_S, TAKEOFF_SETTLE_S, Pilot
+from falconryd.planner.domains import Mode
 from falconryd.radio.base import Telemetry
 from falconryd.scene import BodyState, Scene
 from falconryd.setpoint import ActionKind, SetpointKind
@@ -266,3 +267,28 @@ def test_paper_planner_is_selectable():
     r.airborne()
     sp = r.p.setpoint(scene(r.t, palm=BENT), r.t)
     assert sp.kind is SetpointKind.POSITION and r.p.status()["planner"] == "paper"
+
+
+def test_an_anticipated_bend_brakes_before_the_state_changes():
+    r = Run()
+    r.airborne()
+    r.until(S.APPROACH, palm=STRETCHED)
+    # the reference gets going toward the palm
+    for _ in range(15):
+        r.tick(drone=r.p.planner.p.copy(), palm=STRETCHED)
+    speed0 = np.linalg.norm(r.p.planner.v)
+    assert speed0 > 0.2
+    # the arm starts bending fast: d (0.65 m) still well above d_th, falling at 1.4 m/s
+    palm = STRETCHED.copy()
+    bending = Scene(
+        r.t + 0.1,
+        body(CHEST),
+        BodyState(palm, np.array([-1.5, 0.0, 0.0]), np.array([0, 0, 0, 1.0]), 0.01, True),
+        body(r.p.planner.p.copy()),
+    )
+    r.t = round(r.t + 0.1, 6)
+    r.p.tick(bending, tel(r.t), r.t)
+    assert r.p.state is S.APPROACH and r.p.status()["bend_anticipated"]
+    assert r.p.planner.mode is Mode.BRAKE
+    r.p.setpoint(bending, r.t + 0.3)
+    assert np.linalg.norm(r.p.planner.v) < speed0  # slowing while still in APPROACH
