@@ -44,6 +44,8 @@ from falconryd.core import Core
 from falconryd.errors import BackendError, FalconrydError
 from falconryd.flightlog.messages import run_msg
 from falconryd.fsm.flight import FlightState
+from falconryd.latency_trace import LatencyTrace
+from falconryd.latency_trace import from_env as latency_trace_from_env
 from falconryd.radio.base import Backend, open_backend, parse_uri
 from falconryd.scene import MocapFrame
 from falconryd.setpoint import ActionKind, RadioAction
@@ -103,6 +105,11 @@ class Daemon:
         self._crash_task: str | None = None
         self._body_ids: dict[str, int] = {}
         self._signals = 0
+        # FALCONRYD_LATENCY_TRACE (benchmarks): stamps of the newest frame ingested, and of
+        # the last one a setpoint used (each frame is traced with the first setpoint after it).
+        self.trace: LatencyTrace | None = latency_trace_from_env()
+        self._newest_arrival_ns = 0
+        self._traced_arrival_ns = 0
 
     # ------------------------------------------------------------------ set-up
 
@@ -226,9 +233,17 @@ class Daemon:
     # ------------------------------------------------------------------ tasks
 
     def _on_frame(self, frame: MocapFrame) -> None:
+        tr = self.trace
+        start_ns = time.monotonic_ns() if tr is not None else 0
         pose = self.core.on_frame(frame)
+        if tr is not None:
+            self._newest_arrival_ns = int(frame.received_s * 1e9)
         if pose is not None and self.backend is not None:
+            if tr is not None:
+                tr.offer("pose", self._newest_arrival_ns, start_ns)
             self.backend.send_pose(*pose)
+            if tr is not None:
+                tr.withdraw("pose")
 
     async def _on_tick(self, tick: Tick) -> None:
         if self._stall_s > 0:
@@ -267,12 +282,20 @@ class Daemon:
     def _on_setpoint(self, tick: Tick) -> None:
         sp = self.core.setpoint(tick.fired_s)
         if sp is not None and self.backend is not None:
+            tr = self.trace
+            if tr is not None and self._newest_arrival_ns != self._traced_arrival_ns:
+                self._traced_arrival_ns = self._newest_arrival_ns
+                tr.offer("setpoint", self._newest_arrival_ns, int(tick.fired_s * 1e9))
             self.backend.send_setpoint(sp)
+            if tr is not None:
+                tr.withdraw("setpoint")
 
     async def _radio(self) -> None:
         cfg = self.cfg.radio
         log.info("radio: connecting to %s", cfg.uri)
         async with open_backend(cfg.uri, cfg) as backend:
+            if self.trace is not None:
+                backend.trace = self.trace  # type: ignore[attr-defined]
             self.backend = backend
             log.info("radio: connected to %s", cfg.uri)
             try:
@@ -426,6 +449,8 @@ class Daemon:
                 tg.create_task(self._guard("watchdog", watchdog_loop(self.notifier, self._healthy)))
                 tg.create_task(self._guard("status", self._status_loop()))
                 tg.create_task(self._supervisor())
+                if self.trace is not None:
+                    tg.create_task(self._guard("trace", self.trace.run()))
         except* _Shutdown:
             pass
         except* Exception:
@@ -436,6 +461,8 @@ class Daemon:
             if self.recorder is not None:
                 with contextlib.suppress(Exception):
                     self.recorder.close()
+            if self.trace is not None:
+                self.trace.close()
             self.notifier.close()
         log.info("exit %d", self.exit_code)
         return self.exit_code

@@ -30,6 +30,7 @@ from cflib.crtp.crtpstack import CRTPPacket
 
 from falconryd.errors import BackendError
 from falconryd.geometry import Quat, Vec
+from falconryd.latency_trace import LatencyTrace, Tag
 from falconryd.radio.base import Backend, Telemetry
 from falconryd.radio.crtp import TELEMETRY_VARS, CrtpError, CrtpProtocol, crazyflie_params
 from falconryd.setpoint import ActionKind, RadioAction, Setpoint
@@ -67,16 +68,20 @@ class _Sender(threading.Thread):
     """The only thread that calls `Crazyflie.send_packet`: urgent first, then actions, then streams.
 
     Streams (setpoint, pose) keep only their newest packet: a slow link drops
-    stale setpoints instead of queueing them.
+    stale setpoints instead of queueing them. A stream packet may carry a
+    latency-trace tag; `on_sent(name, tag)` runs right after it left.
     """
 
-    def __init__(self, send: Callable[[bytes], None]) -> None:
+    def __init__(
+        self, send: Callable[[bytes], None], on_sent: Callable[[str, Tag], None] | None = None
+    ) -> None:
         super().__init__(name="falconryd-crtp-sender", daemon=True)
         self._send = send
         self._cond = threading.Condition()
         self._urgent: deque[bytes] = deque()
         self._fifo: deque[tuple[bytes, Callable[[], None] | None]] = deque()
-        self._streams: dict[str, bytes] = {}
+        self._streams: dict[str, tuple[bytes, Tag | None]] = {}
+        self._on_sent = on_sent
         self._closed = False
         self.sent = 0
         self.errors = 0
@@ -91,9 +96,9 @@ class _Sender(threading.Thread):
             self._fifo.append((data, done))
             self._cond.notify()
 
-    def stream(self, name: str, data: bytes) -> None:
+    def stream(self, name: str, data: bytes, tag: Tag | None = None) -> None:
         with self._cond:
-            self._streams[name] = data
+            self._streams[name] = (data, tag)
             self._cond.notify()
 
     def stop(self) -> None:
@@ -104,6 +109,7 @@ class _Sender(threading.Thread):
     def run(self) -> None:
         while True:
             done = None
+            name, tag = "", None
             with self._cond:
                 while not (self._urgent or self._fifo or self._streams or self._closed):
                     self._cond.wait()
@@ -113,12 +119,14 @@ class _Sender(threading.Thread):
                     data, done = self._fifo.popleft()
                 elif self._streams:
                     name = next(iter(self._streams))
-                    data = self._streams.pop(name)
+                    data, tag = self._streams.pop(name)
                 else:
                     return
             try:
                 self._send(data)
                 self.sent += 1
+                if tag is not None and self._on_sent is not None:
+                    self._on_sent(name, tag)
             except Exception as exc:  # a driver error must not kill the sender
                 self.errors += 1
                 log.warning("crazyradio: send failed: %s", exc)
@@ -141,6 +149,7 @@ class CrazyradioBackend(Backend):
         self._loop: asyncio.AbstractEventLoop | None = None
         self._poll_task: asyncio.Task[None] | None = None
         self._closed = False
+        self.trace: LatencyTrace | None = None  # set by the daemon when tracing
 
     # --- lifetime -------------------------------------------------------------------------------
 
@@ -184,7 +193,7 @@ class CrazyradioBackend(Backend):
         except BackendError:
             await self.close()
             raise
-        self._sender = _Sender(self._send_now)
+        self._sender = _Sender(self._send_now, self._traced)
         self._sender.start()
         self.proto.tel.connected = True
         self.proto.tel.state = "connected"
@@ -267,6 +276,10 @@ class CrazyradioBackend(Backend):
         if cf is not None and cf.link is not None:
             cf.send_packet(CRTPPacket(data[0], data[1:]))
 
+    def _traced(self, name: str, tag: Tag) -> None:
+        if self.trace is not None:
+            self.trace.sent(name, tag)
+
     def _on_packet_thread(self, pk: Any) -> None:
         data = bytes((pk.header,)) + bytes(pk.data)
         loop = self._loop
@@ -334,21 +347,23 @@ class CrazyradioBackend(Backend):
 
     def send_setpoint(self, setpoint: Setpoint) -> None:
         sender = self._sender_or_fail()
+        tag = None if self.trace is None else self.trace.take("setpoint")
         try:
             packets = self.proto.setpoint(setpoint, self.clock())
         except CrtpError as exc:
             raise BackendError(f"setpoint not sent: {exc}") from exc
         for data in packets:
-            sender.stream("setpoint", data)
+            sender.stream("setpoint", data, tag)
 
     def send_pose(self, position: Vec, quaternion: Quat, timestamp_s: float) -> None:
         sender = self._sender_or_fail()
+        tag = None if self.trace is None else self.trace.take("pose")
         try:
             packets = self.proto.pose(position, quaternion, timestamp_s, self.clock())
         except CrtpError as exc:
             raise BackendError(f"pose not forwarded: {exc}") from exc
         for data in packets:
-            sender.stream("pose", data)
+            sender.stream("pose", data, tag)
 
     def telemetry(self) -> Telemetry:
         return self.proto.tel

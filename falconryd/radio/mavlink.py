@@ -23,6 +23,7 @@ from urllib.parse import SplitResult, parse_qs
 
 from falconryd.errors import BackendError
 from falconryd.geometry import Quat, Vec
+from falconryd.latency_trace import LatencyTrace, Tag
 from falconryd.radio import mavlink_codec as mc
 from falconryd.radio.base import Backend, Telemetry
 from falconryd.radio.mavlink_codec import mavlink2, read_signing_key
@@ -85,6 +86,7 @@ class MavlinkBackend(Backend):
         self._heard = asyncio.Event()
         self._changed = asyncio.Event()
         self._was_connected = False
+        self.trace: LatencyTrace | None = None  # set by the daemon when tracing
 
     # ------------------------------------------------------------------ transport
 
@@ -269,10 +271,23 @@ class MavlinkBackend(Backend):
         self._send(self.proto.emergency_stop(self._now()))
 
     def send_setpoint(self, setpoint: Setpoint) -> None:
-        self._send(self.proto.setpoint(setpoint, self._now()))
+        tag = None if self.trace is None else self.trace.take("setpoint")
+        datagrams = self.proto.setpoint(setpoint, self._now())
+        self._send(datagrams)
+        if tag is not None and datagrams:
+            self._traced("setpoint", tag)
 
     def send_pose(self, position: Vec, quaternion: Quat, timestamp_s: float) -> None:
-        self._send(self.proto.pose(position, quaternion, timestamp_s, self._now()))
+        tag = None if self.trace is None else self.trace.take("pose")
+        datagrams = self.proto.pose(position, quaternion, timestamp_s, self._now())
+        self._send(datagrams)
+        if tag is not None and datagrams:
+            self._traced("pose", tag)
+
+    def _traced(self, kind: str, tag: Tag) -> None:
+        """Latency trace: stamped once the last datagram left (`sendto` returned)."""
+        if self.trace is not None:
+            self.trace.sent(kind, tag)
 
     def telemetry(self) -> Telemetry:
         self.proto.update_state(self._now())
