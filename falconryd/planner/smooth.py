@@ -9,10 +9,12 @@ limit, re-evaluated on every step from the reference's own distance to the
 palm, so the speed falls smoothly instead of in 10 Hz stairs. The tick
 (10 Hz) only moves the target and the mode; `setpoint(now)` samples.
 
-Output is a VELOCITY setpoint v_ref + k_a·a_ref + K_p·(p_ref − p): the
+Output is a VELOCITY setpoint g·v_ref + k_a·a_ref + K_p·(p_ref − p) + I: the
 Flapper firmware's velocity loop has feed-forward but its position loop
 does not (DESIGN §7), so commanding velocity removes the ≈ 1/Kp lag of
-position setpoints, while the small PC-side K_p term removes drift.
+position setpoints; the PC-side K_p term removes drift, g (adapted) the
+firmware's speed deficit against drag, I (conditional) its thrust offset.
+A drone pushed far off its reference (by the safety monitor) re-anchors it.
 
 STAY (and an anticipated bend) switch ruckig to its velocity interface with
 target velocity zero: the reference brakes to rest from its current state
@@ -107,7 +109,7 @@ class SmoothPlanner:
         self._t_sp: float | None = None
         self.ff_gain = 1.0  # adapted velocity feed-forward gain (a property of the vehicle)
         self.resyncs = 0  # re-anchorings of the reference at the drone
-        self.errors = 0  # ruckig calculation failures (the reference then holds its state)
+        self.errors = 0  # ruckig failures (that step brakes at a_max instead)
 
     # --- lifecycle -----------------------------------------------------------
 
