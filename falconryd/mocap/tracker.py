@@ -14,6 +14,12 @@ measurement (the body really moved, e.g. a re-identified rigid body).
 `tracking_valid = 0` and gaps only predict. A repeated or backwards frame
 number is ignored, except a large backwards jump, which is a Motive restart.
 
+The noise is isotropic (Q and R the same on every axis, H picks the
+positions), so the 3·k-state filter is three k-state filters with one shared
+covariance: the state is kept as a k×3 matrix (one column per axis) next to a
+single k×k P. That is the same Kalman filter (filterpy's `predict`, the Joseph
+form of filterpy's update, filterpy's `Q_discrete_white_noise`), a ninth of the work.
+
 Sans-IO: `ingest(frame)` and `scene(now)` take time as values.
 """
 
@@ -25,7 +31,7 @@ from dataclasses import dataclass
 
 import numpy as np
 from filterpy.common import Q_discrete_white_noise
-from filterpy.kalman import KalmanFilter
+from filterpy.kalman import predict
 
 from falconryd.config import MocapSettings, TrackerSettings
 from falconryd.geometry import Vec, quat_continuous, quat_rotate
@@ -42,7 +48,8 @@ MAX_EXTRAPOLATION_S = 0.5  # scene() predicts ahead at most this far
 class _Track:
     """One body's filter and bookkeeping."""
 
-    kf: KalmanFilter | None = None
+    x: np.ndarray | None = None  # k×3: rows position, velocity (, acceleration); a column per axis
+    P: np.ndarray | None = None  # k×k covariance, shared by the three axes
     t: float = 0.0  # frame timestamp of the last accepted measurement (server clock)
     received_s: float = -math.inf  # local time of that measurement
     quaternion: np.ndarray | None = None
@@ -62,8 +69,9 @@ class Tracker:
         self.mocap = mocap
         self.cfg = tracker
         self.body_ids: dict[str, int] = {}
-        self._n = 9 if tracker.model == "ca" else 6
+        self._k = 3 if tracker.model == "ca" else 2  # states per axis
         self._models: dict[float, tuple[np.ndarray, np.ndarray]] = {}
+        self._eye = np.eye(self._k)
         self._tracks: dict[str, _Track] = {r: _Track() for r in ROLES}
         self._last_frame: int | None = None
         self._last_timestamp = -math.inf
@@ -120,40 +128,41 @@ class Tracker:
             self._measure(tr, sample, frame.timestamp_s, frame.received_s)
 
     def _measure(self, tr: _Track, s: RigidBodySample, t: float, received_s: float) -> None:
-        z = np.asarray(s.position, dtype=float)
+        z = np.array(s.position, dtype=float)
         r_std = max(self.cfg.measurement_noise_m, s.mean_error_m)
         dt = t - tr.t
-        if tr.kf is None or dt > MAX_GAP_S or dt < -MAX_GAP_S:
-            if tr.kf is not None:
+        if tr.x is None or dt > MAX_GAP_S or dt < -MAX_GAP_S:
+            if tr.x is not None:
                 tr.resets += 1
-            tr.kf = self._new_filter(z, r_std)
+            self._restart(tr, z, r_std)
             self._accept(tr, s, t, received_s, dt=None)
             return
         if dt <= 0.0:  # same instant (or out of order within a frame): nothing new
             return
-        kf = tr.kf
-        kf.F, kf.Q = self._model(dt)
-        kf.R = np.eye(3) * r_std**2
-        x0, p0 = kf.x.copy(), kf.P.copy()
-        kf.predict()
-        y = z - kf.x[:3]
-        S = kf.P[:3, :3] + kf.R
-        try:
-            d = math.sqrt(max(0.0, float(y @ np.linalg.solve(S, y))))
-        except np.linalg.LinAlgError:
-            d = math.inf
+        F, Q = self._model(dt)
+        x, P = predict(tr.x, tr.P, F, Q)
+        r2 = r_std * r_std
+        y = z - x[0]
+        S = float(P[0, 0]) + r2  # H P Hᵀ + R, the same on every axis
+        d = math.sqrt(float(y @ y) / S) if S > 0.0 else math.inf
         tr.last_d = d
         if d > self.cfg.gate_sigma:
             tr.rejects += 1
             tr.rejects_in_row += 1
-            # As if never received: the next measurement predicts over the whole interval.
-            kf.x, kf.P = x0, p0
+            # As if never received (the prediction is dropped): the next measurement
+            # predicts over the whole interval.
             if tr.rejects_in_row >= self.cfg.reset_after_rejects:
                 tr.resets += 1
-                tr.kf = self._new_filter(z, r_std)
+                self._restart(tr, z, r_std)
                 self._accept(tr, s, t, received_s, dt=None)
             return
-        kf.update(z)
+        # filterpy's update for H = [1 0 (0)], R = r²: K = P Hᵀ / S, x += K y,
+        # P = (I - K H) P (I - K H)ᵀ + K R Kᵀ (Joseph form).
+        K = P[:, 0] / S
+        tr.x = x + np.outer(K, y)
+        I_KH = self._eye.copy()
+        I_KH[:, 0] -= K
+        tr.P = I_KH @ P @ I_KH.T + r2 * np.outer(K, K)
         self._accept(tr, s, t, received_s, dt=dt)
 
     def _accept(
@@ -170,42 +179,43 @@ class Tracker:
         tr.quaternion = quat_continuous(q / math.sqrt(float(q @ q)), tr.quaternion)
 
     def _model(self, dt: float) -> tuple[np.ndarray, np.ndarray]:
-        """F and Q for a time step; cached, since Motive's frame period barely varies."""
+        """Per-axis F and Q for a time step; cached, since Motive's frame period barely varies."""
         key = round(dt, 6)
         fq = self._models.get(key)
         if fq is None:
             if len(self._models) > 256:
                 self._models.clear()
-            if self._n == 9:
-                var, dim = self.cfg.jerk_noise_mps3**2, 3
-            else:
-                var, dim = self.cfg.accel_noise_mps2**2, 2
-            Q = Q_discrete_white_noise(dim=dim, dt=key, var=var, block_size=3, order_by_dim=False)
-            fq = self._models[key] = (_transition(key, self._n), Q)
+            sigma = self.cfg.jerk_noise_mps3 if self._k == 3 else self.cfg.accel_noise_mps2
+            var = sigma * sigma
+            Q = Q_discrete_white_noise(dim=self._k, dt=key, var=var)
+            fq = self._models[key] = (_transition(key, self._k), Q)
         return fq
 
-    def _new_filter(self, z: Vec, r_std: float) -> KalmanFilter:
-        n = self._n
-        kf = KalmanFilter(dim_x=n, dim_z=3)
-        kf.x = np.concatenate([z, np.zeros(n - 3)])
-        kf.H = np.hstack([np.eye(3), np.zeros((3, n - 3))])
+    def _restart(self, tr: _Track, z: np.ndarray, r_std: float) -> None:
+        """A fresh filter at measurement `z`."""
+        k = self._k
+        tr.x = np.zeros((k, 3))
+        tr.x[0] = z
         # Unknown velocity (and acceleration) at start: wide priors (people and drones
         # move < 3 m/s and accelerate < 10 m/s² here).
-        kf.P = np.diag([r_std**2] * 3 + [2.0**2] * 3 + [5.0**2] * (n - 6))
-        kf.R = np.eye(3) * r_std**2
-        return kf
+        tr.P = np.diag([r_std**2, 2.0**2, 5.0**2][:k])
 
     # ------------------------------------------------------------------ output
 
     def body(self, role: str, now: float) -> BodyState | None:
         """The filtered body of a role at `now` (loop clock), predicted ahead from its last fix."""
         tr = self._tracks[role]
-        if tr.kf is None or tr.quaternion is None:
+        x = tr.x
+        if x is None or tr.quaternion is None:
             return None
         age = max(0.0, now - tr.received_s)
-        x = _transition(min(age, MAX_EXTRAPOLATION_S), self._n) @ tr.kf.x
-        p = np.array(x[:3], dtype=float)
-        v = np.array(x[3:6], dtype=float)
+        h = min(age, MAX_EXTRAPOLATION_S)
+        if self._k == 3:
+            p = x[0] + h * x[1] + (0.5 * h * h) * x[2]
+            v = x[1] + h * x[2]
+        else:
+            p = x[0] + h * x[1]
+            v = x[1].copy()
         trusted = tr.updates >= 3 and age <= self.cfg.trusted_age_s
         return BodyState(p, v, tr.quaternion.copy(), age, trusted)
 
@@ -251,21 +261,23 @@ class Tracker:
                 "resets": tr.resets,
                 "invalid": tr.invalid,
                 "rate_hz": round(tr.rate_hz, 2),
-                "age_s": None if tr.kf is None else round(max(0.0, now - tr.received_s), 4),
+                "age_s": None if tr.x is None else round(max(0.0, now - tr.received_s), 4),
                 "mahalanobis": round(tr.last_d, 3),
             }
         return out
 
 
 def _finite_pose(s: RigidBodySample) -> bool:
-    q = np.asarray(s.quaternion, dtype=float)
-    return bool(np.all(np.isfinite(s.position)) and np.all(np.isfinite(q)) and q @ q > 1e-12)
+    q = s.quaternion
+    try:
+        finite = all(map(math.isfinite, s.position)) and all(map(math.isfinite, q))
+    except TypeError:  # not a flat sequence of numbers
+        return False
+    return finite and q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3] > 1e-12
 
 
-def _transition(dt: float, n: int) -> np.ndarray:
-    F = np.eye(n)
-    F[0, 3] = F[1, 4] = F[2, 5] = dt
-    if n == 9:
-        F[3, 6] = F[4, 7] = F[5, 8] = dt
-        F[0, 6] = F[1, 7] = F[2, 8] = 0.5 * dt * dt
-    return F
+def _transition(dt: float, k: int) -> np.ndarray:
+    """Per-axis state transition: constant velocity (k = 2) or acceleration (k = 3)."""
+    if k == 3:
+        return np.array([[1.0, dt, 0.5 * dt * dt], [0.0, 1.0, dt], [0.0, 0.0, 1.0]])
+    return np.array([[1.0, dt], [0.0, 1.0]])
