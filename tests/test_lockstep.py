@@ -46,3 +46,21 @@ def test_lockstep_is_faster_than_real_time(tmp_path: Path) -> None:
     # A loose floor, measured in CPU time so a busy machine does not flake it;
     # the real figure is in bench/lockstep_speed.py.
     assert r.sim_time_s / cpu > 2.0
+
+
+def test_metrics_from_memory_equal_reading_the_log_back(tmp_path: Path) -> None:
+    # The lockstep computes its metrics from the recorder's kept messages, not the file:
+    # both must give the same flight log, message for message.
+    import numpy as np
+
+    from falconryd.flightlog.metrics import compute_metrics
+
+    run = Lockstep("user-occluded", seed=1, log_path=tmp_path / "f.mcap")
+    r = run.run()
+    assert run.recorder is not None
+    mem, disk = run.recorder.flight_log(), load_log(tmp_path / "f.mcap")
+    assert mem.channels.keys() == disk.channels.keys()
+    for name, ch in disk.channels.items():
+        assert np.array_equal(mem.channel(name).t, ch.t), name
+        assert mem.channel(name).messages == ch.messages, name
+    assert compute_metrics(tmp_path / "f.mcap") == r.metrics

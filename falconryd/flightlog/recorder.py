@@ -25,6 +25,7 @@ from mcap.writer import CompressionType, Writer
 
 from falconryd import __version__
 from falconryd.errors import FalconrydError
+from falconryd.flightlog.reader import ChannelData, FlightLog
 
 
 class RecorderError(FalconrydError):
@@ -229,7 +230,9 @@ class Recorder:
         flush_period_s: float = 0.5,
         chunk_size: int = 256 * 1024,
         compression: str = "zstd",
+        keep: bool = False,
     ) -> None:
+        """`keep`: also keep every encoded message in memory, for `flight_log()`."""
         self.path = Path(path)
         self.flush_period_s = float(flush_period_s)
         try:
@@ -249,14 +252,14 @@ class Recorder:
         self._channels: dict[str, int] = {}
         self._last_flush_t: float | None = None
         self.count = 0
+        self._kept: dict[str, list[tuple[int, bytes]]] | None = {} if keep else None
+        self._metadata: dict[str, dict[str, str]] = {}
         if metadata:
-            self._writer.add_metadata(
-                "falconryd",
-                {
-                    str(k): v if isinstance(v, str) else json.dumps(_finite(v), default=_default)
-                    for k, v in metadata.items()
-                },
-            )
+            self._metadata["falconryd"] = {
+                str(k): v if isinstance(v, str) else json.dumps(_finite(v), default=_default)
+                for k, v in metadata.items()
+            }
+            self._writer.add_metadata("falconryd", self._metadata["falconryd"])
         self._writer.flush()  # the header and metadata reach the disk at once
 
     # -- writing
@@ -296,6 +299,8 @@ class Recorder:
             channel_id=cid, log_time=ns, data=data, publish_time=ns, sequence=self.count
         )
         self.count += 1
+        if self._kept is not None:
+            self._kept.setdefault(channel, []).append((ns, data))
         if self._last_flush_t is None:
             self._last_flush_t = t
         elif t - self._last_flush_t >= self.flush_period_s:
@@ -316,6 +321,21 @@ class Recorder:
         finally:
             self._file.close()
             self._file = None
+
+    def flight_log(self) -> FlightLog:
+        """What `reader.load_log` would read back from this log so far, from memory.
+
+        Needs `keep=True`. The kept bytes are the ones written to the file, decoded the
+        same way (one JSON array per channel), so the result equals reading the file.
+        """
+        if self._kept is None:
+            raise RecorderError(f"flight log {self.path}: opened without keep=True")
+        channels = {}
+        for topic, items in self._kept.items():
+            items = sorted(items, key=lambda x: x[0])  # stable, as load_log's
+            msgs = json.loads(b"[" + b",".join(d for _, d in items) + b"]")
+            channels[topic] = ChannelData(topic, np.array([ns / 1e9 for ns, _ in items]), msgs)
+        return FlightLog(self.path, channels, {k: dict(v) for k, v in self._metadata.items()})
 
     @property
     def closed(self) -> bool:

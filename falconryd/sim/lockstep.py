@@ -133,7 +133,8 @@ class Lockstep:
         self.cfg = replace(cfg, **changes)
         self.backend = backend
         self.log_path = Path(log_path) if log_path is not None else None
-        self.recorder = Recorder(self.log_path) if self.log_path is not None else None
+        # keep=True: the metrics at the end read the flight from memory, not back from the file.
+        self.recorder = Recorder(self.log_path, keep=True) if self.log_path is not None else None
         self.core = Core(self.cfg, recorder=self.recorder)
 
         self.motive = MotiveServer(
@@ -331,7 +332,7 @@ class Lockstep:
         self.world.step_to(self.now)
         if self.recorder is not None:
             self.recorder.close()
-        metrics = compute_metrics(self.log_path) if self.log_path is not None else {}
+        metrics = compute_metrics(self.recorder.flight_log()) if self.recorder is not None else {}
         result = LockstepResult(
             scenario=sc.name,
             seed=self.seed,
