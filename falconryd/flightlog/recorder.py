@@ -20,6 +20,7 @@ from pathlib import Path
 from typing import IO, Any
 
 import numpy as np
+import orjson
 from mcap.well_known import MessageEncoding, SchemaEncoding
 from mcap.writer import CompressionType, Writer
 
@@ -204,8 +205,19 @@ _STRICT = json.JSONEncoder(default=_default, allow_nan=False, separators=(",", "
 _LENIENT = json.JSONEncoder(default=_default, separators=(",", ":"))
 
 
+# orjson writes NaN and inf as null itself, enums and tuples as the stdlib path does, and
+# numpy through `_default` (its own numpy option would print float32 shorter); about
+# ten times faster than the stdlib (the recorder is on the mocap-rate path).
+_ORJSON_OPTS = orjson.OPT_NON_STR_KEYS
+_orjson_default = _default
+
+
 def encode(msg: Mapping[str, Any]) -> bytes:
     """One message as compact JSON bytes (NaN → null, numpy → lists)."""
+    try:
+        return orjson.dumps(msg, default=_orjson_default, option=_ORJSON_OPTS)
+    except orjson.JSONEncodeError:  # what orjson refuses: the stdlib path, with its errors
+        pass
     try:
         return _STRICT.encode(msg).encode()
     except ValueError:  # a NaN or inf somewhere: rare, so only then walk the message
