@@ -1,12 +1,16 @@
 """End-to-end latency in the running daemon: NatNet datagram in → setpoint / pose datagram out.
 
-    python3 bench/e2e_latency.py [--backend crazyradio|mavlink|both] [--runs 1] [--seed 0]
+    python3 bench/e2e_latency.py [--backend crazyradio|mavlink|both] [--trigger timer|frame]
+                                 [--runs 1] [--seed 0] [--keep DIR]
 
-Each run is `falconryd sim` (the real world process — fake Motive over
-NatNet/UDP, the drone over CRTP or MAVLink/UDP — and the real daemon
-`falconryd run --config ...`, as separate processes on loopback) flying the
-palm-landing scenario, with `FALCONRYD_LATENCY_TRACE` set so the daemon
-writes a record per traced output (see falconryd/latency_trace.py).
+Each run starts the real world process (`python -m falconryd world`: fake
+Motive over NatNet/UDP, the drone over CRTP and MAVLink/UDP) and the real
+daemon (`python -m falconryd run --config ...`) as separate processes on
+loopback, with the configuration `falconryd sim` would write (plus
+`daemon.setpoint_trigger`) and `FALCONRYD_LATENCY_TRACE` set, and flies the
+palm-landing scenario as `falconryd sim` does (start at the scenario's time,
+until two seconds on the palm). The daemon writes one record per traced
+output (falconryd/latency_trace.py).
 
 What is measured, per record, on CLOCK_MONOTONIC in the daemon:
 
@@ -20,8 +24,10 @@ pose      latency = sent − arrival of the frame the pose came from (every
 setpoint  "the setpoint that used a frame" is the first setpoint sent after the
           frame was ingested; latency = sent − arrival of the newest frame
           ingested before that setpoint was computed. The stream is periodic
-          (50 Hz) and mocap is 120 Hz, so this includes the wait from the
-          frame's arrival to the next stream tick (0 … one frame period, 8.3 ms).
+          (50 Hz) and mocap is 120 Hz, so with `--trigger timer` this includes
+          the wait from the frame's arrival to the next stream tick (0 … one
+          frame period, 8.3 ms); with `--trigger frame` the setpoint is computed
+          right after the frame that makes it due.
 
 Stages (to see where the time goes):  wait = start − arrival (setpoint:
 until the stream tick fired; pose: until the frame consumer took the frame),
@@ -35,38 +41,81 @@ other processes on the same cores show up in the tails.
 from __future__ import annotations
 
 import argparse
-import json
+import contextlib
 import os
 import subprocess
 import sys
 import tempfile
+import time
 from pathlib import Path
 
 import numpy as np
+import yaml
 
 from falconryd.latency_trace import ENV, load
 
 STAGES = ("total", "wait", "compute", "send", "daemon")
 
 
-def fly(backend: str, seed: int, work: Path) -> tuple[dict[str, np.ndarray], dict]:
-    """One real-time palm landing with the trace on; (trace rows, sim result)."""
-    trace = work / f"trace-{backend}-s{seed}.csv"
-    out = work / f"run-{backend}-s{seed}"
+def fly(
+    backend: str, seed: int, work: Path, trigger: str, fifo: int = 0
+) -> tuple[dict[str, np.ndarray], bool]:
+    """One real-time palm landing with the trace on: world and daemon processes, driven as
+    `falconryd sim` drives them (start at the scenario's time, watch status); (trace, landed)."""
+    from falconryd.control import request
+    from falconryd.errors import FalconrydError
+    from falconryd.sim.runner import _body, _free_port, _read_ready, _status, _stop, daemon_config
+    from falconryd.sim.scenarios import load_scenario
+
+    sc = load_scenario("palm-landing").resolve(seed)
+    tag = f"{backend}-{trigger}-s{seed}" + (f"-fifo{fifo}" if fifo else "")
+    trace = work / f"trace-{tag}.csv"
     trace.unlink(missing_ok=True)  # the trace appends
-    r = subprocess.run(
+    run = work / tag
+    run.mkdir(parents=True, exist_ok=True)
+    world = subprocess.Popen(
         [
-            sys.executable, "-m", "falconryd", "sim", "--backend", backend, "--seed", str(seed),
-            "--out", str(out), "--json", "--no-plots",
+            sys.executable, "-m", "falconryd", "world", "--scenario", "palm-landing",
+            "--seed", str(seed), "--natnet-port", str(_free_port(pair=True)),
+            "--crtp-port", str(_free_port()), "--mavlink-port", str(_free_port()),
         ],
-        capture_output=True, text=True, timeout=300, env={**os.environ, ENV: str(trace)},
+        stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True,
     )  # fmt: skip
-    try:  # a flight that did not land still measured the daemon: keep it, say so
-        result = json.loads(r.stdout.strip().splitlines()[-1])
-    except (IndexError, json.JSONDecodeError):
-        tail = (out / "daemon.log").read_text()[-2000:] if (out / "daemon.log").exists() else ""
-        raise SystemExit(f"falconryd sim ({backend}) failed:\n{r.stderr[-2000:]}\n{tail}") from None
-    return load(trace), result
+    daemon = None
+    landed = False
+    try:
+        ready = _read_ready(world, 30.0)
+        cfg = daemon_config(sc, ready, backend, "smooth", run)
+        cfg["daemon"]["setpoint_trigger"] = trigger
+        (run / "falconryd.yaml").write_text(yaml.safe_dump(cfg))
+        with (run / "daemon.log").open("w") as log:
+            rt = ["chrt", "-f", str(fifo)] if fifo else []  # SCHED_FIFO: needs CAP_SYS_NICE
+            cfg_path = str(run / "falconryd.yaml")
+            cmd = [sys.executable, "-m", "falconryd", "run", "--config", cfg_path]
+            daemon = subprocess.Popen(
+                [*rt, *cmd],
+                stdout=log, stderr=subprocess.STDOUT, env={**os.environ, ENV: str(trace)},
+            )  # fmt: skip
+        sock = run / "control.sock"
+        t0 = float(ready["t0_monotonic"])
+        started, landed_since = False, None
+        while (t := time.monotonic() - t0) < sc.duration_s and daemon.poll() is None:
+            if not started and t >= sc.operator.start_s:
+                with contextlib.suppress(FalconrydError):
+                    started = bool(request(sock, "start", timeout_s=5.0).get("ok"))
+            if _body(_status(sock)).get("state") == "landed_on_palm":
+                landed_since = t if landed_since is None else landed_since
+                if t - landed_since >= 2.0:
+                    landed = True
+                    break
+            time.sleep(0.1)
+    finally:
+        if daemon is not None:
+            _stop(daemon, 30.0)
+        _stop(world, 10.0)
+    if not trace.exists():
+        raise SystemExit(f"no latency trace from the daemon; see {run / 'daemon.log'}")
+    return load(trace), landed
 
 
 def stages_us(rows: np.ndarray) -> dict[str, np.ndarray]:
@@ -89,6 +138,16 @@ def main() -> None:
     ap.add_argument("--backend", choices=("crazyradio", "mavlink", "both"), default="both")
     ap.add_argument("--runs", type=int, default=1, help="flights per backend (seeds seed…)")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument(
+        "--trigger", choices=("timer", "frame"), default="timer", help="daemon.setpoint_trigger"
+    )
+    ap.add_argument(
+        "--fifo",
+        type=int,
+        default=0,
+        metavar="PRIO",
+        help="run the daemon under SCHED_FIFO at PRIO (chrt; systemd: CPUSchedulingPolicy=fifo)",
+    )
     ap.add_argument("--keep", metavar="DIR", help="keep traces and flight logs here")
     args = ap.parse_args()
     backends = ("crazyradio", "mavlink") if args.backend == "both" else (args.backend,)
@@ -100,8 +159,8 @@ def main() -> None:
         rows: dict[str, list[np.ndarray]] = {"setpoint": [], "pose": []}
         landed = []
         for k in range(args.runs):
-            trace, result = fly(backend, args.seed + k, work)
-            landed.append(bool(result.get("landed")))
+            trace, ok = fly(backend, args.seed + k, work, args.trigger, args.fifo)
+            landed.append(ok)
             for kind in rows:
                 rows[kind].append(trace[kind])
         for kind in ("setpoint", "pose"):
@@ -109,7 +168,11 @@ def main() -> None:
             st = stages_us(data)
             for stage in STAGES:
                 table.append((backend, kind, stage, len(data), summary(st[stage])))
-        print(f"{backend}: {args.runs} flight(s), landed {sum(landed)}/{len(landed)}", flush=True)
+        print(
+            f"{backend} ({args.trigger}{', fifo' if args.fifo else ''}): {args.runs} flight(s), "
+            f"on the palm {sum(landed)}/{len(landed)}",
+            flush=True,
+        )
     load1 = os.getloadavg()[0]
     print(f"\nload average (1 min) before {load0:.2f}, after {load1:.2f}; {os.cpu_count()} CPUs")
     print(f"traces: {work}\n")

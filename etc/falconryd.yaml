@@ -184,3 +184,5 @@ daemon:  # service
   shutdown_timeout_s: 15.0
   # log verbosity; default info
   log_level: info
+  # timer: setpoints on a free-running planner.setpoint_rate_hz clock; frame: computed right after the mocap frame that makes one due (≤ that rate; the timer only covers mocap gaps), so a setpoint never waits for the next tick (see docs/operator.md); default timer
+  setpoint_trigger: timer

@@ -447,6 +447,12 @@ class DaemonSettings:
         15.0, "on SIGTERM: land, and exit after at most this long", unit="s", lo=1, hi=300
     )
     log_level: Literal["debug", "info", "warning", "error"] = opt("info", "log verbosity")
+    setpoint_trigger: Literal["timer", "frame"] = opt(
+        "timer",
+        "timer: setpoints on a free-running planner.setpoint_rate_hz clock; frame: computed "
+        "right after the mocap frame that makes one due (≤ that rate; the timer only covers "
+        "mocap gaps), so a setpoint never waits for the next tick (see docs/operator.md)",
+    )
 
 
 @dataclass(frozen=True)

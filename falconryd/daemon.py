@@ -29,6 +29,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import logging
+import math
 import os
 import signal
 import time
@@ -59,6 +60,11 @@ ACTION_TIMEOUT_S = 3.0
 STATUS_PERIOD_S = 1.0
 LAST_COMMAND_TIMEOUT_S = 1.0
 TICK_SPIN_S = 0.0015  # see Ticker: sub-millisecond tick deadlines
+# daemon.setpoint_trigger "frame": a setpoint is due a period after the last one, but a frame up
+# to this fraction of a period early counts (120 Hz mocap must not halve a 50 Hz stream); the
+# timer sends only when nothing went out for FRAME_FALLBACK_PERIODS (a mocap gap).
+FRAME_EARLY_FRACTION = 0.2
+FRAME_FALLBACK_PERIODS = 1.5
 
 
 class _Shutdown(Exception):
@@ -110,6 +116,9 @@ class Daemon:
         self.trace: LatencyTrace | None = latency_trace_from_env()
         self._newest_arrival_ns = 0
         self._traced_arrival_ns = 0
+        self._frame_setpoints = cfg.daemon.setpoint_trigger == "frame"
+        self._next_frame_setpoint_s = -math.inf
+        self._last_setpoint_s = -math.inf
 
     # ------------------------------------------------------------------ set-up
 
@@ -244,6 +253,18 @@ class Daemon:
             self.backend.send_pose(*pose)
             if tr is not None:
                 tr.withdraw("pose")
+        if self._frame_setpoints and self.backend is not None:
+            now = self.clock()
+            if now >= self._next_frame_setpoint_s:
+                period = self.stream.period_s
+                self._next_frame_setpoint_s = max(
+                    self._next_frame_setpoint_s + period, now + (1 - FRAME_EARLY_FRACTION) * period
+                )
+                try:
+                    self._send_setpoint(now, start_ns)
+                except BackendError:
+                    # Leave it to the timer path, whose failure stops the daemon safely.
+                    self._last_setpoint_s = -math.inf
 
     async def _on_tick(self, tick: Tick) -> None:
         if self._stall_s > 0:
@@ -280,12 +301,21 @@ class Daemon:
             await asyncio.wait_for(self._actions.join(), timeout_s)
 
     def _on_setpoint(self, tick: Tick) -> None:
-        sp = self.core.setpoint(tick.fired_s)
+        if (
+            self._frame_setpoints
+            and tick.fired_s - self._last_setpoint_s < FRAME_FALLBACK_PERIODS * self.stream.period_s
+        ):
+            return  # frames are driving the stream
+        self._send_setpoint(tick.fired_s, int(tick.fired_s * 1e9))
+
+    def _send_setpoint(self, now: float, start_ns: int) -> None:
+        self._last_setpoint_s = now
+        sp = self.core.setpoint(now)
         if sp is not None and self.backend is not None:
             tr = self.trace
             if tr is not None and self._newest_arrival_ns != self._traced_arrival_ns:
                 self._traced_arrival_ns = self._newest_arrival_ns
-                tr.offer("setpoint", self._newest_arrival_ns, int(tick.fired_s * 1e9))
+                tr.offer("setpoint", self._newest_arrival_ns, start_ns)
             self.backend.send_setpoint(sp)
             if tr is not None:
                 tr.withdraw("setpoint")

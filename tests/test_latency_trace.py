@@ -82,8 +82,8 @@ def _wait_setpoints(trace: Path, n: int, timeout_s: float, daemon: subprocess.Po
 
 
 @pytest.mark.realtime
-@pytest.mark.parametrize("backend", ["crazyradio", "mavlink"])
-def test_real_run_writes_well_formed_records(backend, tmp_path):
+@pytest.mark.parametrize(("backend", "trigger"), [("crazyradio", "timer"), ("mavlink", "frame")])
+def test_real_run_writes_well_formed_records(backend, trigger, tmp_path):
     sc = load_scenario("palm-landing")
     world_cmd = [
         sys.executable, "-m", "falconryd", "world", "--scenario", sc.name,
@@ -99,7 +99,9 @@ def test_real_run_writes_well_formed_records(backend, tmp_path):
     try:
         ready = _read_ready(world, 30.0)
         cfg = tmp_path / "falconryd.yaml"
-        cfg.write_text(yaml.safe_dump(daemon_config(sc, ready, backend, "smooth", tmp_path)))
+        settings = daemon_config(sc, ready, backend, "smooth", tmp_path)
+        settings["daemon"]["setpoint_trigger"] = trigger
+        cfg.write_text(yaml.safe_dump(settings))
         log = (tmp_path / "daemon.log").open("w")
         t_before = time.monotonic_ns()
         daemon = subprocess.Popen(
@@ -138,8 +140,13 @@ def test_real_run_writes_well_formed_records(backend, tmp_path):
     # each frame is traced with the first setpoint that used it: arrivals strictly increase
     sp = d["setpoint"]
     assert (np.diff(sp[:, 0]) > 0).all()
-    # the setpoint stream runs at planner.setpoint_rate_hz (50 Hz): ~20 ms apart
-    assert 0.015 < np.median(np.diff(sp[:, 1])) / 1e9 < 0.025
+    # the setpoint stream runs at planner.setpoint_rate_hz (50 Hz), whichever the trigger
+    sp_rate = 1e9 * (len(sp) - 1) / (sp[-1, 1] - sp[0, 1])
+    assert 40.0 < sp_rate < 52.0
+    # timer: a setpoint waits for the next 50 Hz tick (0 … 8.3 ms after the 120 Hz frame);
+    # frame: it is computed right after the frame that made it due
+    wait_ms = np.median(sp[:, 2] - sp[:, 0]) / 1e6
+    assert (wait_ms > 2.0) if trigger == "timer" else (wait_ms < 1.0), wait_ms
     # poses go out at the backend's forwarding rate, never above it
     rate = 1e9 * (len(d["pose"]) - 1) / (d["pose"][-1, 1] - d["pose"][0, 1])
     assert 20.0 < rate <= 101.0
