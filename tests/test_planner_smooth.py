@@ -311,3 +311,18 @@ def test_closed_loop_stay_has_no_overshoot():
     u = v0 / norm(v0)
     x = [float(np.dot(r[2] - p0, u)) for r in rows[i:]]
     assert max(x) - x[-1] <= 0.02
+
+
+def test_toward_the_chest_it_keeps_inside_the_separation_rule():
+    from falconryd.safety.monitor import allowed_closing_speed
+
+    # palm straight in front of the chest, drone coming in head-on: every step of the
+    # reference closes on the chest no faster than the monitor's rule allows
+    pl = planner_at(at(1.6, 0))
+    for _, p, v, _, _, _ in run_ref(pl, seconds=8.0):
+        rel = p - CHEST
+        closing = -float(np.dot(v, rel)) / norm(rel)
+        ok = allowed_closing_speed(
+            norm(rel), CFG.safety.keep_out_radius_m, CFG.safety.reaction_time_s
+        )
+        assert closing <= ok + 1e-6

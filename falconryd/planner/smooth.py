@@ -40,6 +40,7 @@ from ruckig import (
 from falconryd.config import Config
 from falconryd.geometry import Vec, horizontal_distance, norm
 from falconryd.planner.domains import Domain, Geometry, Mode, PlanInput, chest_yaw, final_target
+from falconryd.safety.monitor import allowed_closing_speed
 from falconryd.setpoint import Setpoint, SetpointKind
 
 # Floor of the per-axis share of a limit (ruckig limits are per axis; the
@@ -65,6 +66,9 @@ FF_ADAPT_RATE, FF_GAIN_MIN, FF_GAIN_MAX, FF_MOVING_MPS = 4.0, 0.8, 1.8, 0.1
 FINAL_NEAR_M, FINAL_NEAR_TOL = 0.12, 0.4
 # Inside r_v the speed limit is at most this times the far-domain speed.
 WEBER_CAP_FACTOR = 1.0
+# Toward the chest, fly at most this share of the closing speed the safety monitor's
+# separation rule allows, with the keep-out grown by a margin for data age (m).
+SEPARATION_SHARE, SEPARATION_MARGIN_M = 0.85, 0.03
 # Tracking error beyond which the reference is re-anchored at the drone (m).
 RESYNC_M = 0.15
 # More than this many missed steps at once (a stalled loop): jump, do not replay.
@@ -87,6 +91,8 @@ class SmoothPlanner:
         self.descent_speed = p.descent_speed_mps
         self.final_lateral = 0.5 * cfg.safety.corridor_speed_mps
         self.corridor_speed = 0.95 * cfg.safety.corridor_speed_mps
+        self.keep_out = cfg.safety.keep_out_radius_m
+        self.reaction = cfg.safety.reaction_time_s
         self._otg = Ruckig(3, self.step_s)
         self._inp = InputParameter(3)
         self._out = OutputParameter(3)
@@ -226,6 +232,7 @@ class SmoothPlanner:
                 # drone arrived with (§IV-A: slow down near a person, never speed up).
                 limit = min(self.geo.weber_speed(norm(delta)), self._cap)
             limit = max(min(limit, self.geo.v_max), 0.0)
+            limit = min(limit, self._separation_limit(delta))
             inp.control_interface = ControlInterface.Position
             inp.target_position = self._target.tolist()
             inp.target_velocity = [0.0, 0.0, 0.0]
@@ -256,6 +263,21 @@ class SmoothPlanner:
             self.errors += 1
             return
         self.p, self.v, self.a = p, v, a
+
+    def _separation_limit(self, delta: Vec) -> float:
+        """Speed limit along `delta` that keeps the closing speed toward the chest inside the
+        safety monitor's speed-and-separation rule (with a margin)."""
+        if self._chest is None or self.p is None or self._lateral:
+            return math.inf
+        rel = self.p - self._chest
+        dist, n_d = norm(rel), norm(delta)
+        if dist < 1e-6 or n_d < 1e-9:
+            return math.inf
+        share = -float(np.dot(delta, rel)) / (n_d * dist)  # cos of heading toward the chest
+        if share <= 0.05:
+            return math.inf
+        allowed = allowed_closing_speed(dist, self.keep_out + SEPARATION_MARGIN_M, self.reaction)
+        return SEPARATION_SHARE * allowed / share
 
     def _update(self, inp: InputParameter) -> Result:
         """One ruckig step; if time synchronisation fails, retry per axis unsynchronised."""

@@ -71,6 +71,13 @@ _EPS = 1e-6
 _BIG = 1e4
 
 
+def allowed_closing_speed(separation: float, radius: float, reaction_s: float) -> float:
+    """The closing speed toward the chest the separation rule allows a drone that is
+    already flying it: s ≥ R + c·(T + RESPONSE_S) ⇒ c ≤ (s − R)/(T + RESPONSE_S).
+    Planners keep below it, so the gate need not step in during normal flight."""
+    return max(0.0, separation - radius) / (reaction_s + RESPONSE_S)
+
+
 class Action(enum.IntEnum):
     """Failsafe actions, ranked: the larger wins."""
 
