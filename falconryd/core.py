@@ -28,7 +28,7 @@ from falconryd.flightlog.messages import (
     telemetry_msg,
 )
 from falconryd.fsm.flight import FlightError, FlightState
-from falconryd.geometry import Quat, Vec, is_finite
+from falconryd.geometry import Quat, Vec
 from falconryd.mocap.tracker import Tracker
 from falconryd.pilot import Pilot
 from falconryd.radio.base import Telemetry
@@ -65,6 +65,11 @@ class _Decimator:
         # (1 - EARLY_FRACTION) periods, and build no credit after a gap.
         self.next_s = max(self.next_s + self.period, t + (1.0 - EARLY_FRACTION) * self.period)
         return True
+
+
+def _finite(*vectors: Any) -> bool:
+    """geometry.is_finite for flat vectors, without numpy's per-call overhead (mocap rate)."""
+    return all(all(map(math.isfinite, v)) for v in vectors)
 
 
 def resolve_body(ref: int | str, names: Mapping[str, int]) -> int | None:
@@ -146,7 +151,7 @@ class Core:
         sample = frame.body(drone_id) if drone_id is not None else None
         if sample is None or not sample.tracking_valid:
             return None  # never forward a lost body: the firmware has no ext-pose timeout
-        if not is_finite(sample.position, sample.quaternion) or not self._pose.due(t):
+        if not _finite(sample.position, sample.quaternion) or not self._pose.due(t):
             return None
         self.counters["poses"] += 1
         return sample.position, sample.quaternion, t

@@ -33,14 +33,16 @@ def _sample(
     valid: bool,
     yup: bool,
 ) -> RigidBodySample:
-    p = np.array(pos, dtype=float)
-    q = np.array(quat, dtype=float)
     if yup:
-        p = yup_to_zup_position(p)
-        q = yup_to_zup_quat(q)
+        p = yup_to_zup_position(pos)
+        q = yup_to_zup_quat(quat)
+    else:
+        p = np.array(pos, dtype=float)
+        q = np.array(quat, dtype=float)
     # A non-finite pose or a zero quaternion is never a measurement, whatever the flag says.
-    qn = math.sqrt(float(q @ q)) if np.all(np.isfinite(q)) else 0.0
-    ok = valid and bool(np.all(np.isfinite(p))) and qn > 1e-6
+    # (Finiteness checked on the decoded numbers: the axis swap keeps it; math is cheaper here.)
+    qn = math.sqrt(float(q @ q)) if all(map(math.isfinite, quat)) else 0.0
+    ok = valid and all(map(math.isfinite, pos)) and qn > 1e-6
     if ok:
         q = q / qn
     e = float(err) if math.isfinite(err) and err >= 0.0 else 0.0

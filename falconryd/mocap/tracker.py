@@ -128,7 +128,7 @@ class Tracker:
             self._measure(tr, sample, frame.timestamp_s, frame.received_s)
 
     def _measure(self, tr: _Track, s: RigidBodySample, t: float, received_s: float) -> None:
-        z = np.array(s.position, dtype=float)
+        z = np.asarray(s.position, dtype=float)
         r_std = max(self.cfg.measurement_noise_m, s.mean_error_m)
         dt = t - tr.t
         if tr.x is None or dt > MAX_GAP_S or dt < -MAX_GAP_S:
@@ -159,10 +159,10 @@ class Tracker:
         # filterpy's update for H = [1 0 (0)], R = r²: K = P Hᵀ / S, x += K y,
         # P = (I - K H) P (I - K H)ᵀ + K R Kᵀ (Joseph form).
         K = P[:, 0] / S
-        tr.x = x + np.outer(K, y)
+        tr.x = x + K[:, None] * y  # np.outer(K, y), without its overhead
         I_KH = self._eye.copy()
         I_KH[:, 0] -= K
-        tr.P = I_KH @ P @ I_KH.T + r2 * np.outer(K, K)
+        tr.P = I_KH @ P @ I_KH.T + r2 * (K[:, None] * K)
         self._accept(tr, s, t, received_s, dt=dt)
 
     def _accept(

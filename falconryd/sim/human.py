@@ -175,7 +175,8 @@ class Human:
     @property
     def hand_distance(self) -> float:
         """d: chest–palm distance (m)."""
-        return float(np.linalg.norm(self._palm - self._chest))
+        v = self._palm - self._chest
+        return math.sqrt(float(v @ v))  # = np.linalg.norm(v), without its overhead
 
     def palm_offset_local(self, g: float) -> tuple[float, float, float]:
         """Palm relative to the chest in the chest frame (forward, left, up) for gesture g∈[0,1]."""

@@ -172,19 +172,23 @@ class MotiveServer:
             q = np.asarray(smp.quaternion, dtype=float)
             if yup:
                 p, q = zup_to_yup_position(p), zup_to_yup_quat(q)
-            valid = bool(smp.tracking_valid) and bool(np.all(np.isfinite(p)))
-            if not valid:  # Motive sends zeros for a body it lost
-                p, q = np.zeros(3), np.array([0.0, 0.0, 0.0, 1.0])
+            px, py, pz = p.tolist()
+            valid = bool(smp.tracking_valid) and all(map(math.isfinite, (px, py, pz)))
+            if valid:
+                qx, qy, qz, qw = q.tolist()
+            else:  # Motive sends zeros for a body it lost
+                px = py = pz = qx = qy = qz = 0.0
+                qw = 1.0
             bodies.append(
                 natnet.RigidBody(
                     int(smp.body_id),
-                    float(p[0]),
-                    float(p[1]),
-                    float(p[2]),
-                    float(q[0]),
-                    float(q[1]),
-                    float(q[2]),
-                    float(q[3]),
+                    px,
+                    py,
+                    pz,
+                    qx,
+                    qy,
+                    qz,
+                    qw,
                     float(smp.mean_error_m),
                     0x01 if valid else 0x00,
                 )

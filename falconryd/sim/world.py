@@ -32,7 +32,7 @@ def _perturb(q: np.ndarray, rx: float, ry: float, rz: float) -> np.ndarray:
     """q rotated by the small world-frame rotation vector (rx, ry, rz) rad; scalar (hot path)."""
     ax, ay, az = 0.5 * rx, 0.5 * ry, 0.5 * rz
     aw = math.sqrt(max(0.0, 1.0 - ax * ax - ay * ay - az * az))
-    bx, by, bz, bw = (float(c) for c in q)
+    bx, by, bz, bw = q.tolist() if isinstance(q, np.ndarray) else (float(c) for c in q)
     return np.array(
         [
             aw * bx + ax * bw + ay * bz - az * by,
