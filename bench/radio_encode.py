@@ -4,8 +4,10 @@
 
 Each backend's sans-IO protocol object encodes; "send" adds one
 `socket.sendto` of the result on a real UDP socket to 127.0.0.1 (what the
-backend's transport does per datagram). Add a backend by adding a function
-to BENCHES that returns {name: µs}.
+backend's transport does per datagram). Reported per row: the best and the
+median batch (of 15) in µs per call; the best is the figure to compare (the
+median shows what other processes on the machine cost). Add a backend by
+adding a function to BENCHES that returns {name: (best µs, median µs)}.
 """
 
 from __future__ import annotations
@@ -21,17 +23,21 @@ import numpy as np
 from falconryd.geometry import quat_from_yaw
 from falconryd.setpoint import Setpoint, SetpointKind
 
+RUNS = 15
 
-def per_call_us(fn: Callable[[int], object], n: int) -> float:
-    """Median over 5 runs of the mean µs per call of fn(k); k keeps counting across runs
-    (it is the protocol's clock: it must not go backwards)."""
+
+def per_call_us(fn: Callable[[int], object], n: int) -> tuple[float, float]:
+    """(best, median) over RUNS batches of n // RUNS calls of the mean µs per call of fn(k);
+    k keeps counting across batches (it is the protocol's clock: it must not go backwards).
+    The best batch is the cost without interference from other processes on the machine."""
+    batch = max(1, n // RUNS)
     runs = []
-    for r in range(5):
+    for r in range(RUNS):
         t0 = time.perf_counter()
-        for k in range(r * n, (r + 1) * n):
+        for k in range(r * batch, (r + 1) * batch):
             fn(k)
-        runs.append((time.perf_counter() - t0) / n * 1e6)
-    return float(np.median(runs))
+        runs.append((time.perf_counter() - t0) / batch * 1e6)
+    return float(min(runs)), float(np.median(runs))
 
 
 def udp_pair() -> tuple[socket.socket, socket.socket]:
@@ -51,7 +57,7 @@ def _send_all(tx: socket.socket, datagrams: list[bytes]) -> None:
             tx.send(d)
 
 
-def bench_mavlink(n: int) -> dict[str, float]:
+def bench_mavlink(n: int) -> dict[str, tuple[float, float]]:
     """MavlinkProtocol: SET_POSITION_TARGET_LOCAL_NED and ODOMETRY / VISION_POSITION_ESTIMATE."""
     from falconryd.radio.mavlink_protocol import MavlinkProtocol
 
@@ -62,7 +68,7 @@ def bench_mavlink(n: int) -> dict[str, float]:
         yaw_rad=0.3,
     )
     p, q = np.array([0.5, 0.2, 1.1]), quat_from_yaw(0.3)
-    out: dict[str, float] = {}
+    out: dict[str, tuple[float, float]] = {}
     tx, rx = udp_pair()
     try:
         for signed in (False, True):
@@ -92,7 +98,7 @@ def bench_mavlink(n: int) -> dict[str, float]:
     return out
 
 
-def bench_crtp(n: int) -> dict[str, float]:
+def bench_crtp(n: int) -> dict[str, tuple[float, float]]:
     """CrtpProtocol: generic-commander setpoints and extpose; "cflib send" is the backend's
     real path: a cflib CRTPPacket handed to cflib's own UdpDriver.send_packet."""
     from cflib.crtp.crtpstack import CRTPPacket
@@ -103,7 +109,7 @@ def bench_crtp(n: int) -> dict[str, float]:
     pos = Setpoint(SetpointKind.POSITION, position=np.array([0.5, 0.2, 1.1]), yaw_rad=0.3)
     vel = Setpoint(SetpointKind.VELOCITY, velocity=np.array([0.2, 0.0, 0.1]), yaw_rad=0.3)
     p, q = np.array([0.5, 0.2, 1.1]), quat_from_yaw(0.3)
-    out: dict[str, float] = {}
+    out: dict[str, tuple[float, float]] = {}
     tx, rx = udp_pair()
     driver = UdpDriver()
     driver.socket = tx  # what connect() would set; no receive thread needed to send
@@ -139,16 +145,17 @@ def bench_crtp(n: int) -> dict[str, float]:
     return out
 
 
-BENCHES: list[Callable[[int], dict[str, float]]] = [bench_mavlink, bench_crtp]
+BENCHES: list[Callable[[int], dict[str, tuple[float, float]]]] = [bench_mavlink, bench_crtp]
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--n", type=int, default=20000, help="calls per measurement")
     args = ap.parse_args()
+    print(f"{'':52s} {'best µs':>8} {'median µs':>10}")
     for bench in BENCHES:
-        for name, us in bench(args.n).items():
-            print(f"{name:48s} {us:8.2f} µs")
+        for name, (best, med) in bench(args.n).items():
+            print(f"{name:52s} {best:8.2f} {med:10.2f}")
 
 
 if __name__ == "__main__":
