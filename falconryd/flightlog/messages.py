@@ -18,7 +18,8 @@ from falconryd.scene import BodyState, MocapFrame, Scene
 
 
 def _v(x: Any) -> list[float] | None:
-    return None if x is None else [float(c) for c in np.asarray(x, dtype=float).ravel()]
+    # tolist() of a float64 array gives the same Python floats as float() of each element
+    return None if x is None else np.asarray(x, dtype=float).ravel().tolist()
 
 
 def _body(b: BodyState | None) -> tuple[list | None, list | None, list | None, float | None]:

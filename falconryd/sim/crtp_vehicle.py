@@ -108,7 +108,7 @@ LOG_VARS: tuple[tuple[str, str], ...] = (
 def _require_finite(floats: bytes) -> None:
     """ValueError if any little-endian float32 in `floats` is NaN or infinite (a bad packet)."""
     n = len(floats) // 4
-    if n and not all(math.isfinite(v) for v in struct.unpack_from(f"<{n}f", floats)):
+    if n and not all(map(math.isfinite, struct.unpack_from(f"<{n}f", floats))):
         raise ValueError("non-finite value")
 
 
