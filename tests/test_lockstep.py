@@ -43,9 +43,11 @@ def test_lockstep_is_faster_than_real_time(tmp_path: Path) -> None:
     t0 = time.process_time()
     r = run_scenario("palm-landing", seed=1, log_path=tmp_path / "f.mcap")
     cpu = time.process_time() - t0
-    # A loose floor, measured in CPU time so a busy machine does not flake it;
-    # the real figure is in bench/lockstep_speed.py.
-    assert r.sim_time_s / cpu > 2.0
+    # Regression guard on the simulation's speed, in CPU time so a busy machine does not
+    # flake it, and well under what it reaches (about 13x with the log on this 2-core box,
+    # 7.5x before the perf work): falling under 5x means a hot path got slow again.
+    # The real figures, per component, are in bench/lockstep_speed.py.
+    assert r.sim_time_s / cpu > 5.0, f"{r.sim_time_s / cpu:.1f}x real time"
 
 
 def test_metrics_from_memory_equal_reading_the_log_back(tmp_path: Path) -> None:
