@@ -128,8 +128,6 @@ safety:  # safety monitor (the last gate)
   drone_stale_land_s: 0.5
   # chest or palm older than this: STAY [s]; default 0.2
   user_stale_s: 0.2
-  # no telemetry for this long: the radio link counts as lost [s]; default 1.0
-  link_timeout_s: 1.0
 flight:  # takeoff and landing
   # high-level takeoff height [m]; default 1.0; paper authors' code: 1.0 m
   takeoff_height_m: 1.0

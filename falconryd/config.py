@@ -364,9 +364,6 @@ class SafetySettings:
         hi=10,
     )
     user_stale_s: float = opt(0.2, "chest or palm older than this: STAY", unit="s", lo=0.01, hi=5)
-    link_timeout_s: float = opt(
-        1.0, "no telemetry for this long: the radio link counts as lost", unit="s", lo=0.1, hi=10
-    )
 
 
 @dataclass(frozen=True)

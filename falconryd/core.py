@@ -226,7 +226,7 @@ class Core:
         scene = self.tracker.scene(now)
         pilot = self.pilot.status()
         tel = self.telemetry
-        link_timeout = self.cfg.safety.link_timeout_s
+        link_timeout = self.cfg.radio.link_timeout_s
         link: dict[str, Any] = {"connected": False, "healthy": False}
         if tel is not None:
             age = tel.age(now)

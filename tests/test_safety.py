@@ -312,7 +312,7 @@ def test_the_most_severe_fault_wins(drone_age, nan, chest_age, link_age):
         expected.append(Action.LAND)
     elif drone_age > S.drone_stale_brake_s:
         expected.append(Action.BRAKE)
-    if nan or link_age > S.link_timeout_s:
+    if nan or link_age > CFG.radio.link_timeout_s:
         expected.append(Action.HOLD)
     if chest_age > S.user_stale_s:
         expected.append(Action.STAY)

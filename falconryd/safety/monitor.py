@@ -13,7 +13,7 @@ Two jobs, both pure:
                                                                     the on-board
                                                                     estimate)
   not_finite            NaN/inf in the drone's pose                 HOLD
-  link_lost             no telemetry for `link_timeout_s`           HOLD (the backend
+  link_lost             no telemetry for radio.link_timeout_s       HOLD (the backend
                                                                     reconnects; the
                                                                     firmware watchdog
                                                                     acts on board)
@@ -117,6 +117,8 @@ class SafetyMonitor:
         self.keep_out = s.keep_out_radius_m
         self.horizon = max(s.reaction_time_s, 0.05)
         self.pos_gain = max(cfg.radio.crazyflie.pos_kp_xy, 1e-3)
+        # One link timeout for the whole daemon: the backend's (radio.link_timeout_s).
+        self.link_timeout_s = cfg.radio.link_timeout_s
         self.r_s = cfg.planner.r_s_m
         self.fmin = np.array(s.fence.min_m, dtype=float)
         self.fmax = np.array(s.fence.max_m, dtype=float)
@@ -146,7 +148,7 @@ class SafetyMonitor:
                 faults.append(Fault("drone_stale", Action.BRAKE, "drone pose stale", age))
         if telemetry is not None:
             link_age = telemetry.age(now)
-            if link_age > s.link_timeout_s:
+            if link_age > self.link_timeout_s:
                 faults.append(Fault("link_lost", Action.HOLD, "radio link silent", link_age))
         for role in ("chest", "palm"):
             b = getattr(scene, role)

@@ -3,8 +3,8 @@ name: radio-loss
 description: >
   At 10.5 s the radio link is silent for 0.8 s: the firmware levels out after
   500 ms of no setpoints (holding its height); the PC must see the link as lost
-  (radio.link_timeout_s, 0.5 s) and, once it is back, land rather than resume
-  the approach. A silence over 1 s would cut the motors: the emergency-stop
+  (radio.link_timeout_s, 0.5 s) and hold (FAILSAFE); once the link has been
+  back for 1 s it returns to STAY and follows the arm again. A silence over 1 s would cut the motors: the emergency-stop
   watchdog the backend feeds from the first high-level phase on (and over 2 s
   the setpoint watchdog would lock the drone).
 duration_s: 40
