@@ -35,3 +35,30 @@ def test_scenario_on_mavlink(name: str, tmp_path: Path) -> None:
 def test_paper_planner_also_lands_safely(seed: int, tmp_path: Path) -> None:
     r = run_scenario("palm-landing", seed=seed, planner="paper", log_path=tmp_path / "f.mcap")
     assert r.metrics["landed"] and not r.metrics["violations"]
+
+
+def test_each_expectation_can_fail() -> None:
+    """The checks are real: a run that breaks each expectation fails it."""
+    from falconryd.sim.lockstep import LockstepResult, Observed, evaluate
+    from falconryd.sim.scenarios import load_scenario
+    from falconryd.sim.world import World
+
+    sc = load_scenario("palm-landing")
+    sc.expect = {
+        "landed": True, "max_landing_error_m": 0.05, "no_violations": True,
+        "never_from_behind": True, "no_approach_while_bent": True, "max_gesture_changes": 3,
+        "stays_in_fence": True, "failsafe_taken": True, "final_states": ["landed_on_palm"],
+        "lands_in_place": True, "max_rmse_m": 0.1, "max_lag_s": 0.2,
+    }  # fmt: skip
+    bad = Observed(
+        states=["idle", "takeoff", "approach"], gesture_changes=9, approach_while_bent_s=2.0,
+        behind_s=1.5, left_fence=True,
+    )  # fmt: skip
+    metrics = {
+        "landed": False, "landing_error_m": 0.2, "violations": [{"kind": "keep_out"}],
+        "rmse_m": 0.3, "lag_s": 1.0,
+    }  # fmt: skip
+    r = LockstepResult("palm-landing", 0, "smooth", "crazyradio", metrics, "approach", 10.0, None)
+    r.observed = bad
+    checks = evaluate(sc, r, World(sc, 0))
+    assert checks and not any(checks.values()), checks

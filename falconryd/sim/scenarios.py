@@ -331,9 +331,9 @@ TOP_KEYS = (
 )  # fmt: skip
 EXPECT_KEYS = (
     "landed", "max_landing_error_m", "no_violations", "min_chest_distance_m", "max_time_to_land_s",
-    "final_states", "max_rmse_m", "lag_s", "stays_in_fence", "never_from_behind",
+    "final_states", "max_rmse_m", "max_lag_s", "stays_in_fence", "never_from_behind",
     "no_approach_while_bent", "lands_in_place", "lands_after_sigterm", "max_gesture_changes",
-    "no_lock", "notes",
+    "no_lock", "failsafe_taken", "notes",
 )  # fmt: skip
 
 

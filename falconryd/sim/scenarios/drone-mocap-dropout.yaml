@@ -22,6 +22,7 @@ human:
 faults:
   - {kind: mocap_dropout, body: drone, t: {range: [10.0, 11.5]}, duration_s: 1.5}
 expect:
+  failsafe_taken: true
   landed: false
   lands_in_place: true
   no_violations: true

@@ -22,6 +22,7 @@ human:
     - {t: 18.0, action: walk, path: [[-0.4, 0.6], [-0.4, -0.2], [0.2, -0.6]],
        speed_mps: {range: [0.4, 1.0]}}
 expect:
+  stays_in_fence: true
   landed: true
   max_landing_error_m: 0.05
   no_violations: true

@@ -22,6 +22,8 @@ human:
 mocap:
   noise_m: {range: [0.0003, 0.001]}
 expect:
+  never_from_behind: true
+  stays_in_fence: true
   landed: true
   max_landing_error_m: 0.05
   no_violations: true

@@ -24,6 +24,7 @@ human:
 faults:
   - {kind: radio_silence, t: 10.5, duration_s: 0.8}
 expect:
+  failsafe_taken: true
   no_violations: true
   no_lock: true
   final_states: [landed, idle, landed_on_palm]
