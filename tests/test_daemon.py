@@ -21,6 +21,7 @@ from pathlib import Path
 import pytest
 
 from falconryd.control import request
+from falconryd.sim.runner import free_udp_port as free_pair
 
 ROOT = Path(__file__).resolve().parents[1]
 WORLD_SCRIPT = """
@@ -36,18 +37,7 @@ SHUTDOWN_TIMEOUT_S = 8.0
 
 def free_udp_port() -> int:
     """A UDP port (and the one above it, NatNet's data port) that are free right now."""
-    for _ in range(50):
-        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-            s.bind(("127.0.0.1", 0))
-            port = s.getsockname()[1]
-        if port < 65535:
-            try:
-                with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s2:
-                    s2.bind(("127.0.0.1", port + 1))
-                return port
-            except OSError:
-                continue
-    raise RuntimeError("no free UDP port pair")
+    return free_pair(pair=True)
 
 
 @pytest.fixture(scope="module")

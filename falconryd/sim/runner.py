@@ -124,23 +124,22 @@ def run_lockstep_cli(args: argparse.Namespace, sc: Scenario) -> int:
 # ------------------------------------------------------------------ real time
 
 
-def _free_port(pair: bool = False) -> int:
-    """A free UDP port on loopback (and the next one too, when `pair`)."""
+def free_udp_port(pair: bool = False) -> int:
+    """A free UDP port on loopback (with the next one free too, when `pair`)."""
     for _ in range(200):
         with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
             s.bind(("127.0.0.1", 0))
             port = s.getsockname()[1]
-        if not pair or port >= 65535:
-            if not pair:
-                return port
-            continue
-        try:
-            with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s2:
-                s2.bind(("127.0.0.1", port + 1))
+        if not pair:
             return port
-        except OSError:
-            continue
-    raise FalconrydError("no free UDP port pair on 127.0.0.1")
+        if port < 65535:
+            try:
+                with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s2:
+                    s2.bind(("127.0.0.1", port + 1))
+                return port
+            except OSError:
+                continue
+    raise FalconrydError("no free UDP port (pair) on 127.0.0.1")
 
 
 def _read_ready(proc: subprocess.Popen[str], timeout_s: float) -> dict[str, Any]:
@@ -224,13 +223,13 @@ def run_realtime_cli(args: argparse.Namespace, sc: Scenario) -> int:
     live = not (args.quiet or args.json)
     resolved = sc.resolve(args.seed)
     work = Path(tempfile.mkdtemp(prefix="falconryd-sim-"))
-    natnet_port = _free_port(pair=True)
+    natnet_port = free_udp_port(pair=True)
     world_cmd = [
         sys.executable, "-m", "falconryd", "world",
         "--seed", str(args.seed),
         "--natnet-port", str(natnet_port),
-        "--crtp-port", str(_free_port()),
-        "--mavlink-port", str(_free_port()),
+        "--crtp-port", str(free_udp_port()),
+        "--mavlink-port", str(free_udp_port()),
         "--truth-log", str(out / "truth.mcap"),
     ]  # fmt: skip
     world_cmd += (
