@@ -64,7 +64,12 @@ def fly(
     `falconryd sim` drives them (start at the scenario's time, watch status); (trace, landed)."""
     from falconryd.control import request
     from falconryd.errors import FalconrydError
-    from falconryd.sim.runner import _body, _free_port, _read_ready, _status, _stop, daemon_config
+    from falconryd.sim.runner import _body, _read_ready, _status, _stop, daemon_config
+
+    try:
+        from falconryd.sim.runner import free_udp_port
+    except ImportError:  # its name before falconryd.sim.runner made it public
+        from falconryd.sim.runner import _free_port as free_udp_port
     from falconryd.sim.scenarios import load_scenario
 
     sc = load_scenario("palm-landing").resolve(seed)
@@ -76,8 +81,8 @@ def fly(
     world = subprocess.Popen(
         [
             sys.executable, "-m", "falconryd", "world", "--scenario", "palm-landing",
-            "--seed", str(seed), "--natnet-port", str(_free_port(pair=True)),
-            "--crtp-port", str(_free_port()), "--mavlink-port", str(_free_port()),
+            "--seed", str(seed), "--natnet-port", str(free_udp_port(pair=True)),
+            "--crtp-port", str(free_udp_port()), "--mavlink-port", str(free_udp_port()),
         ],
         stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True,
     )  # fmt: skip

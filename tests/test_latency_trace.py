@@ -18,8 +18,13 @@ import yaml
 from falconryd.control import request
 from falconryd.errors import FalconrydError
 from falconryd.latency_trace import ENV, HEADER, LatencyTrace, from_env, load
-from falconryd.sim.runner import _free_port, _read_ready, daemon_config
+from falconryd.sim.runner import _read_ready, daemon_config
 from falconryd.sim.scenarios import load_scenario
+
+try:
+    from falconryd.sim.runner import free_udp_port
+except ImportError:  # its name before falconryd.sim.runner made it public
+    from falconryd.sim.runner import _free_port as free_udp_port
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -87,8 +92,8 @@ def test_real_run_writes_well_formed_records(backend, trigger, tmp_path):
     sc = load_scenario("palm-landing")
     world_cmd = [
         sys.executable, "-m", "falconryd", "world", "--scenario", sc.name,
-        "--natnet-port", str(_free_port(pair=True)),
-        "--crtp-port", str(_free_port()), "--mavlink-port", str(_free_port()),
+        "--natnet-port", str(free_udp_port(pair=True)),
+        "--crtp-port", str(free_udp_port()), "--mavlink-port", str(free_udp_port()),
         "--duration", "120",
     ]  # fmt: skip
     world = subprocess.Popen(
