@@ -64,12 +64,14 @@ def fly(
     `falconryd sim` drives them (start at the scenario's time, watch status); (trace, landed)."""
     from falconryd.control import request
     from falconryd.errors import FalconrydError
-    from falconryd.sim.runner import _body, _read_ready, _status, _stop, daemon_config
-
-    try:
-        from falconryd.sim.runner import free_udp_port
-    except ImportError:  # its name before falconryd.sim.runner made it public
-        from falconryd.sim.runner import _free_port as free_udp_port
+    from falconryd.sim.runner import (
+        daemon_config,
+        daemon_status,
+        free_udp_port,
+        read_ready,
+        status_body,
+        stop_process,
+    )
     from falconryd.sim.scenarios import load_scenario
 
     sc = load_scenario("palm-landing").resolve(seed)
@@ -89,7 +91,7 @@ def fly(
     daemon = None
     landed = False
     try:
-        ready = _read_ready(world, 30.0)
+        ready = read_ready(world, 30.0)
         cfg = daemon_config(sc, ready, backend, "smooth", run)
         cfg["daemon"]["setpoint_trigger"] = trigger
         (run / "falconryd.yaml").write_text(yaml.safe_dump(cfg))
@@ -108,7 +110,7 @@ def fly(
             if not started and t >= sc.operator.start_s:
                 with contextlib.suppress(FalconrydError):
                     started = bool(request(sock, "start", timeout_s=5.0).get("ok"))
-            if _body(_status(sock)).get("state") == "landed_on_palm":
+            if status_body(daemon_status(sock)).get("state") == "landed_on_palm":
                 landed_since = t if landed_since is None else landed_since
                 if t - landed_since >= 2.0:
                     landed = True
@@ -116,8 +118,8 @@ def fly(
             time.sleep(0.1)
     finally:
         if daemon is not None:
-            _stop(daemon, 30.0)
-        _stop(world, 10.0)
+            stop_process(daemon, 30.0)
+        stop_process(world, 10.0)
     if not trace.exists():
         raise SystemExit(f"no latency trace from the daemon; see {run / 'daemon.log'}")
     return load(trace), landed

@@ -12,6 +12,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import json
+import os
 import select
 import signal
 import socket
@@ -142,7 +143,7 @@ def free_udp_port(pair: bool = False) -> int:
     raise FalconrydError("no free UDP port (pair) on 127.0.0.1")
 
 
-def _read_ready(proc: subprocess.Popen[str], timeout_s: float) -> dict[str, Any]:
+def read_ready(proc: subprocess.Popen[str], timeout_s: float) -> dict[str, Any]:
     """The world's one-line JSON ready report (FalconrydError if it dies or stays silent)."""
     assert proc.stdout is not None
     deadline = time.monotonic() + timeout_s
@@ -189,7 +190,7 @@ def daemon_config(
     }
 
 
-def _status(sock: Path) -> dict[str, Any] | None:
+def daemon_status(sock: Path) -> dict[str, Any] | None:
     from falconryd.control import request
 
     try:
@@ -198,14 +199,14 @@ def _status(sock: Path) -> dict[str, Any] | None:
         return None
 
 
-def _body(resp: dict[str, Any] | None) -> dict[str, Any]:
+def status_body(resp: dict[str, Any] | None) -> dict[str, Any]:
     if not resp:
         return {}
     inner = resp.get("result", resp)
     return inner if isinstance(inner, dict) else {}
 
 
-def _stop(proc: subprocess.Popen[Any], timeout_s: float) -> int | None:
+def stop_process(proc: subprocess.Popen[Any], timeout_s: float) -> int | None:
     if proc.poll() is None:
         proc.send_signal(signal.SIGTERM)
     try:
@@ -214,6 +215,14 @@ def _stop(proc: subprocess.Popen[Any], timeout_s: float) -> int | None:
         proc.kill()
         proc.wait(5)
         return None
+
+
+def _world_priority() -> None:
+    """Run the world ahead of the daemon where the OS lets us (root): in the lab, Motive and
+    the drone are other machines that a busy lab PC cannot slow down; here they share its cores.
+    """
+    with contextlib.suppress(OSError):
+        os.nice(-5)
 
 
 def run_realtime_cli(args: argparse.Namespace, sc: Scenario) -> int:
@@ -237,11 +246,13 @@ def run_realtime_cli(args: argparse.Namespace, sc: Scenario) -> int:
     )
     world_log = (out / "world.log").open("w")
     daemon_log = (out / "daemon.log").open("w")
-    world = subprocess.Popen(world_cmd, stdout=subprocess.PIPE, stderr=world_log, text=True)
+    world = subprocess.Popen(
+        world_cmd, stdout=subprocess.PIPE, stderr=world_log, text=True, preexec_fn=_world_priority
+    )
     daemon: subprocess.Popen[Any] | None = None
     daemon_rc: int | None = None
     try:
-        ready = _read_ready(world, READY_TIMEOUT_S)
+        ready = read_ready(world, READY_TIMEOUT_S)
         t0 = float(ready["t0_monotonic"])
         cfg_path = work / "falconryd.yaml"
         cfg_path.write_text(
@@ -251,7 +262,7 @@ def run_realtime_cli(args: argparse.Namespace, sc: Scenario) -> int:
         daemon_cmd = [sys.executable, "-m", "falconryd", "run", "--config", str(cfg_path)]
         daemon = subprocess.Popen(daemon_cmd, stdout=daemon_log, stderr=subprocess.STDOUT)
         deadline = time.monotonic() + READY_TIMEOUT_S
-        while _status(sock) is None:
+        while daemon_status(sock) is None:
             if daemon.poll() is not None:
                 raise FalconrydError(f"the daemon exited early (code {daemon.returncode})")
             if time.monotonic() > deadline:
@@ -275,7 +286,7 @@ def run_realtime_cli(args: argparse.Namespace, sc: Scenario) -> int:
             if sigterm_t is not None and not sent_sigterm and t >= sigterm_t:
                 daemon.send_signal(signal.SIGTERM)
                 sent_sigterm = True
-            st = _body(_status(sock))
+            st = status_body(daemon_status(sock))
             if live and t - last_print >= 0.5 and st:
                 print(_progress_line(t, st), file=sys.stderr, flush=True)
                 last_print = t
@@ -284,11 +295,11 @@ def run_realtime_cli(args: argparse.Namespace, sc: Scenario) -> int:
                 if t - landed_since >= LANDED_HOLD_S:
                     break
             time.sleep(0.1)
-        daemon_rc = _stop(daemon, 30.0)
+        daemon_rc = stop_process(daemon, 30.0)
     finally:
         if daemon is not None and daemon.poll() is None:
-            daemon_rc = _stop(daemon, 30.0)
-        _stop(world, 10.0)
+            daemon_rc = stop_process(daemon, 30.0)
+        stop_process(world, 10.0)
         world_log.close()
         daemon_log.close()
     logs = sorted((work / "flights").glob("*.mcap"))
