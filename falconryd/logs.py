@@ -71,3 +71,5 @@ def setup_logging(level: str = "info", *, journal: bool | None = None) -> None:
     handler._falconryd = True  # type: ignore[attr-defined]
     root.addHandler(handler)
     root.setLevel(getattr(logging, level.upper(), logging.INFO))
+    # cflib logs every supervisor poll (5 Hz) at INFO: keep the journal readable unless debugging.
+    logging.getLogger("cflib").setLevel(logging.DEBUG if level == "debug" else logging.WARNING)
