@@ -121,6 +121,60 @@ def table(summary: dict[str, dict[str, dict[str, Any]]]) -> str:
     return "\n".join(lines)
 
 
+def _ratio(a: Any, b: Any) -> float | None:
+    if isinstance(a, (int, float)) and isinstance(b, (int, float)) and b > 0:
+        return a / b
+    return None
+
+
+def goals(summary: dict[str, dict[str, dict[str, Any]]]) -> str:
+    """Issue 7 §5's goals for the smooth planner, each against its worst scenario."""
+    per = [v for v in summary.values() if "smooth" in v]
+    if not per:
+        return ""
+
+    def worst(key: str, how: str = "max") -> Any:
+        vals = [v["smooth"].get(key) for v in per]
+        vals = [x for x in vals if isinstance(x, (int, float))]
+        if not vals:
+            return None
+        return max(vals) if how == "max" else min(vals)
+
+    def worst_ratio(key: str) -> Any:
+        vals = [_ratio(v["smooth"].get(key), v.get("paper", {}).get(key)) for v in per]
+        vals = [x for x in vals if x is not None]
+        return max(vals) if vals else None
+
+    rows = [
+        ("lag", "≤ 0.2 s", worst("lag_s"), lambda x: x <= 0.2, "s"),
+        ("RMSE to reference", "≤ 0.05 m", worst("rmse_m"), lambda x: x <= 0.05, "m"),
+        ("speed ripple / paper's", "≤ 10 %", worst_ratio("ripple_mps"), lambda x: x <= 0.10, "%"),
+        ("10 Hz ripple / paper's", "(≤ 10 %)", worst_ratio("ripple_10hz_mps"),
+         lambda x: x <= 0.10, "%"),
+        ("STAY overshoot (worst seed)", "≤ 0.02 m", worst("stay_overshoot_m"),
+         lambda x: x <= 0.02, "m"),
+        ("landing error (worst seed)", "≤ 0.03 m", worst("landing_error_m"),
+         lambda x: x <= 0.03, "m"),
+        ("landing success", "100 %", worst("success_rate", "min"), lambda x: x >= 1.0, "%"),
+        ("violations", "0", worst("violations"), lambda x: x == 0, ""),
+    ]  # fmt: skip
+    out = ["## Goals (issue 7 §5), smooth planner, worst scenario", "",
+           "| goal | target | measured | met |", "|---|---|---|---|"]  # fmt: skip
+    for name, target, value, ok, unit in rows:
+        if value is None:
+            shown, met = "—", "—"
+        else:
+            if unit == "%":
+                shown = f"{100 * value:.0f} %"
+            elif unit:
+                shown = f"{value:.3f} {unit}"
+            else:
+                shown = str(value)
+            met = "yes" if ok(value) else "**no**"
+        out.append(f"| {name} | {target} | {shown} | {met} |")
+    return "\n".join(out) + "\n"
+
+
 def run_compare(
     scenarios: list[str],
     seeds: int,
@@ -161,8 +215,9 @@ def run_compare_cli(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps({"summary": summary, "runs": rows}, default=str))
     else:
+        print(goals(summary))
         print(table(summary))
     if args.write:
         head = RESULTS_HEAD.format(seeds=args.seeds, date=time.strftime("%Y-%m-%d"), wall=wall)
-        Path(args.write).write_text(head + table(summary))
+        Path(args.write).write_text(head + goals(summary) + "\n" + table(summary))
     return 0
