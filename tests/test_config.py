@@ -109,3 +109,11 @@ def test_check_config_missing_file_cli(tmp_path: Path) -> None:
         text=True,
     )
     assert r.returncode == 1 and "file not found" in r.stderr
+
+
+def test_configuration_reference_is_current() -> None:
+    """docs/configuration.md is generated from the same metadata; regenerate it when keys change:
+    `falconryd config reference > docs/configuration.md`."""
+    from falconryd.config import render_markdown
+
+    assert (ROOT / "docs" / "configuration.md").read_text() == render_markdown()
