@@ -128,7 +128,7 @@ class Daemon:
         stamp = datetime.now(UTC).strftime("%Y%m%dT%H%M%SZ")
         path = Path(self.cfg.daemon.flightlog_dir) / f"flight-{stamp}-{os.getpid()}.mcap"
         try:
-            rec = Recorder(path)
+            rec = Recorder(path, background=True)  # chunk flushes off the loop
             rec.write(
                 "/run",
                 0.0,

@@ -22,8 +22,9 @@ from falconryd.flightlog.recorder import CHANNEL_SCHEMAS, Recorder, RecorderErro
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def _sample_log(path: Path) -> Path:
-    with Recorder(path, metadata={"scenario": "palm-landing", "seed": 7}) as rec:
+def _sample_log(path: Path, background: bool = False) -> Path:
+    meta = {"scenario": "palm-landing", "seed": 7}
+    with Recorder(path, metadata=meta, background=background) as rec:
         rec.write("/run", 0.0, {"scenario": "palm-landing", "seed": 7, "planner": "smooth"})
         for i in range(300):
             t = i / 100
@@ -119,8 +120,9 @@ def test_nan_becomes_null_and_numpy_is_accepted(tmp_path: Path) -> None:
     assert np.isnan(v[0, 1]) and v[1] == pytest.approx([1, 2, 3])
 
 
-def test_bad_writes_are_refused_with_the_channel_named(tmp_path: Path) -> None:
-    rec = Recorder(tmp_path / "bad.mcap")
+@pytest.mark.parametrize("background", [False, True], ids=["sync", "background"])
+def test_bad_writes_are_refused_with_the_channel_named(tmp_path: Path, background: bool) -> None:
+    rec = Recorder(tmp_path / "bad.mcap", background=background)
     with pytest.raises(RecorderError, match=r"/scene.*time"):
         rec.write("/scene", -1.0, {})
     with pytest.raises(RecorderError, match=r"/scene.*time"):
@@ -197,10 +199,11 @@ def test_log_of_a_killed_writer_reads_back(tmp_path: Path) -> None:
     assert scene.vec("drone")[:, 0] == pytest.approx(scene.t)
 
 
-def test_write_is_cheap(tmp_path: Path) -> None:
+@pytest.mark.parametrize("background", [False, True], ids=["sync", "background"])
+def test_write_is_cheap(tmp_path: Path, background: bool) -> None:
     import time
 
-    with Recorder(tmp_path / "speed.mcap") as rec:
+    with Recorder(tmp_path / "speed.mcap", background=background) as rec:
         msg = {
             "body": "drone",
             "x": 1.0,
@@ -319,3 +322,189 @@ def test_messages_of_the_core_types_round_trip_through_a_log(tmp_path: Path) -> 
     sp = log.channel("/setpoint").messages[0]
     assert sp["kind"] == "position" and sp["yaw"] == 0.5
     assert log.channel("/planner/reference").vec("v")[0] == pytest.approx([1, 1, 1])
+
+
+# --------------------------------------------------------------------------- background mode
+
+
+def test_background_log_is_the_same_file_as_the_synchronous_one(tmp_path: Path) -> None:
+    """The writer thread applies the same operations in the same order: identical bytes."""
+    sync = _sample_log(tmp_path / "sync.mcap")
+    bg = _sample_log(tmp_path / "bg.mcap", background=True)
+    assert bg.read_bytes() == sync.read_bytes()
+    log = load_log(bg)
+    assert not log.truncated and len(log.channel("/scene")) == 300
+
+
+def test_background_write_encodes_at_once_so_later_mutation_is_not_logged(tmp_path: Path) -> None:
+    drone = np.array([1.0, 2.0, 3.0])
+    with Recorder(tmp_path / "m.mcap", background=True) as rec:
+        rec.write("/scene", 0.0, {"drone": drone})
+        drone[0] = 99.0  # the caller reuses its array before the thread writes
+        rec.write("/scene", 0.1, {"drone": drone})
+    assert load_log(tmp_path / "m.mcap").channel("/scene").vec("drone")[:, 0].tolist() == [
+        1.0,
+        99.0,
+    ]
+
+
+@pytest.fixture
+def stalled_writer(monkeypatch: pytest.MonkeyPatch):
+    """The MCAP writer blocks in add_message until released (a disk that stopped)."""
+    import threading
+
+    from mcap.writer import Writer
+
+    release = threading.Event()
+    entered = threading.Event()
+    real = Writer.add_message
+
+    def stalled(self, *args, **kwargs):
+        entered.set()
+        release.wait(30)
+        return real(self, *args, **kwargs)
+
+    monkeypatch.setattr(Writer, "add_message", stalled)
+    yield entered, release
+    release.set()
+
+
+def test_a_stalled_writer_drops_counts_and_warns_but_never_blocks(
+    tmp_path: Path, stalled_writer, caplog: pytest.LogCaptureFixture
+) -> None:
+    import time
+
+    entered, release = stalled_writer
+    path = tmp_path / "full.mcap"
+    rec = Recorder(path, background=True, queue_size=16)
+    rec.write("/scene", 0.0, {"i": 0})
+    assert entered.wait(10)  # the thread holds message 0 and stops
+    worst = 0.0
+    with caplog.at_level("WARNING", logger="falconryd.flightlog.recorder"):
+        for i in range(1, 200):
+            t0 = time.perf_counter()
+            rec.write("/scene", i / 100, {"i": i})
+            worst = max(worst, time.perf_counter() - t0)
+        rec.write("/scene", 6.0, {"i": 600})  # 5 s of log time later: warned again
+    assert worst < 0.05  # never waits for the writer
+    assert rec.count == 1 + 16 and rec.dropped == 200 - 16
+    warnings = [r.getMessage() for r in caplog.records if "dropped" in r.getMessage()]
+    assert len(warnings) == 2, warnings
+    assert "full.mcap" in warnings[0] and "1 dropped" in warnings[0]
+    assert "184 dropped" in warnings[1]
+    release.set()
+    rec.close()
+    log = load_log(path)
+    assert not log.truncated
+    assert [m["i"] for m in log.channel("/scene").messages] == list(range(17))
+    with open(path, "rb") as f:  # the MCAP sequence numbers show the drops
+        seqs = [m.sequence for _, _, m in make_reader(f).iter_messages()]
+    assert seqs == list(range(17))  # 0..16 were taken; the 600 one was dropped too
+
+
+def test_close_does_not_hang_on_a_stalled_writer(tmp_path: Path, stalled_writer) -> None:
+    import time
+
+    entered, release = stalled_writer
+    path = tmp_path / "slow.mcap"
+    rec = Recorder(path, background=True, close_timeout_s=0.2)
+    for i in range(10):
+        rec.write("/scene", i / 100, {"i": i})
+    assert entered.wait(10)
+    t0 = time.perf_counter()
+    rec.close()
+    assert time.perf_counter() - t0 < 2.0 and rec.closed
+    with pytest.raises(RecorderError, match="closed"):
+        rec.write("/scene", 1.0, {"i": 1})
+    release.set()  # the thread still owns the file and finishes it
+    assert rec._thread is not None
+    rec._thread.join(10)
+    log = load_log(path)
+    assert not log.truncated and len(log.channel("/scene")) == 10
+
+
+BG_CRASHER = textwrap.dedent(
+    """
+    import sys, time
+    from falconryd.flightlog.recorder import Recorder
+    rec = Recorder(sys.argv[1], flush_period_s=0.5, background=True)
+    i = 0
+    while True:  # killed by the test while the writer thread is busy
+        rec.write("/scene", i / 100, {"drone": [i / 100, 0.0, 1.0]})
+        i += 1
+        if i == 1000:
+            assert rec.drain(30)  # the thread has taken 10 s of log (not a flush)
+            print("written", flush=True)
+        if i % 20 == 0:
+            time.sleep(0.0005)  # the loop idles between frames
+    """
+)
+
+
+def test_log_of_a_killed_background_writer_reads_back(tmp_path: Path) -> None:
+    path = tmp_path / "bgcrash.mcap"
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    proc = subprocess.Popen(
+        [sys.executable, "-c", BG_CRASHER, str(path)],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        env=env,
+    )
+    try:
+        assert proc.stdout is not None
+        line = proc.stdout.readline()  # EOF if it died
+    finally:
+        proc.kill()
+        _, err = proc.communicate(timeout=60)
+    assert line == b"written\n", err.decode()
+    assert proc.returncode == -signal.SIGKILL
+    log = load_log(path)
+    assert log.truncated
+    scene = log.channel("/scene")
+    # flushed by the thread every 0.5 s of log time: at most the last half second lost
+    assert len(scene) >= 950
+    assert scene.t[-1] >= 9.49
+    assert scene.vec("drone")[:, 0] == pytest.approx(scene.t)
+    assert np.all(np.diff(scene.t) > 0)
+
+
+FULL_DISK = textwrap.dedent(
+    """
+    import resource, signal, sys
+    from falconryd.flightlog.recorder import Recorder, RecorderError
+    signal.signal(signal.SIGXFSZ, signal.SIG_IGN)  # EFBIG instead of a signal
+    resource.setrlimit(resource.RLIMIT_FSIZE, (20000, 20000))
+    rec = Recorder(sys.argv[1], flush_period_s=0.1, compression="none", background=True)
+    try:
+        for i in range(100000):
+            rec.write("/scene", i / 100, {"drone": [i / 100, 0.0, 1.0]})
+            if i % 100 == 0:
+                rec.drain(10)
+        print("all written")
+    except RecorderError as exc:
+        print("refused:", exc, flush=True)
+    try:
+        rec.close()
+    except RecorderError as exc:
+        print("close:", exc, flush=True)
+    """
+)
+
+
+def test_a_writer_that_fails_stops_the_log_with_a_clear_error(tmp_path: Path) -> None:
+    """The file system refuses a write: write() and close() name the file and the cause."""
+    path = tmp_path / "efbig.mcap"
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    proc = subprocess.run(
+        [sys.executable, "-c", FULL_DISK, str(path)], capture_output=True, env=env, timeout=60
+    )
+    out = proc.stdout.decode()
+    assert proc.returncode == 0, proc.stderr.decode()
+    lines = out.splitlines()
+    assert lines[0].startswith("refused: flight log ") and "efbig.mcap" in lines[0]
+    assert "the writer stopped" in lines[0] and "too large" in lines[0]
+    assert lines[1].startswith("close: ") and "the writer stopped" in lines[1]
+    assert path.stat().st_size == 20000
+    scene = load_log(path).channel("/scene")
+    assert len(scene) > 100  # what reached the file reads back, in order
+    assert scene.vec("drone")[:, 0] == pytest.approx(np.arange(len(scene)) / 100)

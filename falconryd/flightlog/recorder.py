@@ -8,13 +8,25 @@ Crash safety: the writer closes the chunk in progress and flushes the file
 every `flush_period_s` of log time (and whenever a chunk fills), so a
 process that dies loses at most that much; `reader.load_log` reads such a
 file (no summary, torn last record) back as far as it got.
+
+Background mode (`background=True`, the daemon's): `write()` only checks and
+encodes the message and puts it on a bounded queue; a writer thread owns the
+MCAP writer, the chunking, the compression and the file, so the periodic
+chunk flush (about a millisecond of zstd and I/O) never runs on the event
+loop. A full queue drops the message (counted in `dropped`, with a
+rate-limited warning) instead of stalling the caller.
 """
 
 from __future__ import annotations
 
+import contextlib
 import enum
 import json
+import logging
 import math
+import queue
+import threading
+import time
 from collections.abc import Mapping
 from pathlib import Path
 from typing import IO, Any
@@ -27,6 +39,8 @@ from mcap.writer import CompressionType, Writer
 from falconryd import __version__
 from falconryd.errors import FalconrydError
 from falconryd.flightlog.reader import ChannelData, FlightLog
+
+log = logging.getLogger(__name__)
 
 
 class RecorderError(FalconrydError):
@@ -226,6 +240,16 @@ def encode(msg: Mapping[str, Any]) -> bytes:
 
 # --------------------------------------------------------------------------- recorder
 
+# Queue items: a message is (channel, log_time_ns, t, data, sequence); a control item
+# is (None, op, arg). Tuples keep the loop's side to one allocation per message.
+_CHANNEL = "channel"  # arg: (channel, schema title, schema JSON bytes)
+_FLUSH = "flush"
+_DRAIN = "drain"  # arg: threading.Event, set once everything before it is written
+_CLOSE = "close"
+
+# Log time between two warnings about dropped messages (a full queue).
+DROP_WARN_PERIOD_S = 5.0
+
 
 class Recorder:
     """Writes a flight log (MCAP, JSON channels).
@@ -243,10 +267,19 @@ class Recorder:
         chunk_size: int = 256 * 1024,
         compression: str = "zstd",
         keep: bool = False,
+        background: bool = False,
+        queue_size: int = 8192,
+        close_timeout_s: float = 5.0,
     ) -> None:
-        """`keep`: also keep every encoded message in memory, for `flight_log()`."""
+        """`keep`: also keep every encoded message in memory, for `flight_log()`.
+
+        `background`: a writer thread does the MCAP work (see the module doc);
+        `queue_size` messages may wait for it, `close()` waits `close_timeout_s` for it.
+        """
         self.path = Path(path)
         self.flush_period_s = float(flush_period_s)
+        if queue_size < 1:
+            raise RecorderError(f"flight log queue_size must be ≥ 1, got {queue_size!r}")
         try:
             self.path.parent.mkdir(parents=True, exist_ok=True)
             self._file: IO[bytes] | None = open(self.path, "wb")  # noqa: SIM115 (owned until close)
@@ -258,12 +291,20 @@ class Recorder:
             "none": CompressionType.NONE,
         }
         if compression not in comp:
+            self._file.close()
             raise RecorderError(f"flight log compression: expected one of {list(comp)}")
         self._writer = Writer(self._file, chunk_size=chunk_size, compression=comp[compression])
         self._writer.start(profile="", library=f"falconryd {__version__}")
-        self._channels: dict[str, int] = {}
+        # Writer side (the thread in background mode): topic → MCAP channel id.
+        self._channel_ids: dict[str, int] = {}
         self._last_flush_t: float | None = None
-        self.count = 0
+        # Caller side: topics announced to the writer side.
+        self._channels: set[str] = set()
+        self._open = True
+        self.count = 0  # messages accepted
+        self.dropped = 0  # messages dropped on a full queue (background mode)
+        self._seq = 0  # MCAP sequence, counting dropped ones too: a gap marks a drop
+        self._next_drop_warn_t = -math.inf
         self._kept: dict[str, list[tuple[int, bytes]]] | None = {} if keep else None
         self._metadata: dict[str, dict[str, str]] = {}
         if metadata:
@@ -273,66 +314,189 @@ class Recorder:
             }
             self._writer.add_metadata("falconryd", self._metadata["falconryd"])
         self._writer.flush()  # the header and metadata reach the disk at once
+        self.background = bool(background)
+        self.close_timeout_s = float(close_timeout_s)
+        self._queue_size = int(queue_size)
+        # SimpleQueue: put/qsize are C calls (no lock dance on the loop); the bound is
+        # enforced by the one producer through qsize().
+        self._queue: queue.SimpleQueue[tuple] = queue.SimpleQueue()
+        self._error: BaseException | None = None
+        self._thread: threading.Thread | None = None
+        if self.background:
+            self._thread = threading.Thread(
+                target=self._run, name=f"flightlog:{self.path.name}", daemon=True
+            )
+            self._thread.start()
 
-    # -- writing
+    # -- the writer side (the caller's thread, or the writer thread in background mode)
 
-    def _channel_id(self, channel: str, msg: Mapping[str, Any]) -> int:
-        if not channel or not isinstance(channel, str):
-            raise RecorderError(f"flight log channel must be a non-empty string, got {channel!r}")
-        schema = CHANNEL_SCHEMAS.get(channel) or _obj(
-            "falconryd" + channel.replace("/", "."), _infer(msg).get("properties", {})
-        )
+    def _add_channel(self, channel: str, title: str, schema: bytes) -> None:
         sid = self._writer.register_schema(
-            name=schema["title"],
-            encoding=SchemaEncoding.JSONSchema,
-            data=json.dumps(schema).encode(),
+            name=title, encoding=SchemaEncoding.JSONSchema, data=schema
         )
-        cid = self._writer.register_channel(
+        self._channel_ids[channel] = self._writer.register_channel(
             topic=channel, message_encoding=MessageEncoding.JSON, schema_id=sid
         )
-        self._channels[channel] = cid
-        return cid
 
-    def write(self, channel: str, t: float, msg: Mapping[str, Any]) -> None:
-        """Record `msg` (a JSON-able mapping) on `channel` at time `t` (s, ≥ 0)."""
-        if self._file is None:
-            raise RecorderError(f"flight log {self.path} is closed (write to {channel})")
-        if not (t >= 0.0 and math.isfinite(t)):  # also rejects NaN
-            raise RecorderError(f"flight log {channel}: time must be finite and ≥ 0, got {t!r}")
-        cid = self._channels.get(channel)
-        if cid is None:
-            cid = self._channel_id(channel, msg)
-        try:
-            data = encode(msg)
-        except TypeError as exc:
-            raise RecorderError(f"flight log {channel}: {exc}") from None
-        ns = round(t * 1e9)
+    def _add(self, channel: str, ns: int, t: float, data: bytes, seq: int) -> None:
         self._writer.add_message(
-            channel_id=cid, log_time=ns, data=data, publish_time=ns, sequence=self.count
+            channel_id=self._channel_ids[channel],
+            log_time=ns,
+            data=data,
+            publish_time=ns,
+            sequence=seq,
         )
-        self.count += 1
-        if self._kept is not None:
-            self._kept.setdefault(channel, []).append((ns, data))
         if self._last_flush_t is None:
             self._last_flush_t = t
         elif t - self._last_flush_t >= self.flush_period_s:
-            self.flush()
+            self._writer.flush()
             self._last_flush_t = t
 
-    def flush(self) -> None:
-        """Close the chunk in progress and push it to the OS."""
-        if self._file is not None:
-            self._writer.flush()
-
-    def close(self) -> None:
-        """Write the summary and close the file (idempotent)."""
-        if self._file is None:
-            return
+    def _finish(self) -> None:
+        assert self._file is not None
         try:
             self._writer.finish()
         finally:
             self._file.close()
             self._file = None
+
+    def _run(self) -> None:
+        """The writer thread: apply queued items in order until close."""
+        get = self._queue.get
+        try:
+            while True:
+                item = get()
+                if item[0] is not None:
+                    self._add(*item)
+                    continue
+                op, arg = item[1], item[2]
+                if op is _CHANNEL:
+                    self._add_channel(*arg)
+                elif op is _FLUSH:
+                    self._writer.flush()
+                elif op is _DRAIN:
+                    arg.set()
+                elif op is _CLOSE:
+                    self._finish()
+                    return
+        except BaseException as exc:  # reported to the caller by write() and close()
+            self._error = exc
+            log.error("flight log %s: writer stopped: %s", self.path, exc)
+            if self._file is not None:
+                with contextlib.suppress(OSError):
+                    self._file.close()  # what reached the file stays readable
+                self._file = None
+
+    # -- writing (the caller's side)
+
+    def _announce(self, channel: str, msg: Mapping[str, Any]) -> None:
+        if not channel or not isinstance(channel, str):
+            raise RecorderError(f"flight log channel must be a non-empty string, got {channel!r}")
+        schema = CHANNEL_SCHEMAS.get(channel) or _obj(
+            "falconryd" + channel.replace("/", "."), _infer(msg).get("properties", {})
+        )
+        arg = (channel, schema["title"], json.dumps(schema).encode())
+        if self.background:
+            self._queue.put((None, _CHANNEL, arg))  # never dropped: one per channel
+        else:
+            self._add_channel(*arg)
+        self._channels.add(channel)
+
+    def write(self, channel: str, t: float, msg: Mapping[str, Any]) -> None:
+        """Record `msg` (a JSON-able mapping) on `channel` at time `t` (s, ≥ 0)."""
+        if not self._open:
+            raise RecorderError(f"flight log {self.path} is closed (write to {channel})")
+        if self._error is not None:
+            raise RecorderError(f"flight log {self.path}: the writer stopped: {self._error}")
+        if not (t >= 0.0 and math.isfinite(t)):  # also rejects NaN
+            raise RecorderError(f"flight log {channel}: time must be finite and ≥ 0, got {t!r}")
+        if channel not in self._channels:
+            self._announce(channel, msg)
+        try:
+            data = encode(msg)
+        except TypeError as exc:
+            raise RecorderError(f"flight log {channel}: {exc}") from None
+        ns = round(t * 1e9)
+        seq = self._seq
+        self._seq += 1
+        if self.background:
+            if self._queue.qsize() >= self._queue_size:
+                self._drop(t)
+                return
+            self._queue.put((channel, ns, t, data, seq))
+        else:
+            self._add(channel, ns, t, data, seq)
+        self.count += 1
+        if self._kept is not None:
+            self._kept.setdefault(channel, []).append((ns, data))
+
+    def _drop(self, t: float) -> None:
+        self.dropped += 1
+        if t >= self._next_drop_warn_t:  # rate-limited in log time, like the flushes
+            self._next_drop_warn_t = t + DROP_WARN_PERIOD_S
+            log.warning(
+                "flight log %s: writer behind (%d messages queued), %d dropped so far",
+                self.path,
+                self._queue.qsize(),
+                self.dropped,
+            )
+
+    @property
+    def pending(self) -> int:
+        """Messages waiting for the writer thread (0 in synchronous mode)."""
+        return self._queue.qsize()
+
+    def flush(self) -> None:
+        """Close the chunk in progress and push it to the OS (background: ask the writer)."""
+        if not self._open:
+            return
+        if self.background:
+            self._queue.put((None, _FLUSH, None))
+        elif self._file is not None:
+            self._writer.flush()
+
+    def drain(self, timeout_s: float | None = None) -> bool:
+        """Wait until the writer has taken every message written so far (not a flush).
+
+        True when it has (at once in synchronous mode); False on timeout or a stopped writer.
+        """
+        if not self.background:
+            return True
+        if self._error is not None or self._thread is None or not self._thread.is_alive():
+            return False
+        done = threading.Event()
+        self._queue.put((None, _DRAIN, done))
+        deadline = math.inf if timeout_s is None else time.monotonic() + timeout_s
+        # In slices, so a writer that stops meanwhile ends the wait (it never sets `done`).
+        while not done.wait(max(0.0, min(0.1, deadline - time.monotonic()))):
+            if not self._thread.is_alive() or time.monotonic() >= deadline:
+                return done.is_set()
+        return True
+
+    def close(self) -> None:
+        """Write the summary and close the file (idempotent).
+
+        Background mode: the writer drains the queue first; waits `close_timeout_s` for it.
+        """
+        if not self._open:
+            return
+        self._open = False
+        if not self.background:
+            self._finish()
+            return
+        assert self._thread is not None
+        self._queue.put((None, _CLOSE, None))
+        self._thread.join(self.close_timeout_s)
+        if self._thread.is_alive():
+            # It still owns the file and finishes it on its own; the log stays readable.
+            log.error(
+                "flight log %s: writer not done after %.1f s (%d messages queued)",
+                self.path,
+                self.close_timeout_s,
+                self._queue.qsize(),
+            )
+        elif self._error is not None:
+            raise RecorderError(f"flight log {self.path}: the writer stopped: {self._error}")
 
     def flight_log(self) -> FlightLog:
         """What `reader.load_log` would read back from this log so far, from memory.
@@ -351,7 +515,7 @@ class Recorder:
 
     @property
     def closed(self) -> bool:
-        return self._file is None
+        return not self._open
 
     def __enter__(self) -> Recorder:
         return self
