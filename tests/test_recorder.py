@@ -22,9 +22,9 @@ from falconryd.flightlog.recorder import CHANNEL_SCHEMAS, Recorder, RecorderErro
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def _sample_log(path: Path, background: bool = False) -> Path:
+def _sample_log(path: Path, background: bool = False, period_s: float = 0.02) -> Path:
     meta = {"scenario": "palm-landing", "seed": 7}
-    with Recorder(path, metadata=meta, background=background) as rec:
+    with Recorder(path, metadata=meta, background=background, writer_period_s=period_s) as rec:
         rec.write("/run", 0.0, {"scenario": "palm-landing", "seed": 7, "planner": "smooth"})
         for i in range(300):
             t = i / 100
@@ -137,6 +137,10 @@ def test_bad_writes_are_refused_with_the_channel_named(tmp_path: Path, backgroun
     assert len(load_log(tmp_path / "bad.mcap").channel("/ok")) == 1
     with pytest.raises(RecorderError, match="cannot create flight log"):
         Recorder(tmp_path / "bad.mcap" / "inside")
+    with pytest.raises(RecorderError, match="queue_size"):
+        Recorder(tmp_path / "q.mcap", background=background, queue_size=0)
+    with pytest.raises(RecorderError, match="writer_period_s"):
+        Recorder(tmp_path / "q.mcap", background=background, writer_period_s=math.nan)
 
 
 def test_not_a_log_is_named(tmp_path: Path) -> None:
@@ -327,10 +331,13 @@ def test_messages_of_the_core_types_round_trip_through_a_log(tmp_path: Path) -> 
 # --------------------------------------------------------------------------- background mode
 
 
-def test_background_log_is_the_same_file_as_the_synchronous_one(tmp_path: Path) -> None:
+@pytest.mark.parametrize("period_s", [0.02, 0.0], ids=["batched", "per-message"])
+def test_background_log_is_the_same_file_as_the_synchronous_one(
+    tmp_path: Path, period_s: float
+) -> None:
     """The writer thread applies the same operations in the same order: identical bytes."""
     sync = _sample_log(tmp_path / "sync.mcap")
-    bg = _sample_log(tmp_path / "bg.mcap", background=True)
+    bg = _sample_log(tmp_path / "bg.mcap", background=True, period_s=period_s)
     assert bg.read_bytes() == sync.read_bytes()
     log = load_log(bg)
     assert not log.truncated and len(log.channel("/scene")) == 300

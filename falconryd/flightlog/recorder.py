@@ -270,16 +270,24 @@ class Recorder:
         background: bool = False,
         queue_size: int = 8192,
         close_timeout_s: float = 5.0,
+        writer_period_s: float = 0.02,
     ) -> None:
         """`keep`: also keep every encoded message in memory, for `flight_log()`.
 
         `background`: a writer thread does the MCAP work (see the module doc);
         `queue_size` messages may wait for it, `close()` waits `close_timeout_s` for it.
+        The thread takes what is queued every `writer_period_s` (0: wakes on every
+        message). Batches, because a thread woken per message contends for the GIL
+        with the caller at every write: measured write() p99 85 µs per-message against
+        35 µs batched, p99.9 400–700 against 150 µs (bench/flightlog_write.py).
         """
         self.path = Path(path)
         self.flush_period_s = float(flush_period_s)
         if queue_size < 1:
             raise RecorderError(f"flight log queue_size must be ≥ 1, got {queue_size!r}")
+        if not writer_period_s >= 0.0:
+            raise RecorderError(f"flight log writer_period_s must be ≥ 0, got {writer_period_s!r}")
+        self._period_s = float(writer_period_s)
         try:
             self.path.parent.mkdir(parents=True, exist_ok=True)
             self._file: IO[bytes] | None = open(self.path, "wb")  # noqa: SIM115 (owned until close)
@@ -362,10 +370,18 @@ class Recorder:
 
     def _run(self) -> None:
         """The writer thread: apply queued items in order until close."""
-        get = self._queue.get
+        q = self._queue
+        period = self._period_s
         try:
             while True:
-                item = get()
+                if period > 0.0:
+                    try:
+                        item = q.get_nowait()
+                    except queue.Empty:
+                        time.sleep(period)
+                        continue
+                else:
+                    item = q.get()
                 if item[0] is not None:
                     self._add(*item)
                     continue
