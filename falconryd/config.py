@@ -284,6 +284,21 @@ class PlannerSettings:
     k_accel_ff: float = opt(
         0.25, "acceleration feed-forward k_a in v_ref + k_a·a_ref", unit="s", lo=0, hi=2
     )
+    kp_hold: float = opt(
+        6.0,
+        "smooth planner, STAY/brake: horizontal position gain on (p_ref − p) while braking and "
+        "holding the rest point",
+        unit="1/s",
+        lo=0,
+        hi=10,
+    )
+    kd_hold: float = opt(
+        1.0,
+        "smooth planner, STAY/brake: horizontal velocity damping on (v_ref − v_drone), "
+        "stiffens the hold against hover turbulence",
+        lo=0,
+        hi=3,
+    )
     setpoint_rate_hz: float = opt(
         50.0, "setpoint streaming rate (sampled from the 10 Hz plan)", unit="Hz", lo=1, hi=500
     )

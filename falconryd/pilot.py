@@ -148,7 +148,10 @@ class Pilot:
             # Between ticks, a stale drone pose brakes at once; the tick escalates.
             return self.safety.filter(Setpoint(SetpointKind.HOVER), scene, now)
         yaw = quat_yaw(d.quaternion) if is_finite(d.quaternion) else None
-        sp = self.planner.setpoint(d.position, now, yaw)
+        if isinstance(self.planner, SmoothPlanner):
+            sp = self.planner.setpoint(d.position, now, yaw, drone_vel=d.velocity)
+        else:
+            sp = self.planner.setpoint(d.position, now, yaw)
         return self.safety.filter(sp, scene, now)
 
     def reference(self) -> tuple[Vec, Vec, Vec] | None:

@@ -132,6 +132,41 @@ def test_output_is_velocity_feed_forward_plus_position_trim():
     assert sp.yaw_rad == pytest.approx(yaw_towards(drone, CHEST), abs=0.05)
 
 
+def test_hold_adds_stiffness_and_damping_only_in_stay_and_brake():
+    # Approach: the drone's measured velocity does not enter the command.
+    pl = planner_at(at(2.0, 0))
+    pl.tick(PlanInput(Mode.APPROACH, pl.p, pl.v, CHEST, PALM, FACING), 0.0)
+    pl.advance(0.4)
+    p_ref, v_ref, a_ref = pl.reference()
+    drone = p_ref + np.array([0.05, -0.02, 0.01])
+    sp = pl.setpoint(drone, 0.4, drone_vel=np.array([0.3, 0.2, 0.1]))
+    assert sp.velocity == pytest.approx(v_ref + P.k_accel_ff * a_ref + P.kp_track * (p_ref - drone))
+    # STAY at rest: horizontally kp_hold on the position error and kd_hold on the velocity error.
+    pl = planner_at(at(2.0, 0))
+    pl.tick(PlanInput(Mode.STAY, pl.p, pl.v, CHEST, PALM, FACING), 0.0)
+    err, vel = np.array([0.02, -0.01, 0.01]), np.array([0.1, -0.05, 0.2])
+    sp = pl.setpoint(pl.p - err, 0.0, drone_vel=vel)
+    want = np.array([*(P.kp_hold * err[:2] - P.kd_hold * vel[:2]), P.kp_track * err[2]])
+    assert sp.velocity == pytest.approx(want)
+    assert P.kd_hold > 0 and P.kp_hold > P.kp_track  # the defaults do stiffen the hold
+
+
+def test_lockstep_stay_overshoot_under_2cm_on_known_bad_seeds(tmp_path):
+    """stay-approach seeds whose STAY overshoot exceeded 2 cm with the plain hold (2.2 and
+    2.35 cm); with the hold gains they stay under it, and the old gains still exceed it."""
+    from falconryd.sim.lockstep import run_scenario
+
+    def fly(seed, **kw):
+        return run_scenario("stay-approach", seed=seed, log_path=tmp_path / "f.mcap", **kw).metrics
+
+    overs = [fly(s) for s in (5, 14)]
+    assert all(m["stay_overshoot_m"] is not None for m in overs)
+    assert max(m["stay_overshoot_m"] for m in overs) <= 0.02
+    assert all(m["lag_s"] <= 0.2 and m["rmse_m"] <= 0.05 for m in overs)
+    plain = replace(CFG, **{"planner.kp_hold": P.kp_track, "planner.kd_hold": 0.0})
+    assert fly(14, cfg=plain)["stay_overshoot_m"] > 0.02
+
+
 def test_yaw_rate_feed_forward_follows_the_bearing_to_the_chest():
     # moving tangentially at 0.3 m/s, 1.0 m from the chest: the bearing turns at 0.3 rad/s
     pl = planner_at(at(1.0, 0), (0.0, 0.3, 0.0))

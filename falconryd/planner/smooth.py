@@ -19,7 +19,10 @@ A drone pushed far off its reference (by the safety monitor) re-anchors it.
 STAY (and an anticipated bend) switch ruckig to its velocity interface with
 target velocity zero: the reference brakes to rest from its current state
 within the jerk limit, and the rest point is then held — no overshoot,
-because the reference never reverses.
+because the reference never reverses. Braking and holding use stiffer
+horizontal gains (`planner.kp_hold`, and `kd_hold` on the drone's measured
+velocity) so the drone neither runs past the braking reference nor wanders
+off the rest point in hover turbulence.
 """
 
 from __future__ import annotations
@@ -38,7 +41,7 @@ from ruckig import (
 )
 
 from falconryd.config import Config
-from falconryd.geometry import Vec, horizontal_distance, norm
+from falconryd.geometry import Vec, horizontal_distance, is_finite, norm
 from falconryd.planner.domains import Domain, Geometry, Mode, PlanInput, chest_yaw, final_target
 from falconryd.safety.monitor import allowed_closing_speed
 from falconryd.setpoint import Setpoint, SetpointKind
@@ -88,6 +91,13 @@ class SmoothPlanner:
         self.j_max = p.j_max_mps3
         self.kp = p.kp_track
         self.ka = p.k_accel_ff
+        # STAY/BRAKE (braking and holding the rest point), horizontally: the firmware's velocity
+        # loop alone is soft (≈ 2.6 and 1.7 1/s on x and y with the Flapper gains), so the drone
+        # ran past the braking reference and hover turbulence walked it a couple of cm off the
+        # rest point. Damping on the measured velocity stiffens that loop; the higher gain on
+        # the position error is then still well damped. Not used while moving toward the palm.
+        self.kp_hold = p.kp_hold
+        self.kd_hold = p.kd_hold
         self.descent_speed = p.descent_speed_mps
         self.final_lateral = 0.5 * cfg.safety.corridor_speed_mps
         self.corridor_speed = 0.95 * cfg.safety.corridor_speed_mps
@@ -300,7 +310,9 @@ class SmoothPlanner:
         self.a = (v - self.v) / dt
         self.v = v
 
-    def setpoint(self, drone: Vec, now: float, drone_yaw: float | None = None) -> Setpoint | None:
+    def setpoint(
+        self, drone: Vec, now: float, drone_yaw: float | None = None, drone_vel: Vec | None = None
+    ) -> Setpoint | None:
         """The reference at `now`, as a velocity command with feed-forward and position trim."""
         if self.p is None:
             return None
@@ -322,6 +334,12 @@ class SmoothPlanner:
         self._t_sp = now
         ff = self.v * np.array([self.ff_gain, self.ff_gain, 1.0])
         v_cmd = ff + self.ka * self.a + self.kp * err + self._i
+        if self.mode in (None, Mode.STAY, Mode.BRAKE):
+            hold = np.zeros(3)
+            hold[:2] = (self.kp_hold - self.kp) * err[:2]
+            if drone_vel is not None and is_finite(drone_vel):
+                hold[:2] += self.kd_hold * (self.v[:2] - np.asarray(drone_vel, dtype=float)[:2])
+            v_cmd = v_cmd + hold
         # Stay inside what the safety monitor allows, so it has nothing to clamp in normal
         # flight: the corridor's speed over the palm, v_max elsewhere.
         cap = self.corridor_speed if self.mode is Mode.FINAL else self.geo.v_max
