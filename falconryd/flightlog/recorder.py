@@ -256,6 +256,8 @@ class Recorder:
 
     `write(channel, t, msg)` is cheap (a few µs): it is called at mocap rate
     from the control loop's process. Use as a context manager or call close().
+    Synchronous by default (lockstep: deterministic, no thread); `background=True`
+    for the daemon. One caller thread per recorder.
     """
 
     def __init__(
