@@ -14,16 +14,16 @@ import time
 import numpy as np
 
 from falconryd.sim.calibration import (
-    AUTHORS_GAINS,
     CLEAN_TAKEOFF,
     SIMILAR_TAKEOFFS,
+    hover_positions,
     lag_s,
     paper_replay,
+    recorded_hover,
     rmse_to_goal,
     takeoff_profile,
 )
 from falconryd.sim.flapper import Flapper
-from falconryd.sim.recorded import load_flight
 from falconryd.sim.scenarios import load_scenario
 from falconryd.sim.world import World
 
@@ -54,25 +54,7 @@ def world_speed(seconds: float = 30.0) -> float:
 
 
 def hover_std(seed: int = 2) -> tuple[np.ndarray, float, float]:
-    w = World(load_scenario("palm-landing"), seed=seed)
-    f = w.flapper
-    for k, v in AUTHORS_GAINS.items():
-        f.set_param(k, v)
-    t, hover = 0.0, []
-    while t < 18.0:
-        t = round(t + 0.01, 9)
-        w.step_to(t)
-        for s in w.mocap_samples(t):
-            if s.body_id == 1:
-                f.external_pose(s.position, s.quaternion)
-        if abs(t - 1.0) < 1e-9:
-            f.arm(True)
-            f.hl_takeoff(1.0, 3.0)
-        if t > 8.0:
-            hover.append(f.position)
-    h = np.array(hover)
-    tr = load_flight(CLEAN_TAKEOFF).tracks["flapper"]
-    real = tr.position[(tr.t > 80.0) & (tr.t < 88.0)]
+    h, real = hover_positions(seed), recorded_hover()
     return h.std(0), math.sqrt(float(h.var(0).sum())), math.sqrt(float(real.var(0).sum()))
 
 

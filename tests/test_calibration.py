@@ -23,17 +23,15 @@ import numpy as np
 import pytest
 
 from falconryd.sim.calibration import (
-    AUTHORS_GAINS,
     CLEAN_TAKEOFF,
     SIMILAR_TAKEOFFS,
+    hover_positions,
     lag_s,
     paper_replay,
+    recorded_hover,
     rmse_to_goal,
     takeoff_profile,
 )
-from falconryd.sim.recorded import load_flight
-from falconryd.sim.scenarios import load_scenario
-from falconryd.sim.world import World
 
 
 @pytest.fixture(scope="module")
@@ -97,28 +95,11 @@ def test_b_takeoff_follows_the_recorded_flight(shared_data) -> None:
 
 
 def test_b_hover_std_with_mocap_noise(shared_data) -> None:
-    w = World(load_scenario("palm-landing"), seed=2)
-    f = w.flapper
-    for name, value in AUTHORS_GAINS.items():
-        f.set_param(name, value)
-    t, hover = 0.0, []
-    while t < 18.0:
-        t = round(t + 0.01, 9)
-        w.step_to(t)
-        for s in w.mocap_samples(t):
-            if s.body_id == 1:
-                f.external_pose(s.position, s.quaternion)
-        if abs(t - 1.0) < 1e-9:
-            f.arm(True)
-            f.hl_takeoff(1.0, 3.0)
-        if t > 8.0:
-            hover.append(f.position)
-    h = np.array(hover)
+    h = hover_positions(seed=2)
     std3 = math.sqrt(float(h.var(0).sum()))
     assert 0.01 <= std3 <= 0.05
     assert np.all(h.std(0) < 0.05)
     # The recorded clean hover for comparison (README: std ≈ 1 cm per axis).
-    tr = load_flight(CLEAN_TAKEOFF).tracks["flapper"]
-    real = tr.position[(tr.t > 80.0) & (tr.t < 88.0)]
+    real = recorded_hover()
     real3 = math.sqrt(float(real.var(0).sum()))
     assert 0.5 * real3 < std3 < 2.5 * real3

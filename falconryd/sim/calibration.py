@@ -133,3 +133,33 @@ def takeoff_profile(name: str, seed: int = 0, horizon: float = 4.0):
     m = (tr.t >= tc) & (tr.t <= tc + horizon)
     rt = tr.t[m] - tc
     return rt, tr.position[m, 2], np.interp(rt, ts, zs)
+
+
+def hover_positions(seed: int = 2, until_s: float = 18.0, after_s: float = 8.0) -> np.ndarray:
+    """True drone positions in a high-level hover at 1.0 m (authors' gains, mocap noise on).
+
+    Takeoff at 1 s over 3 s, mocap fed back at 100 Hz; the samples after `after_s`.
+    """
+    w = World(load_scenario("palm-landing"), seed=seed)
+    f = w.flapper
+    for name, value in AUTHORS_GAINS.items():
+        f.set_param(name, value)
+    t, hover = 0.0, []
+    while t < until_s:
+        t = round(t + 0.01, 9)
+        w.step_to(t)
+        for s in w.mocap_samples(t):
+            if s.body_id == 1:
+                f.external_pose(s.position, s.quaternion)
+        if abs(t - 1.0) < 1e-9:
+            f.arm(True)
+            f.hl_takeoff(1.0, 3.0)
+        if t > after_s:
+            hover.append(f.position)
+    return np.array(hover)
+
+
+def recorded_hover(name: str = CLEAN_TAKEOFF, t0: float = 80.0, t1: float = 88.0) -> np.ndarray:
+    """The recorded flight's drone positions during its hover window."""
+    tr = load_flight(name).tracks["flapper"]
+    return tr.position[(tr.t > t0) & (tr.t < t1)]
