@@ -217,6 +217,17 @@ def stop_process(proc: subprocess.Popen[Any], timeout_s: float) -> int | None:
         return None
 
 
+def last_error(log: Path) -> str:
+    """The last ERROR line of a process log (or its last line), for a one-line failure message."""
+    try:
+        lines = [ln.strip() for ln in log.read_text(errors="replace").splitlines() if ln.strip()]
+    except OSError:
+        return f"see {log}"
+    errors = [ln for ln in lines if "ERROR" in ln or "CRITICAL" in ln]
+    pick = errors[-1] if errors else (lines[-1] if lines else "no output")
+    return f"{pick.split(': ', 1)[-1]} (log: {log})"
+
+
 def _world_priority() -> None:
     """Run the world ahead of the daemon where the OS lets us (root): in the lab, Motive and
     the drone are other machines that a busy lab PC cannot slow down; here they share its cores.
@@ -264,7 +275,11 @@ def run_realtime_cli(args: argparse.Namespace, sc: Scenario) -> int:
         deadline = time.monotonic() + READY_TIMEOUT_S
         while daemon_status(sock) is None:
             if daemon.poll() is not None:
-                raise FalconrydError(f"the daemon exited early (code {daemon.returncode})")
+                daemon_log.flush()
+                raise FalconrydError(
+                    f"the daemon exited early (code {daemon.returncode}): "
+                    f"{last_error(out / 'daemon.log')}"
+                )
             if time.monotonic() > deadline:
                 raise FalconrydError("the daemon did not answer on its control socket in time")
             time.sleep(0.1)
