@@ -35,3 +35,22 @@ def test_sim_lands_on_the_palm(backend: str, tmp_path: Path) -> None:
     assert not [v for v in m["violations"] if v["kind"] == "keep_out"]
     assert Path(m["log"]).is_file()
     assert (out / "truth.mcap").is_file()
+
+
+def test_sim_without_cflib_says_what_to_install(tmp_path: Path) -> None:
+    # A shadow package on PYTHONPATH makes `import cflib` fail in every child process.
+    shadow = tmp_path / "shadow" / "cflib"
+    shadow.mkdir(parents=True)
+    (shadow / "__init__.py").write_text(
+        "raise ModuleNotFoundError(\"No module named 'cflib'\", name='cflib')\n"
+    )
+    import os
+
+    env = {**os.environ, "PYTHONPATH": str(shadow.parent)}
+    r = subprocess.run(
+        [sys.executable, "-m", "falconryd", "sim", "--out", str(tmp_path / "run"), "--quiet"],
+        capture_output=True, text=True, timeout=90, env=env,
+    )  # fmt: skip
+    assert r.returncode != 0
+    assert "needs cflib" in r.stderr and "falconryd[crazyradio]" in r.stderr, r.stderr[-2000:]
+    assert "Traceback" not in r.stderr
