@@ -129,11 +129,15 @@ class Daemon:
         path = Path(self.cfg.daemon.flightlog_dir) / f"flight-{stamp}-{os.getpid()}.mcap"
         try:
             rec = Recorder(path, background=True)  # chunk flushes off the loop
+            # On the loop clock like every other channel (monotonic), with the wall-clock start.
             rec.write(
                 "/run",
-                0.0,
-                run_msg(self.cfg, backend=self.cfg.radio.uri, mode="daemon", version=__version__),
-            )
+                self.clock(),
+                run_msg(
+                    self.cfg, backend=self.cfg.radio.uri, mode="daemon", version=__version__,
+                    started_utc=stamp,
+                ),
+            )  # fmt: skip
         except (FalconrydError, OSError) as exc:
             log.error("flight log disabled: %s (daemon.flightlog_dir)", exc)
             return None
