@@ -4,11 +4,8 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
 from pathlib import Path
-from typing import Any
 
-from falconryd.errors import FalconrydError
 from falconryd.sim.scenarios import Scenario, list_scenarios, load_scenario
 
 
@@ -144,12 +141,3 @@ def register(sub: argparse._SubParsersAction) -> None:
     c.add_argument("--json", action="store_true")
     c.add_argument("--write", metavar="FILE", help="write the results page (docs/results.md)")
     c.set_defaults(func=_compare)
-
-
-def fail(msg: str) -> FalconrydError:
-    """A user-facing error for the sim commands."""
-    return FalconrydError(msg)
-
-
-def eprint(*a: Any) -> None:
-    print(*a, file=sys.stderr, flush=True)

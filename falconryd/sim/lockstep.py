@@ -486,8 +486,4 @@ def run_scenario(
     ).run()  # fmt: skip
 
 
-def finite(x: Any) -> bool:
-    return isinstance(x, (int, float)) and math.isfinite(x)
-
-
 __all__ = ["BODY_IDS", "BODY_NAMES", "Lockstep", "LockstepResult", "evaluate", "run_scenario"]
