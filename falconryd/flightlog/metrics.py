@@ -171,18 +171,16 @@ def _r(x: float | None, nd: int = 4) -> float | None:
 
 @dataclass
 class Settings:
-    """The numbers the metrics need, from the run's config (or the defaults)."""
+    """The limits the metrics need, from the run's config (or the defaults).
+
+    The speed law itself comes from `planner.domains.Geometry`, so it is not repeated here.
+    """
 
     d_th: float
     r_v: float
     r_p: float
     r_s: float
-    dt: float
-    k_prime: float
-    k_prime_near: float
     k_switch: float
-    v_max_plan: float
-    far_speed: float
     v_max: float
     keep_out: float
     fence_min: np.ndarray
@@ -196,12 +194,7 @@ class Settings:
             r_v=p.r_v_m,
             r_p=cfg.user.arm_length_m,
             r_s=p.r_s_m,
-            dt=p.dt_s,
-            k_prime=p.k_prime,
-            k_prime_near=p.k_prime_near,
             k_switch=p.k_prime_switch_m,
-            v_max_plan=p.v_max_mps,
-            far_speed=p.far_speed_mps,
             v_max=cfg.safety.v_max_mps,
             keep_out=cfg.safety.keep_out_radius_m,
             fence_min=np.array(cfg.safety.fence.min_m, float),

@@ -159,32 +159,20 @@ def extpose(position: Sequence[float], quaternion: Sequence[float]) -> bytes:
     return packet(PORT_LOCALIZATION, 1, payload)
 
 
-def hl_takeoff(height_m: float, duration_s: float, yaw_rad: float | None = 0.0) -> bytes:
+def _hl_vertical(command: int, height_m: float, duration_s: float, yaw_rad: float | None) -> bytes:
+    """TAKEOFF_2 / LAND_2 share one layout; yaw None keeps the current yaw."""
     use_current = yaw_rad is None
-    payload = struct.pack(
-        "<BBff?f",
-        HL_TAKEOFF_2,
-        HL_ALL_GROUPS,
-        height_m,
-        0.0 if use_current else yaw_rad,
-        use_current,
-        duration_s,
-    )
+    yaw = 0.0 if yaw_rad is None else yaw_rad
+    payload = struct.pack("<BBff?f", command, HL_ALL_GROUPS, height_m, yaw, use_current, duration_s)
     return packet(PORT_SETPOINT_HL, 0, payload)
+
+
+def hl_takeoff(height_m: float, duration_s: float, yaw_rad: float | None = 0.0) -> bytes:
+    return _hl_vertical(HL_TAKEOFF_2, height_m, duration_s, yaw_rad)
 
 
 def hl_land(height_m: float, duration_s: float, yaw_rad: float | None = 0.0) -> bytes:
-    use_current = yaw_rad is None
-    payload = struct.pack(
-        "<BBff?f",
-        HL_LAND_2,
-        HL_ALL_GROUPS,
-        height_m,
-        0.0 if use_current else yaw_rad,
-        use_current,
-        duration_s,
-    )
-    return packet(PORT_SETPOINT_HL, 0, payload)
+    return _hl_vertical(HL_LAND_2, height_m, duration_s, yaw_rad)
 
 
 def hl_go_to(
