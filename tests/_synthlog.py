@@ -35,8 +35,13 @@ def write_log(
     rate_hz: float = 100.0,
     truth: bool = True,
     config: dict | None = None,
+    truth_extra: Callable[[float], dict[str, Any]] | None = None,
+    interventions: Sequence[tuple[float, str]] = (),
 ) -> Path:
-    """A log: /truth (or /scene) at `rate_hz`, /gesture at 10 Hz, /flight/state, /reference."""
+    """A log: /truth (or /scene) at `rate_hz`, /gesture at 10 Hz, /flight/state, /reference.
+
+    `truth_extra(t)`: more fields of each body sample (the simulated human's `gesture`, the
+    world's `on_palm`); `interventions`: (t, kind) messages on /safety/intervention."""
     run: dict[str, Any] = {
         "scenario": "synthetic",
         "seed": 0,
@@ -61,6 +66,8 @@ def write_log(
                 body["drone_vel"] = _l(drone_vel(t))
             if drone_q is not None:
                 body["drone_q"] = _l(drone_q(t))
+            if truth_extra is not None:
+                body.update(truth_extra(t))
             events.append((t, 1, "/truth" if truth else "/scene", body))
         for i in range(round(duration * 10) + 1):
             t = i / 10
@@ -72,6 +79,9 @@ def write_log(
                 if reference_v is not None:
                     msg["v"] = _l(reference_v(t))
                 events.append((t, 3, "/planner/reference", msg))
+        for t, kind in interventions:
+            msg = {"kind": kind, "reason": "test", "value": None}
+            events.append((t, 4, "/safety/intervention", msg))
         events.sort(key=lambda e: (e[0], e[1]))
         for t, _, ch, msg in events:
             rec.write(ch, t, msg)

@@ -11,7 +11,13 @@ import pytest
 from _synthlog import write_log
 
 from falconryd.config import Config, replace, to_mapping
-from falconryd.flightlog.metrics import KEYS, compute_metrics, key_times, planned_speed
+from falconryd.flightlog.metrics import (
+    KEYS,
+    NEUTRAL_KEYS,
+    compute_metrics,
+    key_times,
+    planned_speed,
+)
 from falconryd.flightlog.reader import load_log
 from falconryd.planner.domains import Domain, Geometry
 
@@ -251,10 +257,14 @@ def test_the_limits_come_from_the_runs_config(tmp_path: Path) -> None:
     assert [v["kind"] for v in compute_metrics(path, Config())["violations"]] == ["speed"]
 
 
-def test_landing_error_and_time_to_land(tmp_path: Path) -> None:
+@pytest.mark.parametrize(("off", "success"), [((0.012, 0.016), True), ((0.024, 0.032), False)])
+def test_landing_error_and_time_to_land(
+    tmp_path: Path, off: tuple[float, float], success: bool
+) -> None:
+    """2 cm off the palm centre is a landing; 4 cm off is a miss (> 3 cm)."""
     palm = (0.65, 0.1, 1.0)
 
-    start, end = np.array([2.0, 0.1, 1.0]), np.add(palm, (0.018, 0.024, 0.02))
+    start, end = np.array([2.0, 0.1, 1.0]), np.add(palm, (*off, 0.02))
 
     def drone(t: float):
         return start + (end - start) * min(t / 4.0, 1.0)
@@ -264,16 +274,47 @@ def test_landing_error_and_time_to_land(tmp_path: Path) -> None:
         duration=5.0,
         drone=drone,
         palm=lambda t: palm,
-        states=[(0.0, "hover"), (0.5, "approach"), (4.5, "landed_on_palm")],
+        states=[(0.0, "hover"), (0.5, "approach"), (4.0, "landed_on_palm")],
         d=lambda t: 0.2 if t < 1.2 else 0.65,
     )
     m = compute_metrics(path)
     assert m["landed"] is True
-    assert m["landing_error_m"] == pytest.approx(0.03, abs=1e-4)
+    assert m["landing_error_m"] == pytest.approx(math.hypot(*off), abs=1e-4)
     assert m["approach_onset_s"] == pytest.approx(1.2, abs=1e-6)  # d > d_th only from 1.2 s
-    assert m["time_to_land_s"] == pytest.approx(4.5 - 1.2, abs=1e-6)
-    assert m["landing_success"] is True
-    assert m["touchdown_s"] == pytest.approx(4.5)
+    assert m["time_to_land_s"] == pytest.approx(4.0 - 1.2, abs=1e-6)
+    assert m["landing_success"] is success
+    assert m["touchdown_s"] == pytest.approx(4.0)
+
+
+def test_landing_error_is_measured_at_rest_and_a_fall_is_no_landing(tmp_path: Path) -> None:
+    """Touchdown declared while still sliding: the error is where it comes to rest; a drone
+    that slides off the palm (the world's on_palm never true) has not landed."""
+    palm = (0.65, 0.1, 1.0)
+
+    def drone(t: float):  # touchdown at 4.0 s 1 cm off, slides to 5 cm off by 4.4 s, rests
+        x = 0.01 + 0.04 * min(max(t - 4.0, 0.0) / 0.4, 1.0)
+        return (
+            (palm[0] + x, palm[1], 1.02)
+            if t >= 3.0
+            else (2.0 - (2.0 - palm[0] - 0.01) * t / 3, 0.1, 1.02)
+        )
+
+    def vel(t: float):
+        if t < 3.0:
+            return (-(2.0 - palm[0] - 0.01) / 3, 0.0, 0.0)
+        return (0.1 if 4.0 <= t < 4.4 else 0.0, 0.0, 0.0)
+
+    kw = dict(duration=6.0, drone=drone, drone_vel=vel, palm=lambda t: palm,
+              states=[(0.0, "approach"), (4.0, "landed_on_palm")], d=lambda t: 0.65)  # fmt: skip
+    m = compute_metrics(write_log(tmp_path / "slide.mcap", **kw))  # type: ignore[arg-type]
+    assert m["landed"] is True
+    assert m["landing_error_m"] == pytest.approx(0.05, abs=1e-3)
+    assert m["landing_success"] is False
+    fell = write_log(tmp_path / "fell.mcap", truth_extra=lambda t: {"on_palm": False}, **kw)  # type: ignore[arg-type]
+    m = compute_metrics(fell)
+    assert m["landed"] is False and m["landing_success"] is False
+    held = write_log(tmp_path / "held.mcap", truth_extra=lambda t: {"on_palm": t >= 4.45}, **kw)  # type: ignore[arg-type]
+    assert compute_metrics(held)["landed"] is True
 
 
 def test_not_landed(tmp_path: Path) -> None:
@@ -414,9 +455,9 @@ def test_ideal_path_rmse_is_zero_for_a_drone_that_flies_it(tmp_path: Path) -> No
 
     kw = dict(duration=8.0, palm=lambda t: palm, chest=lambda t: chest)
     on = write_log(tmp_path / "ideal.mcap", drone=flown(0.0), **kw)
-    assert compute_metrics(on)["rmse_ideal_m"] == pytest.approx(0.0, abs=3e-3)
+    assert compute_metrics(on)["path_error_m"] == pytest.approx(0.0, abs=3e-3)
     off = write_log(tmp_path / "side.mcap", drone=flown(0.1), **kw)
-    assert compute_metrics(off)["rmse_ideal_m"] > 0.03
+    assert compute_metrics(off)["path_error_m"] > 0.03
 
 
 def test_key_times_for_the_figures(tmp_path: Path) -> None:
@@ -600,3 +641,121 @@ def test_empty_and_tiny_logs_give_nulls_not_errors(tmp_path: Path) -> None:
     m = compute_metrics(tmp_path / "two.mcap")
     assert m["peak_speed_mps"] == pytest.approx(0.1, abs=1e-6)
     json.dumps(m)
+
+
+# --------------------------------------------------------------------------- neutral metrics
+
+
+def _bend_script(t: float) -> str:
+    """The simulated human: stretched, bends at 3.0 s (0.4 s), stretches again at 6.0 s."""
+    if t < 3.0:
+        return "stretched"
+    if t < 3.4:
+        return "moving"
+    if t < 6.0:
+        return "bent"
+    return "moving" if t < 6.6 else "stretched"
+
+
+def _stop_drone(t: float) -> tuple[float, float, float]:
+    """Approaches along x at 0.4 m/s, brakes from 3.5 s at 1 m/s² (0.08 m more), holds;
+    after the next stretch (6 s) it comes 0.3 m closer, which is not the bend's doing."""
+    if t < 3.5:
+        x = 2.0 - 0.4 * t
+    elif t < 3.9:
+        x = 2.0 - 0.4 * 3.5 - (0.4 * (t - 3.5) - 0.5 * (t - 3.5) ** 2)
+    elif t < 6.0:
+        x = 2.0 - 0.4 * 3.5 - 0.08
+    else:
+        x = 2.0 - 0.4 * 3.5 - 0.08 - 0.3 * min(t - 6.0, 1.0)
+    return (x, 0.0, 1.3)
+
+
+def test_stop_distance_from_the_true_start_of_the_bend(tmp_path: Path) -> None:
+    """From the bend's start (3.0 s, x = 0.8) the drone still comes 0.2 + 0.08 = 0.28 m closer;
+    the planner's own STAY (logged at 3.6 s) does not move the starting line."""
+    path = write_log(
+        tmp_path / "bend.mcap",
+        duration=8.0,
+        drone=_stop_drone,
+        chest=lambda t: (0.0, 0.0, 1.3),
+        states=[(0.0, "approach"), (3.6, "stay"), (6.3, "approach")],
+        truth_extra=lambda t: {"gesture": _bend_script(t)},
+        d=lambda t: 0.25 if 3.3 <= t < 6.3 else 0.65,
+    )
+    m = compute_metrics(path)
+    assert m["stop_distance_m"] == pytest.approx(0.28, abs=2e-3)
+
+
+def test_stop_distance_without_the_simulated_human_walks_back_from_the_crossing(
+    tmp_path: Path,
+) -> None:
+    """Real flights: the bend starts where d began to fall (3.0 s), not where it crossed d_th."""
+
+    def d(t: float) -> float:
+        return 0.65 - 0.4 * min(max(t - 3.0, 0.0) / 0.4, 1.0) if t < 6.0 else 0.65
+
+    path = write_log(
+        tmp_path / "bend-real.mcap",
+        duration=8.0,
+        drone=_stop_drone,
+        states=[(0.0, "approach"), (3.6, "stay"), (6.3, "approach")],
+        d=d,
+        truth=False,
+    )
+    # /gesture at 10 Hz: the fall is seen from the 3.0 s sample on
+    assert compute_metrics(path)["stop_distance_m"] == pytest.approx(0.28, abs=2e-3)
+
+
+def test_no_bend_no_stop_distance(tmp_path: Path) -> None:
+    path = write_log(tmp_path / "nb.mcap", duration=3.0, drone=lambda t: (2.0 - 0.3 * t, 0, 1.3))
+    assert compute_metrics(path)["stop_distance_m"] is None
+
+
+def test_closing_speed_inside_r_v_and_chest_margin(tmp_path: Path) -> None:
+    """Outside r_v at 0.85 m/s (not counted), inside at 0.35 m/s toward a chest that walks
+    toward the drone at 0.25 m/s: closing 0.6 m/s; closest 0.82 m: margin 0.37 m."""
+
+    def drone(t: float):
+        return (3.0 - 0.85 * t, 0.0, 1.3) if t < 2.0 else (1.3 - 0.35 * (t - 2.0), 0.0, 1.3)
+
+    def vel(t: float):
+        return (-0.85, 0.0, 0.0) if t < 2.0 else (-0.35, 0.0, 0.0)
+
+    def chest(t: float):
+        return (0.0, 0.0, 1.3) if t < 2.0 else (0.25 * (t - 2.0), 0.0, 1.3)
+
+    path = write_log(
+        tmp_path / "close.mcap",
+        duration=2.8,
+        drone=drone,
+        drone_vel=vel,
+        chest=chest,
+        palm=lambda t: np.add(chest(t), (0.65, 0.0, -0.3)),
+        d=lambda t: 0.65,
+    )
+    m = compute_metrics(path)
+    assert m["closing_speed_max_mps"] == pytest.approx(0.6, abs=0.01)
+    # at 2.8 s: 1.3 − 0.28 − 0.2 = 0.82 m
+    assert m["chest_margin_m"] == pytest.approx(0.82 - 0.45, abs=2e-3)
+
+
+def test_interventions_counted_and_by_kind(tmp_path: Path) -> None:
+    """One gated setpoint may name two kinds: 3 interventions, 4 messages."""
+    path = write_log(
+        tmp_path / "iv.mcap",
+        duration=2.0,
+        drone=lambda t: (2.0, 0.0, 1.0),
+        interventions=[(0.5, "accel"), (0.5, "keep_out"), (0.52, "keep_out"), (1.5, "speed")],
+    )
+    m = compute_metrics(path)
+    assert m["interventions"] == 3
+    assert m["interventions_by_kind"] == {"accel": 1, "keep_out": 2, "speed": 1}
+    clean = write_log(tmp_path / "clean.mcap", duration=2.0, drone=lambda t: (2.0, 0.0, 1.0))
+    assert compute_metrics(clean)["interventions"] == 0
+
+
+def test_neutral_keys_lead_the_output(tmp_path: Path) -> None:
+    path = write_log(tmp_path / "k.mcap", duration=2.0, drone=lambda t: (2.0 - 0.3 * t, 0, 1.0))
+    m = compute_metrics(path)
+    assert list(m)[: len(NEUTRAL_KEYS)] == list(NEUTRAL_KEYS)

@@ -1,8 +1,14 @@
-"""The metrics of DESIGN.md §8, computed from a flight log.
+"""The metrics of DESIGN.md §8 and the planner-neutral ones of issue 11, from a flight log.
 
-`compute_metrics(log_or_path)` returns one JSON-able dict with the §8 keys
-(plus a few of context). Definitions and their exact reading are in
-`docs/metrics.md`; the short version:
+`compute_metrics(log_or_path)` returns one JSON-able dict (`KEYS`, plus a few of
+context). Definitions and their exact reading are in `docs/metrics.md`. The
+planner-neutral metrics (`NEUTRAL_KEYS`) measure what the person near the drone
+experiences, the same way for every planner, from the true state: distance to
+the common ideal path, how far the drone keeps coming after a bend, closing
+speed, chest margin, safety interventions, time to land, landing error at rest.
+`rmse_m` and `lag_s` are each planner's error and lag to *its own command*
+(the paper's held goal, or the smooth planner's internal reference): not
+comparable between planners. The short version:
 
 * drone position p: `/truth` drone when the log has it (simulation), else
   `/scene` drone; velocity: the logged `drone_vel`, else d p/dt.
@@ -45,8 +51,18 @@ STAY_FINAL_S = 0.5  # the final value: mean over the window's last this
 REF_EXTRAPOLATE_MAX_S = 0.15
 DERIVATIVE_SPAN_S = 0.05  # ± this around each sample when velocity must be derived
 TOUCHDOWN_GUARD_S = 0.25  # derivatives stop this long before touchdown (contact spike)
-LANDING_SUCCESS_M = 0.05
+# A landing more than this far (horizontally) from the palm centre, at rest, is a miss.
+LANDING_SUCCESS_M = 0.03
+# At rest after touchdown: slower than this relative to the palm (m/s); the landing error
+# is the median offset over the first LANDING_REST_S of rest.
+LANDING_REST_MPS = 0.05
+LANDING_REST_S = 0.5
+# Look this long after the touchdown for the rest on the palm (s).
+LANDING_LOOK_S = 1.5
 TTC_MIN_CLOSING_MPS = 0.05
+# Bend detection from the hand distance alone (no simulated human): d falling by more than
+# this per sample counts as the bend still going on, walking back from the d_th crossing (m).
+BEND_FALL_M = 5e-4
 
 APPROACH_STATES = ("approach",)
 STAY_STATES = ("stay",)
@@ -68,9 +84,25 @@ GROUND_STATES = (
     "fault",
 )
 
+# What the person near the drone experiences, the same for every planner (issue 11).
+NEUTRAL_KEYS = (
+    "path_error_m",
+    "stop_distance_m",
+    "closing_speed_max_mps",
+    "chest_margin_m",
+    "interventions",
+    "interventions_by_kind",
+    "time_to_land_s",
+    "speed_law_rel_err",
+    "rms_jerk_mps3",
+    "landing_error_m",
+    "landed",
+    "landing_success",
+)
+
 KEYS = (
+    *NEUTRAL_KEYS,
     "rmse_m",
-    "rmse_ideal_m",
     "lag_s",
     "ripple_mps",
     "ripple_band_share",
@@ -78,15 +110,9 @@ KEYS = (
     "stay_settle_s",
     "min_chest_distance_m",
     "violations",
-    "landed",
-    "landing_error_m",
-    "landing_success",
-    "time_to_land_s",
-    "speed_law_rel_err",
     "peak_speed_mps",
     "peak_accel_mps2",
     "rms_tilt_rad",
-    "rms_jerk_mps3",
     "min_ttc_s",
 )
 
@@ -558,24 +584,155 @@ def _violations(v: _View) -> list[dict[str, Any]]:
     return found
 
 
+def _rest_on_palm(v: _View) -> tuple[float | None, bool | None]:
+    """(horizontal offset from the palm centre at rest after touchdown, resting on the palm).
+
+    At rest: drone slower than LANDING_REST_MPS relative to the palm, within
+    LANDING_LOOK_S of the touchdown; the offset is the median over the first
+    LANDING_REST_S of rest. On the palm: the world's `/truth` `on_palm` when the log
+    has it (a drone that slid off and fell is not on it), else not known (None).
+    """
+    assert v.touchdown is not None
+    tr = v.drone
+    m = (tr.t >= v.touchdown) & (tr.t <= v.touchdown + LANDING_LOOK_S)
+    if not m.any():
+        t = np.array([v.touchdown])
+        p = _interp_vec(t, tr.t, tr.p)[0]
+        err = float(np.hypot(*(p - v.at(v.palm, t)[0])[:2]))
+        return (err if math.isfinite(err) else None), None
+    t, p, vel = tr.t[m], tr.p[m], tr.v[m]
+    palm = v.at(v.palm, t)
+    palm_v = _derivative(v.palm[0], v.palm[1]) if len(v.palm[0]) > 1 else np.zeros((0, 3))
+    pv = _interp_vec(t, v.palm[0], palm_v) if len(palm_v) else np.zeros_like(vel)
+    rest = _norm(vel - np.nan_to_num(pv)) < LANDING_REST_MPS
+    truth = v.log.channel("/truth")
+    on_palm: bool | None = None
+    if truth.has("on_palm"):
+        flag = truth.scalar("on_palm")
+        ok = np.isfinite(flag)
+        ft, flag = truth.t[ok], flag[ok] > 0.5
+        if len(ft):
+            at = flag[np.clip(np.searchsorted(ft, t, side="right") - 1, 0, None)]
+            on_palm = bool(at.any())
+            if on_palm:
+                rest &= at
+    idx = np.flatnonzero(rest)
+    if len(idx) == 0:
+        idx = np.arange(len(t))  # never at rest in the window: judge it as it is
+    t0 = t[idx[0]]
+    idx = idx[t[idx] <= t0 + LANDING_REST_S]
+    off = _hnorm(p[idx] - palm[idx])
+    off = off[np.isfinite(off)]
+    return (float(np.median(off)) if len(off) else None), on_palm
+
+
 def _landing(v: _View, violations: list) -> dict[str, Any]:
     out: dict[str, Any] = {
-        "landed": v.touchdown is not None,
+        "landed": False,
         "landing_error_m": None,
         "landing_success": False,
         "time_to_land_s": None,
     }
     if v.touchdown is None:
         return out
-    t = np.array([v.touchdown])
-    p = _interp_vec(t, v.drone.t, v.drone.p)[0]
-    palm = v.at(v.palm, t)[0]
-    err = float(np.hypot(*(p - palm)[:2]))
+    err, on_palm = _rest_on_palm(v)
+    out["landed"] = on_palm is not False
     out["landing_error_m"] = _r(err)
-    out["landing_success"] = bool(math.isfinite(err) and err < LANDING_SUCCESS_M and not violations)
+    out["landing_success"] = bool(
+        out["landed"] and err is not None and err <= LANDING_SUCCESS_M and not violations
+    )
     if v.onset is not None:
         out["time_to_land_s"] = _r(v.touchdown - v.onset, 3)
     return out
+
+
+def bends(v: _View) -> list[tuple[float, float]]:
+    """(start, end) of each bend of the arm: from its true start until the arm moves again
+    (the next stretch begins) or the log ends.
+
+    From the simulated human (`/truth` `gesture`): the start is the moment it leaves
+    `stretched` for a movement that ends `bent`. Without it (real flights): each downward
+    crossing of d_th in the hand distance, walked back to where d began to fall; the end,
+    the next time d is above d_th.
+    """
+    end = float(v.drone.t[-1]) if len(v.drone.t) else 0.0
+    truth = v.log.channel("/truth")
+    out: list[tuple[float, float]] = []
+    if truth.has("gesture"):
+        start: float | None = None
+        bent_at: float | None = None
+        prev = None
+        for t, x in zip(truth.t, truth.strings("gesture"), strict=True):
+            if bent_at is not None and x != "bent":
+                out.append((bent_at, float(t)))
+                bent_at = None
+            if x == "moving" and prev == "stretched":
+                start = float(t)
+            elif x != "moving" and start is not None:
+                if x == "bent":
+                    bent_at = start
+                start = None
+            prev = x
+        if bent_at is not None:
+            out.append((bent_at, end))
+        return out
+    td, d = v.hand_distance()
+    for i in range(1, len(d)):
+        if d[i - 1] > v.s.d_th >= d[i]:
+            j = i - 1
+            while j > 0 and d[j - 1] > d[j] + BEND_FALL_M:
+                j -= 1
+            later = np.flatnonzero((td > td[i]) & (d > v.s.d_th))
+            out.append((float(td[j]), float(td[later[0]]) if len(later) else end))
+    return out
+
+
+def _stop_distance(v: _View) -> float | None:
+    """The flight's worst: after a bend, how much closer to the chest the drone still got."""
+    if len(v.chest[0]) == 0 or len(v.drone.t) == 0:
+        return None
+    tr = v.drone
+    worst: float | None = None
+    for t_b, t_e in bends(v):
+        if not v.flying_mask(np.array([t_b]))[0]:
+            continue
+        m = (tr.t >= t_b) & (tr.t <= t_e) & v.flying_mask(tr.t)
+        if not m.any():
+            continue
+        dist = _norm(tr.p[m] - v.at(v.chest, tr.t[m]))
+        d0 = _norm(_interp_vec(np.array([t_b]), tr.t, tr.p) - v.at(v.chest, np.array([t_b])))[0]
+        if not (math.isfinite(d0) and np.isfinite(dist).any()):
+            continue
+        closer = max(float(d0 - np.nanmin(dist)), 0.0)
+        worst = closer if worst is None else max(worst, closer)
+    return _r(worst)
+
+
+def _closing_speed_max(v: _View) -> float | None:
+    """The fastest the drone closed in on the chest inside r_v (relative to the moving chest)."""
+    if len(v.chest[0]) < 2 or len(v.grid) < 3:
+        return None
+    g = v.grid
+    chest = v.at(v.chest, g)
+    rel = v.gp - chest
+    dist = _norm(rel)
+    cv = _interp_vec(g, v.chest[0], _derivative(v.chest[0], v.chest[1]))
+    closing = -np.sum(rel * (v.gv - cv), axis=1) / np.maximum(dist, 1e-9)
+    m = v.motion_window(g) & v.flying_mask(g) & (_hnorm(rel) <= v.s.r_v) & np.isfinite(closing)
+    if not m.any():
+        return None
+    return _r(max(float(closing[m].max()), 0.0))
+
+
+def _interventions(log: FlightLog) -> tuple[int, dict[str, int]]:
+    """Safety-monitor interventions: distinct times in `/safety/intervention` (one gated
+    setpoint or one failsafe may name several kinds), and the messages by kind."""
+    ch = log.channel("/safety/intervention")
+    kinds = [k or "?" for k in ch.strings("kind")] if len(ch) else []
+    by_kind: dict[str, int] = {}
+    for k in kinds:
+        by_kind[k] = by_kind.get(k, 0) + 1
+    return len(set(np.round(ch.t, 6).tolist())) if len(ch) else 0, dict(sorted(by_kind.items()))
 
 
 def _speed_law(v: _View) -> float | None:
@@ -738,7 +895,7 @@ def compute_metrics(
     )
     out: dict[str, Any] = {}
     out.update(_tracking(view))
-    out["rmse_ideal_m"] = _rmse_ideal(view)
+    out["path_error_m"] = _rmse_ideal(view)
     out.update(_ripple(view))
     out.update(_stay(view))
     out["min_chest_distance_m"] = None
@@ -747,8 +904,16 @@ def compute_metrics(
         dist = dist[view.flying_mask(view.drone.t) & np.isfinite(dist)]
         if len(dist):
             out["min_chest_distance_m"] = _r(float(dist.min()))
+    out["chest_margin_m"] = (
+        None
+        if out["min_chest_distance_m"] is None
+        else _r(out["min_chest_distance_m"] - view.s.keep_out)
+    )
     out["violations"] = _violations(view)
     out.update(_landing(view, out["violations"]))
+    out["stop_distance_m"] = _stop_distance(view)
+    out["closing_speed_max_mps"] = _closing_speed_max(view)
+    out["interventions"], out["interventions_by_kind"] = _interventions(log)
     out["speed_law_rel_err"] = _speed_law(view)
     out.update(_dynamics(view))
     result = {k: out.get(k) for k in KEYS}
