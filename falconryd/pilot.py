@@ -62,8 +62,14 @@ GROUND_HEIGHT_M = 0.05
 GROUND_SPEED_MPS = 0.1
 # A fault must stay cleared this long before the flight resumes (STAY).
 RECOVER_S = 0.5
-# Touchdown: within this multiple of `planner.final_align_m` of the palm centre.
+# Low over the palm but further than this multiple of `planner.final_align_m` from its
+# centre while still moving: misaligned (re-centre before touching down).
 TOUCHDOWN_XY_FACTOR = 0.45
+# Touchdown: in contact and slow anywhere on the palm, within this share of the corridor
+# radius (0.06 m: a palm's half-width). Not tighter: the flight log must be able to show a
+# bad landing (the metrics call > 3 cm off the centre a miss); not wider: the motors stop
+# only over the palm, never beside it.
+TOUCHDOWN_CONTACT_SHARE = 0.5
 # FINAL: aligned when the altitude is within this of the hover point (m).
 ALIGN_HEIGHT_M = 0.08
 
@@ -97,9 +103,8 @@ class Pilot:
         self._last_fault: str | None = None
         self._planning = False  # the planner owns the setpoints
         self._settle_until: float | None = None
-        # Touchdown counts only this close to the palm centre (horizontally): the motors stop
-        # over the palm, never beside it.
         self._touch_xy = cfg.planner.final_align_m * TOUCHDOWN_XY_FACTOR
+        self._contact_xy = cfg.safety.corridor_radius_m * TOUCHDOWN_CONTACT_SHARE
 
     # --- public API --------------------------------------------------------------
 
@@ -387,7 +392,7 @@ class Pilot:
         rel = norm(d.velocity - palm.velocity)
         return (
             dz <= p.touchdown_height_m
-            and horizontal_distance(d.position, palm.position) <= self._touch_xy
+            and horizontal_distance(d.position, palm.position) <= self._contact_xy
             and rel <= p.touchdown_speed_mps
         )
 

@@ -66,3 +66,14 @@ def test_metrics_from_memory_equal_reading_the_log_back(tmp_path: Path) -> None:
         assert np.array_equal(mem.channel(name).t, ch.t), name
         assert mem.channel(name).messages == ch.messages, name
     assert compute_metrics(tmp_path / "f.mcap") == r.metrics
+
+
+def test_the_planners_r_p_is_the_simulated_users_arm() -> None:
+    """The config describes the person in the room: r_p follows each seed's arm (0.55–0.75 m)."""
+    arms = set()
+    for seed in (0, 1, 2):
+        ls = Lockstep("palm-landing", seed=seed)
+        assert ls.cfg.user.arm_length_m == ls.world.human.arm_length
+        assert ls.core.pilot.geo.r_p == ls.world.human.arm_length
+        arms.add(ls.cfg.user.arm_length_m)
+    assert len(arms) == 3 and all(0.55 <= a <= 0.75 for a in arms)

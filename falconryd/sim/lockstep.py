@@ -150,9 +150,7 @@ class Lockstep:
         # The simulated user: the config describes the person in the room.
         human = self.world.human
         changes: dict[str, Any] = {"mocap.up_axis": up_axis}
-        arm = getattr(human, "arm_length_m", None)
-        if arm is not None:
-            changes["user.arm_length_m"] = float(arm)
+        changes["user.arm_length_m"] = float(human.arm_length)  # r_p is the user's arm
         if planner is not None:
             changes["planner.kind"] = planner
         self.cfg = replace(cfg, **changes)
