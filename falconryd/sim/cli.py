@@ -33,6 +33,23 @@ def _port(text: str) -> int:
     return p
 
 
+def _int_at_least(lo: int, what: str):
+    def parse(text: str) -> int:
+        try:
+            n = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected {what}, got {text!r}") from None
+        if n < lo:
+            raise argparse.ArgumentTypeError(f"expected {what}, got {n}")
+        return n
+
+    return parse
+
+
+_positive_int = _int_at_least(1, "a whole number ≥ 1")
+_nonnegative_int = _int_at_least(0, "a whole number ≥ 0")
+
+
 def _add_scenario_args(p: argparse.ArgumentParser) -> None:
     g = p.add_mutually_exclusive_group()
     g.add_argument(
@@ -132,9 +149,16 @@ def register(sub: argparse._SubParsersAction) -> None:
     c = sub.add_parser(
         "compare", help="paper vs smooth planner on the same scenarios and seeds, side by side"
     )
-    c.add_argument("--seeds", type=int, default=5, help="seeds per scenario (default 5)")
     c.add_argument(
-        "--scenarios", default="palm-landing,stay-approach,moving-user",
+        "--seeds", type=_positive_int, default=50,
+        help="seeds per scenario (default 50: the evaluation seeds 1000–1049)",
+    )  # fmt: skip
+    c.add_argument(
+        "--first-seed", type=_nonnegative_int, default=1000,
+        help="first seed (default 1000, the evaluation set; tune on seeds below 1000)",
+    )  # fmt: skip
+    c.add_argument(
+        "--scenarios", default="palm-landing,stay-approach,moving-user,from-behind,turn-away",
         help="comma-separated scenario names",
     )  # fmt: skip
     c.add_argument("--backend", choices=("crazyradio", "mavlink"), default="crazyradio")
