@@ -20,6 +20,7 @@ from collections.abc import Mapping
 from typing import Any, Protocol
 
 from falconryd.config import Config
+from falconryd.errors import ConfigError
 from falconryd.flightlog.messages import (
     mocap_msgs,
     reference_msg,
@@ -34,6 +35,7 @@ from falconryd.pilot import Pilot
 from falconryd.radio.base import Telemetry
 from falconryd.scene import MocapFrame, Scene, finite_or_none
 from falconryd.setpoint import RadioAction, Setpoint
+from falconryd.user import user_config, user_status
 
 log = logging.getLogger("falconryd.core")
 
@@ -104,6 +106,8 @@ class Core:
         self.counters = dict.fromkeys(("frames", "poses", "ticks", "setpoints", "commands"), 0)
         self._names_by_id: dict[int, str] = {}
         self._last_tick_s: float | None = None
+        self.user_height_m: float | None = None
+        self.user_source = "config"
         self.set_body_names({})
 
     # ------------------------------------------------------------------ bodies
@@ -200,6 +204,35 @@ class Core:
         self._record("/events", now, {"kind": "command", **reply})
         return reply
 
+    def set_user(
+        self, now: float, arm_length_m: float | None = None, height_m: float | None = None
+    ) -> dict[str, Any]:
+        """A new user's arm length (r_p) and height (altitude band), without a restart.
+
+        Only while idle (on the ground, disarmed): the geometry of a flight in progress never
+        changes under it. {"ok", "user"} or {"ok": False, "error"}.
+        """
+        if self.pilot.state is not FlightState.IDLE:
+            return {
+                "ok": False,
+                "error": f"refusing 'user set' in state {self.pilot.state.value}: "
+                "only while idle (landed and disarmed)",
+            }
+        try:
+            cfg = user_config(self.cfg, arm_length_m, height_m)
+        except ConfigError as exc:  # one line for the control socket's reply
+            return {"ok": False, "error": "user set: " + "; ".join(exc.problems)}
+        self.cfg = cfg
+        self.pilot = Pilot(cfg)  # idle either way: nothing of a flight is lost
+        if height_m is not None:
+            self.user_height_m = float(height_m)
+        self.user_source = "user set"
+        user = user_status(cfg, self.user_height_m, self.user_source)
+        self._record("/user", now, user)
+        self._record("/events", now, {"kind": "user", **user})
+        log.info("user: arm %.3f m, height %s", cfg.user.arm_length_m, self.user_height_m)
+        return {"ok": True, "user": user}
+
     def shutdown(self, now: float) -> list[RadioAction]:
         """SIGTERM: land if anything flies (or disarm on the palm); the actions to send now."""
         if self.pilot.state in _AT_REST:
@@ -255,6 +288,7 @@ class Core:
             }
         return {
             **pilot,
+            "user": user_status(self.cfg, self.user_height_m, self.user_source),
             "distances": {
                 "d_hand_m": finite_or_none(scene.hand_distance),
                 "r_drone_chest_m": finite_or_none(scene.drone_chest_distance),

@@ -152,6 +152,7 @@ class Daemon:
             "land": lambda req: self._flight_command("land"),
             "reset": lambda req: self._flight_command("reset"),
             "estop": lambda req: self._estop(),
+            "user_set": self._user_set,
         }
         if self.test_hooks:
             cmds["_stall"] = self._stall
@@ -174,6 +175,17 @@ class Daemon:
         if not reply["ok"]:
             raise CommandError(reply["error"])
         log.info("operator: %s (%s → %s)", name, reply["prev"], reply["state"])
+        return reply
+
+    def _user_set(self, req: dict[str, Any]) -> dict[str, Any]:
+        """`falconryd user set`: a new participant's arm length and height, refused in flight."""
+        args = {k: req.get(k) for k in ("arm_length_m", "height_m") if req.get(k) is not None}
+        if not args:
+            raise CommandError("user_set: give arm_length_m and/or height_m")
+        reply = self.core.set_user(self.clock(), **args)
+        if not reply["ok"]:
+            raise CommandError(reply["error"])
+        self.cfg = self.core.cfg
         return reply
 
     def _estop(self) -> dict[str, Any]:

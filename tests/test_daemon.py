@@ -321,3 +321,32 @@ def test_no_radio_peer_not_ready_then_exit_1_with_one_clear_line(daemon_factory)
     assert all(ln[:3] in {"<3>", "<4>", "<6>", "<7>"} for ln in lines), lines[:5]
     assert any(ln.startswith("<3>falconryd.daemon: ERROR task 'radio' failed") for ln in lines)
     assert not any(ln[3:5] == "20" for ln in lines)  # no "2026-..." stamp
+
+
+def test_user_set_over_the_socket_changes_r_p_without_a_restart_refused_in_flight(
+    world, daemon_factory
+):
+    d = daemon_factory(world)
+    d.notify.wait_for("READY=1", 20)
+    cli = [sys.executable, "-m", "falconryd", "user", "set", "--socket", str(d.socket)]
+    out = subprocess.run(
+        [*cli, "--arm-length", "0.68", "--height", "1.75"], capture_output=True, text=True,
+        timeout=20,
+    )  # fmt: skip
+    assert out.returncode == 0, out.stderr
+    assert "arm 0.680 m" in out.stdout and "height 1.75 m" in out.stdout
+    st = d.call("status")["result"]
+    assert st["user"]["arm_length_m"] == 0.68 and st["user"]["source"] == "user set"
+    assert st["user"]["eye_height_m"] == pytest.approx(0.936 * 1.75)
+    bad = subprocess.run([*cli, "--arm-length", "1.5"], capture_output=True, text=True, timeout=20)
+    assert bad.returncode == 1 and "Traceback" not in bad.stderr
+    assert len(bad.stderr.strip().splitlines()) == 1 and "arm_length_m" in bad.stderr
+    assert d.call("start")["ok"]
+    refused = d.call("user_set", arm_length_m=0.6)
+    assert refused["ok"] is False and "only while idle" in refused["error"], refused
+    d.wait_state({"stay", "approach"}, 15)
+    flying = subprocess.run([*cli, "--arm-length", "0.6"], capture_output=True, text=True)
+    assert flying.returncode == 1 and "only while idle" in flying.stderr, d.log()[-2000:]
+    assert d.call("status")["result"]["user"]["arm_length_m"] == 0.68  # unchanged in flight
+    rc, _ = d.terminate_and_wait(SHUTDOWN_TIMEOUT_S + 5)
+    assert rc == 0, d.log()[-3000:]

@@ -759,3 +759,17 @@ def test_neutral_keys_lead_the_output(tmp_path: Path) -> None:
     path = write_log(tmp_path / "k.mcap", duration=2.0, drone=lambda t: (2.0 - 0.3 * t, 0, 1.0))
     m = compute_metrics(path)
     assert list(m)[: len(NEUTRAL_KEYS)] == list(NEUTRAL_KEYS)
+
+
+def test_a_user_set_before_the_flight_is_the_users_r_p(tmp_path: Path) -> None:
+    """The daemon's /run config is from its start; `user set` (/user) changes r_p after."""
+    from falconryd.flightlog.metrics import with_user
+    from falconryd.flightlog.recorder import Recorder
+
+    path = tmp_path / "user.mcap"
+    with Recorder(path) as rec:
+        rec.write("/user", 1.0, {"arm_length_m": 0.7, "elbow_height_m": 1.1, "eye_height_m": 1.6})
+        rec.write("/flight/state", 2.0, {"state": "approach"})
+        rec.write("/user", 3.0, {"arm_length_m": 0.6})  # refused in flight; never applies
+    cfg = with_user(load_log(path), Config())
+    assert cfg.user.arm_length_m == 0.7 and cfg.user.eye_height_m == 1.6

@@ -81,6 +81,36 @@ def _flight(args: argparse.Namespace) -> int:
     return 0
 
 
+def _user_set(args: argparse.Namespace) -> int:
+    if args.arm_length is None and args.height is None:
+        print("falconryd: user set: give --arm-length and/or --height", file=sys.stderr)
+        return 2
+    extra = {"arm_length_m": args.arm_length, "height_m": args.height}
+    resp = _call(_socket(args), "user_set", **{k: v for k, v in extra.items() if v is not None})
+    if resp is None:
+        return 1
+    u = (resp.get("result") or {}).get("user") or {}
+    if args.json:
+        print(json.dumps(u))
+    else:
+        print(
+            f"user: arm {_fmt(u.get('arm_length_m'), 'm', 3)}, "
+            f"height {_fmt(u.get('height_m'), 'm')} "
+            f"(elbow {_fmt(u.get('elbow_height_m'), 'm')}, eye {_fmt(u.get('eye_height_m'), 'm')})"
+        )
+    return 0
+
+
+def _metres(text: str) -> float:
+    try:
+        x = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected metres, got {text!r}") from None
+    if not (x > 0 and x < 10):
+        raise argparse.ArgumentTypeError(f"expected a length in metres, got {text!r}")
+    return x
+
+
 def _fmt(x: Any, unit: str = "", digits: int = 2) -> str:
     if x is None:
         return "–"
@@ -129,6 +159,13 @@ def render_status(st: dict[str, Any]) -> str:
             f"id {_fmt(b.get('id'))} ({b.get('ref')})  {_fmt(b.get('rate_hz'), 'Hz', 1)}  "
             f"age {_fmt(b.get('age_s'), 's', 3)}  {trust}",
         )
+    u = st.get("user") or {}
+    row(
+        "user",
+        f"arm {_fmt(u.get('arm_length_m'), 'm', 3)}, height {_fmt(u.get('height_m'), 'm')} "
+        f"(elbow {_fmt(u.get('elbow_height_m'), 'm')}, eye {_fmt(u.get('eye_height_m'), 'm')}; "
+        f"{u.get('source', 'config')})",
+    )
     row("last fault", f"{_fmt(st.get('last_fault'))}   interventions {st.get('interventions')}")
     d = st.get("daemon") or {}
     tick = d.get("tick") or {}
@@ -189,6 +226,15 @@ def register(sub: argparse._SubParsersAction) -> None:
         _add_common(p)
         p.add_argument("--json", action="store_true", help="print the daemon's reply as JSON")
         p.set_defaults(func=_flight)
+    u = sub.add_parser("user", help="the current user (participant): arm length and height")
+    usub = u.add_subparsers(dest="user_command", metavar="ACTION")
+    usub.required = True
+    us = usub.add_parser("set", help="set the user's arm length and/or height (only while idle)")
+    _add_common(us)
+    us.add_argument("--arm-length", type=_metres, metavar="M", help="chest to palm, arm stretched")
+    us.add_argument("--height", type=_metres, metavar="M", help="standing height")
+    us.add_argument("--json", action="store_true", help="print the user as JSON")
+    us.set_defaults(func=_user_set)
     s = sub.add_parser("status", help="flight state, gesture, distances, link and mocap health")
     _add_common(s)
     s.add_argument("--json", action="store_true", help="one JSON object (per refresh)")

@@ -32,7 +32,7 @@ from typing import Any
 
 import numpy as np
 
-from falconryd.config import Config, config_from_mapping
+from falconryd.config import Config, config_from_mapping, replace
 from falconryd.errors import ConfigError
 from falconryd.flightlog.reader import ChannelData, FlightLog, load_log, nan_to_none
 from falconryd.geometry import quat_tilt
@@ -237,6 +237,27 @@ def config_of(log: FlightLog) -> tuple[Config, str | None]:
         return config_from_mapping(data, "/run config"), None
     except ConfigError as exc:
         return Config(), f"/run config unreadable ({exc}): defaults used"
+
+
+def with_user(log: FlightLog, cfg: Config) -> Config:
+    """`cfg` with the user set (`/user`, `falconryd user set`) last before the first APPROACH:
+    the daemon's /run config is from its start, and a new participant changes r_p."""
+    users = log.channel("/user")
+    if not len(users):
+        return cfg
+    st = log.channel("/flight/state")
+    starts = [t for t, x in zip(st.t, st.strings("state"), strict=True) if x == "approach"]
+    first = starts[0] if starts else math.inf
+    rows = [i for i, t in enumerate(users.t) if t <= first]
+    if not rows:
+        return cfg
+    i = rows[-1]
+    changes = {}
+    for key in ("arm_length_m", "elbow_height_m", "eye_height_m"):
+        x = users.scalar(key)[i]
+        if math.isfinite(x):
+            changes[f"user.{key}"] = float(x)
+    return replace(cfg, **changes)
 
 
 def planned_speed(
@@ -885,6 +906,7 @@ def compute_metrics(
     note = None
     if cfg is None:
         cfg, note = config_of(log)
+        cfg = with_user(log, cfg)
     view = _View(
         log,
         cfg,
