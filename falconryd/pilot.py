@@ -154,7 +154,7 @@ class Pilot:
             return self.safety.filter(Setpoint(SetpointKind.HOVER), scene, now)
         yaw = quat_yaw(d.quaternion) if is_finite(d.quaternion) else None
         if isinstance(self.planner, SmoothPlanner):
-            sp = self.planner.setpoint(d.position, now, yaw, drone_vel=d.velocity)
+            sp = self.planner.setpoint(d.position, now, yaw, drone_vel=d.velocity, scene=scene)
         else:
             sp = self.planner.setpoint(d.position, now, yaw)
         return self.safety.filter(sp, scene, now)

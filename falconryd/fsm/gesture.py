@@ -107,7 +107,21 @@ class GestureDetector:
             else:
                 why = "debounce"
 
-        anticipated = False
-        if self.gesture is Gesture.APPROACH and rate is not None and rate < -MIN_BEND_RATE_MPS:
-            anticipated = d + rate * s.anticipation_s < lo or raw is Gesture.STAY
+        anticipated = self.gesture is Gesture.APPROACH and (
+            bend_predicted(d, rate, s) or (raw is Gesture.STAY and bending(rate))
+        )
         return GestureReading(self.gesture, d, rate, anticipated, True, why)
+
+
+def bending(rate: float | None) -> bool:
+    """The hand is moving toward the chest faster than the noise floor."""
+    return rate is not None and math.isfinite(rate) and rate < -MIN_BEND_RATE_MPS
+
+
+def bend_predicted(d: float | None, rate: float | None, s: GestureSettings) -> bool:
+    """A bend predicted within `anticipation_s`: d's linear prediction crosses the lower
+    band edge. Pure, so the planner can ask it at the setpoint rate between ticks."""
+    if d is None or not math.isfinite(d) or not bending(rate):
+        return False
+    assert rate is not None
+    return d + rate * s.anticipation_s < s.d_th_m - s.hysteresis_m

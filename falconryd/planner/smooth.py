@@ -41,9 +41,19 @@ from ruckig import (
 )
 
 from falconryd.config import Config
+from falconryd.fsm.gesture import bend_predicted
 from falconryd.geometry import Vec, horizontal_distance, is_finite, norm
-from falconryd.planner.domains import Domain, Geometry, Mode, PlanInput, chest_yaw, final_target
-from falconryd.safety.monitor import allowed_closing_speed
+from falconryd.planner.domains import (
+    Domain,
+    Geometry,
+    Mode,
+    PlanInput,
+    chest_yaw,
+    facing_cos,
+    final_target,
+)
+from falconryd.safety.monitor import SafetyMonitor, allowed_closing_speed
+from falconryd.scene import Scene
 from falconryd.setpoint import Setpoint, SetpointKind
 
 # Floor of the per-axis share of a limit (ruckig limits are per axis; the
@@ -72,10 +82,24 @@ WEBER_CAP_FACTOR = 1.0
 # Toward the chest, fly at most this share of the closing speed the safety monitor's
 # separation rule allows, with the keep-out grown by a margin for data age (m).
 SEPARATION_SHARE, SEPARATION_MARGIN_M = 0.85, 0.03
+# Braking (STAY, an anticipated bend, the user turning away): brisker than starting off —
+# a person who bends the arm wants the drone to stop now; the jerk limit is what made the
+# old reference coast 0.25 m. Well inside the safety monitor's a_max (3 m/s²).
+BRAKE_ACCEL_MPS2, BRAKE_JERK_MPS3 = 2.0, 12.0
+# Inside r_v, a drone the user cannot see (bearing beyond this from the facing direction,
+# cos 75°) does not close in: it comes to rest and waits; beyond the paper's side line it
+# goes around (domains.AROUND).
+SEEN_COS = 0.26
 # Tracking error beyond which the reference is re-anchored at the drone (m).
 RESYNC_M = 0.15
 # More than this many missed steps at once (a stalled loop): jump, do not replay.
 _MAX_CATCHUP_STEPS = 50
+# The command envelope (`_envelope`): the safety monitor's own rules, with margins, so the
+# monitor never has to act in normal flight. Shares of its speed cap and of its change
+# of commanded velocity per step; extra keep-out radius (m); share of the closing speed its
+# separation rule allows; margin inside the fence and the ceiling (m).
+ENV_SPEED_SHARE, ENV_ACCEL_SHARE = 0.96, 0.85
+ENV_KEEP_OUT_M, ENV_CLOSING_SHARE, ENV_FENCE_M = 0.04, 0.8, 0.05
 
 
 class SmoothPlanner:
@@ -126,6 +150,16 @@ class SmoothPlanner:
         self.ff_gain = 1.0  # adapted velocity feed-forward gain (a property of the vehicle)
         self.resyncs = 0  # re-anchorings of the reference at the drone
         self.errors = 0  # ruckig failures (that step brakes at a_max instead)
+        # The monitor's envelope geometry (pure methods only: radii, box, corridor), so the
+        # planner's command and the gate agree on what is allowed.
+        self._gate = SafetyMonitor(cfg)
+        self._a_cmd = cfg.safety.a_max_mps2
+        self._v_cap = cfg.safety.v_max_mps
+        self._last_cmd: Vec | None = None
+        self._t_cmd: float | None = None
+        self.shaped = 0  # commands the envelope changed by more than 1 cm/s (for status)
+        self._gesture = cfg.gesture
+        self.early_brakes = 0  # bends caught between ticks (at the setpoint rate)
 
     # --- lifecycle -----------------------------------------------------------
 
@@ -141,6 +175,8 @@ class SmoothPlanner:
         self._t_sp = None
         self._target = self.p.copy()
         self._limit = 0.0
+        self._last_cmd = None
+        self._t_cmd = None
         self._otg.reset()
 
     # --- the 10 Hz tick: move the target -----------------------------------
@@ -192,8 +228,12 @@ class SmoothPlanner:
             aim = self.geo.aim(self.p, inp.chest, inp.palm, inp.facing, self._around)
             self._around = aim.domain is Domain.AROUND
             self.domain = aim.domain
-            if aim.domain is Domain.HOLD:
-                self.mode = Mode.BRAKE  # domain 4: come to rest and wait
+            unseen = (
+                aim.domain in (Domain.WEBER, Domain.CIRCLE)
+                and facing_cos(self.p, inp.chest, inp.facing) < SEEN_COS
+            )
+            if aim.domain is Domain.HOLD or unseen:
+                self.mode = Mode.BRAKE  # domain 4, or out of the user's sight: rest and wait
             else:
                 self._target = aim.target
                 self._limit = aim.speed_limit
@@ -232,8 +272,8 @@ class SmoothPlanner:
             inp.target_acceleration = [0.0, 0.0, 0.0]
             share = _shares(self.v)
             inp.max_velocity = [max(self.geo.v_max, abs(x) + 1e-3) for x in self.v]
-            inp.max_acceleration = (self.a_max * share).tolist()
-            inp.max_jerk = (self.j_max * share).tolist()
+            inp.max_acceleration = (BRAKE_ACCEL_MPS2 * share).tolist()
+            inp.max_jerk = (BRAKE_JERK_MPS3 * share).tolist()
         else:
             delta = self._target - self.p
             limit = self._limit
@@ -257,8 +297,12 @@ class SmoothPlanner:
                 share = _shares(delta, _AXIS_FLOOR_ACCEL)
             # ruckig brakes a velocity above its limit itself, within a and j.
             inp.max_velocity = np.maximum(vmax, 1e-4).tolist()
-            inp.max_acceleration = (self.a_max * share).tolist()
-            inp.max_jerk = (self.j_max * share).tolist()
+            a, j = self.a_max, self.j_max
+            closing = self._chest is not None and float(np.dot(self.v, self._chest - self.p)) > 0
+            if self._around and closing:
+                a, j = BRAKE_ACCEL_MPS2, BRAKE_JERK_MPS3  # behind the user: stop closing now
+            inp.max_acceleration = (a * share).tolist()
+            inp.max_jerk = (j * share).tolist()
         res = self._update(inp)
         if res not in (Result.Working, Result.Finished):
             self.errors += 1
@@ -311,11 +355,26 @@ class SmoothPlanner:
         self.v = v
 
     def setpoint(
-        self, drone: Vec, now: float, drone_yaw: float | None = None, drone_vel: Vec | None = None
+        self,
+        drone: Vec,
+        now: float,
+        drone_yaw: float | None = None,
+        drone_vel: Vec | None = None,
+        scene: Scene | None = None,
     ) -> Setpoint | None:
-        """The reference at `now`, as a velocity command with feed-forward and position trim."""
+        """The reference at `now`, as a velocity command with feed-forward and position trim,
+        kept inside the safety envelope when the `scene` is given (`_envelope`)."""
         if self.p is None:
             return None
+        if (
+            scene is not None
+            and self.mode is Mode.APPROACH
+            and bend_predicted(scene.hand_distance, scene.hand_distance_rate, self._gesture)
+        ):
+            # The tick's bend anticipation, asked at the setpoint rate: up to a tick (0.1 s)
+            # sooner, 5 cm less travel at 0.5 m/s. The next tick confirms or resumes.
+            self.mode = Mode.BRAKE
+            self.early_brakes += 1
         self.advance(now)
         err = self.p - drone
         if self._t_sp is not None and 0.0 < now - self._t_sp <= 0.2:
@@ -346,6 +405,8 @@ class SmoothPlanner:
         s = norm(v_cmd)
         if s > cap:
             v_cmd = v_cmd * (cap / s)
+        if scene is not None:
+            v_cmd = self._envelope(v_cmd, scene, np.asarray(drone, dtype=float), now)
         # Yaw toward the chest from where the drone is; the rate is the feed-forward of
         # that bearing as the reference moves (the backend closes the yaw loop on yaw_rad).
         rate = 0.0
@@ -365,11 +426,70 @@ class SmoothPlanner:
             yaw_rate_rps=rate,
         )
 
+    def _envelope(self, v: Vec, scene: Scene, p: Vec, now: float) -> Vec:
+        """The command, inside the safety monitor's envelope with margins.
+
+        The same rules the gate enforces (`SafetyMonitor._filter_velocity`), each with a
+        margin: speed (the corridor's near the palm), the room fence with the ceiling over
+        the user, speed-and-separation toward the chest, and last the change of commanded
+        velocity per step. The reference is planned inside these already (its speed limit
+        includes the separation rule); this catches what the trim terms add.
+        """
+        g = self._gate
+        v = np.array(v, dtype=float)
+        before = v.copy()
+        near = scene.chest is not None and norm(p - scene.chest.position) < (
+            g.protective_radius(scene, p) + g.v_max * g.horizon + ENV_KEEP_OUT_M
+        )
+        corridor = near and g.in_corridor(scene, p)
+        cap = ENV_SPEED_SHARE * (g.s.corridor_speed_mps if corridor else self._v_cap)
+        # Within a step of the corridor, the corridor's cap already applies.
+        v = _cap_norm(v, cap)
+        T = g.horizon
+        bmin, bmax = g.box(scene, p)
+        v = np.clip(v, (bmin + ENV_FENCE_M - p) / T, (bmax - ENV_FENCE_M - p) / T)
+        c = scene.chest
+        if c is not None and not corridor:
+            rel = p - c.position
+            dist = norm(rel)
+            n = rel / dist if dist > 1e-9 else np.array([1.0, 0.0, 0.0])
+            vc = g._chest_velocity(scene)
+            R = g.separation_radius(scene, p) + ENV_KEEP_OUT_M
+            allowed = (
+                ENV_CLOSING_SHARE * (dist - R) / T
+                if dist >= R
+                else -0.5 * min(g.v_max, (R - dist) / T)
+            )
+            closing = -float(np.dot(v - vc, n))
+            if closing > allowed:
+                v = v + (closing - allowed) * n
+        elif c is not None and corridor:
+            n = (p - c.position) / max(norm(p - c.position), 1e-9)
+            closing = -float(np.dot(v - g._chest_velocity(scene), n))
+            if closing > cap:
+                v = v + (closing - cap) * n
+        if self._last_cmd is not None and self._t_cmd is not None:
+            dt = min(max(now - self._t_cmd, 1e-3), 0.5)
+            dv = v - self._last_cmd
+            lim = ENV_ACCEL_SHARE * self._a_cmd * dt
+            if norm(dv) > lim:
+                v = self._last_cmd + dv * (lim / norm(dv))
+        v = _cap_norm(v, cap)
+        if norm(v - before) > 0.01:
+            self.shaped += 1
+        self._last_cmd, self._t_cmd = v.copy(), now
+        return v
+
     def reference(self) -> tuple[Vec, Vec, Vec] | None:
         """(p_ref, v_ref, a_ref) now."""
         if self.p is None:
             return None
         return self.p.copy(), self.v.copy(), self.a.copy()
+
+
+def _cap_norm(v: Vec, cap: float) -> Vec:
+    s = norm(v)
+    return v * (cap / s) if s > cap else v
 
 
 def _shares(direction: Vec, floor: float = _AXIS_FLOOR) -> Vec:
