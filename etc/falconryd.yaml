@@ -84,10 +84,10 @@ planner:  # approach planning, paper §IV
   v_max_mps: 1.0
   # constant approach speed beyond r_v [m/s]; default 0.5; paper §IV-E domain 1
   far_speed_mps: 0.5
-  # smooth planner acceleration limit [m/s²]; default 0.8
-  a_max_mps2: 0.8
-  # smooth planner jerk limit [m/s³]; default 1.5
-  j_max_mps3: 1.5
+  # smooth planner acceleration limit [m/s²]; default 1.5
+  a_max_mps2: 1.5
+  # smooth planner jerk limit [m/s³]; default 4.0
+  j_max_mps3: 4.0
   # PC-side position gain on (p_ref − p) added to the velocity feed-forward [1/s]; default 4.0
   kp_track: 4.0
   # acceleration feed-forward k_a in v_ref + k_a·a_ref [s]; default 0.25

@@ -271,9 +271,9 @@ class PlannerSettings:
         paper="§IV-E domain 1",
     )
     a_max_mps2: float = opt(
-        0.8, "smooth planner acceleration limit", unit="m/s²", lo=0, lo_open=True
+        1.5, "smooth planner acceleration limit", unit="m/s²", lo=0, lo_open=True
     )
-    j_max_mps3: float = opt(1.5, "smooth planner jerk limit", unit="m/s³", lo=0, lo_open=True)
+    j_max_mps3: float = opt(4.0, "smooth planner jerk limit", unit="m/s³", lo=0, lo_open=True)
     kp_track: float = opt(
         4.0,
         "PC-side position gain on (p_ref − p) added to the velocity feed-forward",

@@ -348,7 +348,9 @@ class Pilot:
             inp = PlanInput(Mode.GOTO, d.position, d.velocity, chest, palm, facing_v, goal)
         elif st is S.APPROACH and chest is not None and palm is not None:
             mode = Mode.BRAKE if reading.bend_anticipated else Mode.APPROACH
-            inp = PlanInput(mode, d.position, d.velocity, chest, palm, facing_v)
+            vc = scene.chest.velocity if scene.chest is not None else None
+            vc = vc if vc is not None and is_finite(vc) else None
+            inp = PlanInput(mode, d.position, d.velocity, chest, palm, facing_v, chest_vel=vc)
         elif st is S.FINAL and palm is not None:
             inp = PlanInput(Mode.FINAL, d.position, d.velocity, chest, palm, facing_v)
         else:

@@ -256,6 +256,7 @@ class PlanInput:
     palm: Vec | None = None
     facing: Vec | None = None
     goal: Vec | None = None  # for GOTO
+    chest_vel: Vec | None = None  # the user's own velocity (a walking user), when known
 
 
 # How far below the palm the final descent aims, so it presses on and touches down (m).

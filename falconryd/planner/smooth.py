@@ -77,11 +77,21 @@ FF_ADAPT_RATE, FF_GAIN_MIN, FF_GAIN_MAX, FF_MOVING_MPS = 4.0, 0.8, 1.8, 0.1
 # FINAL: below this height above the palm (m) the descent continues only within
 # FINAL_NEAR_TOL × final_align of the palm centre.
 FINAL_NEAR_M, FINAL_NEAR_TOL = 0.12, 0.4
-# Inside r_v the speed limit is at most this times the far-domain speed.
+# Inside r_v the speed limit is at most this times the far-domain speed, plus the user's
+# own walking speed (so the drone can follow a walking user; what the person feels is
+# the speed relative to them, which the separation rule bounds).
 WEBER_CAP_FACTOR = 1.0
 # Toward the chest, fly at most this share of the closing speed the safety monitor's
 # separation rule allows, with the keep-out grown by a margin for data age (m).
-SEPARATION_SHARE, SEPARATION_MARGIN_M = 0.85, 0.03
+SEPARATION_SHARE, SEPARATION_MARGIN_M = 0.7, 0.06
+# Entering the landing corridor, the safety monitor caps the speed at its corridor speed:
+# the reference arrives at this share of it, braking at a_max on the way (a speed limit
+# that falls as sqrt(v_c² + 2·a·s) with the horizontal distance s to the corridor's edge).
+CORRIDOR_ARRIVAL_SHARE = 0.85
+# FINAL: the descent onto the palm at this share of the corridor speed (the paper's
+# descent speed, `planner.descent_speed_mps`, if that is faster): the jerk-limited
+# reference tracked with feed-forward touches down gently at it.
+DESCENT_SHARE = 0.85
 # Braking (STAY, an anticipated bend, the user turning away): brisker than starting off —
 # a person who bends the arm wants the drone to stop now; the jerk limit is what made the
 # old reference coast 0.25 m. Well inside the safety monitor's a_max (3 m/s²).
@@ -98,8 +108,8 @@ _MAX_CATCHUP_STEPS = 50
 # monitor never has to act in normal flight. Shares of its speed cap and of its change
 # of commanded velocity per step; extra keep-out radius (m); share of the closing speed its
 # separation rule allows; margin inside the fence and the ceiling (m).
-ENV_SPEED_SHARE, ENV_ACCEL_SHARE = 0.96, 0.85
-ENV_KEEP_OUT_M, ENV_CLOSING_SHARE, ENV_FENCE_M = 0.04, 0.8, 0.05
+ENV_SPEED_SHARE, ENV_ACCEL_SHARE = 0.96, 0.95
+ENV_KEEP_OUT_M, ENV_CLOSING_SHARE, ENV_FENCE_M = 0.06, 0.75, 0.05
 
 
 class SmoothPlanner:
@@ -122,7 +132,10 @@ class SmoothPlanner:
         # the position error is then still well damped. Not used while moving toward the palm.
         self.kp_hold = p.kp_hold
         self.kd_hold = p.kd_hold
-        self.descent_speed = p.descent_speed_mps
+        self.descent_speed = max(p.descent_speed_mps, DESCENT_SHARE * cfg.safety.corridor_speed_mps)
+        self.corridor_r = cfg.safety.corridor_radius_m
+        self.corridor_v = CORRIDOR_ARRIVAL_SHARE * cfg.safety.corridor_speed_mps
+        self._palm: Vec | None = None
         self.final_lateral = 0.5 * cfg.safety.corridor_speed_mps
         self.corridor_speed = 0.95 * cfg.safety.corridor_speed_mps
         self.keep_out = cfg.safety.keep_out_radius_m
@@ -200,6 +213,7 @@ class SmoothPlanner:
         self.mode = inp.mode
         self.yaw = chest_yaw(inp.drone, inp.chest, self.yaw)
         self._chest = None if inp.chest is None else np.array(inp.chest, dtype=float)
+        self._palm = None if inp.palm is None else np.array(inp.palm, dtype=float)
         self._weber = self._lateral = False
         self.domain = None
         if inp.mode is Mode.GOTO:
@@ -237,6 +251,10 @@ class SmoothPlanner:
             else:
                 self._target = aim.target
                 self._limit = aim.speed_limit
+                walk = 0.0 if inp.chest_vel is None else math.hypot(*inp.chest_vel[:2])
+                self._cap = min(
+                    self.geo.v_max, WEBER_CAP_FACTOR * self.geo.far_speed + min(walk, 1.5)
+                )
                 # Weber speed law tracks the reference's own distance on every step.
                 self._weber = aim.domain in (Domain.WEBER, Domain.CIRCLE)
 
@@ -282,7 +300,7 @@ class SmoothPlanner:
                 # drone arrived with (§IV-A: slow down near a person, never speed up).
                 limit = min(self.geo.weber_speed(norm(delta)), self._cap)
             limit = max(min(limit, self.geo.v_max), 0.0)
-            limit = min(limit, self._separation_limit(delta))
+            limit = min(limit, self._separation_limit(delta), self._corridor_limit())
             inp.control_interface = ControlInterface.Position
             inp.target_position = self._target.tolist()
             inp.target_velocity = [0.0, 0.0, 0.0]
@@ -317,6 +335,13 @@ class SmoothPlanner:
             self.errors += 1
             return
         self.p, self.v, self.a = p, v, a
+
+    def _corridor_limit(self) -> float:
+        """Arrive at the landing corridor's edge slow enough for its speed cap."""
+        if self._palm is None or self.p is None or self._lateral:
+            return math.inf
+        s = max(horizontal_distance(self.p, self._palm) - self.corridor_r, 0.0)
+        return math.sqrt(self.corridor_v**2 + 2.0 * self.a_max * s)
 
     def _separation_limit(self, delta: Vec) -> float:
         """Speed limit along `delta` that keeps the closing speed toward the chest inside the

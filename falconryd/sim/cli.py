@@ -164,4 +164,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     c.add_argument("--backend", choices=("crazyradio", "mavlink"), default="crazyradio")
     c.add_argument("--json", action="store_true")
     c.add_argument("--write", metavar="FILE", help="write the results page (docs/results.md)")
+    c.add_argument(
+        "--readme", metavar="FILE",
+        help="with --write: also replace the README's marked results block (README.md)",
+    )  # fmt: skip
     c.set_defaults(func=_compare)
