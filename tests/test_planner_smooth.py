@@ -361,3 +361,54 @@ def test_toward_the_chest_it_keeps_inside_the_separation_rule():
             norm(rel), CFG.safety.keep_out_radius_m, CFG.safety.reaction_time_s
         )
         assert closing <= ok + 1e-6
+
+
+def body_at(p, v=(0.0, 0.0, 0.0), age=0.0) -> BodyState:
+    q = np.array([0.0, 0.0, 0.0, 1.0])
+    return BodyState(np.asarray(p, float), np.asarray(v, float), q, age, True)
+
+
+def test_the_command_stays_inside_the_monitors_envelope_so_it_never_intervenes():
+    """Trim terms push the command toward the chest (the drone lags its reference), faster
+    than the separation rule allows and above v_max: the planner's own envelope keeps the
+    command legal, so the monitor lets every setpoint through unchanged."""
+    from falconryd.safety.monitor import SafetyMonitor
+
+    rng = np.random.default_rng(7)
+    for trial in range(20):
+        mon = SafetyMonitor(CFG)  # a new flight: the gate has no previous command either
+        pl = planner_at(at(0.9 + 0.3 * rng.random(), rng.uniform(-30, 30)))
+        pl.tick(PlanInput(Mode.APPROACH, pl.p.copy(), np.zeros(3), CHEST, PALM, FACING), 0.0)
+        for k in range(50):
+            t = k * DT
+            lagging = pl.p + np.array([0.25, 0.0, 0.0])  # 25 cm behind: kp·err ≈ 1 m/s inward
+            vel = np.array([-0.3 - 0.2 * rng.random(), 0.0, 0.0])
+            scene = Scene(t, body_at(CHEST), body_at(PALM), body_at(lagging, vel))
+            sp = pl.setpoint(lagging, t, drone_vel=vel, scene=scene)
+            before = mon.interventions
+            out = mon.filter(sp, scene, t)
+            assert mon.interventions == before, (trial, k, mon.drain_events())
+            assert np.allclose(out.velocity, sp.velocity)
+    assert pl.shaped > 0  # it had something to shape
+
+
+def test_out_of_the_users_sight_inside_r_v_it_comes_to_rest():
+    pl = planner_at(at(1.0, 80.0))  # 80° off the user's facing, inside r_v
+    pl.tick(PlanInput(Mode.APPROACH, pl.p.copy(), np.zeros(3), CHEST, PALM, FACING), 0.0)
+    assert pl.mode is Mode.BRAKE
+    pl = planner_at(at(1.0, 30.0))  # seen: approaches
+    pl.tick(PlanInput(Mode.APPROACH, pl.p.copy(), np.zeros(3), CHEST, PALM, FACING), 0.0)
+    assert pl.mode is Mode.APPROACH
+
+
+def test_a_bend_is_caught_between_ticks_at_the_setpoint_rate():
+    pl = planner_at(at(1.1, 0.0), v=(-0.5, 0.0, 0.0))
+    pl.tick(PlanInput(Mode.APPROACH, pl.p.copy(), np.array([-0.5, 0, 0]), CHEST, PALM, FACING), 0)
+    steady = Scene(0.02, body_at(CHEST), body_at(PALM), body_at(pl.p))
+    pl.setpoint(pl.p.copy(), 0.02, scene=steady)
+    assert pl.mode is Mode.APPROACH and pl.early_brakes == 0
+    # the palm comes back toward the chest at 1.5 m/s: d 0.66 → predicted 0.21 in 0.3 s
+    palm_v = -1.5 * (PALM - CHEST) / norm(PALM - CHEST)
+    bending = Scene(0.04, body_at(CHEST), body_at(PALM, palm_v), body_at(pl.p))
+    pl.setpoint(pl.p.copy(), 0.04, scene=bending)
+    assert pl.mode is Mode.BRAKE and pl.early_brakes == 1

@@ -340,7 +340,8 @@ far the drone keeps coming after the user bends the arm, closing speed, margin t
 keep-out sphere, safety-monitor interventions, landing at rest). The second block is
 each planner against *its own command* — the paper's held goal, which sits k'·d ahead
 of the drone by design, or the smooth planner's internal reference — and does not
-compare the planners.
+compare the planners. Why the smooth planner departs from eq. 5 inside r_v, and what
+is behind each goal it misses: `docs/interaction.md` (§3, "Against the goals").
 
 """
 
