@@ -20,11 +20,18 @@ from falconryd.flightlog.reader import LogError, load_log
 from falconryd.flightlog.recorder import CHANNEL_SCHEMAS, Recorder, RecorderError
 
 ROOT = Path(__file__).resolve().parents[1]
+EPOCH_NS = 1_765_900_800 * 10**9  # t = 0 of the sample logs: 2025-12-16 16:00 UTC
 
 
 def _sample_log(path: Path, background: bool = False, period_s: float = 0.02) -> Path:
     meta = {"scenario": "palm-landing", "seed": 7}
-    with Recorder(path, metadata=meta, background=background, writer_period_s=period_s) as rec:
+    with Recorder(
+        path,
+        metadata=meta,
+        background=background,
+        writer_period_s=period_s,
+        epoch_offset_ns=EPOCH_NS,
+    ) as rec:
         rec.write("/run", 0.0, {"scenario": "palm-landing", "seed": 7, "planner": "smooth"})
         for i in range(300):
             t = i / 100
@@ -86,14 +93,20 @@ def test_mcap_reader_reads_every_channel_with_a_json_schema(tmp_path: Path) -> N
     assert scene[10]["drone"] == pytest.approx([0.1, 2.0, 1.0])
     assert scene[10]["d"] == pytest.approx(0.5)
     state = next((t, m) for topic, t, m in msgs if topic == "/flight/state")
-    assert state == (1_500_000_000, {"state": "approach", "prev": "hover", "event": "gesture"})
+    # Log times are Unix-epoch ns (viewers show the date), the offset in the metadata.
+    assert state == (
+        EPOCH_NS + 1_500_000_000,
+        {"state": "approach", "prev": "hover", "event": "gesture"},
+    )
     meta = {m.name: m.metadata for m in make_reader(open(path, "rb")).iter_metadata()}  # noqa: SIM115
     assert meta["falconryd"] == {"scenario": "palm-landing", "seed": "7"}
+    assert meta["falconryd.clock"] == {"epoch_offset_ns": str(EPOCH_NS)}
 
 
 def test_load_log_gives_arrays_per_channel(tmp_path: Path) -> None:
     log = load_log(_sample_log(tmp_path / "b.mcap"))
     assert not log.truncated and log.problem is None
+    assert log.channel("/flight/state").t[0] == pytest.approx(1.5)  # the loop clock again
     scene = log.channel("/scene")
     assert len(scene) == 300
     assert scene.t[:3] == pytest.approx([0.0, 0.01, 0.02])

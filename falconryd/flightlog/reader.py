@@ -25,6 +25,9 @@ from mcap.stream_reader import StreamReader
 from falconryd.errors import FalconrydError
 
 
+CLOCK_METADATA = "falconryd.clock"  # the recorder's epoch offset of the log times
+
+
 class LogError(FalconrydError):
     """A flight log cannot be read."""
 
@@ -199,11 +202,16 @@ def load_log(path: str | Path) -> FlightLog:
             rows.setdefault(ch.topic, []).append((rec.log_time, msg))
     if bad and problem is None:
         problem = f"{bad} undecodable message(s) skipped"
+    # Log times are Unix-epoch ns; t is the writer's loop clock (older logs: offset 0).
+    try:
+        offset = int(metadata.get(CLOCK_METADATA, {}).get("epoch_offset_ns", 0))
+    except ValueError:
+        offset, problem = 0, problem or f"bad {CLOCK_METADATA} metadata: times are epoch"
     out: dict[str, ChannelData] = {}
     for topic, items in rows.items():
         items.sort(key=lambda x: x[0])  # stable: equal times keep their order
         out[topic] = ChannelData(
-            topic, np.array([ns / 1e9 for ns, _ in items]), [m for _, m in items]
+            topic, np.array([(ns - offset) / 1e9 for ns, _ in items]), [m for _, m in items]
         )
     return FlightLog(p, out, metadata, truncated, problem)
 

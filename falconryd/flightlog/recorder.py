@@ -1,8 +1,10 @@
 """Flight recorder: every run writes one MCAP file of JSON messages.
 
 Each channel (topic) gets its own JSON schema, so the file opens in
-Foxglove with typed fields. Message time is the loop (or simulated) time in
-seconds, stored as the MCAP log time in nanoseconds.
+Foxglove with typed fields. Callers give the loop (or simulated) time in
+seconds; the MCAP log and publish times are that time plus an epoch offset
+captured once (`epoch_offset_ns`, kept in the `falconryd.clock` metadata), so
+viewers show the real date and `reader.load_log` gives the loop time back.
 
 Crash safety: the writer closes the chunk in progress and flushes the file
 every `flush_period_s` of log time (and whenever a chunk fills), so a
@@ -38,7 +40,7 @@ from mcap.writer import CompressionType, Writer
 
 from falconryd import __version__
 from falconryd.errors import FalconrydError
-from falconryd.flightlog.reader import ChannelData, FlightLog
+from falconryd.flightlog.reader import CLOCK_METADATA, ChannelData, FlightLog
 
 log = logging.getLogger(__name__)
 
@@ -273,8 +275,12 @@ class Recorder:
         queue_size: int = 8192,
         close_timeout_s: float = 5.0,
         writer_period_s: float = 0.02,
+        epoch_offset_ns: int | None = None,
     ) -> None:
         """`keep`: also keep every encoded message in memory, for `flight_log()`.
+
+        `epoch_offset_ns`: the Unix time (ns) of t = 0 on the caller's clock; None: that
+        of `time.monotonic` (the daemon's loop clock), read once here.
 
         `background`: a writer thread does the MCAP work (see the module doc);
         `queue_size` messages may wait for it, `close()` waits `close_timeout_s` for it.
@@ -317,6 +323,14 @@ class Recorder:
         self._next_drop_warn_t = -math.inf
         self._kept: dict[str, list[tuple[int, bytes]]] | None = {} if keep else None
         self._metadata: dict[str, dict[str, str]] = {}
+        # The one place times are stamped: log_time = round(t · 1e9) + this offset.
+        if epoch_offset_ns is None:
+            epoch_offset_ns = time.time_ns() - time.monotonic_ns()
+        self.epoch_offset_ns = int(epoch_offset_ns)
+        self._metadata[CLOCK_METADATA] = {"epoch_offset_ns": str(self.epoch_offset_ns)}
+        self._writer.add_metadata(CLOCK_METADATA, self._metadata[CLOCK_METADATA])
+        # Schemas a caller declared for its own channels (the Foxglove tap's well-known ones).
+        self._declared: dict[str, dict] = {}
         if metadata:
             self._metadata["falconryd"] = {
                 str(k): v if isinstance(v, str) else json.dumps(_finite(v), default=_default)
@@ -410,7 +424,7 @@ class Recorder:
     def _announce(self, channel: str, msg: Mapping[str, Any]) -> None:
         if not channel or not isinstance(channel, str):
             raise RecorderError(f"flight log channel must be a non-empty string, got {channel!r}")
-        schema = CHANNEL_SCHEMAS.get(channel) or _obj(
+        schema = self._declared.get(channel) or CHANNEL_SCHEMAS.get(channel) or _obj(
             "falconryd" + channel.replace("/", "."), _infer(msg).get("properties", {})
         )
         arg = (channel, schema["title"], json.dumps(schema).encode())
@@ -419,6 +433,10 @@ class Recorder:
         else:
             self._add_channel(*arg)
         self._channels.add(channel)
+
+    def declare(self, channel: str, schema: Mapping[str, Any]) -> None:
+        """Use `schema` (a JSON schema with a "title": the MCAP schema name) for `channel`."""
+        self._declared[channel] = dict(schema)
 
     def write(self, channel: str, t: float, msg: Mapping[str, Any]) -> None:
         """Record `msg` (a JSON-able mapping) on `channel` at time `t` (s, ≥ 0)."""
@@ -441,9 +459,9 @@ class Recorder:
             if self._queue.qsize() >= self._queue_size:
                 self._drop(t)
                 return
-            self._queue.put((channel, ns, t, data, seq))
+            self._queue.put((channel, ns + self.epoch_offset_ns, t, data, seq))
         else:
-            self._add(channel, ns, t, data, seq)
+            self._add(channel, ns + self.epoch_offset_ns, t, data, seq)
         self.count += 1
         if self._kept is not None:
             self._kept.setdefault(channel, []).append((ns, data))
