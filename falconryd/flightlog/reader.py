@@ -24,7 +24,6 @@ from mcap.stream_reader import StreamReader
 
 from falconryd.errors import FalconrydError
 
-
 CLOCK_METADATA = "falconryd.clock"  # the recorder's epoch offset of the log times
 
 
