@@ -21,6 +21,7 @@ import heapq
 import itertools
 import math
 import random
+import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -30,6 +31,7 @@ import numpy as np
 
 from falconryd.config import Config, replace
 from falconryd.core import Core
+from falconryd.flightlog.foxglove import FoxgloveTap
 from falconryd.flightlog.messages import run_msg
 from falconryd.flightlog.metrics import compute_metrics
 from falconryd.flightlog.recorder import Recorder
@@ -159,7 +161,11 @@ class Lockstep:
         self.backend = backend
         self.log_path = Path(log_path) if log_path is not None else None
         # keep=True: the metrics at the end read the flight from memory, not back from the file.
-        self.recorder = Recorder(self.log_path, keep=True) if self.log_path is not None else None
+        # Simulated t = 0 is now (Unix epoch) in the log times; the tap adds the Foxglove channels.
+        self.recorder: FoxgloveTap | None = None
+        if self.log_path is not None:
+            rec = Recorder(self.log_path, keep=True, epoch_offset_ns=time.time_ns())
+            self.recorder = FoxgloveTap(rec, self.cfg)
         self.core = Core(self.cfg, recorder=self.recorder)
 
         self.motive = MotiveServer(
