@@ -188,3 +188,12 @@ daemon:  # service
   log_level: info
   # timer: setpoints on a free-running planner.setpoint_rate_hz clock; frame: computed right after the mocap frame that makes one due (≤ that rate; the timer only covers mocap gaps), so a setpoint never waits for the next tick (see docs/operator.md); default timer
   setpoint_trigger: timer
+live:  # live view (Foxglove WebSocket)
+  # serve the flight-log channels live over the Foxglove WebSocket protocol (needs the live extra: pip install 'falconryd[live]'); default false
+  enabled: false
+  # address the live view listens on (loopback: only this machine); default 127.0.0.1
+  address: 127.0.0.1
+  # TCP port of the live view (Foxglove's default); default 8765
+  port: 8765
+  # messages buffered per viewer; a viewer that falls further behind loses the oldest; default 1024
+  backlog: 1024

@@ -468,6 +468,25 @@ class DaemonSettings:
 
 
 @dataclass(frozen=True)
+class LiveSettings:
+    enabled: bool = opt(
+        False,
+        "serve the flight-log channels live over the Foxglove WebSocket protocol "
+        "(needs the live extra: pip install 'falconryd[live]')",
+    )
+    address: str = opt(
+        "127.0.0.1", "address the live view listens on (loopback: only this machine)"
+    )
+    port: int = opt(8765, "TCP port of the live view (Foxglove's default)", lo=1, hi=65535)
+    backlog: int = opt(
+        1024,
+        "messages buffered per viewer; a viewer that falls further behind loses the oldest",
+        lo=16,
+        hi=100000,
+    )
+
+
+@dataclass(frozen=True)
 class Config:
     """Every setting of falconryd."""
 
@@ -480,6 +499,7 @@ class Config:
     flight: FlightSettings = section(FlightSettings, "takeoff and landing")
     radio: RadioSettings = section(RadioSettings, "radio backend")
     daemon: DaemonSettings = section(DaemonSettings, "service")
+    live: LiveSettings = section(LiveSettings, "live view (Foxglove WebSocket)")
 
 
 # --------------------------------------------------------------------------- YAML

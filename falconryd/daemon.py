@@ -140,9 +140,12 @@ class Daemon:
             )  # fmt: skip
         except (FalconrydError, OSError) as exc:
             log.error("flight log disabled: %s (daemon.flightlog_dir)", exc)
-            return None
-        log.info("flight log: %s", path)
-        return rec
+            rec = None
+        else:
+            log.info("flight log: %s", path)
+        from falconryd.flightlog.live import tap
+
+        return tap(rec, self.cfg)  # + the Foxglove channels, and the live view (live.enabled)
 
     def _commands(self) -> dict[str, Callable[[dict[str, Any]], Any]]:
         cmds: dict[str, Callable[[dict[str, Any]], Any]] = {

@@ -438,8 +438,17 @@ class FoxgloveTap:
         self.scene = FoxgloveScene(cfg, int(epoch_offset_ns))
         for sink in (recorder, *self.live):
             if sink is not None:
-                for topic, schema in SCHEMAS.items():
-                    sink.declare(topic, schema)
+                self._declare(sink)
+
+    @staticmethod
+    def _declare(sink: Sink) -> None:
+        for topic, schema in SCHEMAS.items():
+            sink.declare(topic, schema)
+
+    def add_live(self, sink: Sink) -> None:
+        """Feed `sink` too from now on (a live view opened after the recorder)."""
+        self._declare(sink)
+        self.live.append(sink)
 
     def write(self, channel: str, t: float, msg: Mapping[str, Any]) -> None:
         derived = self.scene.feed(channel, t, msg)
@@ -457,6 +466,11 @@ class FoxgloveTap:
                     "live view: %s failed (%s); it is switched off, recording goes on", sink, exc
                 )
                 self.live.remove(sink)
+
+    @property
+    def path(self) -> Any:
+        """The recorder's file (None when only the live view is fed)."""
+        return None if self.recorder is None else self.recorder.path
 
     def close(self) -> None:
         """Close the recorder, then the live sinks."""

@@ -123,6 +123,13 @@ def register(sub: argparse._SubParsersAction) -> None:
     s.add_argument("--out", metavar="DIR", help="where to keep the flight log and plots")
     s.add_argument("--no-plots", action="store_true", help="skip rendering the plots")
     s.add_argument("--quiet", action="store_true", help="no live progress")
+    s.add_argument(
+        "--live",
+        action="store_true",
+        help="serve the flight live to Foxglove (ws://127.0.0.1:PORT; lockstep runs paced to "
+        "real time); needs the live extra",
+    )
+    s.add_argument("--live-port", type=_port, default=8765, help="live view port (8765)")
     s.set_defaults(func=_sim)
 
     sc = sub.add_parser("scenarios", help="list the built-in scenarios")

@@ -104,8 +104,20 @@ def run_lockstep_cli(args: argparse.Namespace, sc: Scenario) -> int:
         print(_progress_line(t, st), file=sys.stderr, flush=True)
 
     run = Lockstep(sc, seed=args.seed, planner=args.planner, backend=args.backend, log_path=log)
+    view = _live_view(args, run)
     wall0 = time.monotonic()
-    result = run.run(progress if live else None)
+
+    def paced(t: float, st: dict[str, Any]) -> None:
+        # A live viewer watches in real time: simulated time never runs ahead of the wall.
+        time.sleep(max(0.0, wall0 + t - time.monotonic()))
+        if live:
+            progress(t, st)
+
+    try:
+        result = run.run(paced if view is not None else progress if live else None)
+    finally:
+        if view is not None:
+            view.close()
     wall = time.monotonic() - wall0
     plots = _plots(log, out, args)
     extra = {
@@ -120,6 +132,23 @@ def run_lockstep_cli(args: argparse.Namespace, sc: Scenario) -> int:
         "passed": result.passed,
     }
     return _finish(args, result.metrics, log, plots, extra)
+
+
+def _live_view(args: argparse.Namespace, run: Any) -> Any:
+    """`--live` in lockstep: a live view fed by the run's flight-log tap, or None."""
+    if not getattr(args, "live", False):
+        return None
+    from falconryd.config import LiveSettings
+    from falconryd.flightlog.live import LiveView
+
+    view = LiveView(
+        LiveSettings(enabled=True, port=args.live_port),
+        epoch_offset_ns=run.recorder.epoch_offset_ns,
+    )
+    run.recorder.add_live(view)
+    print(f"live view: {view.url} (Foxglove: Open connection → Foxglove WebSocket)",
+          file=sys.stderr)  # fmt: skip
+    return view
 
 
 # ------------------------------------------------------------------ real time
@@ -266,9 +295,12 @@ def run_realtime_cli(args: argparse.Namespace, sc: Scenario) -> int:
         ready = read_ready(world, READY_TIMEOUT_S)
         t0 = float(ready["t0_monotonic"])
         cfg_path = work / "falconryd.yaml"
-        cfg_path.write_text(
-            yaml.safe_dump(daemon_config(resolved, ready, args.backend, args.planner, work))
-        )
+        dcfg = daemon_config(resolved, ready, args.backend, args.planner, work)
+        if getattr(args, "live", False):
+            dcfg["live"] = {"enabled": True, "port": args.live_port}
+            print(f"live view: ws://127.0.0.1:{args.live_port} (Foxglove: Open connection → "
+                  "Foxglove WebSocket)", file=sys.stderr)  # fmt: skip
+        cfg_path.write_text(yaml.safe_dump(dcfg))
         sock = work / "control.sock"
         daemon_cmd = [sys.executable, "-m", "falconryd", "run", "--config", str(cfg_path)]
         daemon = subprocess.Popen(daemon_cmd, stdout=daemon_log, stderr=subprocess.STDOUT)
