@@ -18,6 +18,7 @@ from mcap.reader import make_reader
 from falconryd.config import Config
 from falconryd.flightlog.foxglove import (
     LOG_TOPIC,
+    ROOM_TOPIC,
     SCENE_TOPIC,
     TF_TOPIC,
     FoxgloveScene,
@@ -106,9 +107,14 @@ def test_the_scene_shows_bodies_domains_keep_out_fence_and_the_reference_path(
     span_s = (msgs[SCENE_TOPIC][-1][0] - msgs[SCENE_TOPIC][0][0]) / 1e9
     assert len(updates) / span_s >= 19.0  # 20 Hz in flight time
     ids = {e["id"] for u in updates for e in u["entities"]}
-    assert ids == {"drone", "chest", "palm", "domains", "keep_out", "fence", "reference"}
-    full = updates[len(updates) // 2]
-    by_id = {e["id"]: e for e in full["entities"]}
+    assert ids == {"drone", "chest", "palm", "reference"}
+    rooms = [m for _, _, m in msgs[ROOM_TOPIC]]
+    assert len(rooms) >= 2 * span_s - 1  # 2 Hz
+    by_id = {e["id"]: e for e in rooms[len(rooms) // 2]["entities"]}
+    assert set(by_id) == {"domains", "keep_out", "fence"}
+    # keep-out and circles ride on the chest's transform; the fence stands in the world
+    assert by_id["domains"]["frame_id"] == "chest" and by_id["domains"]["frame_locked"]
+    assert by_id["fence"]["frame_id"] == "world"
     cfg = Config()
     keep = by_id["keep_out"]["spheres"][0]["size"]["x"]
     assert keep == pytest.approx(2 * cfg.safety.keep_out_radius_m)
@@ -139,8 +145,9 @@ def test_scene_geometry_follows_the_runs_config() -> None:
     scene.feed("/run", 0.0, {"config": cfg})
     out = scene.feed("/scene", 1.0, {"chest": [0, 0, 1.3], "palm": [0.7, 0, 1.2], "drone": None})
     upd = next(m for topic, m in out if topic == SCENE_TOPIC)
-    by_id = {e["id"]: e for e in upd["entities"]}
-    assert "drone" not in by_id  # not seen: not drawn
+    assert "drone" not in {e["id"] for e in upd["entities"]}  # not seen: not drawn
+    room = next(m for topic, m in out if topic == ROOM_TOPIC)
+    by_id = {e["id"]: e for e in room["entities"]}
     assert by_id["keep_out"]["spheres"][0]["size"]["z"] == pytest.approx(1.2)
     r_p = by_id["domains"]["lines"][1]["points"][0]["x"]
     assert r_p == pytest.approx(0.7)

@@ -5,8 +5,9 @@ channels a flight log (and the live view) carries:
 
     /foxglove/tf            foxglove.FrameTransforms   world → drone, chest, palm   (≤ 50 Hz)
     /foxglove/pose/<body>   foxglove.PoseInFrame       drone, chest, palm           (≤ 50 Hz)
-    /foxglove/scene         foxglove.SceneUpdate       bodies, r_s / r_p / r_v circles, keep-out
-                                                       sphere, fence box, reference path (≤ 20 Hz)
+    /foxglove/scene         foxglove.SceneUpdate       drone, chest, palm, reference path (≤ 20 Hz)
+    /foxglove/room          foxglove.SceneUpdate       fence box; keep-out sphere and r_s / r_p /
+                                                       r_v circles locked to the chest (≤ 2 Hz)
     /foxglove/log           foxglove.Log               events and safety interventions
 
 `FoxgloveScene` is sans-IO: `feed(channel, t, msg)` takes one project message
@@ -33,11 +34,13 @@ log = logging.getLogger(__name__)
 WORLD = "world"
 TF_TOPIC = "/foxglove/tf"
 SCENE_TOPIC = "/foxglove/scene"
+ROOM_TOPIC = "/foxglove/room"
 LOG_TOPIC = "/foxglove/log"
 POSE_TOPIC = "/foxglove/pose/{}"
 BODIES = ("drone", "chest", "palm")
 TF_RATE_HZ = 50.0  # /scene comes at mocap rate (≤ 250 Hz); 50 Hz moves smoothly in the panel
-SCENE_RATE_HZ = 20.0  # twice the live view's 10 Hz floor; a SceneUpdate is ~5 kB of JSON
+SCENE_RATE_HZ = 20.0  # twice the live view's 10 Hz floor
+ROOM_RATE_HZ = 2.0  # fence, keep-out, circles: ~10 kB of JSON (~0.2 ms to encode) each
 REFERENCE_PATH_S = 3.0  # the reference path drawn: its last 3 s
 CIRCLE_POINTS = 48
 
@@ -60,7 +63,8 @@ def _schema(name: str, doc: str) -> dict[str, Any]:
 
 SCHEMAS: dict[str, dict[str, Any]] = {
     TF_TOPIC: _schema("FrameTransforms", "world → body frames of drone, chest, palm"),
-    SCENE_TOPIC: _schema("SceneUpdate", "the room: bodies, domains, keep-out, fence, reference"),
+    SCENE_TOPIC: _schema("SceneUpdate", "drone, chest, palm and the planner's reference path"),
+    ROOM_TOPIC: _schema("SceneUpdate", "fence, keep-out sphere, r_s / r_p / r_v circles"),
     LOG_TOPIC: _schema("Log", "flight events and safety interventions"),
     **{
         POSE_TOPIC.format(b): _schema("PoseInFrame", f"the {b}'s filtered pose, world frame")
@@ -117,13 +121,15 @@ def _line(
     }
 
 
-def _entity(ts: dict[str, int], eid: str, **prims: list[dict[str, Any]]) -> dict[str, Any]:
+def _entity(
+    ts: dict[str, int], eid: str, frame: str = WORLD, **prims: list[dict[str, Any]]
+) -> dict[str, Any]:
     ent: dict[str, Any] = {
         "timestamp": ts,
-        "frame_id": WORLD,
+        "frame_id": frame,
         "id": eid,
         "lifetime": {"sec": 0, "nsec": 0},  # until replaced by the next update
-        "frame_locked": False,
+        "frame_locked": frame != WORLD,  # follows its body's transform between updates
         "metadata": [],
     }
     for kind in ("arrows", "cubes", "spheres", "cylinders", "lines", "triangles", "texts"):
@@ -182,13 +188,14 @@ class FoxgloveScene:
         self.reference: deque[tuple[float, list[float]]] = deque()
         self._next_tf = -math.inf
         self._next_scene = -math.inf
+        self._next_room = -math.inf
 
     def _set_config(self, cfg: Config) -> None:
         geo = Geometry.from_config(cfg)
         self.radii = (("r_s", geo.r_s), ("r_p", geo.r_p), ("r_v", geo.r_v))
         self.keep_out_m = cfg.safety.keep_out_radius_m
         fence = _box_edges(cfg.safety.fence.min_m, cfg.safety.fence.max_m)
-        # Built once: the fence never moves and the circles only move (their pose).
+        # Built once: the fence never moves, the circles move with the chest's frame.
         self._fence_line = _line(2, fence, _rgba(0.7, 0.7, 0.7, 0.6), 0.01)
         self._circles = [
             (_line(1, _circle(r), _DOMAIN_COLORS[name], 0.01), name) for name, r in self.radii
@@ -281,6 +288,9 @@ class FoxgloveScene:
         if t >= self._next_scene:
             self._next_scene = max(self._next_scene + 1 / SCENE_RATE_HZ, t + 0.8 / SCENE_RATE_HZ)
             out.append((SCENE_TOPIC, self.scene_update(t)))
+        if t >= self._next_room:
+            self._next_room = max(self._next_room + 1 / ROOM_RATE_HZ, t + 0.8 / ROOM_RATE_HZ)
+            out.append((ROOM_TOPIC, self.room_update(t)))
         return out
 
     # ------------------------------------------------------------------ output
@@ -309,8 +319,29 @@ class FoxgloveScene:
             out.insert(0, (TF_TOPIC, {"transforms": tfs}))
         return out
 
+    def room_update(self, t: float) -> dict[str, Any]:
+        """The still parts: fence (world), keep-out sphere and r_s / r_p / r_v circles.
+
+        The sphere and the circles are in the chest's frame, locked to it: they follow
+        the chest's transform (50 Hz) between these updates. r is horizontal, so the
+        circles lie in the chest's horizontal plane.
+        """
+        ts = self._ts(t)
+        ents = [_entity(ts, "fence", lines=[self._fence_line])]
+        if self.bodies["chest"] is not None:
+            d = 2 * self.keep_out_m
+            sphere = {
+                "pose": _pose((0.0, 0.0, 0.0)),
+                "size": _v3((d, d, d)),
+                "color": _rgba(1.0, 0.1, 0.1, 0.15),
+            }
+            ents.append(_entity(ts, "keep_out", "chest", spheres=[sphere]))
+            lines = [line for line, _ in self._circles]
+            ents.append(_entity(ts, "domains", "chest", lines=lines))
+        return {"deletions": [], "entities": ents}
+
     def scene_update(self, t: float) -> dict[str, Any]:
-        """The whole room as one foxglove.SceneUpdate (every entity replaced)."""
+        """The moving parts as one foxglove.SceneUpdate: bodies and the reference path."""
         ts = self._ts(t)
         ents = []
         drone, chest, palm = (self.bodies[b] for b in BODIES)
@@ -351,24 +382,6 @@ class FoxgloveScene:
                     ],
                 )
             )
-            d = 2 * self.keep_out_m
-            ents.append(
-                _entity(
-                    ts,
-                    "keep_out",
-                    spheres=[
-                        {
-                            "pose": _pose(chest),
-                            "size": _v3((d, d, d)),
-                            "color": _rgba(1.0, 0.1, 0.1, 0.15),
-                        }
-                    ],
-                )
-            )
-            # r is horizontal: the circles lie at the drone's height, about the chest
-            at = _pose((chest[0], chest[1], drone[2] if drone is not None else chest[2]))
-            lines = [{**line, "pose": at} for line, _ in self._circles]
-            ents.append(_entity(ts, "domains", lines=lines))
         if palm is not None:
             ents.append(
                 _entity(
@@ -383,7 +396,6 @@ class FoxgloveScene:
                     ],
                 )
             )
-        ents.append(_entity(ts, "fence", lines=[self._fence_line]))
         while self.reference and t - self.reference[0][0] > REFERENCE_PATH_S:
             self.reference.popleft()
         path = [p for _, p in self.reference]

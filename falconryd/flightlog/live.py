@@ -3,16 +3,19 @@
 `LiveView` is a sink beside the recorder (`FoxgloveTap(recorder, cfg, live=[view])`):
 the same channels, the same JSON, the same Unix-epoch times, to every Foxglove
 viewer that connects (`ws://ADDRESS:PORT`, subprotocol `foxglove.websocket.v1`).
-The server is foxglove-sdk's (the `live` extra), which runs on its own threads:
-`write()` hands the bytes over and returns; each viewer has a bounded queue
-(`live.backlog`), and a viewer that reads too slowly loses its oldest messages —
-nothing on the loop ever waits for a viewer. A channel nobody subscribed to is
-not even encoded.
+The server is foxglove-sdk's (the `live` extra), which runs on its own threads.
+`write()` only puts the message on a bounded queue (a full one drops it,
+counted in `dropped`); a thread of the view takes the queue every
+`PERIOD_S`, encodes what some viewer subscribed to and hands it to the SDK.
+Each viewer has a bounded queue there (`live.backlog`): one that reads too
+slowly loses its oldest messages. Nothing on the loop ever waits for a viewer
+(bench/live_view.py).
 """
 
 from __future__ import annotations
 
 import logging
+import queue
 import threading
 import time
 from collections.abc import Mapping
@@ -27,6 +30,8 @@ log = logging.getLogger(__name__)
 
 
 CLOSE_TIMEOUT_S = 1.0
+PERIOD_S = 0.02  # the sender thread wakes this often (batches: see Recorder's writer_period_s)
+QUEUE_SIZE = 4096  # messages waiting for the sender thread (≈ 2 s of a flight's channels)
 
 
 class LiveError(FalconrydError):
@@ -74,10 +79,19 @@ class LiveView:
         self.address = settings.address
         self.port = int(self._server.port)
         self._declared: dict[str, dict] = {}
-        self._channels: dict[str, Any] = {}
-        self.sent = 0
+        self._channels: dict[str, Any] = {}  # the sender thread's
+        self._queue: queue.SimpleQueue[tuple[str, float, Mapping[str, Any]] | None] = (
+            queue.SimpleQueue()
+        )
+        self._open = True
+        self.sent = 0  # messages handed to the SDK (some viewer subscribed)
+        self.dropped = 0  # messages dropped on a full queue
+        self._thread = threading.Thread(target=self._run, name="live-view", daemon=True)
+        self._thread.start()
         log.info(
-            "live view: ws://%s:%d (Foxglove: open connection → WebSocket)", self.address, self.port
+            "live view: ws://%s:%d (Foxglove: Open connection → Foxglove WebSocket)",
+            self.address,
+            self.port,
         )
 
     @property
@@ -88,7 +102,7 @@ class LiveView:
         """Use `schema` (with a "title") for `channel`, as `Recorder.declare`."""
         self._declared[channel] = dict(schema)
 
-    def _open(self, channel: str) -> Any:
+    def _open_channel(self, channel: str) -> Any:
         schema = self._declared.get(channel) or CHANNEL_SCHEMAS.get(channel)
         ch = self._fox.Channel(
             channel,
@@ -100,12 +114,38 @@ class LiveView:
         return ch
 
     def write(self, channel: str, t: float, msg: Mapping[str, Any]) -> None:
-        """Offer `msg` to the viewers subscribed to `channel` (never blocks)."""
+        """Queue `msg` for the viewers (never blocks; the message must not change after)."""
+        if not self._open:
+            return
+        if self._queue.qsize() >= QUEUE_SIZE:
+            self.dropped += 1
+            return
+        self._queue.put((channel, t, msg))
+
+    def _run(self) -> None:
+        """The sender thread: every PERIOD_S, encode and log what is queued."""
+        q = self._queue
+        while True:
+            time.sleep(PERIOD_S)
+            while True:
+                try:
+                    item = q.get_nowait()
+                except queue.Empty:
+                    break
+                if item is None:
+                    return
+                channel, t, msg = item
+                try:
+                    self._send(channel, t, msg)
+                except Exception as exc:  # a message the SDK refuses: that one only
+                    log.warning("live view: %s not sent: %s", channel, exc)
+
+    def _send(self, channel: str, t: float, msg: Mapping[str, Any]) -> None:
         ch = self._channels.get(channel)
         if ch is None:
-            ch = self._open(channel)  # advertised to viewers from now on
+            ch = self._open_channel(channel)  # advertised to viewers from now on
         if not ch.has_sinks():
-            return
+            return  # nobody subscribed: not even encoded
         ch.log(encode(msg), log_time=round(t * 1e9) + self.epoch_offset_ns)
         self.sent += 1
 
@@ -118,6 +158,9 @@ class LiveView:
         server, self._server = self._server, None
         if server is None:
             return
+        self._open = False
+        self._queue.put(None)
+        self._thread.join(CLOSE_TIMEOUT_S)
         stopper = threading.Thread(target=server.stop, name="live-view-stop", daemon=True)
         stopper.start()
         stopper.join(CLOSE_TIMEOUT_S)

@@ -1,17 +1,26 @@
-"""The paper's figures from a flight log (matplotlib, the `plot` extra).
+"""Figures of one flight for a paper (matplotlib, the `plot` extra).
 
-* `trajectory.png` — top-down path of the drone (red) and its planned
-  targets (blue), yaw arrows, chest and palm, the r_s / r_p / r_v circles
-  (paper Figs. 9, 12, 13);
-* `speed.png` — XY and 3-D speed over time with the approach start (red
-  dotted), the deceleration start (black) and the k' switch (blue) marked,
-  and the intended v(d) of the speed law (Fig. 10);
-* `distances.png` — chest–drone, drone–hand and chest–hand distances over
-  time, with d_th (Fig. 11).
+Every figure covers the whole flight on one time axis: seconds from take-off
+(from the `start` command when there was no take-off, else from the first
+sample). Every line has its own colour *and* dash pattern (no two legend
+entries alike, readable in grey print); every reference line is in the legend;
+STAY and FAILSAFE spans are shaded; land, e-stop, touchdown, approach start,
+deceleration start and the k' switch are marked where they happened.
+
+* `trajectory` — top view: drone path, planned targets, heading, chest, palm,
+  r_s / r_p / r_v circles (paper Figs. 8, 12, 13);
+* `altitude` — drone, reference and palm height, take-off height;
+* `speed` — XY and 3-D speed with the intended v(d) of the speed law and v_max (Fig. 9);
+* `distances` — chest–drone, drone–hand and chest–hand distance with d_th
+  and the keep-out radius (Fig. 10);
+* `flight` — the four views as one figure.
+
+Each is written as SVG and as PNG at print resolution (`DPI`).
 """
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -29,7 +38,48 @@ from falconryd.flightlog.metrics import (
 from falconryd.flightlog.reader import FlightLog, load_log
 from falconryd.geometry import quat_yaw
 
-FIGURES = ("trajectory", "speed", "distances")
+FIGURES = ("trajectory", "altitude", "speed", "distances", "flight")
+FORMATS = ("png", "svg")
+DPI = 300  # print resolution of the PNGs
+COLUMN_IN = 3.5  # one column of a two-column paper
+PAGE_IN = 7.16  # both columns
+
+# Colour-blind-safe (Okabe–Ito) and black; each line name has one (colour, dashes) pair.
+_BLUE, _ORANGE, _GREEN, _RED = "tab:blue", "#E69F00", "tab:green", "red"
+_PURPLE, _GREY, _SKY, _VERMILION = "purple", "0.45", "#56B4E9", "#D55E00"
+STYLES: dict[str, tuple[str, Any]] = {
+    # measured
+    "drone": (_RED, "-"),
+    "drone z": (_RED, "-"),
+    "XY speed": (_PURPLE, "-"),
+    "3-D speed": (_GREY, (0, (4, 1.5))),
+    "chest–drone (XY)": ("black", "-"),
+    "drone–hand": (_VERMILION, (0, (6, 2))),
+    "chest–hand d": (_GREEN, "-"),
+    "chest": ("black", "-"),
+    "palm": (_GREEN, (0, (1, 1))),
+    "palm z": (_GREEN, (0, (1, 1))),
+    # planned
+    "reference z": (_BLUE, (0, (5, 2))),
+    "planned speed limit (law)": (_ORANGE, (0, (5, 2))),
+    # reference lines
+    "v_max": (_RED, (0, (1, 2))),
+    "d_th": (_GREEN, (0, (3, 2, 1, 2))),
+    "keep-out radius": (_RED, (0, (3, 1, 1, 1, 1, 1))),
+    "take-off height": (_GREY, (0, (1, 2))),
+    "r_s": (_GREY, (0, (1, 1.5))),
+    "r_p": (_GREY, (0, (4, 2))),
+    "r_v": (_GREY, (0, (6, 2, 1, 2))),
+    # events
+    "approach start": (_RED, (0, (1, 1))),
+    "deceleration start (r ≤ r_v)": ("black", (0, (5, 1))),
+    "k' switch": (_BLUE, (0, (3, 1, 1, 1))),
+    "touchdown": (_GREEN, "-"),
+    "land": (_SKY, (0, (6, 2, 1, 2, 1, 2))),
+    "e-stop": ("black", "-"),
+}
+_EVENT_WIDTH = {"e-stop": 2.0, "touchdown": 1.6}
+SHADES = {"stay": ("gold", 0.15, "STAY"), "failsafe": ("tab:red", 0.12, "FAILSAFE")}
 
 
 def _pyplot() -> Any:
@@ -40,7 +90,138 @@ def _pyplot() -> Any:
     matplotlib.use("Agg")  # files only: never needs a display
     import matplotlib.pyplot as plt
 
+    plt.rcParams.update(
+        {
+            "font.size": 8,
+            "axes.titlesize": 8,
+            "legend.fontsize": 6.5,
+            "svg.fonttype": "none",  # text stays text in the SVG
+        }
+    )
     return plt
+
+
+def _line(ax: Any, x: Any, y: Any, name: str, width: float = 1.0, **kw: Any) -> None:
+    color, dashes = STYLES[name]
+    ax.plot(x, y, color=color, linestyle=dashes, linewidth=width, label=name, **kw)
+
+
+def _hline(ax: Any, y: float, name: str) -> None:
+    color, dashes = STYLES[name]
+    ax.axhline(y, color=color, linestyle=dashes, linewidth=0.9, label=name)
+
+
+@dataclass
+class _Flight:
+    """One flight's series on the figure clock (s from take-off)."""
+
+    log: FlightLog
+    view: _View
+    s: Settings
+    cfg: Any
+    t0: float
+    zero: str
+    t: np.ndarray
+    p: np.ndarray
+    v: np.ndarray
+    chest: np.ndarray
+    palm: np.ndarray
+    events: list[tuple[float, str]]
+    spans: list[tuple[float, float, str]]
+    kt: dict[str, float | None]
+
+    @property
+    def xlabel(self) -> str:
+        return f"time from {self.zero} [s]"
+
+
+def _zero(log: FlightLog, view: _View) -> tuple[float, str]:
+    for ts, st in zip(view.st_t, view.states, strict=True):
+        if st == "takeoff":
+            return float(ts), "take-off"
+    ev = log.channel("/events")
+    for ts, m in zip(ev.t, ev.messages, strict=True):
+        if m.get("kind") == "command" and m.get("command") == "start":
+            return float(ts), "start"
+    return float(view.drone.t[0]), "first sample"
+
+
+def _timeline(view: _View, t_end: float) -> tuple[list, list]:
+    """Events (t, name) and shaded spans (t0, t1, state) from the flight states."""
+    events, spans = [], []
+    st = list(zip(view.st_t, view.states, strict=True))
+    for i, (ts, state) in enumerate(st):
+        te = float(st[i + 1][0]) if i + 1 < len(st) else t_end
+        if state in SHADES:
+            spans.append((float(ts), te, state))
+        prev = st[i - 1][1] if i else None
+        if state == "landing" and prev != "landing":
+            events.append((float(ts), "land"))
+        elif state == "estop" and prev != "estop":
+            events.append((float(ts), "e-stop"))
+    return events, spans
+
+
+def _flight(log: FlightLog) -> _Flight:
+    cfg, _ = config_of(log)
+    view = _View(log, cfg, ("approach",), ("stay",), ("landed_on_palm",), ())
+    if len(view.drone.t) < 2:
+        raise FalconrydError(f"{log.path}: no drone trajectory to plot (/truth or /scene drone)")
+    t, p, v = view.drone.t, view.drone.p, view.drone.v
+    kt = key_times(log, cfg)
+    events, spans = _timeline(view, float(t[-1]))
+    marks = (
+        ("approach_onset_s", "approach start"),
+        ("decel_start_s", "deceleration start (r ≤ r_v)"),
+        ("k_switch_s", "k' switch"),
+        ("touchdown_s", "touchdown"),
+    )
+    events += [(kt[k], name) for k, name in marks if kt.get(k) is not None]
+    t0, zero = _zero(log, view)
+    return _Flight(
+        log, view, Settings.from_config(cfg), cfg, t0, zero, t, p, v,
+        view.at(view.chest, t), view.at(view.palm, t), sorted(events), spans, kt,
+    )  # fmt: skip
+
+
+def _title(log: FlightLog, what: str) -> str:
+    run = log.run
+    bits = [what]
+    if run.get("scenario"):
+        bits.append(str(run["scenario"]))
+    if run.get("planner"):
+        bits.append(f"planner {run['planner']}")
+    if run.get("seed") is not None:
+        bits.append(f"seed {run['seed']}")
+    return " — ".join(bits)
+
+
+def _decorate_time(ax: Any, f: _Flight, names: tuple[str, ...] | None = None) -> None:
+    """Shaded STAY / FAILSAFE spans and the event markers (those in `names`, or all)."""
+    seen: set[str] = set()
+    for a, b, state in f.spans:
+        color, alpha, label = SHADES[state]
+        ax.axvspan(
+            a - f.t0, b - f.t0, color=color, alpha=alpha, lw=0,
+            label=None if label in seen else label,
+        )  # fmt: skip
+        seen.add(label)
+    for ts, name in f.events:
+        if names is not None and name not in names:
+            continue
+        color, dashes = STYLES[name]
+        ax.axvline(
+            ts - f.t0, color=color, linestyle=dashes, linewidth=_EVENT_WIDTH.get(name, 1.0),
+            label=None if name in seen else name,
+        )  # fmt: skip
+        seen.add(name)
+    ax.set_xlim(f.t[0] - f.t0, f.t[-1] - f.t0)
+    ax.set_xlabel(f.xlabel)
+    ax.grid(True, alpha=0.3, linewidth=0.5)
+
+
+def _legend(ax: Any, **kw: Any) -> None:
+    ax.legend(loc=kw.pop("loc", "upper right"), framealpha=0.85, handlelength=3.2, **kw)
 
 
 def _yaw_series(log: FlightLog) -> tuple[np.ndarray, np.ndarray] | None:
@@ -56,208 +237,147 @@ def _yaw_series(log: FlightLog) -> tuple[np.ndarray, np.ndarray] | None:
     return None
 
 
-def _vlines(ax: Any, kt: dict[str, float | None]) -> None:
-    marks = (
-        ("approach_onset_s", "red", ":", "approach start"),
-        ("decel_start_s", "black", "-", "deceleration start (r ≤ r_v)"),
-        ("k_switch_s", "tab:blue", "-", "k' switch"),
-        ("touchdown_s", "tab:green", "--", "touchdown"),
-    )
-    for key, color, style, label in marks:
-        if kt.get(key) is not None:
-            ax.axvline(kt[key], color=color, linestyle=style, linewidth=1.2, label=label)
-
-
-def _phases(view: _View) -> list[tuple[float, str]]:
-    """(start time, state) of every APPROACH and STAY phase."""
-    out = []
-    prev = None
-    for ts, st in zip(view.st_t, view.states, strict=True):
-        if st != prev and st in ("approach", "stay"):
-            out.append((float(ts), st))
-        prev = st
-    return out
-
-
-def _shade_stays(ax: Any, view: _View, t_end: float) -> None:
-    starts = [(float(ts), st) for ts, st in zip(view.st_t, view.states, strict=True)]
-    labelled = False
-    for i, (ts, st) in enumerate(starts):
-        if st == "stay":
-            te = starts[i + 1][0] if i + 1 < len(starts) else t_end
-            ax.axvspan(ts, te, color="gold", alpha=0.15, label=None if labelled else "STAY")
-            labelled = True
-
-
-def _title(log: FlightLog, what: str) -> str:
-    run = log.run
-    bits = [what]
-    if run.get("scenario"):
-        bits.append(str(run["scenario"]))
-    if run.get("planner"):
-        bits.append(f"planner {run['planner']}")
-    if run.get("seed") is not None:
-        bits.append(f"seed {run['seed']}")
-    return " — ".join(bits)
-
-
-def plot_log(log: FlightLog | str | Path, out_dir: str | Path) -> list[Path]:
-    """Render the three figures of `log` into `out_dir`; returns the PNG paths."""
-    plt = _pyplot()
-    if not isinstance(log, FlightLog):
-        log = load_log(log)
-    cfg, _ = config_of(log)
-    s = Settings.from_config(cfg)
-    view = _View(log, cfg, ("approach",), ("stay",), ("landed_on_palm",), ())
-    if len(view.drone.t) < 2:
-        raise FalconrydError(f"{log.path}: no drone trajectory to plot (/truth or /scene drone)")
-    kt = key_times(log, cfg)
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    t, p, v = view.drone.t, view.drone.p, view.drone.v
-    chest = view.at(view.chest, t)
-    palm = view.at(view.palm, t)
-    onset = kt["approach_onset_s"]
-    t0 = t[0] if onset is None else max(t[0], onset - 2.0)
-    paths = []
-
-    # -- 1. top-down trajectory
-    fig, ax = plt.subplots(figsize=(7, 7))
-    w = t >= t0
-    step = max(1, round(0.1 / max(np.median(np.diff(t)), 1e-3)))  # ~10 Hz points
-    ax.plot(p[w, 0], p[w, 1], color="red", linewidth=0.8, alpha=0.5)
-    ax.scatter(p[w, 0][::step], p[w, 1][::step], s=9, color="red", label="drone", zorder=3)
+def _trajectory(ax: Any, f: _Flight, plt: Any) -> None:
+    view, t, p = f.view, f.t, f.p
+    step = max(1, round(0.1 / max(float(np.median(np.diff(t))), 1e-3)))  # ~10 Hz points
+    color, dashes = STYLES["drone"]
+    ax.plot(p[:, 0], p[:, 1], color=color, linestyle=dashes, linewidth=0.6, alpha=0.6)
+    ax.scatter(p[::step, 0], p[::step, 1], s=4, color=color, label="drone (10 Hz)", zorder=3)
     if len(view.ref_t):
-        rw = view.ref_t >= t0
-        rstep = max(1, round(0.1 / max(np.median(np.diff(view.ref_t)), 1e-3)))
-        rp = view.ref_p[rw][::rstep]
-        ax.scatter(rp[:, 0], rp[:, 1], s=9, color="tab:blue", label="target points")
-        if onset is not None:
-            i = int(np.searchsorted(view.ref_t, onset))
-            if i < len(view.ref_t):
-                ax.scatter(
-                    *view.ref_p[i, :2],
-                    s=60,
-                    facecolor="none",
-                    edgecolor="tab:blue",
-                    linewidth=1.5,
-                    label="target at APPROACH",
-                )
-    yaw = _yaw_series(log)
+        rstep = max(1, round(0.1 / max(float(np.median(np.diff(view.ref_t))), 1e-3)))
+        rp = view.ref_p[::rstep]
+        ax.scatter(
+            rp[:, 0], rp[:, 1], s=5, marker="x", linewidths=0.6, color=_BLUE,
+            label="planned targets (10 Hz)", zorder=2,
+        )  # fmt: skip
+    yaw = _yaw_series(f.log)
     if yaw is not None and len(yaw[0]):
-        ta = np.arange(t0, t[-1], 1.0)
+        ta = np.arange(t[0], t[-1], 1.0)
         ya = np.interp(ta, yaw[0], np.unwrap(yaw[1]))
         pa = _interp_vec(ta, t, p)
         ax.quiver(
-            pa[:, 0],
-            pa[:, 1],
-            np.cos(ya),
-            np.sin(ya),
-            color="darkred",
-            scale=25,
-            width=0.004,
-            label="drone heading",
-        )
-    ok = np.all(np.isfinite(chest), axis=1)
+            pa[:, 0], pa[:, 1], np.cos(ya), np.sin(ya), color="darkred", scale=25,
+            width=0.004, label="drone heading (1 Hz)",
+        )  # fmt: skip
+    ok = np.all(np.isfinite(f.chest), axis=1)
     if ok.any():
-        ax.plot(chest[ok & w, 0], chest[ok & w, 1], color="black", linewidth=1)
-        c_ref = chest[ok][min(int(np.searchsorted(t[ok], onset or t[0])), ok.sum() - 1)]
-        ax.scatter(*c_ref[:2], marker="s", s=60, color="black", label="chest")
-        for radius, name, style in (
-            (s.r_s, "r_s", ":"),
-            (s.r_p, "r_p", "--"),
-            (s.r_v, "r_v", "-."),
-        ):
-            circ = plt.Circle(c_ref[:2], radius, fill=False, linestyle=style, color="gray")
-            ax.add_patch(circ)
-            ax.annotate(
-                name, (c_ref[0] + radius * 0.71, c_ref[1] + radius * 0.71), color="gray", fontsize=8
-            )
-    okp = np.all(np.isfinite(palm), axis=1)
+        _line(ax, f.chest[ok, 0], f.chest[ok, 1], "chest", 0.8)
+        onset = f.kt.get("approach_onset_s")
+        c_ref = f.chest[ok][min(int(np.searchsorted(t[ok], onset or t[0])), ok.sum() - 1)]
+        ax.scatter(*c_ref[:2], marker="s", s=25, color="black", label="chest at approach start")
+        for name, radius in (("r_s", f.s.r_s), ("r_p", f.s.r_p), ("r_v", f.s.r_v)):
+            color, dashes = STYLES[name]
+            ax.add_patch(
+                plt.Circle(
+                    c_ref[:2], radius, fill=False, linestyle=dashes, color=color, linewidth=0.9,
+                    label=f"{name} = {radius:.2f} m",
+                )
+            )  # fmt: skip
+    okp = np.all(np.isfinite(f.palm), axis=1)
     if okp.any():
-        ax.plot(palm[okp & w, 0], palm[okp & w, 1], color="tab:green", linewidth=1)
-        ax.scatter(*palm[okp][-1, :2], marker="*", s=120, color="tab:green", label="palm")
-    # label where each APPROACH / STAY began, numbered in order (paper Fig. 13)
-    counts: dict[str, int] = {}
-    for ts, state in _phases(view):
-        if ts < t0:
-            continue
-        counts[state] = counts.get(state, 0) + 1
-        at = _interp_vec(np.array([ts]), t, p)[0]
-        if np.all(np.isfinite(at)):
-            ax.annotate(
-                f"{state.upper()} {counts[state]}",
-                at[:2],
-                textcoords="offset points",
-                xytext=(6, 6) if state == "approach" else (6, -12),
-                fontsize=7,
-                color="dimgray",
-            )
+        _line(ax, f.palm[okp, 0], f.palm[okp, 1], "palm", 0.8)
+        ax.scatter(*f.palm[okp][-1, :2], marker="*", s=60, color=_GREEN, label="palm at end")
     ax.set_aspect("equal", adjustable="datalim")
     ax.set_xlabel("x [m]")
     ax.set_ylabel("y [m]")
-    ax.grid(True, alpha=0.3)
-    ax.legend(loc="best", fontsize=8)
-    ax.set_title(_title(log, "Trajectory (top view)"), fontsize=10)
-    paths.append(out / "trajectory.png")
-    fig.savefig(paths[-1], dpi=110, bbox_inches="tight")
-    plt.close(fig)
+    ax.grid(True, alpha=0.3, linewidth=0.5)
+    _legend(ax, loc="best")
 
-    # -- 2. speed
-    fig, ax = plt.subplots(figsize=(9, 4.5))
-    ax.plot(t[w], np.hypot(v[w, 0], v[w, 1]), color="purple", linewidth=1.2, label="XY speed")
-    ax.plot(
-        t[w],
-        np.linalg.norm(v[w], axis=1),
-        color="gray",
-        linewidth=0.8,
-        alpha=0.7,
-        label="3-D speed",
-    )
-    if okp.any() and ok.any():
+
+def _altitude(ax: Any, f: _Flight) -> None:
+    view = f.view
+    _line(ax, f.t - f.t0, f.p[:, 2], "drone z", 1.1)
+    if len(view.ref_t):
+        _line(ax, view.ref_t - f.t0, view.ref_p[:, 2], "reference z")
+    okp = np.all(np.isfinite(f.palm), axis=1)
+    if okp.any():
+        _line(ax, f.t[okp] - f.t0, f.palm[okp, 2], "palm z")
+    _hline(ax, f.cfg.flight.takeoff_height_m, "take-off height")
+    _decorate_time(ax, f)
+    ax.set_ylabel("height [m]")
+    ax.set_ylim(bottom=min(0.0, float(np.nanmin(f.p[:, 2]))))
+    _legend(ax, loc="lower right", ncols=2)
+
+
+def _speed(ax: Any, f: _Flight) -> None:
+    t, p, v, view = f.t, f.p, f.v, f.view
+    _line(ax, t - f.t0, np.hypot(v[:, 0], v[:, 1]), "XY speed", 1.1)
+    _line(ax, t - f.t0, np.linalg.norm(v, axis=1), "3-D speed", 0.8)
+    if np.isfinite(f.palm).any() and np.isfinite(f.chest).any():
         m = view.approach_mask(t)
         want = np.full(len(t), np.nan)
         if m.any():
             want[m] = view.law(t[m], p[m])[0]
-        ax.plot(
-            t[w],
-            want[w],
-            color="orange",
-            linestyle="--",
-            linewidth=1,
-            label="planned speed limit (law)",
-        )
-    _shade_stays(ax, view, t[-1])
-    _vlines(ax, kt)
-    ax.axhline(s.v_max, color="red", linewidth=0.6, alpha=0.5)
-    ax.set_xlabel("t [s]")
+        _line(ax, t - f.t0, want, "planned speed limit (law)")
+    _hline(ax, f.s.v_max, "v_max")
+    _decorate_time(ax, f)
     ax.set_ylabel("speed [m/s]")
-    ax.grid(True, alpha=0.3)
-    ax.legend(loc="upper right", fontsize=8)
-    ax.set_title(_title(log, "Speed"), fontsize=10)
-    paths.append(out / "speed.png")
-    fig.savefig(paths[-1], dpi=110, bbox_inches="tight")
-    plt.close(fig)
+    ax.set_ylim(bottom=0)
+    _legend(ax, ncols=2)
 
-    # -- 3. distances
-    fig, ax = plt.subplots(figsize=(9, 4.5))
-    if ok.any():
-        ax.plot(t[w], np.hypot(*(p - chest)[w, :2].T), color="black", label="chest–drone (XY)")
-    if okp.any():
-        ax.plot(t[w], np.linalg.norm(p - palm, axis=1)[w], color="tab:red", label="drone–hand")
-    td, dd = view.hand_distance()
+
+def _distances(ax: Any, f: _Flight) -> None:
+    t, p = f.t, f.p
+    if np.isfinite(f.chest).any():
+        _line(ax, t - f.t0, np.hypot(*(p - f.chest)[:, :2].T), "chest–drone (XY)")
+    if np.isfinite(f.palm).any():
+        _line(ax, t - f.t0, np.linalg.norm(p - f.palm, axis=1), "drone–hand")
+    td, dd = f.view.hand_distance()
     if len(td):
-        ax.plot(td[td >= t0], dd[td >= t0], color="tab:green", label="chest–hand d")
-    ax.axhline(s.d_th, color="tab:green", linestyle=":", linewidth=1, label="d_th")
-    ax.axhline(s.keep_out, color="red", linestyle=":", linewidth=1, label="keep-out radius")
-    _vlines(ax, {"approach_onset_s": onset, "touchdown_s": kt["touchdown_s"]})
-    ax.set_xlabel("t [s]")
+        _line(ax, td - f.t0, dd, "chest–hand d", 1.1)
+    _hline(ax, f.s.d_th, "d_th")
+    _hline(ax, f.s.keep_out, "keep-out radius")
+    _decorate_time(ax, f)
     ax.set_ylabel("distance [m]")
     ax.set_ylim(bottom=0)
-    ax.grid(True, alpha=0.3)
-    ax.legend(loc="upper right", fontsize=8)
-    ax.set_title(_title(log, "Distances"), fontsize=10)
-    paths.append(out / "distances.png")
-    fig.savefig(paths[-1], dpi=110, bbox_inches="tight")
+    _legend(ax, ncols=2)
+
+
+_VIEWS = {
+    "trajectory": (_trajectory, (COLUMN_IN * 1.4, COLUMN_IN * 1.4), "Trajectory (top view)"),
+    "altitude": (_altitude, (PAGE_IN, 2.6), "Altitude"),
+    "speed": (_speed, (PAGE_IN, 2.6), "Speed"),
+    "distances": (_distances, (PAGE_IN, 2.6), "Distances"),
+}
+
+
+def _save(fig: Any, out: Path, name: str, plt: Any) -> list[Path]:
+    paths = []
+    for fmt in FORMATS:
+        path = out / f"{name}.{fmt}"
+        fig.savefig(path, dpi=DPI, bbox_inches="tight")
+        paths.append(path)
     plt.close(fig)
     return paths
+
+
+def plot_log(log: FlightLog | str | Path, out_dir: str | Path) -> list[Path]:
+    """Render every figure of `log` (one flight) into `out_dir`: PNG and SVG of each.
+
+    Returns the paths, PNGs first in FIGURES order, then the SVGs.
+    """
+    plt = _pyplot()
+    if not isinstance(log, FlightLog):
+        log = load_log(log)
+    f = _flight(log)
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    written: list[Path] = []
+    for name, (draw, size, what) in _VIEWS.items():
+        fig, ax = plt.subplots(figsize=size)
+        if name == "trajectory":
+            draw(ax, f, plt)
+        else:
+            draw(ax, f)
+        ax.set_title(_title(log, what))
+        written += _save(fig, out, name, plt)
+    # The whole flight on one page: top view beside the three time plots.
+    fig = plt.figure(figsize=(PAGE_IN * 1.5, 7.5), layout="constrained")
+    grid = fig.add_gridspec(3, 2, width_ratios=(1, 1.6))
+    _trajectory(fig.add_subplot(grid[:, 0]), f, plt)
+    axes = [fig.add_subplot(grid[i, 1]) for i in range(3)]
+    for ax, draw in zip(axes, (_altitude, _speed, _distances), strict=True):
+        draw(ax, f)
+    fig.suptitle(_title(log, "Flight"))
+    written += _save(fig, out, "flight", plt)
+    return sorted(written, key=lambda p: (FORMATS.index(p.suffix[1:]), FIGURES.index(p.stem)))
