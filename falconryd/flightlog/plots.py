@@ -47,6 +47,7 @@ PAGE_IN = 7.16  # both columns
 # Colour-blind-safe (Okabe–Ito) and black; each line name has one (colour, dashes) pair.
 _BLUE, _ORANGE, _GREEN, _RED = "tab:blue", "#E69F00", "tab:green", "red"
 _PURPLE, _GREY, _SKY, _VERMILION = "purple", "0.45", "#56B4E9", "#D55E00"
+_PINK = "#CC79A7"
 STYLES: dict[str, tuple[str, Any]] = {
     # measured
     "drone": (_RED, "-"),
@@ -56,7 +57,7 @@ STYLES: dict[str, tuple[str, Any]] = {
     "chest–drone (XY)": ("black", "-"),
     "drone–hand": (_VERMILION, (0, (6, 2))),
     "chest–hand d": (_GREEN, "-"),
-    "chest": ("black", "-"),
+    "chest": ("0.25", "-"),
     "palm": (_GREEN, (0, (1, 1))),
     "palm z": (_GREEN, (0, (1, 1))),
     # planned
@@ -71,12 +72,14 @@ STYLES: dict[str, tuple[str, Any]] = {
     "r_p": (_GREY, (0, (4, 2))),
     "r_v": (_GREY, (0, (6, 2, 1, 2))),
     # events
-    "approach start": (_RED, (0, (1, 1))),
+    "approach start": (_PINK, "-"),
     "deceleration start (r ≤ r_v)": ("black", (0, (5, 1))),
     "k' switch": (_BLUE, (0, (3, 1, 1, 1))),
-    "touchdown": (_GREEN, "-"),
+    "touchdown": (_GREEN, (0, (8, 1.5))),
     "land": (_SKY, (0, (6, 2, 1, 2, 1, 2))),
-    "e-stop": ("black", "-"),
+    "e-stop": ("black", (0, (2, 0.8))),
+    "motors off": (_GREY, (0, (8, 2))),
+    "floor touchdown": (_VERMILION, "-"),
 }
 _EVENT_WIDTH = {"e-stop": 2.0, "touchdown": 1.6}
 SHADES = {"stay": ("gold", 0.15, "STAY"), "failsafe": ("tab:red", 0.12, "FAILSAFE")}
@@ -159,7 +162,23 @@ def _timeline(view: _View, t_end: float) -> tuple[list, list]:
             events.append((float(ts), "land"))
         elif state == "estop" and prev != "estop":
             events.append((float(ts), "e-stop"))
+        elif state == "idle" and prev not in (None, "idle"):
+            events.append((float(ts), "motors off"))  # back on the ground, disarmed
     return events, spans
+
+
+FLOOR_M = 0.05  # this close to the ground level of before take-off counts as down
+
+
+def _floor_touchdown(t: np.ndarray, p: np.ndarray, t0: float) -> float | None:
+    """When the drone came down to the floor after having flown (None: it did not)."""
+    before = p[t < t0, 2]
+    ground = float(np.nanmedian(before)) if np.isfinite(before).any() else 0.0
+    up = np.flatnonzero((t >= t0) & (p[:, 2] > ground + 3 * FLOOR_M))
+    if not len(up):
+        return None
+    down = np.flatnonzero((t > t[up[0]]) & (p[:, 2] <= ground + FLOOR_M))
+    return float(t[down[0]]) if len(down) else None
 
 
 def _flight(log: FlightLog) -> _Flight:
@@ -178,6 +197,10 @@ def _flight(log: FlightLog) -> _Flight:
     )
     events += [(kt[k], name) for k, name in marks if kt.get(k) is not None]
     t0, zero = _zero(log, view)
+    floor = _floor_touchdown(t, p, t0)
+    if floor is not None and kt.get("touchdown_s") is None:
+        events.append((floor, "floor touchdown"))
+        events.sort()
     return _Flight(
         log, view, Settings.from_config(cfg), cfg, t0, zero, t, p, v,
         view.at(view.chest, t), view.at(view.palm, t), sorted(events), spans, kt,
@@ -221,7 +244,10 @@ def _decorate_time(ax: Any, f: _Flight, names: tuple[str, ...] | None = None) ->
 
 
 def _legend(ax: Any, **kw: Any) -> None:
-    ax.legend(loc=kw.pop("loc", "upper right"), framealpha=0.85, handlelength=3.2, **kw)
+    """Beside the axes (time plots: never over a curve), or where it hides least."""
+    if kw.pop("outside", True):
+        kw.update(loc="upper left", bbox_to_anchor=(1.01, 1.0), borderaxespad=0.0)
+    ax.legend(framealpha=0.85, handlelength=3.2, **kw)
 
 
 def _yaw_series(log: FlightLog) -> tuple[np.ndarray, np.ndarray] | None:
@@ -281,7 +307,7 @@ def _trajectory(ax: Any, f: _Flight, plt: Any) -> None:
     ax.set_xlabel("x [m]")
     ax.set_ylabel("y [m]")
     ax.grid(True, alpha=0.3, linewidth=0.5)
-    _legend(ax, loc="best")
+    _legend(ax, loc="best", outside=False)
 
 
 def _altitude(ax: Any, f: _Flight) -> None:
@@ -296,7 +322,7 @@ def _altitude(ax: Any, f: _Flight) -> None:
     _decorate_time(ax, f)
     ax.set_ylabel("height [m]")
     ax.set_ylim(bottom=min(0.0, float(np.nanmin(f.p[:, 2]))))
-    _legend(ax, loc="lower right", ncols=2)
+    _legend(ax)
 
 
 def _speed(ax: Any, f: _Flight) -> None:
@@ -313,7 +339,7 @@ def _speed(ax: Any, f: _Flight) -> None:
     _decorate_time(ax, f)
     ax.set_ylabel("speed [m/s]")
     ax.set_ylim(bottom=0)
-    _legend(ax, ncols=2)
+    _legend(ax)
 
 
 def _distances(ax: Any, f: _Flight) -> None:
@@ -330,14 +356,14 @@ def _distances(ax: Any, f: _Flight) -> None:
     _decorate_time(ax, f)
     ax.set_ylabel("distance [m]")
     ax.set_ylim(bottom=0)
-    _legend(ax, ncols=2)
+    _legend(ax)
 
 
 _VIEWS = {
     "trajectory": (_trajectory, (COLUMN_IN * 1.4, COLUMN_IN * 1.4), "Trajectory (top view)"),
-    "altitude": (_altitude, (PAGE_IN, 2.6), "Altitude"),
-    "speed": (_speed, (PAGE_IN, 2.6), "Speed"),
-    "distances": (_distances, (PAGE_IN, 2.6), "Distances"),
+    "altitude": (_altitude, (PAGE_IN * 0.75, 2.4), "Altitude"),
+    "speed": (_speed, (PAGE_IN * 0.75, 2.4), "Speed"),
+    "distances": (_distances, (PAGE_IN * 0.75, 2.4), "Distances"),
 }
 
 
@@ -372,8 +398,8 @@ def plot_log(log: FlightLog | str | Path, out_dir: str | Path) -> list[Path]:
         ax.set_title(_title(log, what))
         written += _save(fig, out, name, plt)
     # The whole flight on one page: top view beside the three time plots.
-    fig = plt.figure(figsize=(PAGE_IN * 1.5, 7.5), layout="constrained")
-    grid = fig.add_gridspec(3, 2, width_ratios=(1, 1.6))
+    fig = plt.figure(figsize=(PAGE_IN * 1.6, 7.5), layout="constrained")
+    grid = fig.add_gridspec(3, 2, width_ratios=(1, 1.5))
     _trajectory(fig.add_subplot(grid[:, 0]), f, plt)
     axes = [fig.add_subplot(grid[i, 1]) for i in range(3)]
     for ax, draw in zip(axes, (_altitude, _speed, _distances), strict=True):
