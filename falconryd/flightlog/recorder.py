@@ -424,8 +424,10 @@ class Recorder:
     def _announce(self, channel: str, msg: Mapping[str, Any]) -> None:
         if not channel or not isinstance(channel, str):
             raise RecorderError(f"flight log channel must be a non-empty string, got {channel!r}")
-        schema = self._declared.get(channel) or CHANNEL_SCHEMAS.get(channel) or _obj(
-            "falconryd" + channel.replace("/", "."), _infer(msg).get("properties", {})
+        schema = (
+            self._declared.get(channel)
+            or CHANNEL_SCHEMAS.get(channel)
+            or _obj("falconryd" + channel.replace("/", "."), _infer(msg).get("properties", {}))
         )
         arg = (channel, schema["title"], json.dumps(schema).encode())
         if self.background:
