@@ -13,12 +13,13 @@ import json
 import math
 import os
 import statistics
-import sys
 import tempfile
 import time
-from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
 from typing import Any
+
+from falconryd.progress import flight_progress
 
 PLANNERS = ("paper", "smooth")
 SUMMARY_KEYS = (
@@ -181,14 +182,28 @@ def run_compare(
     backend: str = "crazyradio",
     workers: int | None = None,
     planners: tuple[str, ...] = PLANNERS,
+    progress: bool = False,
 ) -> list[dict[str, Any]]:
-    """Every (scenario, seed, planner) flight, in parallel worker processes."""
+    """Every (scenario, seed, planner) flight, in parallel worker processes, in job order.
+
+    `progress`: a bar on stderr with the flight count and the ETA.
+    """
     jobs = [(sc, seed, pl, backend) for sc in scenarios for seed in range(seeds) for pl in planners]
     workers = workers or max(1, min(len(jobs), os.cpu_count() or 1))
-    if workers == 1:
-        return [fly(j) for j in jobs]
-    with ProcessPoolExecutor(max_workers=workers) as pool:
-        return list(pool.map(fly, jobs))
+    with flight_progress(len(jobs), "lockstep flights", enabled=progress) as advance:
+        if workers == 1:
+            rows = []
+            for j in jobs:
+                rows.append(fly(j))
+                advance()
+            return rows
+        with ProcessPoolExecutor(max_workers=workers) as pool:
+            futures = {pool.submit(fly, j): i for i, j in enumerate(jobs)}
+            done: dict[int, dict[str, Any]] = {}
+            for fut in as_completed(futures):
+                done[futures[fut]] = fut.result()
+                advance()
+        return [done[i] for i in range(len(jobs))]
 
 
 RESULTS_HEAD = """# Results: the paper's planner against the smooth planner
@@ -213,10 +228,7 @@ paper's Fig. 10 effect, the oscillation at the goal-update rate.
 def run_compare_cli(args: argparse.Namespace) -> int:
     scenarios = [s.strip() for s in args.scenarios.split(",") if s.strip()]
     t0 = time.monotonic()
-    if not args.json:
-        n = len(scenarios) * args.seeds * len(PLANNERS)
-        print(f"flying {n} lockstep flights ...", file=sys.stderr, flush=True)
-    rows = run_compare(scenarios, args.seeds, args.backend)
+    rows = run_compare(scenarios, args.seeds, args.backend, progress=True)
     wall = time.monotonic() - t0
     summary = summarise(rows)
     if args.json:

@@ -1,0 +1,71 @@
+"""A progress bar for long batches of flights (rich, on stderr): count, elapsed, ETA.
+
+    with flight_progress(len(jobs), "lockstep flights") as advance:
+        for job in jobs:
+            ...
+            advance()
+
+On a terminal it redraws in place; otherwise (a log, CI) it prints a plain line
+at every tenth of the batch, so a long run still says how far it got.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import sys
+import time
+from collections.abc import Callable, Iterator
+
+
+@contextlib.contextmanager
+def flight_progress(total: int, what: str, *, enabled: bool = True) -> Iterator[Callable[[], None]]:
+    """A context giving `advance()`, to call once per finished flight."""
+    if not enabled or total <= 0:
+        yield lambda: None
+        return
+    if not sys.stderr.isatty():
+        yield _plain(total, what)
+        return
+    from rich.console import Console
+    from rich.progress import (
+        BarColumn,
+        MofNCompleteColumn,
+        Progress,
+        TextColumn,
+        TimeElapsedColumn,
+        TimeRemainingColumn,
+    )
+
+    columns = (
+        TextColumn("[bold]{task.description}"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TextColumn("flights"),
+        TimeElapsedColumn(),
+        TextColumn("ETA"),
+        TimeRemainingColumn(),
+    )
+    with Progress(*columns, console=Console(stderr=True), transient=False) as bar:
+        task = bar.add_task(what, total=total)
+        yield lambda: bar.advance(task)
+
+
+def _plain(total: int, what: str) -> Callable[[], None]:
+    t0 = time.monotonic()
+    done = [0]
+    step = max(1, total // 10)
+
+    def advance() -> None:
+        done[0] += 1
+        n = done[0]
+        if n % step and n != total:
+            return
+        elapsed = time.monotonic() - t0
+        eta = elapsed / n * (total - n)
+        print(
+            f"{what}: {n}/{total} flights, {elapsed:.0f} s elapsed, ETA {eta:.0f} s",
+            file=sys.stderr,
+            flush=True,
+        )
+
+    return advance
