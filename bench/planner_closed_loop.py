@@ -22,9 +22,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from falconryd.config import Config, replace
 from falconryd.geometry import quat_from_yaw, wrap_angle
 from falconryd.pilot import Pilot
-from falconryd.radio.base import Telemetry
 from falconryd.scene import BodyState, Scene
-from falconryd.setpoint import ActionKind, SetpointKind
+from falconryd.setpoint import ActionKind, SetpointKind, Telemetry
 from falconryd.sim.flapper import Flapper
 
 CHEST = np.array([0.0, 0.0, 1.3])

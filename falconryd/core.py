@@ -27,13 +27,12 @@ from falconryd.flightlog.messages import (
     setpoint_msg,
     telemetry_msg,
 )
-from falconryd.fsm.flight import FlightError, FlightState
+from falconryd.fsm.flight import ROWS, FlightError
 from falconryd.geometry import Quat, Vec
 from falconryd.mocap.tracker import Tracker
 from falconryd.pilot import Pilot
-from falconryd.radio.base import Telemetry
 from falconryd.scene import MocapFrame, Scene, finite_or_none
-from falconryd.setpoint import RadioAction, Setpoint
+from falconryd.setpoint import RadioAction, Setpoint, Telemetry
 
 log = logging.getLogger("falconryd.core")
 
@@ -43,8 +42,6 @@ ROLES = ("drone", "palm", "chest")
 EARLY_FRACTION = 0.2
 SCENE_LOG_RATE_HZ = 250.0  # metrics want ≥ 100 Hz: every frame of a 120 Hz stream
 RECENT_EVENTS = 20
-# States in which nothing is flying and `shutdown` has nothing to land.
-_AT_REST = (FlightState.IDLE, FlightState.ESTOP, FlightState.LANDING)
 
 
 class _Writer(Protocol):
@@ -202,9 +199,10 @@ class Core:
 
     def shutdown(self, now: float) -> list[RadioAction]:
         """SIGTERM: land if anything flies (or disarm on the palm); the actions to send now."""
-        if self.pilot.state in _AT_REST:
+        event = ROWS[self.pilot.state].on_shutdown
+        if event is None:
             return []
-        reply = self.command("land", now)
+        reply = self.command(event.value, now)
         if not reply["ok"]:
             log.warning("shutdown: %s", reply["error"])
             return []
@@ -215,11 +213,7 @@ class Core:
 
     @property
     def flying(self) -> bool:
-        return self.pilot.state not in (
-            FlightState.IDLE,
-            FlightState.ESTOP,
-            FlightState.LANDED_ON_PALM,
-        )
+        return ROWS[self.pilot.state].airborne
 
     def status(self, now: float) -> dict[str, Any]:
         """JSON-able status: flight, gesture, distances, link, mocap bodies, faults."""

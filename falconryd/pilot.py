@@ -25,7 +25,14 @@ from typing import Any
 import numpy as np
 
 from falconryd.config import Config
-from falconryd.fsm.flight import OPERATOR_COMMANDS, Event, FlightError, FlightMachine, FlightState
+from falconryd.fsm.flight import (
+    OPERATOR_COMMANDS,
+    ROWS,
+    Event,
+    FlightError,
+    FlightMachine,
+    FlightState,
+)
 from falconryd.fsm.gesture import Gesture, GestureDetector, GestureReading
 from falconryd.geometry import (
     Vec,
@@ -40,10 +47,9 @@ from falconryd.geometry import (
 from falconryd.planner.domains import Domain, Geometry, Mode, PlanInput
 from falconryd.planner.paper import PaperPlanner
 from falconryd.planner.smooth import SmoothPlanner
-from falconryd.radio.base import Telemetry
 from falconryd.safety.monitor import Action, Assessment, SafetyMonitor
 from falconryd.scene import Scene, finite_or_none
-from falconryd.setpoint import ActionKind, RadioAction, Setpoint, SetpointKind
+from falconryd.setpoint import ActionKind, RadioAction, Setpoint, SetpointKind, Telemetry
 
 S = FlightState
 # After the takeoff duration, let the on-board commander settle this long (s).
@@ -66,9 +72,6 @@ RECOVER_S = 0.5
 TOUCHDOWN_XY_FACTOR = 0.45
 # FINAL: aligned when the altitude is within this of the hover point (m).
 ALIGN_HEIGHT_M = 0.08
-
-_AIRBORNE = (S.TAKEOFF, S.STAY, S.APPROACH, S.FINAL, S.LANDING, S.FAILSAFE)
-_PLANNED = (S.STAY, S.APPROACH, S.FINAL)
 
 
 class Pilot:
@@ -129,7 +132,7 @@ class Pilot:
                 }
             )
         self._reading = reading
-        if self.state in _AIRBORNE:
+        if ROWS[self.state].airborne:
             self._check_faults(scene, telemetry, now)
         self._advance(scene, reading, now)
         self._plan(scene, reading, now)
@@ -198,28 +201,21 @@ class Pilot:
         self._on_enter(tr.prev, event, tr.state, now)
 
     def _on_enter(self, prev: FlightState, event: Event, st: FlightState, now: float) -> None:
-        fl = self.cfg.flight
+        """Interpret the state's row (entry actions), then what entering it means here."""
+        row = ROWS[st]
         drone = self._drone_pos()
         if st is not S.FAILSAFE:
             self._failsafe = Action.NONE
-        if st is S.TAKEOFF:
+        if not row.airborne or st is S.TAKEOFF:
+            self._planning = False  # the on-board commander flies, or nothing does
             self._hl_land_until = None
-            height = fl.takeoff_height_m
-            if prev is S.LANDED_ON_PALM and drone is not None:
-                height = max(height, float(drone[2]) + RELAUNCH_CLIMB_M)
-            elif drone is not None:
-                self._takeoff_point = drone.copy()
-            self._actions += [
-                RadioAction(ActionKind.ARM),
-                RadioAction(ActionKind.TAKEOFF, height_m=height, duration_s=fl.takeoff_duration_s),
-            ]
-            self._planning = False
+        if prev not in row.quiet_after:
+            self._actions += [self._entry_action(kind, prev, drone) for kind in row.on_entry]
+        if st is S.TAKEOFF and prev is not S.LANDED_ON_PALM and drone is not None:
+            self._takeoff_point = drone.copy()
         elif st is S.STAY and prev in (S.TAKEOFF, S.FAILSAFE):
             self._reset_planner(now)
             self._settle_until = now + HOVER_SETTLE_S
-        elif st is S.LANDED_ON_PALM:
-            self._planning = False
-            self._actions.append(RadioAction(ActionKind.STOP_MOTORS))
         elif st is S.LANDING:
             if event is Event.STOP and self._takeoff_point is not None and drone is not None:
                 self._return = True
@@ -228,17 +224,17 @@ class Pilot:
             else:
                 self._land_in_place(now)
         elif st is S.IDLE:
-            self._planning = False
-            self._hl_land_until = None
-            if prev is S.LANDED_ON_PALM or prev is S.LANDING or prev is S.FAILSAFE:
-                self._actions += [RadioAction(ActionKind.STOP_MOTORS)]
-            if prev is not S.ESTOP:
-                self._actions.append(RadioAction(ActionKind.DISARM))
             self.gesture.reset()
-        elif st is S.ESTOP:
-            self._planning = False
-            self._hl_land_until = None
-            self._actions.append(RadioAction(ActionKind.EMERGENCY_STOP))
+
+    def _entry_action(self, kind: ActionKind, prev: FlightState, drone: Vec | None) -> RadioAction:
+        """The RadioAction of a row's entry action, with its parameters filled in."""
+        if kind is not ActionKind.TAKEOFF:
+            return RadioAction(kind)
+        fl = self.cfg.flight
+        height = fl.takeoff_height_m
+        if prev is S.LANDED_ON_PALM and drone is not None:
+            height = max(height, float(drone[2]) + RELAUNCH_CLIMB_M)
+        return RadioAction(ActionKind.TAKEOFF, height_m=height, duration_s=fl.takeoff_duration_s)
 
     def _reset_planner(self, now: float) -> None:
         d = self._scene.drone if self._scene else None
@@ -333,21 +329,24 @@ class Pilot:
         d = scene.drone
         if d is None or not is_finite(d.position, d.velocity):
             return
-        st = self.state
         chest = _pos(scene.chest)
         palm = _pos(scene.palm)
         facing_v = chest_facing(scene, self.cfg.mocap.chest_forward_axis)
-        if st is S.LANDING and self._return:
-            assert self._takeoff_point is not None
-            goal = np.array([*self._takeoff_point[:2], float(d.position[2])])
-            inp = PlanInput(Mode.GOTO, d.position, d.velocity, chest, palm, facing_v, goal)
-        elif st is S.APPROACH and chest is not None and palm is not None:
-            mode = Mode.BRAKE if reading.bend_anticipated else Mode.APPROACH
-            inp = PlanInput(mode, d.position, d.velocity, chest, palm, facing_v)
-        elif st is S.FINAL and palm is not None:
-            inp = PlanInput(Mode.FINAL, d.position, d.velocity, chest, palm, facing_v)
-        else:
-            inp = PlanInput(Mode.STAY, d.position, d.velocity, chest, palm, facing_v)
+        mode = ROWS[self.state].planner or Mode.STAY
+        goal = None
+        if mode is Mode.APPROACH:
+            if chest is None or palm is None:
+                mode = Mode.STAY
+            elif reading.bend_anticipated:
+                mode = Mode.BRAKE
+        elif mode is Mode.FINAL and palm is None:
+            mode = Mode.STAY
+        elif mode is Mode.GOTO:
+            if self._return and self._takeoff_point is not None:
+                goal = np.array([*self._takeoff_point[:2], float(d.position[2])])
+            else:
+                mode = Mode.STAY
+        inp = PlanInput(mode, d.position, d.velocity, chest, palm, facing_v, goal)
         self.planner.tick(inp, now)
 
     # --- predicates ---------------------------------------------------------------

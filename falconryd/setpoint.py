@@ -1,7 +1,9 @@
-"""What the core asks of the drone: streamed setpoints and discrete radio actions.
+"""What the core and the drone say to each other: setpoints and actions down, telemetry up.
 
-Everything is in the world frame (Z up, metres, rad). Backends translate to
-their wire format (CRTP degrees, MAVLink NED) at their edge.
+The neutral vocabulary of the pipe: the core, the safety gate and every radio
+protocol import it, and it imports none of them. Everything is in the world
+frame (Z up, metres, rad); backends translate to their wire format (CRTP
+degrees, MAVLink NED) at their edge.
 """
 
 from __future__ import annotations
@@ -59,3 +61,21 @@ class RadioAction:
     duration_s: float = 0.0
     position: Vec | None = None
     yaw_rad: float = 0.0
+
+
+@dataclass(slots=True)
+class Telemetry:
+    """What a radio protocol knows of its vehicle and link, for `status` and the safety monitor."""
+
+    connected: bool = False
+    last_rx_s: float | None = None  # loop time of the last datagram from the vehicle
+    link_quality: float | None = None  # 0..1 where the link reports it
+    battery_v: float | None = None
+    state: str = "disconnected"  # backend-specific words: "disarmed", "armed", "flying", "locked"
+    position: Vec | None = None  # the vehicle's own position estimate, world frame
+    counters: dict[str, int] = field(default_factory=dict)  # setpoints_sent, poses_sent, ...
+    last_error: str | None = None
+
+    def age(self, now: float) -> float:
+        """Seconds since anything was heard from the vehicle (inf if never)."""
+        return float("inf") if self.last_rx_s is None else now - self.last_rx_s

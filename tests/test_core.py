@@ -9,9 +9,8 @@ from falconryd.config import Config, replace
 from falconryd.core import Core, resolve_body
 from falconryd.flightlog.reader import load_log
 from falconryd.flightlog.recorder import Recorder
-from falconryd.radio.base import Telemetry
 from falconryd.scene import MocapFrame, RigidBodySample
-from falconryd.setpoint import ActionKind
+from falconryd.setpoint import ActionKind, Telemetry
 
 Q = np.array([0.0, 0.0, 0.0, 1.0])
 

@@ -131,3 +131,22 @@ def test_palm_landing_then_relaunch_or_stop():
     assert m.state is S.LANDED_ON_PALM
     assert not m.can(E.STRETCH) and not m.can(E.BEND)  # gestures don't relaunch
     assert m.handle(E.START).state is S.TAKEOFF
+
+
+def test_every_state_has_one_row_and_the_sets_follow_from_it() -> None:
+    from falconryd.fsm.flight import AIRBORNE_STATES, GROUND_STATES, ROWS
+    from falconryd.planner.domains import Mode
+    from falconryd.setpoint import ActionKind as A
+
+    assert set(ROWS) == set(FlightState)
+    assert {S.TAKEOFF, S.STAY, S.APPROACH, S.FINAL, S.LANDING, S.FAILSAFE} == AIRBORNE_STATES
+    assert {S.IDLE, S.LANDED_ON_PALM, S.ESTOP} == GROUND_STATES
+    assert ROWS[S.TAKEOFF].on_entry == (A.ARM, A.TAKEOFF)
+    assert ROWS[S.ESTOP].on_entry == (A.EMERGENCY_STOP,)
+    assert S.ESTOP in ROWS[S.IDLE].quiet_after  # reset after an e-stop sends nothing
+    assert ROWS[S.APPROACH].planner is Mode.APPROACH and ROWS[S.FAILSAFE].planner is None
+    # SIGTERM lands from every state that has something to land, and each such event is legal.
+    for state, row in ROWS.items():
+        if row.on_shutdown is not None:
+            assert (state, row.on_shutdown) in TRANSITIONS, state
+    assert {s for s, r in ROWS.items() if r.on_shutdown is None} == {S.IDLE, S.LANDING, S.ESTOP}

@@ -11,9 +11,8 @@ from falconryd.config import Config, replace
 from falconryd.fsm.flight import FlightError, FlightState
 from falconryd.pilot import HOVER_SETTLE_S, TAKEOFF_SETTLE_S, Pilot
 from falconryd.planner.domains import Mode
-from falconryd.radio.base import Telemetry
 from falconryd.scene import BodyState, Scene
-from falconryd.setpoint import ActionKind, SetpointKind
+from falconryd.setpoint import ActionKind, SetpointKind, Telemetry
 
 S = FlightState
 CFG = Config()

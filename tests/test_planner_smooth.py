@@ -13,9 +13,8 @@ from falconryd.pilot import Pilot
 from falconryd.planner.domains import Domain, Geometry, Mode, PlanInput, facing_cos
 from falconryd.planner.paper import PaperPlanner
 from falconryd.planner.smooth import SmoothPlanner
-from falconryd.radio.base import Telemetry
 from falconryd.scene import BodyState, Scene
-from falconryd.setpoint import ActionKind, SetpointKind
+from falconryd.setpoint import ActionKind, SetpointKind, Telemetry
 from falconryd.sim.flapper import Flapper
 
 CFG = Config()

@@ -11,10 +11,9 @@ from hypothesis import strategies as st
 
 from falconryd.config import Config, replace
 from falconryd.geometry import horizontal_distance, norm
-from falconryd.radio.base import Telemetry
 from falconryd.safety.monitor import RESPONSE_S, Action, SafetyMonitor
 from falconryd.scene import BodyState, Scene
-from falconryd.setpoint import Setpoint, SetpointKind
+from falconryd.setpoint import Setpoint, SetpointKind, Telemetry
 
 CFG = Config()
 S = CFG.safety

@@ -29,6 +29,7 @@ import numpy as np
 from falconryd.config import Config, config_from_mapping
 from falconryd.errors import ConfigError
 from falconryd.flightlog.reader import ChannelData, FlightLog, load_log, nan_to_none
+from falconryd.fsm import flight
 from falconryd.geometry import quat_tilt
 from falconryd.planner.domains import Domain, Geometry
 
@@ -52,21 +53,7 @@ APPROACH_STATES = ("approach",)
 STAY_STATES = ("stay",)
 LANDED_STATES = ("landed_on_palm",)
 # States in which the drone is not flying: violations are not counted there.
-GROUND_STATES = (
-    "idle",
-    "init",
-    "ready",
-    "disarmed",
-    "armed",
-    "landed",
-    "landed_on_palm",
-    "stop",
-    "stopped",
-    "emergency",
-    "estop",
-    "emergency_stop",
-    "fault",
-)
+GROUND_STATES = tuple(sorted(s.value for s in flight.GROUND_STATES))
 
 KEYS = (
     "rmse_m",

@@ -2,8 +2,10 @@
 
 Every legal move is one row of `TRANSITIONS`; anything else raises
 `FlightError` naming the event and the state, and leaves the state as it was.
-The machine only decides *which* state follows; what to send to the drone
-on entering a state is the Pilot's business.
+Every state has one row of `ROWS`: whether the drone may be in the air,
+which planner mode the PC flies it in, the radio actions sent on entering
+it and the event SIGTERM fires in it. The Pilot interprets these rows; no
+other module keeps its own set of states.
 
 After a palm landing (LANDED_ON_PALM) the motors are off and the drone
 stays on the palm until the operator says `start` (relaunch from the palm:
@@ -17,6 +19,8 @@ import enum
 from dataclasses import dataclass
 
 from falconryd.errors import FalconrydError
+from falconryd.planner.domains import Mode
+from falconryd.setpoint import ActionKind
 
 
 class FlightError(FalconrydError):
@@ -95,6 +99,39 @@ for _s in _AIRBORNE:
 for _s in FlightState:
     if _s is not S.ESTOP:
         TRANSITIONS[(_s, E.ESTOP)] = S.ESTOP
+
+
+A = ActionKind
+
+
+@dataclass(frozen=True, slots=True)
+class StateRow:
+    """What a flight state means beyond its transitions (interpreted by the Pilot)."""
+
+    airborne: bool  # the drone may be off the ground: faults are checked, the daemon lands it
+    planner: Mode | None = None  # the planner's mode while the PC flies this state
+    on_entry: tuple[ActionKind, ...] = ()  # radio actions sent on entering the state
+    quiet_after: frozenset[FlightState] = frozenset()  # entering from these sends no on_entry
+    on_shutdown: Event | None = None  # what SIGTERM fires here (None: nothing to land)
+
+
+ROWS: dict[FlightState, StateRow] = {
+    # After ESTOP the motors are latched off on board: `reset` sends nothing.
+    S.IDLE: StateRow(False, on_entry=(A.STOP_MOTORS, A.DISARM), quiet_after=frozenset({S.ESTOP})),
+    S.TAKEOFF: StateRow(True, on_entry=(A.ARM, A.TAKEOFF), on_shutdown=E.LAND),
+    S.STAY: StateRow(True, Mode.STAY, on_shutdown=E.LAND),
+    # APPROACH plans BRAKE instead while the gesture detector anticipates a bend.
+    S.APPROACH: StateRow(True, Mode.APPROACH, on_shutdown=E.LAND),
+    S.FINAL: StateRow(True, Mode.FINAL, on_shutdown=E.LAND),
+    S.LANDED_ON_PALM: StateRow(False, on_entry=(A.STOP_MOTORS,), on_shutdown=E.LAND),
+    # `stop` flies back to the takeoff point (GOTO) before the on-board land; already
+    # landing, SIGTERM has nothing to add.
+    S.LANDING: StateRow(True, Mode.GOTO),
+    S.FAILSAFE: StateRow(True, on_shutdown=E.LAND),
+    S.ESTOP: StateRow(False, on_entry=(A.EMERGENCY_STOP,)),
+}
+AIRBORNE_STATES = frozenset(s for s, row in ROWS.items() if row.airborne)
+GROUND_STATES = frozenset(s for s, row in ROWS.items() if not row.airborne)
 
 
 def legal_events(state: FlightState) -> set[str]:

@@ -22,34 +22,15 @@ from __future__ import annotations
 
 import abc
 import importlib
-from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 from urllib.parse import SplitResult, urlsplit
 
 from falconryd.errors import BackendError
 from falconryd.geometry import Quat, Vec
-from falconryd.setpoint import RadioAction, Setpoint
+from falconryd.setpoint import RadioAction, Setpoint, Telemetry
 
 if TYPE_CHECKING:
     from falconryd.config import RadioSettings
-
-
-@dataclass(slots=True)
-class Telemetry:
-    """What a backend knows of its vehicle and link, for `status` and the safety monitor."""
-
-    connected: bool = False
-    last_rx_s: float | None = None  # loop time of the last datagram from the vehicle
-    link_quality: float | None = None  # 0..1 where the link reports it
-    battery_v: float | None = None
-    state: str = "disconnected"  # backend-specific words: "disarmed", "armed", "flying", "locked"
-    position: Vec | None = None  # the vehicle's own position estimate, world frame
-    counters: dict[str, int] = field(default_factory=dict)  # setpoints_sent, poses_sent, ...
-    last_error: str | None = None
-
-    def age(self, now: float) -> float:
-        """Seconds since anything was heard from the vehicle (inf if never)."""
-        return float("inf") if self.last_rx_s is None else now - self.last_rx_s
 
 
 class Backend(abc.ABC):

@@ -31,9 +31,9 @@ from cflib.crtp.crtpstack import CRTPPacket
 from falconryd.errors import BackendError
 from falconryd.geometry import Quat, Vec
 from falconryd.latency_trace import LatencyTrace, Tag
-from falconryd.radio.base import Backend, Telemetry
+from falconryd.radio.base import Backend
 from falconryd.radio.crtp import TELEMETRY_VARS, CrtpError, CrtpProtocol, crazyflie_params
-from falconryd.setpoint import ActionKind, RadioAction, Setpoint
+from falconryd.setpoint import ActionKind, RadioAction, Setpoint, Telemetry
 
 if TYPE_CHECKING:
     from falconryd.config import RadioSettings

@@ -21,8 +21,7 @@ import numpy as np
 
 from falconryd.errors import FalconrydError
 from falconryd.geometry import Quat, Vec, is_finite, quat_yaw, wrap_angle
-from falconryd.radio.base import Telemetry
-from falconryd.setpoint import ActionKind, RadioAction, Setpoint, SetpointKind
+from falconryd.setpoint import ActionKind, RadioAction, Setpoint, SetpointKind, Telemetry
 
 # Ports (crtp.h / cflib CRTPPort)
 PORT_CONSOLE = 0x0

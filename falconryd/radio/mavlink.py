@@ -25,10 +25,10 @@ from falconryd.errors import BackendError
 from falconryd.geometry import Quat, Vec
 from falconryd.latency_trace import LatencyTrace, Tag
 from falconryd.radio import mavlink_codec as mc
-from falconryd.radio.base import Backend, Telemetry
+from falconryd.radio.base import Backend
 from falconryd.radio.mavlink_codec import mavlink2, read_signing_key
 from falconryd.radio.mavlink_protocol import MavlinkProtocol
-from falconryd.setpoint import ActionKind, RadioAction, Setpoint
+from falconryd.setpoint import ActionKind, RadioAction, Setpoint, Telemetry
 from falconryd.ticker import Schedule
 
 log = logging.getLogger(__name__)

@@ -45,9 +45,8 @@ from falconryd.geometry import (
     yaw_enu_to_ned,
 )
 from falconryd.radio import mavlink_codec as mc
-from falconryd.radio.base import Telemetry
 from falconryd.radio.mavlink_codec import MavCodec, OnCommandResult, mavlink2
-from falconryd.setpoint import ActionKind, RadioAction, Setpoint, SetpointKind
+from falconryd.setpoint import ActionKind, RadioAction, Setpoint, SetpointKind, Telemetry
 
 M = mavlink2
 FORCE_MAGIC = 21196

@@ -51,9 +51,8 @@ import numpy as np
 
 from falconryd.config import Config
 from falconryd.geometry import Vec, horizontal_distance, is_finite, norm
-from falconryd.radio.base import Telemetry
 from falconryd.scene import Scene
-from falconryd.setpoint import Setpoint, SetpointKind
+from falconryd.setpoint import Setpoint, SetpointKind, Telemetry
 
 # ISO 13855 approach speed of a walking person (m/s): how far the user may have
 # moved toward the drone during the age of the chest data.

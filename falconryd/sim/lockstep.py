@@ -33,12 +33,12 @@ from falconryd.core import Core
 from falconryd.flightlog.messages import run_msg
 from falconryd.flightlog.metrics import compute_metrics
 from falconryd.flightlog.recorder import Recorder
+from falconryd.fsm.flight import GROUND_STATES, FlightState
 from falconryd.mocap import natnet
 from falconryd.mocap.frames import to_mocap_frame
-from falconryd.radio.base import Telemetry
 from falconryd.radio.crtp import CrtpProtocol, crazyflie_params
 from falconryd.radio.mavlink_protocol import MavlinkProtocol
-from falconryd.setpoint import RadioAction
+from falconryd.setpoint import RadioAction, Telemetry
 from falconryd.sim.crtp_vehicle import CrtpVehicle
 from falconryd.sim.mavlink_vehicle import MavlinkVehicle
 from falconryd.sim.motive import MotiveServer, MotiveSettings
@@ -260,27 +260,27 @@ class Lockstep:
         self.world.step_to(now)
         for action in self.core.on_tick(now, self._telemetry()):
             self._perform(action, now)
-        state = self.core.pilot.state.value
+        state = self.core.pilot.state
         self._observe(now, state)
-        if state == "landed_on_palm" and self._landed_at is None:
+        if state is FlightState.LANDED_ON_PALM and self._landed_at is None:
             self._landed_at = now
             self._stop_at = min(self._stop_at, now + SETTLE_AFTER_LANDING_S)
-        if self._shutting_down and state in ("idle", "landed", "landed_on_palm", "estop"):
+        if self._shutting_down and state in GROUND_STATES:
             self._stop_at = min(self._stop_at, now + 0.5)
 
-    def _observe(self, now: float, state: str) -> None:
+    def _observe(self, now: float, state: FlightState) -> None:
         ob, w = self.observed, self.world
         dt = 0.0 if ob._last_t is None else now - ob._last_t
         ob._last_t = now
-        if not ob.states or ob.states[-1] != state:
-            ob.states.append(state)
-            if state == "failsafe":
+        if not ob.states or ob.states[-1] != state.value:
+            ob.states.append(state.value)
+            if state is FlightState.FAILSAFE:
                 ob.fault_position = (float(w.flapper.px), float(w.flapper.py))
         gesture = self.core.pilot.status().get("gesture")
         if ob._gesture is not None and gesture != ob._gesture:
             ob.gesture_changes += 1
         ob._gesture = gesture
-        if state == "approach" and w.human.gesture == "bent":
+        if state is FlightState.APPROACH and w.human.gesture == "bent":
             ob._bent_since = now if ob._bent_since is None else ob._bent_since
             ob.approach_while_bent_s = max(ob.approach_while_bent_s, now - ob._bent_since)
         else:
@@ -288,7 +288,10 @@ class Lockstep:
         f, h = w.flapper, w.human
         rel = np.array([f.px - h.chest_position[0], f.py - h.chest_position[1]])
         r = float(np.hypot(rel[0], rel[1]))
-        if state in ("approach", "final") and 1e-6 < r <= self.cfg.planner.r_v_m:
+        if (
+            state in (FlightState.APPROACH, FlightState.FINAL)
+            and 1e-6 < r <= self.cfg.planner.r_v_m
+        ):
             face = np.asarray(h.facing, dtype=float)[:2]
             cos = float(np.dot(rel, face)) / (r * max(float(np.hypot(face[0], face[1])), 1e-9))
             # Behind the user is allowed on the way round or while following a walking user
