@@ -33,35 +33,17 @@ from falconryd.mocap.tracker import Tracker
 from falconryd.pilot import Pilot
 from falconryd.scene import MocapFrame, Scene, finite_or_none
 from falconryd.setpoint import RadioAction, Setpoint, Telemetry
+from falconryd.ticker import Decimator
 
 log = logging.getLogger("falconryd.core")
 
 ROLES = ("drone", "palm", "chest")
-# Decimation tolerance: a frame up to this fraction of a period early still counts as due,
-# so mocap at exactly the forwarding rate is not halved by arrival jitter.
-EARLY_FRACTION = 0.2
 SCENE_LOG_RATE_HZ = 250.0  # metrics want ≥ 100 Hz: every frame of a 120 Hz stream
 RECENT_EVENTS = 20
 
 
 class _Writer(Protocol):
     def write(self, channel: str, t: float, msg: Mapping[str, Any]) -> None: ...
-
-
-class _Decimator:
-    """Lets through at most one event per period, newest wins (no queue)."""
-
-    def __init__(self, rate_hz: float) -> None:
-        self.period = 1.0 / rate_hz
-        self.next_s = -math.inf
-
-    def due(self, t: float) -> bool:
-        if t < self.next_s:
-            return False
-        # Follow a grid (at most one per period on average), never closer than
-        # (1 - EARLY_FRACTION) periods, and build no credit after a gap.
-        self.next_s = max(self.next_s + self.period, t + (1.0 - EARLY_FRACTION) * self.period)
-        return True
 
 
 def _finite(*vectors: Any) -> bool:
@@ -86,14 +68,13 @@ class Core:
         cfg: Config,
         recorder: _Writer | None = None,
         *,
-        pose_rate_hz: float | None = None,
+        position_gain_per_s: float | None = None,
     ) -> None:
         self.cfg = cfg
         self.recorder = recorder
         self.tracker = Tracker(cfg.mocap, cfg.tracker)
-        self.pilot = Pilot(cfg)
-        self._pose = _Decimator(pose_rate_hz or cfg.radio.pose_rate_hz)
-        self._scene_log = _Decimator(SCENE_LOG_RATE_HZ)
+        self.pilot = Pilot(cfg, position_gain_per_s=position_gain_per_s)
+        self._scene_log = Decimator(SCENE_LOG_RATE_HZ)
         self.role_ids: dict[str, int] = {}
         self.unresolved: list[str] = []
         self.telemetry: Telemetry | None = None
@@ -135,7 +116,7 @@ class Core:
     # ------------------------------------------------------------------ inputs
 
     def on_frame(self, frame: MocapFrame) -> tuple[Vec, Quat, float] | None:
-        """Ingest one mocap frame; the drone pose to forward now (decimated), or None."""
+        """Ingest one mocap frame; the drone pose to forward (the protocol decimates), or None."""
         self.counters["frames"] += 1
         self.tracker.ingest(frame)
         t = frame.received_s
@@ -148,7 +129,7 @@ class Core:
         sample = frame.body(drone_id) if drone_id is not None else None
         if sample is None or not sample.tracking_valid:
             return None  # never forward a lost body: the firmware has no ext-pose timeout
-        if not _finite(sample.position, sample.quaternion) or not self._pose.due(t):
+        if not _finite(sample.position, sample.quaternion):
             return None
         self.counters["poses"] += 1
         return sample.position, sample.quaternion, t

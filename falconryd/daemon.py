@@ -47,7 +47,7 @@ from falconryd.flightlog.messages import run_msg
 from falconryd.fsm.flight import FlightState
 from falconryd.latency_trace import LatencyTrace
 from falconryd.latency_trace import from_env as latency_trace_from_env
-from falconryd.radio.base import Backend, open_backend, parse_uri
+from falconryd.radio.base import Backend, open_backend
 from falconryd.scene import MocapFrame
 from falconryd.setpoint import ActionKind, RadioAction
 from falconryd.systemd import Notifier, watchdog_loop
@@ -90,9 +90,7 @@ class Daemon:
         )
         self.started_s = clock()
         self.recorder = self._open_recorder()
-        scheme = parse_uri(cfg.radio.uri).scheme
-        pose_rate = cfg.radio.mavlink_pose_rate_hz if scheme.startswith("mavlink") else None
-        self.core = Core(cfg, recorder=self.recorder, pose_rate_hz=pose_rate)
+        self.core = Core(cfg, recorder=self.recorder)
         self.backend: Backend | None = None
         self.receiver: Any = None  # MocapReceiver, created in run() (needs a loop)
         self.tick = Ticker(1.0 / cfg.daemon.tick_hz, name="tick", clock=clock, spin_s=TICK_SPIN_S)

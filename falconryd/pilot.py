@@ -77,7 +77,7 @@ ALIGN_HEIGHT_M = 0.08
 class Pilot:
     """The interaction core. Pure: no sockets, no clocks."""
 
-    def __init__(self, cfg: Config) -> None:
+    def __init__(self, cfg: Config, *, position_gain_per_s: float | None = None) -> None:
         self.cfg = cfg
         self.fsm = FlightMachine()
         self.geo = Geometry.from_config(cfg)
@@ -85,7 +85,7 @@ class Pilot:
         self.planner: SmoothPlanner | PaperPlanner = (
             PaperPlanner(cfg) if cfg.planner.kind == "paper" else SmoothPlanner(cfg)
         )
-        self.safety = SafetyMonitor(cfg)
+        self.safety = SafetyMonitor(cfg, position_gain_per_s=position_gain_per_s)
         self._events: list[dict] = []
         self._actions: list[RadioAction] = []
         self._entered = 0.0

@@ -95,6 +95,39 @@ class Schedule:
         }
 
 
+class Decimator:
+    """At most one event per period on average, newest wins, nothing queued: the one limiter.
+
+    Due times are k·period apart; an event up to `early_fraction` of a period
+    before its due time counts (a stream whose rate does not divide the limit
+    jitters around the due times), but two events are never closer than that
+    fraction of a period, and after a gap the due times restart at the next
+    event (no credit, no burst).
+    """
+
+    def __init__(self, rate_hz: float, early_fraction: float = 0.5) -> None:
+        if not (math.isfinite(rate_hz) and rate_hz > 0):
+            raise TickerError(f"decimator rate: expected a positive rate in Hz, got {rate_hz}")
+        self.period_s = 1.0 / rate_hz
+        self._slack_s = early_fraction * self.period_s
+        self.next_s = -math.inf
+        self.last_s = -math.inf
+        self.passed = 0
+        self.dropped = 0
+
+    def due(self, t: float) -> bool:
+        """True (and the due time moves on) when an event at `t` may pass."""
+        if t < self.next_s - self._slack_s or t - self.last_s < self._slack_s:
+            self.dropped += 1
+            return False
+        self.last_s = t
+        self.next_s += self.period_s
+        if self.next_s <= t:  # fell behind (or the first event): restart the due times here
+            self.next_s = t + self.period_s
+        self.passed += 1
+        return True
+
+
 TickFn = Callable[[Tick], Awaitable[None] | None]
 
 

@@ -61,14 +61,13 @@ def test_numeric_refs_need_no_modeldef():
     assert Core(cfg).role_ids == {"drone": 1, "palm": 2, "chest": 3}
 
 
-@pytest.mark.parametrize("rate", [100.0, 50.0, 30.0])
-def test_pose_forwarding_is_decimated_to_the_rate(rate):
-    core = Core(Config(), pose_rate_hz=rate)
+def test_every_valid_drone_frame_is_offered_for_forwarding():
+    # The radio protocol decimates the pose (once, in ticker.Decimator); Core does not.
+    core = Core(Config())
     core.set_body_names({"flapper": 1, "hand": 2, "chest": 3})
-    poses = [p for p in feed(core, 0.0, 2.0) if p is not None]
-    assert 2 * rate * 0.75 <= len(poses) <= 2 * rate + 1
-    times = [p[2] for p in poses]
-    assert min(np.diff(times)) >= 0.8 / rate - 1e-9  # never faster than the rate allows
+    frames = feed(core, 0.0, 2.0)
+    poses = [p for p in frames if p is not None]
+    assert len(poses) == len(frames) > 0
     p, q, _ = poses[0]
     assert np.allclose(p, [2.0, 0.0, 0.0]) and np.allclose(q, Q)
 

@@ -54,8 +54,12 @@ class Link:
 @pytest.fixture
 def link() -> Link:
     lk = Link()
-    lk.send(lk.proto.configure(crazyflie_params(Config().radio.crazyflie)))
-    lk.send(lk.proto.telemetry_block(lk.vehicle.log_ids(), period_ms=100))
+    lk.send(
+        lk.proto.configure(
+            {p.name: p.value for p in crazyflie_params(Config().radio.crazyflie)}, 0.0
+        )
+    )
+    lk.send(lk.proto.start_telemetry(lk.vehicle.log_ids(), 0.0, period_ms=100))
     lk.act(ActionKind.ARM)
     return lk
 

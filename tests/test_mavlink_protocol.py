@@ -58,7 +58,7 @@ def test_velocity_and_hover_setpoints() -> None:
     assert v.type_mask == 0x09C7 and (v.vx, v.vy, v.vz) == pytest.approx((1.0, 0.0, 0.0))
     lpn = M.MAVLink_local_position_ned_message(0, 0.5, 0.25, -1.0, 0, 0, 0)
     proto.receive(vehicle_packet(lpn), 0.1)
-    np.testing.assert_allclose(proto.telemetry.position, [0.25, 0.5, 1.0])
+    np.testing.assert_allclose(proto.tel.position, [0.25, 0.5, 1.0])
     (h,) = decode(proto.setpoint(Setpoint(SetpointKind.HOVER), 0.2))
     assert h.type_mask == 0x09F8 and (h.x, h.y, h.z) == pytest.approx((0.5, 0.25, -1.0))
     with pytest.raises(BackendError, match="non-finite"):
@@ -116,7 +116,7 @@ def test_command_retries_then_times_out_with_a_named_error() -> None:
         resent += [m for m in decode(proto.poll(k * 0.01)) if m.get_type() == "COMMAND_LONG"]
     assert [m.confirmation for m in resent] == [1, 2, 3]
     assert results == [(M.MAV_CMD_COMPONENT_ARM_DISARM, None)]
-    assert "MAV_CMD_COMPONENT_ARM_DISARM" in proto.telemetry.last_error
+    assert "MAV_CMD_COMPONENT_ARM_DISARM" in proto.tel.last_error
     assert proto.pending() == []
 
 
@@ -129,7 +129,7 @@ def test_ack_stops_the_retries() -> None:
     assert results == [(M.MAV_CMD_NAV_LAND, M.MAV_RESULT_DENIED)]
     later = [m for k in range(1, 100) for m in decode(proto.poll(k * 0.01))]
     assert not any(m.get_type() == "COMMAND_LONG" for m in later)
-    assert "MAV_RESULT_DENIED" in proto.telemetry.last_error
+    assert "MAV_RESULT_DENIED" in proto.tel.last_error
 
 
 def test_heartbeat_1hz_and_link_loss_after_timeout() -> None:
@@ -140,12 +140,12 @@ def test_heartbeat_1hz_and_link_loss_after_timeout() -> None:
         M.MAV_TYPE_QUADROTOR, M.MAV_AUTOPILOT_PX4, 0x81, 6 << 16, M.MAV_STATE_ACTIVE, 3
     )
     proto.receive(vehicle_packet(hb), 3.0)
-    assert proto.telemetry.connected and proto.armed and proto.mode == "OFFBOARD"
+    assert proto.tel.connected and proto.armed and proto.mode == "OFFBOARD"
     proto.poll(3.49)
-    assert proto.telemetry.connected
+    assert proto.tel.connected
     proto.poll(3.5)
-    assert not proto.telemetry.connected and proto.telemetry.state == "lost"
-    assert proto.counters["link_losses"] == 1 and "link lost" in proto.telemetry.last_error
+    assert not proto.tel.connected and proto.tel.state == "lost"
+    assert proto.counters["link_losses"] == 1 and "link lost" in proto.tel.last_error
 
 
 def test_link_quality_counts_lost_sequence_numbers() -> None:
@@ -157,7 +157,7 @@ def test_link_quality_counts_lost_sequence_numbers() -> None:
         if k % 4 != 3:  # every fourth packet lost on the way
             proto.receive(d, k * 0.01)
     assert proto.counters["rx_lost_packets"] == 4
-    assert 0.6 < proto.telemetry.link_quality < 0.9
+    assert 0.6 < proto.tel.link_quality < 0.9
 
 
 def test_packets_from_another_system_and_garbage_are_ignored() -> None:
@@ -165,7 +165,7 @@ def test_packets_from_another_system_and_garbage_are_ignored() -> None:
     lpn = M.MAVLink_local_position_ned_message(0, 9.0, 9.0, -9.0, 0, 0, 0)
     proto.receive(MavCodec(7, 1).pack(lpn, 0.0), 0.0)
     proto.receive(b"\xfd\x09garbage", 0.0)
-    assert proto.telemetry.position is None and proto.telemetry.last_rx_s is None
+    assert proto.tel.position is None and proto.tel.last_rx_s is None
     assert proto.counters["rx_other_system"] == 1
 
 
@@ -197,7 +197,7 @@ def test_serial_byte_stream_is_reassembled_across_chunks(cuts: list[int]) -> Non
     for a, b in itertools.pairwise(edges):
         proto.receive(stream[a:b], 0.0)
     assert proto.counters["rx_local_position_ned"] == 6
-    assert proto.telemetry.position[1] == pytest.approx(0.5)
+    assert proto.tel.position[1] == pytest.approx(0.5)
 
 
 def test_commands_go_one_at_a_time_in_order_and_estop_jumps_the_queue() -> None:

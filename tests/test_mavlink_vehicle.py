@@ -110,7 +110,7 @@ def test_flies_takeoff_offboard_setpoints_and_landing() -> None:
         "AUTO.READY",
     ]
     assert all(r == M.MAV_RESULT_ACCEPTED for _, r in ls.results)
-    assert ls.proto.telemetry.state == "disarmed"
+    assert ls.proto.tel.state == "disarmed"
 
 
 def test_velocity_feed_forward_reaches_the_firmware_velocity_loop() -> None:
@@ -201,7 +201,7 @@ def test_emergency_stop_terminates_the_flight() -> None:
     assert ls.flapper.locked and not ls.vehicle.armed
     assert ls.results[-1] == (M.MAV_CMD_DO_FLIGHTTERMINATION, M.MAV_RESULT_ACCEPTED)
     ls.run(ls.t + 1.0)
-    assert ls.proto.telemetry.state == "disarmed"
+    assert ls.proto.tel.state == "disarmed"
 
 
 @settings(max_examples=60, deadline=None)
@@ -259,7 +259,7 @@ def test_pose_reaches_the_estimator_in_the_world_frame(
 def test_signing_rejects_unsigned_replayed_and_foreign_commands() -> None:
     ls = Lockstep(key=KEY)
     ls.run(0.5)  # signed poses and heartbeats flow
-    assert ls.proto.telemetry.connected
+    assert ls.proto.tel.connected
     arm = M.MAV_CMD_COMPONENT_ARM_DISARM
     signed = ls.proto.action(RadioAction(ActionKind.ARM), ls.t)
     ls.send(signed)

@@ -6,6 +6,7 @@ import asyncio
 import random
 import time
 
+import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
@@ -165,3 +166,17 @@ async def test_ticker_real_time_generous_bounds(hz):
     assert lateness[len(lateness) // 2] < 0.005  # median within 5 ms on a busy 2-core box
     assert ticks[-1].index >= n - 1
     assert time.monotonic() - t0 < (ticks[-1].index + 1) * period + 0.5
+
+
+@pytest.mark.parametrize(("stream_hz", "rate_hz"), [(120.0, 100.0), (120.0, 50.0), (120.0, 30.0)])
+def test_decimator_holds_the_rate_and_never_bursts(stream_hz: float, rate_hz: float) -> None:
+    from falconryd.ticker import Decimator
+
+    d = Decimator(rate_hz)
+    times = [k / stream_hz for k in range(int(2 * stream_hz))]
+    passed = [t for t in times if d.due(t)]
+    assert abs(len(passed) - 2 * rate_hz) <= 1  # the rate holds although it does not divide
+    assert min(np.diff(passed)) >= 0.5 / rate_hz - 1e-9  # never a burst
+    assert d.passed == len(passed) and d.dropped == len(times) - len(passed)
+    # A gap builds no credit: after 1 s of silence, the next two events are a period apart.
+    assert d.due(10.0) and not d.due(10.0 + 0.4 / rate_hz)

@@ -13,16 +13,21 @@ timeout) and configures the vehicle; leaving closes the link and ends the
 backend's own tasks. Streaming calls (`send_setpoint`, `send_pose`) never
 block: they queue the newest datagram and return.
 
-Each backend keeps its wire logic in a sans-IO protocol object that turns
-setpoints, poses and actions into datagrams and datagrams into telemetry;
-the lockstep simulation drives that object directly on simulated time.
+Each backend keeps its wire logic in a sans-IO protocol object (a
+`RadioProtocol`) that turns setpoints, poses and actions into datagrams and
+datagrams into telemetry; the Station drives that object in both drivers.
+One `BackendRow` per backend names its URI schemes, protocol, transport
+adapter, simulated vehicle, pose rate and connect-time parameters: every
+driver picks a backend from this table and nowhere else.
 """
 
 from __future__ import annotations
 
 import abc
 import importlib
-from typing import TYPE_CHECKING, Any
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any, Literal, Protocol
 from urllib.parse import SplitResult, urlsplit
 
 from falconryd.errors import BackendError
@@ -85,13 +90,115 @@ class Backend(abc.ABC):
         """The backend's current view of vehicle and link."""
 
 
-# scheme -> (module, class, pip extra that provides its dependency or None)
-BACKENDS: dict[str, tuple[str, str, str | None]] = {
-    "radio": ("falconryd.radio.crazyradio", "CrazyradioBackend", "crazyradio"),
-    "udp": ("falconryd.radio.crazyradio", "CrazyradioBackend", "crazyradio"),
-    "mavlink+udp": ("falconryd.radio.mavlink", "MavlinkBackend", None),
-    "mavlink+serial": ("falconryd.radio.mavlink", "MavlinkBackend", None),
-}
+class RadioProtocol(Protocol):
+    """The sans-IO wire logic of one backend: `CrtpProtocol` and `MavlinkProtocol` both are one.
+
+    Every call takes `now` and returns the datagrams to send; nothing blocks
+    or touches a socket. Errors on the way out are `BackendError`; a bad
+    datagram on the way in is counted in the telemetry, never raised.
+    `next_deadline()` is when `poll` must next run (aioquic's `get_timer()`):
+    keep-alives, retries, link-loss detection.
+    """
+
+    position_gain_per_s: float  # the vehicle's position-loop gain, for the setpoint gate
+
+    @classmethod
+    def from_settings(cls, settings: RadioSettings) -> RadioProtocol: ...
+
+    def setpoint(self, sp: Setpoint, now: float) -> list[bytes]: ...
+    def pose(
+        self, position: Vec, quaternion: Quat, timestamp_s: float, now: float
+    ) -> list[bytes]: ...
+    def action(self, a: RadioAction, now: float) -> list[bytes]: ...
+    def emergency_stop(self, now: float) -> list[bytes]: ...
+    def configure(self, params: Mapping[str, float], now: float) -> list[bytes]: ...
+    def start_telemetry(self, log_toc: Mapping[str, int], now: float) -> list[bytes]: ...
+    def poll(self, now: float) -> list[bytes]: ...
+    def next_deadline(self) -> float: ...
+    def receive(self, datagram: bytes, now: float) -> None: ...
+    def telemetry(self) -> Telemetry: ...
+
+
+BackendName = Literal["crazyradio", "mavlink"]
+
+
+@dataclass(frozen=True, slots=True)
+class BackendRow:
+    """One backend: everything a driver needs to pick, build and simulate it."""
+
+    name: BackendName
+    schemes: tuple[str, ...]  # URI schemes that select it
+    protocol: str  # "module:Class" of its RadioProtocol
+    transport: str  # "module:Class" of its asyncio Backend (the transport adapter)
+    vehicle: str  # "module:Class" of the simulated vehicle that answers it
+    sim_scheme: str  # the URI scheme `falconryd world` serves it on
+    extra: str | None  # pip extra providing the transport's dependency
+    pose_rate_hz: Callable[[RadioSettings], float]  # mocap pose forwarding rate
+    params: Callable[[RadioSettings], dict[str, float]]  # vehicle parameters written on connect
+
+    def protocol_class(self) -> type[RadioProtocol]:
+        cls: type[RadioProtocol] = _load(self.protocol, self)
+        return cls
+
+    def transport_class(self) -> type[Backend]:
+        cls: type[Backend] = _load(self.transport, self)
+        return cls
+
+    def vehicle_class(self) -> type[object]:
+        cls: type[object] = _load(self.vehicle, self)
+        return cls
+
+
+def _crazyflie_params(s: RadioSettings) -> dict[str, float]:
+    from falconryd.radio.crtp import crazyflie_params
+
+    return {p.name: p.value for p in crazyflie_params(s.crazyflie)}
+
+
+def _mavlink_params(s: RadioSettings) -> dict[str, float]:
+    # EKF2's external-vision noise: the same mocap noise figures the Crazyflie gets.
+    return {
+        "EKF2_EVP_NOISE": s.crazyflie.ext_pos_std_dev,
+        "EKF2_EVA_NOISE": s.crazyflie.ext_quat_std_dev,
+    }
+
+
+BACKEND_ROWS: tuple[BackendRow, ...] = (
+    BackendRow(
+        name="crazyradio",
+        schemes=("radio", "udp"),
+        protocol="falconryd.radio.crtp:CrtpProtocol",
+        transport="falconryd.radio.crazyradio:CrazyradioBackend",
+        vehicle="falconryd.sim.crtp_vehicle:CrtpVehicle",
+        sim_scheme="udp",
+        extra="crazyradio",
+        pose_rate_hz=lambda s: s.pose_rate_hz,
+        params=_crazyflie_params,
+    ),
+    BackendRow(
+        name="mavlink",
+        schemes=("mavlink+udp", "mavlink+serial"),
+        protocol="falconryd.radio.mavlink_protocol:MavlinkProtocol",
+        transport="falconryd.radio.mavlink:MavlinkBackend",
+        vehicle="falconryd.sim.mavlink_vehicle:MavlinkVehicle",
+        sim_scheme="mavlink+udp",
+        extra=None,
+        pose_rate_hz=lambda s: s.mavlink_pose_rate_hz,
+        params=_mavlink_params,
+    ),
+)
+BACKENDS: dict[str, BackendRow] = {scheme: row for row in BACKEND_ROWS for scheme in row.schemes}
+BACKENDS_BY_NAME: dict[str, BackendRow] = {row.name: row for row in BACKEND_ROWS}
+
+
+def _load(ref: str, row: BackendRow) -> Any:
+    module_name, _, attr = ref.partition(":")
+    try:
+        module = importlib.import_module(module_name)
+    except ImportError as exc:
+        hint = f" (pip install 'falconryd[{row.extra}]')" if row.extra else ""
+        raise BackendError(f"the {row.name} backend needs {exc.name or exc}{hint}") from exc
+    return getattr(module, attr)
 
 
 def parse_uri(uri: str) -> SplitResult:
@@ -103,18 +210,18 @@ def parse_uri(uri: str) -> SplitResult:
     return parts
 
 
+def backend_row(uri: str) -> BackendRow:
+    """The registry row of `uri`'s scheme; BackendError if unknown."""
+    return BACKENDS[parse_uri(uri).scheme]
+
+
 def backend_class(uri: str) -> type[Backend]:
     """The Backend class for `uri`, imported now; BackendError naming the missing extra."""
-    parts = parse_uri(uri)
-    module_name, class_name, extra = BACKENDS[parts.scheme]
+    row = backend_row(uri)
     try:
-        module: Any = importlib.import_module(module_name)
-    except ImportError as exc:
-        hint = f" (pip install 'falconryd[{extra}]')" if extra else ""
-        raise BackendError(
-            f"radio.uri {uri!r}: the {parts.scheme}:// backend needs {exc.name or exc}{hint}"
-        ) from exc
-    return getattr(module, class_name)
+        return row.transport_class()
+    except BackendError as exc:
+        raise BackendError(f"radio.uri {uri!r}: {exc}") from exc
 
 
 def open_backend(uri: str, settings: RadioSettings) -> Backend:

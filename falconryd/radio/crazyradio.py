@@ -40,7 +40,7 @@ if TYPE_CHECKING:
 
 log = logging.getLogger(__name__)
 
-POLL_PERIOD_S = 0.05
+POLL_MAX_WAIT_S = 0.05  # re-read the protocol's deadline at least this often
 _drivers_ready = False
 _drivers_lock = threading.Lock()
 
@@ -143,7 +143,7 @@ class CrazyradioBackend(Backend):
         super().__init__(uri, settings)
         self.clock = clock
         self.link_uri = uri.geturl()
-        self.proto = CrtpProtocol(settings.pose_rate_hz, settings.link_timeout_s)
+        self.proto = CrtpProtocol.from_settings(settings)
         self._cf: Any = None
         self._sender: _Sender | None = None
         self._loop: asyncio.AbstractEventLoop | None = None
@@ -245,7 +245,7 @@ class CrazyradioBackend(Backend):
         if None in ids.values():
             log.warning("crazyradio: log TOC lacks some of %s: no telemetry block", TELEMETRY_VARS)
         else:
-            for data in self.proto.telemetry_block(ids, period_ms=100):
+            for data in self.proto.start_telemetry(ids, self.clock(), period_ms=100):
                 self._sender_or_fail().queue(data)
 
     async def close(self) -> None:
@@ -297,14 +297,11 @@ class CrazyradioBackend(Backend):
         tel.last_error = f"link lost: {msg.splitlines()[0] if msg else 'driver error'}"
 
     async def _poll_loop(self) -> None:
-        due = self.clock()
         while True:
-            due += POLL_PERIOD_S
-            await asyncio.sleep(max(0.0, due - self.clock()))
-            now = self.clock()
-            if now - due > POLL_PERIOD_S:  # overrun: skip, don't bunch
-                due = now
-            for data in self.proto.poll(now):
+            # When the protocol next needs to run (keep-alive, state request, link check).
+            wait = min(self.proto.next_deadline() - self.clock(), POLL_MAX_WAIT_S)
+            await asyncio.sleep(max(0.0, wait))
+            for data in self.proto.poll(self.clock()):
                 self._sender_or_fail().queue(data)
 
     def _sender_or_fail(self) -> _Sender:
@@ -342,7 +339,7 @@ class CrazyradioBackend(Backend):
     def emergency_stop(self) -> None:
         # Ahead of everything queued, and even when the link looks down: it costs nothing.
         if self._sender is not None:
-            for data in self.proto.action(RadioAction(ActionKind.EMERGENCY_STOP), self.clock()):
+            for data in self.proto.emergency_stop(self.clock()):
                 self._sender.urgent(data)
 
     def send_setpoint(self, setpoint: Setpoint) -> None:

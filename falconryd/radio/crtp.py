@@ -16,12 +16,17 @@ import math
 import struct
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
-from falconryd.errors import FalconrydError
+from falconryd.errors import BackendError
 from falconryd.geometry import Quat, Vec, is_finite, quat_yaw, wrap_angle
 from falconryd.setpoint import ActionKind, RadioAction, Setpoint, SetpointKind, Telemetry
+from falconryd.ticker import Decimator
+
+if TYPE_CHECKING:
+    from falconryd.config import CrazyflieParams, RadioSettings
 
 # Ports (crtp.h / cflib CRTPPort)
 PORT_CONSOLE = 0x0
@@ -98,8 +103,8 @@ _PARAM_TYPES: dict[str, tuple[int, str]] = {
 }
 
 
-class CrtpError(FalconrydError):
-    """A CRTP packet cannot be built or parsed."""
+class CrtpError(BackendError):
+    """A CRTP packet cannot be built or parsed (a BackendError, like every protocol's)."""
 
 
 def header(port: int, channel: int) -> int:
@@ -247,20 +252,34 @@ class CrtpParam:
     value: float
 
 
-def crazyflie_params(settings: object) -> list[CrtpParam]:
+# The firmware parameters this backend writes, with their C types (set-by-name needs them).
+PARAM_CTYPES: dict[str, str] = {
+    "stabilizer.estimator": "uint8_t",
+    "stabilizer.controller": "uint8_t",
+    "locSrv.extQuatStdDev": "float",
+    "locSrv.extPosStdDev": "float",
+    "posCtlPid.xKp": "float",
+    "posCtlPid.yKp": "float",
+    "posCtlPid.xKd": "float",
+    "posCtlPid.yKd": "float",
+    "pid_attitude.pitch_kp": "float",
+}
+
+
+def crazyflie_params(s: CrazyflieParams) -> list[CrtpParam]:
     """The parameters to set from `cfg.radio.crazyflie` (the authors' Flapper settings)."""
-    s = settings
-    return [
-        CrtpParam("stabilizer.estimator", "uint8_t", s.estimator),  # type: ignore[attr-defined]
-        CrtpParam("stabilizer.controller", "uint8_t", s.controller),  # type: ignore[attr-defined]
-        CrtpParam("locSrv.extQuatStdDev", "float", s.ext_quat_std_dev),  # type: ignore[attr-defined]
-        CrtpParam("locSrv.extPosStdDev", "float", s.ext_pos_std_dev),  # type: ignore[attr-defined]
-        CrtpParam("posCtlPid.xKp", "float", s.pos_kp_xy),  # type: ignore[attr-defined]
-        CrtpParam("posCtlPid.yKp", "float", s.pos_kp_xy),  # type: ignore[attr-defined]
-        CrtpParam("posCtlPid.xKd", "float", s.pos_kd_xy),  # type: ignore[attr-defined]
-        CrtpParam("posCtlPid.yKd", "float", s.pos_kd_xy),  # type: ignore[attr-defined]
-        CrtpParam("pid_attitude.pitch_kp", "float", s.pitch_kp),  # type: ignore[attr-defined]
-    ]
+    values: dict[str, float] = {
+        "stabilizer.estimator": s.estimator,
+        "stabilizer.controller": s.controller,
+        "locSrv.extQuatStdDev": s.ext_quat_std_dev,
+        "locSrv.extPosStdDev": s.ext_pos_std_dev,
+        "posCtlPid.xKp": s.pos_kp_xy,
+        "posCtlPid.yKp": s.pos_kp_xy,
+        "posCtlPid.xKd": s.pos_kd_xy,
+        "posCtlPid.yKd": s.pos_kd_xy,
+        "pid_attitude.pitch_kp": s.pitch_kp,
+    }
+    return [CrtpParam(name, PARAM_CTYPES[name], v) for name, v in values.items()]
 
 
 class CrtpProtocol:
@@ -269,20 +288,28 @@ class CrtpProtocol:
     * `setpoint(sp, now)`: one generic-commander packet (VELOCITY gets a yaw
       rate from a yaw hold on `sp.yaw_rad` against the last forwarded pose;
       HOVER is a position setpoint at the point latched when the hover began).
-    * `pose(p, q, t, now)`: one extpose packet, decimated to `pose_rate_hz`.
+    * `pose(p, q, t, now)`: one extpose packet, decimated to `pose_rate_hz`
+      (the only pose decimator on the way to the drone).
     * `action(a, now)`: supervisor / high-level packets; a high-level phase is
       preceded by notify-setpoint-stop and starts the emergency-stop watchdog
       keep-alive, which then runs for the rest of the session (once armed, the
       firmware's watchdog cannot be disarmed, and the streamed-setpoint
       watchdog does not run while the high-level commander flies).
-    * `poll(now)`: watchdog keep-alives and supervisor state requests, due by `now`.
+    * `poll(now)`: watchdog keep-alives, supervisor state requests and link
+      health, due by `now`; `next_deadline()` says when that is.
     * `receive(datagram, now)`: supervisor replies, the telemetry log block,
       anything heard at all (link health).
     """
 
-    def __init__(self, pose_rate_hz: float = 100.0, link_timeout_s: float = 0.5) -> None:
-        self.pose_period_s = 1.0 / pose_rate_hz
+    def __init__(
+        self,
+        pose_rate_hz: float = 100.0,
+        link_timeout_s: float = 0.5,
+        position_gain_per_s: float = 1.0,
+    ) -> None:
+        self._pose_gate = Decimator(pose_rate_hz)
         self.link_timeout_s = link_timeout_s
+        self.position_gain_per_s = position_gain_per_s
         self.tel = Telemetry()
         self.tel.counters.update(
             setpoints_sent=0,
@@ -294,7 +321,6 @@ class CrtpProtocol:
             watchdog_sent=0,
             link_losses=0,
         )
-        self._next_pose_s = -math.inf
         self._yaw_est: float | None = None
         self._pose_p: Vec | None = None
         self._hover: tuple[Vec, float] | None = None  # latched hold point and yaw
@@ -341,13 +367,9 @@ class CrtpProtocol:
             raise CrtpError("pose: non-finite position or quaternion")
         self._yaw_est = quat_yaw(np.asarray(quaternion, dtype=float))
         self._pose_p = np.array(position, dtype=float)
-        if now < self._next_pose_s:
+        if not self._pose_gate.due(now):
             self.tel.counters["poses_skipped"] += 1
             return []
-        # Absolute due times; a late pose restarts the grid rather than bunching.
-        self._next_pose_s = max(self._next_pose_s + self.pose_period_s, now)
-        if self._next_pose_s <= now:
-            self._next_pose_s = now + self.pose_period_s
         self.tel.counters["poses_sent"] += 1
         return [extpose(position, quaternion)]
 
@@ -385,16 +407,33 @@ class CrtpProtocol:
         self.tel.counters["actions_sent"] += 1
         return out
 
-    def configure(self, params: Sequence[CrtpParam]) -> list[bytes]:
-        """Set-by-name packets for `params` (no TOC needed: used by the lockstep simulation)."""
-        return [param_set_by_name(p.name, p.ctype, p.value) for p in params]
+    @classmethod
+    def from_settings(cls, settings: RadioSettings) -> CrtpProtocol:
+        return cls(
+            pose_rate_hz=settings.pose_rate_hz,
+            link_timeout_s=settings.link_timeout_s,
+            position_gain_per_s=settings.crazyflie.pos_kp_xy,
+        )
 
-    def telemetry_block(self, toc_ids: Mapping[str, int], period_ms: int = 100) -> list[bytes]:
+    def emergency_stop(self, now: float) -> list[bytes]:
+        """The supervisor's emergency stop (latched on board)."""
+        return self.action(RadioAction(ActionKind.EMERGENCY_STOP), now)
+
+    def configure(self, params: Mapping[str, float], now: float) -> list[bytes]:
+        """Set-by-name packets for `params` (names of PARAM_CTYPES; no TOC needed)."""
+        unknown = sorted(set(params) - set(PARAM_CTYPES))
+        if unknown:
+            raise CrtpError(f"parameter(s) {', '.join(unknown)}: type unknown to falconryd")
+        return [param_set_by_name(n, PARAM_CTYPES[n], v) for n, v in params.items()]
+
+    def start_telemetry(
+        self, log_toc: Mapping[str, int], now: float, period_ms: int = 100
+    ) -> list[bytes]:
         """Create + start the telemetry log block, given the log TOC ids of TELEMETRY_VARS."""
-        missing = [n for n in TELEMETRY_VARS if n not in toc_ids]
+        missing = [n for n in TELEMETRY_VARS if n not in log_toc]
         if missing:
             raise CrtpError(f"log TOC lacks {', '.join(missing)}")
-        ids = [toc_ids[n] for n in TELEMETRY_VARS]
+        ids = [log_toc[n] for n in TELEMETRY_VARS]
         return [
             log_create_block(TELEMETRY_BLOCK_ID, ids),
             log_start_block(TELEMETRY_BLOCK_ID, period_ms),
@@ -412,6 +451,16 @@ class CrtpProtocol:
             self._bitfield_next_s = now + BITFIELD_PERIOD_S
         self.check_link(now)
         return out
+
+    def next_deadline(self) -> float:
+        """When `poll` must next run: a keep-alive, a state request or a link-loss check."""
+        t = self._bitfield_next_s
+        if self._watchdog_next_s is not None:
+            t = min(t, self._watchdog_next_s)
+        if self.tel.last_rx_s is not None and not self._link_lost:
+            # Just past the timeout (check_link counts a loss strictly after it).
+            t = min(t, self.tel.last_rx_s + self.link_timeout_s + 1e-6)
+        return t
 
     # incoming ----------------------------------------------------------------------------------
 

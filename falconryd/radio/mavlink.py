@@ -6,7 +6,7 @@ URIs:
     mavlink+serial:///dev/ttyACM0?baud=921600   (pyserial, imported only here)
 
 The protocol object holds all the wire logic; this module only moves bytes
-and time: one task polls it at `POLL_HZ` on absolute deadlines (heartbeat,
+and time: one task polls it when its `next_deadline()` comes (heartbeat,
 command retries, OFFBOARD requests, link health), datagrams are fed to it as
 they arrive, and `perform` awaits the COMMAND_ACK of what it sent. The
 signing key comes from the file `radio.signing_key_file` names.
@@ -25,15 +25,14 @@ from falconryd.errors import BackendError
 from falconryd.geometry import Quat, Vec
 from falconryd.latency_trace import LatencyTrace, Tag
 from falconryd.radio import mavlink_codec as mc
-from falconryd.radio.base import Backend
+from falconryd.radio.base import BACKENDS_BY_NAME, Backend
 from falconryd.radio.mavlink_codec import mavlink2, read_signing_key
 from falconryd.radio.mavlink_protocol import MavlinkProtocol
 from falconryd.setpoint import ActionKind, RadioAction, Setpoint, Telemetry
-from falconryd.ticker import Schedule
 
 log = logging.getLogger(__name__)
 M = mavlink2
-POLL_HZ = 50.0
+POLL_MAX_WAIT_S = 0.02
 ACK_WAIT_S = 3.0  # outer bound; the protocol itself gives up after its retries
 PARAM_WAIT_S = 2.0
 
@@ -68,12 +67,8 @@ class MavlinkBackend(Backend):
         key = None
         if settings.signing_key_file:
             key = read_signing_key(settings.signing_key_file)
-        self.proto = MavlinkProtocol(
-            pose_rate_hz=settings.mavlink_pose_rate_hz,
-            pose_message=settings.mavlink_pose_message,
-            link_timeout_s=settings.link_timeout_s,
-            pos_std_m=settings.crazyflie.ext_pos_std_dev,
-            att_std_rad=settings.crazyflie.ext_quat_std_dev,
+        self.proto = MavlinkProtocol.from_settings(
+            settings,
             signing_key=key,
             on_command_result=self._on_command_result,
             stream=uri.scheme == "mavlink+serial",
@@ -109,7 +104,7 @@ class MavlinkBackend(Backend):
                     self._serial.write(d)
                 except Exception as exc:  # a serial error must not escape a streaming call
                     self.proto.counters["serial_write_errors"] += 1
-                    self.proto.telemetry.last_error = f"serial write: {exc}"
+                    self.proto.tel.last_error = f"serial write: {exc}"
             elif self._remote is not None and self._transport and not self._transport.is_closing():
                 self._transport.sendto(d, self._remote)
 
@@ -169,7 +164,7 @@ class MavlinkBackend(Backend):
             try:
                 data = self._serial.read(self._serial.in_waiting or 1)
             except Exception as exc:
-                self.proto.telemetry.last_error = f"serial read: {exc}"
+                self.proto.tel.last_error = f"serial read: {exc}"
                 return
             if data:
                 self._on_bytes(data)
@@ -177,16 +172,16 @@ class MavlinkBackend(Backend):
         loop.add_reader(self._serial.fileno(), readable)
 
     async def _run(self) -> None:
-        sched = Schedule(1.0 / POLL_HZ, self._now())
         while True:
-            await asyncio.sleep(max(0.0, sched.deadline() - self._now()))
+            # The protocol says when it next needs to run (heartbeat, retries, link loss);
+            # at most POLL_MAX_WAIT_S so a datagram that changed that is seen soon.
+            wait = min(self.proto.next_deadline() - self._now(), POLL_MAX_WAIT_S)
+            await asyncio.sleep(max(0.0, wait))
             now = self._now()
-            if sched.due(now) is None:
-                continue
             self._send(self.proto.poll(now))
-            connected = self.proto.telemetry.connected
+            connected = self.proto.tel.connected
             if self._was_connected and not connected:
-                log.warning("MAVLink: %s", self.proto.telemetry.last_error)
+                log.warning("MAVLink: %s", self.proto.tel.last_error)
             elif connected and not self._was_connected:
                 log.info("MAVLink: link up (mode %s)", self.proto.mode)
             self._was_connected = connected
@@ -237,15 +232,14 @@ class MavlinkBackend(Backend):
 
     async def configure(self) -> None:
         """Tell the vehicle's EKF2 the mocap noise (EKF2_EVP_NOISE, EKF2_EVA_NOISE)."""
-        cf = self.settings.crazyflie
-        params = {"EKF2_EVP_NOISE": cf.ext_pos_std_dev, "EKF2_EVA_NOISE": cf.ext_quat_std_dev}
+        params = BACKENDS_BY_NAME["mavlink"].params(self.settings)
         self._send(self.proto.configure(params, self._now()))
         await self._await_params(params)
 
     async def _await_params(self, params: dict[str, float]) -> None:
         loop = asyncio.get_running_loop()
         deadline = loop.time() + PARAM_WAIT_S
-        while any(f"PARAM_SET {n}" in self.proto.pending() for n in params):
+        while any(self.proto.waiting_for_param(n) for n in params):
             left = deadline - loop.time()
             if left <= 0:
                 break
@@ -291,4 +285,4 @@ class MavlinkBackend(Backend):
 
     def telemetry(self) -> Telemetry:
         self.proto.update_state(self._now())
-        return self.proto.telemetry
+        return self.proto.tel

@@ -15,21 +15,23 @@ asyncio backend (`radio/mavlink.py`) and the lockstep simulation share it.
   and asks again if the vehicle leaves OFFBOARD while we still stream
   (never after a LAND / TAKEOFF / DISARM of ours).
 - Mocap pose: ODOMETRY (quaternion, covariance) or VISION_POSITION_ESTIMATE,
-  stamped with the capture time, decimated to `mavlink_pose_rate_hz` on
-  absolute due times.
+  stamped with the capture time, decimated to `mavlink_pose_rate_hz` by
+  `ticker.Decimator` (the only pose decimator on the way to the vehicle).
 - Commands: COMMAND_LONG with retries (`confirmation` counts them) until
   COMMAND_ACK or `COMMAND_RETRIES` timeouts; each outcome goes to
   `on_command_result(command, result | None)` (None: no ACK).
 - Heartbeat at 1 Hz; the link counts as lost when nothing came from the
-  vehicle for `link_timeout_s`; `telemetry` is kept current.
+  vehicle for `link_timeout_s`; `telemetry()` is kept current;
+  `next_deadline()` says when `poll` must next run.
 """
 
 from __future__ import annotations
 
 import math
 from collections import Counter, deque
+from collections.abc import Mapping
 from dataclasses import dataclass
-from typing import Any, Literal
+from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
 
@@ -47,6 +49,10 @@ from falconryd.geometry import (
 from falconryd.radio import mavlink_codec as mc
 from falconryd.radio.mavlink_codec import MavCodec, OnCommandResult, mavlink2
 from falconryd.setpoint import ActionKind, RadioAction, Setpoint, SetpointKind, Telemetry
+from falconryd.ticker import Decimator
+
+if TYPE_CHECKING:
+    from falconryd.config import RadioSettings
 
 M = mavlink2
 FORCE_MAGIC = 21196
@@ -61,6 +67,10 @@ OFFBOARD_RETRY_S = 1.0  # at most one OFFBOARD request per this long
 # Mode the vehicle is in once it accepts a command (until its next HEARTBEAT says so itself).
 _MODE_AFTER = {22: "AUTO.TAKEOFF", 21: "AUTO.LAND"}
 HEARTBEAT_PERIOD_S = 1.0
+# The vehicle's horizontal position gain (MPC_XY_P, 1/s) the setpoint gate assumes: what
+# falconryd's simulated vehicle and the lab's PX4 configuration set (the Crazyflie's
+# posCtlPid.xKp, so both backends fly the same loop); PX4's default 0.95 is within 5 %.
+MPC_XY_P = 1.0
 
 PoseMessage = Literal["odometry", "vision_position_estimate"]
 
@@ -97,6 +107,7 @@ class MavlinkProtocol:
         on_command_result: OnCommandResult | None = None,
         unix_offset_s: float | None = None,
         stream: bool = False,
+        position_gain_per_s: float = 1.0,
     ) -> None:
         if pose_message not in ("odometry", "vision_position_estimate"):
             raise BackendError(
@@ -110,7 +121,7 @@ class MavlinkProtocol:
             unix_offset_s=unix_offset_s,
             stream=stream,
         )
-        self.pose_period_s = 1.0 / pose_rate_hz
+        self._pose_gate = Decimator(pose_rate_hz)
         self.pose_message = pose_message
         self.link_timeout_s = link_timeout_s
         self.pos_var = pos_std_m**2
@@ -118,9 +129,10 @@ class MavlinkProtocol:
         self.target_system = target_system
         self.target_component = target_component
         self.on_command_result = on_command_result
-        self.telemetry = Telemetry()
+        self.tel = Telemetry()
         self.counters: Counter[str] = Counter()
-        self.telemetry.counters = self.counters  # type: ignore[assignment]
+        self.tel.counters = self.counters  # a Counter is the dict[str, int] Telemetry holds
+        self.position_gain_per_s = position_gain_per_s
         self.armed = False
         self.mode = "unknown"  # PX4 mode name from the vehicle's HEARTBEAT
         self.landed_state: int | None = None
@@ -133,8 +145,6 @@ class MavlinkProtocol:
         self._pending: dict[tuple[str, Any], _Pending] = {}
         self._queue: deque[_Pending] = deque()
         self._next_heartbeat = -math.inf
-        self._next_pose = -math.inf
-        self._last_pose_s = -math.inf
         self._stream_first_s: float | None = None  # first setpoint of the current stream
         self._stream_count = 0
         self._last_setpoint_s = -math.inf
@@ -227,8 +237,8 @@ class MavlinkProtocol:
         else:  # HOVER: hold where the vehicle says it is when the hover began
             if self._hover_point is None:
                 self._hover_point = (
-                    self.telemetry.position.copy()
-                    if self.telemetry.position is not None
+                    self.tel.position.copy()
+                    if self.tel.position is not None
                     else np.asarray(sp.position, dtype=float)
                 )
             pos, mask = self._hover_point, mc.MASK_POSITION_YAW
@@ -292,23 +302,17 @@ class MavlinkProtocol:
             0.0,
         )
 
-    def pose(self, position: Vec, quaternion: Quat, t: float, now: float) -> list[bytes]:
-        """The drone's mocap pose (world frame, captured at `t`) for the vehicle's EKF."""
-        # Due times k·P apart; a frame up to P/2 before its due time counts (mocap frames
-        # jitter around the due times when the rates divide), but never two within P/2.
-        half = 0.5 * self.pose_period_s
-        if now < self._next_pose - half or now - self._last_pose_s < half:
+    def pose(self, position: Vec, quaternion: Quat, timestamp_s: float, now: float) -> list[bytes]:
+        """The drone's mocap pose (world frame, captured at `timestamp_s`) for the vehicle's EKF."""
+        if not self._pose_gate.due(now):  # the only pose decimator on the way to the vehicle
+            self.counters["poses_skipped"] += 1
             return []
-        self._last_pose_s = now
-        self._next_pose += self.pose_period_s
-        if self._next_pose <= now:  # fell behind (or first pose): restart the due times here
-            self._next_pose = now + self.pose_period_s
         if not (np.all(np.isfinite(position)) and np.all(np.isfinite(quaternion))):
             self.counters["poses_rejected"] += 1
             return []
         p = enu_to_ned(np.asarray(position, dtype=float))
         q = quat_enu_to_ned(np.asarray(quaternion, dtype=float))
-        usec = max(0, int(t * 1e6))
+        usec = max(0, int(timestamp_s * 1e6))
         if self.pose_message == "odometry":
             cov = [NAN] * 21
             cov[0] = cov[6] = cov[11] = self.pos_var  # upper-triangular 6×6: x, y, z variances
@@ -353,7 +357,7 @@ class MavlinkProtocol:
         if k is ActionKind.TAKEOFF:
             self._end_stream()
             out: list[bytes] = []
-            z = self.telemetry.position[2] if self.telemetry.position is not None else 0.0
+            z = self.tel.position[2] if self.tel.position is not None else 0.0
             if a.duration_s > 0:  # the climb rate that makes PX4's takeoff last duration_s
                 speed = max(0.05, (a.height_m - float(z)) / a.duration_s)
                 out += self._param_set(now, "MPC_TKO_SPEED", speed)
@@ -363,8 +367,8 @@ class MavlinkProtocol:
         if k is ActionKind.LAND:
             self._end_stream()
             out = []
-            if a.duration_s > 0 and self.telemetry.position is not None:
-                speed = max(0.05, (float(self.telemetry.position[2]) - a.height_m) / a.duration_s)
+            if a.duration_s > 0 and self.tel.position is not None:
+                speed = max(0.05, (float(self.tel.position[2]) - a.height_m) / a.duration_s)
                 out += self._param_set(now, "MPC_LAND_SPEED", speed)
             out += self._command(now, M.MAV_CMD_NAV_LAND, 0, 0, 0, NAN, NAN, NAN, a.height_m)
             return out
@@ -392,7 +396,31 @@ class MavlinkProtocol:
                 self.on_command_result(e.key[1], None)
         return self._command(now, M.MAV_CMD_DO_FLIGHTTERMINATION, 1.0, urgent=True)
 
-    def configure(self, params: dict[str, float], now: float) -> list[bytes]:
+    @classmethod
+    def from_settings(cls, settings: RadioSettings, **kw: Any) -> MavlinkProtocol:
+        """The protocol as `settings` configure it; `kw`: signing key, callbacks, stream."""
+        return cls(
+            pose_rate_hz=settings.mavlink_pose_rate_hz,
+            pose_message=settings.mavlink_pose_message,
+            link_timeout_s=settings.link_timeout_s,
+            pos_std_m=settings.crazyflie.ext_pos_std_dev,
+            att_std_rad=settings.crazyflie.ext_quat_std_dev,
+            position_gain_per_s=MPC_XY_P,
+            **kw,
+        )
+
+    def telemetry(self) -> Telemetry:
+        return self.tel
+
+    def start_telemetry(self, log_toc: Mapping[str, int], now: float) -> list[bytes]:
+        """Nothing to ask: a MAVLink vehicle streams its telemetry by itself."""
+        return []
+
+    def waiting_for_param(self, name: str) -> bool:
+        """True while a PARAM_SET of `name` waits for the vehicle's PARAM_VALUE."""
+        return self._waiting_for(("param", name))
+
+    def configure(self, params: Mapping[str, float], now: float) -> list[bytes]:
         """PARAM_SETs, each tracked until echoed."""
         out: list[bytes] = []
         for name, value in params.items():
@@ -408,7 +436,7 @@ class MavlinkProtocol:
                 self.counters["rx_other_system"] += 1
                 continue
             self._count_seq(msg)
-            self.telemetry.last_rx_s = now
+            self.tel.last_rx_s = now
             t = msg.get_type()
             self.counters[f"rx_{t.lower()}"] += 1
             if t == "HEARTBEAT":
@@ -424,12 +452,12 @@ class MavlinkProtocol:
                 self.params[name] = float(msg.param_value)
                 self._pending.pop(("param", name), None)
             elif t == "LOCAL_POSITION_NED":
-                self.telemetry.position = ned_to_enu([msg.x, msg.y, msg.z])
+                self.tel.position = ned_to_enu([msg.x, msg.y, msg.z])
             elif t == "ATTITUDE":
                 self.vehicle_attitude = (float(msg.roll), float(msg.pitch), float(msg.yaw))
             elif t == "SYS_STATUS":
                 if msg.voltage_battery not in (0, 0xFFFF):
-                    self.telemetry.battery_v = msg.voltage_battery / 1000.0
+                    self.tel.battery_v = msg.voltage_battery / 1000.0
             elif t == "EXTENDED_SYS_STATE":
                 self.landed_state = int(msg.landed_state)
         if self.codec.errors:
@@ -452,7 +480,7 @@ class MavlinkProtocol:
         decay = 0.98
         self._rx_ok = self._rx_ok * decay + 1.0
         self._rx_lost = self._rx_lost * decay + lost
-        self.telemetry.link_quality = self._rx_ok / (self._rx_ok + self._rx_lost)
+        self.tel.link_quality = self._rx_ok / (self._rx_ok + self._rx_lost)
         if lost:
             self.counters["rx_lost_packets"] += lost
 
@@ -478,7 +506,7 @@ class MavlinkProtocol:
             elif command in _MODE_AFTER:
                 self.mode = _MODE_AFTER[command]
         else:
-            self.telemetry.last_error = f"{mc.command_name(command)}: {mc.result_name(result)}"
+            self.tel.last_error = f"{mc.command_name(command)}: {mc.result_name(result)}"
             if command == M.MAV_CMD_DO_SET_MODE:
                 self.counters["offboard_refused"] += 1
         if self.on_command_result is not None:
@@ -486,7 +514,7 @@ class MavlinkProtocol:
 
     def update_state(self, now: float) -> None:
         """Link health and the `telemetry.state` word, as of `now`."""
-        tel = self.telemetry
+        tel = self.tel
         connected = tel.age(now) < self.link_timeout_s
         if self._was_connected and not connected:
             self.counters["link_losses"] += 1
@@ -503,6 +531,19 @@ class MavlinkProtocol:
             tel.state = "flying"
 
     # ------------------------------------------------------------------ periodic
+
+    def next_deadline(self) -> float:
+        """When `poll` must next run: heartbeat, a retry, a queued command, link loss.
+
+        OFFBOARD requests ride on the setpoint stream (`setpoint` asks when due)."""
+        t = self._next_heartbeat
+        for p in self._pending.values():
+            t = min(t, p.sent_s + p.timeout_s)
+        if self._queue and not any(not p.urgent for p in self._pending.values()):
+            return -math.inf  # a queued command may go out now
+        if self.tel.last_rx_s is not None and self._was_connected:
+            t = min(t, self.tel.last_rx_s + self.link_timeout_s)
+        return t
 
     def poll(self, now: float) -> list[bytes]:
         """Heartbeat, command retries and timeouts, OFFBOARD requests and link health due by now."""
@@ -523,7 +564,7 @@ class MavlinkProtocol:
             if p.attempts >= COMMAND_RETRIES:
                 del self._pending[key]
                 what = mc.command_name(key[1]) if key[0] == "cmd" else f"PARAM_SET {key[1]}"
-                self.telemetry.last_error = f"{what}: no acknowledgement after {p.attempts} tries"
+                self.tel.last_error = f"{what}: no acknowledgement after {p.attempts} tries"
                 self.counters["commands_timed_out"] += 1
                 if key[0] == "cmd":
                     self.results[key[1]] = None

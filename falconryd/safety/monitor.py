@@ -108,14 +108,17 @@ class Assessment:
 class SafetyMonitor:
     """Fault ranking and the setpoint gate. Counts and logs every intervention."""
 
-    def __init__(self, cfg: Config) -> None:
+    def __init__(self, cfg: Config, *, position_gain_per_s: float | None = None) -> None:
+        """`position_gain_per_s`: the active backend's position-loop gain (default: the
+        Crazyflie's posCtlPid.xKp from the config)."""
         s = cfg.safety
         self.s = s
         self.v_max = s.v_max_mps
         self.a_max = s.a_max_mps2
         self.keep_out = s.keep_out_radius_m
         self.horizon = max(s.reaction_time_s, 0.05)
-        self.pos_gain = max(cfg.radio.crazyflie.pos_kp_xy, 1e-3)
+        gain = cfg.radio.crazyflie.pos_kp_xy if position_gain_per_s is None else position_gain_per_s
+        self.pos_gain = max(gain, 1e-3)
         # One link timeout for the whole daemon: the backend's (radio.link_timeout_s).
         self.link_timeout_s = cfg.radio.link_timeout_s
         self.r_s = cfg.planner.r_s_m

@@ -36,16 +36,14 @@ from falconryd.flightlog.recorder import Recorder
 from falconryd.fsm.flight import GROUND_STATES, FlightState
 from falconryd.mocap import natnet
 from falconryd.mocap.frames import to_mocap_frame
-from falconryd.radio.crtp import CrtpProtocol, crazyflie_params
-from falconryd.radio.mavlink_protocol import MavlinkProtocol
-from falconryd.setpoint import RadioAction, Telemetry
+from falconryd.radio.base import BACKENDS_BY_NAME, BackendName, RadioProtocol
+from falconryd.setpoint import RadioAction
 from falconryd.sim.crtp_vehicle import CrtpVehicle
 from falconryd.sim.mavlink_vehicle import MavlinkVehicle
 from falconryd.sim.motive import MotiveServer, MotiveSettings
 from falconryd.sim.scenarios import Scenario, load_scenario
 from falconryd.sim.world import BODY_IDS, BODY_NAMES, World
 
-BackendName = Literal["crazyradio", "mavlink"]
 MOTIVE_ADDR = ("127.0.0.1", 1510)
 CLIENT_ADDR = ("127.0.0.1", 50000)
 TRUTH_RATE_HZ = 100.0
@@ -160,8 +158,6 @@ class Lockstep:
         self.log_path = Path(log_path) if log_path is not None else None
         # keep=True: the metrics at the end read the flight from memory, not back from the file.
         self.recorder = Recorder(self.log_path, keep=True) if self.log_path is not None else None
-        self.core = Core(self.cfg, recorder=self.recorder)
-
         self.motive = MotiveServer(
             MotiveSettings(version=natnet_version, up_axis=up_axis, rate_hz=sc.mocap.rate_hz)
         )
@@ -170,22 +166,14 @@ class Lockstep:
         self._up = _Link(self.world, "radio", rng)
         self._down = _Link(self.world, "radio", rng)
         self._mocap_link = _Link(self.world, "mocap", rng)
-        self.protocol: CrtpProtocol | MavlinkProtocol
-        self.vehicle: CrtpVehicle | MavlinkVehicle
-        if backend == "crazyradio":
-            self.protocol = CrtpProtocol(
-                pose_rate_hz=self.cfg.radio.pose_rate_hz,
-                link_timeout_s=self.cfg.radio.link_timeout_s,
-            )
-            self.vehicle = CrtpVehicle(self.world.flapper)
-        elif backend == "mavlink":
-            self.protocol = MavlinkProtocol(
-                pose_rate_hz=self.cfg.radio.mavlink_pose_rate_hz,
-                link_timeout_s=self.cfg.radio.link_timeout_s,
-            )
-            self.vehicle = MavlinkVehicle(self.world.flapper)
-        else:
-            raise ValueError(f"backend {backend!r}: 'crazyradio' or 'mavlink'")
+        self.row = BACKENDS_BY_NAME.get(backend)
+        if self.row is None:
+            raise ValueError(f"backend {backend!r}: one of {', '.join(BACKENDS_BY_NAME)}")
+        self.protocol: RadioProtocol = self.row.protocol_class().from_settings(self.cfg.radio)
+        self.vehicle: CrtpVehicle | MavlinkVehicle = self.row.vehicle_class()(self.world.flapper)
+        self.core = Core(
+            self.cfg, recorder=self.recorder, position_gain_per_s=self.protocol.position_gain_per_s
+        )
 
         self._heap: list[tuple[float, int, Callable[[float], None]]] = []
         self._seq = itertools.count()
@@ -214,10 +202,6 @@ class Lockstep:
         self._at(start, run)
 
     # ------------------------------------------------------------------ radio
-
-    def _telemetry(self) -> Telemetry:
-        tel = self.protocol.telemetry
-        return tel() if callable(tel) else tel
 
     def _to_vehicle(self, datagrams: list[bytes], now: float) -> None:
         for d in datagrams:
@@ -258,7 +242,7 @@ class Lockstep:
 
     def _tick(self, now: float) -> None:
         self.world.step_to(now)
-        for action in self.core.on_tick(now, self._telemetry()):
+        for action in self.core.on_tick(now, self.protocol.telemetry()):
             self._perform(action, now)
         state = self.core.pilot.state
         self._observe(now, state)
@@ -353,10 +337,9 @@ class Lockstep:
         self.core.set_body_names(names)
 
     def _configure(self) -> None:
-        if isinstance(self.protocol, CrtpProtocol):
-            assert isinstance(self.vehicle, CrtpVehicle)
-            self._to_vehicle(self.protocol.configure(crazyflie_params(self.cfg.radio.crazyflie)), 0)
-            self._to_vehicle(self.protocol.telemetry_block(self.vehicle.log_ids()), 0)
+        self._to_vehicle(self.protocol.configure(self.row.params(self.cfg.radio), 0.0), 0.0)
+        toc = self.vehicle.log_ids() if isinstance(self.vehicle, CrtpVehicle) else {}
+        self._to_vehicle(self.protocol.start_telemetry(toc, 0.0), 0.0)
 
     # ------------------------------------------------------------------ run
 
