@@ -20,8 +20,7 @@ def test_palm_landing_on_each_backend(backend: str, tmp_path: Path) -> None:
     assert m["landed"] and not m["violations"]
     assert m["landing_error_m"] < 0.05
     # Every datagram went through the codecs: the vehicle decoded real setpoints and poses.
-    counters = run.protocol.telemetry() if backend == "crazyradio" else run.protocol.telemetry
-    assert counters.counters["setpoints_sent"] > 100
+    assert run.protocol.telemetry().counters["setpoints_sent"] > 100
     assert run.motive.counters["frames"] > 1000
     log = load_log(tmp_path / "f.mcap")
     for channel in ("/truth", "/scene", "/flight/state", "/setpoint", "/planner/reference"):
