@@ -1,14 +1,13 @@
-"""The sans-IO glue between mocap, the Pilot and the radio: what the daemon and the lockstep
-simulation both drive.
+"""The sans-IO glue between the tracker and the Pilot: values and `now` in, outputs out.
 
-    frame ─▶ Core.on_frame ─▶ Tracker.ingest           ─▶ drone pose to forward (decimated)
-    10 Hz ─▶ Core.on_tick(now, telemetry) ─▶ Pilot.tick ─▶ RadioActions
-    50 Hz ─▶ Core.setpoint(now)           ─▶ Pilot.setpoint ─▶ Setpoint | None
-    operator ─▶ Core.command(name, now)   ─▶ Pilot.command  ─▶ reply dict (never raises)
+    frame    ─▶ Core.on_frame(frame)          ─▶ Tracker.ingest ─▶ drone pose to forward
+    10 Hz    ─▶ Core.on_tick(now, telemetry)  ─▶ Pilot.tick     ─▶ RadioActions
+    setpoint ─▶ Core.setpoint(now)            ─▶ Pilot.setpoint ─▶ Setpoint | None (before the gate)
+    operator ─▶ Core.command(name, now)       ─▶ Pilot.command  ─▶ a CommandHandled record
 
-Nothing here touches a socket or a clock: every call takes `now`. When a
-recorder is given, the Core writes the flight-log channels of interfaces.md.
-A failing recorder (disk full) is logged once and dropped; it never stops a flight.
+Every call returns a `CoreOutput` (actions, setpoint, pose, records). Nothing
+here touches a socket, a clock or the flight log: the Station gates the
+commands and the drivers record the records.
 """
 
 from __future__ import annotations
@@ -17,15 +16,19 @@ import logging
 import math
 from collections import deque
 from collections.abc import Mapping
-from typing import Any, Protocol
+from dataclasses import dataclass, field
+from typing import Any
 
 from falconryd.config import Config
-from falconryd.flightlog.messages import (
-    mocap_msgs,
-    reference_msg,
-    scene_msg,
-    setpoint_msg,
-    telemetry_msg,
+from falconryd.events import (
+    CommandHandled,
+    FlightEvent,
+    FrameSample,
+    Record,
+    ReferenceSample,
+    SceneSample,
+    StateChanged,
+    TelemetrySample,
 )
 from falconryd.fsm.flight import ROWS, FlightError
 from falconryd.geometry import Quat, Vec
@@ -41,9 +44,18 @@ ROLES = ("drone", "palm", "chest")
 SCENE_LOG_RATE_HZ = 250.0  # metrics want ≥ 100 Hz: every frame of a 120 Hz stream
 RECENT_EVENTS = 20
 
+Pose = tuple[Vec, Quat, float]  # position, quaternion, capture time
 
-class _Writer(Protocol):
-    def write(self, channel: str, t: float, msg: Mapping[str, Any]) -> None: ...
+
+@dataclass(slots=True)
+class CoreOutput:
+    """What one Core call decided: actions and a setpoint (both before the gate), the drone
+    pose to forward, and the records of what happened."""
+
+    actions: list[RadioAction] = field(default_factory=list)
+    setpoint: Setpoint | None = None
+    pose: Pose | None = None
+    records: list[Record] = field(default_factory=list)
 
 
 def _finite(*vectors: Any) -> bool:
@@ -61,24 +73,17 @@ def resolve_body(ref: int | str, names: Mapping[str, int]) -> int | None:
 
 
 class Core:
-    """Tracker + Pilot on one clock (the caller's `now`), with flight-log recording."""
+    """Tracker + Pilot on one clock (the caller's `now`)."""
 
-    def __init__(
-        self,
-        cfg: Config,
-        recorder: _Writer | None = None,
-        *,
-        position_gain_per_s: float | None = None,
-    ) -> None:
+    def __init__(self, cfg: Config, *, position_gain_per_s: float | None = None) -> None:
         self.cfg = cfg
-        self.recorder = recorder
         self.tracker = Tracker(cfg.mocap, cfg.tracker)
         self.pilot = Pilot(cfg, position_gain_per_s=position_gain_per_s)
         self._scene_log = Decimator(SCENE_LOG_RATE_HZ)
         self.role_ids: dict[str, int] = {}
         self.unresolved: list[str] = []
         self.telemetry: Telemetry | None = None
-        self.recent_events: deque[dict[str, Any]] = deque(maxlen=RECENT_EVENTS)
+        self.recent_events: deque[FlightEvent] = deque(maxlen=RECENT_EVENTS)
         self.counters = dict.fromkeys(("frames", "poses", "ticks", "setpoints", "commands"), 0)
         self._names_by_id: dict[int, str] = {}
         self._last_tick_s: float | None = None
@@ -115,80 +120,77 @@ class Core:
 
     # ------------------------------------------------------------------ inputs
 
-    def on_frame(self, frame: MocapFrame) -> tuple[Vec, Quat, float] | None:
-        """Ingest one mocap frame; the drone pose to forward (the protocol decimates), or None."""
+    def on_frame(self, frame: MocapFrame) -> CoreOutput:
+        """Ingest one mocap frame; the drone pose to forward (the protocol decimates it)."""
         self.counters["frames"] += 1
         self.tracker.ingest(frame)
         t = frame.received_s
-        if self.recorder is not None:
-            for msg in mocap_msgs(frame, self._names_by_id):
-                self._record("/mocap/bodies", t, msg)
-            if self._scene_log.due(t):
-                self._record("/scene", t, scene_msg(self.tracker.scene(t)))
+        out = CoreOutput(records=[FrameSample(t, frame, self._names_by_id)])
+        if self._scene_log.due(t):
+            out.records.append(SceneSample(t, self.tracker.scene(t)))
         drone_id = self.role_ids.get("drone")
         sample = frame.body(drone_id) if drone_id is not None else None
         if sample is None or not sample.tracking_valid:
-            return None  # never forward a lost body: the firmware has no ext-pose timeout
+            return out  # never forward a lost body: the firmware has no ext-pose timeout
         if not _finite(sample.position, sample.quaternion):
-            return None
+            return out
         self.counters["poses"] += 1
-        return sample.position, sample.quaternion, t
+        out.pose = (sample.position, sample.quaternion, t)
+        return out
 
     def scene(self, now: float) -> Scene:
         return self.tracker.scene(now)
 
-    def on_tick(self, now: float, telemetry: Telemetry | None) -> list[RadioAction]:
-        """The 10 Hz tick: the Pilot's actions to perform now."""
+    def on_tick(self, now: float, telemetry: Telemetry | None) -> CoreOutput:
+        """The 10 Hz tick: the Pilot's actions to perform now (before the gate)."""
         self.counters["ticks"] += 1
         self.telemetry = telemetry
         self._last_tick_s = now
-        actions = self.pilot.tick(self.tracker.scene(now), telemetry, now)
-        self._drain(now)
-        if self.recorder is not None:
-            if telemetry is not None:
-                self._record("/radio/telemetry", now, telemetry_msg(telemetry))
-            for a in actions:
-                self._record("/events", now, {"kind": "action", "action": a.kind.value})
-        return actions
+        out = CoreOutput(actions=self.pilot.tick(self.tracker.scene(now), telemetry, now))
+        out.records += self._drain()
+        if telemetry is not None:
+            out.records.append(TelemetrySample(now, telemetry))
+        return out
 
-    def setpoint(self, now: float) -> Setpoint | None:
-        """The setpoint to stream now (None: the on-board commander flies, or on the ground)."""
-        sp = self.pilot.setpoint(self.tracker.scene(now), now)
-        if sp is not None:
+    def setpoint(self, now: float) -> CoreOutput:
+        """The plan's setpoint now, before the gate (None: the on-board commander flies, or on
+        the ground)."""
+        out = CoreOutput(setpoint=self.pilot.setpoint(self.tracker.scene(now), now))
+        if out.setpoint is not None:
             self.counters["setpoints"] += 1
-        if self.recorder is not None:
-            ref = reference_msg(self.pilot.reference(), self.cfg.planner.kind)
-            if ref is not None:
-                self._record("/planner/reference", now, ref)
-            if sp is not None:
-                self._record("/setpoint", now, setpoint_msg(sp))
-        return sp
+        ref = self.pilot.reference()
+        if ref is not None:
+            out.records.append(ReferenceSample(now, ref, self.cfg.planner.kind))
+        return out
 
-    def command(self, name: str, now: float) -> dict[str, Any]:
-        """An operator command; {"ok", "command", "state", "prev"} and "error" when refused."""
+    def drain(self) -> list[Record]:
+        """Events raised outside a Core call (the gate's interventions, via the monitor)."""
+        return list(self._drain())
+
+    def command(self, name: str, now: float) -> CommandHandled:
+        """An operator command, never raising: the record says whether it was refused."""
         self.counters["commands"] += 1
         prev = self.pilot.state.value
         try:
             self.pilot.command(name, now)
         except FlightError as exc:
-            reply = {"ok": False, "command": name, "state": prev, "prev": prev, "error": str(exc)}
+            rec = CommandHandled(now, name, False, prev, prev, str(exc))
         else:
-            reply = {"ok": True, "command": name, "state": self.pilot.state.value, "prev": prev}
-        self._drain(now)
-        self._record("/events", now, {"kind": "command", **reply})
-        return reply
+            rec = CommandHandled(now, name, True, self.pilot.state.value, prev)
+        self.recent_events.append(rec)
+        return rec
 
-    def shutdown(self, now: float) -> list[RadioAction]:
-        """SIGTERM: land if anything flies (or disarm on the palm); the actions to send now."""
+    def shutdown(self, now: float) -> tuple[CommandHandled | None, CoreOutput]:
+        """SIGTERM: land if anything flies (or disarm on the palm), by the state's row; the
+        command it fired and the tick run at once so the landing actions go out now."""
         event = ROWS[self.pilot.state].on_shutdown
         if event is None:
-            return []
-        reply = self.command(event.value, now)
-        if not reply["ok"]:
-            log.warning("shutdown: %s", reply["error"])
-            return []
-        # Run a tick now so the landing actions go out at once, not at the next tick.
-        return self.on_tick(now, self.telemetry)
+            return None, CoreOutput()
+        rec = self.command(event.value, now)
+        if not rec.ok:
+            log.warning("shutdown: %s", rec.error)
+            return rec, CoreOutput()
+        return rec, self.on_tick(now, self.telemetry)
 
     # ------------------------------------------------------------------ outputs
 
@@ -239,42 +241,15 @@ class Core:
             "bodies": bodies,
             "unresolved_bodies": list(self.unresolved),
             "counters": dict(self.counters),
-            "recent_events": list(self.recent_events)[-5:],
+            "recent_events": [e.as_dict() for e in list(self.recent_events)[-5:]],
         }
 
-    # ------------------------------------------------------------------ recording
+    # ------------------------------------------------------------------ events
 
-    def _drain(self, now: float) -> None:
-        for ev in self.pilot.drain_events():
+    def _drain(self) -> list[FlightEvent]:
+        out = self.pilot.drain_events()
+        for ev in out:
             self.recent_events.append(ev)
-            if self.recorder is None:
-                continue
-            t = float(ev.get("t", now))
-            kind = ev.get("kind")
-            if kind == "state":
-                self._record(
-                    "/flight/state",
-                    t,
-                    {"state": ev["state"], "prev": ev.get("prev"), "event": ev.get("event")},
-                )
-                log.info("flight: %s → %s (%s)", ev.get("prev"), ev["state"], ev.get("event"))
-            elif kind == "gesture":
-                msg = {k: ev.get(k) for k in ("gesture", "d", "d_rate", "reason")}
-                self._record("/gesture", t, msg)
-            elif kind == "safety":
-                msg = {
-                    "kind": ev.get("intervention"),
-                    "reason": ev.get("reason"),
-                    "value": ev.get("value"),
-                }
-                self._record("/safety/intervention", t, msg)
-            self._record("/events", t, ev)
-
-    def _record(self, channel: str, t: float, msg: Mapping[str, Any]) -> None:
-        if self.recorder is None:
-            return
-        try:
-            self.recorder.write(channel, max(0.0, t), msg)
-        except Exception:
-            log.exception("flight log: writing %s failed; recording stops, flight goes on", channel)
-            self.recorder = None
+            if isinstance(ev, StateChanged):
+                log.info("flight: %s → %s (%s)", ev.prev, ev.state, ev.event)
+        return out

@@ -1,27 +1,28 @@
-"""`falconryd run`: the real-time service, asyncio wiring around the sans-IO `Core`.
+"""`falconryd run`: the real-time service — a clock and transports around the sans-IO Station.
 
-One `asyncio.TaskGroup` holds every task:
+All decisions are the `Station`'s (`station.py`), the same object lockstep
+drives; this module only moves bytes and time. One `asyncio.TaskGroup`:
 
     control   unix-socket JSON-lines server (falconryd start|stop|land|estop|reset|status)
-    mocap     NatNet receiver → Core.on_frame → backend.send_pose (newest frame wins)
-    radio     the backend's `async with` lifetime, and inside it:
-      tick      10 Hz on absolute deadlines: Core.on_tick → action queue
-      actions   performs RadioActions in order (EMERGENCY_STOP goes out at once)
-      setpoints planner.setpoint_rate_hz: Core.setpoint → backend.send_setpoint
+    mocap     NatNet sockets (`MocapTransport`, newest frame wins) → Station.datagram_received
+    radio     the backend's `async with` lifetime: the transport adapter of the Station's
+              protocol (datagrams both ways, `transmit(data, lane)`)
+    station   the one timer: sleeps until Station.next_deadline(), runs handle_deadline
+              (planner tick, setpoints, radio keep-alives and retries, NatNet retries)
     ready     READY=1 once the mocap handshake is done and the backend is connected
-    watchdog  WATCHDOG=1 while the tick loop is healthy
-    status    STATUS= updates; re-resolves body names after a new MODELDEF
-    supervisor  waits for a stop request, lands, then ends the group
+    watchdog  WATCHDOG=1 while the station timer ticks on time
+    status    STATUS= updates
+    supervisor  waits for a stop request, runs Station.shutdown, then ends the group
 
 Shutdown (hypercorn's pattern): SIGTERM/SIGINT sets a stop request; the
-supervisor lands if anything flies, keeps ticking until the drone is down
-or `daemon.shutdown_timeout_s` passes, then raises `_Shutdown` so the
-TaskGroup cancels everything; exit 0. A second signal forces the exit at
-once, after one last safe command (an on-board land in place, which the
-drone completes without us). A task that fails is logged with its
-traceback and starts the same landing sequence; the exit code is then 1 so
-systemd restarts the service — which comes up disarmed (IDLE) and never
-resumes a flight.
+supervisor runs the Station's one landing path, keeps the timer running
+until the drone is down or `daemon.shutdown_timeout_s` passes, then raises
+`_Shutdown` so the TaskGroup cancels everything; exit 0. A second signal
+forces the exit at once, after one last safe command (`Station.final_land`:
+an on-board land in place, which the drone completes without us). A task
+that fails is logged with its traceback and starts the same landing
+sequence; the exit code is then 1 so systemd restarts the service — which
+comes up disarmed (IDLE) and never resumes a flight.
 """
 
 from __future__ import annotations
@@ -29,7 +30,6 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import logging
-import math
 import os
 import signal
 import time
@@ -41,30 +41,27 @@ from typing import Any
 from falconryd import __version__
 from falconryd.config import Config
 from falconryd.control import CommandError, ControlServer
-from falconryd.core import Core
-from falconryd.errors import BackendError, FalconrydError
+from falconryd.errors import FalconrydError
+from falconryd.events import ActionSent
 from falconryd.flightlog.messages import run_msg
-from falconryd.fsm.flight import FlightState
+from falconryd.flightlog.recorder import Recorder
+from falconryd.flightlog.records import RecordWriter
 from falconryd.latency_trace import LatencyTrace
 from falconryd.latency_trace import from_env as latency_trace_from_env
-from falconryd.radio.base import Backend, open_backend
-from falconryd.scene import MocapFrame
-from falconryd.setpoint import ActionKind, RadioAction
+from falconryd.mocap.receiver import MocapTransport
+from falconryd.radio.base import Backend, Lane, backend_row, parse_uri
+from falconryd.station import Dest, Output, Source, Station
 from falconryd.systemd import Notifier, watchdog_loop
-from falconryd.ticker import Tick, Ticker
+from falconryd.ticker import Schedule
 
 log = logging.getLogger("falconryd.daemon")
 
 TEST_HOOKS_ENV = "FALCONRYD_TEST_HOOKS"  # "1" enables the hidden `_stall` control command
-ACTION_TIMEOUT_S = 3.0
 STATUS_PERIOD_S = 1.0
 LAST_COMMAND_TIMEOUT_S = 1.0
-TICK_SPIN_S = 0.0015  # see Ticker: sub-millisecond tick deadlines
-# daemon.setpoint_trigger "frame": a setpoint is due a period after the last one, but a frame up
-# to this fraction of a period early counts (120 Hz mocap must not halve a 50 Hz stream); the
-# timer sends only when nothing went out for FRAME_FALLBACK_PERIODS (a mocap gap).
-FRAME_EARLY_FRACTION = 0.2
-FRAME_FALLBACK_PERIODS = 1.5
+DRAIN_TIMEOUT_S = 3.0  # after the landing: wait this long for the protocol's last answers
+TIMER_SPIN_S = 0.0015  # the last stretch before a deadline: a blocking high-resolution sleep
+HEALTH_PERIODS = 3.0  # the watchdog: the tick may be this many periods late before it is sick
 
 
 class _Shutdown(Exception):
@@ -90,11 +87,15 @@ class Daemon:
         )
         self.started_s = clock()
         self.recorder = self._open_recorder()
-        self.core = Core(cfg, recorder=self.recorder)
+        self.log = RecordWriter(self.recorder)
+        row = backend_row(cfg.radio.uri)
+        uri = parse_uri(cfg.radio.uri)
+        self.backend_class = row.transport_class()
+        self.station = Station(cfg, row, self.backend_class.make_protocol(uri, cfg.radio))
+        self.core = self.station.core
+        self.mocap = MocapTransport(cfg.mocap, self._mocap_in, clock=clock)
         self.backend: Backend | None = None
-        self.receiver: Any = None  # MocapReceiver, created in run() (needs a loop)
-        self.tick = Ticker(1.0 / cfg.daemon.tick_hz, name="tick", clock=clock, spin_s=TICK_SPIN_S)
-        self.stream = Ticker(1.0 / cfg.planner.setpoint_rate_hz, name="setpoint", clock=clock)
+        self.connected = False
         self.control = ControlServer(
             cfg.daemon.control_socket, self._commands(), mode=cfg.daemon.socket_mode
         )
@@ -104,25 +105,22 @@ class Daemon:
         self.failed: list[str] = []
         self._stop = asyncio.Event()
         self._force = asyncio.Event()
-        self._actions: asyncio.Queue[RadioAction] = asyncio.Queue()
+        self._wake = asyncio.Event()
         self._stall_s = 0.0
         self._crash_task: str | None = None
-        self._body_ids: dict[str, int] = {}
         self._signals = 0
-        # FALCONRYD_LATENCY_TRACE (benchmarks): stamps of the newest frame ingested, and of
-        # the last one a setpoint used (each frame is traced with the first setpoint after it).
+        self._timer_busy_since: float | None = None
+        self._last_tick_s: float | None = None
+        self._ticks_seen = 0
+        # FALCONRYD_LATENCY_TRACE (benchmarks): the arrival stamp of the newest frame ingested,
+        # and of the last one a setpoint used (each frame is traced with the first setpoint).
         self.trace: LatencyTrace | None = latency_trace_from_env()
         self._newest_arrival_ns = 0
         self._traced_arrival_ns = 0
-        self._frame_setpoints = cfg.daemon.setpoint_trigger == "frame"
-        self._next_frame_setpoint_s = -math.inf
-        self._last_setpoint_s = -math.inf
 
     # ------------------------------------------------------------------ set-up
 
-    def _open_recorder(self) -> Any:
-        from falconryd.flightlog.recorder import Recorder
-
+    def _open_recorder(self) -> Recorder | None:
         stamp = datetime.now(UTC).strftime("%Y%m%dT%H%M%SZ")
         path = Path(self.cfg.daemon.flightlog_dir) / f"flight-{stamp}-{os.getpid()}.mcap"
         try:
@@ -149,47 +147,109 @@ class Daemon:
             "stop": lambda req: self._flight_command("stop"),
             "land": lambda req: self._flight_command("land"),
             "reset": lambda req: self._flight_command("reset"),
-            "estop": lambda req: self._estop(),
+            "estop": lambda req: self._flight_command("estop"),
         }
         if self.test_hooks:
             cmds["_stall"] = self._stall
             cmds["_crash"] = self._crash
         return cmds
 
+    # ------------------------------------------------------------------ the Station's I/O
+
+    def _apply(self, out: Output) -> None:
+        """Send the Station's datagrams, record its records, wake the timer."""
+        tr = self.trace
+        for d in out.datagrams:
+            if d.dest is Dest.MOCAP:
+                self.mocap.send([d.data])
+                continue
+            b = self.backend
+            if b is None:
+                continue
+            traced = tr is not None and self._offer_trace(tr, d.lane)
+            b.transmit(d.data, d.lane)
+            if traced and tr is not None:
+                tr.withdraw(d.lane.value)
+        for r in out.records:
+            if isinstance(r, ActionSent):
+                log.info("radio: %s", r.action.kind.value)
+        self.log.write(out.records)
+        self._wake.set()
+
+    def _offer_trace(self, tr: LatencyTrace, lane: Lane) -> bool:
+        if lane is Lane.POSE:
+            tr.offer("pose", self._newest_arrival_ns, time.monotonic_ns())
+            return True
+        if lane is Lane.SETPOINT and self._newest_arrival_ns != self._traced_arrival_ns:
+            self._traced_arrival_ns = self._newest_arrival_ns
+            tr.offer("setpoint", self._newest_arrival_ns, time.monotonic_ns())
+            return True
+        return False
+
+    def _mocap_in(self, data: bytes, now: float) -> None:
+        if self.trace is not None:
+            self._newest_arrival_ns = int(now * 1e9)
+        self._apply(self.station.datagram_received(Source.MOCAP, data, now))
+
+    def _radio_in(self, data: bytes, now: float) -> None:
+        self._apply(self.station.datagram_received(Source.RADIO, data, now))
+
+    async def _timer(self) -> None:
+        """The Station's one timer: run `handle_deadline` when `next_deadline` comes."""
+        while True:
+            due = self.station.next_deadline()
+            now = self.clock()
+            if now < due:
+                self._wake.clear()
+                wait = due - now - TIMER_SPIN_S
+                if wait > 0:
+                    with contextlib.suppress(TimeoutError):
+                        await asyncio.wait_for(self._wake.wait(), wait)
+                    continue  # woken (the deadline may have moved) or nearly due
+                time.sleep(max(0.0, due - now))  # sub-ms precision; blocks ≤ TIMER_SPIN_S
+            if self._stall_s > 0:
+                stall, self._stall_s = self._stall_s, 0.0
+                log.warning("test hook: stalling the tick for %.1f s", stall)
+                self._timer_busy_since = self.clock()
+                await asyncio.sleep(stall)
+            self._maybe_crash("tick")
+            self._timer_busy_since = now = self.clock()
+            try:
+                self._apply(self.station.handle_deadline(now))
+            finally:
+                self._timer_busy_since = None
+            tick = self.station.tick
+            if tick is not None and tick.ticks != self._ticks_seen:
+                self._ticks_seen = tick.ticks
+                self._last_tick_s = self.clock()
+            await asyncio.sleep(0)  # let datagrams in between deadlines
+
     # ------------------------------------------------------------------ commands
 
     def _flight_command(self, name: str) -> dict[str, Any]:
-        if name == "start":
-            if self.stop_reason is not None:
-                raise CommandError(f"refusing 'start': the daemon is stopping ({self.stop_reason})")
-            if not self.ready:
-                raise CommandError(
-                    "refusing 'start': not ready (waiting for "
-                    + " and ".join(self._waiting_for())
-                    + ")"
-                )
-        reply = self.core.command(name, self.clock())
-        if not reply["ok"]:
-            raise CommandError(reply["error"])
+        if name == "start" and self.stop_reason is None and not self.ready:
+            raise CommandError(
+                "refusing 'start': not ready (waiting for "
+                + " and ".join(self._waiting_for())
+                + ")"
+            )
+        out = self.station.command(name, self.clock())
+        self._apply(out)
+        reply = out.reply or {}
+        if name == "estop":
+            log.warning(
+                "operator: EMERGENCY STOP (sent=%s, state %s)", reply.get("sent"), reply["state"]
+            )
+            return reply
+        if not reply.get("ok"):
+            raise CommandError(str(reply.get("error")))
         log.info("operator: %s (%s → %s)", name, reply["prev"], reply["state"])
         return reply
-
-    def _estop(self) -> dict[str, Any]:
-        # Motors off first, whatever the state machine thinks; then latch ESTOP in the Pilot.
-        sent = False
-        if self.backend is not None:
-            try:
-                self.backend.emergency_stop()
-                sent = True
-            except Exception:
-                log.exception("estop: the backend failed to send the emergency stop")
-        reply = self.core.command("estop", self.clock())
-        log.warning("operator: EMERGENCY STOP (sent=%s, state %s)", sent, reply["state"])
-        return {**reply, "ok": True, "sent": sent, "note": reply.get("error")}
 
     async def _stall(self, req: dict[str, Any]) -> dict[str, Any]:
         """Test hook: the next tick hangs for `seconds` (the watchdog must notice)."""
         self._stall_s = float(req.get("seconds", 5.0))
+        self._wake.set()
         return {"stalling_s": self._stall_s}
 
     def _crash(self, req: dict[str, Any]) -> dict[str, Any]:
@@ -207,15 +267,17 @@ class Daemon:
 
     def _waiting_for(self) -> list[str]:
         out = []
-        if self.receiver is None or not self.receiver.ready.is_set():
+        if not self.station.mocap_ready:
             out.append("mocap")
-        if self.backend is None:
+        if not self.connected:
             out.append("radio")
         return out or ["nothing"]
 
     def status(self) -> dict[str, Any]:
         now = self.clock()
-        st = self.core.status(now)
+        st = self.station.status(now)
+        st["mocap"] = {**st["mocap"], **self.mocap.counters}
+        tick, stream = self.station.tick, self.station.stream
         st["daemon"] = {
             "version": __version__,
             "pid": os.getpid(),
@@ -224,147 +286,61 @@ class Daemon:
             "waiting_for": [] if self.ready else self._waiting_for(),
             "stopping": self.stop_reason,
             "failed_tasks": list(self.failed),
-            "tick": self.tick.stats(),
-            "setpoint_stream": self.stream.stats(),
-            "tick_healthy": self.tick.healthy(now),
+            "tick": _schedule_stats("tick", tick),
+            "setpoint_stream": _schedule_stats("setpoint", stream),
+            "tick_healthy": self._tick_healthy(now),
             "radio_uri": self.cfg.radio.uri,
             "flight_log": None if self.recorder is None else str(self.recorder.path),
         }
-        st["mocap"] = None if self.receiver is None else self.receiver.stats(now)
         return st
 
     def _status_line(self) -> str:
-        mocap = "none" if self.receiver is None else self.receiver.state
-        radio = "connected" if self.backend is not None else "connecting"
-        text = f"{self.core.pilot.state.value}; mocap {mocap}; radio {radio}"
+        mocap = self.station.natnet.state
+        radio = "connected" if self.connected else "connecting"
+        text = f"{self.station.state.value}; mocap {mocap}; radio {radio}"
         if self.stop_reason:
             text = f"stopping ({self.stop_reason}): " + text
         return text
 
     # ------------------------------------------------------------------ tasks
 
-    def _on_frame(self, frame: MocapFrame) -> None:
-        tr = self.trace
-        start_ns = time.monotonic_ns() if tr is not None else 0
-        pose = self.core.on_frame(frame)
-        if tr is not None:
-            self._newest_arrival_ns = int(frame.received_s * 1e9)
-        if pose is not None and self.backend is not None:
-            if tr is not None:
-                tr.offer("pose", self._newest_arrival_ns, start_ns)
-            self.backend.send_pose(*pose)
-            if tr is not None:
-                tr.withdraw("pose")
-        if self._frame_setpoints and self.backend is not None:
-            now = self.clock()
-            if now >= self._next_frame_setpoint_s:
-                period = self.stream.period_s
-                self._next_frame_setpoint_s = max(
-                    self._next_frame_setpoint_s + period, now + (1 - FRAME_EARLY_FRACTION) * period
-                )
-                try:
-                    self._send_setpoint(now, start_ns)
-                except BackendError:
-                    # Leave it to the timer path, whose failure stops the daemon safely.
-                    self._last_setpoint_s = -math.inf
-
-    async def _on_tick(self, tick: Tick) -> None:
-        if self._stall_s > 0:
-            stall, self._stall_s = self._stall_s, 0.0
-            log.warning("test hook: stalling the tick for %.1f s", stall)
-            await asyncio.sleep(stall)
-        self._maybe_crash("tick")
-        assert self.backend is not None
-        for action in self.core.on_tick(tick.fired_s, self.backend.telemetry()):
-            self._queue_action(action)
-
-    def _queue_action(self, action: RadioAction) -> None:
-        if action.kind is ActionKind.EMERGENCY_STOP and self.backend is not None:
-            self.backend.emergency_stop()  # never behind a queue
-            return
-        self._actions.put_nowait(action)
-
-    async def _perform_actions(self) -> None:
-        assert self.backend is not None
-        while True:
-            action = await self._actions.get()
-            try:
-                await asyncio.wait_for(self.backend.perform(action), ACTION_TIMEOUT_S)
-                log.info("radio: %s", action.kind.value)
-            except (BackendError, TimeoutError) as exc:
-                # A refused or unanswered action is the Pilot's to handle (link health).
-                log.error("radio: %s failed: %s", action.kind.value, exc or "timeout")
-            finally:
-                self._actions.task_done()
-
-    async def _drain_actions(self, timeout_s: float = ACTION_TIMEOUT_S) -> None:
-        """Wait (bounded) until every queued action has been performed."""
-        with contextlib.suppress(TimeoutError):
-            await asyncio.wait_for(self._actions.join(), timeout_s)
-
-    def _on_setpoint(self, tick: Tick) -> None:
-        if (
-            self._frame_setpoints
-            and tick.fired_s - self._last_setpoint_s < FRAME_FALLBACK_PERIODS * self.stream.period_s
-        ):
-            return  # frames are driving the stream
-        self._send_setpoint(tick.fired_s, int(tick.fired_s * 1e9))
-
-    def _send_setpoint(self, now: float, start_ns: int) -> None:
-        self._last_setpoint_s = now
-        sp = self.core.setpoint(now)
-        if sp is not None and self.backend is not None:
-            tr = self.trace
-            if tr is not None and self._newest_arrival_ns != self._traced_arrival_ns:
-                self._traced_arrival_ns = self._newest_arrival_ns
-                tr.offer("setpoint", self._newest_arrival_ns, start_ns)
-            self.backend.send_setpoint(sp)
-            if tr is not None:
-                tr.withdraw("setpoint")
-
     async def _radio(self) -> None:
         cfg = self.cfg.radio
         log.info("radio: connecting to %s", cfg.uri)
-        async with open_backend(cfg.uri, cfg) as backend:
-            if self.trace is not None:
-                backend.trace = self.trace  # type: ignore[attr-defined]
-            self.backend = backend
-            log.info("radio: connected to %s", cfg.uri)
-            try:
-                async with asyncio.TaskGroup() as tg:
-                    tg.create_task(self._guard("tick", self.tick.run(self._on_tick)))
-                    tg.create_task(self._guard("actions", self._perform_actions()))
-                    tg.create_task(self._guard("setpoints", self.stream.run(self._on_setpoint)))
-            finally:
-                await self._last_safe_command()
-                self.backend = None
+        backend = self.backend_class(
+            parse_uri(cfg.uri), cfg, protocol=self.station.protocol, on_datagram=self._radio_in
+        )
+        backend.trace = self.trace  # type: ignore[attr-defined]
+        # The Station polls the protocol (heartbeats, parameter retries) while it connects.
+        self.backend = backend
+        try:
+            async with backend:
+                self.connected = True
+                log.info("radio: connected to %s", cfg.uri)
+                try:
+                    await asyncio.Event().wait()  # until cancelled: the Station does the work
+                finally:
+                    await self._last_safe_command()
+                    self.connected = False
+        finally:
+            self.backend = None
+
+    async def _mocap(self) -> None:
+        await self.mocap.run(lambda now: self._apply(self.station.restart_mocap(now)))
 
     async def _ready(self) -> None:
-        while self.receiver is None or self.backend is None:
-            await asyncio.sleep(0.02)
-        await self.receiver.ready.wait()
-        self._sync_bodies()
-        while self.backend is None:
+        while not (self.station.mocap_ready and self.connected):
             await asyncio.sleep(0.02)
         self.ready = True
         log.info("ready: mocap streaming, radio connected")
         self.notifier.ready(self._status_line())
         await asyncio.Event().wait()
 
-    def _sync_bodies(self) -> None:
-        ids = dict(self.receiver.body_ids) if self.receiver is not None else {}
-        if ids != self._body_ids:
-            self._body_ids = ids
-            self.core.set_body_names(ids)
-            log.info("mocap: bodies %s", self.core.role_ids)
-
     async def _status_loop(self) -> None:
         last = ""
         while True:
             await asyncio.sleep(STATUS_PERIOD_S)
             self._maybe_crash("status")
-            if self.receiver is not None and self.receiver.ready.is_set():
-                self._sync_bodies()
             line = self._status_line()
             if line != last:
                 self.notifier.status(line)
@@ -372,42 +348,45 @@ class Daemon:
 
     async def _supervisor(self) -> None:
         await self._stop.wait()
-        self.notifier.stopping(f"stopping: {self.stop_reason}")
-        log.info("stopping: %s", self.stop_reason)
+        reason = self.stop_reason or "stop"
+        self.notifier.stopping(f"stopping: {reason}")
+        log.info("stopping: %s", reason)
         now = self.clock()
-        if self.backend is not None and self.core.flying:
-            for action in self.core.shutdown(now):
-                self._queue_action(action)
+        if self.backend is not None:
+            self._apply(self.station.shutdown(reason, now))
             deadline = now + self.cfg.daemon.shutdown_timeout_s
-            # Keep ticking (other tasks) until the drone is down, the time is up, or forced.
-            while self.core.flying and self.backend is not None and self.clock() < deadline:
+            # The timer keeps running (its own task) until the drone is down or time is up.
+            while self.station.flying and self.backend is not None and self.clock() < deadline:
                 with contextlib.suppress(TimeoutError):
                     await asyncio.wait_for(self._force.wait(), 0.05)
                 if self._force.is_set():
                     break
-            if self.core.flying:
-                log.warning("stopping with the drone still %s", self.core.pilot.state.value)
-        elif self.backend is not None and self.core.pilot.state is FlightState.LANDED_ON_PALM:
-            for action in self.core.shutdown(now):  # disarm on the palm
-                self._queue_action(action)
-        if self.backend is not None and not self._force.is_set():
-            await self._drain_actions()  # the STOP_MOTORS / DISARM after touchdown
+            if self.station.flying:
+                log.warning("stopping with the drone still %s", self.station.state.value)
+            # The last actions (STOP_MOTORS / DISARM) until the protocol has its answers.
+            end = self.clock() + DRAIN_TIMEOUT_S
+            while self.station.protocol.busy() and not self._force.is_set():
+                if self.clock() > end:
+                    break
+                await asyncio.sleep(0.02)
+            await asyncio.sleep(0.1)  # the sender thread's queue
         raise _Shutdown
 
     async def _last_safe_command(self) -> None:
         """Leaving the radio: if anything may still fly, one on-board land in place."""
-        b = self.backend
-        if b is None or not self.core.flying:
+        if self.backend is None or not self.station.flying:
             return
-        fence_floor = self.cfg.safety.fence.min_m[2]
-        action = RadioAction(
-            ActionKind.LAND, height_m=fence_floor, duration_s=self.cfg.flight.landing_duration_s
-        )
-        try:
-            await asyncio.wait_for(b.perform(action), LAST_COMMAND_TIMEOUT_S)
-            log.warning("last safe command: on-board land in place sent")
-        except Exception as exc:
-            log.error("last safe command failed: %s", exc)
+        out = self.station.final_land(self.clock())
+        if not out.datagrams:
+            log.error("last safe command failed: the protocol refused the land")
+            return
+        self._apply(out)
+        end = self.clock() + LAST_COMMAND_TIMEOUT_S
+        while self.station.protocol.busy() and self.clock() < end:
+            self._apply(self.station.handle_deadline(self.clock()))  # its retries
+            await asyncio.sleep(0.02)
+        await asyncio.sleep(0.05)  # the sender thread's queue
+        log.warning("last safe command: on-board land in place sent")
 
     async def _guard(self, name: str, coro: Awaitable[Any]) -> None:
         """Run a task; a failure is logged with its traceback and stops the daemon safely."""
@@ -422,11 +401,10 @@ class Daemon:
                 log.exception("task %r failed", name)
             self.failed.append(name)
             self.exit_code = 1
-            if name in ("tick", "actions", "setpoints", "radio"):
-                # No tick or no radio: nothing can land us from here but the backend itself.
-                self.request_stop(f"task {name} failed: {exc!r}")
-                raise
             self.request_stop(f"task {name} failed: {exc!r}")
+            if name in ("station", "radio"):
+                # No timer or no radio: nothing can land us from here but the backend itself.
+                raise
             await asyncio.Event().wait()  # let the supervisor land us, then cancel
 
     @property
@@ -438,12 +416,20 @@ class Daemon:
             self.stop_reason = reason
         self._stop.set()
 
+    def _tick_healthy(self, now: float) -> bool:
+        period = self.station.tick_period_s
+        busy = self._timer_busy_since
+        if busy is not None and now - busy > HEALTH_PERIODS * period:
+            return False
+        last = self._last_tick_s
+        return last is not None and now - last <= (HEALTH_PERIODS + 1.0) * period
+
     def _healthy(self, now: float) -> bool:
-        """For the watchdog: the tick loop is healthy; before it first runs (connecting),
-        the event loop running this check is the proof of life."""
-        if self.tick.last_tick_s is None and self.tick.busy_since_s is None:
-            return self.backend is None and self.stop_reason is None
-        return self.tick.healthy(now)
+        """For the watchdog: the tick runs on time; before it first runs (connecting), the
+        event loop running this check is the proof of life."""
+        if self._last_tick_s is None and self._timer_busy_since is None:
+            return self.stop_reason is None
+        return self._tick_healthy(now)
 
     def _on_signal(self, signame: str) -> None:
         self._signals += 1
@@ -457,12 +443,9 @@ class Daemon:
     # ------------------------------------------------------------------ run
 
     async def run(self) -> int:
-        from falconryd.mocap.receiver import MocapReceiver
-
         loop = asyncio.get_running_loop()
         for sig in (signal.SIGTERM, signal.SIGINT):
             loop.add_signal_handler(sig, self._on_signal, sig.name)
-        self.receiver = MocapReceiver(self.cfg.mocap, self._on_frame, clock=self.clock)
         self.notifier.status("starting: waiting for mocap and radio")
         log.info(
             "falconryd %s: mocap %s:%d, radio %s, control %s",
@@ -472,11 +455,13 @@ class Daemon:
             self.cfg.radio.uri,
             self.cfg.daemon.control_socket,
         )
+        self._apply(self.station.start(self.clock()))
         try:
             async with asyncio.TaskGroup() as tg:
                 tg.create_task(self._guard("control", self.control.serve()))
-                tg.create_task(self._guard("mocap", self.receiver.run()))
+                tg.create_task(self._guard("mocap", self._mocap()))
                 tg.create_task(self._guard("radio", self._radio()))
+                tg.create_task(self._guard("station", self._timer()))
                 tg.create_task(self._guard("ready", self._ready()))
                 tg.create_task(self._guard("watchdog", watchdog_loop(self.notifier, self._healthy)))
                 tg.create_task(self._guard("status", self._status_loop()))
@@ -498,6 +483,10 @@ class Daemon:
             self.notifier.close()
         log.info("exit %d", self.exit_code)
         return self.exit_code
+
+
+def _schedule_stats(name: str, sched: Schedule | None) -> dict[str, Any]:
+    return {"name": name, **(sched.stats() if sched is not None else {})}
 
 
 def run_daemon(cfg: Config) -> int:

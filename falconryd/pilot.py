@@ -11,10 +11,11 @@ The daemon (and the lockstep simulation) call it with the scene and `now`:
   high-level commander flies (takeoff, land) or the drone sits on the ground
   or the palm.
 
-Events (`drain_events()`), each a dict with "t" and "kind":
-  {"kind": "state", "state", "prev", "event"},
-  {"kind": "gesture", "gesture", "d", "d_rate", "reason"},
-  {"kind": "safety", "intervention", "reason", "value"}.
+`setpoint` is the plan's; the Station's gate (`safety.gate.Gate`) filters it,
+and every action, before the radio.
+
+Events (`drain_events()`) are typed records of `falconryd.events`:
+`StateChanged`, `GestureChanged`, `SafetyIntervention`, in time order.
 """
 
 from __future__ import annotations
@@ -25,6 +26,7 @@ from typing import Any
 import numpy as np
 
 from falconryd.config import Config
+from falconryd.events import FlightEvent, GestureChanged, SafetyIntervention, StateChanged
 from falconryd.fsm.flight import (
     OPERATOR_COMMANDS,
     ROWS,
@@ -86,7 +88,7 @@ class Pilot:
             PaperPlanner(cfg) if cfg.planner.kind == "paper" else SmoothPlanner(cfg)
         )
         self.safety = SafetyMonitor(cfg, position_gain_per_s=position_gain_per_s)
-        self._events: list[dict] = []
+        self._events: list[FlightEvent] = []
         self._actions: list[RadioAction] = []
         self._entered = 0.0
         self._scene: Scene | None = None
@@ -122,14 +124,13 @@ class Pilot:
         reading = self.gesture.update(scene, now)
         if self._reading is None or reading.gesture is not self._reading.gesture:
             self._events.append(
-                {
-                    "t": now,
-                    "kind": "gesture",
-                    "gesture": reading.gesture.value,
-                    "d": finite_or_none(reading.d),
-                    "d_rate": finite_or_none(reading.d_rate),
-                    "reason": reading.reason,
-                }
+                GestureChanged(
+                    now,
+                    reading.gesture.value,
+                    finite_or_none(reading.d),
+                    finite_or_none(reading.d_rate),
+                    reading.reason,
+                )
             )
         self._reading = reading
         if ROWS[self.state].airborne:
@@ -140,32 +141,34 @@ class Pilot:
         return out
 
     def setpoint(self, scene: Scene, now: float) -> Setpoint | None:
-        """The setpoint to stream now, through the safety monitor (None: don't stream)."""
+        """The setpoint to stream now, before the gate (None: don't stream)."""
         st = self.state
         if st is S.FAILSAFE and self._failsafe in (Action.HOLD, Action.BRAKE):
-            return self.safety.filter(Setpoint(SetpointKind.HOVER), scene, now)
+            return Setpoint(SetpointKind.HOVER)
         if not self._planning or self._hl_land_until is not None:
             return None
         d = scene.drone
         if d is None or not is_finite(d.position) or d.age_s > self.cfg.safety.drone_stale_brake_s:
             # Between ticks, a stale drone pose brakes at once; the tick escalates.
-            return self.safety.filter(Setpoint(SetpointKind.HOVER), scene, now)
+            return Setpoint(SetpointKind.HOVER)
         yaw = quat_yaw(d.quaternion) if is_finite(d.quaternion) else None
         if isinstance(self.planner, SmoothPlanner):
-            sp = self.planner.setpoint(d.position, now, yaw, drone_vel=d.velocity)
-        else:
-            sp = self.planner.setpoint(d.position, now, yaw)
-        return self.safety.filter(sp, scene, now)
+            return self.planner.setpoint(d.position, now, yaw, drone_vel=d.velocity)
+        return self.planner.setpoint(d.position, now, yaw)
 
     def reference(self) -> tuple[Vec, Vec, Vec] | None:
         """The planner's (p, v, a) for the log, while it flies."""
         return self.planner.reference() if self._planning else None
 
-    def drain_events(self) -> list[dict]:
+    def drain_events(self) -> list[FlightEvent]:
         """State changes, gesture changes and safety interventions since the last call."""
-        out = self._events + self.safety.drain_events()
+        out: list[FlightEvent] = list(self._events)
+        out += [
+            SafetyIntervention(e["t"], e["intervention"], e["reason"], e["value"])
+            for e in self.safety.drain_events()
+        ]
         self._events = []
-        return sorted(out, key=lambda e: e["t"])
+        return sorted(out, key=lambda e: e.t)
 
     def status(self) -> dict[str, Any]:
         """JSON-able summary for `falconryd status`."""
@@ -189,15 +192,7 @@ class Pilot:
     def _fire(self, event: Event, now: float) -> None:
         tr = self.fsm.handle(event)  # raises FlightError, state unchanged
         self._entered = now
-        self._events.append(
-            {
-                "t": now,
-                "kind": "state",
-                "state": tr.state.value,
-                "prev": tr.prev.value,
-                "event": tr.event.value,
-            }
-        )
+        self._events.append(StateChanged(now, tr.state.value, tr.prev.value, tr.event.value))
         self._on_enter(tr.prev, event, tr.state, now)
 
     def _on_enter(self, prev: FlightState, event: Event, st: FlightState, now: float) -> None:

@@ -1,4 +1,4 @@
-"""Core: body resolution, decimated pose forwarding, ticks, commands, shutdown, status, logs."""
+"""Core: body resolution, pose forwarding, ticks, commands, shutdown, status, records."""
 
 from __future__ import annotations
 
@@ -9,6 +9,7 @@ from falconryd.config import Config, replace
 from falconryd.core import Core, resolve_body
 from falconryd.flightlog.reader import load_log
 from falconryd.flightlog.recorder import Recorder
+from falconryd.flightlog.records import RecordWriter
 from falconryd.scene import MocapFrame, RigidBodySample
 from falconryd.setpoint import ActionKind, Telemetry
 
@@ -33,7 +34,7 @@ def feed(core: Core, t0: float, t1: float, hz: float = 120.0, **kw) -> list:
     out = []
     n0 = round(t0 * hz)
     for k in range(n0, round(t1 * hz)):
-        out.append(core.on_frame(frame(k, k / hz, **kw)))
+        out.append(core.on_frame(frame(k, k / hz, **kw)).pose)
     return out
 
 
@@ -84,18 +85,21 @@ def test_commands_ticks_and_shutdown():
     core = Core(Config())
     core.set_body_names({"flapper": 1, "hand": 2, "chest": 3})
     feed(core, 0.0, 1.0)
-    assert core.on_tick(1.0, telemetry(1.0)) == []
+    assert core.on_tick(1.0, telemetry(1.0)).actions == []
     bad = core.command("land", 1.0)
-    assert bad["ok"] is False and "idle" in bad["error"] and bad["state"] == "idle"
-    assert core.shutdown(1.0) == []  # nothing flies
+    assert bad.ok is False and "idle" in (bad.error or "") and bad.state == "idle"
+    rec0, out0 = core.shutdown(1.0)
+    assert rec0 is None and out0.actions == []  # nothing flies
     ok = core.command("start", 1.05)
-    assert ok == {"ok": True, "command": "start", "state": "takeoff", "prev": "idle"}
+    assert ok.reply() == {"ok": True, "command": "start", "state": "takeoff", "prev": "idle"}
     feed(core, 1.0, 1.1)
-    kinds = [a.kind for a in core.on_tick(1.1, telemetry(1.1))]
+    kinds = [a.kind for a in core.on_tick(1.1, telemetry(1.1)).actions]
     assert kinds[:2] == [ActionKind.ARM, ActionKind.TAKEOFF]
     assert core.flying
     feed(core, 1.1, 1.2)
-    land = core.shutdown(1.2)
+    rec, out = core.shutdown(1.2)
+    assert rec is not None and rec.command == "land" and rec.ok
+    land = out.actions
     assert land[0].kind is ActionKind.LAND
     # the drone of this synthetic scene sits on the floor: down at once, motors off, disarmed
     assert [a.kind for a in land[1:]] in ([], [ActionKind.STOP_MOTORS, ActionKind.DISARM])
@@ -118,17 +122,23 @@ def test_status_names_what_the_operator_needs():
         assert key in st
 
 
-def test_recording_channels(tmp_path):
+def _records(core: Core, log: RecordWriter) -> None:
+    for k in range(round(0.0 * 120), round(1.0 * 120)):
+        log.write(core.on_frame(frame(k, k / 120)).records)
+    log.write(core.on_tick(1.0, telemetry(1.0)).records)
+    log.write([core.command("start", 1.0)])
+    for k in range(120, 132):
+        log.write(core.on_frame(frame(k, k / 120)).records)
+    log.write(core.on_tick(1.1, telemetry(1.1)).records)
+    log.write(core.setpoint(1.1).records)
+
+
+def test_records_make_the_flight_log_channels(tmp_path):
     path = tmp_path / "f.mcap"
     rec = Recorder(path)
-    core = Core(Config(), recorder=rec)
+    core = Core(Config())
     core.set_body_names({"flapper": 1, "hand": 2, "chest": 3})
-    feed(core, 0.0, 1.0)
-    core.on_tick(1.0, telemetry(1.0))
-    core.command("start", 1.0)
-    feed(core, 1.0, 1.1)
-    core.on_tick(1.1, telemetry(1.1))
-    core.setpoint(1.1)
+    _records(core, RecordWriter(rec))
     rec.close()
     log = load_log(path)
     assert len(log.channel("/mocap/bodies")) == 3 * 132
@@ -137,13 +147,14 @@ def test_recording_channels(tmp_path):
     assert log.has("/gesture") and log.has("/radio/telemetry") and log.has("/events")
 
 
-def test_a_failing_recorder_never_stops_the_core():
+def test_a_failing_recorder_never_stops_the_flight():
     class Full:
         def write(self, channel, t, msg):
             raise OSError("No space left on device")
 
-    core = Core(Config(), recorder=Full())
+    core = Core(Config())
     core.set_body_names({"flapper": 1, "hand": 2, "chest": 3})
-    assert any(p is not None for p in feed(core, 0.0, 0.2))
-    assert core.recorder is None
-    assert core.command("start", 0.2)["ok"]
+    writer = RecordWriter(Full())
+    _records(core, writer)
+    assert writer.recorder is None  # dropped after the first failure, logged once
+    assert core.pilot.state.value == "takeoff"

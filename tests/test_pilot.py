@@ -231,11 +231,16 @@ def test_between_ticks_a_stale_pose_hovers_at_once():
     assert sp.kind is SetpointKind.HOVER
 
 
-def test_setpoints_go_through_the_safety_monitor():
-    r = Run(replace(CFG, **{"safety.v_max_mps": 0.5, "planner.v_max_mps": 0.5}))
+def test_setpoints_go_through_the_gate():
+    from falconryd.safety.gate import Gate
+
+    cfg = replace(CFG, **{"safety.v_max_mps": 0.5, "planner.v_max_mps": 0.5})
+    r = Run(cfg)
+    gate = Gate(cfg, r.p.safety)
     r.airborne()
     # the drone is far from its reference: the trim alone would ask for > v_max
-    sp = r.p.setpoint(scene(r.t, drone=AIR + np.array([3.0, 0.0, 0.0]), palm=BENT), r.t)
+    sc = scene(r.t, drone=AIR + np.array([3.0, 0.0, 0.0]), palm=BENT)
+    sp = gate.setpoint(r.p.setpoint(sc, r.t), sc, r.t)
     assert np.linalg.norm(sp.velocity) <= 0.5 + 1e-9
     assert r.p.status()["interventions"] >= 1
 
@@ -248,7 +253,7 @@ def test_status_and_events_are_json():
     json.dumps(st)
     assert st["state"] == "approach" and st["planner"] == "smooth" and st["gesture"] == "approach"
     assert st["d"] == pytest.approx(np.linalg.norm(STRETCHED - CHEST))
-    ev = r.p.drain_events()
+    ev = [e.as_dict() for e in r.p.drain_events()]
     json.dumps(ev)
     states = [(e["prev"], e["state"], e["event"]) for e in ev if e["kind"] == "state"]
     assert states == [

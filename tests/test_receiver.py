@@ -246,7 +246,7 @@ def test_newest_frame_wins_without_a_queue() -> None:
         async with running(rx):
             await asyncio.wait_for(rx.ready.wait(), 3.0)
             for _ in range(20):  # a burst within one loop iteration of the receiver
-                rx._datagram(motive.frame(), ("127.0.0.1", port), "command")
+                rx.transport._datagram(motive.frame(), ("127.0.0.1", port))
             await until(lambda: len(got) >= 1)
             await asyncio.sleep(0.02)
             assert got[-1].frame_number == 20

@@ -1,4 +1,4 @@
-"""Asyncio NatNet client: handshake, multicast or unicast intake, newest frame wins.
+"""NatNet client: a sans-IO `NatNetClient` (handshake, frames) and its asyncio sockets.
 
     CONNECT ──▶ SERVERINFO (version, clock, multicast?) ──▶ REQUEST_MODELDEF ──▶ MODELDEF
     (names → ids; `ready` set) ──▶ frames … (silent for `silence_timeout_s`: start over)
@@ -9,9 +9,11 @@
 * Multicast: the data socket joins `multicast_group` on `local_interface`
   (lab PCs have several NICs). Unicast: KEEPALIVE every
   `keepalive_period_s`; frames arrive on the command socket.
-* Newest wins: the socket callback only decodes and keeps the newest frame;
-  one consumer hands it to `on_frame`, so nothing queues without bound
+* Newest wins (`MocapTransport`): the socket callback keeps the newest frame
+  datagram; one consumer hands it on, so nothing queues without bound
   (older frames not yet consumed are counted as `superseded`).
+* `NatNetClient` holds all the protocol logic, sans-IO; the Station owns one
+  in both drivers. `MocapReceiver` wires one to its own sockets (tools, tests).
 * A frame whose params say the tracked models changed triggers a new
   REQUEST_MODELDEF (at most once a second). A new SERVERINFO (a restarted
   Motive answering) re-runs the handshake.
@@ -28,6 +30,7 @@ import struct
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Any
 
 from falconryd.config import MocapSettings
 from falconryd.errors import FalconrydError
@@ -41,6 +44,7 @@ Addr = tuple[str, int]
 RETRY_S = 1.0  # resend CONNECT / REQUEST_MODELDEF this often until answered
 MODELDEF_MIN_INTERVAL_S = 1.0
 WARN_PERIOD_S = 5.0
+TIMER_MAX_WAIT_S = 0.05  # re-read the client's deadline at least this often
 RECV_BUFFER = 4 * 1024 * 1024
 
 
@@ -72,32 +76,21 @@ class _BodyStat:
     rate_hz: float = 0.0
 
 
-class _Proto(asyncio.DatagramProtocol):
-    def __init__(self, owner: MocapReceiver, kind: str) -> None:
-        self.owner = owner
-        self.kind = kind
+class NatNetClient:
+    """Sans-IO NatNet client: the handshake, keep-alives, the silence watchdog, frame decoding.
 
-    def datagram_received(self, data: bytes, addr: Addr) -> None:
-        self.owner._datagram(data, addr, self.kind)
+    `start(now)` and `poll(now)` return the datagrams to send to Motive's
+    command port; `receive(data, now)` takes one datagram from Motive and
+    returns (datagrams to send, the frame to use or None). `next_deadline()`
+    says when `poll` must next run. Frames are decoded by the one frame
+    decoder, `natnet.FastFrameDecoder` (checked against `natnet.decode` in
+    tests); other messages by `natnet.decode`.
+    """
 
-    def error_received(self, exc: Exception) -> None:  # e.g. ICMP port unreachable (no Motive)
-        self.owner._warn.warn("icmp", self.owner.clock(), "mocap: socket error: %s", exc)
-
-
-class MocapReceiver:
-    """NatNet client feeding `on_frame(MocapFrame)` with the newest frame."""
-
-    def __init__(
-        self,
-        settings: MocapSettings,
-        on_frame: Callable[[MocapFrame], None],
-        clock: Callable[[], float] = time.monotonic,
-    ) -> None:
+    def __init__(self, settings: MocapSettings) -> None:
         self.settings = settings
-        self.on_frame = on_frame
-        self.clock = clock
-        self.ready = asyncio.Event()
         self.body_ids: dict[str, int] = {}
+        self.model_generation = 0  # bumped whenever body_ids changes
         self.server_info: natnet.ServerInfo | None = None
         self.version: natnet.Version | None = None
         self.model: natnet.ModelDef | None = None
@@ -108,15 +101,12 @@ class MocapReceiver:
             else natnet.parse_version(settings.natnet_version)
         )
         self._decoder: natnet.FastFrameDecoder | None = None
-        self._server_ip: str | None = None
-        self._cmd: asyncio.DatagramTransport | None = None
-        self._data: asyncio.DatagramTransport | None = None
-        self._latest: MocapFrame | None = None
-        self._wake = asyncio.Event()
         self._last_frame_number: int | None = None
         self._last_frame_s = -math.inf
         self._streaming_since = -math.inf
         self._last_modeldef_request = -math.inf
+        self._last_send = -math.inf
+        self._last_keepalive = -math.inf
         self._warn = _RateLimited()
         self._bodies: dict[int, _BodyStat] = {}
         self.latency_s: float | None = None
@@ -128,28 +118,184 @@ class MocapReceiver:
             0,
         )  # fmt: skip
 
-    # ------------------------------------------------------------------ public
+    @property
+    def streaming(self) -> bool:
+        return self.state == "streaming"
+
+    # ------------------------------------------------------------------ timers
+
+    def start(self, now: float) -> list[bytes]:
+        """Begin (or begin again) the handshake: CONNECT now, resent until answered."""
+        self._set_state("connecting")
+        self.server_info = None
+        self._last_send = -math.inf
+        self._last_keepalive = -math.inf
+        return self.poll(now)
+
+    def next_deadline(self) -> float:
+        """When `poll` must next run: a handshake retry, a keep-alive or the silence check."""
+        s = self.settings
+        t = math.inf
+        if self.state in ("connecting", "describing"):
+            t = self._last_send + RETRY_S
+        elif self.state == "streaming":
+            t = max(self._last_frame_s, self._streaming_since) + s.silence_timeout_s
+        if not s.multicast and self.state != "idle":
+            t = min(t, self._last_keepalive + s.keepalive_period_s)
+        return t
+
+    def poll(self, now: float) -> list[bytes]:
+        """Handshake retries, keep-alives and the silence watchdog due by `now`."""
+        s = self.settings
+        out: list[bytes] = []
+        if self.state == "streaming":
+            since = now - max(self._last_frame_s, self._streaming_since)
+            if since >= s.silence_timeout_s:
+                self._warn.warn(
+                    "silent", now, "mocap: no frame from %s for %.1f s; reconnecting",
+                    s.server_address, since,
+                )  # fmt: skip
+                self.counters["reconnects"] += 1
+                self._set_state("connecting")
+                self._last_send = -math.inf
+        if self.state == "connecting" and now - self._last_send >= RETRY_S:
+            out.append(self._encode(natnet.Connect.make("falconryd", natnet_version=(4, 1, 0, 0))))
+            self._last_send = now
+        elif self.state == "describing" and now - self._last_send >= RETRY_S:
+            out += self._request_modeldef(now, force=True)
+            self._last_send = now
+        if (
+            not s.multicast
+            and self.state != "idle"
+            and now - self._last_keepalive >= (s.keepalive_period_s)
+        ):
+            out.append(self._encode(natnet.KeepAlive()))
+            self._last_keepalive = now
+        return out
+
+    def stop(self) -> None:
+        """The transport closed: back to idle (a new `start` begins again)."""
+        self._set_state("idle")
+
+    # ------------------------------------------------------------------ intake
+
+    def receive(self, data: bytes, now: float) -> tuple[list[bytes], MocapFrame | None]:
+        """One datagram from Motive: what to send back, and the frame to use (if it is one)."""
+        self.counters["datagrams"] += 1
+        if natnet.message_id(data) == natnet.MessageId.FRAMEOFDATA:
+            return self._frame(data, now)
+        try:
+            msg = natnet.decode(data, self.version or (4, 1))
+        except natnet.NatNetError as exc:
+            self._malformed(now, exc)
+            return [], None
+        if isinstance(msg, natnet.ServerInfo):
+            return self._server_info(msg, now), None
+        if isinstance(msg, natnet.ModelDef):
+            self._model_def(msg, now)
+        elif isinstance(msg, natnet.Response | natnet.MessageString):
+            log.debug("mocap: Motive says %r", msg)
+        return [], None
+
+    def _malformed(self, now: float, exc: Exception) -> None:
+        self.counters["malformed"] += 1
+        self._warn.warn("malformed", now, "mocap: malformed datagram dropped: %s", exc)
+
+    def _server_info(self, info: natnet.ServerInfo, now: float) -> list[bytes]:
+        self.counters["server_infos"] += 1
+        restarted = self.server_info is not None and self.state == "streaming"
+        self.server_info = info
+        server_version = (info.natnet_version[0], info.natnet_version[1])
+        version = self._fixed_version or server_version
+        try:
+            natnet.check_version(version)
+        except natnet.NatNetError:
+            version = (4, 1)  # a newer server: ask for the newest bitstream we speak
+        out: list[bytes] = []
+        if version != server_version:
+            out.append(self._encode(natnet.Request(f"Bitstream,{version[0]}.{version[1]}")))
+        self.version = version
+        self._decoder = natnet.FastFrameDecoder(version)
+        self._last_frame_number = None  # a (re)started Motive numbers its frames afresh
+        if restarted:
+            log.info("mocap: Motive announced itself again (restart?); re-reading models")
+        if self.state in ("connecting", "streaming"):
+            self._set_state("describing")
+            self._last_send = now
+            out += self._request_modeldef(now, force=True)
+        return out
+
+    def _model_def(self, model: natnet.ModelDef, now: float) -> None:
+        self.model = model
+        ids = model.rigid_bodies()
+        if ids != self.body_ids:
+            log.info("mocap: rigid bodies %s", ", ".join(f"{n}={i}" for n, i in ids.items()))
+            self.model_generation += 1
+        self.body_ids = ids
+        if self.server_info is not None and self.state != "streaming":
+            self._streaming_since = now
+            self._set_state("streaming")
+
+    def _frame(self, data: bytes, now: float) -> tuple[list[bytes], MocapFrame | None]:
+        dec = self._decoder
+        if dec is None:
+            self.counters["early"] += 1  # before SERVERINFO told us the version
+            return [], None
+        try:
+            fast = dec.decode(data)
+        except natnet.NatNetError as exc:
+            self._malformed(now, exc)
+            return [], None
+        last = self._last_frame_number
+        if last is not None and fast.frame_number <= last and last - fast.frame_number < 60:
+            self.counters["duplicates"] += 1  # unicast copies, UDP reordering
+            return [], None
+        self._last_frame_number = fast.frame_number
+        self._last_frame_s = now
+        self.counters["frames"] += 1
+        if self.server_info is not None:
+            self.latency_s = frame_latency_s(dec.stamps, self.server_info.clock_frequency_hz)
+        frame = to_mocap_frame(fast, self.settings.up_axis, now, self.latency_s)
+        for b in frame.bodies:
+            st = self._bodies.setdefault(b.body_id, _BodyStat())
+            if b.tracking_valid:
+                if math.isfinite(st.last_s) and now > st.last_s:
+                    inst = 1.0 / (now - st.last_s)
+                    st.rate_hz = inst if st.rate_hz == 0 else 0.95 * st.rate_hz + 0.05 * inst
+                st.last_s = now
+                st.count += 1
+        out = self._request_modeldef(now) if fast.params & 0x02 else []  # models changed
+        if self.state != "streaming":
+            return out, None  # frames resume after a silence: wait for the handshake to finish
+        self.counters["delivered"] += 1
+        return out, frame
+
+    def _request_modeldef(self, now: float, force: bool = False) -> list[bytes]:
+        if force or now - self._last_modeldef_request >= MODELDEF_MIN_INTERVAL_S:
+            self._last_modeldef_request = now
+            self.counters["modeldef_requests"] += 1
+            return [self._encode(natnet.RequestModelDef())]
+        return []
+
+    def _encode(self, msg: natnet.Message) -> bytes:
+        return natnet.encode(msg, self.version or (4, 1))
+
+    def _set_state(self, state: str) -> None:
+        if state != self.state:
+            log.info("mocap: %s → %s", self.state, state)
+            self.state = state
+
+    # ------------------------------------------------------------------ status
 
     def resolve(self, ref: int | str) -> int | None:
         """A body reference from config (NatNet id, or name from MODELDEF) → id, if known."""
         if isinstance(ref, int):
             return ref
-        if isinstance(ref, str) and ref.strip().lstrip("-").isdigit():
+        if ref.strip().lstrip("-").isdigit():
             return int(ref)
         return self.body_ids.get(ref)
 
-    async def run(self) -> None:
-        """Run until cancelled: handshake, receive, reconnect on silence or socket errors."""
-        while True:
-            try:
-                await self._session()
-            except (OSError, MocapError) as exc:  # e.g. the NIC is not up yet at boot
-                self._warn.warn("socket", self.clock(), "mocap: %s; retrying", exc)
-                await asyncio.sleep(RETRY_S)
-            finally:
-                self._close()
-
-    def stats(self, now: float) -> dict:
+    def stats(self, now: float) -> dict[str, Any]:
         """JSON-able view: state, server, counters, per-body rate and age, latency."""
         return {
             "state": self.state,
@@ -177,9 +323,63 @@ class MocapReceiver:
             **self.counters,
         }
 
-    # ------------------------------------------------------------------ session
 
-    async def _session(self) -> None:
+class _Proto(asyncio.DatagramProtocol):
+    def __init__(self, owner: MocapTransport) -> None:
+        self.owner = owner
+
+    def datagram_received(self, data: bytes, addr: Addr) -> None:
+        self.owner._datagram(data, addr)
+
+    def error_received(self, exc: Exception) -> None:  # e.g. ICMP port unreachable (no Motive)
+        self.owner.warn.warn("icmp", self.owner.clock(), "mocap: socket error: %s", exc)
+
+
+Deliver = Callable[[bytes, float], None]
+
+
+class MocapTransport:
+    """The NatNet sockets: command socket (and multicast data socket), newest frame wins.
+
+    Datagrams from anyone but `mocap.server_address` are counted (`foreign`)
+    and dropped. Frame datagrams are coalesced: the socket callback keeps the
+    newest one and one consumer task delivers it, so nothing queues without
+    bound (older ones not yet delivered are counted as `superseded`); other
+    datagrams are delivered at once. `deliver(data, now)` gets each.
+    """
+
+    def __init__(
+        self,
+        settings: MocapSettings,
+        deliver: Deliver,
+        clock: Callable[[], float] = time.monotonic,
+    ) -> None:
+        self.settings = settings
+        self.deliver = deliver
+        self.clock = clock
+        self.warn = _RateLimited()
+        self.counters = {"foreign": 0, "superseded": 0, "send_errors": 0}
+        self._server_ip: str | None = None
+        self._cmd: asyncio.DatagramTransport | None = None
+        self._data: asyncio.DatagramTransport | None = None
+        self._latest: tuple[bytes, float] | None = None
+        self._wake = asyncio.Event()
+        self.opened = asyncio.Event()
+
+    async def run(self, on_open: Callable[[float], None]) -> None:
+        """Open the sockets (retrying on errors), call `on_open(now)`, deliver until cancelled."""
+        while True:
+            try:
+                await self._open()
+                on_open(self.clock())
+                await self._consume()
+            except (OSError, MocapError) as exc:  # e.g. the NIC is not up yet at boot
+                self.warn.warn("socket", self.clock(), "mocap: %s; retrying", exc)
+                await asyncio.sleep(RETRY_S)
+            finally:
+                self.close()
+
+    async def _open(self) -> None:
         s = self.settings
         loop = asyncio.get_running_loop()
         self._server_ip = _resolve_ipv4(s.server_address)
@@ -187,193 +387,139 @@ class MocapReceiver:
         cmd_sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, RECV_BUFFER)
         cmd_sock.bind((s.local_interface, 0))
         cmd_sock.setblocking(False)
-        self._cmd, _ = await loop.create_datagram_endpoint(
-            lambda: _Proto(self, "command"), sock=cmd_sock
-        )
+        self._cmd, _ = await loop.create_datagram_endpoint(lambda: _Proto(self), sock=cmd_sock)
         if s.multicast:
             self._data, _ = await loop.create_datagram_endpoint(
-                lambda: _Proto(self, "data"), sock=multicast_socket(s)
+                lambda: _Proto(self), sock=multicast_socket(s)
             )
-        self._set_state("connecting")
-        self.server_info = None
-        consumer = asyncio.create_task(self._consume(), name="mocap-consume")
-        try:
-            await self._maintain()
-        finally:
-            consumer.cancel()
-            with contextlib.suppress(asyncio.CancelledError):
-                await consumer
-
-    async def _maintain(self) -> None:
-        """Handshake retries, keep-alives and the silence watchdog, on absolute due times."""
-        s = self.settings
-        last_send = -math.inf
-        last_keepalive = -math.inf
-        while True:
-            now = self.clock()
-            if self.state == "connecting" and now - last_send >= RETRY_S:
-                self._send(natnet.Connect.make("falconryd", natnet_version=(4, 1, 0, 0)))
-                last_send = now
-            elif self.state == "describing" and now - last_send >= RETRY_S:
-                self._request_modeldef(now, force=True)
-                last_send = now
-            elif self.state == "streaming":
-                since = now - max(self._last_frame_s, self._streaming_since)
-                if since > s.silence_timeout_s:
-                    self._warn.warn(
-                        "silent", now, "mocap: no frame from %s for %.1f s; reconnecting",
-                        s.server_address, since,
-                    )  # fmt: skip
-                    self.counters["reconnects"] += 1
-                    self.ready.clear()
-                    self._set_state("connecting")
-                    last_send = -math.inf
-                    continue
-            if not s.multicast and now - last_keepalive >= s.keepalive_period_s:
-                self._send(natnet.KeepAlive())
-                last_keepalive = now
-            await asyncio.sleep(min(0.05, s.silence_timeout_s / 4))
+        self.opened.set()
 
     async def _consume(self) -> None:
         while True:
             await self._wake.wait()
             self._wake.clear()
-            frame, self._latest = self._latest, None
-            if frame is None:
-                continue
-            self.counters["delivered"] += 1
-            try:
-                self.on_frame(frame)
-            except Exception:  # a consumer bug must not stop mocap intake
-                log.exception("mocap: on_frame failed")
+            latest, self._latest = self._latest, None
+            if latest is not None:
+                self._deliver(*latest)
 
-    def _close(self) -> None:
+    def _deliver(self, data: bytes, now: float) -> None:
+        try:
+            self.deliver(data, now)
+        except Exception:  # a consumer bug must not stop mocap intake
+            log.exception("mocap: handling a datagram failed")
+
+    def close(self) -> None:
         for t in (self._cmd, self._data):
             if t is not None:
                 t.close()
         self._cmd = self._data = None
-        self.ready.clear()
-        self._set_state("idle")
+        self.opened.clear()
 
-    def _set_state(self, state: str) -> None:
-        if state != self.state:
-            log.info("mocap: %s → %s", self.state, state)
-            self.state = state
-
-    def _send(self, msg: natnet.Message) -> None:
-        if self._cmd is None:
+    def send(self, datagrams: list[bytes]) -> None:
+        """Datagrams to Motive's command port (dropped while the socket is closed)."""
+        if self._cmd is None or self._server_ip is None:
             return
-        data = natnet.encode(msg, self.version or (4, 1))
-        try:
-            self._cmd.sendto(data, (self._server_ip, self.settings.command_port))
-        except OSError as exc:
-            self._warn.warn("send", self.clock(), "mocap: send to Motive failed: %s", exc)
+        for data in datagrams:
+            try:
+                self._cmd.sendto(data, (self._server_ip, self.settings.command_port))
+            except OSError as exc:
+                self.counters["send_errors"] += 1
+                self.warn.warn("send", self.clock(), "mocap: send to Motive failed: %s", exc)
 
-    def _request_modeldef(self, now: float, force: bool = False) -> None:
-        if force or now - self._last_modeldef_request >= MODELDEF_MIN_INTERVAL_S:
-            self._last_modeldef_request = now
-            self.counters["modeldef_requests"] += 1
-            self._send(natnet.RequestModelDef())
-
-    # ------------------------------------------------------------------ intake
-
-    def _datagram(self, data: bytes, addr: Addr, kind: str) -> None:
+    def _datagram(self, data: bytes, addr: Addr) -> None:
         now = self.clock()
-        self.counters["datagrams"] += 1
         if addr[0] != self._server_ip:
             self.counters["foreign"] += 1
-            self._warn.warn(
+            self.warn.warn(
                 "foreign", now, "mocap: dropped datagram from %s (expecting Motive at %s)",
                 addr[0], self._server_ip,
             )  # fmt: skip
             return
         if natnet.message_id(data) == natnet.MessageId.FRAMEOFDATA:
-            self._frame(data, now)
+            if self._latest is not None:
+                self.counters["superseded"] += 1
+            self._latest = (data, now)
+            self._wake.set()
             return
+        self._deliver(data, now)
+
+
+class MocapReceiver:
+    """A NatNet client on its own sockets feeding `on_frame(MocapFrame)` (tools and tests;
+    the daemon's Station owns its `NatNetClient` and drives a `MocapTransport` itself)."""
+
+    def __init__(
+        self,
+        settings: MocapSettings,
+        on_frame: Callable[[MocapFrame], None],
+        clock: Callable[[], float] = time.monotonic,
+    ) -> None:
+        self.client = NatNetClient(settings)
+        self.transport = MocapTransport(settings, self._datagram, clock)
+        self.on_frame = on_frame
+        self.clock = clock
+        self.ready = asyncio.Event()
+
+    @property
+    def body_ids(self) -> dict[str, int]:
+        return self.client.body_ids
+
+    @property
+    def state(self) -> str:
+        return self.client.state
+
+    @property
+    def version(self) -> natnet.Version | None:
+        return self.client.version
+
+    @property
+    def counters(self) -> dict[str, int]:
+        return {**self.client.counters, **self.transport.counters}
+
+    def stats(self, now: float) -> dict[str, Any]:
+        return {**self.client.stats(now), **self.transport.counters}
+
+    def resolve(self, ref: int | str) -> int | None:
+        return self.client.resolve(ref)
+
+    async def run(self) -> None:
+        """Run until cancelled: handshake, receive, reconnect on silence or socket errors."""
+        timers = asyncio.create_task(self._timers(), name="mocap-timers")
         try:
-            msg = natnet.decode(data, self.version or (4, 1))
-        except natnet.NatNetError as exc:
-            self._malformed(now, exc)
-            return
-        if isinstance(msg, natnet.ServerInfo):
-            self._server_info(msg, now)
-        elif isinstance(msg, natnet.ModelDef):
-            self._model_def(msg)
-        elif isinstance(msg, natnet.Response | natnet.MessageString):
-            log.debug("mocap: Motive says %r", msg)
+            await self.transport.run(self._opened)
+        finally:
+            timers.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await timers
+            self.client.stop()
+            self.ready.clear()
 
-    def _malformed(self, now: float, exc: Exception) -> None:
-        self.counters["malformed"] += 1
-        self._warn.warn("malformed", now, "mocap: malformed datagram dropped: %s", exc)
+    def _opened(self, now: float) -> None:
+        self.transport.send(self.client.start(now))
 
-    def _server_info(self, info: natnet.ServerInfo, now: float) -> None:
-        self.counters["server_infos"] += 1
-        restarted = self.server_info is not None and self.state == "streaming"
-        self.server_info = info
-        server_version = (info.natnet_version[0], info.natnet_version[1])
-        version = self._fixed_version or server_version
-        try:
-            natnet.check_version(version)
-        except natnet.NatNetError:
-            version = (4, 1)  # a newer server: ask for the newest bitstream we speak
-        if version != server_version:
-            self._send(natnet.Request(f"Bitstream,{version[0]}.{version[1]}"))
-        self.version = version
-        self._decoder = natnet.FastFrameDecoder(version)
-        self._last_frame_number = None  # a (re)started Motive numbers its frames afresh
-        if restarted:
-            log.info("mocap: Motive announced itself again (restart?); re-reading models")
-        if self.state in ("connecting", "streaming"):
-            self._set_state("describing")
-            self._request_modeldef(now, force=True)
+    async def _timers(self) -> None:
+        while True:
+            wait = self.client.next_deadline() - self.clock()
+            await asyncio.sleep(min(max(0.0, wait), TIMER_MAX_WAIT_S))
+            if self.transport.opened.is_set():
+                self.transport.send(self.client.poll(self.clock()))
+            self._update_ready()
 
-    def _model_def(self, model: natnet.ModelDef) -> None:
-        self.model = model
-        ids = model.rigid_bodies()
-        if ids != self.body_ids:
-            log.info("mocap: rigid bodies %s", ", ".join(f"{n}={i}" for n, i in ids.items()))
-        self.body_ids = ids
-        if self.server_info is not None and self.state != "streaming":
-            self._streaming_since = self.clock()
-            self._set_state("streaming")
+    def _update_ready(self) -> None:
+        if self.client.streaming:
             self.ready.set()
+        else:
+            self.ready.clear()
 
-    def _frame(self, data: bytes, now: float) -> None:
-        dec = self._decoder
-        if dec is None:
-            self.counters["early"] += 1  # before SERVERINFO told us the version
-            return
-        try:
-            fast = dec.decode(data)
-        except natnet.NatNetError as exc:
-            self._malformed(now, exc)
-            return
-        last = self._last_frame_number
-        if last is not None and fast.frame_number <= last and last - fast.frame_number < 60:
-            self.counters["duplicates"] += 1  # unicast copies, UDP reordering
-            return
-        self._last_frame_number = fast.frame_number
-        self._last_frame_s = now
-        self.counters["frames"] += 1
-        if self.server_info is not None:
-            self.latency_s = frame_latency_s(dec.stamps, self.server_info.clock_frequency_hz)
-        frame = to_mocap_frame(fast, self.settings.up_axis, now, self.latency_s)
-        for b in frame.bodies:
-            st = self._bodies.setdefault(b.body_id, _BodyStat())
-            if b.tracking_valid:
-                if math.isfinite(st.last_s) and now > st.last_s:
-                    inst = 1.0 / (now - st.last_s)
-                    st.rate_hz = inst if st.rate_hz == 0 else 0.95 * st.rate_hz + 0.05 * inst
-                st.last_s = now
-                st.count += 1
-        if fast.params & 0x02:  # tracked models changed in Motive
-            self._request_modeldef(now)
-        if self.state == "connecting":
-            return  # frames resume after a silence: wait for the handshake to finish
-        if self._latest is not None:
-            self.counters["superseded"] += 1
-        self._latest = frame
-        self._wake.set()
+    def _datagram(self, data: bytes, now: float) -> None:
+        replies, frame = self.client.receive(data, now)
+        self.transport.send(replies)
+        self._update_ready()
+        if frame is not None:
+            try:
+                self.on_frame(frame)
+            except Exception:  # a consumer bug must not stop mocap intake
+                log.exception("mocap: on_frame failed")
 
 
 def _resolve_ipv4(host: str) -> str:

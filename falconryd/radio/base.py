@@ -24,6 +24,7 @@ driver picks a backend from this table and nowhere else.
 from __future__ import annotations
 
 import abc
+import enum
 import importlib
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
@@ -38,12 +39,49 @@ if TYPE_CHECKING:
     from falconryd.config import RadioSettings
 
 
-class Backend(abc.ABC):
-    """A link to one drone. Use as `async with open_backend(uri, settings) as backend:`."""
+class Lane(enum.Enum):
+    """How a transport queues a radio datagram."""
 
-    def __init__(self, uri: SplitResult, settings: RadioSettings) -> None:
+    URGENT = "urgent"  # ahead of everything (emergency stop)
+    ORDERED = "ordered"  # in order: actions, keep-alives, parameters
+    SETPOINT = "setpoint"  # a stream: only the newest counts
+    POSE = "pose"  # a stream: only the newest counts
+
+
+Deliver = Callable[[bytes, float], None]
+
+
+class Backend(abc.ABC):
+    """A link to one drone. Use as `async with open_backend(uri, settings) as backend:`.
+
+    Standalone (no `protocol` given) the backend owns its protocol and polls
+    it itself. Inside the daemon it is only the transport adapter of the
+    Station's protocol: `protocol` is the Station's, `on_datagram(data, now)`
+    hands what the vehicle sends to the Station, `transmit(data, lane)`
+    sends the Station's datagrams, and the Station polls.
+    """
+
+    def __init__(
+        self,
+        uri: SplitResult,
+        settings: RadioSettings,
+        *,
+        protocol: RadioProtocol | None = None,
+        on_datagram: Deliver | None = None,
+    ) -> None:
         self.uri = uri
         self.settings = settings
+        self.owns_protocol = protocol is None
+        self.on_datagram = on_datagram
+
+    @classmethod
+    @abc.abstractmethod
+    def make_protocol(cls, uri: SplitResult, settings: RadioSettings) -> RadioProtocol:
+        """This backend's protocol as `settings` configure it (reads key files if any)."""
+
+    @abc.abstractmethod
+    def transmit(self, data: bytes, lane: Lane) -> None:
+        """Send one datagram the protocol built (non-blocking; dropped while not connected)."""
 
     async def __aenter__(self) -> Backend:
         await self.connect()
@@ -117,6 +155,7 @@ class RadioProtocol(Protocol):
     def next_deadline(self) -> float: ...
     def receive(self, datagram: bytes, now: float) -> None: ...
     def telemetry(self) -> Telemetry: ...
+    def busy(self) -> bool: ...
 
 
 BackendName = Literal["crazyradio", "mavlink"]
@@ -224,6 +263,12 @@ def backend_class(uri: str) -> type[Backend]:
         raise BackendError(f"radio.uri {uri!r}: {exc}") from exc
 
 
-def open_backend(uri: str, settings: RadioSettings) -> Backend:
+def open_backend(
+    uri: str,
+    settings: RadioSettings,
+    *,
+    protocol: RadioProtocol | None = None,
+    on_datagram: Deliver | None = None,
+) -> Backend:
     """The backend for `uri`, not yet connected: `async with open_backend(...) as b:`."""
-    return backend_class(uri)(parse_uri(uri), settings)
+    return backend_class(uri)(parse_uri(uri), settings, protocol=protocol, on_datagram=on_datagram)

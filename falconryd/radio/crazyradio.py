@@ -31,7 +31,7 @@ from cflib.crtp.crtpstack import CRTPPacket
 from falconryd.errors import BackendError
 from falconryd.geometry import Quat, Vec
 from falconryd.latency_trace import LatencyTrace, Tag
-from falconryd.radio.base import Backend
+from falconryd.radio.base import Backend, Deliver, Lane, RadioProtocol
 from falconryd.radio.crtp import TELEMETRY_VARS, CrtpError, CrtpProtocol, crazyflie_params
 from falconryd.setpoint import ActionKind, RadioAction, Setpoint, Telemetry
 
@@ -138,18 +138,31 @@ class CrazyradioBackend(Backend):
     """A Crazyflie (Flapper) through cflib. Use as `async with open_backend(uri, settings)`."""
 
     def __init__(
-        self, uri: SplitResult, settings: RadioSettings, clock: Callable[[], float] = time.monotonic
+        self,
+        uri: SplitResult,
+        settings: RadioSettings,
+        *,
+        protocol: RadioProtocol | None = None,
+        on_datagram: Deliver | None = None,
+        clock: Callable[[], float] = time.monotonic,
     ) -> None:
-        super().__init__(uri, settings)
+        super().__init__(uri, settings, protocol=protocol, on_datagram=on_datagram)
         self.clock = clock
         self.link_uri = uri.geturl()
-        self.proto = CrtpProtocol.from_settings(settings)
+        proto = protocol if protocol is not None else self.make_protocol(uri, settings)
+        if not isinstance(proto, CrtpProtocol):
+            raise BackendError(f"radio.uri {self.link_uri!r}: needs a CrtpProtocol")
+        self.proto = proto
         self._cf: Any = None
         self._sender: _Sender | None = None
         self._loop: asyncio.AbstractEventLoop | None = None
         self._poll_task: asyncio.Task[None] | None = None
         self._closed = False
         self.trace: LatencyTrace | None = None  # set by the daemon when tracing
+
+    @classmethod
+    def make_protocol(cls, uri: SplitResult, settings: RadioSettings) -> CrtpProtocol:
+        return CrtpProtocol.from_settings(settings)
 
     # --- lifetime -------------------------------------------------------------------------------
 
@@ -197,7 +210,8 @@ class CrazyradioBackend(Backend):
         self._sender.start()
         self.proto.tel.connected = True
         self.proto.tel.state = "connected"
-        self._poll_task = asyncio.create_task(self._poll_loop(), name="crazyradio-poll")
+        if self.owns_protocol:  # else the Station polls its protocol
+            self._poll_task = asyncio.create_task(self._poll_loop(), name="crazyradio-poll")
 
     def _cache_dir(self) -> str | None:
         path = os.path.expanduser(self.settings.toc_cache_dir or "")
@@ -285,7 +299,8 @@ class CrazyradioBackend(Backend):
         loop = self._loop
         if loop is not None and not loop.is_closed():
             with contextlib.suppress(RuntimeError):  # loop closing
-                loop.call_soon_threadsafe(self.proto.receive, data, self.clock())
+                deliver = self.on_datagram or self.proto.receive
+                loop.call_soon_threadsafe(deliver, data, self.clock())
 
     def _on_quality(self, percent: float) -> None:
         self.proto.tel.link_quality = max(0.0, min(1.0, percent / 100.0))
@@ -341,6 +356,18 @@ class CrazyradioBackend(Backend):
         if self._sender is not None:
             for data in self.proto.emergency_stop(self.clock()):
                 self._sender.urgent(data)
+
+    def transmit(self, data: bytes, lane: Lane) -> None:
+        sender = self._sender
+        if sender is None or self._closed:
+            return  # not connected (yet, or any more): dropped, as on a lost link
+        if lane is Lane.URGENT:
+            sender.urgent(data)
+        elif lane is Lane.ORDERED:
+            sender.queue(data)
+        else:
+            tag = None if self.trace is None else self.trace.take(lane.value)
+            sender.stream(lane.value, data, tag)
 
     def send_setpoint(self, setpoint: Setpoint) -> None:
         sender = self._sender_or_fail()

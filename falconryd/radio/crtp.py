@@ -530,3 +530,7 @@ class CrtpProtocol:
 
     def telemetry(self) -> Telemetry:
         return self.tel
+
+    def busy(self) -> bool:
+        """Nothing waits for an answer: CRTP actions are not acknowledged."""
+        return False

@@ -18,17 +18,21 @@ import asyncio
 import contextlib
 import logging
 import time
-from typing import Any
+from collections.abc import Callable
+from typing import TYPE_CHECKING, Any
 from urllib.parse import SplitResult, parse_qs
 
 from falconryd.errors import BackendError
 from falconryd.geometry import Quat, Vec
 from falconryd.latency_trace import LatencyTrace, Tag
 from falconryd.radio import mavlink_codec as mc
-from falconryd.radio.base import BACKENDS_BY_NAME, Backend
+from falconryd.radio.base import BACKENDS_BY_NAME, Backend, Deliver, Lane, RadioProtocol
 from falconryd.radio.mavlink_codec import mavlink2, read_signing_key
 from falconryd.radio.mavlink_protocol import MavlinkProtocol
 from falconryd.setpoint import ActionKind, RadioAction, Setpoint, Telemetry
+
+if TYPE_CHECKING:
+    from falconryd.config import RadioSettings
 
 log = logging.getLogger(__name__)
 M = mavlink2
@@ -61,18 +65,22 @@ class _Udp(asyncio.DatagramProtocol):
 class MavlinkBackend(Backend):
     """A PX4-style vehicle over MAVLink 2 (see the module docstring)."""
 
-    def __init__(self, uri: SplitResult, settings: Any, *, clock: Any = time.monotonic) -> None:
-        super().__init__(uri, settings)
+    def __init__(
+        self,
+        uri: SplitResult,
+        settings: RadioSettings,
+        *,
+        protocol: RadioProtocol | None = None,
+        on_datagram: Deliver | None = None,
+        clock: Callable[[], float] = time.monotonic,
+    ) -> None:
+        super().__init__(uri, settings, protocol=protocol, on_datagram=on_datagram)
         self.clock = clock
-        key = None
-        if settings.signing_key_file:
-            key = read_signing_key(settings.signing_key_file)
-        self.proto = MavlinkProtocol.from_settings(
-            settings,
-            signing_key=key,
-            on_command_result=self._on_command_result,
-            stream=uri.scheme == "mavlink+serial",
-        )
+        proto = protocol if protocol is not None else self.make_protocol(uri, settings)
+        if not isinstance(proto, MavlinkProtocol):
+            raise BackendError(f"radio.uri {uri.geturl()!r}: needs a MavlinkProtocol")
+        self.proto = proto
+        self.proto.on_command_result = self._on_command_result
         self._transport: asyncio.DatagramTransport | None = None
         self._serial: Any = None
         self._remote: tuple[str, int] | None = None
@@ -83,6 +91,14 @@ class MavlinkBackend(Backend):
         self._was_connected = False
         self.trace: LatencyTrace | None = None  # set by the daemon when tracing
 
+    @classmethod
+    def make_protocol(cls, uri: SplitResult, settings: RadioSettings) -> MavlinkProtocol:
+        """The protocol for `uri`: reads the signing key file `radio.signing_key_file` names."""
+        key = read_signing_key(settings.signing_key_file) if settings.signing_key_file else None
+        return MavlinkProtocol.from_settings(
+            settings, signing_key=key, stream=uri.scheme == "mavlink+serial"
+        )
+
     # ------------------------------------------------------------------ transport
 
     def _now(self) -> float:
@@ -92,7 +108,10 @@ class MavlinkBackend(Backend):
         if addr is not None and self._remote is None:
             self._remote = addr  # listening mode: answer the first vehicle that streams to us
         now = self._now()
-        self.proto.receive(data, now)
+        if self.on_datagram is not None:
+            self.on_datagram(data, now)
+        else:
+            self.proto.receive(data, now)
         if self.proto.counters.get("heartbeats_rx"):
             self._heard.set()
         self._changed.set()
@@ -131,7 +150,8 @@ class MavlinkBackend(Backend):
             self._transport = transport  # type: ignore[assignment]
         else:
             self._open_serial(where)
-        self._task = loop.create_task(self._run(), name="mavlink-backend")
+        if self.owns_protocol:  # else the Station polls its protocol
+            self._task = loop.create_task(self._run(), name="mavlink-backend")
         timeout = self.settings.connect_timeout_s
         try:
             await asyncio.wait_for(self._heard.wait(), timeout)
@@ -263,6 +283,14 @@ class MavlinkBackend(Backend):
 
     def emergency_stop(self) -> None:
         self._send(self.proto.emergency_stop(self._now()))
+
+    def transmit(self, data: bytes, lane: Lane) -> None:
+        tag = None
+        if self.trace is not None and lane in (Lane.SETPOINT, Lane.POSE):
+            tag = self.trace.take(lane.value)
+        self._send([data])
+        if tag is not None:
+            self._traced(lane.value, tag)
 
     def send_setpoint(self, setpoint: Setpoint) -> None:
         tag = None if self.trace is None else self.trace.take("setpoint")

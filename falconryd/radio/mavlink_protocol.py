@@ -412,6 +412,10 @@ class MavlinkProtocol:
     def telemetry(self) -> Telemetry:
         return self.tel
 
+    def busy(self) -> bool:
+        """True while a command or parameter write waits for its acknowledgement."""
+        return bool(self._pending or self._queue)
+
     def start_telemetry(self, log_toc: Mapping[str, int], now: float) -> list[bytes]:
         """Nothing to ask: a MAVLink vehicle streams its telemetry by itself."""
         return []

@@ -1,18 +1,16 @@
-"""Lockstep: the daemon's core and the simulated world in one process, on simulated time.
+"""Lockstep: the daemon's Station and the simulated world in one process, on simulated time.
 
-The same code the real daemon runs — NatNet codec, tracker, gesture, flight
-state machine, planner, safety monitor (all inside `Core`) and the backend's
-sans-IO protocol — is driven here by a discrete-event clock instead of
-sockets and the wall clock. Bytes still pass through every codec:
+The object the real daemon drives — `station.Station`: NatNet client, tracker,
+gesture, flight state machine, planner, safety monitor and gate, the backend's
+sans-IO radio protocol — is driven here by a discrete-event clock instead of
+sockets and the wall clock. This driver only supplies that clock and the
+transports (a seeded link model); bytes pass through every codec:
 
-    World ─samples─▶ MotiveServer.frame ─NatNet bytes─▶ natnet.decode ─▶ to_mocap_frame ─▶ Core
-    Core ─Setpoint / RadioAction─▶ CrtpProtocol | MavlinkProtocol ─bytes─▶ link model ─▶ vehicle
-    vehicle ─telemetry bytes─▶ link model ─▶ protocol.receive
+    World ─samples─▶ MotiveServer ─NatNet bytes─▶ link ─▶ Station ─radio bytes─▶ link ─▶ vehicle
+    vehicle ─telemetry bytes─▶ link ─▶ Station;  Station ─NatNet requests─▶ link ─▶ MotiveServer
 
-The NatNet handshake (CONNECT, REQUEST_MODELDEF) is done with real bytes too,
-so body names resolve to ids the way they do against Motive. Link faults of
-the scenario (loss, duplication, latency, silence) are applied by a seeded
-link model; the run is deterministic for a seed.
+Link faults of the scenario (loss, duplication, latency, silence) are
+applied by the seeded link model; the run is deterministic for a seed.
 """
 
 from __future__ import annotations
@@ -21,6 +19,7 @@ import heapq
 import itertools
 import math
 import random
+import typing
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -29,28 +28,27 @@ from typing import Any, Literal
 import numpy as np
 
 from falconryd.config import Config, replace
-from falconryd.core import Core
+from falconryd.events import FlightEvent
 from falconryd.flightlog.messages import run_msg
 from falconryd.flightlog.metrics import compute_metrics
 from falconryd.flightlog.recorder import Recorder
+from falconryd.flightlog.records import RecordWriter
 from falconryd.fsm.flight import GROUND_STATES, FlightState
-from falconryd.mocap import natnet
-from falconryd.mocap.frames import to_mocap_frame
-from falconryd.radio.base import BACKENDS_BY_NAME, BackendName, RadioProtocol
-from falconryd.setpoint import RadioAction
+from falconryd.radio.base import BACKENDS_BY_NAME, BackendName
 from falconryd.sim.crtp_vehicle import CrtpVehicle
 from falconryd.sim.mavlink_vehicle import MavlinkVehicle
 from falconryd.sim.motive import MotiveServer, MotiveSettings
 from falconryd.sim.scenarios import Scenario, load_scenario
 from falconryd.sim.world import BODY_IDS, BODY_NAMES, World
+from falconryd.station import Dest, Lane, Output, Source, Station
 
 MOTIVE_ADDR = ("127.0.0.1", 1510)
 CLIENT_ADDR = ("127.0.0.1", 50000)
 TRUTH_RATE_HZ = 100.0
 VEHICLE_POLL_HZ = 100.0
-PROTOCOL_POLL_HZ = 20.0
 SETTLE_AFTER_LANDING_S = 2.0  # keep simulating this long after a touchdown, then stop
 Progress = Callable[[float, dict[str, Any]], None]
+FLIGHT_EVENTS = typing.get_args(FlightEvent)
 
 
 @dataclass
@@ -158,6 +156,7 @@ class Lockstep:
         self.log_path = Path(log_path) if log_path is not None else None
         # keep=True: the metrics at the end read the flight from memory, not back from the file.
         self.recorder = Recorder(self.log_path, keep=True) if self.log_path is not None else None
+        self.log = RecordWriter(self.recorder)
         self.motive = MotiveServer(
             MotiveSettings(version=natnet_version, up_axis=up_axis, rate_hz=sc.mocap.rate_hz)
         )
@@ -166,14 +165,14 @@ class Lockstep:
         self._up = _Link(self.world, "radio", rng)
         self._down = _Link(self.world, "radio", rng)
         self._mocap_link = _Link(self.world, "mocap", rng)
-        self.row = BACKENDS_BY_NAME.get(backend)
-        if self.row is None:
+        row = BACKENDS_BY_NAME.get(backend)
+        if row is None:
             raise ValueError(f"backend {backend!r}: one of {', '.join(BACKENDS_BY_NAME)}")
-        self.protocol: RadioProtocol = self.row.protocol_class().from_settings(self.cfg.radio)
-        self.vehicle: CrtpVehicle | MavlinkVehicle = self.row.vehicle_class()(self.world.flapper)
-        self.core = Core(
-            self.cfg, recorder=self.recorder, position_gain_per_s=self.protocol.position_gain_per_s
-        )
+        self.row = row
+        self.station = Station(self.cfg, row)
+        self.core = self.station.core
+        self.protocol = self.station.protocol
+        self.vehicle: CrtpVehicle | MavlinkVehicle = row.vehicle_class()(self.world.flapper)
 
         self._heap: list[tuple[float, int, Callable[[float], None]]] = []
         self._seq = itertools.count()
@@ -184,6 +183,8 @@ class Lockstep:
         self._landed_at: float | None = None
         self.events: list[dict[str, Any]] = []
         self.observed = Observed()
+        self._station_due = math.inf
+        self._ticks_observed = 0
 
     # ------------------------------------------------------------------ scheduling
 
@@ -201,12 +202,39 @@ class Lockstep:
         next(k)
         self._at(start, run)
 
-    # ------------------------------------------------------------------ radio
+    # ------------------------------------------------------------------ transports
 
-    def _to_vehicle(self, datagrams: list[bytes], now: float) -> None:
-        for d in datagrams:
-            for t, data in self._up.carry(d, now):
-                self._at(t, lambda t, data=data: self._vehicle_rx(data, t))
+    def _apply(self, out: Output, now: float) -> None:
+        """Carry the Station's datagrams, record its records, re-arm its timer."""
+        for d in out.datagrams:
+            if d.dest is Dest.RADIO:
+                for t, data in self._up.carry(d.data, now):
+                    self._at(t, lambda t, data=data: self._vehicle_rx(data, t))
+            else:
+                for t, data in self._mocap_link.carry(d.data, now):
+                    self._at(t, lambda t, data=data: self._motive_rx(data, t))
+        self.log.write(out.records)
+        for r in out.records:
+            if isinstance(r, FLIGHT_EVENTS):
+                self.events.append(r.as_dict())
+        self._arm(now)
+
+    def _arm(self, now: float) -> None:
+        t = max(self.station.next_deadline(), now)
+        if t < self._station_due:
+            self._station_due = t
+            self._at(t, self._station_timer)
+
+    def _station_timer(self, now: float) -> None:
+        if now != self._station_due:
+            return  # superseded by an earlier deadline that already ran
+        self._station_due = math.inf
+        self._ticks_observed = 0
+        self.world.step_to(now)
+        self._apply(self.station.handle_deadline(now), now)
+        self._after_station(now)
+        if self.station.next_deadline() <= now:  # a protocol that would spin: never seen
+            raise RuntimeError(f"station deadline did not advance at t={now:.6f}")
 
     def _vehicle_rx(self, data: bytes, now: float) -> None:
         self.world.step_to(now)
@@ -215,13 +243,17 @@ class Lockstep:
     def _to_ground(self, datagrams: list[bytes], now: float) -> None:
         for d in datagrams:
             for t, data in self._down.carry(d, now):
-                self._at(t, lambda t, data=data: self.protocol.receive(data, t))
+                self._at(t, lambda t, data=data: self._received(Source.RADIO, data, t))
 
-    def _perform(self, action: RadioAction, now: float) -> None:
-        self.events.append({"t": now, "kind": "action", "action": action.kind.value})
-        self._to_vehicle(self.protocol.action(action, now), now)
+    def _motive_rx(self, data: bytes, now: float) -> None:
+        for reply, _addr in self.motive.handle(data, CLIENT_ADDR, now):
+            for t, d in self._mocap_link.carry(reply, now):
+                self._at(t, lambda t, d=d: self._received(Source.MOCAP, d, t))
 
-    # ------------------------------------------------------------------ periodic work
+    def _received(self, source: Source, data: bytes, now: float) -> None:
+        self._apply(self.station.datagram_received(source, data, now), now)
+
+    # ------------------------------------------------------------------ the world
 
     def _mocap(self, now: float) -> None:
         w = self.world
@@ -230,21 +262,15 @@ class Lockstep:
             return
         data = self.motive.frame(w.mocap_samples(now), now)
         for t, d in self._mocap_link.carry(data, now):
-            self._at(t, lambda t, d=d: self._mocap_rx(d, t))
+            self._at(t, lambda t, d=d: self._received(Source.MOCAP, d, t))
 
-    def _mocap_rx(self, data: bytes, now: float) -> None:
-        msg = natnet.decode(data, self.natnet_version)
-        frame = to_mocap_frame(msg, self.cfg.mocap.up_axis, received_s=now)
-        pose = self.core.on_frame(frame)
-        if pose is not None:
-            p, q, ts = pose
-            self._to_vehicle(self.protocol.pose(p, q, ts, now), now)
-
-    def _tick(self, now: float) -> None:
-        self.world.step_to(now)
-        for action in self.core.on_tick(now, self.protocol.telemetry()):
-            self._perform(action, now)
-        state = self.core.pilot.state
+    def _after_station(self, now: float) -> None:
+        """After each tick: what the battery observes, and when to stop."""
+        tick = self.station.tick
+        if tick is None or tick.ticks == self._ticks_observed:
+            return
+        self._ticks_observed = tick.ticks
+        state = self.station.state
         self._observe(now, state)
         if state is FlightState.LANDED_ON_PALM and self._landed_at is None:
             self._landed_at = now
@@ -292,11 +318,6 @@ class Lockstep:
         if any(p < a or p > b for p, a, b in zip(pos, lo, hi, strict=True)):
             ob.left_fence = True
 
-    def _setpoint(self, now: float) -> None:
-        sp = self.core.setpoint(now)
-        if sp is not None:
-            self._to_vehicle(self.protocol.setpoint(sp, now), now)
-
     def _truth(self, now: float) -> None:
         self.world.step_to(now)
         if self.recorder is not None:
@@ -306,40 +327,36 @@ class Lockstep:
         self.world.step_to(now)
         self._to_ground(self.vehicle.poll(now), now)
 
-    def _protocol_poll(self, now: float) -> None:
-        self._to_vehicle(self.protocol.poll(now), now)
-
     def _command(self, name: str, now: float) -> None:
-        reply = self.core.command(name, now)
-        self.events.append({"t": now, "kind": "command", "command": name, "reply": reply})
+        self._apply(self.station.command(name, now), now)
 
     def _sigterm(self, now: float) -> None:
-        # What the daemon does on SIGTERM: land if flying, then exit.
+        # What the daemon does on SIGTERM: the Station's one landing path.
         self._sigterm_s = now
         self._shutting_down = True
-        for action in self.core.shutdown(now):
-            self._perform(action, now)
-        self.events.append({"t": now, "kind": "sigterm"})
+        self._apply(self.station.shutdown("SIGTERM", now), now)
 
-    # ------------------------------------------------------------------ handshake
+    # ------------------------------------------------------------------ set-up
 
     def _handshake(self) -> None:
-        """CONNECT and REQUEST_MODELDEF in real NatNet bytes; map body names to ids."""
-        replies = self.motive.handle(natnet.encode(natnet.Connect()), CLIENT_ADDR, 0.0)
-        replies += self.motive.handle(natnet.encode(natnet.RequestModelDef()), CLIENT_ADDR, 0.0)
-        names: dict[str, int] = {}
-        for data, _addr in replies:
-            msg = natnet.decode(data, self.natnet_version)
-            if isinstance(msg, natnet.ModelDef):
-                for desc in msg.descriptions:
-                    if isinstance(desc, natnet.RigidBodyDescription):
-                        names[desc.name] = desc.id
-        self.core.set_body_names(names)
+        """CONNECT, SERVERINFO, REQUEST_MODELDEF, MODELDEF in real NatNet bytes, at t = 0."""
+        pending = [d.data for d in self.station.start(0.0).datagrams if d.dest is Dest.MOCAP]
+        while pending:
+            data = pending.pop(0)
+            for reply, _addr in self.motive.handle(data, CLIENT_ADDR, 0.0):
+                out = self.station.datagram_received(Source.MOCAP, reply, 0.0)
+                pending += [d.data for d in out.datagrams if d.dest is Dest.MOCAP]
+        if not self.station.mocap_ready:
+            state = self.station.natnet.state
+            raise RuntimeError(f"NatNet handshake with the simulated Motive failed: {state}")
 
     def _configure(self) -> None:
-        self._to_vehicle(self.protocol.configure(self.row.params(self.cfg.radio), 0.0), 0.0)
+        """What the backend's transport does on connect: parameters, the telemetry stream."""
+        out = Output()
+        out.radio(self.protocol.configure(self.row.params(self.cfg.radio), 0.0), Lane.ORDERED)
         toc = self.vehicle.log_ids() if isinstance(self.vehicle, CrtpVehicle) else {}
-        self._to_vehicle(self.protocol.start_telemetry(toc, 0.0), 0.0)
+        out.radio(self.protocol.start_telemetry(toc, 0.0), Lane.ORDERED)
+        self._apply(out, 0.0)
 
     # ------------------------------------------------------------------ run
 
@@ -359,11 +376,8 @@ class Lockstep:
         self._handshake()
         self._configure()
         self._every(1.0 / sc.mocap.rate_hz, self._mocap)
-        self._every(self.cfg.planner.dt_s, self._tick, start=0.05)
-        self._every(1.0 / self.cfg.planner.setpoint_rate_hz, self._setpoint, start=0.051)
         self._every(1.0 / TRUTH_RATE_HZ, self._truth)
         self._every(1.0 / VEHICLE_POLL_HZ, self._vehicle_poll, start=0.003)
-        self._every(1.0 / PROTOCOL_POLL_HZ, self._protocol_poll, start=0.007)
         self._at(sc.operator.start_s, lambda t: self._command("start", t))
         for t_cmd, name in sc.operator.commands:
             self._at(t_cmd, lambda t, name=name: self._command(name, t))
@@ -371,7 +385,7 @@ class Lockstep:
         if t_term is not None:
             self._at(t_term, self._sigterm)
         if progress is not None:
-            self._every(0.5, lambda t: progress(t, self.core.status(t)), start=0.25)
+            self._every(0.5, lambda t: progress(t, self.station.status(t)), start=0.25)
 
         while self._heap:
             t, _, fn = heapq.heappop(self._heap)
@@ -389,7 +403,7 @@ class Lockstep:
             planner=self.cfg.planner.kind,
             backend=self.backend,
             metrics=metrics,
-            final_state=self.core.pilot.state.value,
+            final_state=self.station.state.value,
             sim_time_s=self.now,
             log_path=self.log_path,
             events=self.events,
