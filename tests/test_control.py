@@ -145,7 +145,7 @@ async def test_several_clients_at_once(served):
     assert rec.calls.count("status") == 8 and rec.calls.count("reset") == 8
 
 
-async def test_estop_is_served_ahead_of_a_blocked_command(served):
+async def test_estop_and_land_are_served_ahead_of_a_blocked_command(served):
     _server, rec, path = served
     rec.release.clear()  # "start" will hang until released
     r1, w1 = await open_conn(path)
@@ -154,16 +154,15 @@ async def test_estop_is_served_ahead_of_a_blocked_command(served):
     while "start" not in rec.calls:
         await asyncio.sleep(0.01)
     r2, w2 = await open_conn(path)
-    w2.write(b'{"cmd": "land"}\n')  # queued behind start
-    await w2.drain()
+    land = await ask(r2, w2, b'{"cmd": "land"}')  # urgent: not behind start
+    assert land["ok"] is True and land["result"]["did"] == "land"
     r3, w3 = await open_conn(path)
     estop = await ask(r3, w3, b'{"cmd": "estop"}')
     assert estop["ok"] is True and estop["result"]["did"] == "estop"
-    assert rec.calls == ["start", "estop"]  # ahead of the queued status and land
+    assert rec.calls == ["start", "land", "estop"]  # ahead of the queued status
     rec.release.set()
     assert json.loads(await asyncio.wait_for(r1.readline(), 5))["result"]["did"] == "start"
     assert json.loads(await asyncio.wait_for(r1.readline(), 5))["result"]["did"] == "status"
-    assert json.loads(await asyncio.wait_for(r2.readline(), 5))["result"]["did"] == "land"
     for w in (w1, w2, w3):
         w.close()
 
@@ -200,3 +199,146 @@ def test_client_daemon_not_running(tmp_path):
     with pytest.raises(ControlError, match="falconryd is not running") as info:
         request(tmp_path / "nothing.sock", "status")
     assert "\n" not in str(info.value)
+
+
+# ---------------------------------------------------------------------- hostile clients
+
+
+async def test_deep_nesting_huge_numbers_and_nan_get_error_replies(served):
+    server, _rec, path = served
+    reader, writer = await open_conn(path)
+    deep = b'{"cmd": "status", "x": ' + b"[" * 30000 + b"]" * 30000 + b"}"
+    resp = await ask(reader, writer, deep)
+    assert resp["ok"] is False and "nests too deep" in resp["error"]
+    nine = b'{"cmd": "status", "x": ' + b"[" * 9 + b"]" * 9 + b"}"  # few brackets, too deep
+    resp = await ask(reader, writer, nine)
+    assert resp["ok"] is False and "max depth" in resp["error"]
+    big = b'{"cmd": "status", "id": ' + b"7" * 5000 + b"}"
+    resp = await ask(reader, writer, big)
+    assert resp["ok"] is False and "number too long" in resp["error"]
+    assert len(json.dumps(resp)) < 300  # the number is not echoed back
+    for const in (b"NaN", b"Infinity", b"-Infinity", b"1e400"):
+        raw = await _raw_ask(reader, writer, b'{"cmd": "status", "id": ' + const + b"}")
+        resp = json.loads(raw, parse_constant=_no_constant)  # strict: no NaN in the reply
+        assert resp["ok"] is False and "id" not in resp
+    ok = await ask(reader, writer, b'{"cmd": "status", "id": 12345678901234567890}')
+    assert ok["ok"] is True and ok["id"] == 12345678901234567890
+    writer.close()
+    assert server.errors >= 7
+
+
+def _no_constant(name):
+    raise AssertionError(f"reply holds {name}: not JSON")
+
+
+async def _raw_ask(reader, writer, line: bytes) -> bytes:
+    writer.write(line + b"\n")
+    await writer.drain()
+    return await asyncio.wait_for(reader.readline(), 5)
+
+
+async def test_replies_are_strict_json_and_unencodable_results_are_errors(tmp_path):
+    class Loop:
+        def __repr__(self):
+            raise RuntimeError("no repr either")
+
+    circular: list = []
+    circular.append(circular)
+    handlers = {
+        "status": lambda r: {"x": float("nan"), "y": [1.0, float("inf")], "z": 2.5},
+        "stop": lambda r: circular,
+        "reset": lambda r: Loop(),
+    }
+    path = tmp_path / "c.sock"
+    server = ControlServer(path, handlers)
+    await server.start()
+    try:
+        reader, writer = await open_conn(path)
+        raw = await _raw_ask(reader, writer, b'{"cmd": "status", "id": 1}')
+        resp = json.loads(raw, parse_constant=_no_constant)
+        assert resp == {"ok": True, "result": {"x": None, "y": [1.0, None], "z": 2.5}, "id": 1}
+        for cmd in (b"stop", b"reset"):
+            raw = await _raw_ask(reader, writer, b'{"cmd": "' + cmd + b'", "id": 2}')
+            resp = json.loads(raw)
+            assert resp["ok"] is False and "internal error" in resp["error"] and resp["id"] == 2
+        assert (await ask(reader, writer, b'{"cmd": "status"}'))["ok"] is True
+        writer.close()
+    finally:
+        await server.close()
+
+
+async def test_pipelined_flood_that_never_reads_is_dropped_and_starves_no_one(served):
+    """The issue's attack: one client pipelines 42k `status` lines and never reads."""
+    server, rec, path = served
+    flood_r, flood_w = await open_conn(path)
+    line = b'{"cmd": "status"}\n'
+    flood_w.write(line * 42_000)  # not drained on purpose: the kernel buffer fills
+
+    # Meanwhile others are served (generous bounds: a loaded 2-core CI box; bench/ measures).
+    latencies = []
+    for _ in range(20):
+        t0 = asyncio.get_running_loop().time()
+        r, w = await open_conn(path)
+        assert (await ask(r, w, b'{"cmd": "status"}'))["ok"] is True
+        estop = await ask(r, w, b'{"cmd": "estop"}')
+        assert estop["ok"] is True
+        latencies.append(asyncio.get_running_loop().time() - t0)
+        w.close()
+        await asyncio.sleep(0.05)
+    assert max(latencies) < 2.0, latencies
+    # the flood is rate limited, then dropped for not reading its replies
+    for _ in range(200):
+        if server.dropped:
+            break
+        await asyncio.sleep(0.05)
+    assert server.dropped == 1 and server.rate_limited > 0
+    assert rec.calls.count("status") < 2_000  # nowhere near 42k handled
+    flood_w.transport.abort()
+
+
+async def test_rate_limit_answers_at_once_and_recovers():
+    bucket_clock = [0.0]
+    from falconryd.control import ORDINARY_LIMIT, TokenBucket
+
+    bucket = TokenBucket(ORDINARY_LIMIT, bucket_clock[0])
+    granted = sum(bucket.take(0.0) for _ in range(1000))
+    assert granted == ORDINARY_LIMIT.burst
+    assert not bucket.take(0.0)
+    assert bucket.take(1.0 / ORDINARY_LIMIT.per_s)  # one token back after one period
+    assert not bucket.take(1.0 / ORDINARY_LIMIT.per_s)
+    assert sum(bucket.take(100.0) for _ in range(1000)) == ORDINARY_LIMIT.burst  # capped
+
+
+async def test_ordinary_commands_are_taken_round_robin(served):
+    """Two clients with queued work alternate; a long queue does not delay a short one."""
+    _server, rec, path = served
+    rec.release.clear()  # the first start blocks the worker while both queues fill
+    ra, wa = await open_conn(path)
+    wa.write(b'{"cmd": "start"}\n' + b'{"cmd": "status"}\n' * 10)
+    await wa.drain()
+    while "start" not in rec.calls:
+        await asyncio.sleep(0.01)
+    rb, wb = await open_conn(path)
+    wb.write(b'{"cmd": "reset"}\n')
+    await wb.drain()
+    await asyncio.sleep(0.1)
+    rec.release.set()
+    assert json.loads(await asyncio.wait_for(rb.readline(), 5))["result"]["did"] == "reset"
+    assert rec.calls[:3] == ["start", "status", "reset"]  # B's one request went second
+    for _ in range(11):
+        await asyncio.wait_for(ra.readline(), 5)
+    wa.close()
+    wb.close()
+
+
+async def test_two_hundred_concurrent_clients_all_connect_and_are_answered(served):
+    _server, _rec, path = served
+
+    async def one(i):
+        r, w = await open_conn(path)
+        resp = await ask(r, w, json.dumps({"cmd": "status", "id": i}).encode())
+        w.close()
+        return resp["id"]
+
+    ids = await asyncio.gather(*(one(i) for i in range(200)))
+    assert sorted(ids) == list(range(200))
