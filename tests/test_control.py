@@ -270,7 +270,7 @@ async def test_replies_are_strict_json_and_unencodable_results_are_errors(tmp_pa
 async def test_pipelined_flood_that_never_reads_is_dropped_and_starves_no_one(served):
     """The issue's attack: one client pipelines 42k `status` lines and never reads."""
     server, rec, path = served
-    flood_r, flood_w = await open_conn(path)
+    _flood_r, flood_w = await open_conn(path)
     line = b'{"cmd": "status"}\n'
     flood_w.write(line * 42_000)  # not drained on purpose: the kernel buffer fills
 
