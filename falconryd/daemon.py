@@ -231,6 +231,7 @@ class Daemon:
             "tick_healthy": self.tick.healthy(now),
             "radio_uri": self.cfg.radio.uri,
             "flight_log": None if self.recorder is None else str(self.recorder.path),
+            "control": self.control.stats(),
         }
         st["mocap"] = None if self.receiver is None else self.receiver.stats(now)
         return st
