@@ -28,7 +28,7 @@ mocap:  # motion capture (NatNet)
     chest: chest
   # palm centre relative to the wrist body, in the wrist body frame [m]; default [0.0, 0.0, 0.0]
   palm_offset_m: [0.0, 0.0, 0.0]
-  # the chest body's axis that points where the user faces (body frame); default [1.0, 0.0, 0.0]
+  # the chest body's axis that points where the user faces (body frame; not zero); default [1.0, 0.0, 0.0]
   chest_forward_axis: [1.0, 0.0, 0.0]
   # no frame for this long: reconnect (and the bodies age) [s]; default 1.0
   silence_timeout_s: 1.0
@@ -45,7 +45,7 @@ tracker:  # Kalman filter per body
   measurement_noise_m: 0.002
   # Mahalanobis gate: measurements further than this are outliers; default 5.0
   gate_sigma: 5.0
-  # re-initialise after this many rejects in a row; default 5
+  # re-initialise after this many rejects in a row (never onto a jump while airborne); default 5
   reset_after_rejects: 5
   # a body older than this is not trusted [s]; default 0.1
   trusted_age_s: 0.1
@@ -84,7 +84,7 @@ planner:  # approach planning, paper §IV
   v_max_mps: 1.0
   # constant approach speed beyond r_v [m/s]; default 0.5; paper §IV-E domain 1
   far_speed_mps: 0.5
-  # smooth planner acceleration limit [m/s²]; default 0.8
+  # smooth planner acceleration limit (≤ safety.a_max_mps2) [m/s²]; default 0.8
   a_max_mps2: 0.8
   # smooth planner jerk limit [m/s³]; default 1.5
   j_max_mps3: 1.5
@@ -117,7 +117,7 @@ safety:  # safety monitor (the last gate)
   keep_out_radius_m: 0.45
   # radius of the vertical landing corridor above the palm [m]; default 0.12
   corridor_radius_m: 0.12
-  # speed cap inside the landing corridor [m/s]; default 0.3
+  # speed cap inside the landing corridor (≤ v_max_mps) [m/s]; default 0.3
   corridor_speed_mps: 0.3
   # speed-and-separation: protective distance grows by closing speed × this [s]; default 0.3
   reaction_time_s: 0.3
@@ -178,7 +178,7 @@ daemon:  # service
   tick_hz: 10.0
   # unix control socket path; default /run/falconryd/control.sock
   control_socket: /run/falconryd/control.sock
-  # control socket permissions (octal in YAML: 0660); default 0660
+  # control socket permissions (octal in YAML: 0660); owner rw, never world-writable; default 0660
   socket_mode: 0660
   # where flight logs are written; default /var/lib/falconryd/flights
   flightlog_dir: /var/lib/falconryd/flights

@@ -17,6 +17,8 @@ from __future__ import annotations
 import dataclasses
 import difflib
 import math
+import reprlib
+import stat
 import types
 import typing
 from dataclasses import dataclass, field
@@ -25,7 +27,7 @@ from typing import Any, Literal
 
 import yaml
 
-from falconryd.errors import ConfigError
+from falconryd.errors import ConfigError, FalconrydError
 
 # --------------------------------------------------------------------------- fields
 
@@ -113,10 +115,17 @@ class MocapSettings:
     up_axis: Literal["z", "y"] = opt("z", "Motive's up axis: 'y' (Motive default) or 'z'")
     bodies: BodySettings = section(BodySettings, "rigid bodies")
     palm_offset_m: Vec3 = opt(
-        (0.0, 0.0, 0.0), "palm centre relative to the wrist body, in the wrist body frame", unit="m"
+        (0.0, 0.0, 0.0),
+        "palm centre relative to the wrist body, in the wrist body frame",
+        unit="m",
+        lo=-0.5,
+        hi=0.5,
     )
     chest_forward_axis: Vec3 = opt(
-        (1.0, 0.0, 0.0), "the chest body's axis that points where the user faces (body frame)"
+        (1.0, 0.0, 0.0),
+        "the chest body's axis that points where the user faces (body frame; not zero)",
+        lo=-1,
+        hi=1,
     )
     silence_timeout_s: float = opt(
         1.0, "no frame for this long: reconnect (and the bodies age)", unit="s", lo=0.05, hi=60
@@ -135,6 +144,7 @@ class TrackerSettings:
         "white-jerk noise of the constant-acceleration model",
         unit="m/s³",
         lo=0,
+        hi=1000,
         lo_open=True,
     )
     accel_noise_mps2: float = opt(
@@ -142,6 +152,7 @@ class TrackerSettings:
         "white-acceleration noise of the constant-velocity model",
         unit="m/s²",
         lo=0,
+        hi=1000,
         lo_open=True,
     )
     measurement_noise_m: float = opt(
@@ -149,14 +160,20 @@ class TrackerSettings:
         "position measurement std (floor for Motive's mean marker error)",
         unit="m",
         lo=0,
+        hi=0.1,
         lo_open=True,
     )
     gate_sigma: float = opt(
-        5.0, "Mahalanobis gate: measurements further than this are outliers", lo=1
+        5.0, "Mahalanobis gate: measurements further than this are outliers", lo=1, hi=20
     )
-    reset_after_rejects: int = opt(5, "re-initialise after this many rejects in a row", lo=1)
+    reset_after_rejects: int = opt(
+        5,
+        "re-initialise after this many rejects in a row (never onto a jump while airborne)",
+        lo=3,
+        hi=100,
+    )
     trusted_age_s: float = opt(
-        0.1, "a body older than this is not trusted", unit="s", lo=0, lo_open=True
+        0.1, "a body older than this is not trusted", unit="s", lo=0, hi=0.5, lo_open=True
     )
 
 
@@ -271,9 +288,16 @@ class PlannerSettings:
         paper="§IV-E domain 1",
     )
     a_max_mps2: float = opt(
-        0.8, "smooth planner acceleration limit", unit="m/s²", lo=0, lo_open=True
+        0.8,
+        "smooth planner acceleration limit (≤ safety.a_max_mps2)",
+        unit="m/s²",
+        lo=0,
+        hi=5,
+        lo_open=True,
     )
-    j_max_mps3: float = opt(1.5, "smooth planner jerk limit", unit="m/s³", lo=0, lo_open=True)
+    j_max_mps3: float = opt(
+        1.5, "smooth planner jerk limit", unit="m/s³", lo=0, hi=50, lo_open=True
+    )
     kp_track: float = opt(
         4.0,
         "PC-side position gain on (p_ref − p) added to the velocity feed-forward",
@@ -331,8 +355,12 @@ class FenceSettings:
         "room fence, lower corner (world frame); z a little below the floor, so that a drone "
         "resting on it (mocap noise, ground-plane calibration) is not outside",
         unit="m",
+        lo=-50,
+        hi=50,
     )
-    max_m: Vec3 = opt((3.0, 3.0, 2.5), "room fence, upper corner (world frame)", unit="m")
+    max_m: Vec3 = opt(
+        (3.0, 3.0, 2.5), "room fence, upper corner (world frame)", unit="m", lo=-50, hi=50
+    )
 
 
 @dataclass(frozen=True)
@@ -346,7 +374,7 @@ class SafetySettings:
         lo_open=True,
         paper="§IV-D",
     )
-    a_max_mps2: float = opt(3.0, "hard acceleration cap", unit="m/s²", lo=0, lo_open=True)
+    a_max_mps2: float = opt(3.0, "hard acceleration cap", unit="m/s²", lo=0, hi=10, lo_open=True)
     keep_out_radius_m: float = opt(
         0.45, "no part of the flight enters this sphere around the chest", unit="m", lo=0.1, hi=2
     )
@@ -354,13 +382,18 @@ class SafetySettings:
         0.12, "radius of the vertical landing corridor above the palm", unit="m", lo=0.02, hi=0.5
     )
     corridor_speed_mps: float = opt(
-        0.3, "speed cap inside the landing corridor", unit="m/s", lo=0, lo_open=True
+        0.3,
+        "speed cap inside the landing corridor (≤ v_max_mps)",
+        unit="m/s",
+        lo=0,
+        hi=1,
+        lo_open=True,
     )
     reaction_time_s: float = opt(
         0.3,
         "speed-and-separation: protective distance grows by closing speed × this",
         unit="s",
-        lo=0,
+        lo=0.1,
         hi=3,
     )
     fence: FenceSettings = section(FenceSettings, "room fence")
@@ -401,11 +434,11 @@ class FlightSettings:
 class CrazyflieParams:
     estimator: int = opt(2, "stabilizer.estimator (2 = Kalman)", lo=1, hi=3)
     controller: int = opt(1, "stabilizer.controller (1 = PID)", lo=0, hi=4)
-    ext_quat_std_dev: float = opt(0.06, "locSrv.extQuatStdDev", lo=0, lo_open=True)
-    ext_pos_std_dev: float = opt(0.01, "locSrv.extPosStdDev", unit="m", lo=0, lo_open=True)
-    pos_kp_xy: float = opt(1.0, "posCtlPid.xKp = yKp (authors: 1.0)", lo=0)
-    pos_kd_xy: float = opt(0.1, "posCtlPid.xKd = yKd (authors: 0.1)", lo=0)
-    pitch_kp: float = opt(52.0, "pid_attitude.pitch_kp (authors: 52)", lo=0)
+    ext_quat_std_dev: float = opt(0.06, "locSrv.extQuatStdDev", lo=0, hi=1, lo_open=True)
+    ext_pos_std_dev: float = opt(0.01, "locSrv.extPosStdDev", unit="m", lo=0, hi=1, lo_open=True)
+    pos_kp_xy: float = opt(1.0, "posCtlPid.xKp = yKp (authors: 1.0)", lo=0, hi=10, lo_open=True)
+    pos_kd_xy: float = opt(0.1, "posCtlPid.xKd = yKd (authors: 0.1)", lo=0, hi=5)
+    pitch_kp: float = opt(52.0, "pid_attitude.pitch_kp (authors: 52)", lo=0, hi=500, lo_open=True)
 
 
 @dataclass(frozen=True)
@@ -452,7 +485,10 @@ class DaemonSettings:
     tick_hz: float = opt(10.0, "planner tick rate (1/Δt)", unit="Hz", lo=1, hi=1000, paper="§IV-D")
     control_socket: str = opt("/run/falconryd/control.sock", "unix control socket path")
     socket_mode: int = opt(
-        0o660, "control socket permissions (octal in YAML: 0660)", lo=0, hi=0o777
+        0o660,
+        "control socket permissions (octal in YAML: 0660); owner rw, never world-writable",
+        lo=0,
+        hi=0o777,
     )
     flightlog_dir: str = opt("/var/lib/falconryd/flights", "where flight logs are written")
     shutdown_timeout_s: float = opt(
@@ -484,6 +520,50 @@ class Config:
 
 # --------------------------------------------------------------------------- YAML
 
+MAX_FILE_BYTES = 1 << 20  # a config or scenario file is a few kB; a bigger one is refused
+QUOTE_CHARS = 80  # at most this much of a value goes into an error message
+
+_QUOTER = reprlib.Repr()
+_QUOTER.maxlevel = 3
+_QUOTER.maxlist = _QUOTER.maxtuple = _QUOTER.maxdict = _QUOTER.maxset = 6
+_QUOTER.maxstring = _QUOTER.maxother = _QUOTER.maxlong = QUOTE_CHARS
+
+
+def quote(value: Any) -> str:
+    """A value for an error message: its repr, at most ~`QUOTE_CHARS` characters.
+
+    Bounded work too (reprlib stops at depth and length), so an alias bomb —
+    a small file whose value expands to gigabytes — is quoted in microseconds.
+    """
+    try:
+        text = _QUOTER.repr(value)
+    except Exception:  # a repr that fails must not hide the real problem
+        text = f"<{type(value).__name__}>"
+    return text if len(text) <= QUOTE_CHARS else text[: QUOTE_CHARS - 3] + "..."
+
+
+def read_text_file(path: str | Path, what: str = "file") -> str:
+    """A small UTF-8 file's text; ConfigError (one line) if missing, unreadable or too big."""
+    p = Path(path)
+    try:
+        st = p.stat()
+        if not stat.S_ISREG(st.st_mode):
+            raise ConfigError([f"{what} {p}: not a regular file"], str(p))
+        if st.st_size > MAX_FILE_BYTES:
+            raise ConfigError(
+                [f"{what} {p}: {st.st_size} bytes, more than {MAX_FILE_BYTES} (not a {what}?)"],
+                str(p),
+            )
+        with p.open("rb") as f:
+            data = f.read(MAX_FILE_BYTES + 1)
+        if len(data) > MAX_FILE_BYTES:
+            raise ConfigError([f"{what} {p}: more than {MAX_FILE_BYTES} bytes"], str(p))
+        return data.decode("utf-8")
+    except FileNotFoundError:
+        raise ConfigError([f"file not found: {p}"], str(p)) from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ConfigError([f"cannot read {p}: {exc}"], str(p)) from None
+
 
 class _StrictLoader(yaml.SafeLoader):
     """SafeLoader that rejects duplicate keys (safe_load silently keeps the last)."""
@@ -496,12 +576,12 @@ def _construct_mapping(loader: _StrictLoader, node: yaml.MappingNode, deep: bool
         key = loader.construct_object(key_node, deep=deep)
         if not isinstance(key, typing.Hashable):
             raise yaml.constructor.ConstructorError(
-                None, None, f"unhashable key {key!r}", key_node.start_mark
+                None, None, f"unhashable key {quote(key)}", key_node.start_mark
             )
         if key in out:
             line = key_node.start_mark.line + 1
             raise yaml.constructor.ConstructorError(
-                None, None, f"duplicate key {key!r} (line {line})", key_node.start_mark
+                None, None, f"duplicate key {quote(key)} (line {line})", key_node.start_mark
             )
         out[key] = loader.construct_object(value_node, deep=deep)
     return out
@@ -518,7 +598,8 @@ def parse_yaml(text: str, source: str = "config") -> Any:
     try:
         return yaml.load(text, Loader=_StrictLoader)
     except yaml.YAMLError as exc:
-        raise ConfigError([f"YAML: {' '.join(str(exc).split())}"], source) from None
+        text = " ".join(str(exc).split())
+        raise ConfigError([f"YAML: {text[:300]}"], source) from None
 
 
 # --------------------------------------------------------------------------- building
@@ -598,14 +679,17 @@ def _build(cls: type, data: Any, path: str, problems: list[str]) -> Any:
     if data is None:
         data = {}
     if not isinstance(data, dict):
-        problems.append(f"{path or '(top level)'}: expected a mapping of settings, got {data!r}")
+        problems.append(
+            f"{path or '(top level)'}: expected a mapping of settings, got {quote(data)}"
+        )
         return cls()
     hints = typing.get_type_hints(cls)
     fields = {f.name: f for f in dataclasses.fields(cls)}
     for key in data:
         if key not in fields:
-            where = f"{path}.{key}" if path else str(key)
-            near = difflib.get_close_matches(str(key), list(fields), n=1)
+            shown = key if isinstance(key, str) and len(key) <= QUOTE_CHARS else quote(key)
+            where = f"{path}.{shown}" if path else shown
+            near = difflib.get_close_matches(str(key)[:QUOTE_CHARS], list(fields), n=1)
             hint = f" (did you mean '{near[0]}'?)" if near else ""
             problems.append(f"{where}: unknown key{hint}")
     kwargs: dict[str, Any] = {}
@@ -624,7 +708,7 @@ def _build(cls: type, data: Any, path: str, problems: list[str]) -> Any:
             want = _describe_type(hints[name])
             if typing.get_origin(hints[name]) not in (Literal,) and check.describe():
                 want += check.describe()
-            problems.append(f"{where}: expected {want}, got {value!r}")
+            problems.append(f"{where}: expected {want}, got {quote(value)}")
     try:
         return cls(**kwargs)
     except ValueError as exc:  # cross-field checks in __post_init__
@@ -656,15 +740,112 @@ def _cross_checks(cfg: Config) -> list[str]:
             "safety.drone_stale_land_s: must exceed safety.drone_stale_brake_s "
             f"({s.drone_stale_brake_s}), got {s.drone_stale_land_s}"
         )
-    lo, hi = s.fence.min_m, s.fence.max_m
-    if any(a >= b for a, b in zip(lo, hi, strict=True)):
-        problems.append(f"safety.fence: min_m {lo} must be below max_m {hi} on every axis")
+    if s.corridor_speed_mps > s.v_max_mps:
+        problems.append(
+            f"safety.corridor_speed_mps: must not exceed safety.v_max_mps ({s.v_max_mps}), "
+            f"got {s.corridor_speed_mps}"
+        )
+    if p.a_max_mps2 > s.a_max_mps2:
+        problems.append(
+            f"planner.a_max_mps2: must not exceed safety.a_max_mps2 ({s.a_max_mps2}), "
+            f"got {p.a_max_mps2}"
+        )
+    problems += _fence_checks(cfg)
     if s.keep_out_radius_m >= cfg.user.arm_length_m:
         problems.append(
             f"safety.keep_out_radius_m: must be below user.arm_length_m "
             f"({cfg.user.arm_length_m}) or the palm is unreachable, got {s.keep_out_radius_m}"
         )
+    u = cfg.user
+    elbow, eye = u.elbow_height_m, u.eye_height_m
+    if elbow is not None and eye is not None and elbow >= eye:
+        problems.append(
+            f"user.elbow_height_m: must be below user.eye_height_m ({eye}), got {elbow}"
+        )
+    if math.hypot(*cfg.mocap.chest_forward_axis) < 0.5:
+        problems.append(
+            "mocap.chest_forward_axis: must be a direction (length ≥ 0.5, e.g. [1, 0, 0]), "
+            f"got {list(cfg.mocap.chest_forward_axis)}"
+        )
+    mode = cfg.daemon.socket_mode
+    if mode & 0o002:
+        problems.append(
+            f"daemon.socket_mode: must not be world-writable (anyone could fly the drone), "
+            f"got 0{mode:o}"
+        )
+    if mode & 0o600 != 0o600:
+        problems.append(
+            f"daemon.socket_mode: the owner needs read and write (0600 at least), got 0{mode:o}"
+        )
     return problems
+
+
+FENCE_HEADROOM_M = 0.2  # the fence's ceiling at least this far above the take-off height
+
+
+def _fence_checks(cfg: Config) -> list[str]:
+    """The fence is a room: it holds the take-off point (on the floor, under the world origin
+    where Motive's ground plane is set), the take-off height and the user's approach area."""
+    s = cfg.safety
+    lo, hi = s.fence.min_m, s.fence.max_m
+    if any(a >= b for a, b in zip(lo, hi, strict=True)):
+        return [f"safety.fence: min_m {list(lo)} must be below max_m {list(hi)} on every axis"]
+    problems = []
+    if not (lo[0] < 0 < hi[0] and lo[1] < 0 < hi[1]):
+        problems.append(
+            f"safety.fence: must contain the world origin horizontally, got min_m {list(lo)}, "
+            f"max_m {list(hi)}"
+        )
+    if lo[2] > 0:
+        problems.append(f"safety.fence.min_m: z must be at or below the floor (0), got {lo[2]}")
+    ceiling = cfg.flight.takeoff_height_m + FENCE_HEADROOM_M
+    if hi[2] < ceiling:
+        problems.append(
+            f"safety.fence.max_m: z must be at least flight.takeoff_height_m + "
+            f"{FENCE_HEADROOM_M} ({ceiling:g}), got {hi[2]}"
+        )
+    need = 2 * cfg.planner.r_v_m  # the user with the approach domain around them
+    for axis in (0, 1):
+        if hi[axis] - lo[axis] < need:
+            problems.append(
+                f"safety.fence: {'xy'[axis]} extent {hi[axis] - lo[axis]:g} m is smaller than "
+                f"the user's approach area (2 × planner.r_v_m = {need:g} m)"
+            )
+    return problems
+
+
+def _runtime_checks(cfg: Config) -> list[str]:
+    """What `run` would refuse at start-up, checked the same way (the same functions)."""
+    from falconryd.mocap.natnet import parse_version
+    from falconryd.radio.base import parse_uri
+
+    problems = []
+    try:
+        parse_uri(cfg.radio.uri)
+    except FalconrydError as exc:
+        problems.append(_one_line(exc, f"radio.uri {quote(cfg.radio.uri)}"))
+    if cfg.mocap.natnet_version != "auto":
+        try:
+            parse_version(cfg.mocap.natnet_version)
+        except FalconrydError as exc:
+            problems.append(f"mocap.natnet_version: {_one_line(exc, '')}")
+    if cfg.radio.signing_key_file is not None:
+        key = cfg.radio.signing_key_file
+        try:
+            read_text_file(key, "signing key file")  # exists, regular, small: then its content
+            from falconryd.radio.mavlink_codec import read_signing_key
+
+            read_signing_key(key)
+        except ConfigError as exc:
+            problems.append(f"radio.signing_key_file: {exc.problems[0]}")
+        except FalconrydError as exc:
+            problems.append(_one_line(exc, "radio.signing_key_file"))
+    return problems
+
+
+def _one_line(exc: Exception, fallback: str) -> str:
+    text = " ".join(str(exc).split())
+    return text[:200] if text else fallback
 
 
 def config_from_mapping(data: Any, source: str = "config") -> Config:
@@ -673,6 +854,8 @@ def config_from_mapping(data: Any, source: str = "config") -> Config:
     cfg = _build(Config, data, "", problems)
     if not problems:
         problems = _cross_checks(cfg)
+    if not problems:
+        problems = _runtime_checks(cfg)
     if problems:
         raise ConfigError(problems, source)
     return cfg
@@ -683,12 +866,7 @@ def load_config(path: str | Path | None) -> Config:
     if path is None:
         return Config()
     p = Path(path)
-    try:
-        text = p.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise ConfigError([f"file not found: {p}"], str(p)) from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise ConfigError([f"cannot read {p}: {exc}"], str(p)) from None
+    text = read_text_file(p, "config file")
     return config_from_mapping(parse_yaml(text, str(p)), str(p))
 
 
@@ -776,7 +954,11 @@ def render_markdown() -> str:
         "do not edit by hand.",
         "The shipped file `etc/falconryd.yaml` holds exactly these defaults. Unknown keys,",
         "duplicate keys, wrong types and out-of-range values are errors that name the key;",
-        "`falconryd check-config FILE` reports them all at once.",
+        "`falconryd check-config FILE` reports them all at once. Rules across keys",
+        "(corridor speed ≤ v_max, the fence holds the take-off point, height and user area,",
+        "elbow below eye, a socket mode that is not world-writable) and what `run` checks at",
+        "start-up (radio URI scheme, NatNet version, signing key file) are checked too; both",
+        "exit 2 on a bad file.",
         "",
     ]
 

@@ -89,7 +89,7 @@ def test_replace_dotted() -> None:
 
 @pytest.mark.parametrize(
     ("text", "code", "needle"),
-    [("", 0, "OK"), ("planner:\n  k_prime: fast\n", 1, "planner.k_prime")],
+    [("", 0, "OK"), ("planner:\n  k_prime: fast\n", 2, "planner.k_prime")],
 )
 def test_check_config_cli(text: str, code: int, needle: str, tmp_path: Path) -> None:
     f = tmp_path / "c.yaml"
@@ -108,7 +108,7 @@ def test_check_config_missing_file_cli(tmp_path: Path) -> None:
         capture_output=True,
         text=True,
     )
-    assert r.returncode == 1 and "file not found" in r.stderr
+    assert r.returncode == 2 and "file not found" in r.stderr
 
 
 def test_configuration_reference_is_current() -> None:

@@ -16,7 +16,7 @@ def _check(args: argparse.Namespace) -> int:
         print(f"{exc.source}: {len(exc.problems)} problem(s)", file=sys.stderr)
         for p in exc.problems:
             print(f"  {p}", file=sys.stderr)
-        return 1
+        return 2  # as `falconryd run` exits on a bad file (docs/operator.md)
     print("OK")
     return 0
 

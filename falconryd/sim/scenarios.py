@@ -19,7 +19,7 @@ from importlib import resources
 from pathlib import Path
 from typing import Any
 
-from falconryd.config import parse_yaml
+from falconryd.config import parse_yaml, quote, read_text_file
 from falconryd.errors import ConfigError, FalconrydError
 from falconryd.sim.human import HumanSpec, ScriptStep
 
@@ -139,13 +139,15 @@ class _Ctx:
                 or not all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in r)
                 or r[0] > r[1]
             ):
-                raise self.fail(path, f"range must be [lo, hi] numbers with lo ≤ hi, got {r!r}")
+                raise self.fail(
+                    path, f"range must be [lo, hi] numbers with lo ≤ hi, got {quote(r)}"
+                )
             lo, hi = float(r[0]), float(r[1])
             return (lo + hi) / 2 if self.rng is None else self.rng.uniform(lo, hi)
         if isinstance(v, dict) and set(v) == {"choice"}:
             c = v["choice"]
             if not isinstance(c, list) or not c:
-                raise self.fail(path, f"choice must be a non-empty list, got {c!r}")
+                raise self.fail(path, f"choice must be a non-empty list, got {quote(c)}")
             return c[0] if self.rng is None else self.rng.choice(c)
         return v
 
@@ -158,9 +160,9 @@ class _Ctx:
             return default
         v = self.value(m[key], where)
         if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
-            raise self.fail(where, f"expected a number, got {v!r}")
+            raise self.fail(where, f"expected a number, got {quote(v)}")
         if (lo is not None and v < lo) or (hi is not None and v > hi):
-            raise self.fail(where, f"expected a number in [{lo}, {hi}], got {v!r}")
+            raise self.fail(where, f"expected a number in [{lo}, {hi}], got {quote(v)}")
         return float(v)
 
     def vec(self, m: dict, key: str, path: str, n: tuple[int, ...], default: tuple) -> tuple:
@@ -170,13 +172,13 @@ class _Ctx:
         v = self.value(m[key], where)
         if not isinstance(v, list) or len(v) not in n:
             raise self.fail(
-                where, f"expected a list of {' or '.join(map(str, n))} numbers, got {v!r}"
+                where, f"expected a list of {' or '.join(map(str, n))} numbers, got {quote(v)}"
             )
         out = []
         for i, x in enumerate(v):
             x = self.value(x, f"{where}[{i}]")
             if isinstance(x, bool) or not isinstance(x, (int, float)):
-                raise self.fail(f"{where}[{i}]", f"expected a number, got {x!r}")
+                raise self.fail(f"{where}[{i}]", f"expected a number, got {quote(x)}")
             out.append(float(x))
         return tuple(out)
 
@@ -184,12 +186,13 @@ class _Ctx:
         if m is None:
             return {}
         if not isinstance(m, dict):
-            raise self.fail(path, f"expected a mapping, got {m!r}")
+            raise self.fail(path, f"expected a mapping, got {quote(m)}")
         for k in m:
             if k not in allowed:
-                near = difflib.get_close_matches(str(k), allowed, n=1)
+                near = difflib.get_close_matches(str(k)[:80], allowed, n=1)
                 hint = f" (did you mean '{near[0]}'?)" if near else ""
-                raise self.fail(f"{path}.{k}" if path else str(k), f"unknown key{hint}")
+                shown = k if isinstance(k, str) and len(k) <= 80 else quote(k)
+                raise self.fail(f"{path}.{shown}" if path else shown, f"unknown key{hint}")
         return m
 
 
@@ -205,7 +208,9 @@ def _script(ctx: _Ctx, items: Any, path: str) -> list[ScriptStep]:
         m = ctx.mapping(it, p, keys)
         action = ctx.value(m.get("action"), f"{p}.action")
         if action not in ACTIONS:
-            raise ctx.fail(f"{p}.action", f"expected one of {', '.join(ACTIONS)}, got {action!r}")
+            raise ctx.fail(
+                f"{p}.action", f"expected one of {', '.join(ACTIONS)}, got {quote(action)}"
+            )
         to = ctx.vec(m, "to", p, (2,), None) if "to" in m else None  # type: ignore[arg-type]
         path: list[tuple[float, float]] = []
         if "path" in m:
@@ -246,7 +251,7 @@ def _human(ctx: _Ctx, raw: Any) -> HumanSpec:
     m = ctx.mapping(raw, "human", keys)
     gesture = ctx.value(m.get("gesture", "bent"), "human.gesture")
     if gesture not in ("bent", "stretched"):
-        raise ctx.fail("human.gesture", f"expected 'bent' or 'stretched', got {gesture!r}")
+        raise ctx.fail("human.gesture", f"expected 'bent' or 'stretched', got {quote(gesture)}")
     replay = None
     offset_s = 0.0
     if "replay" in m:
@@ -262,7 +267,7 @@ def _human(ctx: _Ctx, raw: Any) -> HumanSpec:
             raise ctx.fail("human.replay.flight", str(exc)) from None
         body = r.get("body", "chest")
         if body not in flight.tracks:
-            raise ctx.fail("human.replay.body", f"flight {name} has no body {body!r}")
+            raise ctx.fail("human.replay.body", f"flight {name} has no body {quote(body)}")
         tr = flight.tracks[body]
         offset_s = ctx.num(r, "from_s", "human.replay", float(tr.t[0]))
         origin = ctx.vec(r, "origin", "human.replay", (2,), (0.0, 0.0))
@@ -302,13 +307,15 @@ def _faults(ctx: _Ctx, items: Any) -> list[Fault]:
         m = ctx.mapping(it, p, keys)
         kind = ctx.value(m.get("kind"), f"{p}.kind")
         if kind not in FAULT_KINDS:
-            raise ctx.fail(f"{p}.kind", f"expected one of {', '.join(FAULT_KINDS)}, got {kind!r}")
+            raise ctx.fail(
+                f"{p}.kind", f"expected one of {', '.join(FAULT_KINDS)}, got {quote(kind)}"
+            )
         body = ctx.value(m.get("body"), f"{p}.body")
         if kind in ("mocap_dropout", "occlusion") and body not in BODIES:
-            raise ctx.fail(f"{p}.body", f"expected one of {', '.join(BODIES)}, got {body!r}")
+            raise ctx.fail(f"{p}.body", f"expected one of {', '.join(BODIES)}, got {quote(body)}")
         link = ctx.value(m.get("link"), f"{p}.link")
         if kind in ("packet_loss", "duplication", "link_latency") and link not in LINKS:
-            raise ctx.fail(f"{p}.link", f"expected one of {', '.join(LINKS)}, got {link!r}")
+            raise ctx.fail(f"{p}.link", f"expected one of {', '.join(LINKS)}, got {quote(link)}")
         out.append(
             Fault(
                 kind=kind,
@@ -337,6 +344,12 @@ EXPECT_KEYS = (
 )  # fmt: skip
 
 
+def _text(ctx: _Ctx, v: Any, path: str) -> str:
+    if not isinstance(v, str):
+        raise ctx.fail(path, f"expected a string, got {quote(v)}")
+    return v.strip()
+
+
 def build_scenario(raw: Any, source: str = "scenario", seed: int | None = None) -> Scenario:
     """A Scenario from parsed YAML; ScenarioError names the first problem."""
     ctx = _Ctx(source, seed)
@@ -350,7 +363,7 @@ def build_scenario(raw: Any, source: str = "scenario", seed: int | None = None) 
         cm = ctx.mapping(c, f"operator.commands[{i}]", ("t", "command"))
         cmd = cm.get("command")
         if cmd not in ("start", "stop", "land", "estop", "reset"):
-            raise ctx.fail(f"operator.commands[{i}].command", f"unknown command {cmd!r}")
+            raise ctx.fail(f"operator.commands[{i}].command", f"unknown command {quote(cmd)}")
         cmds.append((ctx.num(cm, "t", f"operator.commands[{i}]", lo=0), cmd))
     dr = ctx.mapping(m.get("drone"), "drone", ("position", "yaw_deg"))
     pos = ctx.vec(dr, "position", "drone", (2, 3), (2.5, 0.0, 0.0))
@@ -379,7 +392,7 @@ def build_scenario(raw: Any, source: str = "scenario", seed: int | None = None) 
         expect[k] = ctx.value(v, f"expect.{k}")
     return Scenario(
         name=name,
-        description=str(m.get("description", "")).strip(),
+        description=_text(ctx, m.get("description", ""), "description"),
         duration_s=ctx.num(m, "duration_s", "", 40.0, lo=1, hi=3600),
         operator=OperatorSpec(
             start_s=ctx.num(op, "start_s", "operator", 2.0, lo=0), commands=tuple(cmds)
@@ -422,10 +435,7 @@ def load_scenario(name_or_path: str | Path, seed: int | None = None) -> Scenario
             )
         p = cand
     try:
-        text = p.read_text(encoding="utf-8")
-    except OSError as exc:
-        raise ScenarioError(f"cannot read scenario {p}: {exc}") from None
-    try:
+        text = read_text_file(p, "scenario file")  # the config's guards: size, type, UTF-8
         raw = parse_yaml(text, str(p))
     except ConfigError as exc:
         raise ScenarioError(str(exc)) from None
