@@ -296,3 +296,78 @@ async def test_serial_link_over_a_pty() -> None:
         loop.remove_reader(master)
         os.close(master)
         os.close(slave)
+
+
+def _attacker_sends(port: int, datagrams: list[bytes]) -> socket.socket:
+    a = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    a.bind(("127.0.0.1", 0))
+    a.setblocking(False)
+    for d in datagrams:
+        a.sendto(d, ("127.0.0.1", port))
+    return a
+
+
+def _heartbeat(codec: MavCodec) -> bytes:
+    hb = M.MAVLink_heartbeat_message(
+        M.MAV_TYPE_QUADROTOR, M.MAV_AUTOPILOT_PX4, 0, 0, M.MAV_STATE_STANDBY, 3
+    )
+    return codec.pack(hb, time.monotonic())
+
+
+def _drain(sock: socket.socket) -> int:
+    n = 0
+    with contextlib.suppress(BlockingIOError):
+        while True:
+            sock.recv(4096)
+            n += 1
+    return n
+
+
+@pytest.mark.parametrize("signed", [True, False])
+async def test_listen_mode_junk_first_never_binds_the_attacker(signed: bool, tmp_path) -> None:
+    """Issue 12: in listen mode, a 5-byte junk datagram arriving first took the link (the
+    emergency stop went to the attacker). Junk, other systems and (signed) unsigned or
+    wrongly signed packets never bind; the real vehicle does."""
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    uri = f"mavlink+udp://:{port}"
+    changes: dict = {}
+    if signed:
+        key_file = tmp_path / "k"
+        key_file.write_text(KEY.hex())
+        changes["signing_key_file"] = str(key_file)
+    hostile = [b"\xfd\x00\x00\x00\x00", _heartbeat(MavCodec(7, 1))]  # junk; wrong system
+    if signed:
+        hostile += [_heartbeat(MavCodec(1, 1)), _heartbeat(MavCodec(1, 1, signing_key=bytes(32)))]
+    backend = open_backend(uri, radio(uri, connect_timeout_s=5.0, **changes))
+    connecting = asyncio.create_task(backend.__aenter__())
+    await asyncio.sleep(0.2)  # the backend listens
+    attacker = _attacker_sends(port, hostile)
+    await asyncio.sleep(0.2)
+    assert backend._remote is None  # nothing bound by the attack
+    f = Flapper(seed=2)
+    t0 = time.monotonic()
+    vehicle = MavlinkVehicle(f, signing_key=KEY if signed else None)
+    server = await serve_mavlink(
+        vehicle, "127.0.0.1", 0, clock=lambda: time.monotonic() - t0, step=f.step_to,
+        remote=("127.0.0.1", port),
+    )  # fmt: skip
+    try:
+        await connecting
+        assert backend._remote == server.address
+        feeder = asyncio.create_task(feed_poses(backend, f))
+        await asyncio.sleep(0.2)
+        _attacker_sends(port, hostile).close()  # after binding: ignored, still nothing sent back
+        await backend.perform(RadioAction(ActionKind.ARM))
+        assert vehicle.armed
+        backend.emergency_stop()
+        await wait_for(lambda: not vehicle.armed, 2.0, "the emergency stop at the vehicle")
+        feeder.cancel()
+        assert _drain(attacker) == 0  # the attacker received nothing, the estop included
+        assert backend.proto.counters["rx_unbound_rejected"] >= 2
+        assert backend.proto.counters["rx_not_bound_peer"] >= 1
+    finally:
+        attacker.close()
+        await backend.__aexit__(None, None, None)
+        await server.close()

@@ -2,7 +2,9 @@
 
 URIs:
     mavlink+udp://HOST:PORT        send to the vehicle at HOST:PORT (it answers the sender)
-    mavlink+udp://:PORT            listen on PORT and answer whoever streams to it (PX4 SITL)
+    mavlink+udp://:PORT            listen on PORT; answer the first peer whose packet is from
+                                   the vehicle's system id (and correctly signed when signing
+                                   is on), then only that peer (PX4 SITL)
     mavlink+serial:///dev/ttyACM0?baud=921600   (pyserial, imported only here)
 
 The protocol object holds all the wire logic; this module only moves bytes
@@ -81,6 +83,7 @@ class MavlinkBackend(Backend):
         self._transport: asyncio.DatagramTransport | None = None
         self._serial: Any = None
         self._remote: tuple[str, int] | None = None
+        self._listening = False  # mavlink+udp://:PORT: the peer is learned, see _on_bytes
         self._task: asyncio.Task[None] | None = None
         self._waiters: dict[int, list[asyncio.Future[int | None]]] = {}
         self._heard = asyncio.Event()
@@ -94,10 +97,23 @@ class MavlinkBackend(Backend):
         return self.clock()
 
     def _on_bytes(self, data: bytes, addr: tuple[str, int] | None = None) -> None:
-        if addr is not None and self._remote is None:
-            self._remote = addr  # listening mode: answer the first vehicle that streams to us
+        if self._listening and self._remote is not None and addr != self._remote:
+            self.proto.counters["rx_not_bound_peer"] += 1  # bound: nobody else is heard
+            return
         now = self._now()
-        self.proto.receive(data, now)
+        accepted = self.proto.receive(data, now)
+        if self._listening and self._remote is None and addr is not None:
+            if accepted:
+                # Listening: bind the first peer that sent a well-formed packet from the
+                # expected system (correctly signed when signing is on). Junk never binds.
+                self._remote = addr
+                log.info(
+                    "MAVLink: bound to %s:%d (first %s packet from system %d)",
+                    addr[0], addr[1], "signed" if self.proto.codec.signed else "valid",
+                    self.proto.target_system,
+                )  # fmt: skip
+            else:
+                self.proto.counters["rx_unbound_rejected"] += 1
         if self.proto.counters.get("heartbeats_rx"):
             self._heard.set()
         self._changed.set()
@@ -124,6 +140,7 @@ class MavlinkBackend(Backend):
             if host in ("", "0.0.0.0"):
                 local: tuple[str, int] = ("0.0.0.0", port)
                 self._remote = None
+                self._listening = True
             else:
                 local = ("0.0.0.0" if host not in ("127.0.0.1", "localhost") else "127.0.0.1", 0)
                 self._remote = (host, port)

@@ -402,12 +402,19 @@ class MavlinkProtocol:
 
     # ------------------------------------------------------------------ incoming
 
-    def receive(self, datagram: bytes, now: float) -> None:
-        """Take one datagram from the vehicle; telemetry and pending commands update."""
+    def receive(self, datagram: bytes, now: float) -> int:
+        """Take one datagram from the vehicle; telemetry and pending commands update.
+
+        Returns how many of its messages came from the target system (and, on a
+        signed link, carried a valid signature): what may bind a listening link.
+        """
+        accepted = 0
         for msg in self.codec.parse(datagram):
             if msg.get_srcSystem() != self.target_system:
                 self.counters["rx_other_system"] += 1
                 continue
+            if not self.codec.signed or msg.get_signed():
+                accepted += 1
             self._count_seq(msg)
             self.telemetry.last_rx_s = now
             t = msg.get_type()
@@ -436,6 +443,7 @@ class MavlinkProtocol:
         if self.codec.errors:
             self.counters["rx_errors"] = sum(self.codec.errors.values())
         self.update_state(now)
+        return accepted
 
     def _count_seq(self, msg: Any) -> None:
         seq = msg.get_seq()
