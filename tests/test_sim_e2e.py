@@ -17,13 +17,20 @@ import pytest
 
 
 @pytest.mark.realtime
-@pytest.mark.parametrize("backend", ["crazyradio", "mavlink"])
+@pytest.mark.parametrize("backend", ["crazyradio", "mavlink", "mavlink-signed"])
 def test_sim_lands_on_the_palm(backend: str, tmp_path: Path) -> None:
     out = tmp_path / "run"
+    extra = []
+    # Signed: the world's vehicle drops unsigned packets and the daemon's link accepts only
+    # signed ones (no unsigned exceptions), so a landing means both sides signed every packet.
+    if backend == "mavlink-signed":
+        key = tmp_path / "mavlink.key"
+        key.write_text(bytes(range(32)).hex())
+        backend, extra = "mavlink", ["--mavlink-signing-key", str(key)]
     r = subprocess.run(
         [
             sys.executable, "-m", "falconryd", "sim", "--backend", backend, "--seed", "2",
-            "--out", str(out), "--json", "--no-plots",
+            "--out", str(out), "--json", "--no-plots", *extra,
         ],
         capture_output=True, text=True, timeout=150,
     )  # fmt: skip

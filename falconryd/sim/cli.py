@@ -46,8 +46,10 @@ def _add_scenario_args(p: argparse.ArgumentParser) -> None:
 
 
 def _world(args: argparse.Namespace) -> int:
+    from falconryd.radio.mavlink_codec import read_signing_key
     from falconryd.sim.world_process import WorldOptions, run_world
 
+    key = read_signing_key(args.mavlink_signing_key) if args.mavlink_signing_key else None
     opts = WorldOptions(
         host=args.host,
         natnet_port=args.natnet_port,
@@ -59,6 +61,7 @@ def _world(args: argparse.Namespace) -> int:
         rate_hz=args.rate_hz,
         truth_log=Path(args.truth_log) if args.truth_log else None,
         duration_s=args.duration,
+        mavlink_signing_key=key,
     )
     return run_world(_scenario(args), args.seed, opts)
 
@@ -110,6 +113,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     w.add_argument("--rate-hz", type=float, default=120.0, help="mocap frame rate (120)")
     w.add_argument("--truth-log", metavar="FILE", help="also record the true state (MCAP)")
     w.add_argument("--duration", type=float, help="stop after this many seconds")
+    w.add_argument(
+        "--mavlink-signing-key",
+        metavar="FILE",
+        help="the MAVLink vehicle signs with, and requires, this key (64 hex digits, as "
+        "radio.signing_key_file)",
+    )
     w.set_defaults(func=_world)
 
     s = sub.add_parser(
@@ -123,6 +132,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     s.add_argument("--out", metavar="DIR", help="where to keep the flight log and plots")
     s.add_argument("--no-plots", action="store_true", help="skip rendering the plots")
     s.add_argument("--quiet", action="store_true", help="no live progress")
+    s.add_argument(
+        "--mavlink-signing-key",
+        metavar="FILE",
+        help="real time, mavlink backend: world and daemon sign the link with this key",
+    )
     s.set_defaults(func=_sim)
 
     sc = sub.add_parser("scenarios", help="list the built-in scenarios")

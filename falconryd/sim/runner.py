@@ -255,6 +255,9 @@ def run_realtime_cli(args: argparse.Namespace, sc: Scenario) -> int:
     world_cmd += (
         ["--scenario-file", args.scenario_file] if args.scenario_file else ["--scenario", sc.name]
     )
+    key_file = getattr(args, "mavlink_signing_key", None)
+    if key_file:
+        world_cmd += ["--mavlink-signing-key", key_file]  # and the daemon signs with it below
     world_log = (out / "world.log").open("w")
     daemon_log = (out / "daemon.log").open("w")
     world = subprocess.Popen(
@@ -266,9 +269,10 @@ def run_realtime_cli(args: argparse.Namespace, sc: Scenario) -> int:
         ready = read_ready(world, READY_TIMEOUT_S)
         t0 = float(ready["t0_monotonic"])
         cfg_path = work / "falconryd.yaml"
-        cfg_path.write_text(
-            yaml.safe_dump(daemon_config(resolved, ready, args.backend, args.planner, work))
-        )
+        dcfg = daemon_config(resolved, ready, args.backend, args.planner, work)
+        if key_file:
+            dcfg["radio"]["signing_key_file"] = str(Path(key_file).resolve())
+        cfg_path.write_text(yaml.safe_dump(dcfg))
         sock = work / "control.sock"
         daemon_cmd = [sys.executable, "-m", "falconryd", "run", "--config", str(cfg_path)]
         daemon = subprocess.Popen(daemon_cmd, stdout=daemon_log, stderr=subprocess.STDOUT)

@@ -56,6 +56,7 @@ class WorldOptions:
     rate_hz: float = 120.0
     truth_log: Path | None = None
     duration_s: float | None = None  # None: the scenario's duration + 30 s of margin
+    mavlink_signing_key: bytes | None = None  # the MAVLink vehicle signs and checks signatures
 
 
 class WorldProcess:
@@ -112,7 +113,8 @@ class WorldProcess:
             CrtpVehicle(self.world.flapper), o.host, o.crtp_port, self.clock, self.advance
         )
         mav = await serve_mavlink(
-            MavlinkVehicle(self.world.flapper), o.host, o.mavlink_port,
+            MavlinkVehicle(self.world.flapper, signing_key=o.mavlink_signing_key),
+            o.host, o.mavlink_port,
             clock=self.clock, step=self.advance,
         )  # fmt: skip
         ready = {
@@ -121,6 +123,7 @@ class WorldProcess:
             "crtp": list(crtp.address),
             "mavlink": list(mav.address),
             "multicast": o.multicast,
+            "mavlink_signed": o.mavlink_signing_key is not None,
             "t0_monotonic": self.t0,
             "scenario": sc.name,
             "seed": self.seed,
