@@ -44,6 +44,7 @@ from falconryd.control import CommandError, ControlServer
 from falconryd.core import Core
 from falconryd.errors import BackendError, FalconrydError
 from falconryd.flightlog.messages import run_msg
+from falconryd.flightlog.recorder import flight_log_problem
 from falconryd.fsm.flight import FlightState
 from falconryd.latency_trace import LatencyTrace
 from falconryd.latency_trace import from_env as latency_trace_from_env
@@ -89,6 +90,7 @@ class Daemon:
             os.environ.get(TEST_HOOKS_ENV) == "1" if test_hooks is None else test_hooks
         )
         self.started_s = clock()
+        self.flight_log_error: str | None = None  # why the log could not be opened
         self.recorder = self._open_recorder()
         scheme = parse_uri(cfg.radio.uri).scheme
         pose_rate = cfg.radio.mavlink_pose_rate_hz if scheme.startswith("mavlink") else None
@@ -139,7 +141,8 @@ class Daemon:
                 ),
             )  # fmt: skip
         except (FalconrydError, OSError) as exc:
-            log.error("flight log disabled: %s (daemon.flightlog_dir)", exc)
+            self.flight_log_error = str(exc)
+            log.error("flight log disabled: %s (daemon.flightlog_dir); 'start' is refused", exc)
             return None
         log.info("flight log: %s", path)
         return rec
@@ -170,6 +173,9 @@ class Daemon:
                     + " and ".join(self._waiting_for())
                     + ")"
                 )
+            problem = flight_log_problem(self.recorder, self.flight_log_error)
+            if problem is not None:  # no flight without its record
+                raise CommandError(f"refusing 'start': {problem}")
         reply = self.core.command(name, self.clock())
         if not reply["ok"]:
             raise CommandError(reply["error"])
@@ -231,6 +237,10 @@ class Daemon:
             "tick_healthy": self.tick.healthy(now),
             "radio_uri": self.cfg.radio.uri,
             "flight_log": None if self.recorder is None else str(self.recorder.path),
+            "flight_log_error": (
+                self.flight_log_error if self.recorder is None else self.recorder.failure
+            ),
+            "flight_log_lost": 0 if self.recorder is None else self.recorder.lost,
             "control": self.control.stats(),
         }
         st["mocap"] = None if self.receiver is None else self.receiver.stats(now)

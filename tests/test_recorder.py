@@ -173,6 +173,14 @@ def test_every_cut_of_a_log_reads_back_as_far_as_it_got(tmp_path: Path) -> None:
     assert counts[-1] >= 300  # flushed every 0.2 s: the last cut loses at most one chunk
 
 
+def _mcap_count(path: Path) -> int:
+    """Messages the standard `mcap` reader yields (make_reader, as Foxglove's tools open it)."""
+    from mcap.reader import make_reader
+
+    with path.open("rb") as f:
+        return sum(1 for _ in make_reader(f).iter_messages())
+
+
 CRASHER = textwrap.dedent(
     """
     import os, signal, sys
@@ -199,6 +207,7 @@ def test_log_of_a_killed_writer_reads_back(tmp_path: Path) -> None:
     scene = log.channel("/scene")
     # 10 s of log time, flushed every 0.5 s: at most the last half second is lost
     assert len(scene) >= 950
+    assert _mcap_count(path) == len(scene)  # the standard reader opens it too
     assert scene.t[-1] >= 9.49
     assert scene.vec("drone")[:, 0] == pytest.approx(scene.t)
 
@@ -470,6 +479,7 @@ def test_log_of_a_killed_background_writer_reads_back(tmp_path: Path) -> None:
     scene = log.channel("/scene")
     # flushed by the thread every 0.5 s of log time: at most the last half second lost
     assert len(scene) >= 950
+    assert _mcap_count(path) == len(scene)  # the standard reader opens it too
     assert scene.t[-1] >= 9.49
     assert scene.vec("drone")[:, 0] == pytest.approx(scene.t)
     assert np.all(np.diff(scene.t) > 0)
@@ -481,15 +491,13 @@ FULL_DISK = textwrap.dedent(
     from falconryd.flightlog.recorder import Recorder, RecorderError
     signal.signal(signal.SIGXFSZ, signal.SIG_IGN)  # EFBIG instead of a signal
     resource.setrlimit(resource.RLIMIT_FSIZE, (20000, 20000))
-    rec = Recorder(sys.argv[1], flush_period_s=0.1, compression="none", background=True)
-    try:
-        for i in range(100000):
-            rec.write("/scene", i / 100, {"drone": [i / 100, 0.0, 1.0]})
-            if i % 100 == 0:
-                rec.drain(10)
-        print("all written")
-    except RecorderError as exc:
-        print("refused:", exc, flush=True)
+    background = sys.argv[2] == "background"
+    rec = Recorder(sys.argv[1], flush_period_s=0.1, compression="none", background=background)
+    for i in range(100000):
+        rec.write("/scene", i / 100, {"drone": [i / 100, 0.0, 1.0]})  # never raises
+        if i % 100 == 0:
+            rec.drain(10)
+    print("all written; failure:", rec.failure, "lost:", rec.lost > 0, flush=True)
     try:
         rec.close()
     except RecorderError as exc:
@@ -498,20 +506,67 @@ FULL_DISK = textwrap.dedent(
 )
 
 
-def test_a_writer_that_fails_stops_the_log_with_a_clear_error(tmp_path: Path) -> None:
-    """The file system refuses a write: write() and close() name the file and the cause."""
+@pytest.mark.parametrize("mode", ["background", "synchronous"])
+def test_a_full_disk_keeps_a_readable_file_and_names_the_cause(tmp_path: Path, mode: str) -> None:
+    """The file system refuses a write (EFBIG): write() goes on quietly (the flight must not
+    notice), `failure` and one journal line name the cause, close() reports it, and the file
+    keeps every flushed chunk in a form the standard mcap reader opens."""
+    from mcap.reader import make_reader
+
     path = tmp_path / "efbig.mcap"
     env = dict(os.environ, PYTHONPATH=str(ROOT))
     proc = subprocess.run(
-        [sys.executable, "-c", FULL_DISK, str(path)], capture_output=True, env=env, timeout=60
+        [sys.executable, "-c", FULL_DISK, str(path), mode],
+        capture_output=True,
+        env=env,
+        timeout=60,
     )
-    out = proc.stdout.decode()
-    assert proc.returncode == 0, proc.stderr.decode()
+    out, err = proc.stdout.decode(), proc.stderr.decode()
+    assert proc.returncode == 0, err
     lines = out.splitlines()
-    assert lines[0].startswith("refused: flight log ") and "efbig.mcap" in lines[0]
-    assert "the writer stopped" in lines[0] and "too large" in lines[0]
+    assert lines[0].startswith("all written; failure: OSError") and "too large" in lines[0]
+    assert lines[0].endswith("lost: True")
     assert lines[1].startswith("close: ") and "the writer stopped" in lines[1]
-    assert path.stat().st_size == 20000
-    scene = load_log(path).channel("/scene")
-    assert len(scene) > 100  # what reached the file reads back, in order
+    assert err.count("flight log lost") == 1 and "Traceback" not in err
+    assert path.stat().st_size <= 20000
+    with path.open("rb") as f:  # the standard reader, as any tool would open it
+        n = sum(1 for _ in make_reader(f).iter_messages())
+    log = load_log(path)
+    scene = log.channel("/scene")
+    assert log.truncated
+    assert len(scene) == n > 100  # what reached the file reads back, in order
     assert scene.vec("drone")[:, 0] == pytest.approx(np.arange(len(scene)) / 100)
+
+
+def test_log_recover_makes_a_torn_file_readable_by_the_standard_reader(tmp_path: Path) -> None:
+    """A file torn mid-chunk (an older recorder, a copy cut short): `falconryd log recover`
+    rewrites what is readable as a finished MCAP with a summary."""
+    from mcap.reader import make_reader
+
+    full = tmp_path / "full.mcap"
+    with Recorder(full, flush_period_s=0.2, metadata={"scenario": "x"}) as rec:
+        for i in range(400):
+            rec.write("/scene", i / 100, {"drone": [i / 100, 0.0, 1.0]})
+            rec.write("/events", i / 100, {"kind": "tick"})
+    torn = tmp_path / "torn.mcap"
+    torn.write_bytes(full.read_bytes()[: int(full.stat().st_size * 0.7)])
+    with torn.open("rb") as f, pytest.raises(Exception):  # noqa: B017 (any mcap error)
+        list(make_reader(f).iter_messages())
+    want = load_log(torn)
+    r = subprocess.run(
+        [sys.executable, "-m", "falconryd", "log", "recover", str(torn)],
+        capture_output=True, text=True, timeout=60,
+    )  # fmt: skip
+    assert r.returncode == 0, r.stderr
+    out = tmp_path / "torn.recovered.mcap"
+    n = sum(len(c) for c in want.channels.values())
+    assert f"{n} messages recovered" in r.stdout and "torn" in r.stdout
+    assert _mcap_count(out) == n > 300
+    got = load_log(out)
+    assert not got.truncated and got.metadata == want.metadata
+    assert got.channel("/scene").vec("drone")[:, 0] == pytest.approx(want.channel("/scene").t)
+    again = subprocess.run(
+        [sys.executable, "-m", "falconryd", "log", "recover", str(torn)],
+        capture_output=True, text=True, timeout=60,
+    )  # fmt: skip
+    assert again.returncode == 2 and "not overwritten" in again.stderr

@@ -139,6 +139,10 @@ def render_status(st: dict[str, Any]) -> str:
         f"ticks {tick.get('ticks', 0)} (overruns {tick.get('overruns', 0)})"
         + (f", STOPPING: {d['stopping']}" if d.get("stopping") else ""),
     )
+    if d.get("flight_log_error"):
+        row("flight log", f"LOST: {d['flight_log_error']} ({d.get('flight_log_lost', 0)} lost)")
+    elif "flight_log" in d:
+        row("flight log", str(d.get("flight_log")))
     return "\n".join(lines)
 
 

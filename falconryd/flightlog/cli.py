@@ -98,6 +98,17 @@ def _info(args: argparse.Namespace) -> int:
     return 0
 
 
+def _recover(args: argparse.Namespace) -> int:
+    from falconryd.flightlog.recover import recover
+
+    src = Path(args.file)
+    out = Path(args.out) if args.out else src.with_name(src.stem + ".recovered.mcap")
+    r = recover(src, out)
+    ended = f"the source was torn ({r.torn})" if r.torn else "the source ended cleanly"
+    print(f"{r.path}: {r.messages} messages recovered; {ended}")
+    return 0
+
+
 def _plot(args: argparse.Namespace) -> int:
     from falconryd.flightlog.plots import plot_log
 
@@ -122,6 +133,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     i = lsub.add_parser("info", help="channels, message counts and rates of a flight log")
     i.add_argument("file", help="flight log (.mcap)")
     i.set_defaults(func=_info)
+    r = lsub.add_parser(
+        "recover", help="rewrite a torn or unfinished flight log as a finished MCAP file"
+    )
+    r.add_argument("file", help="flight log (.mcap)")
+    r.add_argument("--out", metavar="FILE", help="output (default: FILE.recovered.mcap)")
+    r.set_defaults(func=_recover)
     p = sub.add_parser("plot", help="the paper's figures from a flight log (needs matplotlib)")
     p.add_argument("file", help="flight log (.mcap)")
     p.add_argument("--out", metavar="DIR", help="output directory (default: FILE-plots/)")

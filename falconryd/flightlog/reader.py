@@ -19,7 +19,7 @@ from typing import Any
 
 import numpy as np
 from mcap.exceptions import InvalidMagic
-from mcap.records import Channel, Header, Message, Metadata, Schema
+from mcap.records import Channel, Footer, Header, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader
 
 from falconryd.errors import FalconrydError
@@ -147,6 +147,9 @@ class FlightLog:
         return min(float(t[0]) for t in ts), max(float(t[-1]) for t in ts)
 
 
+UNFINISHED = "not closed: the recorder stopped before its summary (killed, or the disk full)"
+
+
 def _records(path: Path) -> Iterator[Any]:
     with open(path, "rb") as f:
         yield from StreamReader(f, validate_crcs=True).records
@@ -184,6 +187,9 @@ def load_log(path: str | Path) -> FlightLog:
             channels[rec.id] = rec
         elif isinstance(rec, Metadata):
             metadata[rec.name] = dict(rec.metadata)
+        elif isinstance(rec, Footer) and rec.summary_start == 0:
+            # The recorder's interim tail: the process died, or the disk filled, before close.
+            truncated, problem = True, UNFINISHED
         elif isinstance(rec, Message):
             ch = channels.get(rec.channel_id)
             if ch is None:

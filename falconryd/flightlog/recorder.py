@@ -6,8 +6,17 @@ seconds, stored as the MCAP log time in nanoseconds.
 
 Crash safety: the writer closes the chunk in progress and flushes the file
 every `flush_period_s` of log time (and whenever a chunk fills), so a
-process that dies loses at most that much; `reader.load_log` reads such a
-file (no summary, torn last record) back as far as it got.
+process that dies loses at most that much. Each flush writes the new chunk
+*and* a closing tail (DataEnd, a Footer without summary, the magic) in one
+`pwrite` over the previous tail (`_TailedFile`), so the file on disk is always
+a complete MCAP that the standard `mcap` reader (`make_reader`) opens — after
+SIGKILL too, up to the last flushed chunk. `reader.load_log` reads it (and an
+older torn file) and says `truncated` when the real summary is missing;
+`falconryd log recover` rewrites a torn file as a finished one.
+
+A failing disk (ENOSPC, EFBIG, EIO) never stops a flight: the recorder puts
+back the tail of the last good flush (so the file still opens), says why in
+`failure` and one journal line, and later writes are counted in `lost`.
 
 Background mode (`background=True`, the daemon's): `write()` only checks and
 encodes the message and puts it on a bounded queue; a writer thread owns the
@@ -24,6 +33,7 @@ import enum
 import json
 import logging
 import math
+import os
 import queue
 import threading
 import time
@@ -33,8 +43,10 @@ from typing import IO, Any
 
 import numpy as np
 import orjson
+from mcap.data_stream import RecordBuilder
+from mcap.records import DataEnd, Footer
 from mcap.well_known import MessageEncoding, SchemaEncoding
-from mcap.writer import CompressionType, Writer
+from mcap.writer import MCAP0_MAGIC, CompressionType, Writer
 
 from falconryd import __version__
 from falconryd.errors import FalconrydError
@@ -45,6 +57,93 @@ log = logging.getLogger(__name__)
 
 class RecorderError(FalconrydError):
     """The flight log cannot be written (bad path, closed recorder, bad message)."""
+
+
+def _closing_tail() -> bytes:
+    """DataEnd + a Footer without summary + the magic: what makes a data section a whole MCAP
+    (readers then scan it linearly, as they do any file without a summary)."""
+    rb = RecordBuilder()
+    DataEnd(0).write(rb)
+    Footer(summary_start=0, summary_offset_start=0, summary_crc=0).write(rb)
+    return bytes(rb.end()) + MCAP0_MAGIC
+
+
+CLOSING_TAIL = _closing_tail()
+
+
+class _TailedFile:
+    """The MCAP writer's output stream; the file on disk is always a complete MCAP.
+
+    Bytes the writer emits are held until `commit()`, which writes them followed by
+    `CLOSING_TAIL` in one positioned write where the previous tail began. A commit that
+    fails (full disk) puts the previous tail back — bytes the file already had, so no
+    new space is needed — and the file stays the one of the last good commit.
+    """
+
+    def __init__(self, f: IO[bytes]) -> None:
+        self._f = f
+        self._fd = f.fileno()
+        self._pos = 0  # where the committed data ends (and the tail starts)
+        self._buf = bytearray()
+
+    def write(self, data: bytes) -> int:
+        self._buf += data
+        return len(data)
+
+    def tell(self) -> int:
+        return self._pos + len(self._buf)
+
+    def flush(self) -> None:
+        """The writer's flush: the Recorder commits at the points it chooses."""
+
+    @property
+    def pending(self) -> int:
+        return len(self._buf)
+
+    def _pwrite_all(self, data: bytes | memoryview, offset: int) -> None:
+        view = memoryview(data)
+        while view:
+            n = os.pwrite(self._fd, view, offset)
+            if n <= 0:
+                raise OSError("short write")
+            view, offset = view[n:], offset + n
+
+    def commit(self, *, final: bool = False) -> None:
+        """Write what is held (+ the tail unless `final`, the writer's own summary)."""
+        if not self._buf and not final:
+            return
+        data = bytes(self._buf) if final else bytes(self._buf) + CLOSING_TAIL
+        try:
+            self._pwrite_all(data, self._pos)
+            if final:
+                os.ftruncate(self._fd, self._pos + len(data))
+        except OSError:
+            self.restore()
+            raise
+        self._pos += len(self._buf)
+        self._buf.clear()
+
+    def restore(self) -> None:
+        """After a failed write: the last good commit's tail back, the torn rest cut off."""
+        self._buf.clear()
+        with contextlib.suppress(OSError):
+            self._pwrite_all(CLOSING_TAIL, self._pos)
+            os.ftruncate(self._fd, self._pos + len(CLOSING_TAIL))
+
+
+def flight_log_problem(recorder: Recorder | None, open_error: str | None = None) -> str | None:
+    """Why a flight must not start for want of its log (None: it may start).
+
+    Pure, for the pre-flight gate: from the recorder the daemon holds (None when it could
+    not be opened, `open_error` saying why) and the recorder's own failure state.
+    """
+    if recorder is None:
+        return f"no flight log ({open_error or 'not opened'}; check daemon.flightlog_dir)"
+    if recorder.failure is not None:
+        return f"the flight log failed ({recorder.failure})"
+    if recorder.closed:
+        return "the flight log is closed"
+    return None
 
 
 # --------------------------------------------------------------------------- schemas
@@ -295,6 +394,7 @@ class Recorder:
             self._file: IO[bytes] | None = open(self.path, "wb")  # noqa: SIM115 (owned until close)
         except OSError as exc:
             raise RecorderError(f"cannot create flight log {self.path}: {exc}") from None
+        self._sink = _TailedFile(self._file)
         comp = {
             "zstd": CompressionType.ZSTD,
             "lz4": CompressionType.LZ4,
@@ -303,7 +403,11 @@ class Recorder:
         if compression not in comp:
             self._file.close()
             raise RecorderError(f"flight log compression: expected one of {list(comp)}")
-        self._writer = Writer(self._file, chunk_size=chunk_size, compression=comp[compression])
+        self._writer = Writer(
+            self._sink,  # type: ignore[arg-type]
+            chunk_size=chunk_size,
+            compression=comp[compression],
+        )
         self._writer.start(profile="", library=f"falconryd {__version__}")
         # Writer side (the thread in background mode): topic → MCAP channel id.
         self._channel_ids: dict[str, int] = {}
@@ -323,7 +427,13 @@ class Recorder:
                 for k, v in metadata.items()
             }
             self._writer.add_metadata("falconryd", self._metadata["falconryd"])
+        self.lost = 0  # messages not recorded after the log failed
         self._writer.flush()  # the header and metadata reach the disk at once
+        try:
+            self._sink.commit()
+        except OSError as exc:
+            self._file.close()
+            raise RecorderError(f"cannot write flight log {self.path}: {exc}") from None
         self.background = bool(background)
         self.close_timeout_s = float(close_timeout_s)
         self._queue_size = int(queue_size)
@@ -359,16 +469,42 @@ class Recorder:
         if self._last_flush_t is None:
             self._last_flush_t = t
         elif t - self._last_flush_t >= self.flush_period_s:
-            self._writer.flush()
+            self._flush_chunk()
             self._last_flush_t = t
+        elif self._sink.pending:  # a full chunk was closed: on disk with a tail at once
+            self._sink.commit()
+
+    def _flush_chunk(self) -> None:
+        self._writer.flush()
+        self._sink.commit()
 
     def _finish(self) -> None:
         assert self._file is not None
         try:
             self._writer.finish()
+            self._sink.commit(final=True)
         finally:
             self._file.close()
             self._file = None
+
+    def _fail(self, exc: BaseException) -> None:
+        """The writer side failed (disk full, I/O error): keep the file readable, say so once."""
+        self._error = exc
+        if isinstance(exc, OSError):
+            self._sink.restore()
+        log.error(
+            "flight log lost: %s: %s; the flight goes on, the file keeps what was flushed "
+            "before (it opens in any MCAP reader)",
+            self.path,
+            exc,
+        )
+
+    @property
+    def failure(self) -> str | None:
+        """Why the log stopped recording (None while it records)."""
+        if self._error is None:
+            return None
+        return f"{type(self._error).__name__}: {self._error}"
 
     def _run(self) -> None:
         """The writer thread: apply queued items in order until close."""
@@ -391,15 +527,14 @@ class Recorder:
                 if op is _CHANNEL:
                     self._add_channel(*arg)
                 elif op is _FLUSH:
-                    self._writer.flush()
+                    self._flush_chunk()
                 elif op is _DRAIN:
                     arg.set()
                 elif op is _CLOSE:
                     self._finish()
                     return
-        except BaseException as exc:  # reported to the caller by write() and close()
-            self._error = exc
-            log.error("flight log %s: writer stopped: %s", self.path, exc)
+        except BaseException as exc:  # reported by `failure`, `lost` and close()
+            self._fail(exc)
             if self._file is not None:
                 with contextlib.suppress(OSError):
                     self._file.close()  # what reached the file stays readable
@@ -424,8 +559,9 @@ class Recorder:
         """Record `msg` (a JSON-able mapping) on `channel` at time `t` (s, ≥ 0)."""
         if not self._open:
             raise RecorderError(f"flight log {self.path} is closed (write to {channel})")
-        if self._error is not None:
-            raise RecorderError(f"flight log {self.path}: the writer stopped: {self._error}")
+        if self._error is not None:  # already said once; the flight must not notice
+            self.lost += 1
+            return
         if not (t >= 0.0 and math.isfinite(t)):  # also rejects NaN
             raise RecorderError(f"flight log {channel}: time must be finite and ≥ 0, got {t!r}")
         if channel not in self._channels:
@@ -443,7 +579,12 @@ class Recorder:
                 return
             self._queue.put((channel, ns, t, data, seq))
         else:
-            self._add(channel, ns, t, data, seq)
+            try:
+                self._add(channel, ns, t, data, seq)
+            except OSError as exc:
+                self._fail(exc)
+                self.lost += 1
+                return
         self.count += 1
         if self._kept is not None:
             self._kept.setdefault(channel, []).append((ns, data))
@@ -470,8 +611,11 @@ class Recorder:
             return
         if self.background:
             self._queue.put((None, _FLUSH, None))
-        elif self._file is not None:
-            self._writer.flush()
+        elif self._file is not None and self._error is None:
+            try:
+                self._flush_chunk()
+            except OSError as exc:
+                self._fail(exc)
 
     def drain(self, timeout_s: float | None = None) -> bool:
         """Wait until the writer has taken every message written so far (not a flush).
@@ -500,7 +644,16 @@ class Recorder:
             return
         self._open = False
         if not self.background:
-            self._finish()
+            if self._error is not None:
+                if self._file is not None:
+                    self._file.close()
+                    self._file = None
+                raise RecorderError(f"flight log {self.path}: the writer stopped: {self._error}")
+            try:
+                self._finish()
+            except OSError as exc:
+                self._fail(exc)
+                raise RecorderError(f"flight log {self.path}: the writer stopped: {exc}") from None
             return
         assert self._thread is not None
         self._queue.put((None, _CLOSE, None))
