@@ -9,7 +9,9 @@ from __future__ import annotations
 
 import argparse
 import math
+import os
 import time
+from pathlib import Path
 
 import numpy as np
 
@@ -26,6 +28,9 @@ from falconryd.sim.calibration import (
 from falconryd.sim.flapper import Flapper
 from falconryd.sim.scenarios import load_scenario
 from falconryd.sim.world import World
+
+# The recorded takeoffs are the test suite's slices (tests/data/flapper-flights/PROVENANCE.md).
+os.environ.setdefault("FALCONRYD_DATA", str(Path(__file__).resolve().parents[1] / "tests" / "data"))
 
 
 def step_cost_us(n: int = 50_000) -> float:

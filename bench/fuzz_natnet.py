@@ -24,7 +24,7 @@ with atheris.instrument_imports():
     from falconryd.mocap import natnet as nn
 
 VERSIONS = nn.SUPPORTED_VERSIONS
-CAPTURES = ROOT.parent / "shared" / "data" / "natnet-captures"
+CAPTURES = ROOT / "tests" / "data" / "natnet"
 
 
 def one_input(data: bytes) -> None:

@@ -4,7 +4,7 @@ Run: python3 bench/planner_closed_loop.py [SEED ...]
 Flies the paper's scenario — a static user, the palm stretched forward, the
 drone 2.5 m away — with the Pilot's planner and safety gate directly on
 `falconryd.sim.flapper.Flapper`, perfect mocap at 100 Hz, and prints the
-DESIGN §8 figures for each planner: lag, RMSE to reference, speed ripple,
+metrics (docs/metrics.md) for each planner: lag, RMSE to reference, speed ripple,
 STAY overshoot, landing error.
 """
 

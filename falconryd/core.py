@@ -7,7 +7,7 @@ simulation both drive.
     operator ─▶ Core.command(name, now)   ─▶ Pilot.command  ─▶ reply dict (never raises)
 
 Nothing here touches a socket or a clock: every call takes `now`. When a
-recorder is given, the Core writes the flight-log channels of interfaces.md.
+recorder is given, the Core writes the flight-log channels (`flightlog/recorder.py`).
 A failing recorder (disk full) is logged once and dropped; it never stops a flight.
 """
 

@@ -12,7 +12,7 @@ plus k'·(target − drone), k' = 0.2 (0.5 within 0.3 m of the target), sent as 
 position setpoint and held; the target is 0.15 m above the palm (the authors then
 land with the high-level commander); yaw toward the chest. Firmware gains as
 the authors set them (posCtlPid.xKp = yKp = 1.0, xKd = yKd = 0.1). Metric
-definitions: DESIGN §8.
+definitions: `docs/metrics.md`.
 """
 
 from __future__ import annotations
@@ -21,6 +21,7 @@ import math
 
 import numpy as np
 import pytest
+from _data import flight_csv
 
 from falconryd.sim.calibration import (
     CLEAN_TAKEOFF,
@@ -81,8 +82,8 @@ def test_a_overshoot_after_stay() -> None:
     assert proj[-1] < proj.max() - 0.003
 
 
-def test_b_takeoff_follows_the_recorded_flight(shared_data) -> None:
-    rt, rz, sz = takeoff_profile(CLEAN_TAKEOFF)
+def test_b_takeoff_follows_the_recorded_flight() -> None:
+    rt, rz, sz = takeoff_profile(flight_csv(CLEAN_TAKEOFF))
     e = sz - rz
     assert math.sqrt(float((e * e).mean())) < 0.04
     assert float(np.abs(e).max()) < 0.10
@@ -90,16 +91,16 @@ def test_b_takeoff_follows_the_recorded_flight(shared_data) -> None:
     assert float(np.abs(e[late]).max()) < 0.03
     assert abs(sz.max() - rz.max()) < 0.03
     for name in SIMILAR_TAKEOFFS:
-        _rt, rz2, sz2 = takeoff_profile(name)
+        _rt, rz2, sz2 = takeoff_profile(flight_csv(name))
         assert math.sqrt(float(((sz2 - rz2) ** 2).mean())) < 0.05, name
 
 
-def test_b_hover_std_with_mocap_noise(shared_data) -> None:
+def test_b_hover_std_with_mocap_noise() -> None:
     h = hover_positions(seed=2)
     std3 = math.sqrt(float(h.var(0).sum()))
     assert 0.01 <= std3 <= 0.05
     assert np.all(h.std(0) < 0.05)
     # The recorded clean hover for comparison (README: std ≈ 1 cm per axis).
-    real = recorded_hover()
+    real = recorded_hover(flight_csv(CLEAN_TAKEOFF))
     real3 = math.sqrt(float(real.var(0).sum()))
     assert 0.5 * real3 < std3 < 2.5 * real3

@@ -111,7 +111,7 @@ def test_same_seed_same_tremor() -> None:
     assert not np.array_equal(a.palm_position, c.palm_position)
 
 
-def test_replay_follows_the_recorded_chest(shared_data) -> None:
+def test_replay_follows_the_recorded_chest() -> None:
     flight = load_flight("2025-02-28-15-28-16")
     tr = flight.tracks["chest"]
     h = Human(HumanSpec(replay=tr, replay_offset_s=50.0, sway_m=0.0))

@@ -1,4 +1,4 @@
-"""DESIGN §8 metrics on synthetic logs whose answers are known in closed form."""
+"""The metrics (docs/metrics.md) on synthetic logs whose answers are known in closed form."""
 
 from __future__ import annotations
 
@@ -516,7 +516,7 @@ def test_tilt_from_the_worlds_truth_or_the_mocap_bodies(tmp_path: Path, where: s
 
 
 def test_a_real_hover_flight_logs_and_reads_back_without_false_violations(
-    tmp_path: Path, shared_data: Path
+    tmp_path: Path, test_data: Path
 ) -> None:
     """The authors' clean takeoff–hover–land (Nimble+, mocap ~100 Hz), logged as a run would
     log it: read back exactly; no false violation from real mocap noise and timing."""
@@ -524,7 +524,7 @@ def test_a_real_hover_flight_logs_and_reads_back_without_false_violations(
 
     from falconryd.flightlog.recorder import Recorder
 
-    stem = shared_data / "flapper-flights" / "2025-02-28-13-49-18"
+    stem = test_data / "flapper-flights" / "2025-02-28-13-49-18"
     with open(f"{stem}.poses.csv", newline="") as f:
         poses = [r for r in csv.DictReader(f) if r["body"] == "flapper"]
     with open(f"{stem}.events.csv", newline="") as f:
@@ -541,8 +541,8 @@ def test_a_real_hover_flight_logs_and_reads_back_without_false_violations(
             rec.write("/scene", float(r["t_recv"]), {"drone": p})
     log = load_log(path)
     drone = log.channel("/scene").vec("drone")
-    assert len(drone) == len(poses) == 9771
-    assert drone[5000] == pytest.approx([float(poses[5000][k]) for k in ("x", "y", "z")])
+    assert len(drone) == len(poses) == 2795  # the bundled slice, 70–98 s of the flight
+    assert drone[1500] == pytest.approx([float(poses[1500][k]) for k in ("x", "y", "z")])
     m = compute_metrics(log)
     assert m["source"] == "scene"
     assert m["landed"] is False and m["approach_onset_s"] is None

@@ -36,19 +36,19 @@ BINS = [
 ]
 
 
-def _read(shared_data: Path, name: str) -> bytes:
-    return (shared_data / "natnet-captures" / name).read_bytes()
+def _read(test_data: Path, name: str) -> bytes:
+    return (test_data / "natnet" / name).read_bytes()
 
 
 @pytest.mark.parametrize("name", BINS)
-def test_every_capture_round_trips_exactly(shared_data: Path, name: str) -> None:
-    data = _read(shared_data, name)
+def test_every_capture_round_trips_exactly(test_data: Path, name: str) -> None:
+    data = _read(test_data, name)
     msg = natnet.decode(data, V3)
     assert natnet.encode(msg, V3) == data
 
 
-def test_frame_values_from_readme(shared_data: Path) -> None:
-    f = natnet.decode(_read(shared_data, "mocapframe_packet_v3.bin"), V3)
+def test_frame_values_from_readme(test_data: Path) -> None:
+    f = natnet.decode(_read(test_data, "mocapframe_packet_v3.bin"), V3)
     assert isinstance(f, FrameOfData)
     assert f.frame_number == 162734
     assert f.marker_sets == ()
@@ -79,9 +79,9 @@ def test_frame_values_from_readme(shared_data: Path) -> None:
     assert not f.tracked_models_changed
 
 
-def test_fast_path_agrees_with_full_decode_on_real_frames(shared_data: Path) -> None:
+def test_fast_path_agrees_with_full_decode_on_real_frames(test_data: Path) -> None:
     for name in ("mocapframe_packet_v3.bin", "mocapframe_packet_occluded_v3.bin"):
-        data = _read(shared_data, name)
+        data = _read(test_data, name)
         full = natnet.decode(data, V3)
         fast = FastFrameDecoder(V3).decode(data)
         assert fast.frame_number == full.frame_number
@@ -93,15 +93,15 @@ def test_fast_path_agrees_with_full_decode_on_real_frames(shared_data: Path) -> 
         ]
 
 
-def test_occluded_frame_has_marker_sets(shared_data: Path) -> None:
-    f = natnet.decode(_read(shared_data, "mocapframe_packet_occluded_v3.bin"), V3)
+def test_occluded_frame_has_marker_sets(test_data: Path) -> None:
+    f = natnet.decode(_read(test_data, "mocapframe_packet_occluded_v3.bin"), V3)
     assert [m.name for m in f.marker_sets] == ["FakeTree", "all"]
     assert all(len(m.markers) == 5 for m in f.marker_sets)
     assert f.rigid_bodies[0].id == 7
 
 
-def test_server_info(shared_data: Path) -> None:
-    s = natnet.decode(_read(shared_data, "serverinfo_packet_v3.bin"), V3)
+def test_server_info(test_data: Path) -> None:
+    s = natnet.decode(_read(test_data, "serverinfo_packet_v3.bin"), V3)
     assert isinstance(s, ServerInfo)
     assert s.app_name == "Motive"
     assert s.app_version == (2, 1, 0, 0)
@@ -112,8 +112,8 @@ def test_server_info(shared_data: Path) -> None:
     assert s.clock_frequency_hz == 3312787
 
 
-def test_model_def(shared_data: Path) -> None:
-    m = natnet.decode(_read(shared_data, "modeldef_packet_v3.bin"), V3)
+def test_model_def(test_data: Path) -> None:
+    m = natnet.decode(_read(test_data, "modeldef_packet_v3.bin"), V3)
     assert isinstance(m, ModelDef)
     rb, ms, all_ = m.descriptions
     assert isinstance(rb, RigidBodyDescription)
@@ -124,34 +124,34 @@ def test_model_def(shared_data: Path) -> None:
     assert m.rigid_bodies() == {"RaceQuad": 2}
 
 
-def test_small_messages(shared_data: Path) -> None:
-    c = natnet.decode(_read(shared_data, "connect_packet_v3.bin"), V3)
+def test_small_messages(test_data: Path) -> None:
+    c = natnet.decode(_read(test_data, "connect_packet_v3.bin"), V3)
     assert isinstance(c, Connect)
     assert c.sender is not None
     assert c.sender.app_name == "NatNetLib"
     assert c.sender.natnet_version == (3, 0, 0, 0)
-    assert isinstance(natnet.decode(_read(shared_data, "discovery_packet_v3.bin"), V3), Discovery)
-    assert natnet.decode(_read(shared_data, "echorequest_packet_v3.bin"), V3) == EchoRequest(
+    assert isinstance(natnet.decode(_read(test_data, "discovery_packet_v3.bin"), V3), Discovery)
+    assert natnet.decode(_read(test_data, "echorequest_packet_v3.bin"), V3) == EchoRequest(
         278554190
     )
-    e = natnet.decode(_read(shared_data, "echoresponse_packet_v3.bin"), V3)
+    e = natnet.decode(_read(test_data, "echoresponse_packet_v3.bin"), V3)
     assert isinstance(e, EchoResponse)
     assert e.request_timestamp == 278554190
-    assert natnet.decode(_read(shared_data, "requestmodeldef_packet_v3.bin"), V3) == (
+    assert natnet.decode(_read(test_data, "requestmodeldef_packet_v3.bin"), V3) == (
         RequestModelDef()
     )
 
 
-def test_header_length_is_checked(shared_data: Path) -> None:
-    data = _read(shared_data, "mocapframe_packet_v3.bin")
+def test_header_length_is_checked(test_data: Path) -> None:
+    data = _read(test_data, "mocapframe_packet_v3.bin")
     with pytest.raises(NatNetError, match="header says"):
         natnet.decode(data[:-1], V3)
     with pytest.raises(NatNetError, match="header says"):
         FastFrameDecoder(V3).decode(data + b"\0")
 
 
-def test_end_tag_is_checked(shared_data: Path) -> None:
-    data = bytearray(_read(shared_data, "mocapframe_packet_v3.bin"))
+def test_end_tag_is_checked(test_data: Path) -> None:
+    data = bytearray(_read(test_data, "mocapframe_packet_v3.bin"))
     data[-1] = 7
     with pytest.raises(NatNetError, match="end-of-data tag"):
         natnet.decode(bytes(data), V3)
@@ -159,8 +159,8 @@ def test_end_tag_is_checked(shared_data: Path) -> None:
         FastFrameDecoder(V3).decode(bytes(data))
 
 
-def test_forged_count_named_with_offset(shared_data: Path) -> None:
-    data = bytearray(_read(shared_data, "mocapframe_packet_v3.bin"))
+def test_forged_count_named_with_offset(test_data: Path) -> None:
+    data = bytearray(_read(test_data, "mocapframe_packet_v3.bin"))
     data[12:16] = (10**6).to_bytes(4, "little")  # legacy marker count
     with pytest.raises(NatNetError, match=r"legacy marker count 1000000 .*at byte 12"):
         natnet.decode(bytes(data), V3)

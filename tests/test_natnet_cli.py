@@ -17,8 +17,8 @@ def _run(*args: str) -> subprocess.CompletedProcess:
     return subprocess.run([*CMD, *args], capture_output=True, text=True, timeout=60)
 
 
-def test_decode_capture_json(shared_data: Path) -> None:
-    r = _run("decode", str(shared_data / "natnet-captures" / "traffic.pcapng"), "--json")
+def test_decode_capture_json(test_data: Path) -> None:
+    r = _run("decode", str(test_data / "natnet" / "traffic.pcapng"), "--json")
     assert r.returncode == 0, r.stderr
     lines = [json.loads(x) for x in r.stdout.splitlines()]
     assert len(lines) == 550
@@ -29,8 +29,8 @@ def test_decode_capture_json(shared_data: Path) -> None:
     assert frames[0]["message"]["rigid_bodies"][0]["id"] == 2
 
 
-def test_decode_single_datagram_and_errors(shared_data: Path, tmp_path: Path) -> None:
-    r = _run("decode", str(shared_data / "natnet-captures" / "mocapframe_packet_v3.bin"))
+def test_decode_single_datagram_and_errors(test_data: Path, tmp_path: Path) -> None:
+    r = _run("decode", str(test_data / "natnet" / "mocapframe_packet_v3.bin"))
     assert r.returncode == 0 and "FRAME #162734" in r.stdout
     bad = tmp_path / "bad.bin"
     bad.write_bytes(b"\x07\x00\x05\x00abc")

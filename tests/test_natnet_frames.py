@@ -49,8 +49,8 @@ def test_up_axis_cases() -> None:
         to_mocap_frame(f, "x", 0.0)  # type: ignore[arg-type]
 
 
-def test_fast_and_full_give_the_same_world_frame(shared_data: Path) -> None:
-    data = (shared_data / "natnet-captures" / "mocapframe_packet_v3.bin").read_bytes()
+def test_fast_and_full_give_the_same_world_frame(test_data: Path) -> None:
+    data = (test_data / "natnet" / "mocapframe_packet_v3.bin").read_bytes()
     full = to_mocap_frame(nn.decode(data, (3, 0)), "y", 2.0, 0.005)
     fast = to_mocap_frame(nn.FastFrameDecoder((3, 0)).decode(data), "y", 2.0, 0.005)
     assert full.frame_number == fast.frame_number == 162734

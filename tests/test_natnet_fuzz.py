@@ -9,14 +9,14 @@ from __future__ import annotations
 
 import random
 import struct
-from pathlib import Path
 
+from _data import NATNET
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from falconryd.mocap import natnet as nn
 
-CAPTURES = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "natnet-captures"
+CAPTURES = NATNET
 V3, V41, V42 = (3, 0), (4, 1), (4, 2)
 
 

@@ -6,6 +6,7 @@ import re
 from pathlib import Path
 
 import pytest
+from _data import NATNET
 
 from falconryd.mocap import natnet
 from falconryd.mocap.natnet import FastFrameDecoder, FrameOfData, ModelDef, ServerInfo
@@ -40,8 +41,7 @@ def _sample_client(path: Path) -> dict[int, dict]:
 
 @pytest.fixture(scope="module")
 def session() -> list:
-    data = Path(__file__).resolve().parents[1].parent / "shared" / "data"
-    return list(read_udp(data / "natnet-captures" / "traffic.pcapng"))
+    return list(read_udp(NATNET / "traffic.pcapng"))
 
 
 def test_every_datagram_decodes_and_round_trips(session: list) -> None:
@@ -55,8 +55,8 @@ def test_every_datagram_decodes_and_round_trips(session: list) -> None:
     assert kinds["ModelDef"] == 1
 
 
-def test_frames_agree_with_sample_client(session: list, shared_data: Path) -> None:
-    printed = _sample_client(shared_data / "natnet-captures" / "SampleClient_output.txt")
+def test_frames_agree_with_sample_client(session: list, test_data: Path) -> None:
+    printed = _sample_client(test_data / "natnet" / "SampleClient_output.txt")
     assert len(printed) > 200
     frames = [natnet.decode(d.payload, V3) for d in session if d.dport == 1511]
     frames = [f for f in frames if isinstance(f, FrameOfData)]

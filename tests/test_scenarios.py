@@ -15,7 +15,7 @@ REQUIRED = {
 }  # fmt: skip
 
 
-def test_builtins_exist_and_load(shared_data) -> None:
+def test_builtins_exist_and_load() -> None:
     names = set(list_scenarios())
     assert names >= REQUIRED
     for n in names:
@@ -90,7 +90,7 @@ def test_scenario_file_by_path(tmp_path: Path) -> None:
     assert 0.6 <= sc.resolve(1).human.arm_length_m <= 0.7
 
 
-def test_documented_schema_example_loads(shared_data) -> None:
+def test_documented_schema_example_loads() -> None:
     """The full example in docs/scenarios.md is a valid scenario (docs and parser agree)."""
     text = (Path(__file__).resolve().parents[1] / "docs" / "scenarios.md").read_text()
     block = text.split("```yaml\n")[2].split("```")[0]
@@ -104,12 +104,12 @@ def test_documented_schema_example_loads(shared_data) -> None:
 
 def test_replay_of_a_missing_flight_names_the_key(tmp_path: Path, monkeypatch) -> None:
     monkeypatch.setenv("FALCONRYD_DATA", str(tmp_path))
-    raw = {"name": "r", "human": {"replay": {"flight": "2025-02-28-15-28-16"}}}
+    raw = {"name": "r", "human": {"replay": {"flight": "2025-02-28-13-00-00"}}}  # not shipped
     with pytest.raises(ScenarioError, match=r"human\.replay\.flight: recorded flight .* not found"):
         build_scenario(raw, "r.yaml")
 
 
-def test_every_builtin_resolves_for_a_50_seed_battery(shared_data) -> None:
+def test_every_builtin_resolves_for_a_50_seed_battery() -> None:
     from falconryd.sim.world import World
 
     for name in list_scenarios():
@@ -123,3 +123,17 @@ def test_every_builtin_resolves_for_a_50_seed_battery(shared_data) -> None:
             starts.add((r.drone.position, r.human.arm_length_m, tuple(f.t for f in r.faults)))
         randomized = "range" in str(sc.raw)
         assert (len(starts) > 1) == randomized, name
+
+
+def test_recorded_walk_comes_with_the_package(tmp_path: Path, monkeypatch) -> None:
+    """The walk `recorded-walk` replays is package data: found with nothing else around."""
+    from falconryd.sim.recorded import PACKAGE_DATA, flight_path
+
+    monkeypatch.setenv("FALCONRYD_DATA", str(tmp_path))  # searched first, empty
+    assert flight_path("2025-02-28-15-28-16").parent == PACKAGE_DATA / "flapper-flights"
+    assert load_scenario("recorded-walk").human.replay is not None
+    # $FALCONRYD_DATA wins over the package's copy
+    (tmp_path / "flapper-flights").mkdir()
+    mine = tmp_path / "flapper-flights" / "2025-02-28-15-28-16.poses.csv"
+    mine.write_bytes((PACKAGE_DATA / "flapper-flights" / mine.name).read_bytes())
+    assert flight_path("2025-02-28-15-28-16") == mine

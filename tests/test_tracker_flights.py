@@ -50,9 +50,9 @@ def _replay(path: Path) -> tuple[Tracker, dict[int, dict[str, list]]]:
     return trk, out
 
 
-def test_three_bodies_tracked_cleanly(shared_data: Path) -> None:
+def test_three_bodies_tracked_cleanly(test_data: Path) -> None:
     """2025-02-28-15-12-05: drone, hand and chest; stamps jitter ±3 ms around 10 ms."""
-    trk, out = _replay(shared_data / "flapper-flights" / "2025-02-28-15-12-05.poses.csv")
+    trk, out = _replay(test_data / "flapper-flights" / "2025-02-28-15-12-05.poses.csv")
     st = trk.stats(0.0)
     for role in ROLES:
         assert st[role]["updates"] > 1000, role
@@ -69,15 +69,16 @@ def test_three_bodies_tracked_cleanly(shared_data: Path) -> None:
         assert np.mean(rec["trusted"][10:]) > 0.99
 
 
-def test_bunched_bag_stamps_are_survived(shared_data: Path) -> None:
+def test_bunched_bag_stamps_are_survived(test_data: Path) -> None:
     """2025-02-28-13-49-18: 15 % of the stamps come in bursts < 1 ms apart (ROS, not Motive).
 
     The motion model then sees impossible speeds during takeoff; the gate rejects a few and
     the filter restarts on the real track, but it never diverges.
     """
-    trk, out = _replay(shared_data / "flapper-flights" / "2025-02-28-13-49-18.poses.csv")
+    trk, out = _replay(test_data / "flapper-flights" / "2025-02-28-13-49-18.poses.csv")
     st = trk.stats(0.0)["drone"]
-    assert st["updates"] > 9000 and st["resets"] <= 3 and st["rejects"] < 50
+    # the slice 70–98 s: 2795 poses, the takeoff among them (tests/data/flapper-flights)
+    assert st["updates"] > 2700 and st["resets"] <= 3 and st["rejects"] < 50
     raw, p = np.array(out[1]["raw"]), np.array(out[1]["p"])
     assert np.all(np.isfinite(p))
     assert math.sqrt(np.mean(np.sum((p - raw) ** 2, axis=1))) < 0.003

@@ -111,7 +111,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     lg = sub.add_parser("log", help="flight log tools (MCAP)")
     lsub = lg.add_subparsers(dest="log_command", metavar="ACTION")
     lsub.required = True
-    m = lsub.add_parser("metrics", help="the DESIGN §8 metrics of a flight log")
+    m = lsub.add_parser("metrics", help="the metrics of a flight log (docs/metrics.md)")
     m.add_argument("file", help="flight log (.mcap)")
     m.add_argument("--json", action="store_true", help="one JSON object with the metric keys")
     m.set_defaults(func=_metrics)

@@ -1,4 +1,4 @@
-"""The log messages of the core's types, as interfaces.md names their fields.
+"""The log messages of the core's types, with the field names of the flight-log channels.
 
 Drivers (daemon, lockstep) call these and hand the dicts to `Recorder.write`,
 so every run logs the same fields whichever driver flew it.

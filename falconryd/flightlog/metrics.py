@@ -1,4 +1,4 @@
-"""The metrics of DESIGN.md §8, computed from a flight log.
+"""The metrics of a run (defined in docs/metrics.md), computed from a flight log.
 
 `compute_metrics(log_or_path)` returns one JSON-able dict with the §8 keys
 (plus a few of context). Definitions and their exact reading are in
@@ -719,7 +719,7 @@ def compute_metrics(
     landed_states: Iterable[str] = LANDED_STATES,
     ground_states: Iterable[str] = GROUND_STATES,
 ) -> dict[str, Any]:
-    """Every DESIGN §8 metric of one run, as a JSON-able dict (None where undefined).
+    """Every metric of docs/metrics.md for one run, as a JSON-able dict (None where undefined).
 
     `cfg`: the settings to judge against (default: the config recorded in /run).
     """

@@ -11,7 +11,7 @@ palm, so the speed falls smoothly instead of in 10 Hz stairs. The tick
 
 Output is a VELOCITY setpoint g·v_ref + k_a·a_ref + K_p·(p_ref − p) + I: the
 Flapper firmware's velocity loop has feed-forward but its position loop
-does not (DESIGN §7), so commanding velocity removes the ≈ 1/Kp lag of
+does not, so commanding velocity removes the ≈ 1/Kp lag of
 position setpoints; the PC-side K_p term removes drift, g (adapted) the
 firmware's speed deficit against drag, I (conditional) its thrust offset.
 A drone pushed far off its reference (by the safety monitor) re-anchors it.

@@ -6,7 +6,7 @@ position plus k'·(target − drone), k' = 0.2 (0.5 within 0.3 m of the target),
 a position setpoint and held; the target is 0.15 m above the palm (the authors then
 land with the high-level commander); yaw toward the chest; the firmware gains the
 authors set (posCtlPid.xKp = yKp = 1.0, xKd = yKd = 0.1). `rmse_to_goal` and `lag_s`
-follow DESIGN §8. `takeoff_profile` flies the recorded takeoff command of a real
+follow docs/metrics.md. `takeoff_profile` flies the recorded takeoff command of a real
 flight. Used by tests/test_calibration.py and bench/calibration.py.
 """
 

@@ -200,7 +200,7 @@ simulated Flapper; both planners fly the same worlds: the same randomised user (
 arm length 0.55–0.75 m, facing), start position and mocap noise for each seed. Metric
 definitions: `docs/metrics.md`. Aggregates are means over the seeds unless marked.
 
-Speed ripple, as DESIGN §8 defines it (RMS of the speed about its 0.5 s moving average),
+Speed ripple, as `docs/metrics.md` defines it (RMS of the speed about its 0.5 s moving average),
 also counts the simulator's turbulence (calibrated to the real hover's 1–5 cm) and the
 smooth reference's own speed changes: the reference alone, with no drone, already scores
 0.004–0.006 m/s, so ≤ 10 % of the paper's (≈ 0.003 m/s) is out of reach by definition.

@@ -88,7 +88,7 @@ DEFAULT_PARAMS: dict[str, float] = {
     "EKF2_EVA_NOISE": 0.06,  # rad
 }
 
-XY_SPEED_CAP = 2.0  # m/s, firmware position-mode caps (DESIGN §7)
+XY_SPEED_CAP = 2.0  # m/s, firmware position-mode caps
 Z_SPEED_CAP = 1.0
 
 MODE_TAKEOFF = (mc.PX4_MAIN_AUTO, mc.PX4_SUB_AUTO_TAKEOFF)

@@ -1,11 +1,15 @@
 """Real Flapper flights recorded by the paper's authors, as exported to CSV.
 
-Source: kazukinumazato/flapper ROS1 bags (February 2025), exported to
-`../shared/data/flapper-flights/` (see its README): `*.poses.csv`
+Source: kazukinumazato/flapper ROS1 bags (February 2025), exported to CSV
+(provenance in `falconryd/data/flapper-flights/PROVENANCE.md`): `*.poses.csv`
 (`t_recv,t_stamp,body,x,y,z,qx,qy,qz,qw`, Motive Z-up, ~100 Hz),
 `*.events.csv` (`t,kind,value`) and `*.stabilizer.csv`
 (`t,roll_deg,pitch_deg,yaw_deg,thrust`). Used to calibrate the simulator and to
 replay a real person's chest motion.
+
+The package ships the one recording a built-in scenario needs (the chest walk of
+`recorded-walk`); `$FALCONRYD_DATA/flapper-flights/` is searched first for others.
+The test suite's slices live in `tests/data/flapper-flights/` and are passed by path.
 """
 
 from __future__ import annotations
@@ -25,26 +29,31 @@ class RecordingError(FalconrydError):
     """A recorded flight cannot be found or read."""
 
 
-def data_dir() -> Path:
-    """Where the recordings live: $FALCONRYD_DATA, else ../shared/data beside the repository."""
+PACKAGE_DATA = Path(__file__).resolve().parents[1] / "data"
+
+
+def data_dirs() -> list[Path]:
+    """Where recordings are looked for, in order: $FALCONRYD_DATA (if set), the package's data."""
     env = os.environ.get("FALCONRYD_DATA")
-    if env:
-        return Path(env)
-    return Path(__file__).resolve().parents[3] / "shared" / "data"
+    return ([Path(env)] if env else []) + [PACKAGE_DATA]
 
 
 def flight_path(name: str) -> Path:
-    """The poses CSV of flight `name` (e.g. '2025-02-28-13-49-18'), or a path given directly."""
+    """The poses CSV of flight `name` (e.g. '2025-02-28-15-28-16'), or a path given directly."""
     p = Path(name)
-    if p.suffix == ".csv" and p.is_file():
+    if p.suffix == ".csv":
+        if not p.is_file():
+            raise RecordingError(f"recorded flight {name!r}: no such file")
         return p
-    cand = data_dir() / "flapper-flights" / f"{name}.poses.csv"
-    if not cand.is_file():
-        raise RecordingError(
-            f"recorded flight {name!r} not found at {cand}; "
-            "set FALCONRYD_DATA to the data directory"
-        )
-    return cand
+    cands = [d / "flapper-flights" / f"{name}.poses.csv" for d in data_dirs()]
+    for cand in cands:
+        if cand.is_file():
+            return cand
+    looked = ", ".join(str(c.parent) for c in cands)
+    raise RecordingError(
+        f"recorded flight {name!r} not found (looked in {looked}); "
+        "set FALCONRYD_DATA to a directory holding flapper-flights/"
+    )
 
 
 @dataclass
