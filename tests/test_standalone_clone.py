@@ -62,7 +62,8 @@ def test_a_clone_alone_passes_its_data_dependent_tests(tmp_path: Path) -> None:
 
     # No tracked file reaches outside the repository for data.
     hits = subprocess.run(
-        ["git", "grep", "-n", "-I", "-e", "../shared", "-e", '"shared" / "data"'],
+        ["git", "grep", "-n", "-I", "-e", "../shared", "-e", '"shared" / "data"', "--",
+         ".", ":!tests/test_standalone_clone.py"],
         cwd=clone, capture_output=True, text=True,
     )  # fmt: skip
     assert hits.returncode == 1, f"files still point at ../shared:\n{hits.stdout}"
