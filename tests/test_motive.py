@@ -7,7 +7,6 @@ import socket
 import struct
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
@@ -60,8 +59,10 @@ def test_modeldef_echo_and_requests() -> None:
     assert ok.value == 0 and server.version == (3, 1)
     (bad,) = ask(server, natnet.Request("Bitstream,9.9"))
     assert bad.value == 1 and server.version == (3, 1)
-    (unknown,) = ask(server, natnet.Request("TimelinePlay"))
-    assert unknown.value == 1
+    (ack,) = ask(server, natnet.Request("TimelinePlay"))
+    assert ack.value == 0
+    (unknown,) = ask(server, natnet.Request("TestRequest"))  # as Motive answered it (capture)
+    assert isinstance(unknown, natnet.UnrecognizedRequest) and len(unknown.payload) == 264
 
 
 def test_bad_datagrams_are_counted_and_survived() -> None:
@@ -99,11 +100,20 @@ def test_settings_are_checked() -> None:
         MotiveSettings(version=(2, 9))
 
 
-async def test_unicast_stream_rate_and_dropped_frames() -> None:
+async def test_unicast_stream_and_dropped_frames() -> None:
+    """Frames reach a unicast client; a dropped frame leaves a gap in the frame numbers.
+
+    Which frames are dropped is recorded as decided, so nothing depends on how fast a busy
+    machine runs the stream (its rate is a figure for bench/, not a test).
+    """
+    dropped: list[bool] = []
+
+    def drop(t: float) -> bool:
+        dropped.append(len(dropped) % 10 == 5)  # every tenth frame lost
+        return dropped[-1]
+
     svc = await serve_motive(
-        samples,
-        MotiveSettings(multicast=False, rate_hz=200.0, command_port=0),
-        drop=lambda t: int(t * 200) % 10 == 0,  # every tenth frame lost
+        samples, MotiveSettings(multicast=False, rate_hz=200.0, command_port=0), drop=drop
     )
     loop = asyncio.get_running_loop()
     got: list[bytes] = []
@@ -116,21 +126,21 @@ async def test_unicast_stream_rate_and_dropped_frames() -> None:
     try:
         transport.sendto(natnet.encode(natnet.Connect.make()), svc.command_address)
         transport.sendto(natnet.encode(natnet.KeepAlive()), svc.command_address)
-        await asyncio.sleep(0.05)
-        got.clear()
-        t0 = time.monotonic()
-        await asyncio.sleep(1.0)
-        frames = [natnet.decode(d) for d in got]
-        frames = [f for f in frames if isinstance(f, natnet.FrameOfData)]
-        rate = len(frames) / (time.monotonic() - t0)
-        assert 100 <= rate <= 185  # 200 Hz less the dropped tenth (asyncio timing on a busy box)
-        numbers = [f.frame_number for f in frames]
-        assert numbers == sorted(numbers)
-        lost = 1 - len(numbers) / (numbers[-1] - numbers[0] + 1)
-        assert lost == pytest.approx(0.1, abs=0.03)
+        for _ in range(200):  # up to 10 s: enough frames even on a loaded machine
+            await asyncio.sleep(0.05)
+            if sum(isinstance(natnet.decode(d), natnet.FrameOfData) for d in got) >= 40:
+                break
     finally:
         transport.close()
         await svc.close()
+    frames = [m for m in map(natnet.decode, got) if isinstance(m, natnet.FrameOfData)]
+    assert len(frames) >= 40
+    numbers = [f.frame_number for f in frames]
+    assert numbers == sorted(set(numbers))
+    lost = {k + 1 for k, d in enumerate(dropped) if d}  # frame numbers start at 1
+    assert lost and not lost & set(numbers)  # a dropped frame never arrives ...
+    sent = set(range(numbers[0], numbers[-1] + 1)) - lost
+    assert set(numbers) == sent  # ... and every other one does (loopback)
 
 
 async def test_multicast_on_a_chosen_interface() -> None:

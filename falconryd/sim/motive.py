@@ -15,8 +15,19 @@ What it answers, as Motive does:
   then also go to the socket that sends it; otherwise unicast frames go to the
   client's address at the advertised data port);
   REQUEST_FRAMEOFDATA → the newest frame;
-* REQUEST "Bitstream,M.m" → switch the bitstream version (3.0–4.2), reply 0;
-  "FrameRate" → the rate as float32; anything else → reply 1 (failure).
+* REQUEST "Bitstream,M.m" → switch the bitstream version (3.0–4.2), reply 0
+  (1 for a version it cannot stream); "FrameRate" → the rate as float32;
+  "AnalogSamplesPerMocapFrame", the timeline commands and NatNetLib's
+  "service…" handshake → 0; anything else →
+  UNRECOGNIZED_REQUEST carrying a sender block (what Motive answered
+  "TestRequest" in the real capture).
+
+It is as lenient as Motive in what it accepts: REQUEST_MODELDEF,
+REQUEST_FRAMEOFDATA, KEEPALIVE and DISCONNECT carry no content, but clients send
+them with a payload of 0 or 1 byte, with or without a NUL — OptiTrack's Python
+sample declares 0 bytes and sends a NUL anyway, the PyPI `natnet` client
+declares and sends one NUL — and Motive answers them all. The project's codec
+stays strict (it round-trips exact bytes); `lenient_request` is applied first.
 
 Frames carry the world's samples in Motive's frame (Y-up by default, or Z-up),
 tracking-valid cleared for occluded bodies, the frame time as timestamp and
@@ -50,6 +61,32 @@ Addr = tuple[str, int]
 DEFAULT_BODIES: Mapping[str, int] = {"flapper": 1, "hand": 2, "chest": 3}
 MAX_RATE_HZ = 360.0
 UNICAST_CLIENT_TIMEOUT_S = 10.0  # a unicast client that stops sending keep-alives is dropped
+# Requests without content, which clients send with a stray byte.
+_CONTENTLESS = {
+    natnet.MessageId.REQUEST_MODELDEF: natnet.RequestModelDef,
+    natnet.MessageId.REQUEST_FRAMEOFDATA: natnet.RequestFrameOfData,
+    natnet.MessageId.KEEPALIVE: natnet.KeepAlive,
+    natnet.MessageId.DISCONNECT: natnet.Disconnect,
+}
+# Commands Motive acknowledges with 0 (NatNet SDK's documented Motive commands).
+_ACKNOWLEDGED = {
+    "analogsamplespermocapframe", "timelineplay", "timelinestop", "setplaybackcurrentframe",
+    "startrecording", "stoprecording", "livemode", "editmode",
+}  # fmt: skip
+
+
+def lenient_request(datagram: bytes) -> natnet.Message | None:
+    """A content-less request sent with 0 or 1 payload byte (NUL or not, declared or not).
+
+    None when `datagram` is not one: it then goes to the strict codec.
+    """
+    if len(datagram) not in (4, 5):
+        return None
+    msg_id, declared = struct.unpack_from("<HH", datagram)
+    cls = _CONTENTLESS.get(msg_id)  # type: ignore[call-overload]
+    if cls is None or declared > 1:
+        return None
+    return cls()
 
 
 class MotiveError(FalconrydError):
@@ -115,12 +152,14 @@ class MotiveServer:
     def handle(self, datagram: bytes, addr: Addr, now: float) -> list[tuple[bytes, Addr]]:
         """Answer one command datagram; a malformed one is counted and dropped."""
         self.counters["rx"] += 1
-        try:
-            msg = natnet.decode(datagram, self.version)
-        except NatNetError as exc:
-            self.counters["rx_bad"] += 1
-            log.debug("motive: bad datagram from %s: %s", addr, exc)
-            return []
+        msg = lenient_request(datagram)
+        if msg is None:
+            try:
+                msg = natnet.decode(datagram, self.version)
+            except NatNetError as exc:
+                self.counters["rx_bad"] += 1
+                log.debug("motive: bad datagram from %s: %s", addr, exc)
+                return []
         reply: natnet.Message | None = None
         if isinstance(msg, natnet.Connect | natnet.Discovery):
             self.clients[addr] = now
@@ -147,7 +186,7 @@ class MotiveServer:
             return []
         return [(natnet.encode(reply, self.version), addr)]
 
-    def _request(self, command: str) -> natnet.Response:
+    def _request(self, command: str) -> natnet.Response | natnet.UnrecognizedRequest:
         name, _, arg = command.partition(",")
         name = name.strip().lower()
         if name == "bitstream":
@@ -159,7 +198,15 @@ class MotiveServer:
             return natnet.Response.of_int(0)
         if name == "framerate":
             return natnet.Response(struct.pack("<f", self.settings.rate_hz))
-        return natnet.Response.of_int(1)
+        if name in _ACKNOWLEDGED:
+            return natnet.Response.of_int(0)
+        if name.startswith("service"):
+            # NatNetLib's private handshake ("service20,-1,<binary>"): Motive answers with a
+            # RESPONSE of opaque bytes; any RESPONSE lets NatNetLib go on.
+            return natnet.Response.of_int(0)
+        log.debug("motive: unrecognized request %r", command)
+        v = (self.version[0], self.version[1], 0, 0)
+        return natnet.UnrecognizedRequest(natnet.Connect.make("Motive", (3, 1, 0, 0), v).payload)
 
     # --- frames ---------------------------------------------------------------------------------
 
