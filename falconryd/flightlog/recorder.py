@@ -79,8 +79,8 @@ def _obj(title: str, props: dict[str, dict]) -> dict:
     }
 
 
-# The flight-log channels (docs/metrics.md reads them); a channel not listed gets a schema inferred from its
-# first message. Producers may add fields (JSON schema allows extra properties).
+# The flight-log channels (docs/metrics.md reads them); a channel not listed gets a schema
+# inferred from its first message. Producers may add fields (JSON schema allows extra properties).
 CHANNEL_SCHEMAS: dict[str, dict] = {
     "/mocap/bodies": _obj(
         "falconryd.MocapBody",

@@ -46,11 +46,11 @@ SupportFn = Callable[[float, float], float | None]
 
 @dataclass
 class FlapperParams:
-    """Physical and firmware numbers of the Nimble+ (Flapper's published figures; hover thrust from the flights)."""
+    """Physical and firmware numbers of the Nimble+ (published figures; hover thrust: flights)."""
 
     mass_kg: float = 0.103
-    # B, s⁻¹, body-yaw x/y and world z. The design figures give B_x 4.2; 3.2 makes the paper's planner
-    # lag 1.1 s as measured on hardware (4.2 gives 1.33 s): see docs/simulator.md.
+    # B, s⁻¹, body-yaw x/y and world z. The design figures give B_x 4.2; 3.2 makes the paper's
+    # planner lag 1.1 s as measured on hardware (4.2 gives 1.33 s): see docs/simulator.md.
     drag: tuple[float, float, float] = (3.2, 1.8, 0.3)
     pitch_wn: float = 40.0  # dihedral servo (pitch), rad/s
     pitch_zeta: float = 0.63
