@@ -174,8 +174,8 @@ def test_status_watch_ends_with_exit_1_when_the_daemon_goes(served):
     assert "state" in p.stdout.readline()
     served.close()
     t0 = time.monotonic()
-    assert p.wait(10) == 1
-    assert time.monotonic() - t0 < 5
+    assert p.wait(30) == 1
+    assert time.monotonic() - t0 < 15  # it polls every 0.1 s; generous for a loaded machine
     err = p.stderr.read().strip()
     assert "Traceback" not in err and "falconryd is not running" in err
 

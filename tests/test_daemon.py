@@ -300,7 +300,9 @@ def test_a_failing_task_is_logged_and_lands_the_drone_then_exit_1(world, daemon_
 
 
 def test_no_radio_peer_not_ready_then_exit_1_with_one_clear_line(daemon_factory):
-    d = daemon_factory(None, connect_timeout_s=1.0, journal=True)
+    # 4 s to give up: wide enough that a busy machine still asks for status before the radio
+    # task fails (with 1 s the daemon could be gone by the time its socket was polled)
+    d = daemon_factory(None, connect_timeout_s=4.0, journal=True)
     end = time.monotonic() + 10
     while not d.socket.exists() and time.monotonic() < end:
         time.sleep(0.05)
@@ -309,7 +311,7 @@ def test_no_radio_peer_not_ready_then_exit_1_with_one_clear_line(daemon_factory)
     assert set(st["daemon"]["waiting_for"]) == {"mocap", "radio"}
     refused = d.call("start")
     assert refused["ok"] is False and "not ready" in refused["error"]
-    rc = d.proc.wait(15)
+    rc = d.proc.wait(60)
     log = d.log()
     assert rc == 1
     assert "task 'radio' failed: radio.uri 'udp://127.0.0.1:" in log

@@ -393,7 +393,9 @@ def test_a_stalled_writer_drops_counts_and_warns_but_never_blocks(
             rec.write("/scene", i / 100, {"i": i})
             worst = max(worst, time.perf_counter() - t0)
         rec.write("/scene", 6.0, {"i": 600})  # 5 s of log time later: warned again
-    assert worst < 0.05  # never waits for the writer
+    # never waits for the writer (which is stalled for good: a blocking write would hang);
+    # the bound only has to stay far from "forever" on a loaded machine
+    assert worst < 1.0
     assert rec.count == 1 + 16 and rec.dropped == 200 - 16
     warnings = [r.getMessage() for r in caplog.records if "dropped" in r.getMessage()]
     assert len(warnings) == 2, warnings

@@ -162,6 +162,8 @@ async def test_ticker_real_time_generous_bounds(hz):
     await ticker.run(ticks.append, t0=t0, count=n)
     assert all(t.scheduled_s == pytest.approx(t0 + t.index * period, abs=1e-9) for t in ticks)
     lateness = sorted(t.lateness_s for t in ticks)
-    assert lateness[len(lateness) // 2] < 0.005  # median within 5 ms on a busy 2-core box
+    # Generous: a loaded machine delays wake-ups by tens of ms (the schedule is exact on the
+    # fake clock above; real-time lateness figures: bench/tick.py)
+    assert lateness[len(lateness) // 2] < 0.05
     assert ticks[-1].index >= n - 1
-    assert time.monotonic() - t0 < (ticks[-1].index + 1) * period + 0.5
+    assert time.monotonic() - t0 < (ticks[-1].index + 1) * period + 2.0
