@@ -33,6 +33,16 @@ def _port(text: str) -> int:
     return p
 
 
+def _duration(text: str) -> float:
+    try:
+        d = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected seconds, got {text!r}") from None
+    if not d >= 0:  # also rejects nan
+        raise argparse.ArgumentTypeError(f"duration {text} must be ≥ 0 (0: until stopped)")
+    return d
+
+
 def _add_scenario_args(p: argparse.ArgumentParser) -> None:
     g = p.add_mutually_exclusive_group()
     g.add_argument(
@@ -109,7 +119,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     w.add_argument("--up-axis", choices=("y", "z"), default="y", help="Motive up axis (y)")
     w.add_argument("--rate-hz", type=float, default=120.0, help="mocap frame rate (120)")
     w.add_argument("--truth-log", metavar="FILE", help="also record the true state (MCAP)")
-    w.add_argument("--duration", type=float, help="stop after this many seconds")
+    w.add_argument(
+        "--duration", type=_duration, metavar="S",
+        help="quit after S s of world time (default: the scenario's + 30 s; 0: until stopped)",
+    )  # fmt: skip
     w.set_defaults(func=_world)
 
     s = sub.add_parser(

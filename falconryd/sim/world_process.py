@@ -9,17 +9,22 @@ same Flapper; a run uses one of them.
 When everything listens, one JSON line goes to stdout:
 
     {"ready": true, "natnet": ["127.0.0.1", 1510], "crtp": [...], "mavlink": [...],
-     "t0_monotonic": ..., "scenario": "palm-landing", "seed": 0}
+     "t0_monotonic": ..., "scenario": "palm-landing", "seed": 0,
+     "scenario_duration_s": 45.0, "duration_s": 75.0}
 
 `t0_monotonic` is the world's time zero on the machine's monotonic clock
 (the same clock in every process), so a driver can act at scenario times.
-SIGTERM or SIGINT ends the process cleanly (exit 0).
+`duration_s` is when this world quits by itself (null: it runs until stopped).
+SIGTERM or SIGINT ends the process cleanly (exit 0). On stderr it says when it
+will quit and, at the end, when and why it did. A port already in use is one
+line naming the port and what to do (`WorldError`), not a traceback.
 """
 
 from __future__ import annotations
 
 import asyncio
 import contextlib
+import errno
 import json
 import logging
 import signal
@@ -29,6 +34,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from falconryd.errors import FalconrydError
 from falconryd.flightlog.recorder import Recorder
 from falconryd.sim.crtp_vehicle import CrtpVehicle, serve_crtp
 from falconryd.sim.mavlink_vehicle import MavlinkVehicle, serve_mavlink
@@ -39,6 +45,21 @@ from falconryd.sim.world import World
 log = logging.getLogger("falconryd.world")
 PHYSICS_PERIOD_S = 0.002
 TRUTH_PERIOD_S = 0.01
+END_MARGIN_S = 30.0  # by default the world outlives its scenario by this much, then quits
+
+
+class WorldError(FalconrydError):
+    """The world process cannot start (a port in use, an address it cannot bind)."""
+
+
+def _listen_error(exc: OSError, what: str, host: str, port: int, flag: str) -> WorldError:
+    """One operator sentence for a bind that failed."""
+    if exc.errno == errno.EADDRINUSE:
+        return WorldError(
+            f"cannot listen for {what} on {host}:{port}: the port is already in use "
+            f"(another `falconryd world`, or Motive?); stop it or choose another with {flag}"
+        )
+    return WorldError(f"cannot listen for {what} on {host}:{port}: {exc.strerror or exc}")
 
 
 @dataclass
@@ -55,7 +76,16 @@ class WorldOptions:
     up_axis: str = "y"
     rate_hz: float = 120.0
     truth_log: Path | None = None
-    duration_s: float | None = None  # None: the scenario's duration + 30 s of margin
+    # None: the scenario's duration + END_MARGIN_S; 0 or inf: until stopped
+    duration_s: float | None = None
+
+    def run_for_s(self, scenario_s: float) -> float | None:
+        """When the world quits by itself (s of world time), None: until stopped."""
+        if self.duration_s is None:
+            return scenario_s + END_MARGIN_S
+        if self.duration_s <= 0 or self.duration_s == float("inf"):
+            return None
+        return self.duration_s
 
 
 class WorldProcess:
@@ -105,16 +135,31 @@ class WorldProcess:
         )  # fmt: skip
         loop = asyncio.get_running_loop()
         stop = asyncio.Event()
+        signals: list[str] = []  # before the ready line: a driver may signal right after it
         for sig in (signal.SIGTERM, signal.SIGINT):
-            loop.add_signal_handler(sig, stop.set)
-        await motive.start()
-        crtp = await serve_crtp(
-            CrtpVehicle(self.world.flapper), o.host, o.crtp_port, self.clock, self.advance
-        )
-        mav = await serve_mavlink(
-            MavlinkVehicle(self.world.flapper), o.host, o.mavlink_port,
-            clock=self.clock, step=self.advance,
-        )  # fmt: skip
+            loop.add_signal_handler(sig, lambda sig=sig: (signals.append(sig.name), stop.set()))
+        try:
+            await motive.start()
+        except OSError as exc:
+            await motive.close()
+            raise _listen_error(exc, "NatNet", o.host, o.natnet_port, "--natnet-port") from None
+        try:
+            crtp = await serve_crtp(
+                CrtpVehicle(self.world.flapper), o.host, o.crtp_port, self.clock, self.advance
+            )
+        except OSError as exc:
+            await motive.close()
+            raise _listen_error(exc, "CRTP", o.host, o.crtp_port, "--crtp-port") from None
+        try:
+            mav = await serve_mavlink(
+                MavlinkVehicle(self.world.flapper), o.host, o.mavlink_port,
+                clock=self.clock, step=self.advance,
+            )  # fmt: skip
+        except OSError as exc:
+            await motive.close()
+            await crtp.close()
+            raise _listen_error(exc, "MAVLink", o.host, o.mavlink_port, "--mavlink-port") from None
+        duration = o.run_for_s(sc.duration_s)
         ready = {
             "ready": True,
             "natnet": list(motive.command_address),
@@ -124,12 +169,14 @@ class WorldProcess:
             "t0_monotonic": self.t0,
             "scenario": sc.name,
             "seed": self.seed,
-            "duration_s": sc.duration_s,
+            "scenario_duration_s": sc.duration_s,
+            "duration_s": duration,
         }
         print(json.dumps(ready), file=ready_out, flush=True)
-        duration = o.duration_s if o.duration_s is not None else sc.duration_s + 30.0
+        print(f"world: {self._plan(duration)}", file=sys.stderr, flush=True)
+        end = float("inf") if duration is None else duration
         try:
-            while not stop.is_set() and self.clock() < duration:
+            while not stop.is_set() and self.clock() < end:
                 t = self.clock()
                 self.advance(t)
                 silent = self.world.radio_silent(t)
@@ -143,7 +190,21 @@ class WorldProcess:
             await mav.close()
             if self.recorder is not None:
                 self.recorder.close()
+        why = signals[0] if signals else self._why(duration)
+        print(f"world: quit at {self.clock():.1f} s: {why}", file=sys.stderr, flush=True)
         return 0
+
+    def _plan(self, duration: float | None) -> str:
+        sc = self.world.scenario
+        head = f"scenario {sc.name!r} ({sc.duration_s:g} s), seed {self.seed}; "
+        if duration is None:
+            return head + "running until stopped (Ctrl-C or SIGTERM)"
+        return head + f"will quit at {duration:g} s ({self._why(duration)}; Ctrl-C stops it sooner)"
+
+    def _why(self, duration: float | None) -> str:
+        if self.options.duration_s is None:
+            return f"the scenario's end + {END_MARGIN_S:g} s; --duration 0 runs until stopped"
+        return f"--duration {self.options.duration_s:g}"
 
 
 def run_world(scenario: Scenario, seed: int, options: WorldOptions) -> int:
