@@ -424,11 +424,13 @@ class Daemon:
                 log.exception("task %r failed", name)
             self.failed.append(name)
             self.exit_code = 1
+            # the reason names the error; its text is in the line just logged, not repeated
+            reason = f"task {name} failed ({type(exc).__name__})"
             if name in ("tick", "actions", "setpoints", "radio"):
                 # No tick or no radio: nothing can land us from here but the backend itself.
-                self.request_stop(f"task {name} failed: {exc!r}")
+                self.request_stop(reason)
                 raise
-            self.request_stop(f"task {name} failed: {exc!r}")
+            self.request_stop(reason)
             await asyncio.Event().wait()  # let the supervisor land us, then cancel
 
     @property

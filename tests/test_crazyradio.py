@@ -214,3 +214,40 @@ def test_missing_cflib_is_a_clear_error() -> None:
     )
     assert out.returncode == 0, out.stderr
     assert "needs cflib" in out.stdout and "falconryd[crazyradio]" in out.stdout
+
+
+NO_DONGLE = """
+import sys
+import cflib.drivers.crazyradio as cr
+cr._find_devices = lambda *a, **k: []  # the USB bus, made certain: no Crazyradio on it
+from falconryd.cli import main
+sys.exit(main(sys.argv[1:]))
+"""
+
+
+def test_no_dongle_is_one_line_no_crazyflie_answered(tmp_path: Path) -> None:
+    """`falconryd run` with radio:// and no Crazyradio: one line that says so, no tracebacks."""
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as nowhere:
+        nowhere.bind(("127.0.0.1", 0))
+        cfg = tmp_path / "falconryd.yaml"
+        cfg.write_text(
+            f"""
+mocap: {{server_address: 127.0.0.1, command_port: {nowhere.getsockname()[1]}, multicast: false}}
+radio: {{uri: "radio://0/80/2M/E7E7E7E7E7", connect_timeout_s: 5.0, toc_cache_dir: null}}
+daemon: {{control_socket: {tmp_path / "control.sock"}, flightlog_dir: {tmp_path / "flights"}}}
+"""
+        )
+        env = {k: v for k, v in os.environ.items() if k not in ("NOTIFY_SOCKET", "JOURNAL_STREAM")}
+        r = subprocess.run(
+            [sys.executable, "-c", NO_DONGLE, "run", "--config", str(cfg)],
+            capture_output=True, text=True, timeout=120, env={**env, "HOME": str(tmp_path)},
+        )  # fmt: skip
+    out = r.stdout + r.stderr
+    assert r.returncode == 1, out[-3000:]
+    assert "Traceback" not in out and "Cannot find a Crazyradio Dongle\n" not in out, out[-3000:]
+    failed = [ln for ln in out.splitlines() if "no Crazyflie answered" in ln]
+    assert len(failed) == 1, out[-3000:]
+    assert failed[0].endswith(
+        "radio.uri 'radio://0/80/2M/E7E7E7E7E7': no Crazyflie answered: "
+        "no Crazyradio dongle found (is it plugged in, and may this user open it?)"
+    ), failed[0]

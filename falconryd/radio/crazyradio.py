@@ -64,6 +64,26 @@ class _QuietUnknownBlocks(logging.Filter):
 logging.getLogger("cflib.crazyflie.log").addFilter(_QuietUnknownBlocks())
 
 
+class _QuietFailedOpen(logging.Filter):
+    """cflib logs a failed `open_link` with its whole traceback, then hands the same text to
+    `connection_failed`, which we report as one line: drop the duplicate."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        return not str(record.msg).startswith("Couldn't load link driver")
+
+
+logging.getLogger("cflib.crazyflie").addFilter(_QuietFailedOpen())
+
+
+def failure_reason(msg: str) -> str:
+    """cflib's `connection_failed` text (a message, often a traceback after it) → one phrase."""
+    first = msg.strip().split("\n", 1)[0].strip()
+    first = first.removeprefix("Couldn't load link driver: ").strip()
+    if "Cannot find a Crazyradio Dongle" in first:
+        return "no Crazyradio dongle found (is it plugged in, and may this user open it?)"
+    return first or "the link failed"
+
+
 class _Sender(threading.Thread):
     """The only thread that calls `Crazyflie.send_packet`: urgent first, then actions, then streams.
 
@@ -166,7 +186,9 @@ class CrazyradioBackend(Backend):
                 ready.set_exception(exc) if exc else ready.set_result(None)
 
         def on_failed(uri: str, msg: str) -> None:
-            err = BackendError(f"radio.uri {self.link_uri!r}: connection failed: {msg.strip()}")
+            err = BackendError(
+                f"radio.uri {self.link_uri!r}: no Crazyflie answered: {failure_reason(msg)}"
+            )
             loop.call_soon_threadsafe(settle, err)
 
         cf.fully_connected.add_callback(lambda uri: loop.call_soon_threadsafe(settle, None))
