@@ -8,6 +8,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 from tests.test_receiver import start_motive
 
 CMD = [sys.executable, "-m", "falconryd", "mocap"]
@@ -67,3 +69,31 @@ async def test_listen_json_against_a_server() -> None:
     names = {b["id"]: b["name"] for b in objs[-1]["bodies"]}
     assert names == {1: "flapper", 2: "hand", 3: "chest"}
     assert objs[-1]["bodies"][1]["z"] == -0.2  # Z-up as configured: no conversion
+
+
+async def test_listen_shows_the_rate_motive_streams_and_says_which_axes(capsys) -> None:
+    """120 Hz arriving in bunches (pairs 0.5 ms apart, as a busy network delivers them) reads
+    120 Hz, not the mean of 1/Δt; the positions say they are Z-up. Injected clock."""
+    from falconryd.mocap.cli import axes_note, print_status
+    from falconryd.mocap.receiver import MocapReceiver
+    from tests.test_receiver import running, settings
+
+    motive, port = await start_motive(multicast=False)
+    now = [100.0]
+    got: list = []
+    rx = MocapReceiver(settings(port), got.append, clock=lambda: now[0])
+    async with running(rx):
+        await asyncio.wait_for(rx.ready.wait(), 10.0)
+        for k in range(1200):  # 10 s of frames at 120 Hz
+            now[0] = 100.0 + (k // 2) * 2 / 120 + (k % 2) * 0.0005
+            rx._datagram(motive.frame(), ("127.0.0.1", port), "command")
+        st = rx.stats(now[0])
+        print_status(st, rx._latest or got[-1], rx.body_ids)
+    motive.transport.close()
+    for body in ("1", "2", "3"):
+        assert st["bodies"][body]["rate_hz"] == pytest.approx(120.0, rel=0.01)
+    lines = capsys.readouterr().out.splitlines()
+    hand = next(ln for ln in lines if " hand " in ln)
+    assert "  120.0 Hz" in hand and "m Z-up" in hand, hand
+    assert "converted from Motive's Y-up" in axes_note("y")
+    assert "as Motive streams them" in axes_note("z") and "--up-axis y" in axes_note("z")

@@ -165,18 +165,20 @@ def _listen(args: argparse.Namespace) -> int:
 async def _listen_async(s: MocapSettings, args: argparse.Namespace) -> int:
     from falconryd.mocap.receiver import MocapReceiver
 
-    count = 0
+    count = named = 0
     done = asyncio.Event()
     latest: list[MocapFrame] = []
 
     def on_frame(f: MocapFrame) -> None:
-        nonlocal count
+        nonlocal count, named
         count += 1
+        if rx.ready.is_set():  # --frames counts frames whose bodies have names
+            named += 1
         if args.json:
             print(json.dumps(frame_json(f, rx.body_ids)), flush=True)
         else:
             latest[:] = [f]
-        if args.frames and count >= args.frames:
+        if args.frames and named >= args.frames:
             done.set()
 
     rx = MocapReceiver(s, on_frame)
@@ -184,6 +186,7 @@ async def _listen_async(s: MocapSettings, args: argparse.Namespace) -> int:
     start = time.monotonic()
     mode = f"multicast {s.multicast_group}:{s.data_port}" if s.multicast else "unicast"
     print(f"# listening to Motive at {s.server_address}:{s.command_port} ({mode})", file=sys.stderr)
+    print(f"# positions: {axes_note(s.up_axis)}", file=sys.stderr)
     try:
         while not done.is_set():
             with contextlib.suppress(TimeoutError):
@@ -237,6 +240,16 @@ def _r(x: float) -> float | None:
     return round(float(x), 6) if math.isfinite(x) else None
 
 
+def axes_note(up_axis: str) -> str:
+    """How the printed positions are meant: always falconryd's Z-up frame, said with its source."""
+    if up_axis == "y":
+        return "x, y, z in m, Z up (converted from Motive's Y-up: mocap.up_axis y)"
+    return (
+        "x, y, z in m, Z up (as Motive streams them: mocap.up_axis z; "
+        "--up-axis y if Motive streams Y-up)"
+    )
+
+
 def print_status(st: dict, f: MocapFrame | None, names: dict[str, int]) -> None:
     lat = st["latency_s"]
     print(
@@ -253,7 +266,7 @@ def print_status(st: dict, f: MocapFrame | None, names: dict[str, int]) -> None:
         age = bs.get("age_s")
         print(
             f"  {b.body_id:>3} {by_id.get(b.body_id, '?'):<12} "
-            f"({p[0]:+.3f}, {p[1]:+.3f}, {p[2]:+.3f}) m  {bs.get('rate_hz', 0):6.1f} Hz  "
+            f"xyz ({p[0]:+.3f}, {p[1]:+.3f}, {p[2]:+.3f}) m Z-up  {bs.get('rate_hz', 0):6.1f} Hz  "
             f"age {'-' if age is None else f'{age * 1000:.0f} ms'}"
             f"{'' if b.tracking_valid else '  NOT TRACKED'}"
         )

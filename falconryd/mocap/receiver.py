@@ -26,8 +26,9 @@ import math
 import socket
 import struct
 import time
+from collections import deque
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 from falconryd.config import MocapSettings
 from falconryd.errors import FalconrydError
@@ -65,11 +66,26 @@ class _RateLimited:
         log.warning(msg + (f" (+{n} similar suppressed)" if n else ""), *args)
 
 
+RATE_WINDOW_S = 1.0  # a body's rate: tracked frames received over the last second
+
+
 @dataclass
 class _BodyStat:
     count: int = 0
     last_s: float = -math.inf
-    rate_hz: float = 0.0
+    # Receive times within RATE_WINDOW_S; the rate is (n − 1) / span. A mean of 1/Δt would
+    # read far too high: bunched arrivals (Δt ≈ 0) dominate it.
+    recent: deque[float] = field(default_factory=deque)
+
+    def arrived(self, now: float) -> None:
+        self.recent.append(now)
+        while now - self.recent[0] > RATE_WINDOW_S:
+            self.recent.popleft()
+
+    @property
+    def rate_hz(self) -> float:
+        span = self.recent[-1] - self.recent[0] if len(self.recent) > 1 else 0.0
+        return (len(self.recent) - 1) / span if span > 0 else 0.0
 
 
 class _Proto(asyncio.DatagramProtocol):
@@ -361,9 +377,7 @@ class MocapReceiver:
         for b in frame.bodies:
             st = self._bodies.setdefault(b.body_id, _BodyStat())
             if b.tracking_valid:
-                if math.isfinite(st.last_s) and now > st.last_s:
-                    inst = 1.0 / (now - st.last_s)
-                    st.rate_hz = inst if st.rate_hz == 0 else 0.95 * st.rate_hz + 0.05 * inst
+                st.arrived(now)
                 st.last_s = now
                 st.count += 1
         if fast.params & 0x02:  # tracked models changed in Motive

@@ -58,7 +58,7 @@ class _Track:
     rejects: int = 0
     resets: int = 0
     invalid: int = 0
-    rate_hz: float = 0.0
+    interval_s: float = 0.0  # mean receive interval (EMA): rate = 1/interval, not a mean of 1/Δt
     last_d: float = 0.0  # last Mahalanobis distance
 
 
@@ -168,9 +168,9 @@ class Tracker:
     def _accept(
         self, tr: _Track, s: RigidBodySample, t: float, received_s: float, dt: float | None
     ) -> None:
-        if dt is not None and received_s > tr.received_s:
-            inst = 1.0 / max(received_s - tr.received_s, 1e-4)
-            tr.rate_hz = inst if tr.rate_hz == 0.0 else 0.9 * tr.rate_hz + 0.1 * inst
+        if dt is not None and received_s >= tr.received_s:
+            gap = received_s - tr.received_s
+            tr.interval_s = gap if tr.interval_s == 0.0 else 0.9 * tr.interval_s + 0.1 * gap
         tr.t = t
         tr.received_s = received_s
         tr.updates += 1
@@ -260,7 +260,7 @@ class Tracker:
                 "rejects": tr.rejects,
                 "resets": tr.resets,
                 "invalid": tr.invalid,
-                "rate_hz": round(tr.rate_hz, 2),
+                "rate_hz": round(1.0 / tr.interval_s, 2) if tr.interval_s > 0 else 0.0,
                 "age_s": None if tr.x is None else round(max(0.0, now - tr.received_s), 4),
                 "mahalanobis": round(tr.last_d, 3),
             }
