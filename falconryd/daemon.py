@@ -86,6 +86,7 @@ class Daemon:
             os.environ.get(TEST_HOOKS_ENV) == "1" if test_hooks is None else test_hooks
         )
         self.started_s = clock()
+        self.flight_log_error: str | None = None  # why the log could not be opened
         self.recorder = self._open_recorder()
         self.log = RecordWriter(self.recorder)
         row = backend_row(cfg.radio.uri)
@@ -135,7 +136,8 @@ class Daemon:
                 ),
             )  # fmt: skip
         except (FalconrydError, OSError) as exc:
-            log.error("flight log disabled: %s (daemon.flightlog_dir)", exc)
+            self.flight_log_error = str(exc)
+            log.error("flight log disabled: %s (daemon.flightlog_dir); 'start' is refused", exc)
             return None
         log.info("flight log: %s", path)
         return rec
@@ -191,8 +193,9 @@ class Daemon:
             self._newest_arrival_ns = int(now * 1e9)
         self._apply(self.station.datagram_received(Source.MOCAP, data, now))
 
-    def _radio_in(self, data: bytes, now: float) -> None:
+    def _radio_in(self, data: bytes, now: float) -> int | None:
         self._apply(self.station.datagram_received(Source.RADIO, data, now))
+        return self.station.radio_accepted
 
     async def _timer(self) -> None:
         """The Station's one timer: run `handle_deadline` when `next_deadline` comes."""
@@ -291,6 +294,11 @@ class Daemon:
             "tick_healthy": self._tick_healthy(now),
             "radio_uri": self.cfg.radio.uri,
             "flight_log": None if self.recorder is None else str(self.recorder.path),
+            "flight_log_error": (
+                self.flight_log_error if self.recorder is None else self.recorder.failure
+            ),
+            "flight_log_lost": 0 if self.recorder is None else self.recorder.lost,
+            "control": self.control.stats(),
         }
         return st
 
@@ -401,7 +409,8 @@ class Daemon:
                 log.exception("task %r failed", name)
             self.failed.append(name)
             self.exit_code = 1
-            self.request_stop(f"task {name} failed: {exc!r}")
+            # the reason names the error; its text is in the line just logged, not repeated
+            self.request_stop(f"task {name} failed ({type(exc).__name__})")
             if name in ("station", "radio"):
                 # No timer or no radio: nothing can land us from here but the backend itself.
                 raise

@@ -50,6 +50,7 @@ from falconryd.fsm.flight import ROWS, FlightState
 from falconryd.mocap.receiver import NatNetClient
 from falconryd.radio.base import BackendRow, Lane, RadioProtocol
 from falconryd.safety.gate import Gate
+from falconryd.scene import MocapFrame
 from falconryd.setpoint import ActionKind, RadioAction
 from falconryd.ticker import Decimator, Schedule
 
@@ -127,6 +128,8 @@ class Station:
         self._last_setpoint_s = -math.inf
         self._model_generation = -1
         self.stopping: str | None = None
+        self.radio_accepted: int | None = None  # what the protocol said of the last datagram
+        self._frame: MocapFrame | None = None  # the newest frame, not yet ingested
 
     # ------------------------------------------------------------------ driver API
 
@@ -148,27 +151,38 @@ class Station:
         """One datagram from Motive or from the drone."""
         out = Output()
         if source is Source.RADIO:
-            self.protocol.receive(data, now)
+            self.radio_accepted = self.protocol.receive(data, now)
             return out
         replies, frame = self.natnet.receive(data, now)
         out.mocap(replies)
         if self.natnet.model_generation != self._model_generation:
             self._model_generation = self.natnet.model_generation
             self.core.set_body_names(self.natnet.body_ids)
+        if frame is not None:
+            # Newest frame wins: it waits for handle_deadline (due at once); a frame that
+            # arrives before that supersedes it, so a slow tracker never builds a queue.
+            if self._frame is not None:
+                self.natnet.counters["superseded"] += 1
+            self._frame = frame
+        return out
+
+    def _ingest(self, out: Output, now: float) -> None:
+        frame, self._frame = self._frame, None
         if frame is None:
-            return out
+            return
         co = self.core.on_frame(frame)
         out.records += co.records
         if co.pose is not None:
             self._radio(out, "pose", lambda: self.protocol.pose(*co.pose, now), Lane.POSE, now)
         if self._frame_trigger and self._frame_setpoints.due(now):
             self._setpoint(out, now)
-        return out
 
     def next_deadline(self) -> float:
         """When `handle_deadline` must next run (inf before `start`)."""
         if self.tick is None or self.stream is None:
             return math.inf
+        if self._frame is not None:
+            return self._frame.received_s  # a frame waits: at once
         return min(
             self.tick.deadline(),
             self.stream.deadline(),
@@ -177,10 +191,12 @@ class Station:
         )
 
     def handle_deadline(self, now: float) -> Output:
-        """Everything due by `now`: mocap timers, radio poll, the tick, then the setpoint."""
+        """Everything due by `now`: the newest frame, mocap timers, radio poll, the tick, then
+        the setpoint."""
         out = Output()
         if self.tick is None or self.stream is None:
             return out
+        self._ingest(out, now)
         if now >= self.natnet.next_deadline():
             out.mocap(self.natnet.poll(now))
         if now >= self.protocol.next_deadline():

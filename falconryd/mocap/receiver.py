@@ -9,8 +9,8 @@
 * Multicast: the data socket joins `multicast_group` on `local_interface`
   (lab PCs have several NICs). Unicast: KEEPALIVE every
   `keepalive_period_s`; frames arrive on the command socket.
-* Newest wins (`MocapTransport`): the socket callback keeps the newest frame
-  datagram; one consumer hands it on, so nothing queues without bound
+* Newest wins: every datagram is decoded as it arrives (counters, rates);
+  the newest frame waits for one consumer, so nothing queues without bound
   (older frames not yet consumed are counted as `superseded`).
 * `NatNetClient` holds all the protocol logic, sans-IO; the Station owns one
   in both drivers. `MocapReceiver` wires one to its own sockets (tools, tests).
@@ -28,8 +28,9 @@ import math
 import socket
 import struct
 import time
+from collections import deque
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 from falconryd.config import MocapSettings
@@ -69,11 +70,26 @@ class _RateLimited:
         log.warning(msg + (f" (+{n} similar suppressed)" if n else ""), *args)
 
 
+RATE_WINDOW_S = 1.0  # a body's rate: tracked frames received over the last second
+
+
 @dataclass
 class _BodyStat:
     count: int = 0
     last_s: float = -math.inf
-    rate_hz: float = 0.0
+    # Receive times within RATE_WINDOW_S; the rate is (n − 1) / span. A mean of 1/Δt would
+    # read far too high: bunched arrivals (Δt ≈ 0) dominate it.
+    recent: deque[float] = field(default_factory=deque)
+
+    def arrived(self, now: float) -> None:
+        self.recent.append(now)
+        while now - self.recent[0] > RATE_WINDOW_S:
+            self.recent.popleft()
+
+    @property
+    def rate_hz(self) -> float:
+        span = self.recent[-1] - self.recent[0] if len(self.recent) > 1 else 0.0
+        return (len(self.recent) - 1) / span if span > 0 else 0.0
 
 
 class NatNetClient:
@@ -259,9 +275,7 @@ class NatNetClient:
         for b in frame.bodies:
             st = self._bodies.setdefault(b.body_id, _BodyStat())
             if b.tracking_valid:
-                if math.isfinite(st.last_s) and now > st.last_s:
-                    inst = 1.0 / (now - st.last_s)
-                    st.rate_hz = inst if st.rate_hz == 0 else 0.95 * st.rate_hz + 0.05 * inst
+                st.arrived(now)
                 st.last_s = now
                 st.count += 1
         out = self._request_modeldef(now) if fast.params & 0x02 else []  # models changed
@@ -339,13 +353,12 @@ Deliver = Callable[[bytes, float], None]
 
 
 class MocapTransport:
-    """The NatNet sockets: command socket (and multicast data socket), newest frame wins.
+    """The NatNet sockets: command socket (and multicast data socket).
 
     Datagrams from anyone but `mocap.server_address` are counted (`foreign`)
-    and dropped. Frame datagrams are coalesced: the socket callback keeps the
-    newest one and one consumer task delivers it, so nothing queues without
-    bound (older ones not yet delivered are counted as `superseded`); other
-    datagrams are delivered at once. `deliver(data, now)` gets each.
+    and dropped; `deliver(data, now)` gets every other one at once, from the
+    socket callback. Decoding a frame is cheap; what is not (the tracker) is
+    the consumer's to coalesce: newest frame wins (`Station`, `MocapReceiver`).
     """
 
     def __init__(
@@ -358,12 +371,10 @@ class MocapTransport:
         self.deliver = deliver
         self.clock = clock
         self.warn = _RateLimited()
-        self.counters = {"foreign": 0, "superseded": 0, "send_errors": 0}
+        self.counters = {"foreign": 0, "send_errors": 0}
         self._server_ip: str | None = None
         self._cmd: asyncio.DatagramTransport | None = None
         self._data: asyncio.DatagramTransport | None = None
-        self._latest: tuple[bytes, float] | None = None
-        self._wake = asyncio.Event()
         self.opened = asyncio.Event()
 
     async def run(self, on_open: Callable[[float], None]) -> None:
@@ -372,7 +383,7 @@ class MocapTransport:
             try:
                 await self._open()
                 on_open(self.clock())
-                await self._consume()
+                await asyncio.Event().wait()  # datagrams arrive through the callbacks
             except (OSError, MocapError) as exc:  # e.g. the NIC is not up yet at boot
                 self.warn.warn("socket", self.clock(), "mocap: %s; retrying", exc)
                 await asyncio.sleep(RETRY_S)
@@ -393,20 +404,6 @@ class MocapTransport:
                 lambda: _Proto(self), sock=multicast_socket(s)
             )
         self.opened.set()
-
-    async def _consume(self) -> None:
-        while True:
-            await self._wake.wait()
-            self._wake.clear()
-            latest, self._latest = self._latest, None
-            if latest is not None:
-                self._deliver(*latest)
-
-    def _deliver(self, data: bytes, now: float) -> None:
-        try:
-            self.deliver(data, now)
-        except Exception:  # a consumer bug must not stop mocap intake
-            log.exception("mocap: handling a datagram failed")
 
     def close(self) -> None:
         for t in (self._cmd, self._data):
@@ -435,13 +432,10 @@ class MocapTransport:
                 addr[0], self._server_ip,
             )  # fmt: skip
             return
-        if natnet.message_id(data) == natnet.MessageId.FRAMEOFDATA:
-            if self._latest is not None:
-                self.counters["superseded"] += 1
-            self._latest = (data, now)
-            self._wake.set()
-            return
-        self._deliver(data, now)
+        try:
+            self.deliver(data, now)
+        except Exception:  # a consumer bug must not stop mocap intake
+            log.exception("mocap: handling a datagram failed")
 
 
 class MocapReceiver:
@@ -455,10 +449,12 @@ class MocapReceiver:
         clock: Callable[[], float] = time.monotonic,
     ) -> None:
         self.client = NatNetClient(settings)
-        self.transport = MocapTransport(settings, self._datagram, clock)
+        self.transport = MocapTransport(settings, self._deliver, clock)
         self.on_frame = on_frame
         self.clock = clock
         self.ready = asyncio.Event()
+        self._latest: MocapFrame | None = None  # newest frame not yet handed on
+        self._wake = asyncio.Event()
 
     @property
     def body_ids(self) -> dict[str, int]:
@@ -484,13 +480,17 @@ class MocapReceiver:
 
     async def run(self) -> None:
         """Run until cancelled: handshake, receive, reconnect on silence or socket errors."""
-        timers = asyncio.create_task(self._timers(), name="mocap-timers")
+        tasks = [
+            asyncio.create_task(self._timers(), name="mocap-timers"),
+            asyncio.create_task(self._consume(), name="mocap-consume"),
+        ]
         try:
             await self.transport.run(self._opened)
         finally:
-            timers.cancel()
-            with contextlib.suppress(asyncio.CancelledError):
-                await timers
+            for t in tasks:
+                t.cancel()
+                with contextlib.suppress(asyncio.CancelledError):
+                    await t
             self.client.stop()
             self.ready.clear()
 
@@ -511,11 +511,28 @@ class MocapReceiver:
         else:
             self.ready.clear()
 
-    def _datagram(self, data: bytes, now: float) -> None:
+    def _datagram(self, data: bytes, addr: Addr, kind: str = "command") -> None:
+        """As if `data` came from `addr` on a socket (tests)."""
+        self.transport._datagram(data, addr)
+
+    def _deliver(self, data: bytes, now: float) -> None:
         replies, frame = self.client.receive(data, now)
         self.transport.send(replies)
         self._update_ready()
         if frame is not None:
+            if self._latest is not None:
+                self.client.counters["superseded"] += 1
+            self._latest = frame
+            self._wake.set()
+
+    async def _consume(self) -> None:
+        """Newest frame wins: one consumer hands on the newest, nothing queues."""
+        while True:
+            await self._wake.wait()
+            self._wake.clear()
+            frame, self._latest = self._latest, None
+            if frame is None:
+                continue
             try:
                 self.on_frame(frame)
             except Exception:  # a consumer bug must not stop mocap intake
