@@ -229,7 +229,6 @@ class Lockstep:
         if now != self._station_due:
             return  # superseded by an earlier deadline that already ran
         self._station_due = math.inf
-        self._ticks_observed = 0
         self.world.step_to(now)
         self._apply(self.station.handle_deadline(now), now)
         self._after_station(now)
@@ -364,6 +363,13 @@ class Lockstep:
         self, progress: Callable[[float, dict[str, Any]], None] | None = None
     ) -> LockstepResult:
         """Fly the scenario to its end (or shortly after the landing); metrics of the flight."""
+        self.begin(progress)
+        while self.step():
+            pass
+        return self.finish()
+
+    def begin(self, progress: Progress | None = None) -> None:
+        """The handshake, the connect-time configuration and the schedule of the world."""
         sc = self.scenario
         if self.recorder is not None:
             self.recorder.write(
@@ -387,12 +393,20 @@ class Lockstep:
         if progress is not None:
             self._every(0.5, lambda t: progress(t, self.station.status(t)), start=0.25)
 
-        while self._heap:
-            t, _, fn = heapq.heappop(self._heap)
-            if t > self._stop_at:
-                break
-            self.now = t
-            fn(t)
+    def step(self) -> bool:
+        """Run the next event; False when the run is over."""
+        if not self._heap:
+            return False
+        t, _, fn = heapq.heappop(self._heap)
+        if t > self._stop_at:
+            return False
+        self.now = t
+        fn(t)
+        return True
+
+    def finish(self) -> LockstepResult:
+        """The metrics and checks of the run."""
+        sc = self.scenario
         self.world.step_to(self.now)
         if self.recorder is not None:
             self.recorder.close()
