@@ -13,51 +13,77 @@ timeout) and configures the vehicle; leaving closes the link and ends the
 backend's own tasks. Streaming calls (`send_setpoint`, `send_pose`) never
 block: they queue the newest datagram and return.
 
-Each backend keeps its wire logic in a sans-IO protocol object that turns
-setpoints, poses and actions into datagrams and datagrams into telemetry;
-the lockstep simulation drives that object directly on simulated time.
+Each backend keeps its wire logic in a sans-IO protocol object (a
+`RadioProtocol`) that turns setpoints, poses and actions into datagrams and
+datagrams into telemetry; the Station drives that object in both drivers.
+One `BackendRow` per backend names its URI schemes, protocol, transport
+adapter, simulated vehicle, pose rate and connect-time parameters: every
+driver picks a backend from this table and nowhere else.
 """
 
 from __future__ import annotations
 
 import abc
+import enum
 import importlib
-from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, Any
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any, Literal, Protocol
 from urllib.parse import SplitResult, urlsplit
 
 from falconryd.errors import BackendError
 from falconryd.geometry import Quat, Vec
-from falconryd.setpoint import RadioAction, Setpoint
+from falconryd.setpoint import RadioAction, Setpoint, Telemetry
 
 if TYPE_CHECKING:
     from falconryd.config import RadioSettings
 
 
-@dataclass(slots=True)
-class Telemetry:
-    """What a backend knows of its vehicle and link, for `status` and the safety monitor."""
+class Lane(enum.Enum):
+    """How a transport queues a radio datagram."""
 
-    connected: bool = False
-    last_rx_s: float | None = None  # loop time of the last datagram from the vehicle
-    link_quality: float | None = None  # 0..1 where the link reports it
-    battery_v: float | None = None
-    state: str = "disconnected"  # backend-specific words: "disarmed", "armed", "flying", "locked"
-    position: Vec | None = None  # the vehicle's own position estimate, world frame
-    counters: dict[str, int] = field(default_factory=dict)  # setpoints_sent, poses_sent, ...
-    last_error: str | None = None
+    URGENT = "urgent"  # ahead of everything (emergency stop)
+    ORDERED = "ordered"  # in order: actions, keep-alives, parameters
+    SETPOINT = "setpoint"  # a stream: only the newest counts
+    POSE = "pose"  # a stream: only the newest counts
 
-    def age(self, now: float) -> float:
-        """Seconds since anything was heard from the vehicle (inf if never)."""
-        return float("inf") if self.last_rx_s is None else now - self.last_rx_s
+
+# A datagram from the vehicle, and what the protocol's `receive` said of it (MAVLink: how many
+# messages came from the target system, what may bind a listening link).
+Deliver = Callable[[bytes, float], int | None]
 
 
 class Backend(abc.ABC):
-    """A link to one drone. Use as `async with open_backend(uri, settings) as backend:`."""
+    """A link to one drone. Use as `async with open_backend(uri, settings) as backend:`.
 
-    def __init__(self, uri: SplitResult, settings: RadioSettings) -> None:
+    Standalone (no `protocol` given) the backend owns its protocol and polls
+    it itself. Inside the daemon it is only the transport adapter of the
+    Station's protocol: `protocol` is the Station's, `on_datagram(data, now)`
+    hands what the vehicle sends to the Station, `transmit(data, lane)`
+    sends the Station's datagrams, and the Station polls.
+    """
+
+    def __init__(
+        self,
+        uri: SplitResult,
+        settings: RadioSettings,
+        *,
+        protocol: RadioProtocol | None = None,
+        on_datagram: Deliver | None = None,
+    ) -> None:
         self.uri = uri
         self.settings = settings
+        self.owns_protocol = protocol is None
+        self.on_datagram = on_datagram
+
+    @classmethod
+    @abc.abstractmethod
+    def make_protocol(cls, uri: SplitResult, settings: RadioSettings) -> RadioProtocol:
+        """This backend's protocol as `settings` configure it (reads key files if any)."""
+
+    @abc.abstractmethod
+    def transmit(self, data: bytes, lane: Lane) -> None:
+        """Send one datagram the protocol built (non-blocking; dropped while not connected)."""
 
     async def __aenter__(self) -> Backend:
         await self.connect()
@@ -104,13 +130,116 @@ class Backend(abc.ABC):
         """The backend's current view of vehicle and link."""
 
 
-# scheme -> (module, class, pip extra that provides its dependency or None)
-BACKENDS: dict[str, tuple[str, str, str | None]] = {
-    "radio": ("falconryd.radio.crazyradio", "CrazyradioBackend", "crazyradio"),
-    "udp": ("falconryd.radio.crazyradio", "CrazyradioBackend", "crazyradio"),
-    "mavlink+udp": ("falconryd.radio.mavlink", "MavlinkBackend", None),
-    "mavlink+serial": ("falconryd.radio.mavlink", "MavlinkBackend", None),
-}
+class RadioProtocol(Protocol):
+    """The sans-IO wire logic of one backend: `CrtpProtocol` and `MavlinkProtocol` both are one.
+
+    Every call takes `now` and returns the datagrams to send; nothing blocks
+    or touches a socket. Errors on the way out are `BackendError`; a bad
+    datagram on the way in is counted in the telemetry, never raised.
+    `next_deadline()` is when `poll` must next run (aioquic's `get_timer()`):
+    keep-alives, retries, link-loss detection.
+    """
+
+    position_gain_per_s: float  # the vehicle's position-loop gain, for the setpoint gate
+
+    @classmethod
+    def from_settings(cls, settings: RadioSettings) -> RadioProtocol: ...
+
+    def setpoint(self, sp: Setpoint, now: float) -> list[bytes]: ...
+    def pose(
+        self, position: Vec, quaternion: Quat, timestamp_s: float, now: float
+    ) -> list[bytes]: ...
+    def action(self, a: RadioAction, now: float) -> list[bytes]: ...
+    def emergency_stop(self, now: float) -> list[bytes]: ...
+    def configure(self, params: Mapping[str, float], now: float) -> list[bytes]: ...
+    def start_telemetry(self, log_toc: Mapping[str, int], now: float) -> list[bytes]: ...
+    def poll(self, now: float) -> list[bytes]: ...
+    def next_deadline(self) -> float: ...
+    def receive(self, datagram: bytes, now: float) -> int | None: ...
+    def telemetry(self) -> Telemetry: ...
+    def busy(self) -> bool: ...
+
+
+BackendName = Literal["crazyradio", "mavlink"]
+
+
+@dataclass(frozen=True, slots=True)
+class BackendRow:
+    """One backend: everything a driver needs to pick, build and simulate it."""
+
+    name: BackendName
+    schemes: tuple[str, ...]  # URI schemes that select it
+    protocol: str  # "module:Class" of its RadioProtocol
+    transport: str  # "module:Class" of its asyncio Backend (the transport adapter)
+    vehicle: str  # "module:Class" of the simulated vehicle that answers it
+    sim_scheme: str  # the URI scheme `falconryd world` serves it on
+    extra: str | None  # pip extra providing the transport's dependency
+    pose_rate_hz: Callable[[RadioSettings], float]  # mocap pose forwarding rate
+    params: Callable[[RadioSettings], dict[str, float]]  # vehicle parameters written on connect
+
+    def protocol_class(self) -> type[RadioProtocol]:
+        cls: type[RadioProtocol] = _load(self.protocol, self)
+        return cls
+
+    def transport_class(self) -> type[Backend]:
+        cls: type[Backend] = _load(self.transport, self)
+        return cls
+
+    def vehicle_class(self) -> type[object]:
+        cls: type[object] = _load(self.vehicle, self)
+        return cls
+
+
+def _crazyflie_params(s: RadioSettings) -> dict[str, float]:
+    from falconryd.radio.crtp import crazyflie_params
+
+    return {p.name: p.value for p in crazyflie_params(s.crazyflie)}
+
+
+def _mavlink_params(s: RadioSettings) -> dict[str, float]:
+    # EKF2's external-vision noise: the same mocap noise figures the Crazyflie gets.
+    return {
+        "EKF2_EVP_NOISE": s.crazyflie.ext_pos_std_dev,
+        "EKF2_EVA_NOISE": s.crazyflie.ext_quat_std_dev,
+    }
+
+
+BACKEND_ROWS: tuple[BackendRow, ...] = (
+    BackendRow(
+        name="crazyradio",
+        schemes=("radio", "udp"),
+        protocol="falconryd.radio.crtp:CrtpProtocol",
+        transport="falconryd.radio.crazyradio:CrazyradioBackend",
+        vehicle="falconryd.sim.crtp_vehicle:CrtpVehicle",
+        sim_scheme="udp",
+        extra="crazyradio",
+        pose_rate_hz=lambda s: s.pose_rate_hz,
+        params=_crazyflie_params,
+    ),
+    BackendRow(
+        name="mavlink",
+        schemes=("mavlink+udp", "mavlink+serial"),
+        protocol="falconryd.radio.mavlink_protocol:MavlinkProtocol",
+        transport="falconryd.radio.mavlink:MavlinkBackend",
+        vehicle="falconryd.sim.mavlink_vehicle:MavlinkVehicle",
+        sim_scheme="mavlink+udp",
+        extra=None,
+        pose_rate_hz=lambda s: s.mavlink_pose_rate_hz,
+        params=_mavlink_params,
+    ),
+)
+BACKENDS: dict[str, BackendRow] = {scheme: row for row in BACKEND_ROWS for scheme in row.schemes}
+BACKENDS_BY_NAME: dict[str, BackendRow] = {row.name: row for row in BACKEND_ROWS}
+
+
+def _load(ref: str, row: BackendRow) -> Any:
+    module_name, _, attr = ref.partition(":")
+    try:
+        module = importlib.import_module(module_name)
+    except ImportError as exc:
+        hint = f" (pip install 'falconryd[{row.extra}]')" if row.extra else ""
+        raise BackendError(f"the {row.name} backend needs {exc.name or exc}{hint}") from exc
+    return getattr(module, attr)
 
 
 def parse_uri(uri: str) -> SplitResult:
@@ -122,20 +251,26 @@ def parse_uri(uri: str) -> SplitResult:
     return parts
 
 
+def backend_row(uri: str) -> BackendRow:
+    """The registry row of `uri`'s scheme; BackendError if unknown."""
+    return BACKENDS[parse_uri(uri).scheme]
+
+
 def backend_class(uri: str) -> type[Backend]:
     """The Backend class for `uri`, imported now; BackendError naming the missing extra."""
-    parts = parse_uri(uri)
-    module_name, class_name, extra = BACKENDS[parts.scheme]
+    row = backend_row(uri)
     try:
-        module: Any = importlib.import_module(module_name)
-    except ImportError as exc:
-        hint = f" (pip install 'falconryd[{extra}]')" if extra else ""
-        raise BackendError(
-            f"radio.uri {uri!r}: the {parts.scheme}:// backend needs {exc.name or exc}{hint}"
-        ) from exc
-    return getattr(module, class_name)
+        return row.transport_class()
+    except BackendError as exc:
+        raise BackendError(f"radio.uri {uri!r}: {exc}") from exc
 
 
-def open_backend(uri: str, settings: RadioSettings) -> Backend:
+def open_backend(
+    uri: str,
+    settings: RadioSettings,
+    *,
+    protocol: RadioProtocol | None = None,
+    on_datagram: Deliver | None = None,
+) -> Backend:
     """The backend for `uri`, not yet connected: `async with open_backend(...) as b:`."""
-    return backend_class(uri)(parse_uri(uri), settings)
+    return backend_class(uri)(parse_uri(uri), settings, protocol=protocol, on_datagram=on_datagram)

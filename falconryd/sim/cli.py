@@ -33,6 +33,16 @@ def _port(text: str) -> int:
     return p
 
 
+def _duration(text: str) -> float:
+    try:
+        d = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected seconds, got {text!r}") from None
+    if not d >= 0:  # also rejects nan
+        raise argparse.ArgumentTypeError(f"duration {text} must be ≥ 0 (0: until stopped)")
+    return d
+
+
 def _add_scenario_args(p: argparse.ArgumentParser) -> None:
     g = p.add_mutually_exclusive_group()
     g.add_argument(
@@ -46,8 +56,10 @@ def _add_scenario_args(p: argparse.ArgumentParser) -> None:
 
 
 def _world(args: argparse.Namespace) -> int:
+    from falconryd.radio.mavlink_codec import read_signing_key
     from falconryd.sim.world_process import WorldOptions, run_world
 
+    key = read_signing_key(args.mavlink_signing_key) if args.mavlink_signing_key else None
     opts = WorldOptions(
         host=args.host,
         natnet_port=args.natnet_port,
@@ -59,6 +71,7 @@ def _world(args: argparse.Namespace) -> int:
         rate_hz=args.rate_hz,
         truth_log=Path(args.truth_log) if args.truth_log else None,
         duration_s=args.duration,
+        mavlink_signing_key=key,
     )
     return run_world(_scenario(args), args.seed, opts)
 
@@ -109,7 +122,16 @@ def register(sub: argparse._SubParsersAction) -> None:
     w.add_argument("--up-axis", choices=("y", "z"), default="y", help="Motive up axis (y)")
     w.add_argument("--rate-hz", type=float, default=120.0, help="mocap frame rate (120)")
     w.add_argument("--truth-log", metavar="FILE", help="also record the true state (MCAP)")
-    w.add_argument("--duration", type=float, help="stop after this many seconds")
+    w.add_argument(
+        "--duration", type=_duration, metavar="S",
+        help="quit after S s of world time (default: the scenario's + 30 s; 0: until stopped)",
+    )  # fmt: skip
+    w.add_argument(
+        "--mavlink-signing-key",
+        metavar="FILE",
+        help="the MAVLink vehicle signs with, and requires, this key (64 hex digits, as "
+        "radio.signing_key_file)",
+    )
     w.set_defaults(func=_world)
 
     s = sub.add_parser(
@@ -130,6 +152,11 @@ def register(sub: argparse._SubParsersAction) -> None:
         "real time); needs the live extra",
     )
     s.add_argument("--live-port", type=_port, default=8765, help="live view port (8765)")
+    s.add_argument(
+        "--mavlink-signing-key",
+        metavar="FILE",
+        help="real time, mavlink backend: world and daemon sign the link with this key",
+    )
     s.set_defaults(func=_sim)
 
     sc = sub.add_parser("scenarios", help="list the built-in scenarios")
