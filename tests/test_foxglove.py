@@ -175,3 +175,17 @@ def test_a_failing_live_sink_is_dropped_and_the_recording_goes_on(tmp_path: Path
     assert live.calls == 1 and tap.live == []
     log = load_log(tmp_path / "a.mcap")
     assert len(log.channel("/scene")) == 5 and len(log.channel(SCENE_TOPIC)) == 5
+
+
+def test_the_shipped_layout_shows_only_channels_a_flight_log_has(flight: dict[str, Any]) -> None:
+    layout = json.loads((Path(__file__).parents[1] / "docs" / "foxglove-layout.json").read_text())
+    names, _ = _messages(flight["path"])
+    used = set()
+    for panel in layout["configById"].values():
+        used |= set(panel.get("topics", {}))
+        used |= {p["value"].split(".")[0] for p in panel.get("paths", [])}
+        if "topicToRender" in panel:
+            used.add(panel["topicToRender"])
+    assert used and used <= set(names), used - set(names)
+    scene_fields = {p["value"] for c in layout["configById"].values() for p in c.get("paths", [])}
+    assert "/scene.d" in scene_fields and "/flight/state.state" in scene_fields
