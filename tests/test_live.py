@@ -156,3 +156,23 @@ def test_a_taken_port_is_one_clear_error() -> None:
         port = s.getsockname()[1]
         with pytest.raises(LiveError, match=f"cannot listen on 127.0.0.1:{port}"):
             LiveView(LiveSettings(enabled=True, port=port))
+
+
+def test_the_daemons_flight_log_writer_carries_the_live_view_when_enabled(tmp_path: Path) -> None:
+    from falconryd.config import Config, replace
+    from falconryd.flightlog.foxglove import FoxgloveTap
+    from falconryd.flightlog.live import tap
+    from falconryd.flightlog.recorder import Recorder
+
+    off = tap(Recorder(tmp_path / "a.mcap"), Config())
+    assert isinstance(off, FoxgloveTap) and off.live == []  # off by default
+    off.close()
+    cfg = replace(Config(), **{"live.enabled": True, "live.port": 0})
+    rec = Recorder(tmp_path / "b.mcap")
+    on = tap(rec, cfg)
+    try:
+        assert len(on.live) == 1 and on.live[0].epoch_offset_ns == rec.epoch_offset_ns
+        assert on.live[0].address == "127.0.0.1"  # loopback unless configured
+        assert on.path == rec.path
+    finally:
+        on.close()
