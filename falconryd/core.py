@@ -28,6 +28,7 @@ from falconryd.flightlog.messages import (
     telemetry_msg,
 )
 from falconryd.fsm.flight import FlightError, FlightState
+from falconryd.fsm.refusal import operator_refusal
 from falconryd.geometry import Quat, Vec
 from falconryd.mocap.tracker import Tracker
 from falconryd.pilot import Pilot
@@ -193,7 +194,10 @@ class Core:
         try:
             self.pilot.command(name, now)
         except FlightError as exc:
-            reply = {"ok": False, "command": name, "state": prev, "prev": prev, "error": str(exc)}
+            reply = {
+                "ok": False, "command": name, "state": prev, "prev": prev,
+                "error": operator_refusal(name, exc.state),  # the operator's words, not events
+            }  # fmt: skip
         else:
             reply = {"ok": True, "command": name, "state": self.pilot.state.value, "prev": prev}
         self._drain(now)

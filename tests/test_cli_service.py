@@ -128,7 +128,11 @@ def test_commands_and_refusals(served, capsys):
     assert start.returncode == 1
     assert "start refused" in one_line_error(start) and "not ready" in start.stderr
     land = inproc(capsys, "land", "--socket", s)  # not legal on the ground
-    assert land.returncode == 1 and "land refused" in one_line_error(land)
+    assert land.returncode == 1
+    assert one_line_error(land) == (
+        "falconryd: land refused: cannot land now: the drone is on the ground, disarmed; it is "
+        "not flying. Possible now: start (take off); estop (cut the motors)"
+    )
     estop = inproc(capsys, "estop", "--socket", s)
     assert estop.returncode == 0, estop.stderr
     assert estop.stdout.strip() == "estop: idle → estop"
