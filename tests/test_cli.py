@@ -30,3 +30,23 @@ def test_closed_pipe_ends_quietly() -> None:
     p.stdout.close()  # the reader leaves before the first line
     _, err = p.communicate(timeout=60)
     assert b"Traceback" not in err
+
+
+def test_scenarios_are_listed_whole_wrapped_to_the_terminal() -> None:
+    import json
+    import os
+
+    env = {**os.environ, "COLUMNS": "80"}
+    r = subprocess.run(
+        [sys.executable, "-m", "falconryd", "scenarios"],
+        capture_output=True, text=True, timeout=60, env=env,
+    )  # fmt: skip
+    assert r.returncode == 0 and r.stderr == ""
+    lines = r.stdout.splitlines()
+    assert all(len(ln) <= 80 for ln in lines), max(lines, key=len)
+    rows = json.loads(run("scenarios", "--json").stdout)
+    words = r.stdout.split()
+    for row in rows:  # every description word by word, in order, nothing cut
+        desc = row["description"].split()
+        start = words.index(row["name"]) + 1
+        assert words[start : start + len(desc)] == desc, row["name"]

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import argparse
 import json
+import shutil
+import textwrap
 from pathlib import Path
 
 from falconryd.sim.scenarios import Scenario, list_scenarios, load_scenario
@@ -93,9 +95,14 @@ def _scenarios(args: argparse.Namespace) -> int:
         print(json.dumps(rows))
         return 0
     width = max(len(r["name"]) for r in rows)
+    # Wrapped to the terminal, never cut: a description is the scenario's expectation.
+    columns = max(shutil.get_terminal_size((100, 24)).columns, width + 30)
     for r in rows:
         desc = " ".join(str(r["description"]).split())
-        print(f"{r['name']:<{width}}  {desc[:100]}")
+        lines = textwrap.wrap(desc, columns - width - 2, break_on_hyphens=False) or [""]
+        print(f"{r['name']:<{width}}  {lines[0]}")
+        for more in lines[1:]:
+            print(f"{'':<{width}}  {more}")
     return 0
 
 
