@@ -47,7 +47,7 @@ from falconryd.flightlog.messages import run_msg
 from falconryd.fsm.flight import FlightState
 from falconryd.latency_trace import LatencyTrace
 from falconryd.latency_trace import from_env as latency_trace_from_env
-from falconryd.radio.base import Backend, open_backend, parse_uri
+from falconryd.radio.base import Backend, backend_name, open_backend, parse_uri
 from falconryd.scene import MocapFrame
 from falconryd.setpoint import ActionKind, RadioAction
 from falconryd.systemd import Notifier, watchdog_loop
@@ -134,8 +134,8 @@ class Daemon:
                 "/run",
                 self.clock(),
                 run_msg(
-                    self.cfg, backend=self.cfg.radio.uri, mode="daemon", version=__version__,
-                    started_utc=stamp,
+                    self.cfg, backend=backend_name(self.cfg.radio.uri), uri=self.cfg.radio.uri,
+                    mode="daemon", version=__version__, started_utc=stamp,
                 ),
             )  # fmt: skip
         except (FalconrydError, OSError) as exc:

@@ -35,8 +35,12 @@ def write_log(
     rate_hz: float = 100.0,
     truth: bool = True,
     config: dict | None = None,
+    t_shift: float = 0.0,
 ) -> Path:
-    """A log: /truth (or /scene) at `rate_hz`, /gesture at 10 Hz, /flight/state, /reference."""
+    """A log: /truth (or /scene) at `rate_hz`, /gesture at 10 Hz, /flight/state, /reference.
+
+    `t_shift` moves every message (the /run record too) later, as a daemon's log on the
+    monotonic clock is."""
     run: dict[str, Any] = {
         "scenario": "synthetic",
         "seed": 0,
@@ -47,7 +51,7 @@ def write_log(
         run["config"] = config
     dd = d or (lambda t: float(np.linalg.norm(np.subtract(palm(t), chest(t)))))
     with Recorder(path) as rec:
-        rec.write("/run", 0.0, run)
+        rec.write("/run", t_shift, run)
         events: list[tuple[float, int, str, dict]] = []
         prev = None
         for t, s in states:
@@ -74,7 +78,7 @@ def write_log(
                 events.append((t, 3, "/planner/reference", msg))
         events.sort(key=lambda e: (e[0], e[1]))
         for t, _, ch, msg in events:
-            rec.write(ch, t, msg)
+            rec.write(ch, t + t_shift, msg)
     return path
 
 

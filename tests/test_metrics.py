@@ -218,6 +218,27 @@ def test_violations_of_each_kind(tmp_path: Path) -> None:
     assert not m["landing_success"]
 
 
+def test_reported_times_count_from_the_run_start_or_a_given_zero(tmp_path: Path) -> None:
+    """A daemon's log is on the monotonic clock: its violations, onset and touchdown are
+    reported from the /run record (the start), or from `t0` (the sim's world zero)."""
+
+    def drone(t: float):  # a 1.2 m/s dash from 2 s to 3 s (above v_max = 1.0)
+        return (0.4 + 1.2 * min(max(t - 2.0, 0.0), 1.0), -1.0, 1.3)
+
+    def vel(t: float):
+        return (1.2, 0.0, 0.0) if 2.0 <= t < 3.0 else (0.0, 0.0, 0.0)
+
+    kw = dict(duration=5.0, drone=drone, drone_vel=vel, states=[(0.0, "approach")])
+    plain = compute_metrics(write_log(tmp_path / "a.mcap", **kw))
+    path = write_log(tmp_path / "b.mcap", t_shift=5000.0, **kw)
+    shifted = compute_metrics(path)
+    assert [v["t"] for v in plain["violations"]] == [2.0]
+    assert shifted["violations"] == plain["violations"]
+    assert shifted["approach_onset_s"] == plain["approach_onset_s"]
+    given = compute_metrics(path, t0=5001.5)  # e.g. the world's zero in `falconryd sim`
+    assert [v["t"] for v in given["violations"]] == [0.5]
+
+
 def test_violations_on_the_ground_do_not_count_and_clean_flight_has_none(tmp_path: Path) -> None:
     path = write_log(
         tmp_path / "ground.mcap",

@@ -35,6 +35,16 @@ def test_sim_lands_on_the_palm(backend: str, tmp_path: Path) -> None:
     assert not [v for v in m["violations"] if v["kind"] == "keep_out"]
     assert Path(m["log"]).is_file()
     assert (out / "truth.mcap").is_file()
+    # what the user reads: the run's scenario and seed; times from the world's zero (the
+    # scenario's clock, as the live progress counts it), not the machine's monotonic clock
+    assert (m["scenario"], m["seed"]) == ("palm-landing", 2)
+    assert 2.0 < m["approach_onset_s"] < m["touchdown_s"] < 45.0, m
+    assert all(0.0 <= v["t"] <= 60.0 for v in m["violations"]), m["violations"]
+    from falconryd.flightlog.reader import load_log
+
+    run = load_log(m["log"]).run
+    assert run["backend"] == backend  # a backend name; the URI in its own field
+    assert run["uri"].startswith("udp://" if backend == "crazyradio" else "mavlink+udp://")
 
 
 def test_sim_without_cflib_says_what_to_install(tmp_path: Path) -> None:

@@ -94,6 +94,16 @@ KEYS = (
 # --------------------------------------------------------------------------- helpers
 
 
+def _run_start(log: FlightLog) -> float:
+    """Log time of the /run record (the daemon's start; 0 in lockstep), 0 without one."""
+    run = log.channel("/run")
+    return float(run.t[0]) if len(run.t) else 0.0
+
+
+def _since(t: float | None, origin: float) -> float | None:
+    return None if t is None else _r(t - origin, 3)
+
+
 def _norm(a: np.ndarray) -> np.ndarray:
     return np.sqrt(np.sum(a * a, axis=-1))
 
@@ -718,10 +728,13 @@ def compute_metrics(
     stay_states: Iterable[str] = STAY_STATES,
     landed_states: Iterable[str] = LANDED_STATES,
     ground_states: Iterable[str] = GROUND_STATES,
+    t0: float | None = None,
 ) -> dict[str, Any]:
     """Every metric of docs/metrics.md for one run, as a JSON-able dict (None where undefined).
 
     `cfg`: the settings to judge against (default: the config recorded in /run).
+    `t0`: the log time that reported times (violations, onset, touchdown) count from
+    (default: the /run record's, the start of the run; 0 in lockstep).
     """
     if not isinstance(log, FlightLog):
         log = load_log(log)
@@ -747,15 +760,16 @@ def compute_metrics(
         dist = dist[view.flying_mask(view.drone.t) & np.isfinite(dist)]
         if len(dist):
             out["min_chest_distance_m"] = _r(float(dist.min()))
-    out["violations"] = _violations(view)
+    origin = t0 if t0 is not None else _run_start(log)
+    out["violations"] = [{**v, "t": _since(v["t"], origin)} for v in _violations(view)]
     out.update(_landing(view, out["violations"]))
     out["speed_law_rel_err"] = _speed_law(view)
     out.update(_dynamics(view))
     result = {k: out.get(k) for k in KEYS}
     result.update(
         {
-            "approach_onset_s": _r(view.onset, 3),
-            "touchdown_s": _r(view.touchdown, 3),
+            "approach_onset_s": _since(view.onset, origin),
+            "touchdown_s": _since(view.touchdown, origin),
             "planner": view.planner,
             "source": view.source,
             "scenario": log.run.get("scenario"),

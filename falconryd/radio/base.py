@@ -113,6 +113,12 @@ BACKENDS: dict[str, tuple[str, str, str | None]] = {
 }
 
 
+def backend_name(uri: str) -> str | None:
+    """'crazyradio' or 'mavlink' (as `falconryd sim --backend` names them); None if unknown."""
+    entry = BACKENDS.get(urlsplit(uri).scheme)
+    return entry[0].rsplit(".", 1)[-1] if entry else None
+
+
 def parse_uri(uri: str) -> SplitResult:
     """Split a backend URI; BackendError if it has no known scheme."""
     parts = urlsplit(uri)

@@ -324,7 +324,10 @@ def run_realtime_cli(args: argparse.Namespace, sc: Scenario) -> int:
         )
     log = out / "flight.mcap"
     log.write_bytes(logs[-1].read_bytes())
-    metrics = compute_metrics(log)
+    # Times from the world's zero, as the live progress and the scenario count them; the
+    # daemon's log cannot know the scenario or the seed: this run does.
+    metrics = compute_metrics(log, t0=t0)
+    metrics.update(scenario=sc.name, seed=args.seed)
     plots = _plots(log, out, args)
     extra = {
         "scenario": sc.name,
