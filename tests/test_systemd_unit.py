@@ -10,6 +10,7 @@ import shutil
 import socket
 import subprocess
 import sys
+import sysconfig
 from pathlib import Path
 
 import pytest
@@ -64,12 +65,30 @@ def verify(tmp_path: Path, text: str, name: str = "falconryd.service") -> str:
     )
 
 
+OPERATOR = ROOT / "docs" / "operator.md"
+
+
+def documented_venv() -> str:
+    """The virtualenv the operator guide installs into (`python3 -m venv DIR`)."""
+    m = re.search(r"^python3 -m venv (\S+)$", OPERATOR.read_text(), flags=re.M)
+    assert m, "docs/operator.md no longer says where to install"
+    return m.group(1)
+
+
 def installed_unit_text() -> str:
-    """The unit with ExecStart pointing at this machine's falconryd (verify checks it exists)."""
-    exe = shutil.which("falconryd")
-    cmd = f"{exe} run" if exe else f"{sys.executable} -m falconryd run"
-    text = UNIT.read_text()
-    return re.sub(r"^ExecStart=\S+ run", f"ExecStart={cmd}", text, count=1, flags=re.M)
+    """The unit as the documented steps install it, on this machine.
+
+    The documented venv is not on this machine; this test's venv was made the same way
+    (`pip install` into a venv), so its entry point stands in for the documented one: the
+    shipped ExecStart must be exactly `<documented venv>/bin/falconryd`, and verify then
+    checks that pip's entry point exists and is executable.
+    """
+    unit = parse_unit(UNIT.read_text())
+    documented = f"{documented_venv()}/bin/falconryd"
+    assert one(unit, "Service", "ExecStart").split()[0] == documented
+    entry = Path(sysconfig.get_path("scripts")) / "falconryd"  # what pip made here
+    assert entry.is_file(), f"no pip entry point at {entry}: pip install -e '.[test]'"
+    return UNIT.read_text().replace(f"ExecStart={documented} ", f"ExecStart={entry} ", 1)
 
 
 def test_unit_verifies_without_any_warning(tmp_path, analyze):
@@ -118,6 +137,19 @@ def test_unit_has_what_the_issue_asks():
     assert Config().daemon.flightlog_dir.startswith(
         "/var/lib/" + one(unit, "Service", "StateDirectory")
     )
+
+
+def test_unit_points_at_our_docs_and_runs_at_the_documented_priority():
+    unit = parse_unit(UNIT.read_text())
+    docs = one(unit, "Unit", "Documentation").split()
+    guide = OPERATOR.read_text()
+    assert "install -D -m 0644 -t /usr/share/doc/falconryd docs/*.md" in guide
+    for uri in docs:  # each one a page of ours, where the guide installs them
+        assert uri.startswith("file:/usr/share/doc/falconryd/"), uri
+        assert (ROOT / "docs" / Path(uri).name).is_file(), uri
+    assert one(unit, "Service", "CPUSchedulingPolicy") == "fifo"
+    prio = one(unit, "Service", "CPUSchedulingPriority")
+    assert f"chrt -f {prio}" in guide and "`CPUSchedulingPolicy=fifo`" in guide
 
 
 def test_sysusers_declares_the_units_user():
