@@ -78,6 +78,7 @@ class WorldOptions:
     truth_log: Path | None = None
     # None: the scenario's duration + END_MARGIN_S; 0 or inf: until stopped
     duration_s: float | None = None
+    mavlink_signing_key: bytes | None = None  # the MAVLink vehicle signs and checks signatures
 
     def run_for_s(self, scenario_s: float) -> float | None:
         """When the world quits by itself (s of world time), None: until stopped."""
@@ -152,7 +153,8 @@ class WorldProcess:
             raise _listen_error(exc, "CRTP", o.host, o.crtp_port, "--crtp-port") from None
         try:
             mav = await serve_mavlink(
-                MavlinkVehicle(self.world.flapper), o.host, o.mavlink_port,
+                MavlinkVehicle(self.world.flapper, signing_key=o.mavlink_signing_key),
+                o.host, o.mavlink_port,
                 clock=self.clock, step=self.advance,
             )  # fmt: skip
         except OSError as exc:
@@ -166,6 +168,7 @@ class WorldProcess:
             "crtp": list(crtp.address),
             "mavlink": list(mav.address),
             "multicast": o.multicast,
+            "mavlink_signed": o.mavlink_signing_key is not None,
             "t0_monotonic": self.t0,
             "scenario": sc.name,
             "seed": self.seed,
