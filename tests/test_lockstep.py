@@ -43,11 +43,11 @@ def test_lockstep_is_faster_than_real_time(tmp_path: Path) -> None:
     t0 = time.process_time()
     r = run_scenario("palm-landing", seed=1, log_path=tmp_path / "f.mcap")
     cpu = time.process_time() - t0
-    # Regression guard on the simulation's speed, in CPU time so a busy machine does not
-    # flake it, and well under what it reaches (about 13x with the log on this 2-core box,
-    # 7.5x before the perf work): falling under 5x means a hot path got slow again.
-    # The real figures, per component, are in bench/lockstep_speed.py.
-    assert r.sim_time_s / cpu > 5.0, f"{r.sim_time_s / cpu:.1f}x real time"
+    # Faster than real time, in CPU time. About 13x with the log on an idle 2-core box, but a
+    # loaded one inflates CPU time too (3.6x measured at load 11 beside two CPU burners: cache
+    # and core sharing), so the test asks only what the name says; the speed figures and their
+    # regressions are bench/lockstep_speed.py's.
+    assert r.sim_time_s / cpu > 1.0, f"{r.sim_time_s / cpu:.1f}x real time"
 
 
 def test_metrics_from_memory_equal_reading_the_log_back(tmp_path: Path) -> None:
