@@ -17,6 +17,8 @@ from falconryd.cli import main
 from falconryd.config import config_from_mapping
 from falconryd.daemon import Daemon
 
+pytestmark = pytest.mark.wallclock  # at SCHED_FIFO where allowed (conftest.py)
+
 ROOT = Path(__file__).resolve().parents[1]
 CLI = [sys.executable, "-m", "falconryd"]
 

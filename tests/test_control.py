@@ -11,6 +11,8 @@ import pytest
 
 from falconryd.control import ControlError, ControlServer, arequest, request
 
+pytestmark = pytest.mark.wallclock  # at SCHED_FIFO where allowed (conftest.py)
+
 COMMANDS = ("status", "start", "stop", "land", "estop", "reset")
 
 

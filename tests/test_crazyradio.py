@@ -20,6 +20,8 @@ from falconryd.setpoint import ActionKind, RadioAction, Setpoint, SetpointKind
 from falconryd.sim.crtp_vehicle import CrtpVehicle, serve_crtp
 from falconryd.sim.flapper import Flapper
 
+pytestmark = pytest.mark.wallclock  # at SCHED_FIFO where allowed (conftest.py)
+
 ROOT = Path(__file__).resolve().parents[1]
 
 

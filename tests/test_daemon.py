@@ -23,6 +23,8 @@ import pytest
 from falconryd.control import request
 from falconryd.sim.runner import free_udp_port as free_pair
 
+pytestmark = pytest.mark.wallclock  # at SCHED_FIFO where allowed (conftest.py)
+
 ROOT = Path(__file__).resolve().parents[1]
 WORLD_SCRIPT = """
 import sys

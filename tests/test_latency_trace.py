@@ -21,6 +21,8 @@ from falconryd.latency_trace import ENV, HEADER, LatencyTrace, from_env, load
 from falconryd.sim.runner import daemon_config, free_udp_port, read_ready
 from falconryd.sim.scenarios import load_scenario
 
+pytestmark = pytest.mark.wallclock  # at SCHED_FIFO where allowed (conftest.py)
+
 ROOT = Path(__file__).resolve().parents[1]
 
 

@@ -23,6 +23,8 @@ from falconryd.setpoint import ActionKind, RadioAction, Setpoint, SetpointKind
 from falconryd.sim.flapper import Flapper
 from falconryd.sim.vehicles import MavlinkServer, MavlinkVehicle, serve_mavlink
 
+pytestmark = pytest.mark.wallclock  # at SCHED_FIFO where allowed (conftest.py)
+
 M = mavlink2
 KEY = bytes(range(100, 132))
 

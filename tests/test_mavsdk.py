@@ -31,6 +31,8 @@ from falconryd.geometry import enu_to_ned, quat_enu_to_ned, quat_to_euler
 from falconryd.sim.flapper import Flapper
 from falconryd.sim.mavlink_vehicle import MavlinkVehicle, serve_mavlink
 
+pytestmark = pytest.mark.wallclock  # at SCHED_FIFO where allowed (conftest.py)
+
 
 def free_udp_port() -> int:
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:

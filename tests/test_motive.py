@@ -17,6 +17,8 @@ from falconryd.mocap.frames import to_mocap_frame
 from falconryd.scene import RigidBodySample
 from falconryd.sim.motive import MotiveError, MotiveServer, MotiveSettings, serve_motive
 
+pytestmark = pytest.mark.wallclock  # at SCHED_FIFO where allowed (conftest.py)
+
 ROOT = Path(__file__).resolve().parents[1]
 ADDR = ("127.0.0.1", 50000)
 Q45 = np.array([0.0, 0.0, 0.38268343, 0.92387953])  # 45° about world z

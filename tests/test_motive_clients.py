@@ -18,6 +18,8 @@ from falconryd.mocap.pcap import read_udp
 from falconryd.scene import RigidBodySample
 from falconryd.sim.motive import MotiveServer, MotiveSettings, serve_motive
 
+pytestmark = pytest.mark.wallclock  # at SCHED_FIFO where allowed (conftest.py)
+
 ADDR = ("127.0.0.1", 40000)
 Q45 = (0.0, 0.0, 0.38268343, 0.92387953)
 

@@ -12,6 +12,8 @@ import pytest
 
 from tests.test_receiver import start_motive
 
+pytestmark = pytest.mark.wallclock  # at SCHED_FIFO where allowed (conftest.py)
+
 CMD = [sys.executable, "-m", "falconryd", "mocap"]
 
 

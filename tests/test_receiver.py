@@ -17,6 +17,8 @@ from falconryd.mocap import natnet as nn
 from falconryd.mocap.receiver import MocapError, MocapReceiver, multicast_socket
 from falconryd.scene import MocapFrame
 
+pytestmark = pytest.mark.wallclock  # at SCHED_FIFO where allowed (conftest.py)
+
 BODIES = {"flapper": 1, "hand": 2, "chest": 3}
 
 

@@ -15,6 +15,8 @@ from pathlib import Path
 
 import pytest
 
+pytestmark = pytest.mark.wallclock  # at SCHED_FIFO where allowed (conftest.py)
+
 
 @pytest.mark.realtime
 @pytest.mark.parametrize("backend", ["crazyradio", "mavlink", "mavlink-signed"])
