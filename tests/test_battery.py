@@ -15,6 +15,8 @@ import pytest
 from falconryd.sim.lockstep import run_scenario
 from falconryd.sim.scenarios import list_scenarios
 
+pytestmark = pytest.mark.battery  # long: -m 'not battery' for a quick run
+
 
 @pytest.mark.parametrize("name", list_scenarios())
 def test_scenario_meets_its_expectations(name: str, tmp_path: Path) -> None:

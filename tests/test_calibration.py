@@ -34,6 +34,8 @@ from falconryd.sim.calibration import (
     takeoff_profile,
 )
 
+pytestmark = pytest.mark.battery  # long: -m 'not battery' for a quick run
+
 
 @pytest.fixture(scope="module")
 def replays() -> list[dict[str, np.ndarray]]:
