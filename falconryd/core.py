@@ -31,6 +31,7 @@ from falconryd.events import (
     TelemetrySample,
 )
 from falconryd.fsm.flight import ROWS, FlightError
+from falconryd.fsm.refusal import operator_refusal
 from falconryd.geometry import Quat, Vec
 from falconryd.mocap.tracker import Tracker
 from falconryd.pilot import Pilot
@@ -174,7 +175,8 @@ class Core:
         try:
             self.pilot.command(name, now)
         except FlightError as exc:
-            rec = CommandHandled(now, name, False, prev, prev, str(exc))
+            # the operator's words, not internal events
+            rec = CommandHandled(now, name, False, prev, prev, operator_refusal(name, exc.state))
         else:
             rec = CommandHandled(now, name, True, self.pilot.state.value, prev)
         self.recent_events.append(rec)

@@ -49,7 +49,7 @@ from falconryd.flightlog.records import RecordWriter
 from falconryd.latency_trace import LatencyTrace
 from falconryd.latency_trace import from_env as latency_trace_from_env
 from falconryd.mocap.receiver import MocapTransport
-from falconryd.radio.base import Backend, Lane, backend_row, parse_uri
+from falconryd.radio.base import Backend, Lane, backend_name, backend_row, parse_uri
 from falconryd.station import Dest, Output, Source, Station
 from falconryd.systemd import Notifier, watchdog_loop
 from falconryd.ticker import Schedule
@@ -131,8 +131,8 @@ class Daemon:
                 "/run",
                 self.clock(),
                 run_msg(
-                    self.cfg, backend=self.cfg.radio.uri, mode="daemon", version=__version__,
-                    started_utc=stamp,
+                    self.cfg, backend=backend_name(self.cfg.radio.uri), uri=self.cfg.radio.uri,
+                    mode="daemon", version=__version__, started_utc=stamp,
                 ),
             )  # fmt: skip
         except (FalconrydError, OSError) as exc:

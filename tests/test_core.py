@@ -87,7 +87,8 @@ def test_commands_ticks_and_shutdown():
     feed(core, 0.0, 1.0)
     assert core.on_tick(1.0, telemetry(1.0)).actions == []
     bad = core.command("land", 1.0)
-    assert bad.ok is False and "idle" in (bad.error or "") and bad.state == "idle"
+    assert bad.ok is False and bad.state == "idle"
+    assert (bad.error or "").startswith("cannot land now: the drone is on the ground")
     rec0, out0 = core.shutdown(1.0)
     assert rec0 is None and out0.actions == []  # nothing flies
     ok = core.command("start", 1.05)
