@@ -32,6 +32,8 @@ from falconryd.geometry import Quat, Vec
 from falconryd.mocap.tracker import Tracker
 from falconryd.pilot import Pilot
 from falconryd.radio.base import Telemetry
+from falconryd.safety.monitor import Action, Fault
+from falconryd.safety.pose_gate import GateLimits, PoseGate
 from falconryd.scene import MocapFrame, Scene, finite_or_none
 from falconryd.setpoint import RadioAction, Setpoint
 
@@ -95,13 +97,18 @@ class Core:
         self.recorder = recorder
         self.tracker = Tracker(cfg.mocap, cfg.tracker)
         self.pilot = Pilot(cfg)
+        # Every drone pose passes the gate before the tracker and the drone's estimator.
+        self.pose_gate = PoseGate(GateLimits.from_config(cfg))
+        self.mocap_fault: str | None = None  # the stream's own fault (receiver), set per tick
         self._pose = _Decimator(pose_rate_hz or cfg.radio.pose_rate_hz)
         self._scene_log = _Decimator(SCENE_LOG_RATE_HZ)
         self.role_ids: dict[str, int] = {}
         self.unresolved: list[str] = []
         self.telemetry: Telemetry | None = None
         self.recent_events: deque[dict[str, Any]] = deque(maxlen=RECENT_EVENTS)
-        self.counters = dict.fromkeys(("frames", "poses", "ticks", "setpoints", "commands"), 0)
+        self.counters = dict.fromkeys(
+            ("frames", "poses", "poses_refused", "ticks", "setpoints", "commands"), 0
+        )
         self._names_by_id: dict[int, str] = {}
         self._last_tick_s: float | None = None
         self.set_body_names({})
@@ -140,21 +147,42 @@ class Core:
     def on_frame(self, frame: MocapFrame) -> tuple[Vec, Quat, float] | None:
         """Ingest one mocap frame; the drone pose to forward now (decimated), or None."""
         self.counters["frames"] += 1
-        self.tracker.ingest(frame)
         t = frame.received_s
+        drone_id = self.role_ids.get("drone")
+        sample = frame.body(drone_id) if drone_id is not None else None
+        verdict = None
+        if sample is not None:
+            verdict = self.pose_gate.check(
+                sample.position, t=t, tracking_valid=sample.tracking_valid,
+                latency_s=frame.latency_s,
+            )  # fmt: skip
+        refused = verdict is not None and not verdict.accepted and sample.tracking_valid
+        self.tracker.ingest(frame, skip=drone_id if refused else None)
         if self.recorder is not None:
             for msg in mocap_msgs(frame, self._names_by_id):
                 self._record("/mocap/bodies", t, msg)
             if self._scene_log.due(t):
                 self._record("/scene", t, scene_msg(self.tracker.scene(t)))
-        drone_id = self.role_ids.get("drone")
-        sample = frame.body(drone_id) if drone_id is not None else None
         if sample is None or not sample.tracking_valid:
             return None  # never forward a lost body: the firmware has no ext-pose timeout
+        if refused:
+            self.counters["poses_refused"] += 1
+            return None  # never forward an implausible one either
         if not _finite(sample.position, sample.quaternion) or not self._pose.due(t):
             return None
         self.counters["poses"] += 1
         return sample.position, sample.quaternion, t
+
+    def _mocap_faults(self) -> tuple[Fault, ...]:
+        """The edges' mocap faults, ranked by the monitor like a dropout (BRAKE, then LAND
+        once the refused drone pose is old enough)."""
+        faults = []
+        gate = self.pose_gate.fault
+        if gate is not None:
+            faults.append(Fault("mocap_implausible", Action.BRAKE, gate, None))
+        if self.mocap_fault is not None:
+            faults.append(Fault("mocap_corrupt", Action.BRAKE, self.mocap_fault, None))
+        return tuple(faults)
 
     def scene(self, now: float) -> Scene:
         return self.tracker.scene(now)
@@ -164,6 +192,8 @@ class Core:
         self.counters["ticks"] += 1
         self.telemetry = telemetry
         self._last_tick_s = now
+        self.tracker.airborne = self.flying
+        self.pilot.safety.mocap_faults = self._mocap_faults()
         actions = self.pilot.tick(self.tracker.scene(now), telemetry, now)
         self._drain(now)
         if self.recorder is not None:
@@ -264,6 +294,8 @@ class Core:
             "bodies": bodies,
             "unresolved_bodies": list(self.unresolved),
             "counters": dict(self.counters),
+            "pose_gate": self.pose_gate.stats(),
+            "mocap_fault": self.mocap_fault,
             "recent_events": list(self.recent_events)[-5:],
         }
 

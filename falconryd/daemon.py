@@ -288,6 +288,8 @@ class Daemon:
             await asyncio.sleep(stall)
         self._maybe_crash("tick")
         assert self.backend is not None
+        if self.receiver is not None:
+            self.core.mocap_fault = self.receiver.fault(tick.fired_s)
         for action in self.core.on_tick(tick.fired_s, self.backend.telemetry()):
             self._queue_action(action)
 

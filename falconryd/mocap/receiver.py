@@ -4,8 +4,10 @@
     (names → ids; `ready` set) ──▶ frames … (silent for `silence_timeout_s`: start over)
 
 * Only datagrams from `mocap.server_address` are accepted; the rest are
-  counted (`foreign`) and dropped. Malformed datagrams are counted and
-  dropped; warnings are rate-limited, never a log line per frame.
+  counted (`foreign`) and dropped. Frames only from the data port its
+  SERVERINFO announced, in a sane sequence (`stream_guard.StreamGuard`).
+  Malformed datagrams are counted and dropped (a burst of them is the fault
+  "mocap stream corrupt"); warnings are rate-limited, never a line per frame.
 * Multicast: the data socket joins `multicast_group` on `local_interface`
   (lab PCs have several NICs). Unicast: KEEPALIVE every
   `keepalive_period_s`; frames arrive on the command socket.
@@ -33,6 +35,7 @@ from falconryd.config import MocapSettings
 from falconryd.errors import FalconrydError
 from falconryd.mocap import natnet
 from falconryd.mocap.frames import frame_latency_s, to_mocap_frame
+from falconryd.mocap.stream_guard import StreamGuard
 from falconryd.scene import MocapFrame
 
 log = logging.getLogger(__name__)
@@ -118,6 +121,7 @@ class MocapReceiver:
         self._streaming_since = -math.inf
         self._last_modeldef_request = -math.inf
         self._warn = _RateLimited()
+        self.guard = StreamGuard()
         self._bodies: dict[int, _BodyStat] = {}
         self.latency_s: float | None = None
         self.counters: dict[str, int] = dict.fromkeys(
@@ -174,6 +178,8 @@ class MocapReceiver:
             if math.isfinite(self._last_frame_s)
             else None,
             "latency_s": self.latency_s,
+            "fault": self.guard.fault(now),
+            "guard": dict(self.guard.counters),
             **self.counters,
         }
 
@@ -288,6 +294,12 @@ class MocapReceiver:
             )  # fmt: skip
             return
         if natnet.message_id(data) == natnet.MessageId.FRAMEOFDATA:
+            if not self.guard.source_ok(addr):
+                self._warn.warn(
+                    "port", now, "mocap: dropped a frame from %s:%d (Motive sends from %s)",
+                    addr[0], addr[1], self.guard.server,
+                )  # fmt: skip
+                return
             self._frame(data, now)
             return
         try:
@@ -302,8 +314,13 @@ class MocapReceiver:
         elif isinstance(msg, natnet.Response | natnet.MessageString):
             log.debug("mocap: Motive says %r", msg)
 
+    def fault(self, now: float) -> str | None:
+        """The stream's named fault ("mocap stream corrupt: …"), if any."""
+        return self.guard.fault(now)
+
     def _malformed(self, now: float, exc: Exception) -> None:
         self.counters["malformed"] += 1
+        self.guard.malformed(now)
         self._warn.warn("malformed", now, "mocap: malformed datagram dropped: %s", exc)
 
     def _server_info(self, info: natnet.ServerInfo, now: float) -> None:
@@ -321,6 +338,10 @@ class MocapReceiver:
         self.version = version
         self._decoder = natnet.FastFrameDecoder(version)
         self._last_frame_number = None  # a (re)started Motive numbers its frames afresh
+        assert self._server_ip is not None
+        self.guard.learn(
+            self._server_ip, info.data_port or self.settings.data_port, self.settings.command_port
+        )
         if restarted:
             log.info("mocap: Motive announced itself again (restart?); re-reading models")
         if self.state in ("connecting", "streaming"):
@@ -348,10 +369,9 @@ class MocapReceiver:
         except natnet.NatNetError as exc:
             self._malformed(now, exc)
             return
-        last = self._last_frame_number
-        if last is not None and fast.frame_number <= last and last - fast.frame_number < 60:
-            self.counters["duplicates"] += 1  # unicast copies, UDP reordering
-            return
+        if not self.guard.frame_ok(fast.frame_number, now):
+            self.counters["duplicates"] = self.guard.counters["duplicates"]
+            return  # a duplicate, reordered, or a wild number held until confirmed
         self._last_frame_number = fast.frame_number
         self._last_frame_s = now
         self.counters["frames"] += 1

@@ -13,6 +13,9 @@ whose Mahalanobis distance exceeds `tracker.gate_sigma` is rejected; after
 measurement (the body really moved, e.g. a re-identified rigid body).
 `tracking_valid = 0` and gaps only predict. A repeated or backwards frame
 number is ignored, except a large backwards jump, which is a Motive restart.
+While `airborne` is set (the Core sets it when the drone flies), the drone's
+filter never re-initialises onto a run of rejected measurements: a pose that
+jumps is not adopted; the track ages and the monitor's dropout failsafe acts.
 
 The noise is isotropic (Q and R the same on every axis, H picks the
 positions), so the 3·k-state filter is three k-state filters with one shared
@@ -78,6 +81,7 @@ class Tracker:
         self.frames_ignored = 0
         self.frames = 0
         self.restarts = 0
+        self.airborne = False  # set by the Core: no re-initialisation of the drone on a jump
         self._palm_offset = np.array(mocap.palm_offset_m, dtype=float)
         axis = np.array(mocap.chest_forward_axis, dtype=float)
         n = float(np.linalg.norm(axis))
@@ -102,8 +106,10 @@ class Tracker:
         self._last_frame = None
         self._last_timestamp = -math.inf
 
-    def ingest(self, frame: MocapFrame) -> None:
-        """One mocap frame (world frame). Repeated or backwards frames are ignored."""
+    def ingest(self, frame: MocapFrame, skip: int | None = None) -> None:
+        """One mocap frame (world frame). Repeated or backwards frames are ignored.
+
+        `skip`: a body id to treat as absent from this frame (a pose the gate refused)."""
         last = self._last_frame
         if last is not None and frame.frame_number <= last:
             # Motive restarted when its frame numbers jump far back or its clock went back;
@@ -118,16 +124,18 @@ class Tracker:
         self._last_timestamp = frame.timestamp_s
         self.frames += 1
         for role, body_id in self.body_ids.items():
-            sample = frame.body(body_id)
+            sample = frame.body(body_id) if body_id != skip else None
             if sample is None:
                 continue
             tr = self._tracks[role]
             if not sample.tracking_valid or not _finite_pose(sample):
                 tr.invalid += 1  # never let a NaN into the filter: it would poison it for good
                 continue
-            self._measure(tr, sample, frame.timestamp_s, frame.received_s)
+            self._measure(tr, sample, frame.timestamp_s, frame.received_s, role)
 
-    def _measure(self, tr: _Track, s: RigidBodySample, t: float, received_s: float) -> None:
+    def _measure(
+        self, tr: _Track, s: RigidBodySample, t: float, received_s: float, role: str = ""
+    ) -> None:
         z = np.asarray(s.position, dtype=float)
         r_std = max(self.cfg.measurement_noise_m, s.mean_error_m)
         dt = t - tr.t
@@ -151,7 +159,8 @@ class Tracker:
             tr.rejects_in_row += 1
             # As if never received (the prediction is dropped): the next measurement
             # predicts over the whole interval.
-            if tr.rejects_in_row >= self.cfg.reset_after_rejects:
+            held = self.airborne and role == "drone"  # never adopt a jump in flight
+            if tr.rejects_in_row >= self.cfg.reset_after_rejects and not held:
                 tr.resets += 1
                 self._restart(tr, z, r_std)
                 self._accept(tr, s, t, received_s, dt=None)

@@ -18,7 +18,15 @@ Two jobs, both pure:
                                                                     firmware watchdog
                                                                     acts on board)
   user_stale            chest or palm missing/untrusted/stale       STAY
+  outside_fence         the drone's pose outside the fence (+ 5 cm) LAND (whatever
+                                                                    the planner says)
+  mocap_implausible     a run of drone poses the pose gate refused  BRAKE (then the
+                                                                    pose ages: LAND)
+  mocap_corrupt         a burst of malformed NatNet datagrams       BRAKE
   ====================  ==========================================  ==============
+
+  The two mocap faults are found at the edges (`safety.pose_gate`,
+  `mocap.stream_guard`) and handed in as `mocap_faults` before each tick.
 
 * `filter(sp, scene, now)` makes any setpoint safe: speed ≤ v_max, change
   of commanded velocity ≤ a_max, the room fence, and a keep-out sphere
@@ -67,6 +75,9 @@ LOOM_MARGIN_M = 0.2
 RESPONSE_S = 0.6
 # Slack for float rounding in the geometric guarantees (m).
 _EPS = 1e-6
+# The drone this far outside the fence is a fault whatever the planner says (m): mocap noise
+# and a drone resting on the fence's edge stay below it.
+FENCE_FAULT_MARGIN_M = 0.05
 # Any setpoint number beyond this is hostile; it is bounded before any geometry.
 _BIG = 1e4
 
@@ -125,6 +136,7 @@ class SafetyMonitor:
         self.eye_height = cfg.user.eye_height_m
         self.near_r = cfg.planner.r_v_m
         self.interventions = 0
+        self.mocap_faults: tuple[Fault, ...] = ()  # set by the Core before each tick
         self._events: list[dict] = []
         self._last_v: Vec | None = None
         self._last_t: float | None = None
@@ -134,7 +146,8 @@ class SafetyMonitor:
     def assess(self, scene: Scene, telemetry: Telemetry | None, now: float) -> Assessment:
         """Every active fault and the action that wins."""
         s = self.s
-        faults: list[Fault] = []
+        # The edges' named mocap faults first: among equal actions the first is the one named.
+        faults: list[Fault] = list(self.mocap_faults)
         d = scene.drone
         if d is None:
             faults.append(Fault("drone_lost", Action.LAND, "no drone pose", None))
@@ -146,6 +159,9 @@ class SafetyMonitor:
                 faults.append(Fault("drone_lost", Action.LAND, "drone pose lost", age))
             elif age > s.drone_stale_brake_s or not d.trusted:
                 faults.append(Fault("drone_stale", Action.BRAKE, "drone pose stale", age))
+            out = self.fence_excess(d.position)
+            if out > FENCE_FAULT_MARGIN_M:
+                faults.append(Fault("outside_fence", Action.LAND, "drone outside the fence", out))
         if telemetry is not None:
             link_age = telemetry.age(now)
             if link_age > self.link_timeout_s:
@@ -160,6 +176,17 @@ class SafetyMonitor:
                 faults.append(Fault("not_finite", Action.STAY, f"{role} not finite", None))
         action = max((f.action for f in faults), default=Action.NONE)
         return Assessment(action, tuple(faults))
+
+    def fence_excess(self, p: Vec) -> float:
+        """How far `p` lies outside the room fence (0 inside; a pose that is not finite is
+        the `not_finite` fault's, 0 here)."""
+        try:
+            q = np.asarray(p, dtype=float)
+        except (TypeError, ValueError):
+            return 0.0
+        if q.shape != (3,) or not np.all(np.isfinite(q)):
+            return 0.0
+        return float(np.max(np.maximum(self.fmin - q, q - self.fmax).clip(min=0.0)))
 
     # --- the gate ------------------------------------------------------------------
 

@@ -28,6 +28,7 @@ FAULT_KINDS = (
     "occlusion",  # a body is streamed with tracking-valid off
     "mocap_latency",  # extra delay (+ jitter) on the mocap stream
     "mocap_freeze",  # Motive repeats the last frame
+    "mocap_offset",  # a body streamed displaced by `offset` (bad solve, swapped body, forgery)
     "packet_loss",  # datagrams dropped on a link (radio | mocap)
     "duplication",  # datagrams duplicated on a link
     "link_latency",  # extra delay (+ jitter) on a link
@@ -57,6 +58,7 @@ class Fault:
     extra_s: float = 0.0
     jitter_s: float = 0.0
     volts: float = 0.0
+    offset: tuple[float, float, float] = (0.0, 0.0, 0.0)  # mocap_offset: added to the pose [m]
 
     def active(self, t: float) -> bool:
         return self.t <= t < self.t + self.duration_s
@@ -300,7 +302,10 @@ def _faults(ctx: _Ctx, items: Any) -> list[Fault]:
         return []
     if not isinstance(items, list):
         raise ctx.fail("faults", "expected a list")
-    keys = ("kind", "t", "duration_s", "body", "link", "rate", "extra_s", "jitter_s", "volts")
+    keys = (
+        "kind", "t", "duration_s", "body", "link", "rate", "extra_s", "jitter_s", "volts",
+        "offset",
+    )  # fmt: skip
     out = []
     for i, it in enumerate(items):
         p = f"faults[{i}]"
@@ -311,7 +316,7 @@ def _faults(ctx: _Ctx, items: Any) -> list[Fault]:
                 f"{p}.kind", f"expected one of {', '.join(FAULT_KINDS)}, got {quote(kind)}"
             )
         body = ctx.value(m.get("body"), f"{p}.body")
-        if kind in ("mocap_dropout", "occlusion") and body not in BODIES:
+        if kind in ("mocap_dropout", "occlusion", "mocap_offset") and body not in BODIES:
             raise ctx.fail(f"{p}.body", f"expected one of {', '.join(BODIES)}, got {quote(body)}")
         link = ctx.value(m.get("link"), f"{p}.link")
         if kind in ("packet_loss", "duplication", "link_latency") and link not in LINKS:
@@ -327,6 +332,7 @@ def _faults(ctx: _Ctx, items: Any) -> list[Fault]:
                 extra_s=ctx.num(m, "extra_s", p, 0.0, lo=0, hi=5),
                 jitter_s=ctx.num(m, "jitter_s", p, 0.0, lo=0, hi=1),
                 volts=ctx.num(m, "volts", p, 0.0, lo=0, hi=5),
+                offset=ctx.vec(m, "offset", p, (3,), (0.0, 0.0, 0.0)),  # type: ignore[arg-type]
             )
         )
     return out

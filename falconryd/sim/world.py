@@ -198,6 +198,10 @@ class World:
             p, q = poses[bid]
             if mo.noise_m > 0:
                 p = p + zp[3 * k : 3 * k + 3]
+            if faulty:
+                for f in self._active("mocap_offset", t):
+                    if f.body == role:
+                        p = p + np.asarray(f.offset)  # what Motive streams, not the truth
             if mo.noise_rad > 0:
                 q = _perturb(q, zq[3 * k], zq[3 * k + 1], zq[3 * k + 2])
             s = RigidBodySample(bid, p, q, mean_error_m=mo.noise_m, tracking_valid=True)
