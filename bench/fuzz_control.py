@@ -7,7 +7,7 @@ Phase 1 (pure, `--cases`): seeded mutations of valid and hostile request lines
 through exactly what the server runs per line — `parse_request`, the command
 check, a handler result, `encode_response`. A finding is any exception
 escaping, a reply that is not strict JSON, a reply longer than 64 KiB, or a
-case slower than 50 ms.
+case taking more than 50 ms of CPU.
 
 Phase 2 (`--live`): the same generator against a real `ControlServer` on a unix
 socket, several clients pipelining, while a probe client asks `estop` every
@@ -94,7 +94,7 @@ def pure(cases: int, seed: int) -> dict:
     t_all = time.perf_counter()
     for k in range(cases):
         line = mutate(rng)
-        t0 = time.perf_counter()
+        t0 = time.thread_time()  # CPU time: a busy machine's preemption is not the parser's
         try:
             req, err = server._check(line)
             resp = err if err is not None else {"ok": True, "result": {"x": float("nan")}}
@@ -106,11 +106,11 @@ def pure(cases: int, seed: int) -> dict:
                 raise ValueError(f"reply of {len(out)} bytes")
             refused += err is not None
         except Exception as exc:  # a finding
-            findings.append((k, line[:200], repr(exc)[:200]))
-        dt = time.perf_counter() - t0
+            findings.append((k, repr(line[:120]), repr(exc)[:200]))
+        dt = time.thread_time() - t0
         worst = max(worst, dt)
         if dt > 0.05:
-            findings.append((k, line[:200], f"slow: {dt * 1e3:.1f} ms"))
+            findings.append((k, repr(line[:120]), f"slow: {dt * 1e3:.1f} ms"))
     # parse_request's own contract, spot-checked: only _BadRequest ever escapes
     for line in SEEDS:
         with contextlib.suppress(_BadRequest):
@@ -120,7 +120,7 @@ def pure(cases: int, seed: int) -> dict:
         "refused": refused,
         "findings": findings[:20],
         "n_findings": len(findings),
-        "worst_case_ms": round(worst * 1e3, 3),
+        "worst_case_cpu_ms": round(worst * 1e3, 3),
         "wall_s": round(time.perf_counter() - t_all, 1),
     }
 
