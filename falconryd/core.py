@@ -35,6 +35,8 @@ from falconryd.fsm.refusal import operator_refusal
 from falconryd.geometry import Quat, Vec
 from falconryd.mocap.tracker import Tracker
 from falconryd.pilot import Pilot
+from falconryd.safety.monitor import Action, Fault
+from falconryd.safety.pose_gate import GateLimits, PoseGate
 from falconryd.scene import MocapFrame, Scene, finite_or_none
 from falconryd.setpoint import RadioAction, Setpoint, Telemetry
 from falconryd.ticker import Decimator
@@ -80,12 +82,17 @@ class Core:
         self.cfg = cfg
         self.tracker = Tracker(cfg.mocap, cfg.tracker)
         self.pilot = Pilot(cfg, position_gain_per_s=position_gain_per_s)
+        # Every drone pose passes the gate before the tracker and the drone's estimator.
+        self.pose_gate = PoseGate(GateLimits.from_config(cfg))
+        self.mocap_fault: str | None = None  # the stream's own fault (NatNet client), per tick
         self._scene_log = Decimator(SCENE_LOG_RATE_HZ)
         self.role_ids: dict[str, int] = {}
         self.unresolved: list[str] = []
         self.telemetry: Telemetry | None = None
         self.recent_events: deque[FlightEvent] = deque(maxlen=RECENT_EVENTS)
-        self.counters = dict.fromkeys(("frames", "poses", "ticks", "setpoints", "commands"), 0)
+        self.counters = dict.fromkeys(
+            ("frames", "poses", "poses_refused", "ticks", "setpoints", "commands"), 0
+        )
         self._names_by_id: dict[int, str] = {}
         self._last_tick_s: float | None = None
         self.set_body_names({})
@@ -124,20 +131,42 @@ class Core:
     def on_frame(self, frame: MocapFrame) -> CoreOutput:
         """Ingest one mocap frame; the drone pose to forward (the protocol decimates it)."""
         self.counters["frames"] += 1
-        self.tracker.ingest(frame)
         t = frame.received_s
+        drone_id = self.role_ids.get("drone")
+        sample = frame.body(drone_id) if drone_id is not None else None
+        refused = False
+        if sample is not None:
+            verdict = self.pose_gate.check(
+                sample.position, t=t, tracking_valid=sample.tracking_valid,
+                latency_s=frame.latency_s,
+            )  # fmt: skip
+            refused = sample.tracking_valid and not verdict.accepted
+        # A refused drone pose reaches neither the tracker nor the drone's estimator.
+        self.tracker.ingest(frame, skip=drone_id if refused else None)
         out = CoreOutput(records=[FrameSample(t, frame, self._names_by_id)])
         if self._scene_log.due(t):
             out.records.append(SceneSample(t, self.tracker.scene(t)))
-        drone_id = self.role_ids.get("drone")
-        sample = frame.body(drone_id) if drone_id is not None else None
         if sample is None or not sample.tracking_valid:
             return out  # never forward a lost body: the firmware has no ext-pose timeout
+        if refused:
+            self.counters["poses_refused"] += 1
+            return out
         if not _finite(sample.position, sample.quaternion):
             return out
         self.counters["poses"] += 1
         out.pose = (sample.position, sample.quaternion, t)
         return out
+
+    def _mocap_faults(self) -> tuple[Fault, ...]:
+        """The mocap path's own faults, ranked by the monitor like a dropout (BRAKE, then LAND
+        once the refused drone pose is old enough)."""
+        faults = []
+        gate = self.pose_gate.fault
+        if gate is not None:
+            faults.append(Fault("mocap_implausible", Action.BRAKE, gate, None))
+        if self.mocap_fault is not None:
+            faults.append(Fault("mocap_corrupt", Action.BRAKE, self.mocap_fault, None))
+        return tuple(faults)
 
     def scene(self, now: float) -> Scene:
         return self.tracker.scene(now)
@@ -147,6 +176,8 @@ class Core:
         self.counters["ticks"] += 1
         self.telemetry = telemetry
         self._last_tick_s = now
+        self.tracker.airborne = self.flying
+        self.pilot.safety.mocap_faults = self._mocap_faults()
         out = CoreOutput(actions=self.pilot.tick(self.tracker.scene(now), telemetry, now))
         out.records += self._drain()
         if telemetry is not None:
@@ -243,6 +274,8 @@ class Core:
             "bodies": bodies,
             "unresolved_bodies": list(self.unresolved),
             "counters": dict(self.counters),
+            "pose_gate": self.pose_gate.stats(),
+            "mocap_fault": self.mocap_fault,
             "recent_events": [e.as_dict() for e in list(self.recent_events)[-5:]],
         }
 

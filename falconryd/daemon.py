@@ -190,10 +190,10 @@ class Daemon:
             return True
         return False
 
-    def _mocap_in(self, data: bytes, now: float) -> None:
+    def _mocap_in(self, data: bytes, now: float, addr: tuple[str, int]) -> None:
         if self.trace is not None:
             self._newest_arrival_ns = int(now * 1e9)
-        self._apply(self.station.datagram_received(Source.MOCAP, data, now))
+        self._apply(self.station.datagram_received(Source.MOCAP, data, now, addr))
 
     def _radio_in(self, data: bytes, now: float) -> int | None:
         self._apply(self.station.datagram_received(Source.RADIO, data, now))

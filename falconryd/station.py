@@ -147,13 +147,15 @@ class Station:
         out.mocap(self.natnet.start(now))
         return out
 
-    def datagram_received(self, source: Source, data: bytes, now: float) -> Output:
-        """One datagram from Motive or from the drone."""
+    def datagram_received(
+        self, source: Source, data: bytes, now: float, addr: tuple[str, int] | None = None
+    ) -> Output:
+        """One datagram from Motive or from the drone (`addr`: its sender, when known)."""
         out = Output()
         if source is Source.RADIO:
             self.radio_accepted = self.protocol.receive(data, now)
             return out
-        replies, frame = self.natnet.receive(data, now)
+        replies, frame = self.natnet.receive(data, now, addr)
         out.mocap(replies)
         if self.natnet.model_generation != self._model_generation:
             self._model_generation = self.natnet.model_generation
@@ -202,6 +204,7 @@ class Station:
         if now >= self.protocol.next_deadline():
             self._radio(out, "poll", lambda: self.protocol.poll(now), Lane.ORDERED, now)
         if self.tick.due(now) is not None:
+            self.core.mocap_fault = self.natnet.fault(now)
             co = self.core.on_tick(now, self.protocol.telemetry())
             self._emit(out, co, now)
         if self.stream.due(now) is not None:

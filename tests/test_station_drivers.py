@@ -99,9 +99,11 @@ class Loopback(Lockstep):
         d.log = self.log  # the daemon's records go to this run's recorder
         received = d.station.datagram_received
 
-        def counted(source: Source, data: bytes, now: float) -> Output:
+        def counted(
+            source: Source, data: bytes, now: float, addr: tuple[str, int] | None = None
+        ) -> Output:
             self.delivered += 1
-            return received(source, data, now)
+            return received(source, data, now, addr)
 
         d.station.datagram_received = counted  # type: ignore[method-assign]
         self.mocap_task = loop.create_task(d.mocap.run(lambda now: None))

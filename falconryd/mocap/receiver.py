@@ -37,6 +37,7 @@ from falconryd.config import MocapSettings
 from falconryd.errors import FalconrydError
 from falconryd.mocap import natnet
 from falconryd.mocap.frames import frame_latency_s, to_mocap_frame
+from falconryd.mocap.stream_guard import StreamGuard
 from falconryd.scene import MocapFrame
 
 log = logging.getLogger(__name__)
@@ -124,6 +125,7 @@ class NatNetClient:
         self._last_send = -math.inf
         self._last_keepalive = -math.inf
         self._warn = _RateLimited()
+        self.guard = StreamGuard()  # source, sequence and corruption of the frame stream
         self._bodies: dict[int, _BodyStat] = {}
         self.latency_s: float | None = None
         self.counters: dict[str, int] = dict.fromkeys(
@@ -195,10 +197,19 @@ class NatNetClient:
 
     # ------------------------------------------------------------------ intake
 
-    def receive(self, data: bytes, now: float) -> tuple[list[bytes], MocapFrame | None]:
-        """One datagram from Motive: what to send back, and the frame to use (if it is one)."""
+    def receive(
+        self, data: bytes, now: float, addr: Addr | None = None
+    ) -> tuple[list[bytes], MocapFrame | None]:
+        """One datagram from Motive (sent from `addr`, when the transport knows it): what to
+        send back, and the frame to use (if it is one)."""
         self.counters["datagrams"] += 1
         if natnet.message_id(data) == natnet.MessageId.FRAMEOFDATA:
+            if addr is not None and not self.guard.source_ok(addr):
+                self._warn.warn(
+                    "port", now, "mocap: dropped a frame from %s:%d (Motive sends from %s)",
+                    addr[0], addr[1], self.guard.server,
+                )  # fmt: skip
+                return [], None
             return self._frame(data, now)
         try:
             msg = natnet.decode(data, self.version or (4, 1))
@@ -206,6 +217,12 @@ class NatNetClient:
             self._malformed(now, exc)
             return [], None
         if isinstance(msg, natnet.ServerInfo):
+            if addr is not None:
+                # SERVERINFO answers from Motive's command port: frames may come only from
+                # that address, on the data port it announces (or the command port).
+                self.guard.learn(
+                    addr[0], msg.data_port or self.settings.data_port, self.settings.command_port
+                )
             return self._server_info(msg, now), None
         if isinstance(msg, natnet.ModelDef):
             self._model_def(msg, now)
@@ -213,8 +230,13 @@ class NatNetClient:
             log.debug("mocap: Motive says %r", msg)
         return [], None
 
+    def fault(self, now: float) -> str | None:
+        """The stream's named fault ("mocap stream corrupt: …"), if any."""
+        return self.guard.fault(now)
+
     def _malformed(self, now: float, exc: Exception) -> None:
         self.counters["malformed"] += 1
+        self.guard.malformed(now)
         self._warn.warn("malformed", now, "mocap: malformed datagram dropped: %s", exc)
 
     def _server_info(self, info: natnet.ServerInfo, now: float) -> list[bytes]:
@@ -262,10 +284,9 @@ class NatNetClient:
         except natnet.NatNetError as exc:
             self._malformed(now, exc)
             return [], None
-        last = self._last_frame_number
-        if last is not None and fast.frame_number <= last and last - fast.frame_number < 60:
-            self.counters["duplicates"] += 1  # unicast copies, UDP reordering
-            return [], None
+        if not self.guard.frame_ok(fast.frame_number, now):
+            self.counters["duplicates"] = self.guard.counters["duplicates"]
+            return [], None  # a duplicate, reordered, or a wild number held until confirmed
         self._last_frame_number = fast.frame_number
         self._last_frame_s = now
         self.counters["frames"] += 1
@@ -334,6 +355,8 @@ class NatNetClient:
             if math.isfinite(self._last_frame_s)
             else None,
             "latency_s": self.latency_s,
+            "fault": self.guard.fault(now),
+            "guard": dict(self.guard.counters),
             **self.counters,
         }
 
@@ -349,7 +372,7 @@ class _Proto(asyncio.DatagramProtocol):
         self.owner.warn.warn("icmp", self.owner.clock(), "mocap: socket error: %s", exc)
 
 
-Deliver = Callable[[bytes, float], None]
+Deliver = Callable[[bytes, float, Addr], None]  # data, arrival time, sender
 
 
 class MocapTransport:
@@ -433,7 +456,7 @@ class MocapTransport:
             )  # fmt: skip
             return
         try:
-            self.deliver(data, now)
+            self.deliver(data, now, addr)
         except Exception:  # a consumer bug must not stop mocap intake
             log.exception("mocap: handling a datagram failed")
 
@@ -478,6 +501,13 @@ class MocapReceiver:
     def resolve(self, ref: int | str) -> int | None:
         return self.client.resolve(ref)
 
+    @property
+    def guard(self) -> StreamGuard:
+        return self.client.guard
+
+    def fault(self, now: float) -> str | None:
+        return self.client.fault(now)
+
     async def run(self) -> None:
         """Run until cancelled: handshake, receive, reconnect on silence or socket errors."""
         tasks = [
@@ -515,8 +545,8 @@ class MocapReceiver:
         """As if `data` came from `addr` on a socket (tests)."""
         self.transport._datagram(data, addr)
 
-    def _deliver(self, data: bytes, now: float) -> None:
-        replies, frame = self.client.receive(data, now)
+    def _deliver(self, data: bytes, now: float, addr: Addr) -> None:
+        replies, frame = self.client.receive(data, now, addr)
         self.transport.send(replies)
         self._update_ready()
         if frame is not None:
