@@ -318,7 +318,7 @@ class Daemon:
         backend = self.backend_class(
             parse_uri(cfg.uri), cfg, protocol=self.station.protocol, on_datagram=self._radio_in
         )
-        backend.trace = self.trace  # type: ignore[attr-defined]
+        backend.trace = self.trace
         # The Station polls the protocol (heartbeats, parameter retries) while it connects.
         self.backend = backend
         try:

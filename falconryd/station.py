@@ -103,8 +103,10 @@ def check_tick_rate(cfg: Config) -> float:
     period = cfg.planner.dt_s
     if abs(cfg.daemon.tick_hz * period - 1.0) > 1e-6:
         raise ConfigError(
-            f"daemon.tick_hz {cfg.daemon.tick_hz:g} disagrees with planner.dt_s {period:g} "
-            f"(the planner tick is 1/dt = {1.0 / period:g} Hz): set them together"
+            [
+                f"daemon.tick_hz {cfg.daemon.tick_hz:g} disagrees with planner.dt_s {period:g} "
+                f"(the planner tick is 1/dt = {1.0 / period:g} Hz): set them together"
+            ]
         )
     return period
 
@@ -173,7 +175,8 @@ class Station:
         co = self.core.on_frame(frame)
         out.records += co.records
         if co.pose is not None:
-            self._radio(out, "pose", lambda: self.protocol.pose(*co.pose, now), Lane.POSE, now)
+            p, q, t = co.pose
+            self._radio(out, "pose", lambda: self.protocol.pose(p, q, t, now), Lane.POSE, now)
         if self._frame_trigger and self._frame_setpoints.due(now):
             self._setpoint(out, now)
 

@@ -33,6 +33,7 @@ from urllib.parse import SplitResult, urlsplit
 
 from falconryd.errors import BackendError
 from falconryd.geometry import Quat, Vec
+from falconryd.latency_trace import LatencyTrace
 from falconryd.setpoint import RadioAction, Setpoint, Telemetry
 
 if TYPE_CHECKING:
@@ -75,6 +76,7 @@ class Backend(abc.ABC):
         self.settings = settings
         self.owns_protocol = protocol is None
         self.on_datagram = on_datagram
+        self.trace: LatencyTrace | None = None  # set by the daemon when tracing latency
 
     @classmethod
     @abc.abstractmethod

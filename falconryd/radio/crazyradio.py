@@ -30,7 +30,7 @@ from cflib.crtp.crtpstack import CRTPPacket
 
 from falconryd.errors import BackendError
 from falconryd.geometry import Quat, Vec
-from falconryd.latency_trace import LatencyTrace, Tag
+from falconryd.latency_trace import Tag
 from falconryd.radio.base import Backend, Deliver, Lane, RadioProtocol
 from falconryd.radio.crtp import TELEMETRY_VARS, CrtpError, CrtpProtocol, crazyflie_params
 from falconryd.setpoint import ActionKind, RadioAction, Setpoint, Telemetry
@@ -43,6 +43,11 @@ log = logging.getLogger(__name__)
 POLL_MAX_WAIT_S = 0.05  # re-read the protocol's deadline at least this often
 _drivers_ready = False
 _drivers_lock = threading.Lock()
+
+
+def _settle(fut: asyncio.Future[Any], value: Any) -> None:
+    if not fut.done():
+        fut.set_result(value)
 
 
 def _init_drivers() -> None:
@@ -178,7 +183,6 @@ class CrazyradioBackend(Backend):
         self._loop: asyncio.AbstractEventLoop | None = None
         self._poll_task: asyncio.Task[None] | None = None
         self._closed = False
-        self.trace: LatencyTrace | None = None  # set by the daemon when tracing
 
     @classmethod
     def make_protocol(cls, uri: SplitResult, settings: RadioSettings) -> CrtpProtocol:
@@ -257,7 +261,7 @@ class CrazyradioBackend(Backend):
             group, name = p.name.split(".")
 
             def cb(full: str, value: str, fut: asyncio.Future[str] = fut) -> None:
-                loop.call_soon_threadsafe(lambda: fut.done() or fut.set_result(value))
+                loop.call_soon_threadsafe(_settle, fut, value)
 
             cf.param.add_update_callback(group=group, name=name, cb=cb)
             try:
@@ -368,7 +372,7 @@ class CrazyradioBackend(Backend):
             last = i == len(packets) - 1
 
             def done(sent: asyncio.Future[None] = sent) -> None:
-                loop.call_soon_threadsafe(lambda: sent.done() or sent.set_result(None))
+                loop.call_soon_threadsafe(_settle, sent, None)
 
             sender.queue(data, done if last else None)
         await asyncio.wait_for(sent, 2.0)

@@ -156,7 +156,7 @@ def notify_setpoint_stop(remain_valid_ms: int = 0) -> bytes:
     return packet(PORT_COMMANDER_GENERIC, 1, payload)
 
 
-def extpose(position: Sequence[float], quaternion: Sequence[float]) -> bytes:
+def extpose(position: Sequence[float] | Vec, quaternion: Sequence[float] | Quat) -> bytes:
     x, y, z = position
     qx, qy, qz, qw = quaternion
     payload = struct.pack("<Bfffffff", LOC_EXT_POSE, x, y, z, qx, qy, qz, qw)

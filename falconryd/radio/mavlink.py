@@ -24,12 +24,14 @@ from collections.abc import Callable
 from typing import TYPE_CHECKING, Any
 from urllib.parse import SplitResult, parse_qs
 
+from pymavlink.dialects.v20 import common as mavlink2
+
 from falconryd.errors import BackendError
 from falconryd.geometry import Quat, Vec
-from falconryd.latency_trace import LatencyTrace, Tag
+from falconryd.latency_trace import Tag
 from falconryd.radio import mavlink_codec as mc
 from falconryd.radio.base import BACKENDS_BY_NAME, Backend, Deliver, Lane, RadioProtocol
-from falconryd.radio.mavlink_codec import mavlink2, read_signing_key
+from falconryd.radio.mavlink_codec import read_signing_key
 from falconryd.radio.mavlink_protocol import MavlinkProtocol
 from falconryd.setpoint import ActionKind, RadioAction, Setpoint, Telemetry
 
@@ -92,7 +94,6 @@ class MavlinkBackend(Backend):
         self._heard = asyncio.Event()
         self._changed = asyncio.Event()
         self._was_connected = False
-        self.trace: LatencyTrace | None = None  # set by the daemon when tracing
 
     @classmethod
     def make_protocol(cls, uri: SplitResult, settings: RadioSettings) -> MavlinkProtocol:
@@ -165,7 +166,7 @@ class MavlinkBackend(Backend):
                 )
             except OSError as exc:
                 raise BackendError(f"radio.uri {where!r}: cannot open UDP socket: {exc}") from exc
-            self._transport = transport  # type: ignore[assignment]
+            self._transport = transport
         else:
             self._open_serial(where)
         if self.owns_protocol:  # else the Station polls its protocol

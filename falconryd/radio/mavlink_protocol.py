@@ -34,6 +34,7 @@ from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
+from pymavlink.dialects.v20 import common as mavlink2
 
 from falconryd.errors import BackendError
 from falconryd.geometry import (
@@ -47,7 +48,7 @@ from falconryd.geometry import (
     yaw_enu_to_ned,
 )
 from falconryd.radio import mavlink_codec as mc
-from falconryd.radio.mavlink_codec import MavCodec, OnCommandResult, mavlink2
+from falconryd.radio.mavlink_codec import MavCodec, OnCommandResult
 from falconryd.setpoint import ActionKind, RadioAction, Setpoint, SetpointKind, Telemetry
 from falconryd.ticker import Decimator
 
@@ -463,7 +464,7 @@ class MavlinkProtocol:
                 self.params[name] = float(msg.param_value)
                 self._pending.pop(("param", name), None)
             elif t == "LOCAL_POSITION_NED":
-                self.tel.position = ned_to_enu([msg.x, msg.y, msg.z])
+                self.tel.position = ned_to_enu(np.array([msg.x, msg.y, msg.z], dtype=float))
             elif t == "ATTITUDE":
                 self.vehicle_attitude = (float(msg.roll), float(msg.pitch), float(msg.yaw))
             elif t == "SYS_STATUS":
