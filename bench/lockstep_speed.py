@@ -61,6 +61,8 @@ COMPONENTS: dict[str, list[tuple[str, str]]] = {
         ("falconryd.sim.lockstep", "_Link.carry"),
     ],
     "core": [
+        ("falconryd.station", "Station.datagram_received"),
+        ("falconryd.station", "Station.handle_deadline"),
         ("falconryd.core", "Core.on_frame"),
         ("falconryd.core", "Core.on_tick"),
         ("falconryd.core", "Core.setpoint"),
@@ -74,11 +76,11 @@ COMPONENTS: dict[str, list[tuple[str, str]]] = {
     "recorder": [
         ("falconryd.flightlog.recorder", "Recorder.write"),
         ("falconryd.flightlog.recorder", "Recorder.close"),
-        ("falconryd.core", "mocap_msgs"),
-        ("falconryd.core", "scene_msg"),
-        ("falconryd.core", "setpoint_msg"),
-        ("falconryd.core", "reference_msg"),
-        ("falconryd.core", "telemetry_msg"),
+        ("falconryd.flightlog.records", "mocap_msgs"),
+        ("falconryd.flightlog.records", "scene_msg"),
+        ("falconryd.flightlog.records", "setpoint_msg"),
+        ("falconryd.flightlog.records", "reference_msg"),
+        ("falconryd.flightlog.records", "telemetry_msg"),
     ],
     "metrics": [("falconryd.sim.lockstep", "compute_metrics")],
 }

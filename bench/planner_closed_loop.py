@@ -22,6 +22,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from falconryd.config import Config, replace
 from falconryd.geometry import quat_from_yaw, wrap_angle
 from falconryd.pilot import Pilot
+from falconryd.safety.gate import Gate
 from falconryd.scene import BodyState, Scene
 from falconryd.setpoint import ActionKind, SetpointKind, Telemetry
 from falconryd.sim.flapper import Flapper
@@ -38,6 +39,7 @@ def fly(kind: str, palm_fn, start=(2.5, 0.3, 0.0), t_end=40.0, seed=1, log_every
     """Lockstep flight; palm_fn(t) -> palm position. Returns a list of samples."""
     cfg = replace(Config(), **{"planner.kind": kind})
     pilot = Pilot(cfg)
+    gate = Gate(cfg, pilot.safety)  # what the Station puts between the plan and the radio
     fl = Flapper(seed=seed, position=start, yaw=math.pi)
     fl.set_param("posCtlPid.xKp", cfg.radio.crazyflie.pos_kp_xy)
     fl.set_param("posCtlPid.yKp", cfg.radio.crazyflie.pos_kp_xy)
@@ -90,7 +92,7 @@ def fly(kind: str, palm_fn, start=(2.5, 0.3, 0.0), t_end=40.0, seed=1, log_every
                 elif a.kind is ActionKind.STOP_MOTORS:
                     fl.setpoint_stop()
         if k % sp_every == 0:
-            sp = pilot.setpoint(scene, t)
+            sp = gate.setpoint(pilot.setpoint(scene, t), scene, t)
             if sp is not None:
                 if sp.kind is SetpointKind.VELOCITY:
                     v = sp.velocity
