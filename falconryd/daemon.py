@@ -86,14 +86,15 @@ class Daemon:
             os.environ.get(TEST_HOOKS_ENV) == "1" if test_hooks is None else test_hooks
         )
         self.started_s = clock()
-        self.flight_log_error: str | None = None  # why the log could not be opened
-        self.recorder = self._open_recorder()
-        self.log = RecordWriter(self.recorder)
+        # The Station first: a bad setting is refused before anything is created.
         row = backend_row(cfg.radio.uri)
         uri = parse_uri(cfg.radio.uri)
         self.backend_class = row.transport_class()
         self.station = Station(cfg, row, self.backend_class.make_protocol(uri, cfg.radio))
         self.core = self.station.core
+        self.flight_log_error: str | None = None  # why the log could not be opened
+        self.recorder = self._open_recorder()
+        self.log = RecordWriter(self.recorder)
         self.mocap = MocapTransport(cfg.mocap, self._mocap_in, clock=clock)
         self.backend: Backend | None = None
         self.connected = False
