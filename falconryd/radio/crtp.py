@@ -85,8 +85,11 @@ PARAM_MISC_SETBYNAME = 0
 TELEMETRY_BLOCK_ID = 0x7A
 TELEMETRY_VARS = ("stateEstimate.x", "stateEstimate.y", "stateEstimate.z", "pm.vbat")
 
-# Supervisor's emergency-stop watchdog fires after 1 s without a keep-alive; 4 per second.
-WATCHDOG_PERIOD_S = 0.25
+# Supervisor's emergency-stop watchdog fires after 1 s without a keep-alive. Ten per second:
+# the longest gap the drone sees is a radio silence plus one period, so a silence under 0.9 s
+# never cuts the motors whatever the keep-alives' phase (at 4 per second a 0.8 s silence did,
+# when it began just as a keep-alive left: 0.8 + 0.25 > 1).
+WATCHDOG_PERIOD_S = 0.1
 BITFIELD_PERIOD_S = 0.2
 # Yaw hold for velocity setpoints: the firmware's velocity mode takes a yaw *rate*.
 YAW_HOLD_GAIN = 2.0  # (rad/s)/rad
