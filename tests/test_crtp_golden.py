@@ -127,9 +127,13 @@ def test_protocol_actions_hand_over_to_high_level(cf: FakeCrazyflie) -> None:
     hl.takeoff(1.0, 3.0, yaw=0.0)
     sup.send_emergency_stop_watchdog()
     assert out == cf.sent
-    # watchdog keep-alive then runs on poll, at 4 Hz
-    sent = [d for t in np.arange(0.0, 2.01, 0.05) for d in proto.poll(float(t))]
-    assert sent.count(crtp.supervisor_watchdog()) == 8
+    # the watchdog keep-alive then runs on poll, when the protocol asks, at 10 Hz
+    now, times = 0.0, []
+    while now <= 2.0 + 1e-9:
+        if crtp.supervisor_watchdog() in proto.poll(now):
+            times.append(now)
+        now = proto.next_deadline()
+    assert len(times) == 20 and max(np.diff([0.0, *times])) <= crtp.WATCHDOG_PERIOD_S + 1e-9
     assert proto.action(RadioAction(ActionKind.EMERGENCY_STOP), 2.0) == [
         crtp.supervisor_emergency_stop()
     ]
