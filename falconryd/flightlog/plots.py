@@ -20,6 +20,7 @@ Each is written as SVG and as PNG at print resolution (`DPI`).
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -149,7 +150,7 @@ def _zero(log: FlightLog, view: _View) -> tuple[float, str]:
     return float(view.drone.t[0]), "first sample"
 
 
-def _timeline(view: _View, t_end: float) -> tuple[list, list]:
+def _timeline(view: _View, t_end: float) -> tuple[list[Any], list[Any]]:
     """Events (t, name) and shaded spans (t0, t1, state) from the flight states."""
     events, spans = [], []
     st = list(zip(view.st_t, view.states, strict=True))
@@ -359,7 +360,7 @@ def _distances(ax: Any, f: _Flight) -> None:
     _legend(ax)
 
 
-_VIEWS = {
+_VIEWS: dict[str, tuple[Callable[..., None], tuple[float, float], str]] = {
     "trajectory": (_trajectory, (COLUMN_IN * 1.4, COLUMN_IN * 1.4), "Trajectory (top view)"),
     "altitude": (_altitude, (PAGE_IN * 0.75, 2.4), "Altitude"),
     "speed": (_speed, (PAGE_IN * 0.75, 2.4), "Speed"),
