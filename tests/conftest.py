@@ -16,29 +16,33 @@ def test_data() -> Path:
 
 
 REALTIME_PRIORITY = 10  # the unit's CPUSchedulingPriority (systemd/falconryd.service)
+_saved_policy: list[tuple[int, os.sched_param]] = []
 
 
-@pytest.fixture(autouse=True)
-def _wall_clock_tests_run_as_the_service_does(request: pytest.FixtureRequest):
-    """Tests that run on the wall clock (markers `realtime`, `wallclock`) run at SCHED_FIFO, as
-    the unit runs the daemon, where the OS allows it (root, or CAP_SYS_NICE): a machine loaded
-    by other jobs then cannot starve the world, the daemon or the test's loop for tens of ms,
-    which is what made them flake. Processes and threads they start inherit the policy; the
-    kernel's RT throttling still leaves 5 % of each second to everything else. Elsewhere they
-    run as ordinary processes, as before."""
-    wall = request.node.get_closest_marker("realtime") or request.node.get_closest_marker(
-        "wallclock"
-    )
-    if wall is None or not hasattr(os, "sched_setscheduler"):
-        yield
+def _wall_clock(item: pytest.Item) -> bool:
+    return any(item.get_closest_marker(m) for m in ("realtime", "wallclock"))
+
+
+# Tests that run on the wall clock (markers `realtime`, `wallclock`) run at SCHED_FIFO, as the
+# unit runs the daemon, where the OS allows it (root, or CAP_SYS_NICE): a machine loaded by
+# other jobs then cannot starve the world, the daemon or the test's loop for tens of ms, which
+# is what made them flake. Set before the test's fixtures (a module-scoped world process is
+# started by the first test's setup) and kept until after their teardown; the processes and
+# threads they start inherit it; the kernel's RT throttling still leaves 5 % of each second to
+# everything else. Where it is not allowed they run as ordinary processes, as before.
+@pytest.hookimpl(tryfirst=True)
+def pytest_runtest_setup(item: pytest.Item) -> None:
+    if not _wall_clock(item) or not hasattr(os, "sched_setscheduler") or _saved_policy:
         return
     before = (os.sched_getscheduler(0), os.sched_getparam(0))
     try:
         os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(REALTIME_PRIORITY))
     except OSError:  # not permitted here: an ordinary process
-        yield
         return
-    try:
-        yield
-    finally:
-        os.sched_setscheduler(0, *before)
+    _saved_policy.append(before)
+
+
+@pytest.hookimpl(trylast=True)
+def pytest_runtest_teardown(item: pytest.Item, nextitem: pytest.Item | None) -> None:
+    if _saved_policy and (nextitem is None or not _wall_clock(nextitem)):
+        os.sched_setscheduler(0, *_saved_policy.pop())
