@@ -16,6 +16,8 @@ import time
 import pytest
 from test_daemon import DaemonProc, world  # noqa: F401  (the module-scoped world fixture)
 
+pytestmark = pytest.mark.wallclock  # at SCHED_FIFO where allowed (conftest.py)
+
 GENEROUS_S = 1.0  # land/estop answer bound under flood on a busy CI box (bench: < 50 ms)
 
 

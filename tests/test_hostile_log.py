@@ -18,6 +18,8 @@ from test_daemon import DaemonProc, world  # noqa: F401  (the module-scoped worl
 
 from falconryd.flightlog.reader import load_log
 
+pytestmark = pytest.mark.wallclock  # at SCHED_FIFO where allowed (conftest.py)
+
 
 @pytest.fixture
 def daemon_in(world, tmp_path):  # noqa: F811

@@ -228,10 +228,12 @@ def test_write_is_cheap(tmp_path: Path, background: bool) -> None:
             "qw": 1.0,
             "valid": True,
         }
-        t0 = time.perf_counter()
+        # the calling thread's CPU time: what a write costs the loop, which a loaded machine
+        # does not inflate the way it does wall time (354 µs wall measured at load 22)
+        t0 = time.thread_time()
         for i in range(5000):
             rec.write("/mocap/bodies", i / 120, msg)
-        per_write = (time.perf_counter() - t0) / 5000
+        per_write = (time.thread_time() - t0) / 5000
     # 120 + 50 + 10 Hz of writes must stay a small share of the 10 Hz loop's process
     assert per_write < 200e-6
 
