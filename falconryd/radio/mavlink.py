@@ -8,7 +8,7 @@ URIs:
     mavlink+serial:///dev/ttyACM0?baud=921600   (pyserial, imported only here)
 
 The protocol object holds all the wire logic; this module only moves bytes
-and time: one task polls it at `POLL_HZ` on absolute deadlines (heartbeat,
+and time: one task polls it when its `next_deadline()` comes (heartbeat,
 command retries, OFFBOARD requests, link health), datagrams are fed to it as
 they arrive, and `perform` awaits the COMMAND_ACK of what it sent. The
 signing key comes from the file `radio.signing_key_file` names.
@@ -20,22 +20,27 @@ import asyncio
 import contextlib
 import logging
 import time
-from typing import Any
+from collections.abc import Callable
+from typing import TYPE_CHECKING, Any
 from urllib.parse import SplitResult, parse_qs
+
+from pymavlink.dialects.v20 import common as mavlink2
 
 from falconryd.errors import BackendError
 from falconryd.geometry import Quat, Vec
-from falconryd.latency_trace import LatencyTrace, Tag
+from falconryd.latency_trace import Tag
 from falconryd.radio import mavlink_codec as mc
-from falconryd.radio.base import Backend, Telemetry
-from falconryd.radio.mavlink_codec import mavlink2, read_signing_key
+from falconryd.radio.base import BACKENDS_BY_NAME, Backend, Deliver, Lane, RadioProtocol
+from falconryd.radio.mavlink_codec import read_signing_key
 from falconryd.radio.mavlink_protocol import MavlinkProtocol
-from falconryd.setpoint import ActionKind, RadioAction, Setpoint
-from falconryd.ticker import Schedule
+from falconryd.setpoint import ActionKind, RadioAction, Setpoint, Telemetry
+
+if TYPE_CHECKING:
+    from falconryd.config import RadioSettings
 
 log = logging.getLogger(__name__)
 M = mavlink2
-POLL_HZ = 50.0
+POLL_MAX_WAIT_S = 0.02
 ACK_WAIT_S = 3.0  # outer bound; the protocol itself gives up after its retries
 PARAM_WAIT_S = 2.0
 
@@ -64,22 +69,22 @@ class _Udp(asyncio.DatagramProtocol):
 class MavlinkBackend(Backend):
     """A PX4-style vehicle over MAVLink 2 (see the module docstring)."""
 
-    def __init__(self, uri: SplitResult, settings: Any, *, clock: Any = time.monotonic) -> None:
-        super().__init__(uri, settings)
+    def __init__(
+        self,
+        uri: SplitResult,
+        settings: RadioSettings,
+        *,
+        protocol: RadioProtocol | None = None,
+        on_datagram: Deliver | None = None,
+        clock: Callable[[], float] = time.monotonic,
+    ) -> None:
+        super().__init__(uri, settings, protocol=protocol, on_datagram=on_datagram)
         self.clock = clock
-        key = None
-        if settings.signing_key_file:
-            key = read_signing_key(settings.signing_key_file)
-        self.proto = MavlinkProtocol(
-            pose_rate_hz=settings.mavlink_pose_rate_hz,
-            pose_message=settings.mavlink_pose_message,
-            link_timeout_s=settings.link_timeout_s,
-            pos_std_m=settings.crazyflie.ext_pos_std_dev,
-            att_std_rad=settings.crazyflie.ext_quat_std_dev,
-            signing_key=key,
-            on_command_result=self._on_command_result,
-            stream=uri.scheme == "mavlink+serial",
-        )
+        proto = protocol if protocol is not None else self.make_protocol(uri, settings)
+        if not isinstance(proto, MavlinkProtocol):
+            raise BackendError(f"radio.uri {uri.geturl()!r}: needs a MavlinkProtocol")
+        self.proto = proto
+        self.proto.on_command_result = self._on_command_result
         self._transport: asyncio.DatagramTransport | None = None
         self._serial: Any = None
         self._remote: tuple[str, int] | None = None
@@ -89,7 +94,14 @@ class MavlinkBackend(Backend):
         self._heard = asyncio.Event()
         self._changed = asyncio.Event()
         self._was_connected = False
-        self.trace: LatencyTrace | None = None  # set by the daemon when tracing
+
+    @classmethod
+    def make_protocol(cls, uri: SplitResult, settings: RadioSettings) -> MavlinkProtocol:
+        """The protocol for `uri`: reads the signing key file `radio.signing_key_file` names."""
+        key = read_signing_key(settings.signing_key_file) if settings.signing_key_file else None
+        return MavlinkProtocol.from_settings(
+            settings, signing_key=key, stream=uri.scheme == "mavlink+serial"
+        )
 
     # ------------------------------------------------------------------ transport
 
@@ -101,7 +113,11 @@ class MavlinkBackend(Backend):
             self.proto.counters["rx_not_bound_peer"] += 1  # bound: nobody else is heard
             return
         now = self._now()
-        accepted = self.proto.receive(data, now)
+        # Through the Station when it owns the protocol (it returns what the protocol said).
+        if self.on_datagram is not None:
+            accepted = self.on_datagram(data, now)
+        else:
+            accepted = self.proto.receive(data, now)
         if self._listening and self._remote is None and addr is not None:
             if accepted:
                 # Listening: bind the first peer that sent a well-formed packet from the
@@ -125,7 +141,7 @@ class MavlinkBackend(Backend):
                     self._serial.write(d)
                 except Exception as exc:  # a serial error must not escape a streaming call
                     self.proto.counters["serial_write_errors"] += 1
-                    self.proto.telemetry.last_error = f"serial write: {exc}"
+                    self.proto.tel.last_error = f"serial write: {exc}"
             elif self._remote is not None and self._transport and not self._transport.is_closing():
                 self._transport.sendto(d, self._remote)
 
@@ -150,10 +166,11 @@ class MavlinkBackend(Backend):
                 )
             except OSError as exc:
                 raise BackendError(f"radio.uri {where!r}: cannot open UDP socket: {exc}") from exc
-            self._transport = transport  # type: ignore[assignment]
+            self._transport = transport
         else:
             self._open_serial(where)
-        self._task = loop.create_task(self._run(), name="mavlink-backend")
+        if self.owns_protocol:  # else the Station polls its protocol
+            self._task = loop.create_task(self._run(), name="mavlink-backend")
         timeout = self.settings.connect_timeout_s
         try:
             await asyncio.wait_for(self._heard.wait(), timeout)
@@ -186,7 +203,7 @@ class MavlinkBackend(Backend):
             try:
                 data = self._serial.read(self._serial.in_waiting or 1)
             except Exception as exc:
-                self.proto.telemetry.last_error = f"serial read: {exc}"
+                self.proto.tel.last_error = f"serial read: {exc}"
                 return
             if data:
                 self._on_bytes(data)
@@ -194,16 +211,16 @@ class MavlinkBackend(Backend):
         loop.add_reader(self._serial.fileno(), readable)
 
     async def _run(self) -> None:
-        sched = Schedule(1.0 / POLL_HZ, self._now())
         while True:
-            await asyncio.sleep(max(0.0, sched.deadline() - self._now()))
+            # The protocol says when it next needs to run (heartbeat, retries, link loss);
+            # at most POLL_MAX_WAIT_S so a datagram that changed that is seen soon.
+            wait = min(self.proto.next_deadline() - self._now(), POLL_MAX_WAIT_S)
+            await asyncio.sleep(max(0.0, wait))
             now = self._now()
-            if sched.due(now) is None:
-                continue
             self._send(self.proto.poll(now))
-            connected = self.proto.telemetry.connected
+            connected = self.proto.tel.connected
             if self._was_connected and not connected:
-                log.warning("MAVLink: %s", self.proto.telemetry.last_error)
+                log.warning("MAVLink: %s", self.proto.tel.last_error)
             elif connected and not self._was_connected:
                 log.info("MAVLink: link up (mode %s)", self.proto.mode)
             self._was_connected = connected
@@ -254,15 +271,14 @@ class MavlinkBackend(Backend):
 
     async def configure(self) -> None:
         """Tell the vehicle's EKF2 the mocap noise (EKF2_EVP_NOISE, EKF2_EVA_NOISE)."""
-        cf = self.settings.crazyflie
-        params = {"EKF2_EVP_NOISE": cf.ext_pos_std_dev, "EKF2_EVA_NOISE": cf.ext_quat_std_dev}
+        params = BACKENDS_BY_NAME["mavlink"].params(self.settings)
         self._send(self.proto.configure(params, self._now()))
         await self._await_params(params)
 
     async def _await_params(self, params: dict[str, float]) -> None:
         loop = asyncio.get_running_loop()
         deadline = loop.time() + PARAM_WAIT_S
-        while any(f"PARAM_SET {n}" in self.proto.pending() for n in params):
+        while any(self.proto.waiting_for_param(n) for n in params):
             left = deadline - loop.time()
             if left <= 0:
                 break
@@ -287,6 +303,14 @@ class MavlinkBackend(Backend):
     def emergency_stop(self) -> None:
         self._send(self.proto.emergency_stop(self._now()))
 
+    def transmit(self, data: bytes, lane: Lane) -> None:
+        tag = None
+        if self.trace is not None and lane in (Lane.SETPOINT, Lane.POSE):
+            tag = self.trace.take(lane.value)
+        self._send([data])
+        if tag is not None:
+            self._traced(lane.value, tag)
+
     def send_setpoint(self, setpoint: Setpoint) -> None:
         tag = None if self.trace is None else self.trace.take("setpoint")
         datagrams = self.proto.setpoint(setpoint, self._now())
@@ -308,4 +332,4 @@ class MavlinkBackend(Backend):
 
     def telemetry(self) -> Telemetry:
         self.proto.update_state(self._now())
-        return self.proto.telemetry
+        return self.proto.tel

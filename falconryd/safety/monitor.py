@@ -18,7 +18,15 @@ Two jobs, both pure:
                                                                     firmware watchdog
                                                                     acts on board)
   user_stale            chest or palm missing/untrusted/stale       STAY
+  outside_fence         the drone's pose outside the fence (+ 5 cm) LAND (whatever
+                                                                    the planner says)
+  mocap_implausible     a run of drone poses the pose gate refused  BRAKE (then the
+                                                                    pose ages: LAND)
+  mocap_corrupt         a burst of malformed NatNet datagrams       BRAKE
   ====================  ==========================================  ==============
+
+  The two mocap faults are found at the edges (`safety.pose_gate`,
+  `mocap.stream_guard`) and handed in as `mocap_faults` before each tick.
 
 * `filter(sp, scene, now)` makes any setpoint safe: speed ≤ v_max, change
   of commanded velocity ≤ a_max, the room fence, and a keep-out sphere
@@ -51,9 +59,8 @@ import numpy as np
 
 from falconryd.config import Config
 from falconryd.geometry import Vec, horizontal_distance, is_finite, norm
-from falconryd.radio.base import Telemetry
 from falconryd.scene import Scene
-from falconryd.setpoint import Setpoint, SetpointKind
+from falconryd.setpoint import Setpoint, SetpointKind, Telemetry
 
 # ISO 13855 approach speed of a walking person (m/s): how far the user may have
 # moved toward the drone during the age of the chest data.
@@ -67,6 +74,9 @@ LOOM_MARGIN_M = 0.2
 RESPONSE_S = 0.6
 # Slack for float rounding in the geometric guarantees (m).
 _EPS = 1e-6
+# The drone this far outside the fence is a fault whatever the planner says (m): mocap noise
+# and a drone resting on the fence's edge stay below it.
+FENCE_FAULT_MARGIN_M = 0.05
 # Any setpoint number beyond this is hostile; it is bounded before any geometry.
 _BIG = 1e4
 
@@ -109,14 +119,17 @@ class Assessment:
 class SafetyMonitor:
     """Fault ranking and the setpoint gate. Counts and logs every intervention."""
 
-    def __init__(self, cfg: Config) -> None:
+    def __init__(self, cfg: Config, *, position_gain_per_s: float | None = None) -> None:
+        """`position_gain_per_s`: the active backend's position-loop gain (default: the
+        Crazyflie's posCtlPid.xKp from the config)."""
         s = cfg.safety
         self.s = s
         self.v_max = s.v_max_mps
         self.a_max = s.a_max_mps2
         self.keep_out = s.keep_out_radius_m
         self.horizon = max(s.reaction_time_s, 0.05)
-        self.pos_gain = max(cfg.radio.crazyflie.pos_kp_xy, 1e-3)
+        gain = cfg.radio.crazyflie.pos_kp_xy if position_gain_per_s is None else position_gain_per_s
+        self.pos_gain = max(gain, 1e-3)
         # One link timeout for the whole daemon: the backend's (radio.link_timeout_s).
         self.link_timeout_s = cfg.radio.link_timeout_s
         self.r_s = cfg.planner.r_s_m
@@ -125,6 +138,7 @@ class SafetyMonitor:
         self.eye_height = cfg.user.eye_height_m
         self.near_r = cfg.planner.r_v_m
         self.interventions = 0
+        self.mocap_faults: tuple[Fault, ...] = ()  # set by the Core before each tick
         self._events: list[dict] = []
         self._last_v: Vec | None = None
         self._last_t: float | None = None
@@ -134,7 +148,8 @@ class SafetyMonitor:
     def assess(self, scene: Scene, telemetry: Telemetry | None, now: float) -> Assessment:
         """Every active fault and the action that wins."""
         s = self.s
-        faults: list[Fault] = []
+        # The edges' named mocap faults first: among equal actions the first is the one named.
+        faults: list[Fault] = list(self.mocap_faults)
         d = scene.drone
         if d is None:
             faults.append(Fault("drone_lost", Action.LAND, "no drone pose", None))
@@ -146,6 +161,9 @@ class SafetyMonitor:
                 faults.append(Fault("drone_lost", Action.LAND, "drone pose lost", age))
             elif age > s.drone_stale_brake_s or not d.trusted:
                 faults.append(Fault("drone_stale", Action.BRAKE, "drone pose stale", age))
+            out = self.fence_excess(d.position)
+            if out > FENCE_FAULT_MARGIN_M:
+                faults.append(Fault("outside_fence", Action.LAND, "drone outside the fence", out))
         if telemetry is not None:
             link_age = telemetry.age(now)
             if link_age > self.link_timeout_s:
@@ -160,6 +178,17 @@ class SafetyMonitor:
                 faults.append(Fault("not_finite", Action.STAY, f"{role} not finite", None))
         action = max((f.action for f in faults), default=Action.NONE)
         return Assessment(action, tuple(faults))
+
+    def fence_excess(self, p: Vec) -> float:
+        """How far `p` lies outside the room fence (0 inside; a pose that is not finite is
+        the `not_finite` fault's, 0 here)."""
+        try:
+            q = np.asarray(p, dtype=float)
+        except (TypeError, ValueError):
+            return 0.0
+        if q.shape != (3,) or not np.all(np.isfinite(q)):
+            return 0.0
+        return float(np.max(np.maximum(self.fmin - q, q - self.fmax).clip(min=0.0)))
 
     # --- the gate ------------------------------------------------------------------
 

@@ -104,9 +104,22 @@ def run_lockstep_cli(args: argparse.Namespace, sc: Scenario) -> int:
         print(_progress_line(t, st), file=sys.stderr, flush=True)
 
     run = Lockstep(sc, seed=args.seed, planner=args.planner, backend=args.backend, log_path=log)
+    view = _live_view(args, run)
     wall0 = time.monotonic()
-    result = run.run(progress if live else None)
+
+    def paced(t: float, st: dict[str, Any]) -> None:
+        # A live viewer watches in real time: simulated time never runs ahead of the wall.
+        time.sleep(max(0.0, wall0 + t - time.monotonic()))
+        if live:
+            progress(t, st)
+
+    try:
+        result = run.run(paced if view is not None else progress if live else None)
+    finally:
+        if view is not None:
+            view.close()
     wall = time.monotonic() - wall0
+    _say(live and not args.no_plots, "rendering the plots …")
     plots = _plots(log, out, args)
     extra = {
         "scenario": sc.name,
@@ -120,6 +133,29 @@ def run_lockstep_cli(args: argparse.Namespace, sc: Scenario) -> int:
         "passed": result.passed,
     }
     return _finish(args, result.metrics, log, plots, extra)
+
+
+def _say(enabled: bool, text: str) -> None:
+    """What the run is doing or waiting for, on stderr (the silent stretches)."""
+    if enabled:
+        print(text, file=sys.stderr, flush=True)
+
+
+def _live_view(args: argparse.Namespace, run: Any) -> Any:
+    """`--live` in lockstep: a live view fed by the run's flight-log tap, or None."""
+    if not getattr(args, "live", False):
+        return None
+    from falconryd.config import LiveSettings
+    from falconryd.flightlog.live import LiveView
+
+    view = LiveView(
+        LiveSettings(enabled=True, port=args.live_port),
+        epoch_offset_ns=run.recorder.epoch_offset_ns,
+    )
+    run.recorder.add_live(view)
+    print(f"live view: {view.url} (Foxglove: Open connection → Foxglove WebSocket)",
+          file=sys.stderr)  # fmt: skip
+    return view
 
 
 # ------------------------------------------------------------------ real time
@@ -260,6 +296,7 @@ def run_realtime_cli(args: argparse.Namespace, sc: Scenario) -> int:
         world_cmd += ["--mavlink-signing-key", key_file]  # and the daemon signs with it below
     world_log = (out / "world.log").open("w")
     daemon_log = (out / "daemon.log").open("w")
+    _say(live, "starting the world (fake Motive, drone endpoints) …")
     world = subprocess.Popen(
         world_cmd, stdout=subprocess.PIPE, stderr=world_log, text=True, preexec_fn=_world_priority
     )
@@ -270,11 +307,16 @@ def run_realtime_cli(args: argparse.Namespace, sc: Scenario) -> int:
         t0 = float(ready["t0_monotonic"])
         cfg_path = work / "falconryd.yaml"
         dcfg = daemon_config(resolved, ready, args.backend, args.planner, work)
+        if getattr(args, "live", False):
+            dcfg["live"] = {"enabled": True, "port": args.live_port}
+            print(f"live view: ws://127.0.0.1:{args.live_port} (Foxglove: Open connection → "
+                  "Foxglove WebSocket)", file=sys.stderr)  # fmt: skip
         if key_file:
             dcfg["radio"]["signing_key_file"] = str(Path(key_file).resolve())
         cfg_path.write_text(yaml.safe_dump(dcfg))
         sock = work / "control.sock"
         daemon_cmd = [sys.executable, "-m", "falconryd", "run", "--config", str(cfg_path)]
+        _say(live, "starting the daemon; waiting for its control socket …")
         daemon = subprocess.Popen(daemon_cmd, stdout=daemon_log, stderr=subprocess.STDOUT)
         deadline = time.monotonic() + READY_TIMEOUT_S
         while daemon_status(sock) is None:
@@ -314,10 +356,12 @@ def run_realtime_cli(args: argparse.Namespace, sc: Scenario) -> int:
                 if t - landed_since >= LANDED_HOLD_S:
                     break
             time.sleep(0.1)
+        _say(live, "flight over: stopping the daemon (SIGTERM: it lands if flying, then exits) …")
         daemon_rc = stop_process(daemon, 30.0)
     finally:
         if daemon is not None and daemon.poll() is None:
             daemon_rc = stop_process(daemon, 30.0)
+        _say(live, "stopping the world …")
         stop_process(world, 10.0)
         world_log.close()
         daemon_log.close()
@@ -328,6 +372,7 @@ def run_realtime_cli(args: argparse.Namespace, sc: Scenario) -> int:
         )
     log = out / "flight.mcap"
     log.write_bytes(logs[-1].read_bytes())
+    _say(live, "reading the flight log: metrics" + ("" if args.no_plots else " and plots") + " …")
     # Times from the world's zero, as the live progress and the scenario count them; the
     # daemon's log cannot know the scenario or the seed: this run does.
     metrics = compute_metrics(log, t0=t0)
