@@ -18,6 +18,8 @@ from test_daemon import DaemonProc, world  # noqa: F401 (the world fixture)
 from falconryd.console import Console, Motion, UiState, render
 from falconryd.control import ControlError
 
+pytestmark = pytest.mark.wallclock  # at SCHED_FIFO where allowed (conftest.py)
+
 ROOT = Path(__file__).resolve().parents[1]
 
 
