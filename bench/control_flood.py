@@ -40,16 +40,21 @@ from falconryd.sim.runner import (  # noqa: E402
 from falconryd.sim.scenarios import load_scenario  # noqa: E402
 
 
-def flood(path: str, lines: int, hold_s: float) -> None:
-    s = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
-    s.connect(path)
-    try:
-        s.sendall(b'{"cmd": "status"}\n' * lines)
-        time.sleep(hold_s)
-    except OSError:
-        pass  # dropped by the daemon
-    finally:
-        s.close()
+def flood(path: str, lines: int, until: float) -> None:
+    """Until `until` (monotonic): connect, pipeline `lines` statuses, never read; when the
+    daemon drops us, again (a sustained attack, not one burst)."""
+    while time.monotonic() < until:
+        s = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+        try:
+            s.connect(path)
+            s.settimeout(max(0.1, until - time.monotonic()))
+            s.sendall(b'{"cmd": "status"}\n' * lines)
+            while time.monotonic() < until:
+                time.sleep(0.1)
+        except OSError:
+            pass  # dropped by the daemon: come back
+        finally:
+            s.close()
 
 
 def timed(path: Path, cmd: str) -> tuple[float, bool]:
@@ -105,21 +110,39 @@ def main() -> int:
         )  # fmt: skip
         while not status_body(daemon_status(sock)).get("daemon", {}).get("ready"):
             time.sleep(0.2)
+        # baseline on the ground, nothing flooding: the machine's own latency
+        base_estop, base_status = [], []
+        for _ in range(20):
+            base_estop.append(timed(sock, "estop")[0])
+            timed(sock, "reset")
+            base_status.append(timed(sock, "status")[0])
+            time.sleep(0.05)
+        time.sleep(1.0)
         assert request(sock, "start")["ok"]
         while status_body(daemon_status(sock)).get("state") not in ("stay", "approach"):
             time.sleep(0.2)
         rss0 = rss_kb(daemon.pid)
-        procs = [
-            mp.Process(target=flood, args=(str(sock), a.lines, 60.0)) for _ in range(a.flooders)
-        ]
-        for p in procs:
-            p.start()
-        time.sleep(0.5)
+
+        def attack(seconds: float) -> list[mp.Process]:
+            until = time.monotonic() + seconds
+            procs = [
+                mp.Process(target=flood, args=(str(sock), a.lines, until))
+                for _ in range(a.flooders)
+            ]
+            for p in procs:
+                p.start()
+            time.sleep(0.5)  # the floods are in
+            return procs
+
+        procs = attack(6.0)
         status_ms = [timed(sock, "status")[0] for _ in range(10)]
         land_ms, land_ok = timed(sock, "land")
+        for p in procs:
+            p.join(15)
         while status_body(daemon_status(sock)).get("state") != "idle":
             time.sleep(0.2)
         flying_state = "landed in place"
+        procs = attack(a.probes * 0.15 + 2.0)  # sustained for the whole probe
         estop_ms, reset_ms = [], []
         for _ in range(a.probes):
             estop_ms.append(timed(sock, "estop")[0])
@@ -128,14 +151,17 @@ def main() -> int:
         st = status_body(daemon_status(sock))
         rss1 = rss_kb(daemon.pid)
         for p in procs:
-            p.terminate()
-            p.join(5)
+            p.join(15)
         out = {
             "flooders": a.flooders,
             "lines_each": a.lines,
             "land_in_flight_ms": round(land_ms, 2),
             "land_ok": land_ok,
             "after_land": flying_state,
+            "baseline_no_flood": {
+                "estop_ms": summary(base_estop),
+                "status_ms": summary(base_status),
+            },
             "estop_ms": summary(estop_ms),
             "reset_ms": summary(reset_ms),
             "status_ms": summary(status_ms),
