@@ -41,7 +41,7 @@ GATE = PoseGate(GateLimits.from_config(Config()))
 _clock = [0.0]
 
 VERSIONS = nn.SUPPORTED_VERSIONS
-CAPTURES = ROOT.parent / "shared" / "data" / "natnet-captures"
+CAPTURES = ROOT / "tests" / "data" / "natnet"
 
 
 def one_input(data: bytes) -> None:

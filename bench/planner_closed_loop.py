@@ -4,7 +4,7 @@ Run: python3 bench/planner_closed_loop.py [SEED ...]
 Flies the paper's scenario — a static user, the palm stretched forward, the
 drone 2.5 m away — with the Pilot's planner and safety gate directly on
 `falconryd.sim.flapper.Flapper`, perfect mocap at 100 Hz, and prints the
-DESIGN §8 figures for each planner: lag, RMSE to reference, speed ripple,
+metrics (docs/metrics.md) for each planner: lag, RMSE to reference, speed ripple,
 STAY overshoot, landing error.
 """
 
@@ -22,9 +22,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from falconryd.config import Config, replace
 from falconryd.geometry import quat_from_yaw, wrap_angle
 from falconryd.pilot import Pilot
-from falconryd.radio.base import Telemetry
 from falconryd.scene import BodyState, Scene
-from falconryd.setpoint import ActionKind, SetpointKind
+from falconryd.setpoint import ActionKind, SetpointKind, Telemetry
 from falconryd.sim.flapper import Flapper
 
 CHEST = np.array([0.0, 0.0, 1.3])

@@ -1,14 +1,13 @@
-"""The sans-IO glue between mocap, the Pilot and the radio: what the daemon and the lockstep
-simulation both drive.
+"""The sans-IO glue between the tracker and the Pilot: values and `now` in, outputs out.
 
-    frame ─▶ Core.on_frame ─▶ Tracker.ingest           ─▶ drone pose to forward (decimated)
-    10 Hz ─▶ Core.on_tick(now, telemetry) ─▶ Pilot.tick ─▶ RadioActions
-    50 Hz ─▶ Core.setpoint(now)           ─▶ Pilot.setpoint ─▶ Setpoint | None
-    operator ─▶ Core.command(name, now)   ─▶ Pilot.command  ─▶ reply dict (never raises)
+    frame    ─▶ Core.on_frame(frame)          ─▶ Tracker.ingest ─▶ drone pose to forward
+    10 Hz    ─▶ Core.on_tick(now, telemetry)  ─▶ Pilot.tick     ─▶ RadioActions
+    setpoint ─▶ Core.setpoint(now)            ─▶ Pilot.setpoint ─▶ Setpoint | None (before the gate)
+    operator ─▶ Core.command(name, now)       ─▶ Pilot.command  ─▶ a CommandHandled record
 
-Nothing here touches a socket or a clock: every call takes `now`. When a
-recorder is given, the Core writes the flight-log channels of interfaces.md.
-A failing recorder (disk full) is logged once and dropped; it never stops a flight.
+Every call returns a `CoreOutput` (actions, setpoint, pose, records). Nothing
+here touches a socket, a clock or the flight log: the Station gates the
+commands and the drivers record the records.
 """
 
 from __future__ import annotations
@@ -17,56 +16,49 @@ import logging
 import math
 from collections import deque
 from collections.abc import Mapping
-from typing import Any, Protocol
+from dataclasses import dataclass, field
+from typing import Any
 
 from falconryd.config import Config
-from falconryd.flightlog.messages import (
-    mocap_msgs,
-    reference_msg,
-    scene_msg,
-    setpoint_msg,
-    telemetry_msg,
+from falconryd.events import (
+    CommandHandled,
+    FlightEvent,
+    FrameSample,
+    Record,
+    ReferenceSample,
+    SceneSample,
+    StateChanged,
+    TelemetrySample,
 )
-from falconryd.fsm.flight import FlightError, FlightState
+from falconryd.fsm.flight import ROWS, FlightError
+from falconryd.fsm.refusal import operator_refusal
 from falconryd.geometry import Quat, Vec
 from falconryd.mocap.tracker import Tracker
 from falconryd.pilot import Pilot
-from falconryd.radio.base import Telemetry
 from falconryd.safety.monitor import Action, Fault
 from falconryd.safety.pose_gate import GateLimits, PoseGate
 from falconryd.scene import MocapFrame, Scene, finite_or_none
-from falconryd.setpoint import RadioAction, Setpoint
+from falconryd.setpoint import RadioAction, Setpoint, Telemetry
+from falconryd.ticker import Decimator
 
 log = logging.getLogger("falconryd.core")
 
 ROLES = ("drone", "palm", "chest")
-# Decimation tolerance: a frame up to this fraction of a period early still counts as due,
-# so mocap at exactly the forwarding rate is not halved by arrival jitter.
-EARLY_FRACTION = 0.2
 SCENE_LOG_RATE_HZ = 250.0  # metrics want ≥ 100 Hz: every frame of a 120 Hz stream
 RECENT_EVENTS = 20
-# States in which nothing is flying and `shutdown` has nothing to land.
-_AT_REST = (FlightState.IDLE, FlightState.ESTOP, FlightState.LANDING)
+
+Pose = tuple[Vec, Quat, float]  # position, quaternion, capture time
 
 
-class _Writer(Protocol):
-    def write(self, channel: str, t: float, msg: Mapping[str, Any]) -> None: ...
+@dataclass(slots=True)
+class CoreOutput:
+    """What one Core call decided: actions and a setpoint (both before the gate), the drone
+    pose to forward, and the records of what happened."""
 
-
-class _Decimator:
-    """Lets through at most one event per period, newest wins (no queue)."""
-
-    def __init__(self, rate_hz: float) -> None:
-        self.period = 1.0 / rate_hz
-        self.next_s = -math.inf
-
-    def due(self, t: float) -> bool:
-        if t < self.next_s:
-            return False
-        # Follow a grid (at most one per period on average), never closer than
-        # (1 - EARLY_FRACTION) periods, and build no credit after a gap.
-        self.next_s = max(self.next_s + self.period, t + (1.0 - EARLY_FRACTION) * self.period)
-        return True
+    actions: list[RadioAction] = field(default_factory=list)
+    setpoint: Setpoint | None = None
+    pose: Pose | None = None
+    records: list[Record] = field(default_factory=list)
 
 
 def _finite(*vectors: Any) -> bool:
@@ -84,31 +76,23 @@ def resolve_body(ref: int | str, names: Mapping[str, int]) -> int | None:
 
 
 class Core:
-    """Tracker + Pilot on one clock (the caller's `now`), with flight-log recording."""
+    """Tracker + Pilot on one clock (the caller's `now`)."""
 
-    def __init__(
-        self,
-        cfg: Config,
-        recorder: _Writer | None = None,
-        *,
-        pose_rate_hz: float | None = None,
-    ) -> None:
+    def __init__(self, cfg: Config, *, position_gain_per_s: float | None = None) -> None:
         self.cfg = cfg
-        self.recorder = recorder
         self.tracker = Tracker(cfg.mocap, cfg.tracker)
-        self.pilot = Pilot(cfg)
-        # Every drone pose passes the gate before the tracker and the drone's estimator.
-        self.pose_gate = PoseGate(GateLimits.from_config(cfg))
-        self.mocap_fault: str | None = None  # the stream's own fault (receiver), set per tick
-        self._pose = _Decimator(pose_rate_hz or cfg.radio.pose_rate_hz)
-        self._scene_log = _Decimator(SCENE_LOG_RATE_HZ)
+        self.pilot = Pilot(cfg, position_gain_per_s=position_gain_per_s)
+        self._scene_log = Decimator(SCENE_LOG_RATE_HZ)
         self.role_ids: dict[str, int] = {}
         self.unresolved: list[str] = []
         self.telemetry: Telemetry | None = None
-        self.recent_events: deque[dict[str, Any]] = deque(maxlen=RECENT_EVENTS)
+        self.recent_events: deque[FlightEvent] = deque(maxlen=RECENT_EVENTS)
         self.counters = dict.fromkeys(
             ("frames", "poses", "poses_refused", "ticks", "setpoints", "commands"), 0
         )
+        # Every drone pose passes the gate before the tracker and the drone's estimator.
+        self.pose_gate = PoseGate(GateLimits.from_config(cfg))
+        self.mocap_fault: str | None = None  # the stream's own fault (receiver), set per tick
         self._names_by_id: dict[int, str] = {}
         self._last_tick_s: float | None = None
         self.set_body_names({})
@@ -144,34 +128,31 @@ class Core:
 
     # ------------------------------------------------------------------ inputs
 
-    def on_frame(self, frame: MocapFrame) -> tuple[Vec, Quat, float] | None:
-        """Ingest one mocap frame; the drone pose to forward now (decimated), or None."""
+    def on_frame(self, frame: MocapFrame) -> CoreOutput:
+        """Ingest one mocap frame; the drone pose to forward (the protocol decimates it)."""
         self.counters["frames"] += 1
         t = frame.received_s
         drone_id = self.role_ids.get("drone")
         sample = frame.body(drone_id) if drone_id is not None else None
-        verdict = None
-        if sample is not None:
-            verdict = self.pose_gate.check(
-                sample.position, t=t, tracking_valid=sample.tracking_valid,
-                latency_s=frame.latency_s,
-            )  # fmt: skip
-        refused = verdict is not None and not verdict.accepted and sample.tracking_valid
+        refused = False
+        if sample is not None and sample.tracking_valid:
+            verdict = self.pose_gate.check(sample.position, t=t, latency_s=frame.latency_s)
+            refused = not verdict.accepted
+        # A refused pose reaches neither the tracker nor the drone: it ages as in a dropout.
         self.tracker.ingest(frame, skip=drone_id if refused else None)
-        if self.recorder is not None:
-            for msg in mocap_msgs(frame, self._names_by_id):
-                self._record("/mocap/bodies", t, msg)
-            if self._scene_log.due(t):
-                self._record("/scene", t, scene_msg(self.tracker.scene(t)))
+        out = CoreOutput(records=[FrameSample(t, frame, self._names_by_id)])
+        if self._scene_log.due(t):
+            out.records.append(SceneSample(t, self.tracker.scene(t)))
         if sample is None or not sample.tracking_valid:
-            return None  # never forward a lost body: the firmware has no ext-pose timeout
+            return out  # never forward a lost body: the firmware has no ext-pose timeout
         if refused:
             self.counters["poses_refused"] += 1
-            return None  # never forward an implausible one either
-        if not _finite(sample.position, sample.quaternion) or not self._pose.due(t):
-            return None
+            return out  # never forward an implausible one either
+        if not _finite(sample.position, sample.quaternion):
+            return out
         self.counters["poses"] += 1
-        return sample.position, sample.quaternion, t
+        out.pose = (sample.position, sample.quaternion, t)
+        return out
 
     def _mocap_faults(self) -> tuple[Fault, ...]:
         """The edges' mocap faults, ranked by the monitor like a dropout (BRAKE, then LAND
@@ -187,69 +168,65 @@ class Core:
     def scene(self, now: float) -> Scene:
         return self.tracker.scene(now)
 
-    def on_tick(self, now: float, telemetry: Telemetry | None) -> list[RadioAction]:
-        """The 10 Hz tick: the Pilot's actions to perform now."""
+    def on_tick(self, now: float, telemetry: Telemetry | None) -> CoreOutput:
+        """The 10 Hz tick: the Pilot's actions to perform now (before the gate)."""
         self.counters["ticks"] += 1
         self.telemetry = telemetry
         self._last_tick_s = now
         self.tracker.airborne = self.flying
         self.pilot.safety.mocap_faults = self._mocap_faults()
-        actions = self.pilot.tick(self.tracker.scene(now), telemetry, now)
-        self._drain(now)
-        if self.recorder is not None:
-            if telemetry is not None:
-                self._record("/radio/telemetry", now, telemetry_msg(telemetry))
-            for a in actions:
-                self._record("/events", now, {"kind": "action", "action": a.kind.value})
-        return actions
+        out = CoreOutput(actions=self.pilot.tick(self.tracker.scene(now), telemetry, now))
+        out.records += self._drain()
+        if telemetry is not None:
+            out.records.append(TelemetrySample(now, telemetry))
+        return out
 
-    def setpoint(self, now: float) -> Setpoint | None:
-        """The setpoint to stream now (None: the on-board commander flies, or on the ground)."""
-        sp = self.pilot.setpoint(self.tracker.scene(now), now)
-        if sp is not None:
+    def setpoint(self, now: float) -> CoreOutput:
+        """The plan's setpoint now, before the gate (None: the on-board commander flies, or on
+        the ground)."""
+        out = CoreOutput(setpoint=self.pilot.setpoint(self.tracker.scene(now), now))
+        if out.setpoint is not None:
             self.counters["setpoints"] += 1
-        if self.recorder is not None:
-            ref = reference_msg(self.pilot.reference(), self.cfg.planner.kind)
-            if ref is not None:
-                self._record("/planner/reference", now, ref)
-            if sp is not None:
-                self._record("/setpoint", now, setpoint_msg(sp))
-        return sp
+        ref = self.pilot.reference()
+        if ref is not None:
+            out.records.append(ReferenceSample(now, ref, self.cfg.planner.kind))
+        return out
 
-    def command(self, name: str, now: float) -> dict[str, Any]:
-        """An operator command; {"ok", "command", "state", "prev"} and "error" when refused."""
+    def drain(self) -> list[Record]:
+        """Events raised outside a Core call (the gate's interventions, via the monitor)."""
+        return list(self._drain())
+
+    def command(self, name: str, now: float) -> CommandHandled:
+        """An operator command, never raising: the record says whether it was refused."""
         self.counters["commands"] += 1
         prev = self.pilot.state.value
         try:
             self.pilot.command(name, now)
         except FlightError as exc:
-            reply = {"ok": False, "command": name, "state": prev, "prev": prev, "error": str(exc)}
+            # the operator's words, not internal events
+            rec = CommandHandled(now, name, False, prev, prev, operator_refusal(name, exc.state))
         else:
-            reply = {"ok": True, "command": name, "state": self.pilot.state.value, "prev": prev}
-        self._drain(now)
-        self._record("/events", now, {"kind": "command", **reply})
-        return reply
+            rec = CommandHandled(now, name, True, self.pilot.state.value, prev)
+        self.recent_events.append(rec)
+        return rec
 
-    def shutdown(self, now: float) -> list[RadioAction]:
-        """SIGTERM: land if anything flies (or disarm on the palm); the actions to send now."""
-        if self.pilot.state in _AT_REST:
-            return []
-        reply = self.command("land", now)
-        if not reply["ok"]:
-            log.warning("shutdown: %s", reply["error"])
-            return []
-        # Run a tick now so the landing actions go out at once, not at the next tick.
-        return self.on_tick(now, self.telemetry)
+    def shutdown(self, now: float) -> tuple[CommandHandled | None, CoreOutput]:
+        """SIGTERM: land if anything flies (or disarm on the palm), by the state's row; the
+        command it fired and the tick run at once so the landing actions go out now."""
+        event = ROWS[self.pilot.state].on_shutdown
+        if event is None:
+            return None, CoreOutput()
+        rec = self.command(event.value, now)
+        if not rec.ok:
+            log.warning("shutdown: %s", rec.error)
+            return rec, CoreOutput()
+        return rec, self.on_tick(now, self.telemetry)
 
     # ------------------------------------------------------------------ outputs
 
     @property
     def flying(self) -> bool:
-        return self.pilot.state not in (
-            FlightState.IDLE,
-            FlightState.ESTOP,
-            FlightState.LANDED_ON_PALM,
-        )
+        return ROWS[self.pilot.state].airborne
 
     def status(self, now: float) -> dict[str, Any]:
         """JSON-able status: flight, gesture, distances, link, mocap bodies, faults."""
@@ -296,42 +273,15 @@ class Core:
             "counters": dict(self.counters),
             "pose_gate": self.pose_gate.stats(),
             "mocap_fault": self.mocap_fault,
-            "recent_events": list(self.recent_events)[-5:],
+            "recent_events": [e.as_dict() for e in list(self.recent_events)[-5:]],
         }
 
-    # ------------------------------------------------------------------ recording
+    # ------------------------------------------------------------------ events
 
-    def _drain(self, now: float) -> None:
-        for ev in self.pilot.drain_events():
+    def _drain(self) -> list[FlightEvent]:
+        out = self.pilot.drain_events()
+        for ev in out:
             self.recent_events.append(ev)
-            if self.recorder is None:
-                continue
-            t = float(ev.get("t", now))
-            kind = ev.get("kind")
-            if kind == "state":
-                self._record(
-                    "/flight/state",
-                    t,
-                    {"state": ev["state"], "prev": ev.get("prev"), "event": ev.get("event")},
-                )
-                log.info("flight: %s → %s (%s)", ev.get("prev"), ev["state"], ev.get("event"))
-            elif kind == "gesture":
-                msg = {k: ev.get(k) for k in ("gesture", "d", "d_rate", "reason")}
-                self._record("/gesture", t, msg)
-            elif kind == "safety":
-                msg = {
-                    "kind": ev.get("intervention"),
-                    "reason": ev.get("reason"),
-                    "value": ev.get("value"),
-                }
-                self._record("/safety/intervention", t, msg)
-            self._record("/events", t, ev)
-
-    def _record(self, channel: str, t: float, msg: Mapping[str, Any]) -> None:
-        if self.recorder is None:
-            return
-        try:
-            self.recorder.write(channel, max(0.0, t), msg)
-        except Exception:
-            log.exception("flight log: writing %s failed; recording stops, flight goes on", channel)
-            self.recorder = None
+            if isinstance(ev, StateChanged):
+                log.info("flight: %s → %s (%s)", ev.prev, ev.state, ev.event)
+        return out

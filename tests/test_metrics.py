@@ -1,4 +1,4 @@
-"""DESIGN §8 metrics on synthetic logs whose answers are known in closed form."""
+"""The metrics (docs/metrics.md) on synthetic logs whose answers are known in closed form."""
 
 from __future__ import annotations
 
@@ -216,6 +216,27 @@ def test_violations_of_each_kind(tmp_path: Path) -> None:
     assert fence[0][2] == pytest.approx(0.2, abs=1e-3)  # at most 2.7 m, fence top 2.5 m
     assert m["min_chest_distance_m"] == pytest.approx(0.40, abs=1e-3)
     assert not m["landing_success"]
+
+
+def test_reported_times_count_from_the_run_start_or_a_given_zero(tmp_path: Path) -> None:
+    """A daemon's log is on the monotonic clock: its violations, onset and touchdown are
+    reported from the /run record (the start), or from `t0` (the sim's world zero)."""
+
+    def drone(t: float):  # a 1.2 m/s dash from 2 s to 3 s (above v_max = 1.0)
+        return (0.4 + 1.2 * min(max(t - 2.0, 0.0), 1.0), -1.0, 1.3)
+
+    def vel(t: float):
+        return (1.2, 0.0, 0.0) if 2.0 <= t < 3.0 else (0.0, 0.0, 0.0)
+
+    kw = dict(duration=5.0, drone=drone, drone_vel=vel, states=[(0.0, "approach")])
+    plain = compute_metrics(write_log(tmp_path / "a.mcap", **kw))
+    path = write_log(tmp_path / "b.mcap", t_shift=5000.0, **kw)
+    shifted = compute_metrics(path)
+    assert [v["t"] for v in plain["violations"]] == [2.0]
+    assert shifted["violations"] == plain["violations"]
+    assert shifted["approach_onset_s"] == plain["approach_onset_s"]
+    given = compute_metrics(path, t0=5001.5)  # e.g. the world's zero in `falconryd sim`
+    assert [v["t"] for v in given["violations"]] == [0.5]
 
 
 def test_violations_on_the_ground_do_not_count_and_clean_flight_has_none(tmp_path: Path) -> None:
@@ -516,7 +537,7 @@ def test_tilt_from_the_worlds_truth_or_the_mocap_bodies(tmp_path: Path, where: s
 
 
 def test_a_real_hover_flight_logs_and_reads_back_without_false_violations(
-    tmp_path: Path, shared_data: Path
+    tmp_path: Path, test_data: Path
 ) -> None:
     """The authors' clean takeoff–hover–land (Nimble+, mocap ~100 Hz), logged as a run would
     log it: read back exactly; no false violation from real mocap noise and timing."""
@@ -524,7 +545,7 @@ def test_a_real_hover_flight_logs_and_reads_back_without_false_violations(
 
     from falconryd.flightlog.recorder import Recorder
 
-    stem = shared_data / "flapper-flights" / "2025-02-28-13-49-18"
+    stem = test_data / "flapper-flights" / "2025-02-28-13-49-18"
     with open(f"{stem}.poses.csv", newline="") as f:
         poses = [r for r in csv.DictReader(f) if r["body"] == "flapper"]
     with open(f"{stem}.events.csv", newline="") as f:
@@ -541,8 +562,8 @@ def test_a_real_hover_flight_logs_and_reads_back_without_false_violations(
             rec.write("/scene", float(r["t_recv"]), {"drone": p})
     log = load_log(path)
     drone = log.channel("/scene").vec("drone")
-    assert len(drone) == len(poses) == 9771
-    assert drone[5000] == pytest.approx([float(poses[5000][k]) for k in ("x", "y", "z")])
+    assert len(drone) == len(poses) == 2795  # the bundled slice, 70–98 s of the flight
+    assert drone[1500] == pytest.approx([float(poses[1500][k]) for k in ("x", "y", "z")])
     m = compute_metrics(log)
     assert m["source"] == "scene"
     assert m["landed"] is False and m["approach_onset_s"] is None

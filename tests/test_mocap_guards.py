@@ -265,7 +265,7 @@ async def test_receiver_drops_frames_from_motives_address_but_another_port() -> 
             rogue.sendto(motive.frame(y=9.0), motive.client)
         rogue.close()
         motive.frame_number = n  # the forgeries used numbers of their own
-        await until(lambda: rx.guard.counters["foreign_port"] >= 200)
+        await until(lambda: rx.counters["foreign_port"] >= 200)
         motive.send_frame()
         await until(lambda: len(got) >= 2)
         assert all(f.body(1).position[2] == pytest.approx(1.5) for f in got)  # never the 9.0
@@ -289,7 +289,7 @@ async def test_receiver_survives_a_wild_frame_number_and_names_a_malformed_burst
         motive.frame_number = n + 58  # the next frame is last + 59
         motive.send_frame()
         motive.frame_number = n
-        await until(lambda: rx.guard.counters["wild"] == 1)
+        await until(lambda: rx.client.guard.counters["wild"] == 1)
         for k in range(1, 11):  # genuine frames go on: none is a "duplicate"
             motive.send_frame()
             await until(lambda k=k: len(got) == 5 + k)

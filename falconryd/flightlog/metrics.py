@@ -1,4 +1,4 @@
-"""The metrics of DESIGN.md §8, computed from a flight log.
+"""The metrics of a run (defined in docs/metrics.md), computed from a flight log.
 
 `compute_metrics(log_or_path)` returns one JSON-able dict with the §8 keys
 (plus a few of context). Definitions and their exact reading are in
@@ -29,6 +29,7 @@ import numpy as np
 from falconryd.config import Config, config_from_mapping
 from falconryd.errors import ConfigError
 from falconryd.flightlog.reader import ChannelData, FlightLog, load_log, nan_to_none
+from falconryd.fsm import flight
 from falconryd.geometry import quat_tilt
 from falconryd.planner.domains import Domain, Geometry
 
@@ -52,21 +53,7 @@ APPROACH_STATES = ("approach",)
 STAY_STATES = ("stay",)
 LANDED_STATES = ("landed_on_palm",)
 # States in which the drone is not flying: violations are not counted there.
-GROUND_STATES = (
-    "idle",
-    "init",
-    "ready",
-    "disarmed",
-    "armed",
-    "landed",
-    "landed_on_palm",
-    "stop",
-    "stopped",
-    "emergency",
-    "estop",
-    "emergency_stop",
-    "fault",
-)
+GROUND_STATES = tuple(sorted(s.value for s in flight.GROUND_STATES))
 
 KEYS = (
     "rmse_m",
@@ -92,6 +79,16 @@ KEYS = (
 
 
 # --------------------------------------------------------------------------- helpers
+
+
+def _run_start(log: FlightLog) -> float:
+    """Log time of the /run record (the daemon's start; 0 in lockstep), 0 without one."""
+    run = log.channel("/run")
+    return float(run.t[0]) if len(run.t) else 0.0
+
+
+def _since(t: float | None, origin: float) -> float | None:
+    return None if t is None else _r(t - origin, 3)
 
 
 def _norm(a: np.ndarray) -> np.ndarray:
@@ -718,10 +715,13 @@ def compute_metrics(
     stay_states: Iterable[str] = STAY_STATES,
     landed_states: Iterable[str] = LANDED_STATES,
     ground_states: Iterable[str] = GROUND_STATES,
+    t0: float | None = None,
 ) -> dict[str, Any]:
-    """Every DESIGN §8 metric of one run, as a JSON-able dict (None where undefined).
+    """Every metric of docs/metrics.md for one run, as a JSON-able dict (None where undefined).
 
     `cfg`: the settings to judge against (default: the config recorded in /run).
+    `t0`: the log time that reported times (violations, onset, touchdown) count from
+    (default: the /run record's, the start of the run; 0 in lockstep).
     """
     if not isinstance(log, FlightLog):
         log = load_log(log)
@@ -747,15 +747,16 @@ def compute_metrics(
         dist = dist[view.flying_mask(view.drone.t) & np.isfinite(dist)]
         if len(dist):
             out["min_chest_distance_m"] = _r(float(dist.min()))
-    out["violations"] = _violations(view)
+    origin = t0 if t0 is not None else _run_start(log)
+    out["violations"] = [{**v, "t": _since(v["t"], origin)} for v in _violations(view)]
     out.update(_landing(view, out["violations"]))
     out["speed_law_rel_err"] = _speed_law(view)
     out.update(_dynamics(view))
     result = {k: out.get(k) for k in KEYS}
     result.update(
         {
-            "approach_onset_s": _r(view.onset, 3),
-            "touchdown_s": _r(view.touchdown, 3),
+            "approach_onset_s": _since(view.onset, origin),
+            "touchdown_s": _since(view.touchdown, origin),
             "planner": view.planner,
             "source": view.source,
             "scenario": log.run.get("scenario"),

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import argparse
 import json
+import shutil
+import textwrap
 from pathlib import Path
 
 from falconryd.sim.scenarios import Scenario, list_scenarios, load_scenario
@@ -31,6 +33,16 @@ def _port(text: str) -> int:
     if not 0 <= p <= 65535:
         raise argparse.ArgumentTypeError(f"port {p} is outside 0..65535")
     return p
+
+
+def _duration(text: str) -> float:
+    try:
+        d = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected seconds, got {text!r}") from None
+    if not d >= 0:  # also rejects nan
+        raise argparse.ArgumentTypeError(f"duration {text} must be ≥ 0 (0: until stopped)")
+    return d
 
 
 def _add_scenario_args(p: argparse.ArgumentParser) -> None:
@@ -86,9 +98,14 @@ def _scenarios(args: argparse.Namespace) -> int:
         print(json.dumps(rows))
         return 0
     width = max(len(r["name"]) for r in rows)
+    # Wrapped to the terminal, never cut: a description is the scenario's expectation.
+    columns = max(shutil.get_terminal_size((100, 24)).columns, width + 30)
     for r in rows:
         desc = " ".join(str(r["description"]).split())
-        print(f"{r['name']:<{width}}  {desc[:100]}")
+        lines = textwrap.wrap(desc, columns - width - 2, break_on_hyphens=False) or [""]
+        print(f"{r['name']:<{width}}  {lines[0]}")
+        for more in lines[1:]:
+            print(f"{'':<{width}}  {more}")
     return 0
 
 
@@ -112,7 +129,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     w.add_argument("--up-axis", choices=("y", "z"), default="y", help="Motive up axis (y)")
     w.add_argument("--rate-hz", type=float, default=120.0, help="mocap frame rate (120)")
     w.add_argument("--truth-log", metavar="FILE", help="also record the true state (MCAP)")
-    w.add_argument("--duration", type=float, help="stop after this many seconds")
+    w.add_argument(
+        "--duration", type=_duration, metavar="S",
+        help="quit after S s of world time (default: the scenario's + 30 s; 0: until stopped)",
+    )  # fmt: skip
     w.add_argument(
         "--mavlink-signing-key",
         metavar="FILE",
@@ -132,6 +152,13 @@ def register(sub: argparse._SubParsersAction) -> None:
     s.add_argument("--out", metavar="DIR", help="where to keep the flight log and plots")
     s.add_argument("--no-plots", action="store_true", help="skip rendering the plots")
     s.add_argument("--quiet", action="store_true", help="no live progress")
+    s.add_argument(
+        "--live",
+        action="store_true",
+        help="serve the flight live to Foxglove (ws://127.0.0.1:PORT; lockstep runs paced to "
+        "real time); needs the live extra",
+    )
+    s.add_argument("--live-port", type=_port, default=8765, help="live view port (8765)")
     s.add_argument(
         "--mavlink-signing-key",
         metavar="FILE",
