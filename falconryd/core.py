@@ -82,9 +82,6 @@ class Core:
         self.cfg = cfg
         self.tracker = Tracker(cfg.mocap, cfg.tracker)
         self.pilot = Pilot(cfg, position_gain_per_s=position_gain_per_s)
-        # Every drone pose passes the gate before the tracker and the drone's estimator.
-        self.pose_gate = PoseGate(GateLimits.from_config(cfg))
-        self.mocap_fault: str | None = None  # the stream's own fault (NatNet client), per tick
         self._scene_log = Decimator(SCENE_LOG_RATE_HZ)
         self.role_ids: dict[str, int] = {}
         self.unresolved: list[str] = []
@@ -93,6 +90,9 @@ class Core:
         self.counters = dict.fromkeys(
             ("frames", "poses", "poses_refused", "ticks", "setpoints", "commands"), 0
         )
+        # Every drone pose passes the gate before the tracker and the drone's estimator.
+        self.pose_gate = PoseGate(GateLimits.from_config(cfg))
+        self.mocap_fault: str | None = None  # the stream's own fault (receiver), set per tick
         self._names_by_id: dict[int, str] = {}
         self._last_tick_s: float | None = None
         self.set_body_names({})
@@ -135,13 +135,10 @@ class Core:
         drone_id = self.role_ids.get("drone")
         sample = frame.body(drone_id) if drone_id is not None else None
         refused = False
-        if sample is not None:
-            verdict = self.pose_gate.check(
-                sample.position, t=t, tracking_valid=sample.tracking_valid,
-                latency_s=frame.latency_s,
-            )  # fmt: skip
-            refused = sample.tracking_valid and not verdict.accepted
-        # A refused drone pose reaches neither the tracker nor the drone's estimator.
+        if sample is not None and sample.tracking_valid:
+            verdict = self.pose_gate.check(sample.position, t=t, latency_s=frame.latency_s)
+            refused = not verdict.accepted
+        # A refused pose reaches neither the tracker nor the drone: it ages as in a dropout.
         self.tracker.ingest(frame, skip=drone_id if refused else None)
         out = CoreOutput(records=[FrameSample(t, frame, self._names_by_id)])
         if self._scene_log.due(t):
@@ -150,7 +147,7 @@ class Core:
             return out  # never forward a lost body: the firmware has no ext-pose timeout
         if refused:
             self.counters["poses_refused"] += 1
-            return out
+            return out  # never forward an implausible one either
         if not _finite(sample.position, sample.quaternion):
             return out
         self.counters["poses"] += 1

@@ -44,7 +44,7 @@ from falconryd.control import CommandError, ControlServer
 from falconryd.errors import FalconrydError
 from falconryd.events import ActionSent
 from falconryd.flightlog.messages import run_msg
-from falconryd.flightlog.recorder import Recorder
+from falconryd.flightlog.recorder import Recorder, flight_log_problem
 from falconryd.flightlog.records import RecordWriter
 from falconryd.latency_trace import LatencyTrace
 from falconryd.latency_trace import from_env as latency_trace_from_env
@@ -191,10 +191,10 @@ class Daemon:
             return True
         return False
 
-    def _mocap_in(self, data: bytes, now: float, addr: tuple[str, int]) -> None:
+    def _mocap_in(self, data: bytes, now: float) -> None:
         if self.trace is not None:
             self._newest_arrival_ns = int(now * 1e9)
-        self._apply(self.station.datagram_received(Source.MOCAP, data, now, addr))
+        self._apply(self.station.datagram_received(Source.MOCAP, data, now))
 
     def _radio_in(self, data: bytes, now: float) -> int | None:
         self._apply(self.station.datagram_received(Source.RADIO, data, now))
@@ -239,6 +239,10 @@ class Daemon:
                 + " and ".join(self._waiting_for())
                 + ")"
             )
+        if name == "start":
+            problem = flight_log_problem(self.recorder, self.flight_log_error)
+            if problem is not None:  # no flight without its record
+                raise CommandError(f"refusing 'start': {problem}")
         out = self.station.command(name, self.clock())
         self._apply(out)
         reply = out.reply or {}

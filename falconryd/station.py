@@ -149,15 +149,13 @@ class Station:
         out.mocap(self.natnet.start(now))
         return out
 
-    def datagram_received(
-        self, source: Source, data: bytes, now: float, addr: tuple[str, int] | None = None
-    ) -> Output:
-        """One datagram from Motive or from the drone (`addr`: its sender, when known)."""
+    def datagram_received(self, source: Source, data: bytes, now: float) -> Output:
+        """One datagram from Motive or from the drone."""
         out = Output()
         if source is Source.RADIO:
             self.radio_accepted = self.protocol.receive(data, now)
             return out
-        replies, frame = self.natnet.receive(data, now, addr)
+        replies, frame = self.natnet.receive(data, now)
         out.mocap(replies)
         if self.natnet.model_generation != self._model_generation:
             self._model_generation = self.natnet.model_generation
@@ -207,7 +205,7 @@ class Station:
         if now >= self.protocol.next_deadline():
             self._radio(out, "poll", lambda: self.protocol.poll(now), Lane.ORDERED, now)
         if self.tick.due(now) is not None:
-            self.core.mocap_fault = self.natnet.fault(now)
+            self.core.mocap_fault = self.natnet.fault(now)  # "mocap stream corrupt", ranked
             co = self.core.on_tick(now, self.protocol.telemetry())
             self._emit(out, co, now)
         if self.stream.due(now) is not None:

@@ -125,7 +125,8 @@ class NatNetClient:
         self._last_send = -math.inf
         self._last_keepalive = -math.inf
         self._warn = _RateLimited()
-        self.guard = StreamGuard()  # source, sequence and corruption of the frame stream
+        # Sequence and corruption checks (the source port is the transport's: it sees it).
+        self.guard = StreamGuard()
         self._bodies: dict[int, _BodyStat] = {}
         self.latency_s: float | None = None
         self.counters: dict[str, int] = dict.fromkeys(
@@ -197,19 +198,10 @@ class NatNetClient:
 
     # ------------------------------------------------------------------ intake
 
-    def receive(
-        self, data: bytes, now: float, addr: Addr | None = None
-    ) -> tuple[list[bytes], MocapFrame | None]:
-        """One datagram from Motive (sent from `addr`, when the transport knows it): what to
-        send back, and the frame to use (if it is one)."""
+    def receive(self, data: bytes, now: float) -> tuple[list[bytes], MocapFrame | None]:
+        """One datagram from Motive: what to send back, and the frame to use (if it is one)."""
         self.counters["datagrams"] += 1
         if natnet.message_id(data) == natnet.MessageId.FRAMEOFDATA:
-            if addr is not None and not self.guard.source_ok(addr):
-                self._warn.warn(
-                    "port", now, "mocap: dropped a frame from %s:%d (Motive sends from %s)",
-                    addr[0], addr[1], self.guard.server,
-                )  # fmt: skip
-                return [], None
             return self._frame(data, now)
         try:
             msg = natnet.decode(data, self.version or (4, 1))
@@ -217,12 +209,6 @@ class NatNetClient:
             self._malformed(now, exc)
             return [], None
         if isinstance(msg, natnet.ServerInfo):
-            if addr is not None:
-                # SERVERINFO answers from Motive's command port: frames may come only from
-                # that address, on the data port it announces (or the command port).
-                self.guard.learn(
-                    addr[0], msg.data_port or self.settings.data_port, self.settings.command_port
-                )
             return self._server_info(msg, now), None
         if isinstance(msg, natnet.ModelDef):
             self._model_def(msg, now)
@@ -255,6 +241,7 @@ class NatNetClient:
         self.version = version
         self._decoder = natnet.FastFrameDecoder(version)
         self._last_frame_number = None  # a (re)started Motive numbers its frames afresh
+        self.guard.restart_numbering()
         if restarted:
             log.info("mocap: Motive announced itself again (restart?); re-reading models")
         if self.state in ("connecting", "streaming"):
@@ -285,8 +272,9 @@ class NatNetClient:
             self._malformed(now, exc)
             return [], None
         if not self.guard.frame_ok(fast.frame_number, now):
+            # a duplicate, reordered, or a wild number held until the next frame confirms it
             self.counters["duplicates"] = self.guard.counters["duplicates"]
-            return [], None  # a duplicate, reordered, or a wild number held until confirmed
+            return [], None
         self._last_frame_number = fast.frame_number
         self._last_frame_s = now
         self.counters["frames"] += 1
@@ -372,7 +360,7 @@ class _Proto(asyncio.DatagramProtocol):
         self.owner.warn.warn("icmp", self.owner.clock(), "mocap: socket error: %s", exc)
 
 
-Deliver = Callable[[bytes, float, Addr], None]  # data, arrival time, sender
+Deliver = Callable[[bytes, float], None]
 
 
 class MocapTransport:
@@ -394,7 +382,9 @@ class MocapTransport:
         self.deliver = deliver
         self.clock = clock
         self.warn = _RateLimited()
-        self.counters = {"foreign": 0, "send_errors": 0}
+        self.counters = {"foreign": 0, "foreign_port": 0, "send_errors": 0}
+        # Frames only from Motive's port learned at SERVERINFO (the guard's source check).
+        self.guard = StreamGuard()
         self._server_ip: str | None = None
         self._cmd: asyncio.DatagramTransport | None = None
         self._data: asyncio.DatagramTransport | None = None
@@ -455,8 +445,19 @@ class MocapTransport:
                 addr[0], self._server_ip,
             )  # fmt: skip
             return
+        mid = natnet.message_id(data)
+        if mid == natnet.MessageId.SERVERINFO:
+            s = self.settings
+            self.guard.learn(addr[0], s.data_port, s.command_port)
+        elif mid == natnet.MessageId.FRAMEOFDATA and not self.guard.source_ok(addr):
+            self.counters["foreign_port"] += 1
+            self.warn.warn(
+                "port", now, "mocap: dropped a frame from %s:%d (Motive sends from %s)",
+                addr[0], addr[1], self.guard.server,
+            )  # fmt: skip
+            return
         try:
-            self.deliver(data, now, addr)
+            self.deliver(data, now)
         except Exception:  # a consumer bug must not stop mocap intake
             log.exception("mocap: handling a datagram failed")
 
@@ -501,11 +502,8 @@ class MocapReceiver:
     def resolve(self, ref: int | str) -> int | None:
         return self.client.resolve(ref)
 
-    @property
-    def guard(self) -> StreamGuard:
-        return self.client.guard
-
     def fault(self, now: float) -> str | None:
+        """The stream's named fault ("mocap stream corrupt: …"), if any."""
         return self.client.fault(now)
 
     async def run(self) -> None:
@@ -545,8 +543,8 @@ class MocapReceiver:
         """As if `data` came from `addr` on a socket (tests)."""
         self.transport._datagram(data, addr)
 
-    def _deliver(self, data: bytes, now: float, addr: Addr) -> None:
-        replies, frame = self.client.receive(data, now, addr)
+    def _deliver(self, data: bytes, now: float) -> None:
+        replies, frame = self.client.receive(data, now)
         self.transport.send(replies)
         self._update_ready()
         if frame is not None:

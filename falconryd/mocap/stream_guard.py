@@ -70,6 +70,11 @@ class StreamGuard:
         self._last = None
         self._cand = None
 
+    def restart_numbering(self) -> None:
+        """A (re)started Motive numbers its frames afresh (SERVERINFO)."""
+        self._last = None
+        self._cand = None
+
     def source_ok(self, addr: tuple[str, int]) -> bool:
         """A frame from `addr` may be decoded (Motive's learned address and port only)."""
         if self.server is not None:

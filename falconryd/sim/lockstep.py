@@ -256,8 +256,7 @@ class Lockstep:
                 self._at(t, lambda t, d=d: self._received(Source.MOCAP, d, t))
 
     def _received(self, source: Source, data: bytes, now: float) -> None:
-        addr = MOTIVE_ADDR if source is Source.MOCAP else None  # the simulated Motive sends from
-        self._apply(self.station.datagram_received(source, data, now, addr), now)
+        self._apply(self.station.datagram_received(source, data, now), now)
 
     # ------------------------------------------------------------------ the world
 
@@ -350,7 +349,7 @@ class Lockstep:
         while pending:
             data = pending.pop(0)
             for reply, _addr in self.motive.handle(data, CLIENT_ADDR, 0.0):
-                out = self.station.datagram_received(Source.MOCAP, reply, 0.0, MOTIVE_ADDR)
+                out = self.station.datagram_received(Source.MOCAP, reply, 0.0)
                 pending += [d.data for d in out.datagrams if d.dest is Dest.MOCAP]
         if not self.station.mocap_ready:
             state = self.station.natnet.state
