@@ -315,7 +315,7 @@ def _console(args: argparse.Namespace) -> int:
     return run_console(_socket(args))
 
 
-def register(sub: argparse._SubParsersAction) -> None:
+def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p = sub.add_parser(
         "console", help="full-screen operator console: status, space = e-stop, l, s, q"
     )

@@ -104,7 +104,7 @@ def _pose(p: Iterable[float], q: Iterable[float] | None = None) -> dict[str, Any
 def _line(
     kind: int,
     points: list[list[float]],
-    color: dict,
+    color: dict[str, float],
     thickness: float,
     at: Iterable[float] = (0.0, 0.0, 0.0),
 ) -> dict[str, Any]:
@@ -206,7 +206,9 @@ class FoxgloveScene:
 
     # ------------------------------------------------------------------ input
 
-    def feed(self, channel: str, t: float, msg: Mapping[str, Any]) -> list[tuple[str, dict]]:
+    def feed(
+        self, channel: str, t: float, msg: Mapping[str, Any]
+    ) -> list[tuple[str, dict[str, Any]]]:
         """The Foxglove messages (topic, payload) that `msg` on `channel` at `t` implies."""
         if channel == "/scene":
             return self._on_scene(t, msg)
@@ -229,7 +231,7 @@ class FoxgloveScene:
             return self._on_run(msg)
         return []
 
-    def _on_run(self, msg: Mapping[str, Any]) -> list[tuple[str, dict]]:
+    def _on_run(self, msg: Mapping[str, Any]) -> list[tuple[str, dict[str, Any]]]:
         data = msg.get("config")
         if isinstance(data, Mapping):  # the run's own geometry (arm length, fence, ...)
             from falconryd.config import config_from_mapping
@@ -241,7 +243,7 @@ class FoxgloveScene:
                 log.warning("foxglove scene: /run config unreadable (%s): geometry kept", exc)
         return []
 
-    def _on_event(self, t: float, ev: Mapping[str, Any]) -> list[tuple[str, dict]]:
+    def _on_event(self, t: float, ev: Mapping[str, Any]) -> list[tuple[str, dict[str, Any]]]:
         kind = ev.get("kind")
         if kind == "safety":
             return []  # logged from /safety/intervention
@@ -275,13 +277,13 @@ class FoxgloveScene:
             "line": 0,
         }
 
-    def _on_scene(self, t: float, msg: Mapping[str, Any]) -> list[tuple[str, dict]]:
+    def _on_scene(self, t: float, msg: Mapping[str, Any]) -> list[tuple[str, dict[str, Any]]]:
         for b in BODIES:
             self.bodies[b] = _finite3(msg.get(b))
         q = msg.get("drone_q")
         ok_q = isinstance(q, list) and len(q) == 4 and all(isinstance(x, (int, float)) for x in q)
-        self.drone_q = [float(x) for x in q] if ok_q else None
-        out: list[tuple[str, dict]] = []
+        self.drone_q = [float(x) for x in q] if ok_q and q is not None else None
+        out: list[tuple[str, dict[str, Any]]] = []
         if t >= self._next_tf:
             self._next_tf = max(self._next_tf + 1 / TF_RATE_HZ, t + 0.8 / TF_RATE_HZ)
             out += self._poses(t)
@@ -295,9 +297,10 @@ class FoxgloveScene:
 
     # ------------------------------------------------------------------ output
 
-    def _poses(self, t: float) -> list[tuple[str, dict]]:
+    def _poses(self, t: float) -> list[tuple[str, dict[str, Any]]]:
         ts = self._ts(t)
-        tfs, out = [], []
+        tfs: list[dict[str, Any]] = []
+        out: list[tuple[str, dict[str, Any]]] = []
         for b in BODIES:
             p = self.bodies[b]
             if p is None:
@@ -410,7 +413,7 @@ class FoxgloveScene:
                     "color": _rgba(0.1, 0.6, 1.0),
                 }
             ]
-        ents.append(_entity(ts, "reference", **prims))
+        ents.append(_entity(ts, "reference", WORLD, **prims))
         return {"deletions": [], "entities": ents}
 
 

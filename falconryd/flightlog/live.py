@@ -78,7 +78,7 @@ class LiveView:
             ) from None
         self.address = settings.address
         self.port = int(self._server.port)
-        self._declared: dict[str, dict] = {}
+        self._declared: dict[str, dict[str, Any]] = {}
         self._channels: dict[str, Any] = {}  # the sender thread's
         self._queue: queue.SimpleQueue[tuple[str, float, Mapping[str, Any]] | None] = (
             queue.SimpleQueue()

@@ -20,6 +20,7 @@ Each is written as SVG and as PNG at print resolution (`DPI`).
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -149,7 +150,9 @@ def _zero(log: FlightLog, view: _View) -> tuple[float, str]:
     return float(view.drone.t[0]), "first sample"
 
 
-def _timeline(view: _View, t_end: float) -> tuple[list, list]:
+def _timeline(
+    view: _View, t_end: float
+) -> tuple[list[tuple[float, str]], list[tuple[float, float, str]]]:
     """Events (t, name) and shaded spans (t0, t1, state) from the flight states."""
     events, spans = [], []
     st = list(zip(view.st_t, view.states, strict=True))
@@ -195,7 +198,10 @@ def _flight(log: FlightLog) -> _Flight:
         ("k_switch_s", "k' switch"),
         ("touchdown_s", "touchdown"),
     )
-    events += [(kt[k], name) for k, name in marks if kt.get(k) is not None]
+    for key, name in marks:
+        at = kt.get(key)
+        if at is not None:
+            events.append((at, name))
     t0, zero = _zero(log, view)
     floor = _floor_touchdown(t, p, t0)
     if floor is not None and kt.get("touchdown_s") is None:
@@ -359,7 +365,7 @@ def _distances(ax: Any, f: _Flight) -> None:
     _legend(ax)
 
 
-_VIEWS = {
+_VIEWS: dict[str, tuple[Callable[..., None], tuple[float, float], str]] = {
     "trajectory": (_trajectory, (COLUMN_IN * 1.4, COLUMN_IN * 1.4), "Trajectory (top view)"),
     "altitude": (_altitude, (PAGE_IN * 0.75, 2.4), "Altitude"),
     "speed": (_speed, (PAGE_IN * 0.75, 2.4), "Speed"),
@@ -392,7 +398,7 @@ def plot_log(log: FlightLog | str | Path, out_dir: str | Path) -> list[Path]:
     for name, (draw, size, what) in _VIEWS.items():
         fig, ax = plt.subplots(figsize=size)
         if name == "trajectory":
-            draw(ax, f, plt)
+            _trajectory(ax, f, plt)
         else:
             draw(ax, f)
         ax.set_title(_title(log, what))
