@@ -413,7 +413,7 @@ class FoxgloveScene:
                     "color": _rgba(0.1, 0.6, 1.0),
                 }
             ]
-        ents.append(_entity(ts, "reference", **prims))
+        ents.append(_entity(ts, "reference", WORLD, **prims))
         return {"deletions": [], "entities": ents}
 
 
