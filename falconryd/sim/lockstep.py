@@ -19,14 +19,11 @@ from __future__ import annotations
 
 import heapq
 import itertools
-import math
 import random
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
-
-import numpy as np
 
 from falconryd.config import Config, replace
 from falconryd.core import Core
@@ -39,10 +36,12 @@ from falconryd.radio.base import Telemetry
 from falconryd.radio.crtp import CrtpProtocol, crazyflie_params
 from falconryd.radio.mavlink_protocol import MavlinkProtocol
 from falconryd.setpoint import RadioAction
+from falconryd.sim import verdict
 from falconryd.sim.crtp_vehicle import CrtpVehicle
 from falconryd.sim.mavlink_vehicle import MavlinkVehicle
 from falconryd.sim.motive import MotiveServer, MotiveSettings
 from falconryd.sim.scenarios import Scenario, load_scenario
+from falconryd.sim.verdict import Observed, Observer, WorldEnd
 from falconryd.sim.world import BODY_IDS, BODY_NAMES, World
 
 BackendName = Literal["crazyradio", "mavlink"]
@@ -76,28 +75,6 @@ class LockstepResult:
     def passed(self) -> bool:
         """True when every expectation of the scenario held."""
         return all(self.checks.values())
-
-
-@dataclass
-class Observed:
-    """What the battery's pass criteria need, sampled on every 10 Hz tick (true world state)."""
-
-    states: list[str] = field(default_factory=list)  # flight states entered, in order
-    gesture_changes: int = 0  # changes of the daemon's gesture reading
-    approach_while_bent_s: float = 0.0  # longest APPROACH with the user's arm truly bent
-    behind_s: float = 0.0  # time closing in from behind the user inside r_v (> 100° off facing)
-    left_fence: bool = False
-    fault_position: tuple[float, float] | None = None  # drone (x, y) when a failsafe began
-    _gesture: str | None = None
-    _bent_since: float | None = None
-    _last_t: float | None = None
-    _last_rel: tuple[float, float] | None = None
-
-
-BEHIND_DEG = 100.0  # "from the front or the side" (paper §IV-C), with 10° of slack
-CLOSING_MPS = 0.1  # shrinking distance to the chest that counts as closing in
-BEHIND_GRACE_S = 0.3  # a re-plan after the user turns or walks past may take this long
-BENT_GRACE_S = 0.6  # gesture debounce + a tick + the human's own bend time
 
 
 class _Link:
@@ -196,6 +173,7 @@ class Lockstep:
         self._landed_at: float | None = None
         self.events: list[dict[str, Any]] = []
         self.observed = Observed()
+        self._observer = Observer(self.cfg, self.observed)
 
     # ------------------------------------------------------------------ scheduling
 
@@ -269,41 +247,11 @@ class Lockstep:
             self._stop_at = min(self._stop_at, now + 0.5)
 
     def _observe(self, now: float, state: str) -> None:
-        ob, w = self.observed, self.world
-        dt = 0.0 if ob._last_t is None else now - ob._last_t
-        ob._last_t = now
-        if not ob.states or ob.states[-1] != state:
-            ob.states.append(state)
-            if state == "failsafe":
-                ob.fault_position = (float(w.flapper.px), float(w.flapper.py))
-        gesture = self.core.pilot.status().get("gesture")
-        if ob._gesture is not None and gesture != ob._gesture:
-            ob.gesture_changes += 1
-        ob._gesture = gesture
-        if state == "approach" and w.human.gesture == "bent":
-            ob._bent_since = now if ob._bent_since is None else ob._bent_since
-            ob.approach_while_bent_s = max(ob.approach_while_bent_s, now - ob._bent_since)
-        else:
-            ob._bent_since = None
-        f, h = w.flapper, w.human
-        rel = np.array([f.px - h.chest_position[0], f.py - h.chest_position[1]])
-        r = float(np.hypot(rel[0], rel[1]))
-        if state in ("approach", "final") and 1e-6 < r <= self.cfg.planner.r_v_m:
-            face = np.asarray(h.facing, dtype=float)[:2]
-            cos = float(np.dot(rel, face)) / (r * max(float(np.hypot(face[0], face[1])), 1e-9))
-            # Behind the user is allowed on the way round or while following a walking user
-            # at a steady distance: what the paper forbids is closing in on a person who
-            # cannot see the drone. Closing speed is relative: d/dt of the distance.
-            closing = 0.0
-            if ob._last_rel is not None and dt > 0:
-                closing = (math.hypot(*ob._last_rel) - r) / dt
-            if cos < math.cos(math.radians(BEHIND_DEG)) and closing > CLOSING_MPS:
-                ob.behind_s += dt
-        ob._last_rel = (float(rel[0]), float(rel[1]))
-        lo, hi = self.cfg.safety.fence.min_m, self.cfg.safety.fence.max_m
-        pos = (f.px, f.py, f.pz)
-        if any(p < a or p > b for p, a, b in zip(pos, lo, hi, strict=True)):
-            ob.left_fence = True
+        w = self.world
+        self._observer.sample(
+            now, state, self.core.pilot.status().get("gesture"), w.flapper.position,
+            w.human.chest_position, w.human.facing, w.human.gesture,
+        )  # fmt: skip
 
     def _setpoint(self, now: float) -> None:
         sp = self.core.setpoint(now)
@@ -414,59 +362,21 @@ class Lockstep:
         return result
 
 
+def world_end(world: World) -> WorldEnd:
+    """How the world of a lockstep run ended (it never lags: it is the clock)."""
+    f = world.flapper
+    return WorldEnd(
+        motors_on=f.motors_on, locked=f.locked, position=(f.px, f.py, f.pz),
+        touchdowns=list(world.touchdowns),
+    )  # fmt: skip
+
+
 def evaluate(sc: Scenario, result: LockstepResult, world: World) -> dict[str, bool]:
-    """Each expectation of the scenario, checked against the run."""
-    m, x = result.metrics, sc.expect
-    checks: dict[str, bool] = {}
-    if "landed" in x:
-        checks["landed"] = bool(m.get("landed")) == bool(x["landed"])
-    if "max_landing_error_m" in x and x.get("landed", True):
-        err = m.get("landing_error_m")
-        checks["landing_error"] = err is not None and err <= x["max_landing_error_m"]
-    if x.get("no_violations"):
-        checks["no_violations"] = not m.get("violations")
-    if "min_chest_distance_m" in x:
-        d = m.get("min_chest_distance_m")
-        checks["min_chest_distance"] = d is not None and d >= x["min_chest_distance_m"]
-    if "max_time_to_land_s" in x and m.get("landed"):
-        t = m.get("time_to_land_s")
-        checks["time_to_land"] = t is not None and t <= x["max_time_to_land_s"]
-    if "final_states" in x:
-        checks["final_state"] = result.final_state in x["final_states"]
-    if x.get("lands_after_sigterm"):
-        checks["lands_after_sigterm"] = (
-            result.sigterm_s is not None
-            and not world.flapper.motors_on
-            and not world.flapper.locked
-        )
-    if x.get("no_lock"):
-        checks["no_lock"] = not world.flapper.locked
-    ob = result.observed
-    if x.get("no_approach_while_bent"):
-        checks["no_approach_while_bent"] = ob.approach_while_bent_s <= BENT_GRACE_S
-    if x.get("never_from_behind"):
-        checks["never_from_behind"] = ob.behind_s <= BEHIND_GRACE_S
-    if "max_gesture_changes" in x:
-        checks["gesture_changes"] = ob.gesture_changes <= int(x["max_gesture_changes"])
-    if x.get("stays_in_fence"):
-        checks["stays_in_fence"] = not ob.left_fence
-    if x.get("failsafe_taken"):
-        checks["failsafe_taken"] = "failsafe" in ob.states
-    if x.get("lands_in_place"):
-        # Down on the floor, motors off, not far from where the failsafe began.
-        f = world.flapper
-        floor = [t for t, where in world.touchdowns if where == "floor"]
-        near = ob.fault_position is not None and (
-            math.hypot(f.px - ob.fault_position[0], f.py - ob.fault_position[1]) < 0.5
-        )
-        checks["lands_in_place"] = bool(floor) and not f.motors_on and near
-    if "max_lag_s" in x:
-        lag = m.get("lag_s")
-        checks["lag"] = lag is not None and lag <= x["max_lag_s"]
-    if "max_rmse_m" in x:
-        rmse = m.get("rmse_m")
-        checks["rmse"] = rmse is not None and rmse <= x["max_rmse_m"]
-    return checks
+    """Each expectation of the scenario, checked against the run (`verdict.evaluate`)."""
+    return verdict.evaluate(
+        sc, result.metrics, result.final_state, result.observed, world_end(world),
+        sigterm_s=result.sigterm_s,
+    )  # fmt: skip
 
 
 def run_scenario(
@@ -486,4 +396,7 @@ def run_scenario(
     ).run()  # fmt: skip
 
 
-__all__ = ["BODY_IDS", "BODY_NAMES", "Lockstep", "LockstepResult", "evaluate", "run_scenario"]
+__all__ = [
+    "BODY_IDS", "BODY_NAMES", "Lockstep", "LockstepResult", "Observed", "evaluate", "run_scenario",
+    "world_end",
+]  # fmt: skip

@@ -5,6 +5,12 @@ world (standing in for Motive and the drone) and the daemon as separate
 processes on loopback, waits for the daemon to come up, sends `start`
 through the control socket, watches `status` while the flight goes on, and
 finally stops the daemon with SIGTERM (which lands it if it still flies).
+
+It then judges the flight as lockstep does (`sim/verdict.py`): the world's
+truth log is merged into the daemon's flight log (so speed, keep-out and
+fence are measured on the true drone, not on what the daemon believed),
+every expectation of the scenario is checked, and a run whose world fell
+behind the wall clock is reported invalid, never passed.
 """
 
 from __future__ import annotations
@@ -23,12 +29,15 @@ import time
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import yaml
 
 from falconryd.errors import FalconrydError
 from falconryd.flightlog.cli import format_metrics
-from falconryd.flightlog.metrics import compute_metrics
+from falconryd.flightlog.metrics import compute_metrics, config_of
+from falconryd.flightlog.reader import ChannelData, FlightLog, LogError, load_log
 from falconryd.sim.scenarios import Scenario
+from falconryd.sim.verdict import Verdict, WorldEnd, evaluate, observe_log, verdict
 
 READY_TIMEOUT_S = 30.0
 LANDED_HOLD_S = 2.0
@@ -66,7 +75,10 @@ def _finish(
         print(format_metrics(metrics))
         print()
         for k, v in extra.items():
-            print(f"{k}: {v}")
+            if k != "verdict":
+                print(f"{k}: {v}")
+        if "verdict" in extra:
+            print(f"verdict: {extra['verdict']}")
         print(f"flight log: {log}")
         for p in plots:
             print(f"plot: {p}")
@@ -117,7 +129,9 @@ def run_lockstep_cli(args: argparse.Namespace, sc: Scenario) -> int:
         "sim_time_s": round(result.sim_time_s, 2),
         "speedup": round(result.sim_time_s / wall, 1) if wall > 0 else None,
         "checks": result.checks,
+        "failed": [k for k, ok in result.checks.items() if not ok],
         "passed": result.passed,
+        "verdict": Verdict(result.checks).summary,
     }
     return _finish(args, result.metrics, log, plots, extra)
 
@@ -204,6 +218,51 @@ def status_body(resp: dict[str, Any] | None) -> dict[str, Any]:
         return {}
     inner = resp.get("result", resp)
     return inner if isinstance(inner, dict) else {}
+
+
+def read_report(proc: subprocess.Popen[str]) -> dict[str, Any] | None:
+    """The world's closing JSON line (`"done": true`) from its remaining stdout, once it ended."""
+    if proc.stdout is None:
+        return None
+    report = None
+    with contextlib.suppress(OSError, ValueError):
+        for line in proc.stdout.read().splitlines():
+            with contextlib.suppress(json.JSONDecodeError):
+                msg = json.loads(line)
+                if isinstance(msg, dict) and msg.get("done"):
+                    report = msg
+    return report
+
+
+def with_truth(flight: FlightLog, truth_log: Path, t0: float) -> FlightLog:
+    """The daemon's flight log with the world's /truth merged in, on the daemon's clock
+    (the world's time zero is `t0` on the shared monotonic clock)."""
+    truth = load_log(truth_log).channel("/truth")
+    flight.channels["/truth"] = ChannelData("/truth", truth.t + t0, truth.messages)
+    return flight
+
+
+def judge_realtime(
+    sc: Scenario, flight: FlightLog, report: dict[str, Any] | None, t_stop: float | None = None
+) -> tuple[dict[str, Any], Verdict]:
+    """Metrics (on the truth) and verdict of a real-time flight, as lockstep judges one."""
+    cfg, _ = config_of(flight)
+    metrics = compute_metrics(flight)
+    states = flight.channel("/flight/state")
+    before = states.t <= t_stop if t_stop is not None else np.ones(len(states.t), dtype=bool)
+    names = [s for s, ok in zip(states.strings("state"), before, strict=True) if ok and s]
+    final_state = (names[-1] if names else "unknown").lower()
+    observed = observe_log(
+        cfg, states, flight.channel("/gesture"), flight.channel("/truth"), t_end=t_stop
+    )
+    if report is None:
+        end = WorldEnd(motors_on=True, locked=False, position=(np.nan, np.nan, np.nan))
+        checks = evaluate(sc, metrics, final_state, observed, end, sigterm_s=None)
+        return metrics, Verdict(checks, "the world process gave no closing report")
+    end = WorldEnd.from_report(report)
+    sigterm_s = min((f.t for f in sc.faults if f.kind == "sigterm"), default=None)
+    checks = evaluate(sc, metrics, final_state, observed, end, sigterm_s=sigterm_s)
+    return metrics, verdict(checks, end)
 
 
 def stop_process(proc: subprocess.Popen[Any], timeout_s: float) -> int | None:
@@ -310,11 +369,15 @@ def run_realtime_cli(args: argparse.Namespace, sc: Scenario) -> int:
                 if t - landed_since >= LANDED_HOLD_S:
                     break
             time.sleep(0.1)
+        t_stop = time.monotonic()
         daemon_rc = stop_process(daemon, 30.0)
+        if sent_sigterm:  # judged after the daemon's own shutdown landing
+            t_stop = time.monotonic()
     finally:
         if daemon is not None and daemon.poll() is None:
             daemon_rc = stop_process(daemon, 30.0)
         stop_process(world, 10.0)
+        report = read_report(world)
         world_log.close()
         daemon_log.close()
     logs = sorted((work / "flights").glob("*.mcap"))
@@ -324,7 +387,11 @@ def run_realtime_cli(args: argparse.Namespace, sc: Scenario) -> int:
         )
     log = out / "flight.mcap"
     log.write_bytes(logs[-1].read_bytes())
-    metrics = compute_metrics(log)
+    try:
+        flight = with_truth(load_log(log), out / "truth.mcap", t0)
+    except LogError as exc:
+        raise FalconrydError(f"cannot judge the flight: {exc}") from None
+    metrics, v = judge_realtime(resolved, flight, report, t_stop)
     plots = _plots(log, out, args)
     extra = {
         "scenario": sc.name,
@@ -332,6 +399,12 @@ def run_realtime_cli(args: argparse.Namespace, sc: Scenario) -> int:
         "backend": args.backend,
         "seed": args.seed,
         "daemon_exit": daemon_rc,
-        "passed": bool(metrics.get("landed")) or not resolved.expect.get("landed", False),
+        "world_lag_max_s": (report or {}).get("world_lag_max_s"),
+        "world_events": (report or {}).get("flapper_events"),
+        "checks": v.checks,
+        "failed": v.failed,
+        "valid": v.invalid is None,
+        "passed": v.passed,
+        "verdict": v.summary,
     }
     return _finish(args, metrics, log, plots, extra)

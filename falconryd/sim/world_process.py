@@ -13,7 +13,17 @@ When everything listens, one JSON line goes to stdout:
 
 `t0_monotonic` is the world's time zero on the machine's monotonic clock
 (the same clock in every process), so a driver can act at scenario times.
-SIGTERM or SIGINT ends the process cleanly (exit 0).
+SIGTERM or SIGINT ends the process cleanly (exit 0), after a closing line:
+
+    {"done": true, "world_lag_max_s": 0.004, "world_lag_events": 0, "t": 47.1,
+     "motors_on": false, "locked": false, "position": [...], "touchdowns": [[12.3, "palm"]]}
+
+The world steps on its own fixed grid (`PHYSICS_PERIOD_S`), whatever the
+host does: a late wake-up catches up in the same fixed steps (recording the
+truth at every 10 ms on the way), never in one big step. How late it woke is
+measured on every step: `world_lag_max_s` is the worst, and a lag over
+`LAG_WARN_S` is logged, so a run on a starved host is reported as what it is
+(`sim/verdict.py` calls a run that lagged over 50 ms invalid).
 """
 
 from __future__ import annotations
@@ -22,6 +32,7 @@ import asyncio
 import contextlib
 import json
 import logging
+import math
 import signal
 import sys
 import time
@@ -37,8 +48,9 @@ from falconryd.sim.scenarios import Scenario
 from falconryd.sim.world import World
 
 log = logging.getLogger("falconryd.world")
-PHYSICS_PERIOD_S = 0.002
+PHYSICS_PERIOD_S = 0.002  # the world's grid: the Flapper's physics step (firmware every 5th)
 TRUTH_PERIOD_S = 0.01
+LAG_WARN_S = 0.05  # behind the wall clock by more than this: say so (once a second at most)
 
 
 @dataclass
@@ -67,20 +79,54 @@ class WorldProcess:
         self.seed = seed
         self.t0 = time.monotonic()
         self.recorder = Recorder(options.truth_log) if options.truth_log else None
-        self._next_truth = 0.0
+        self._k = 0  # grid steps done: world time is k · PHYSICS_PERIOD_S
+        self._truth_every = round(TRUTH_PERIOD_S / PHYSICS_PERIOD_S)
+        self.lag_max_s = 0.0
+        self.lag_events = 0  # wake-ups later than LAG_WARN_S
+        self._lag_warned = -math.inf
 
     def clock(self) -> float:
         """World time (s since t0)."""
         return time.monotonic() - self.t0
 
     def advance(self, t: float) -> None:
-        """Step the world to t; record truth on its 100 Hz grid."""
-        if t <= self.world.t:
+        """Step the world on its grid up to t, recording truth every 10 ms; measure the lag."""
+        k_end = math.floor(t / PHYSICS_PERIOD_S + 1e-9)
+        if k_end <= self._k:
             return
-        self.world.step_to(t)
-        if self.recorder is not None and t >= self._next_truth:
-            self.recorder.write("/truth", t, self.world.truth(t))
-            self._next_truth = max(self._next_truth + TRUTH_PERIOD_S, t)
+        # Due at (k+1)·P, stepped now at t: how late the host let the world run.
+        lag = t - (self._k + 1) * PHYSICS_PERIOD_S
+        self.lag_max_s = max(self.lag_max_s, lag)
+        if lag > LAG_WARN_S:
+            self.lag_events += 1
+            if t - self._lag_warned >= 1.0:
+                self._lag_warned = t
+                log.warning(
+                    "world: %.0f ms behind the wall clock at t=%.2f s (host starved)", lag * 1e3, t
+                )
+        while self._k < k_end:
+            # Next stop: the next truth sample or the end, whichever comes first (fixed steps).
+            k = min(k_end, (self._k // self._truth_every + 1) * self._truth_every)
+            tk = k * PHYSICS_PERIOD_S
+            self.world.step_to(tk)
+            self._k = k
+            if self.recorder is not None and k % self._truth_every == 0:
+                self.recorder.write("/truth", tk, self.world.truth(tk))
+
+    def report(self) -> dict[str, Any]:
+        """The closing JSON line: lag, and how the world ended."""
+        f = self.world.flapper
+        return {
+            "done": True,
+            "t": round(self.world.t, 3),
+            "world_lag_max_s": round(self.lag_max_s, 4),
+            "world_lag_events": self.lag_events,
+            "motors_on": f.motors_on,
+            "locked": f.locked,
+            "position": [f.px, f.py, f.pz],
+            "touchdowns": [[round(t, 3), w] for t, w in self.world.touchdowns],
+            "flapper_events": [[round(t, 3), e] for t, e in f.events],
+        }
 
     def _samples(self, t: float) -> list[Any]:
         self.advance(t)
@@ -135,14 +181,17 @@ class WorldProcess:
                 silent = self.world.radio_silent(t)
                 crtp.silent = silent
                 mav.paused = silent
+                # Wake at the next grid point (absolute, so sleeps never drift).
+                due = (self._k + 1) * PHYSICS_PERIOD_S
                 with contextlib.suppress(TimeoutError):
-                    await asyncio.wait_for(stop.wait(), PHYSICS_PERIOD_S)
+                    await asyncio.wait_for(stop.wait(), max(0.0, due - self.clock()))
         finally:
             await motive.close()
             await crtp.close()
             await mav.close()
             if self.recorder is not None:
                 self.recorder.close()
+            print(json.dumps(self.report()), file=ready_out, flush=True)
         return 0
 
 

@@ -1,0 +1,100 @@
+"""One verdict for both drivers (`sim/verdict.py`), and the world on its own fixed grid.
+
+Lockstep judges from memory, the real-time runner from the logs; the same
+flight judged both ways must give the same checks. A world that fell behind
+the wall clock makes its run invalid, never passed.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from falconryd.flightlog.reader import load_log
+from falconryd.sim.lockstep import Lockstep, world_end
+from falconryd.sim.runner import free_udp_port, judge_realtime, read_ready, read_report
+from falconryd.sim.scenarios import load_scenario
+from falconryd.sim.verdict import WORLD_LAG_LIMIT_S, Verdict, WorldEnd, verdict
+from falconryd.sim.world_process import PHYSICS_PERIOD_S, WorldOptions, WorldProcess
+
+
+def test_log_judged_like_memory(tmp_path: Path) -> None:
+    """The runner's path (flight log with /truth + the world's closing report) gives the
+    checks lockstep computes from memory, on a passing and on a failing scenario."""
+    for name, seed in (("palm-landing", 3), ("radio-loss", 1)):
+        log = tmp_path / f"{name}.mcap"
+        run = Lockstep(name, seed=seed, log_path=log)
+        r = run.run()
+        end = world_end(run.world)
+        report = {
+            "done": True, "world_lag_max_s": 0.0, "motors_on": end.motors_on,
+            "locked": end.locked, "position": list(end.position),
+            "touchdowns": [list(x) for x in end.touchdowns],
+        }  # fmt: skip
+        sc = load_scenario(name).resolve(seed)
+        _, v = judge_realtime(sc, load_log(log), report)
+        assert v.checks == r.checks, (name, v.checks, r.checks)
+        assert v.passed == r.passed
+
+
+def test_lagging_world_makes_the_run_invalid() -> None:
+    end = WorldEnd(False, False, (0.0, 0.0, 0.0), lag_max_s=WORLD_LAG_LIMIT_S + 0.01)
+    v = verdict({"landed": True}, end)
+    assert not v.passed and v.invalid and "lagged 60 ms" in v.summary
+    v = verdict({"landed": True}, WorldEnd(False, False, (0, 0, 0), lag_max_s=0.01))
+    assert v.passed and v.summary == "passed"
+    v = Verdict({"landed": True, "no_violations": False})
+    assert not v.passed and v.failed == ["no_violations"] and "no_violations" in v.summary
+
+
+def test_world_steps_on_its_grid_and_measures_its_lag(tmp_path: Path) -> None:
+    """A late wake-up catches up in fixed steps, logging the truth every 10 ms on the way."""
+    wp = WorldProcess(
+        load_scenario("palm-landing"), 0, WorldOptions(truth_log=tmp_path / "truth.mcap")
+    )
+    wp.advance(0.0411)
+    assert wp.world.t == pytest.approx(0.040) and wp.world.flapper.t == pytest.approx(0.040)
+    assert wp.lag_max_s == pytest.approx(0.0411 - PHYSICS_PERIOD_S, abs=1e-9)
+    wp.advance(0.0425)  # on time: less than one grid step late
+    assert wp.lag_max_s < 0.04 and wp.world.t == pytest.approx(0.042)
+    wp.advance(0.3)  # 256 ms late
+    assert wp.lag_max_s == pytest.approx(0.3 - 0.044, abs=1e-9) and wp.lag_events == 1
+    wp.recorder.close()
+    truth = load_log(tmp_path / "truth.mcap").channel("/truth")
+    assert truth.t.tolist() == pytest.approx([0.01 * k for k in range(1, 31)])
+    rep = wp.report()
+    assert rep["done"] and rep["world_lag_max_s"] == pytest.approx(0.256, abs=1e-3)
+
+
+@pytest.mark.realtime
+def test_stopped_world_reports_its_lag(tmp_path: Path) -> None:
+    """SIGSTOP of the world process for 0.3 s: its closing report says it lagged ≥ 0.3 s."""
+    cmd = [
+        sys.executable, "-m", "falconryd", "world", "--natnet-port", str(free_udp_port(True)),
+        "--crtp-port", str(free_udp_port()), "--mavlink-port", str(free_udp_port()),
+    ]  # fmt: skip
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        read_ready(proc, 30.0)
+        time.sleep(0.3)
+        os.kill(proc.pid, signal.SIGSTOP)
+        time.sleep(0.3)
+        os.kill(proc.pid, signal.SIGCONT)
+        time.sleep(0.3)
+    finally:
+        proc.send_signal(signal.SIGTERM)
+        proc.wait(10)
+    report = read_report(proc)
+    assert report is not None and report["done"]
+    # A lower bound only: a busy host can only make the world later.
+    assert report["world_lag_max_s"] >= 0.29, report
+    assert report["world_lag_events"] >= 1
+    assert "behind the wall clock" in proc.stderr.read()  # type: ignore[union-attr]
+    assert json.dumps(report)
