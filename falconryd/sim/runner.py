@@ -321,6 +321,7 @@ def run_realtime_cli(args: argparse.Namespace, sc: Scenario) -> int:
     )
     daemon: subprocess.Popen[Any] | None = None
     daemon_rc: int | None = None
+    ready: dict[str, Any] | None = None
     try:
         ready = read_ready(world, READY_TIMEOUT_S)
         t0 = float(ready["t0_monotonic"])
@@ -378,6 +379,8 @@ def run_realtime_cli(args: argparse.Namespace, sc: Scenario) -> int:
             daemon_rc = stop_process(daemon, 30.0)
         stop_process(world, 10.0)
         report = read_report(world)
+        # What the world said at its start and its end (t0, lag, touchdowns), for analysis.
+        (out / "world.json").write_text(json.dumps({"ready": ready, "report": report}))
         world_log.close()
         daemon_log.close()
     logs = sorted((work / "flights").glob("*.mcap"))
