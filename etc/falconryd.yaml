@@ -132,6 +132,14 @@ safety:  # safety monitor (the last gate)
   drone_stale_land_s: 0.5
   # chest or palm older than this: STAY [s]; default 0.2
   user_stale_s: 0.2
+  # filtered battery voltage below this (held battery_hold_s): no new approach, land (on the palm if over it, else in place) [V]; default 6.4; paper crazyflie-firmware, Flapper platform: DEFAULT_BAT_LOW_VOLTAGE
+  battery_low_v: 6.4
+  # filtered battery voltage below this: land in place now [V]; default 6.0; paper crazyflie-firmware, Flapper platform: DEFAULT_BAT_CRITICAL_LOW_VOLTAGE
+  battery_critical_v: 6.0
+  # how long the filtered voltage stays below battery_low_v before it counts [s]; default 5.0; paper crazyflie-firmware, Flapper platform: DEFAULT_BAT_LOW_DURATION_TO_TRIGGER_SEC
+  battery_hold_s: 5.0
+  # time constant of the battery voltage low-pass (rejects the sag of a thrust burst) [s]; default 1.0
+  battery_filter_s: 1.0
 flight:  # takeoff and landing
   # high-level takeoff height [m]; default 1.0; paper authors' code: 1.0 m
   takeoff_height_m: 1.0

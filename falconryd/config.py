@@ -379,6 +379,38 @@ class SafetySettings:
         hi=10,
     )
     user_stale_s: float = opt(0.2, "chest or palm older than this: STAY", unit="s", lo=0.01, hi=5)
+    battery_low_v: float = opt(
+        6.4,
+        "filtered battery voltage below this (held battery_hold_s): no new approach, land "
+        "(on the palm if over it, else in place)",
+        unit="V",
+        lo=0,
+        hi=30,
+        paper="crazyflie-firmware, Flapper platform: DEFAULT_BAT_LOW_VOLTAGE",
+    )
+    battery_critical_v: float = opt(
+        6.0,
+        "filtered battery voltage below this: land in place now",
+        unit="V",
+        lo=0,
+        hi=30,
+        paper="crazyflie-firmware, Flapper platform: DEFAULT_BAT_CRITICAL_LOW_VOLTAGE",
+    )
+    battery_hold_s: float = opt(
+        5.0,
+        "how long the filtered voltage stays below battery_low_v before it counts",
+        unit="s",
+        lo=0,
+        hi=60,
+        paper="crazyflie-firmware, Flapper platform: DEFAULT_BAT_LOW_DURATION_TO_TRIGGER_SEC",
+    )
+    battery_filter_s: float = opt(
+        1.0,
+        "time constant of the battery voltage low-pass (rejects the sag of a thrust burst)",
+        unit="s",
+        lo=0,
+        hi=30,
+    )
 
 
 @dataclass(frozen=True)

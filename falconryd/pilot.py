@@ -129,6 +129,8 @@ class Pilot:
                 }
             )
         self._reading = reading
+        # The battery is watched on the ground too (status, the pre-flight check).
+        self.safety.watch_battery(telemetry, now)
         if self.state in _AIRBORNE:
             self._check_faults(scene, telemetry, now)
         self._advance(scene, reading, now)
@@ -179,6 +181,7 @@ class Pilot:
             "failsafe": self._failsafe.name.lower(),
             "last_fault": self._last_fault,
             "interventions": self.safety.interventions,
+            "battery": self.safety.battery.status(),
         }
 
     # --- state machine ----------------------------------------------------------
@@ -275,6 +278,8 @@ class Pilot:
             assert worst is not None
             if self.state is S.LANDING and self._hl_land_until is not None:
                 return  # already landing on board: that is the safe action
+            if worst.kind == "battery_low" and self.state is S.FINAL:
+                return  # a low battery lets a descent onto the palm finish (critical does not)
             if self.state is not S.FAILSAFE or a.action > self._failsafe:
                 self._last_fault = worst.kind
                 self.safety.record_fault(worst, now)

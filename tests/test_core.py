@@ -27,7 +27,8 @@ def frame(k: int, t: float, *, drone_valid: bool = True, with_drone: bool = True
 
 
 def telemetry(now: float) -> Telemetry:
-    return Telemetry(connected=True, last_rx_s=now, state="disarmed", battery_v=4.0)
+    # A charged 2S pack: the Flapper's (below 6.0 V the daemon would land at once).
+    return Telemetry(connected=True, last_rx_s=now, state="disarmed", battery_v=7.9)
 
 
 def feed(core: Core, t0: float, t1: float, hz: float = 120.0, **kw) -> list:

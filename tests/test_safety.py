@@ -6,7 +6,7 @@ import math
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from falconryd.config import Config, replace
@@ -94,11 +94,27 @@ def in_fence(p, tol=1e-6) -> bool:
 # --- properties --------------------------------------------------------------------------
 
 
+# The scene of issue 10: the drone at the fence's edge (y = -3.0), the palm at the same
+# place and untrusted, the chest 0.375 m away and rising at 1 m/s, a zero command. The
+# keep-out says "away from the chest", which is through the wall.
+ISSUE10_WALL = Scene(
+    10.0,
+    body([0.0, -2.625, 1.0], v=(0.0, 0.0, 1.0)),
+    body([0.0, -3.0, 1.0], trusted=False),
+    body([0.0, -3.0, 1.0]),
+)
+
+
 @settings(max_examples=300, deadline=None)
 @given(scenes(), hostile_vec, st.floats(0.0, 0.2))
+@example(ISSUE10_WALL, np.zeros(3), 0.1)
+@example(ISSUE10_WALL, np.zeros(3), 0.0)
 def test_velocity_outputs_are_always_safe(scene, v, dt):
+    """Speed and fence always hold; the keep-out too, but down the corridor over the palm
+    or when it conflicts with the fence — then the monitor says so and never closes in."""
     mon = SafetyMonitor(CFG)
     mon.filter(Setpoint(SetpointKind.VELOCITY, velocity=np.zeros(3)), scene, 10.0 - dt)
+    mon.drain_events()
     out = mon.filter(Setpoint(SetpointKind.VELOCITY, velocity=v), scene, 10.0)
     if out.kind is SetpointKind.HOVER:
         assert not np.all(np.isfinite(v))  # only a non-finite command is replaced by HOVER
@@ -111,14 +127,65 @@ def test_velocity_outputs_are_always_safe(scene, v, dt):
     q = p + w * T
     if in_fence(p):
         assert in_fence(q)
-    if norm(vc) > S.v_max_mps / 2:
-        return  # a user charging faster than the drone can flee: best effort only (below)
     if norm(p - c) >= S.keep_out_radius_m:  # relative to where the chest will be
         kept_out = norm(q - (c + vc * T)) >= S.keep_out_radius_m - 1e-6
     else:  # already inside (the user stepped in): never close on the chest
         kept_out = np.dot(w - vc, p - c) >= -1e-9
-    if not kept_out:  # the only way in: slowly, down the corridor over the palm
-        assert corridor(scene, p) and norm(w) <= S.corridor_speed_mps + 1e-9
+    if kept_out:
+        return
+    if corridor(scene, p) and norm(w) <= S.corridor_speed_mps + 1e-9:
+        return  # the only way in: slowly, down the corridor over the palm
+    # No velocity keeps out inside the fence: a controlled stop or a fenced escape, logged.
+    kinds = {e["intervention"] for e in mon.drain_events()}
+    assert "conflict" in kinds, kinds
+    assert np.dot(w, p - c) >= -1e-9  # it never flies toward the chest
+
+
+def test_conflict_keep_out_against_the_wall_flees_along_it():
+    """Pinned against the wall by a user walking in: the escape slides along the wall."""
+    mon = SafetyMonitor(CFG)
+    s = Scene(
+        10.0,
+        body([0.2, -2.6, 1.3], v=(0.0, -1.5, 0.0)),  # a user faster than v_max, toward the wall
+        body([0.0, 0.0, 1.0], trusted=False),
+        body([0.0, -3.0, 1.3]),
+    )
+    out = mon.filter(Setpoint(SetpointKind.VELOCITY, velocity=np.zeros(3)), s, 10.0)
+    w = out.velocity
+    assert in_fence(s.drone.position + w * T) and norm(w) <= S.v_max_mps + 1e-9
+    assert w[1] >= -1e-9 and w[0] < -0.3  # along the wall, away from the chest's side
+    kinds = {e["intervention"] for e in mon.drain_events()}
+    assert kinds & {"fallback", "conflict"}, kinds
+
+
+def test_conflict_with_no_way_out_is_a_controlled_stop():
+    """Cornered (the chest straight through the corner's diagonal): stop, named `conflict`."""
+    mon = SafetyMonitor(CFG)
+    corner = np.array([-3.0, -3.0, -0.1])
+    s = Scene(
+        10.0,
+        body(corner + np.array([0.2, 0.2, 0.2]), v=(-1.5, -1.5, -1.5)),
+        body([0.0, 0.0, 1.0], trusted=False),
+        body(corner),
+    )
+    out = mon.filter(Setpoint(SetpointKind.VELOCITY, velocity=np.zeros(3)), s, 10.0)
+    assert out.velocity == pytest.approx(np.zeros(3))
+    assert "conflict" in {e["intervention"] for e in mon.drain_events()}
+
+
+def test_measured_overspeed_brakes_and_above_ceiling_descends():
+    mon = SafetyMonitor(CFG)
+    fast = nominal(drone=body([1.5, 0.0, 1.3], v=(S.v_max_mps + 0.5, 0.0, 0.0)))
+    a = mon.assess(fast, link(), 10.0)
+    assert a.action is Action.BRAKE and a.worst.kind == "overspeed"
+    ok = nominal(drone=body([1.5, 0.0, 1.3], v=(S.v_max_mps, 0.0, 0.0)))
+    assert mon.assess(ok, link(), 10.0).action is Action.NONE
+    high = nominal(drone=body([2.5, 2.5, FMAX[2] + 0.05]))  # far from the user, over the room
+    a = mon.assess(high, link(), 10.0)
+    assert a.action is Action.LAND and a.worst.kind == "above_ceiling"
+    loom = nominal(drone=body([0.8, 0.0, 2.35]))  # over the head: eye 1.6 + 0.2 + 0.3 < 2.35
+    assert mon.assess(loom, link(), 10.0).worst.kind == "above_ceiling"
+    assert mon.assess(nominal(drone=body([0.8, 0.0, 1.9])), link(), 10.0).action is Action.NONE
 
 
 def test_a_user_walking_into_the_drone_pushes_it_away():

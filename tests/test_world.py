@@ -126,7 +126,8 @@ def test_battery_sag_fault_lowers_voltage_and_costs_thrust() -> None:
             f.hl_takeoff(1.0, 2.0)
         if abs(t - 7.9) < 1e-9:
             pwm["before"], v_before = f.thrust_pwm, f.battery_v
-    assert f.battery_v == pytest.approx(v_before - 0.8, abs=0.05)
+    # The fault's 0.8 V, plus the sag of the higher current it takes to hold the thrust.
+    assert v_before - 1.0 < f.battery_v < v_before - 0.8
     assert f.thrust_pwm > pwm["before"] * 1.05  # the integrators found the extra thrust
     assert f.pz == pytest.approx(1.0, abs=0.1)
 

@@ -18,7 +18,18 @@ Two jobs, both pure:
                                                                     firmware watchdog
                                                                     acts on board)
   user_stale            chest or palm missing/untrusted/stale       STAY
+  overspeed             measured drone speed > v_max + 0.3 m/s      BRAKE
+  above_ceiling         drone above the room's ceiling, or 0.3 m    LAND (descend
+                        above the ceiling over the user's head      in place)
+  battery_critical      filtered voltage < safety.battery_critical  LAND in place now
+  battery_low           filtered voltage < safety.battery_low_v     LAND (the Pilot
+                        for safety.battery_hold_s                   finishes a descent
+                                                                    onto the palm)
   ====================  ==========================================  ==============
+
+  The last two watch the drone itself, not the commands: whatever the
+  planner wants, a drone measured breaking the caps is braked or brought
+  down (a starved host, a wound-up controller, a stale pose fed on board).
 
 * `filter(sp, scene, now)` makes any setpoint safe: speed ≤ v_max, change
   of commanded velocity ≤ a_max, the room fence, and a keep-out sphere
@@ -39,6 +50,15 @@ Two jobs, both pure:
   outside the sphere and inside the fence, and its implied speed (target
   distance × on-board position gain) within v_max — the target is pulled
   toward the drone. Anything not finite becomes HOVER.
+
+  When the rules conflict (no velocity meets them all: a user walking the
+  drone into a wall), they are given up in a fixed order, the hard ones
+  kept: the speed cap and the room fence always hold; the acceleration cap
+  goes first, then the ceiling over the user's head, then the keep-out.
+  The drone then stops if stopping keeps out; else it flees the chest at
+  up to v_max along what the fence leaves open (along the wall); with no
+  way left open, it stops — a controlled stop, logged as `conflict`
+  (docs/interaction.md).
 """
 
 from __future__ import annotations
@@ -52,6 +72,7 @@ import numpy as np
 from falconryd.config import Config
 from falconryd.geometry import Vec, horizontal_distance, is_finite, norm
 from falconryd.radio.base import Telemetry
+from falconryd.safety.battery import CRITICAL, LOW, BatteryWatch
 from falconryd.scene import Scene
 from falconryd.setpoint import Setpoint, SetpointKind
 
@@ -65,6 +86,11 @@ LOOM_MARGIN_M = 0.2
 # latency, and the stopping time. Tuned on the moving-user scenario (a user walking
 # into the drone after turning a corner): 0.25 s left a 5 cm keep-out violation.
 RESPONSE_S = 0.6
+# Measured speed above v_max by more than this is a fault (m/s): the tracker's velocity
+# noise and the firmware's overshoot stay well below it in normal flight.
+OVERSPEED_MARGIN_MPS = 0.3
+# Above the ceiling over the user's head by more than this is a fault (m).
+LOOM_FAULT_MARGIN_M = 0.3
 # Slack for float rounding in the geometric guarantees (m).
 _EPS = 1e-6
 # Any setpoint number beyond this is hostile; it is bounded before any geometry.
@@ -124,6 +150,7 @@ class SafetyMonitor:
         self.fmax = np.array(s.fence.max_m, dtype=float)
         self.eye_height = cfg.user.eye_height_m
         self.near_r = cfg.planner.r_v_m
+        self.battery = BatteryWatch.from_config(cfg)
         self.interventions = 0
         self._events: list[dict] = []
         self._last_v: Vec | None = None
@@ -146,7 +173,14 @@ class SafetyMonitor:
                 faults.append(Fault("drone_lost", Action.LAND, "drone pose lost", age))
             elif age > s.drone_stale_brake_s or not d.trusted:
                 faults.append(Fault("drone_stale", Action.BRAKE, "drone pose stale", age))
+            faults.extend(self._drone_out_of_bounds(scene))
         if telemetry is not None:
+            level = self.watch_battery(telemetry, now)
+            fv = self.battery.filtered_v
+            if level == CRITICAL:
+                faults.append(Fault("battery_critical", Action.LAND, "battery critical", fv))
+            elif level == LOW:
+                faults.append(Fault("battery_low", Action.LAND, "battery low", fv))
             link_age = telemetry.age(now)
             if link_age > self.link_timeout_s:
                 faults.append(Fault("link_lost", Action.HOLD, "radio link silent", link_age))
@@ -160,6 +194,37 @@ class SafetyMonitor:
                 faults.append(Fault("not_finite", Action.STAY, f"{role} not finite", None))
         action = max((f.action for f in faults), default=Action.NONE)
         return Assessment(action, tuple(faults))
+
+    def watch_battery(self, telemetry: Telemetry | None, now: float) -> str:
+        """Feed the battery watch (every tick, on the ground too); a new level is logged."""
+        before = self.battery.level
+        level = self.battery.update(telemetry.battery_v if telemetry else None, now)
+        if level != before:
+            fv = self.battery.filtered_v
+            self._events.append(
+                {
+                    "t": now, "kind": "safety", "intervention": f"battery_{level}",
+                    "reason": f"battery {level}: {fv:.2f} V (filtered)", "value": fv,
+                }
+            )  # fmt: skip
+        return level
+
+    def _drone_out_of_bounds(self, scene: Scene) -> list[Fault]:
+        """The measured drone breaking the speed cap or the ceiling (whatever was commanded)."""
+        d = scene.drone
+        assert d is not None
+        out: list[Fault] = []
+        if not is_finite(d.position, d.velocity):
+            return out
+        speed = norm(d.velocity)
+        if speed > self.v_max + OVERSPEED_MARGIN_MPS:
+            out.append(Fault("overspeed", Action.BRAKE, "drone faster than v_max", speed))
+        z = float(d.position[2])
+        _, hi = self.box(scene, d.position)
+        over_user = hi[2] < self.fmax[2]
+        if z > self.fmax[2] or (over_user and z > hi[2] + LOOM_FAULT_MARGIN_M):
+            out.append(Fault("above_ceiling", Action.LAND, "drone above the ceiling", z))
+        return out
 
     # --- the gate ------------------------------------------------------------------
 
@@ -313,15 +378,7 @@ class SafetyMonitor:
                 v = v + (closing - allowed) * n
         v = self._clamp_speed(v, cap, reasons)
         if not self._velocity_ok(v, scene, p, corridor):
-            # No command meets every rule (a user faster than v_max): stop, or if even that
-            # closes on the chest, get away from it at full speed.
-            stop = np.zeros(3)
-            away = self.v_max * _away(p, scene.chest.position) if scene.chest else stop
-            # the escape, too, stays inside the box
-            lo, hi = (bmin - p) / T, (bmax - p) / T
-            away = np.clip(away, np.minimum(lo, 0.0), np.maximum(hi, 0.0))
-            v = stop if self._velocity_ok(stop, scene, p, corridor) else away
-            reasons.append(("fallback", "no fully safe velocity: best effort", norm(v)))
+            v = self._resolve_conflict(scene, p, corridor, reasons)
         out = Setpoint(
             SetpointKind.VELOCITY,
             position=np.array(sp.position, dtype=float),
@@ -334,16 +391,58 @@ class SafetyMonitor:
         self._remember(v, now)
         return out
 
-    def _velocity_ok(self, v: Vec, scene: Scene, p: Vec, corridor: bool) -> bool:
-        """The guarantees the velocity filter promises (checked, never assumed)."""
+    def _resolve_conflict(
+        self, scene: Scene, p: Vec, corridor: bool, reasons: list[tuple[str, str, float]]
+    ) -> Vec:
+        """No velocity meets every rule: give them up in order, keeping speed and fence.
+
+        Candidates, first acceptable wins: stop (gives up the acceleration cap); flee the
+        chest at v_max inside the box (fence + ceiling over the user); flee inside the room
+        fence alone (gives up the ceiling). None keeps out (gives up the keep-out): the
+        fenced escape, or a stop if the fence leaves no way away — a controlled stop.
+        """
+        stop = np.zeros(3)
+        if self._velocity_ok(stop, scene, p, corridor):
+            reasons.append(("fallback", "no fully safe velocity: stop", 0.0))
+            return stop
+        away = self.v_max * _away(p, scene.chest.position) if scene.chest is not None else stop
+        bmin, bmax = self.box(scene, p)
+        for lo, hi, ceiling in ((bmin, bmax, True), (self.fmin, self.fmax, False)):
+            flee = self._fenced(away, p, lo, hi)
+            if self._velocity_ok(flee, scene, p, corridor, ceiling=ceiling):
+                reasons.append(("fallback", "no fully safe velocity: flee the chest", norm(flee)))
+                return flee
+        flee = self._fenced(away, p, self.fmin, self.fmax)
+        if scene.chest is not None and float(np.dot(flee, _away(p, scene.chest.position))) <= 0:
+            flee = stop
+        reasons.append(("conflict", "keep-out and fence conflict: controlled stop", norm(flee)))
+        return flee
+
+    def _fenced(self, v: Vec, p: Vec, lo: Vec, hi: Vec) -> Vec:
+        """v with every axis cut so that, flown for T, it stays in [lo, hi] (or, from outside,
+        does not go further out)."""
+        T = self.horizon
+        return np.clip(v, np.minimum((lo - p) / T, 0.0), np.maximum((hi - p) / T, 0.0))
+
+    def _velocity_ok(
+        self, v: Vec, scene: Scene, p: Vec, corridor: bool, *, ceiling: bool = True
+    ) -> bool:
+        """The guarantees the velocity filter promises (checked, never assumed).
+
+        `ceiling` False: the ceiling over the user's head is given up (room fence only).
+        """
         cap = self.s.corridor_speed_mps if corridor else self.v_max
         if not is_finite(v) or norm(v) > cap + 1e-9:
             return False
         q = p + v * self.horizon
-        bmin, bmax = self.box(scene, p)
-        inside = np.all(p >= bmin - _EPS) and np.all(p <= bmax + _EPS)
-        if inside and not (np.all(q >= bmin - 1e-6) and np.all(q <= bmax + 1e-6)):
-            return False
+        bmin, bmax = self.box(scene, p) if ceiling else (self.fmin, self.fmax)
+        # The room fence (hard), and the box when the drone is inside it.
+        for lo, hi in ((self.fmin, self.fmax), (bmin, bmax)):
+            inside = np.all(p >= lo - _EPS) and np.all(p <= hi + _EPS)
+            if inside and not (np.all(q >= lo - 1e-6) and np.all(q <= hi + 1e-6)):
+                return False
+        if not np.all(np.abs(self._fenced(v, p, self.fmin, self.fmax) - v) <= 1e-9):
+            return False  # from outside the fence, going further out
         if scene.chest is None:
             return True
         c, vc = scene.chest.position, self._chest_velocity(scene)

@@ -38,6 +38,7 @@ from falconryd.sim.firmware import (
     FirmwareGains,
     FwSetpoint,
 )
+from falconryd.sim.lipo import Lipo, LipoParams
 
 G = 9.81
 
@@ -60,10 +61,8 @@ class FlapperParams:
     yaw_servo_tau_s: float = 0.1  # yaw servo (ωn ≈ 10 rad/s)
     hover_pwm: float = 36800.0  # PWM that holds the weight at battery_ref_v (recorded hover)
     thrust_exponent: float = 2.0  # lift ∝ flapping frequency², frequency ∝ PWM
-    battery_full_v: float = 8.1
     battery_ref_v: float = 7.9
-    battery_load_sag_v: float = 0.2  # drop while flapping
-    battery_drain_vps: float = 0.003  # per second of flapping
+    battery: LipoParams = field(default_factory=LipoParams)  # 2S, sags with thrust (sim/lipo.py)
     turbulence_mps2: tuple[float, float, float] = (0.12, 0.12, 0.08)  # OU std per axis
     turbulence_tau_s: float = 0.4
     est_gain_pos: float = 20.0  # estimator correction, 1/s (continuous-equivalent)
@@ -111,6 +110,7 @@ class Flapper:
         seed: int = 0,
         position: tuple[float, float, float] | Vec = (0.0, 0.0, 0.0),
         yaw: float = 0.0,
+        battery_charge: float = 1.0,
     ) -> None:
         self.params = p = params or FlapperParams()
         self.rng = random.Random(seed)
@@ -149,7 +149,7 @@ class Flapper:
         self.setpoint_source = "none"
         self.params_set: dict[str, float] = {}
         self.battery_sag_v = 0.0  # extra sag (a scenario fault)
-        self._flap_time = 0.0
+        self.lipo = Lipo(p.battery, battery_charge)
         self.events: list[tuple[float, str]] = []  # (t, what): lock, emergency stop, ...
         self.rejected = 0  # inputs dropped as non-finite
 
@@ -195,11 +195,12 @@ class Flapper:
 
     @property
     def battery_v(self) -> float:
-        p = self.params
-        v = p.battery_full_v - p.battery_drain_vps * self._flap_time - self.battery_sag_v
-        if self.motors_on:
-            v -= p.battery_load_sag_v
-        return v
+        """Terminal voltage under the present load (what pm.vbat / SYS_STATUS report)."""
+        return self.lipo.voltage() - self.battery_sag_v
+
+    @property
+    def battery_current_a(self) -> float:
+        return self.lipo.current_a
 
     @property
     def hl_state(self) -> str:
@@ -459,7 +460,9 @@ class Flapper:
             ax += turb[0]
             ay += turb[1]
             az += turb[2]
-            self._flap_time += dt
+            self.lipo.draw(self.lipo.flapping_current(self.thrust_pwm / p.hover_pwm), dt)
+        else:
+            self.lipo.draw(p.battery.idle_current_a, dt)
         # Contact with the floor or a palm.
         h = self._support(self.px, self.py)
         self._support_h = h

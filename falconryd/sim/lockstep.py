@@ -248,9 +248,10 @@ class Lockstep:
 
     def _observe(self, now: float, state: str) -> None:
         w = self.world
+        st = self.core.pilot.status()
         self._observer.sample(
-            now, state, self.core.pilot.status().get("gesture"), w.flapper.position,
-            w.human.chest_position, w.human.facing, w.human.gesture,
+            now, state, st.get("gesture"), w.flapper.position, w.human.chest_position,
+            w.human.facing, w.human.gesture, (st.get("battery") or {}).get("level"),
         )  # fmt: skip
 
     def _setpoint(self, now: float) -> None:
@@ -301,7 +302,11 @@ class Lockstep:
         if isinstance(self.protocol, CrtpProtocol):
             assert isinstance(self.vehicle, CrtpVehicle)
             self._to_vehicle(self.protocol.configure(crazyflie_params(self.cfg.radio.crazyflie)), 0)
-            self._to_vehicle(self.protocol.telemetry_block(self.vehicle.log_ids()), 0)
+            # As cflib does: each log command after the previous one's reply, so a jittered
+            # link cannot deliver START before CREATE (the block would never run).
+            block = self.protocol.telemetry_block(self.vehicle.log_ids())
+            for i, d in enumerate(block):
+                self._at(0.02 * i, lambda t, d=d: self._to_vehicle([d], t))
 
     # ------------------------------------------------------------------ run
 

@@ -587,9 +587,13 @@ class MavlinkVehicle:
                 3,
             )
         if msg_id == M.MAVLINK_MSG_ID_SYS_STATUS:
+            # voltage_battery mV, current_battery cA, battery_remaining % (the LiPo model's).
             volts = float(getattr(f, "battery_v", 4.0) or 0.0)
+            lipo = getattr(f, "lipo", None)
+            amps = round(lipo.current_a * 100) if lipo is not None else -1
+            left = round(lipo.soc * 100) if lipo is not None else -1
             return M.MAVLink_sys_status_message(
-                0, 0, 0, 0, int(volts * 1000), -1, -1, 0, 0, 0, 0, 0, 0
+                0, 0, 0, 0, max(0, min(int(volts * 1000), 65534)), amps, left, 0, 0, 0, 0, 0, 0
             )
         if msg_id == M.MAVLINK_MSG_ID_EXTENDED_SYS_STATE:
             if not f.flying:

@@ -253,8 +253,9 @@ def judge_realtime(
     names = [s for s, ok in zip(states.strings("state"), before, strict=True) if ok and s]
     final_state = (names[-1] if names else "unknown").lower()
     observed = observe_log(
-        cfg, states, flight.channel("/gesture"), flight.channel("/truth"), t_end=t_stop
-    )
+        cfg, states, flight.channel("/gesture"), flight.channel("/truth"), t_end=t_stop,
+        events=flight.channel("/events"),
+    )  # fmt: skip
     if report is None:
         end = WorldEnd(motors_on=True, locked=False, position=(np.nan, np.nan, np.nan))
         checks = evaluate(sc, metrics, final_state, observed, end, sigterm_s=None)

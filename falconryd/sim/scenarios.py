@@ -90,6 +90,7 @@ class OperatorSpec:
 class DroneSpec:
     position: tuple[float, float, float] = (2.5, 0.0, 0.0)
     yaw_deg: float = 180.0
+    battery_charge: float = 1.0  # state of charge of the 2S LiPo at the start (0–1)
 
 
 @dataclass
@@ -333,7 +334,7 @@ EXPECT_KEYS = (
     "landed", "max_landing_error_m", "no_violations", "min_chest_distance_m", "max_time_to_land_s",
     "final_states", "max_rmse_m", "max_lag_s", "stays_in_fence", "never_from_behind",
     "no_approach_while_bent", "lands_in_place", "lands_after_sigterm", "max_gesture_changes",
-    "no_lock", "failsafe_taken", "notes",
+    "no_lock", "failsafe_taken", "lands_on_low_battery", "notes",
 )  # fmt: skip
 
 
@@ -352,7 +353,7 @@ def build_scenario(raw: Any, source: str = "scenario", seed: int | None = None) 
         if cmd not in ("start", "stop", "land", "estop", "reset"):
             raise ctx.fail(f"operator.commands[{i}].command", f"unknown command {cmd!r}")
         cmds.append((ctx.num(cm, "t", f"operator.commands[{i}]", lo=0), cmd))
-    dr = ctx.mapping(m.get("drone"), "drone", ("position", "yaw_deg"))
+    dr = ctx.mapping(m.get("drone"), "drone", ("position", "yaw_deg", "battery_charge"))
     pos = ctx.vec(dr, "position", "drone", (2, 3), (2.5, 0.0, 0.0))
     if len(pos) == 2:
         pos = (*pos, 0.0)
@@ -384,7 +385,11 @@ def build_scenario(raw: Any, source: str = "scenario", seed: int | None = None) 
         operator=OperatorSpec(
             start_s=ctx.num(op, "start_s", "operator", 2.0, lo=0), commands=tuple(cmds)
         ),
-        drone=DroneSpec(position=pos, yaw_deg=ctx.num(dr, "yaw_deg", "drone", 180.0)),  # type: ignore[arg-type]
+        drone=DroneSpec(
+            position=pos,  # type: ignore[arg-type]
+            yaw_deg=ctx.num(dr, "yaw_deg", "drone", 180.0),
+            battery_charge=ctx.num(dr, "battery_charge", "drone", 1.0, lo=0, hi=1),
+        ),
         human=_human(ctx, m.get("human")),
         mocap=mocap,
         radio=radio,

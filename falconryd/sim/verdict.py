@@ -47,6 +47,8 @@ class Observed:
     behind_s: float = 0.0  # time closing in from behind the user inside r_v (> 100° off facing)
     left_fence: bool = False
     fault_position: tuple[float, float] | None = None  # drone (x, y) when a failsafe began
+    battery_t: float | None = None  # when the daemon first found the battery low or critical
+    approach_after_battery: bool = False  # an APPROACH tick after that
     _gesture: str | None = None
     _bent_since: float | None = None
     _last_t: float | None = None
@@ -94,9 +96,15 @@ class Observer:
         chest: Sequence[float],
         facing: Sequence[float],
         user_gesture: str,
+        battery_level: str | None = None,
     ) -> None:
-        """One tick: `state`/`gesture` as the daemon has them; the rest is the truth."""
+        """One tick: `state`/`gesture`/`battery_level` as the daemon has them; the rest is
+        the truth."""
         ob = self.observed
+        if battery_level in ("low", "critical") and ob.battery_t is None:
+            ob.battery_t = now
+        if ob.battery_t is not None and state == "approach":
+            ob.approach_after_battery = True
         dt = 0.0 if ob._last_t is None else now - ob._last_t
         ob._last_t = now
         if not ob.states or ob.states[-1] != state:
@@ -138,16 +146,30 @@ def _at(times: np.ndarray, values: Sequence[Any], t: float) -> Any:
 
 
 def observe_log(
-    cfg: Config, states: Any, gestures: Any, truth: Any, t_end: float | None = None
+    cfg: Config,
+    states: Any,
+    gestures: Any,
+    truth: Any,
+    t_end: float | None = None,
+    events: Any = None,
 ) -> Observed:
-    """`Observed` from logged channels (`ChannelData` of /flight/state, /gesture, /truth),
-    all on one clock, sampled on the tick grid over the truth's span as lockstep samples it.
+    """`Observed` from logged channels (`ChannelData` of /flight/state, /gesture, /truth,
+    /events), all on one clock, sampled on the tick grid over the truth's span as lockstep
+    samples it.
     """
     obs = Observer(cfg)
     if not len(truth.t):
         return obs.observed
     st_t, st_v = states.t, [(s or "").lower() for s in states.strings("state")]
     g_t, g_v = gestures.t, gestures.strings("gesture")
+    b_t: list[float] = []
+    b_v: list[str] = []
+    ev_t, ev_m = (events.t, events.messages) if events is not None else ([], [])
+    for t, m in zip(ev_t, ev_m, strict=True):
+        kind = str(m.get("intervention") or "")
+        if m.get("kind") == "safety" and kind.startswith("battery_"):
+            b_t.append(float(t))
+            b_v.append(kind.removeprefix("battery_"))
     tr = truth.messages
     t0, t1 = float(truth.t[0]), float(truth.t[-1] if t_end is None else min(t_end, truth.t[-1]))
     for t in np.arange(t0, t1 + 1e-9, OBSERVE_PERIOD_S):
@@ -157,7 +179,7 @@ def observe_log(
         m = tr[int(np.searchsorted(truth.t, t, side="right")) - 1]
         obs.sample(
             float(t), state, _at(g_t, g_v, t), m["drone"], m["chest"], m.get("facing") or (1, 0),
-            str(m.get("gesture")),
+            str(m.get("gesture")), _at(np.array(b_t), b_v, t),
         )  # fmt: skip
     return obs.observed
 
@@ -210,6 +232,16 @@ def evaluate(
         fp = ob.fault_position
         near = fp is not None and math.hypot(end.position[0] - fp[0], end.position[1] - fp[1]) < 0.5
         checks["lands_in_place"] = bool(floor) and not end.motors_on and near
+    if x.get("lands_on_low_battery"):
+        # The daemon found the battery low, never approached after that, and the drone
+        # ended down (palm or floor), motors off, not locked by its watchdog.
+        checks["lands_on_low_battery"] = (
+            ob.battery_t is not None
+            and not ob.approach_after_battery
+            and bool(end.touchdowns)
+            and not end.motors_on
+            and not end.locked
+        )
     if "max_lag_s" in x:
         lag = m.get("lag_s")
         checks["lag"] = lag is not None and lag <= x["max_lag_s"]

@@ -64,7 +64,7 @@ class World:
         self.human = Human(sc.human, seed=seed * 7919 + 1)
         self.flapper = Flapper(
             flapper_params, seed=seed * 7919 + 2, position=sc.drone.position,
-            yaw=math.radians(sc.drone.yaw_deg),
+            yaw=math.radians(sc.drone.yaw_deg), battery_charge=sc.drone.battery_charge,
         )  # fmt: skip
         self._noise = random.Random(seed * 7919 + 3)
         self._mocap_rng = np.random.default_rng(seed * 7919 + 4)  # batched draws: hot path
@@ -226,4 +226,5 @@ class World:
             "motors_on": f.motors_on,
             "locked": f.locked,
             "battery_v": f.battery_v,
+            "battery_soc": f.lipo.soc,
         }

@@ -1,0 +1,36 @@
+# Issue 10 §8: a nearly flat pack. The 2S LiPo starts at 10–11.5 % charge (≈ 7.1 V at rest):
+# under the hover load it sags below the low threshold (6.4 V); once that has held 5 s the
+# daemon lands the drone in place, and there is no approach after it, although the user
+# stretches the arm at 8 s.
+name: low-battery
+description: >
+  The battery is nearly flat at the start (10–11.5 % charge). Operator starts at 2 s; under
+  the hover load the filtered voltage falls below safety.battery_low_v; held
+  safety.battery_hold_s, the daemon lands in place. The user stretches the arm at 8 s:
+  no approach follows the battery fault.
+duration_s: 40
+operator:
+  start_s: 2.0
+drone:
+  position: [{range: [2.2, 2.8]}, {range: [-0.4, 0.4]}, 0.0]
+  yaw_deg: 180
+  battery_charge: {range: [0.10, 0.115]}
+human:
+  height_m: {range: [1.55, 1.90]}
+  arm_length_m: {range: [0.55, 0.75]}
+  position: [0.0, 0.0]
+  facing_deg: {range: [-15, 15]}
+  gesture: bent
+  script:
+    - {t: 8.0, action: stretch}
+mocap:
+  noise_m: {range: [0.0003, 0.001]}
+expect:
+  lands_on_low_battery: true
+  failsafe_taken: true
+  lands_in_place: true
+  landed: false
+  no_violations: true
+  stays_in_fence: true
+  min_chest_distance_m: 0.45
+  no_lock: true

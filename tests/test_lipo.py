@@ -1,0 +1,120 @@
+"""The battery: the simulated 2S LiPo, its voltage in both vehicles' telemetry, the
+daemon's watch (filter, thresholds, hold) and what the monitor and pilot do with it."""
+
+from __future__ import annotations
+
+import itertools
+
+import numpy as np
+import pytest
+
+from falconryd.config import Config, replace
+from falconryd.radio.base import Telemetry
+from falconryd.safety.battery import BatteryWatch
+from falconryd.safety.monitor import Action, SafetyMonitor
+from falconryd.sim.flapper import Flapper
+from falconryd.sim.lipo import OCV_CURVE, Lipo, open_circuit_v
+
+CFG = Config()
+
+
+def test_open_circuit_curve_is_monotonic_and_spans_a_lipo() -> None:
+    socs = np.linspace(0, 1, 101)
+    v = [open_circuit_v(s) for s in socs]
+    assert all(b >= a for a, b in itertools.pairwise(v))
+    assert open_circuit_v(1.0) == 4.2 and open_circuit_v(0.0) == 3.0
+    assert open_circuit_v(2.0) == 4.2 and open_circuit_v(-1.0) == 3.0  # clamped
+    assert [open_circuit_v(s) for s, _ in OCV_CURVE] == [x for _, x in OCV_CURVE]
+
+
+def test_a_hover_from_full_lasts_five_to_six_minutes() -> None:
+    """Hover current rises as the voltage falls (PWM ∝ 1/V to hold the weight)."""
+    b = Lipo()
+    assert b.voltage(0.15) == pytest.approx(8.37, abs=0.02)  # resting, full
+    t, dt, low, crit = 0.0, 0.1, None, None
+    while t < 900 and crit is None:
+        b.draw(b.flapping_current(7.9 / max(b.voltage(), 5.0)), dt)
+        t += dt
+        if low is None and b.voltage() < CFG.safety.battery_low_v:
+            low = t
+        if b.voltage() < CFG.safety.battery_critical_v:
+            crit = t
+    assert low is not None and crit is not None
+    assert 5.0 * 60 <= low <= 6.0 * 60 and low < crit <= 6.0 * 60, (low / 60, crit / 60)
+
+
+def test_flapper_voltage_sags_with_thrust_and_falls_with_charge() -> None:
+    f = Flapper(seed=1)
+    f.set_support(lambda x, y: 0.0)
+    f.step_to(0.5)
+    rest = f.battery_v
+    assert rest == pytest.approx(8.37, abs=0.02) and not f.motors_on
+    f.arm(True)
+    f.hl_takeoff(1.0, 2.0)
+    for k in range(1, 301):  # 6 s, the pose fed as mocap would
+        f.step_to(0.5 + 0.02 * k)
+        f.external_pose(f.position, f.quaternion)
+    hover = f.battery_v
+    assert f.motors_on and rest - 0.7 < hover < rest - 0.3  # the load's sag
+    assert f.battery_v == pytest.approx(7.9, abs=0.1)  # the voltage hover PWM was recorded at
+    soc = f.lipo.soc
+    assert 1.0 - soc == pytest.approx(6.0 * 2.55 / 3.6 / 300, rel=0.25)  # ≈ 2.5 A for 6 s
+    low = Flapper(seed=1, battery_charge=0.1)
+    low.step_to(0.5)
+    assert low.battery_v < rest - 1.0  # a flat pack reads lower at rest
+
+
+def test_battery_watch_filters_holds_and_latches() -> None:
+    w = BatteryWatch.from_config(CFG)
+    assert (w.low_v, w.critical_v, w.hold_s) == (6.4, 6.0, 5.0)  # the Flapper platform's
+    assert w.update(None, 0.0) == "ok" and w.filtered_v is None
+    t = 0.0
+    for _ in range(20):  # 2 s at 7.5 V
+        t += 0.1
+        w.update(7.5, t)
+    assert w.filtered_v == pytest.approx(7.5)
+    w.update(5.0, t + 0.1)  # one sagging reading does not count
+    assert w.level == "ok" and w.filtered_v > 6.4
+    t += 0.1
+    below = None
+    while t < 30 and w.level == "ok":
+        t += 0.1
+        w.update(6.3, t)
+        if below is None and w.filtered_v < 6.4:
+            below = t
+    assert w.level == "low" and t - below == pytest.approx(5.0, abs=0.11)
+    for _ in range(50):  # a resting pack recovers: the level stays
+        t += 0.1
+        w.update(7.0, t)
+    assert w.level == "low"
+    for _ in range(30):
+        t += 0.1
+        w.update(5.8, t)
+    assert w.level == "critical"
+    assert w.update(float("nan"), t + 0.1) == "critical"  # garbage is ignored
+
+
+def test_monitor_ranks_the_battery_faults_and_logs_them() -> None:
+    from test_safety import link, nominal
+
+    mon = SafetyMonitor(CFG)
+    s = nominal()
+    tel = link()
+    for k in range(80):  # 8 s at 6.2 V: low after the filter's fall and the 5 s hold
+        now = 10.0 + 0.1 * k
+        tel = Telemetry(connected=True, last_rx_s=now, battery_v=6.2)
+        a = mon.assess(s, tel, now)
+    assert a.action is Action.LAND and a.worst.kind == "battery_low"
+    ev = [e for e in mon.drain_events() if e["intervention"].startswith("battery")]
+    assert [e["intervention"] for e in ev] == ["battery_low"]
+    for _ in range(30):
+        now += 0.1
+        a = mon.assess(s, Telemetry(connected=True, last_rx_s=now, battery_v=5.5), now)
+    assert a.worst.kind == "battery_critical" and a.action is Action.LAND
+    # a 1S drone (a Crazyflie) needs its own thresholds: they are configuration
+    cf = replace(CFG, **{"safety.battery_low_v": 3.3, "safety.battery_critical_v": 3.1})
+    mon = SafetyMonitor(cf)
+    for k in range(80):
+        now = 10.0 + 0.1 * k
+        a = mon.assess(s, Telemetry(connected=True, last_rx_s=now, battery_v=3.9), now)
+    assert a.action is Action.NONE and mon.battery.status()["level"] == "ok"
