@@ -6,6 +6,7 @@ import os
 from pathlib import Path
 
 import pytest
+from _data import DATA
 from hypothesis import settings
 
 # Property tests stay randomised on a developer's machine (a new counterexample is pinned
@@ -15,14 +16,8 @@ settings.register_profile("ci", derandomize=True, database=None, print_blob=True
 settings.register_profile("dev", print_blob=True)
 settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "ci" if os.environ.get("CI") else "dev"))
 
-ROOT = Path(__file__).resolve().parents[1]
-SHARED = ROOT.parent / "shared"
-DATA = SHARED / "data"
-
 
 @pytest.fixture
-def shared_data() -> Path:
-    """The real recordings in ../shared/data (read-only)."""
-    if not DATA.is_dir():
-        pytest.fail(f"shared data missing at {DATA}: tests need ../shared/data beside the repo")
+def test_data() -> Path:
+    """The real recordings bundled in tests/data (read-only)."""
     return DATA
