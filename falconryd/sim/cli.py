@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 from pathlib import Path
 
 from falconryd.sim.scenarios import Scenario, list_scenarios, load_scenario
@@ -79,6 +80,26 @@ def _world(args: argparse.Namespace) -> int:
 # ------------------------------------------------------------------ sim
 
 
+def _fraction(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        v = math.nan
+    if not 0.0 <= v <= 1.0:
+        raise argparse.ArgumentTypeError(f"expected a share in [0, 1], got {text!r}")
+    return v
+
+
+def _seconds(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        v = math.nan
+    if not 0.0 <= v <= 60.0:
+        raise argparse.ArgumentTypeError(f"expected seconds in [0, 60], got {text!r}")
+    return v
+
+
 def _sim(args: argparse.Namespace) -> int:
     from falconryd.sim.runner import run_lockstep_cli, run_realtime_cli
 
@@ -150,6 +171,15 @@ def register(sub: argparse._SubParsersAction) -> None:
         metavar="FILE",
         help="real time, mavlink backend: world and daemon sign the link with this key",
     )
+    stress = s.add_argument_group("stress (real time): a degraded radio, a stalled process")
+    for flag, kind, text in (
+        ("--radio-loss", _fraction, "a UDP proxy between daemon and drone loses this share"),
+        ("--radio-delay", _seconds, "... and delays every datagram by this, s"),
+        ("--radio-reorder", _seconds, "... plus a random 0–this s each: datagrams overtake"),
+        ("--stall-daemon", _seconds, "SIGSTOP the daemon this long, 1 s into the approach"),
+        ("--stall-world", _seconds, "SIGSTOP the world this long, 1 s into the approach"),
+    ):
+        stress.add_argument(flag, type=kind, default=0.0, metavar="X", help=text)
     s.set_defaults(func=_sim)
 
     sc = sub.add_parser("scenarios", help="list the built-in scenarios")

@@ -40,6 +40,7 @@ from falconryd.sim.scenarios import Scenario
 from falconryd.sim.verdict import Verdict, WorldEnd, evaluate, observe_log, verdict
 
 READY_TIMEOUT_S = 30.0
+DAEMON_READY_TIMEOUT_S = 90.0  # a loaded host (the stress bench) slows the daemon's start a lot
 LANDED_HOLD_S = 2.0
 
 
@@ -157,13 +158,16 @@ def free_udp_port(pair: bool = False) -> int:
     raise FalconrydError("no free UDP port (pair) on 127.0.0.1")
 
 
-def read_ready(proc: subprocess.Popen[str], timeout_s: float) -> dict[str, Any]:
-    """The world's one-line JSON ready report (FalconrydError if it dies or stays silent)."""
+def read_ready(
+    proc: subprocess.Popen[str], timeout_s: float, what: str = "world"
+) -> dict[str, Any]:
+    """The one-line JSON ready report of the world (or the proxy); FalconrydError if it dies
+    or stays silent."""
     assert proc.stdout is not None
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
         if proc.poll() is not None:
-            raise FalconrydError(f"the world process exited early (code {proc.returncode})")
+            raise FalconrydError(f"the {what} process exited early (code {proc.returncode})")
         readable, _, _ = select.select([proc.stdout], [], [], 0.1)
         if not readable:
             continue
@@ -172,7 +176,7 @@ def read_ready(proc: subprocess.Popen[str], timeout_s: float) -> dict[str, Any]:
             msg = json.loads(line)
             if isinstance(msg, dict) and msg.get("ready"):
                 return msg
-    raise FalconrydError(f"the world process did not report ready within {timeout_s:.0f} s")
+    raise FalconrydError(f"the {what} process did not report ready within {timeout_s:.0f} s")
 
 
 def daemon_config(
@@ -245,13 +249,15 @@ def with_truth(flight: FlightLog, truth_log: Path, t0: float) -> FlightLog:
 def judge_realtime(
     sc: Scenario, flight: FlightLog, report: dict[str, Any] | None, t_stop: float | None = None
 ) -> tuple[dict[str, Any], Verdict]:
-    """Metrics (on the truth) and verdict of a real-time flight, as lockstep judges one."""
+    """Metrics (on the truth, with the daemon's `final_state`) and verdict of a real-time
+    flight, as lockstep judges one."""
     cfg, _ = config_of(flight)
     metrics = compute_metrics(flight)
     states = flight.channel("/flight/state")
     before = states.t <= t_stop if t_stop is not None else np.ones(len(states.t), dtype=bool)
     names = [s for s, ok in zip(states.strings("state"), before, strict=True) if ok and s]
     final_state = (names[-1] if names else "unknown").lower()
+    metrics["final_state"] = final_state
     observed = observe_log(
         cfg, states, flight.channel("/gesture"), flight.channel("/truth"), t_end=t_stop,
         events=flight.channel("/events"),
@@ -264,6 +270,46 @@ def judge_realtime(
     sigterm_s = min((f.t for f in sc.faults if f.kind == "sigterm"), default=None)
     checks = evaluate(sc, metrics, final_state, observed, end, sigterm_s=sigterm_s)
     return metrics, verdict(checks, end)
+
+
+STALL_AFTER_APPROACH_S = 1.0  # a stall is injected this long into the approach
+
+
+def args_f(args: argparse.Namespace, name: str) -> float:
+    return float(getattr(args, name, 0.0) or 0.0)
+
+
+def _impaired(args: argparse.Namespace) -> bool:
+    return any(args_f(args, k) > 0 for k in ("radio_loss", "radio_delay", "radio_reorder"))
+
+
+def stall_process(proc: subprocess.Popen[Any], seconds: float) -> None:
+    """SIGSTOP `proc` for `seconds`, then SIGCONT (the caller waits: it is the driver)."""
+    if proc.poll() is not None:
+        return
+    proc.send_signal(signal.SIGSTOP)
+    try:
+        time.sleep(seconds)
+    finally:
+        proc.send_signal(signal.SIGCONT)
+
+
+def start_proxy(dcfg: dict[str, Any], args: argparse.Namespace, out: Path) -> subprocess.Popen[str]:
+    """A degraded radio (`sim/udp_proxy.py`) in front of the drone endpoint; the daemon's
+    radio URI is pointed at it."""
+    scheme, _, hostport = dcfg["radio"]["uri"].partition("://")
+    cmd = [
+        sys.executable, "-m", "falconryd.sim.udp_proxy", "--target", hostport,
+        "--loss", str(args_f(args, "radio_loss")), "--delay", str(args_f(args, "radio_delay")),
+        "--reorder", str(args_f(args, "radio_reorder")), "--seed", str(args.seed),
+    ]  # fmt: skip
+    log = (out / "proxy.log").open("w")
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=log, text=True)
+    log.close()
+    msg = read_ready(proc, READY_TIMEOUT_S, what="radio proxy")
+    host, port = msg["listen"]
+    dcfg["radio"]["uri"] = f"{scheme}://{host}:{port}"
+    return proc
 
 
 def stop_process(proc: subprocess.Popen[Any], timeout_s: float) -> int | None:
@@ -326,6 +372,9 @@ def run_realtime_cli(args: argparse.Namespace, sc: Scenario) -> int:
     daemon: subprocess.Popen[Any] | None = None
     daemon_rc: int | None = None
     ready: dict[str, Any] | None = None
+    proxy: subprocess.Popen[str] | None = None
+    stalls: list[dict[str, Any]] = []
+    approach_t: float | None = None
     try:
         ready = read_ready(world, READY_TIMEOUT_S)
         t0 = float(ready["t0_monotonic"])
@@ -333,11 +382,13 @@ def run_realtime_cli(args: argparse.Namespace, sc: Scenario) -> int:
         dcfg = daemon_config(resolved, ready, args.backend, args.planner, work)
         if key_file:
             dcfg["radio"]["signing_key_file"] = str(Path(key_file).resolve())
+        if _impaired(args):
+            proxy = start_proxy(dcfg, args, out)
         cfg_path.write_text(yaml.safe_dump(dcfg))
         sock = work / "control.sock"
         daemon_cmd = [sys.executable, "-m", "falconryd", "run", "--config", str(cfg_path)]
         daemon = subprocess.Popen(daemon_cmd, stdout=daemon_log, stderr=subprocess.STDOUT)
-        deadline = time.monotonic() + READY_TIMEOUT_S
+        deadline = time.monotonic() + DAEMON_READY_TIMEOUT_S
         while daemon_status(sock) is None:
             if daemon.poll() is not None:
                 daemon_log.flush()
@@ -367,6 +418,15 @@ def run_realtime_cli(args: argparse.Namespace, sc: Scenario) -> int:
                 daemon.send_signal(signal.SIGTERM)
                 sent_sigterm = True
             st = status_body(daemon_status(sock))
+            if st.get("state") == "approach" and approach_t is None:
+                approach_t = t
+            if approach_t is not None and t >= approach_t + STALL_AFTER_APPROACH_S:
+                # Host faults, once each: the process frozen as a busy or swapping PC would.
+                for who, proc, secs in (("daemon", daemon, args_f(args, "stall_daemon")),
+                                        ("world", world, args_f(args, "stall_world"))):  # fmt: skip
+                    if secs > 0 and not any(x["who"] == who for x in stalls):
+                        stalls.append({"who": who, "t": round(t, 2), "s": secs})
+                        stall_process(proc, secs)
             if live and t - last_print >= 0.5 and st:
                 print(_progress_line(t, st), file=sys.stderr, flush=True)
                 last_print = t
@@ -381,9 +441,15 @@ def run_realtime_cli(args: argparse.Namespace, sc: Scenario) -> int:
             t_stop = time.monotonic()
     finally:
         if daemon is not None and daemon.poll() is None:
+            with contextlib.suppress(OSError):  # never leave it stopped
+                daemon.send_signal(signal.SIGCONT)
             daemon_rc = stop_process(daemon, 30.0)
         stop_process(world, 10.0)
         report = read_report(world)
+        proxy_counters = None
+        if proxy is not None:
+            stop_process(proxy, 5.0)
+            proxy_counters = read_report(proxy)
         # What the world said at its start and its end (t0, lag, touchdowns), for analysis.
         (out / "world.json").write_text(json.dumps({"ready": ready, "report": report}))
         world_log.close()
@@ -409,6 +475,10 @@ def run_realtime_cli(args: argparse.Namespace, sc: Scenario) -> int:
         "daemon_exit": daemon_rc,
         "world_lag_max_s": (report or {}).get("world_lag_max_s"),
         "world_events": (report or {}).get("flapper_events"),
+        "motor_cuts_in_air": (report or {}).get("motor_cuts_in_air"),
+        "touchdowns": (report or {}).get("touchdowns"),
+        "stalls": stalls,
+        "radio_proxy": proxy_counters,
         "checks": v.checks,
         "failed": v.failed,
         "valid": v.invalid is None,

@@ -116,6 +116,7 @@ class WorldProcess:
         self.lag_max_s = 0.0
         self.lag_events = 0  # wake-ups later than LAG_WARN_S
         self._lag_warned = -math.inf
+        self.motor_cuts: list[list[float]] = []  # [t, height]: motors stopped in the air
 
     def clock(self) -> float:
         """World time (s since t0)."""
@@ -136,12 +137,16 @@ class WorldProcess:
                 log.warning(
                     "world: %.0f ms behind the wall clock at t=%.2f s (host starved)", lag * 1e3, t
                 )
+        f = self.world.flapper
         while self._k < k_end:
             # Next stop: the next truth sample or the end, whichever comes first (fixed steps).
             k = min(k_end, (self._k // self._truth_every + 1) * self._truth_every)
             tk = k * PHYSICS_PERIOD_S
+            was_on = f.motors_on
             self.world.step_to(tk)
             self._k = k
+            if was_on and not f.motors_on and f.flying:
+                self.motor_cuts.append([round(tk, 3), round(float(f.pz), 3)])
             if self.recorder is not None and k % self._truth_every == 0:
                 self.recorder.write("/truth", tk, self.world.truth(tk))
 
@@ -158,6 +163,7 @@ class WorldProcess:
             "position": [f.px, f.py, f.pz],
             "touchdowns": [[round(t, 3), w] for t, w in self.world.touchdowns],
             "flapper_events": [[round(t, 3), e] for t, e in f.events],
+            "motor_cuts_in_air": self.motor_cuts,
         }
 
     def _samples(self, t: float) -> list[Any]:

@@ -1,0 +1,242 @@
+"""Stress harness (issue 10 §4): loaded, stalled and degraded-radio flights, and a lockstep
+radio battery. Long: run it once and paste the table.
+
+    python3 bench/stress.py [--flights 3] [--backends crazyradio,mavlink] [--cases CASE,...]
+    python3 bench/stress.py --lockstep [--seeds 50]
+
+Real-time cases (`falconryd sim`, world + daemon as processes, the palm-landing scenario):
+
+    idle            nothing else running
+    burn-N, burn-2N CPU burners (`while 1: pass`) as many as cores, and twice that
+    stop-daemon-X   SIGSTOP of the daemon for X = 0.2, 0.5, 1.0 s, 1 s into the approach
+    loss, delay,    a UDP proxy between daemon and drone: 30 % loss, +100 ms,
+    reorder, radio  0–60 ms reordering, and all three together
+    stop-world-2    SIGSTOP of the world (Motive + drone) for 2 s mid-approach
+
+Per flight, from the world's truth and closing report: true speed / keep-out / fence
+violations, motors cut in the air, how it ended (palm, floor, air), and the verdict
+(passed, FAILED with the checks, INVALID when the world itself lagged > 50 ms).
+
+`--lockstep`: palm-landing with 30 % radio loss and +40 ms latency for 10 s from 9 s
+(mid-approach), on simulated time, per backend: drones locked or with motors cut in the
+air, and the other failed checks.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+ROOT = Path(__file__).resolve().parents[1]
+CASES: dict[str, list[str]] = {
+    "idle": [],
+    "burn-N": [],
+    "burn-2N": [],
+    "stop-daemon-0.2": ["--stall-daemon", "0.2"],
+    "stop-daemon-0.5": ["--stall-daemon", "0.5"],
+    "stop-daemon-1.0": ["--stall-daemon", "1.0"],
+    "loss": ["--radio-loss", "0.3"],
+    "delay": ["--radio-delay", "0.1"],
+    "reorder": ["--radio-reorder", "0.06"],
+    "radio": ["--radio-loss", "0.3", "--radio-delay", "0.1", "--radio-reorder", "0.06"],
+    "stop-world-2": ["--stall-world", "2.0"],
+}
+
+
+@contextlib.contextmanager
+def burners(n: int) -> Iterator[list[int]]:
+    """n busy-looping processes on the same cores; killed (by pid) on the way out."""
+    procs = [
+        subprocess.Popen([sys.executable, "-c", "while 1: pass"]) for _ in range(max(n, 0))
+    ]
+    try:
+        yield [p.pid for p in procs]
+    finally:
+        for p in procs:
+            p.kill()
+        for p in procs:
+            p.wait()
+
+
+def n_burners(case: str) -> int:
+    cores = os.cpu_count() or 1
+    return {"burn-N": cores, "burn-2N": 2 * cores}.get(case, 0)
+
+
+def fly(case: str, backend: str, seed: int, out: Path) -> dict[str, Any]:
+    """One real-time flight; its JSON summary (or the failure, as a row)."""
+    cmd = [
+        sys.executable, "-m", "falconryd", "sim", "--scenario", "palm-landing",
+        "--backend", backend, "--seed", str(seed), "--json", "--no-plots", "--quiet",
+        "--out", str(out), *CASES[case],
+    ]  # fmt: skip
+    with burners(n_burners(case)):
+        t0 = time.monotonic()
+        r = subprocess.run(cmd, capture_output=True, text=True, timeout=400, cwd=ROOT)
+        wall = time.monotonic() - t0
+    try:
+        m = json.loads(r.stdout.strip().splitlines()[-1])
+    except (IndexError, json.JSONDecodeError):
+        err = (r.stderr.strip().splitlines() or ["no output"])[-1]
+        return {"case": case, "backend": backend, "seed": seed, "error": err[:160]}
+    return {"case": case, "backend": backend, "seed": seed, "wall_s": round(wall, 1), **m}
+
+
+def ending(m: dict[str, Any]) -> str:
+    if m.get("landed"):
+        return "palm"
+    cuts = m.get("motor_cuts_in_air") or []
+    if cuts:
+        return "cut"
+    return "down" if m.get("final_state") in ("idle", "landed", "failsafe", "estop") else "?"
+
+
+def row(ms: list[dict[str, Any]]) -> dict[str, Any]:
+    def count(kind: str) -> int:
+        return sum(any(v["kind"] == kind for v in m.get("violations") or []) for m in ms)
+
+    ends: dict[str, int] = {}
+    verdicts = {"passed": 0, "FAILED": 0, "INVALID": 0, "error": 0}
+    failed: dict[str, int] = {}
+    for m in ms:
+        if "error" in m:
+            verdicts["error"] += 1
+            continue
+        e = ending(m)
+        ends[e] = ends.get(e, 0) + 1
+        v = str(m.get("verdict", "?")).split(":")[0]
+        verdicts[v] = verdicts.get(v, 0) + 1
+        for k in m.get("failed") or []:
+            failed[k] = failed.get(k, 0) + 1
+    ok = [m for m in ms if "error" not in m]
+    return {
+        "n": len(ms),
+        "speed": count("speed"),
+        "keep_out": count("keep_out"),
+        "fence": count("fence"),
+        "cuts_in_air": sum(bool(m.get("motor_cuts_in_air")) for m in ok),
+        "peak_speed": max((m.get("peak_speed_mps") or 0 for m in ok), default=None),
+        "ends": ends,
+        "verdicts": {k: v for k, v in verdicts.items() if v},
+        "failed": failed,
+        "lag_max_ms": max((1000 * (m.get("world_lag_max_s") or 0) for m in ok), default=None),
+    }
+
+
+def realtime(args: argparse.Namespace) -> None:
+    cases = list(CASES) if args.cases == "all" else args.cases.split(",")
+    backends = args.backends.split(",")
+    base = Path(args.out or tempfile.mkdtemp(prefix="falconryd-stress-"))
+    results: list[dict[str, Any]] = []
+    for case in cases:
+        for backend in backends:
+            ms = []
+            for k in range(args.flights):
+                seed = args.first_seed + k
+                m = fly(case, backend, seed, base / f"{case}-{backend}-s{seed}")
+                ms.append(m)
+                print(json.dumps({k: m.get(k) for k in (
+                    "case", "backend", "seed", "verdict", "error", "peak_speed_mps",
+                    "world_lag_max_s", "motor_cuts_in_air", "final_state", "stalls",
+                )}), flush=True)  # fmt: skip
+            results.append({"case": case, "backend": backend, **row(ms)})
+    print()
+    print("case            backend    n speed keep-out fence cuts peak m/s lag ms  ends verdicts")
+    for r in results:
+        print(
+            f"{r['case']:<16} {r['backend']:<10} {r['n']:>2} {r['speed']:>6} {r['keep_out']:>8} "
+            f"{r['fence']:>5} {r['cuts_in_air']:>4} {r['peak_speed'] or 0:>8.2f} "
+            f"{r['lag_max_ms'] or 0:>6.0f}  {r['ends']} {r['verdicts']} {r['failed'] or ''}"
+        )
+    (base / "stress.json").write_text(json.dumps(results, indent=1))
+    print(f"\nflights kept in {base}")
+
+
+def degraded_scenario() -> Any:
+    """palm-landing + 30 % radio loss and +40 ms radio latency for 10 s from 9 s."""
+    import copy
+
+    from falconryd.sim.scenarios import build_scenario, load_scenario
+
+    raw = copy.deepcopy(load_scenario("palm-landing").raw)
+    raw["name"] = "palm-landing-degraded-radio"
+    raw["faults"] = [
+        {"kind": "packet_loss", "link": "radio", "rate": 0.3, "t": 9.0, "duration_s": 10.0},
+        {"kind": "link_latency", "link": "radio", "extra_s": 0.04, "t": 9.0, "duration_s": 10.0},
+    ]
+    raw["expect"] = {"no_violations": True, "no_lock": True, "stays_in_fence": True}
+    return build_scenario(raw, "bench/stress.py")
+
+
+def lockstep(args: argparse.Namespace) -> None:
+    import numpy as np
+
+    from falconryd.flightlog.reader import load_log
+    from falconryd.sim.lockstep import Lockstep
+
+    sc = degraded_scenario()
+    log = Path(tempfile.mkdtemp(prefix="falconryd-stress-")) / "f.mcap"
+    for backend in args.backends.split(","):
+        locked, cut, bad, floor_approach = [], [], {}, []
+        t0 = time.monotonic()
+        for seed in range(args.seeds):
+            run = Lockstep(sc, seed=seed, backend=backend, log_path=log)  # type: ignore[arg-type]
+            r = run.run()
+            f = run.world.flapper
+            tr = load_log(log).channel("/truth")
+            on = np.array([bool(m["motors_on"]) for m in tr.messages])
+            z = tr.vec("drone")[:, 2]
+            palm = np.array([bool(m["on_palm"]) for m in tr.messages])
+            drops = np.nonzero(on[:-1] & ~on[1:])[0] + 1
+            in_air = [(round(float(tr.t[i]), 2), round(float(z[i]), 2)) for i in drops
+                      if z[i] > 0.05 and not palm[i]]  # fmt: skip
+            if f.locked:
+                locked.append((seed, round(float(f.pz), 2), f.events[-1:] or None))
+            if in_air:
+                cut.append((seed, in_air))
+            if r.final_state == "approach" and not f.flying:
+                floor_approach.append(seed)
+            for k, ok in r.checks.items():
+                if not ok:
+                    bad.setdefault(k, []).append(seed)
+        wall = time.monotonic() - t0
+        print(
+            f"{backend}: {args.seeds} seeds, 30 % loss + 40 ms for 10 s mid-approach "
+            f"({wall:.0f} s wall)\n  locked: {len(locked)} {locked}\n"
+            f"  motors cut in the air: {len(cut)} {cut}\n"
+            f"  daemon in approach with the drone down: {floor_approach}\n"
+            f"  failed checks: {bad or 'none'}",
+            flush=True,
+        )
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    ap.add_argument("--flights", type=int, default=3, help="flights per case and backend")
+    ap.add_argument("--first-seed", type=int, default=0)
+    ap.add_argument("--backends", default="crazyradio,mavlink")
+    ap.add_argument("--cases", default="all", help=f"comma-separated, of: {', '.join(CASES)}")
+    ap.add_argument("--out", help="where to keep the flights")
+    ap.add_argument("--lockstep", action="store_true", help="the lockstep radio battery instead")
+    ap.add_argument("--seeds", type=int, default=50, help="--lockstep: seeds per backend")
+    args = ap.parse_args()
+    if args.lockstep:
+        lockstep(args)
+    else:
+        unknown = [c for c in args.cases.split(",") if c not in CASES and args.cases != "all"]
+        if unknown:
+            ap.error(f"unknown case(s) {', '.join(unknown)}; known: {', '.join(CASES)}")
+        realtime(args)
+
+
+if __name__ == "__main__":
+    main()
