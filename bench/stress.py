@@ -55,9 +55,7 @@ CASES: dict[str, list[str]] = {
 @contextlib.contextmanager
 def burners(n: int) -> Iterator[list[int]]:
     """n busy-looping processes on the same cores; killed (by pid) on the way out."""
-    procs = [
-        subprocess.Popen([sys.executable, "-c", "while 1: pass"]) for _ in range(max(n, 0))
-    ]
+    procs = [subprocess.Popen([sys.executable, "-c", "while 1: pass"]) for _ in range(max(n, 0))]
     try:
         yield [p.pid for p in procs]
     finally:
