@@ -14,8 +14,10 @@ Real-time cases (`falconryd sim`, world + daemon as processes, the palm-landing 
     stop-world-2    SIGSTOP of the world (Motive + drone) for 2 s mid-approach
 
 Per flight, from the world's truth and closing report: true speed / keep-out / fence
-violations, motors cut in the air, how it ended (palm, floor, air), and the verdict
-(passed, FAILED with the checks, INVALID when the world itself lagged > 50 ms).
+violations, motors cut in the air, how it ended (palm, floor, air), the verdict (passed,
+FAILED with the checks, INVALID when the world itself lagged > 50 ms); `lag ms` is the
+world's worst lag behind the wall clock, `view ms` how far behind the truth the daemon's
+drone pose ran (p95): a starved daemon shows there, a starved world in `lag ms`.
 
 `--lockstep`: palm-landing with 30 % radio loss and +40 ms latency for 10 s from 9 s
 (mid-approach), on simulated time, per backend: drones locked or with motors cut in the
@@ -86,7 +88,36 @@ def fly(case: str, backend: str, seed: int, out: Path) -> dict[str, Any]:
     except (IndexError, json.JSONDecodeError):
         err = (r.stderr.strip().splitlines() or ["no output"])[-1]
         return {"case": case, "backend": backend, "seed": seed, "error": err[:160]}
+    m["view_lag_p95_s"] = view_lag(out)
     return {"case": case, "backend": backend, "seed": seed, "wall_s": round(wall, 1), **m}
+
+
+def view_lag(out: Path) -> float | None:
+    """How far behind the truth the daemon's drone pose ran (p95 over the flight, s): for
+    each /scene sample in the air, the age of the true state it matches best (< 3 s back).
+    Tells a starved daemon (a replayed mocap backlog) from a starved world."""
+    import numpy as np
+
+    from falconryd.flightlog.reader import load_log
+
+    try:
+        t0 = json.loads((out / "world.json").read_text())["ready"]["t0_monotonic"]
+        scene = load_log(out / "flight.mcap").channel("/scene")
+        truth = load_log(out / "truth.mcap").channel("/truth")
+    except (OSError, KeyError, TypeError, ValueError):
+        return None
+    tp = truth.vec("drone")
+    lags = []
+    for i in range(0, len(scene.t), 10):
+        d = scene.messages[i].get("drone")
+        t = float(scene.t[i]) - t0
+        j1 = int(np.searchsorted(truth.t, t))
+        j0 = int(np.searchsorted(truth.t, t - 3.0))
+        if d is None or j1 <= j0 or j1 >= len(truth.t) or tp[j1 - 1][2] < 0.2:
+            continue  # resting drones match any time: only the flight counts
+        err = np.linalg.norm(tp[j0:j1] - np.asarray(d), axis=1)
+        lags.append(t - float(truth.t[j0 + int(np.argmin(err))]))
+    return round(float(np.percentile(lags, 95)), 3) if lags else None
 
 
 def ending(m: dict[str, Any]) -> str:
@@ -127,6 +158,7 @@ def row(ms: list[dict[str, Any]]) -> dict[str, Any]:
         "verdicts": {k: v for k, v in verdicts.items() if v},
         "failed": failed,
         "lag_max_ms": max((1000 * (m.get("world_lag_max_s") or 0) for m in ok), default=None),
+        "view_lag_ms": max((1000 * (m.get("view_lag_p95_s") or 0) for m in ok), default=None),
     }
 
 
@@ -144,16 +176,18 @@ def realtime(args: argparse.Namespace) -> None:
                 ms.append(m)
                 print(json.dumps({k: m.get(k) for k in (
                     "case", "backend", "seed", "verdict", "error", "peak_speed_mps",
-                    "world_lag_max_s", "motor_cuts_in_air", "final_state", "stalls",
+                    "world_lag_max_s", "view_lag_p95_s", "motor_cuts_in_air", "final_state",
                 )}), flush=True)  # fmt: skip
             results.append({"case": case, "backend": backend, **row(ms)})
     print()
-    print("case            backend    n speed keep-out fence cuts peak m/s lag ms  ends verdicts")
+    cols = "case            backend    n speed keep-out fence cuts peak m/s lag ms view ms"
+    print(cols + " ends verdicts")
     for r in results:
         print(
             f"{r['case']:<16} {r['backend']:<10} {r['n']:>2} {r['speed']:>6} {r['keep_out']:>8} "
             f"{r['fence']:>5} {r['cuts_in_air']:>4} {r['peak_speed'] or 0:>8.2f} "
-            f"{r['lag_max_ms'] or 0:>6.0f}  {r['ends']} {r['verdicts']} {r['failed'] or ''}"
+            f"{r['lag_max_ms'] or 0:>6.0f} {r['view_lag_ms'] or 0:>7.0f} "
+            f"{r['ends']} {r['verdicts']} {r['failed'] or ''}"
         )
     (base / "stress.json").write_text(json.dumps(results, indent=1))
     print(f"\nflights kept in {base}")
