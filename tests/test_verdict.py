@@ -59,6 +59,7 @@ def test_world_steps_on_its_grid_and_measures_its_lag(tmp_path: Path) -> None:
     wp = WorldProcess(
         load_scenario("palm-landing"), 0, WorldOptions(truth_log=tmp_path / "truth.mcap")
     )
+    wp.measuring = True
     wp.advance(0.0411)
     assert wp.world.t == pytest.approx(0.040) and wp.world.flapper.t == pytest.approx(0.040)
     assert wp.lag_max_s == pytest.approx(0.0411 - PHYSICS_PERIOD_S, abs=1e-9)

@@ -115,6 +115,7 @@ class WorldProcess:
         self._truth_every = round(TRUTH_PERIOD_S / PHYSICS_PERIOD_S)
         self.lag_max_s = 0.0
         self.lag_events = 0  # wake-ups later than LAG_WARN_S
+        self.measuring = False  # set once the endpoints listen (the ready line)
         self._lag_warned = -math.inf
         self.motor_cuts: list[list[float]] = []  # [t, height]: motors stopped in the air
 
@@ -127,10 +128,12 @@ class WorldProcess:
         k_end = math.floor(t / PHYSICS_PERIOD_S + 1e-9)
         if k_end <= self._k:
             return
-        # Due at (k+1)·P, stepped now at t: how late the host let the world run.
+        # Due at (k+1)·P, stepped now at t: how late the host let the world run (counted
+        # from the ready line on: opening the endpoints is not the world running late).
         lag = t - (self._k + 1) * PHYSICS_PERIOD_S
-        self.lag_max_s = max(self.lag_max_s, lag)
-        if lag > LAG_WARN_S:
+        if self.measuring:
+            self.lag_max_s = max(self.lag_max_s, lag)
+        if self.measuring and lag > LAG_WARN_S:
             self.lag_events += 1
             if t - self._lag_warned >= 1.0:
                 self._lag_warned = t
@@ -228,6 +231,8 @@ class WorldProcess:
             "scenario_duration_s": sc.duration_s,
             "duration_s": duration,
         }
+        self.advance(self.clock())  # catch up the set-up time, then every lag counts
+        self.measuring = True
         print(json.dumps(ready), file=ready_out, flush=True)
         print(f"world: {self._plan(duration)}", file=sys.stderr, flush=True)
         end = float("inf") if duration is None else duration
