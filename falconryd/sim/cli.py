@@ -73,6 +73,7 @@ def _world(args: argparse.Namespace) -> int:
         truth_log=Path(args.truth_log) if args.truth_log else None,
         duration_s=args.duration,
         mavlink_signing_key=key,
+        hold=args.hold,
     )
     return run_world(_scenario(args), args.seed, opts)
 
@@ -143,6 +144,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     w.add_argument("--up-axis", choices=("y", "z"), default="y", help="Motive up axis (y)")
     w.add_argument("--rate-hz", type=float, default=120.0, help="mocap frame rate (120)")
     w.add_argument("--truth-log", metavar="FILE", help="also record the true state (MCAP)")
+    w.add_argument(
+        "--hold", action="store_true",
+        help="serve at scenario time 0 until SIGUSR1 starts the scenario (prints its t0)",
+    )  # fmt: skip
     w.add_argument(
         "--duration", type=_duration, metavar="S",
         help="quit after S s of world time (default: the scenario's + 30 s; 0: until stopped)",

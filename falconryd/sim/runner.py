@@ -159,7 +159,7 @@ def free_udp_port(pair: bool = False) -> int:
 
 
 def read_ready(
-    proc: subprocess.Popen[str], timeout_s: float, what: str = "world"
+    proc: subprocess.Popen[str], timeout_s: float, what: str = "world", key: str = "ready"
 ) -> dict[str, Any]:
     """The one-line JSON ready report of the world (or the proxy); FalconrydError if it dies
     or stays silent."""
@@ -174,7 +174,7 @@ def read_ready(
         line = proc.stdout.readline()
         with contextlib.suppress(json.JSONDecodeError):
             msg = json.loads(line)
-            if isinstance(msg, dict) and msg.get("ready"):
+            if isinstance(msg, dict) and msg.get(key):
                 return msg
     raise FalconrydError(f"the {what} process did not report ready within {timeout_s:.0f} s")
 
@@ -357,6 +357,7 @@ def run_realtime_cli(args: argparse.Namespace, sc: Scenario) -> int:
         "--crtp-port", str(free_udp_port()),
         "--mavlink-port", str(free_udp_port()),
         "--truth-log", str(out / "truth.mcap"),
+        "--hold",  # the scenario starts once the daemon is up (a loaded host starts it slowly)
     ]  # fmt: skip
     world_cmd += (
         ["--scenario-file", args.scenario_file] if args.scenario_file else ["--scenario", sc.name]
@@ -399,6 +400,15 @@ def run_realtime_cli(args: argparse.Namespace, sc: Scenario) -> int:
             if time.monotonic() > deadline:
                 raise FalconrydError("the daemon did not answer on its control socket in time")
             time.sleep(0.1)
+        # The daemon is up: let it become ready (mocap, radio) on the world at rest, then
+        # start the scenario's time, so its script meets a daemon that is there.
+        ready_by = time.monotonic() + DAEMON_READY_TIMEOUT_S
+        while not status_body(daemon_status(sock)).get("ready") and time.monotonic() < ready_by:
+            if daemon.poll() is not None:
+                break
+            time.sleep(0.2)
+        world.send_signal(signal.SIGUSR1)
+        t0 = float(read_ready(world, READY_TIMEOUT_S, key="started")["t0_monotonic"])
         if live:
             print(f"world and daemon up ({args.backend} backend, {args.planner} planner)",
                   file=sys.stderr)  # fmt: skip

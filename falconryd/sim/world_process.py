@@ -92,6 +92,7 @@ class WorldOptions:
     # None: the scenario's duration + END_MARGIN_S; 0 or inf: until stopped
     duration_s: float | None = None
     mavlink_signing_key: bytes | None = None  # the MAVLink vehicle signs and checks signatures
+    hold: bool = False  # serve, but keep the scenario at t = 0 until SIGUSR1 (a slow daemon)
 
     def run_for_s(self, scenario_s: float) -> float | None:
         """When the world quits by itself (s of world time), None: until stopped."""
@@ -116,6 +117,8 @@ class WorldProcess:
         self.lag_max_s = 0.0
         self.lag_events = 0  # wake-ups later than LAG_WARN_S
         self.measuring = False  # set once the endpoints listen (the ready line)
+        self.held = options.hold
+        self.offset = 0.0  # the endpoints' clock when the scenario's time began (SIGUSR1)
         self._lag_warned = -math.inf
         self.motor_cuts: list[list[float]] = []  # [t, height]: motors stopped in the air
 
@@ -123,8 +126,26 @@ class WorldProcess:
         """World time (s since t0)."""
         return time.monotonic() - self.t0
 
+    def world_t(self, t: float) -> float:
+        """Scenario time at endpoint time t (0 while held)."""
+        return 0.0 if self.held else max(0.0, t - self.offset)
+
+    def release(self) -> None:
+        """Start the scenario's time now (SIGUSR1 in `--hold`); say so on stdout."""
+        if not self.held:
+            return
+        self.offset = self.clock()
+        self.held = False
+        self.measuring = True
+        msg = {"started": True, "t0_monotonic": self.t0 + self.offset}
+        print(json.dumps(msg), file=self._out, flush=True)
+
     def advance(self, t: float) -> None:
-        """Step the world on its grid up to t, recording truth every 10 ms; measure the lag."""
+        """Step the world on its grid up to endpoint time t (scenario time t − offset),
+        recording truth every 10 ms; measure the lag."""
+        if self.held:
+            return  # the drone rests, the user waits: nothing moves before the scenario starts
+        t = t - self.offset
         k_end = math.floor(t / PHYSICS_PERIOD_S + 1e-9)
         if k_end <= self._k:
             return
@@ -159,6 +180,7 @@ class WorldProcess:
         return {
             "done": True,
             "t": round(self.world.t, 3),
+            "t0_monotonic": self.t0 + self.offset,
             "world_lag_max_s": round(self.lag_max_s, 4),
             "world_lag_events": self.lag_events,
             "motors_on": f.motors_on,
@@ -171,7 +193,7 @@ class WorldProcess:
 
     def _samples(self, t: float) -> list[Any]:
         self.advance(t)
-        return self.world.mocap_samples(t)
+        return self.world.mocap_samples(self.world_t(t))
 
     async def run(self, ready_out: Any = sys.stdout) -> int:
         o = self.options
@@ -186,8 +208,8 @@ class WorldProcess:
             ),
             self._samples,
             clock=self.clock,
-            drop=self.world.mocap_frame_lost,
-            delay=lambda t: self.world.link_delay("mocap", t),
+            drop=lambda t: self.world.mocap_frame_lost(self.world_t(t)),
+            delay=lambda t: self.world.link_delay("mocap", self.world_t(t)),
             host=o.host,
         )  # fmt: skip
         loop = asyncio.get_running_loop()
@@ -195,6 +217,8 @@ class WorldProcess:
         signals: list[str] = []  # before the ready line: a driver may signal right after it
         for sig in (signal.SIGTERM, signal.SIGINT):
             loop.add_signal_handler(sig, lambda sig=sig: (signals.append(sig.name), stop.set()))
+        self._out = ready_out
+        loop.add_signal_handler(signal.SIGUSR1, self.release)
         try:
             await motive.start()
         except OSError as exc:
@@ -232,19 +256,19 @@ class WorldProcess:
             "duration_s": duration,
         }
         self.advance(self.clock())  # catch up the set-up time, then every lag counts
-        self.measuring = True
+        self.measuring = not self.held
         print(json.dumps(ready), file=ready_out, flush=True)
         print(f"world: {self._plan(duration)}", file=sys.stderr, flush=True)
         end = float("inf") if duration is None else duration
         try:
-            while not stop.is_set() and self.clock() < end:
+            while not stop.is_set() and self.world_t(self.clock()) < end:
                 t = self.clock()
                 self.advance(t)
-                silent = self.world.radio_silent(t)
+                silent = self.world.radio_silent(self.world_t(t))
                 crtp.silent = silent
                 mav.paused = silent
                 # Wake at the next grid point (absolute, so sleeps never drift).
-                due = (self._k + 1) * PHYSICS_PERIOD_S
+                due = (self._k + 1) * PHYSICS_PERIOD_S + self.offset
                 with contextlib.suppress(TimeoutError):
                     await asyncio.wait_for(stop.wait(), max(0.0, due - self.clock()))
         finally:
