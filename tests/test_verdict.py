@@ -99,3 +99,20 @@ def test_stopped_world_reports_its_lag(tmp_path: Path) -> None:
     assert report["world_lag_events"] >= 1
     assert "behind the wall clock" in proc.stderr.read()  # type: ignore[union-attr]
     assert json.dumps(report)
+
+
+def test_held_world_starts_its_scenario_on_release(tmp_path: Path) -> None:
+    """`--hold`: nothing moves until SIGUSR1; then scenario time starts at 0 from there."""
+    import io
+
+    wp = WorldProcess(load_scenario("palm-landing"), 0, WorldOptions(hold=True))
+    wp._out = io.StringIO()
+    wp.advance(5.0)
+    assert wp.world.t == 0.0 and wp.world_t(5.0) == 0.0 and wp.lag_max_s == 0.0
+    wp.t0 -= 7.0  # as if the endpoints had served for 7 s
+    wp.release()
+    started = json.loads(wp._out.getvalue())
+    assert started["started"] and started["t0_monotonic"] == pytest.approx(wp.t0 + wp.offset)
+    assert wp.offset == pytest.approx(7.0, abs=0.5)
+    wp.advance(wp.offset + 0.1)
+    assert wp.world.t == pytest.approx(0.1) and wp.world_t(wp.offset + 0.1) == pytest.approx(0.1)
