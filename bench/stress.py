@@ -101,7 +101,8 @@ def view_lag(out: Path) -> float | None:
     from falconryd.flightlog.reader import load_log
 
     try:
-        t0 = json.loads((out / "world.json").read_text())["ready"]["t0_monotonic"]
+        w = json.loads((out / "world.json").read_text())
+        t0 = (w.get("report") or {}).get("t0_monotonic") or w["ready"]["t0_monotonic"]
         scene = load_log(out / "flight.mcap").channel("/scene")
         truth = load_log(out / "truth.mcap").channel("/truth")
     except (OSError, KeyError, TypeError, ValueError):
