@@ -89,12 +89,13 @@ def fly(case: str, backend: str, seed: int, out: Path) -> dict[str, Any]:
         err = (r.stderr.strip().splitlines() or ["no output"])[-1]
         return {"case": case, "backend": backend, "seed": seed, "error": err[:160]}
     m["view_lag_p95_s"] = view_lag(out)
+    m["true_peak_mps"] = true_peak(out)
     return {"case": case, "backend": backend, "seed": seed, "wall_s": round(wall, 1), **m}
 
 
 def view_lag(out: Path) -> float | None:
     """How far behind the truth the daemon's drone pose ran (p95 over the flight, s): for
-    each /scene sample in the air, the age of the true state it matches best (< 3 s back).
+    each /scene sample in the air, the age of the true state it matches best (< 15 s back).
     Tells a starved daemon (a replayed mocap backlog) from a starved world."""
     import numpy as np
 
@@ -113,12 +114,29 @@ def view_lag(out: Path) -> float | None:
         d = scene.messages[i].get("drone")
         t = float(scene.t[i]) - t0
         j1 = int(np.searchsorted(truth.t, t))
-        j0 = int(np.searchsorted(truth.t, t - 3.0))
+        j0 = int(np.searchsorted(truth.t, t - 15.0))
         if d is None or j1 <= j0 or j1 >= len(truth.t) or tp[j1 - 1][2] < 0.2:
             continue  # resting drones match any time: only the flight counts
         err = np.linalg.norm(tp[j0:j1] - np.asarray(d), axis=1)
         lags.append(t - float(truth.t[j0 + int(np.argmin(err))]))
     return round(float(np.percentile(lags, 95)), 3) if lags else None
+
+
+def true_peak(out: Path) -> float | None:
+    """The true drone's peak speed in the air (m/s), from the world's truth."""
+    import numpy as np
+
+    from falconryd.flightlog.reader import load_log
+
+    try:
+        truth = load_log(out / "truth.mcap").channel("/truth")
+    except (OSError, ValueError):
+        return None
+    if not len(truth.t):
+        return None
+    v = np.linalg.norm(truth.vec("drone_vel"), axis=1)
+    air = np.array([bool(m.get("motors_on")) and not m.get("on_palm") for m in truth.messages])
+    return round(float(v[air].max()), 2) if air.any() else 0.0
 
 
 def ending(m: dict[str, Any]) -> str:
@@ -154,7 +172,7 @@ def row(ms: list[dict[str, Any]]) -> dict[str, Any]:
         "keep_out": count("keep_out"),
         "fence": count("fence"),
         "cuts_in_air": sum(bool(m.get("motor_cuts_in_air")) for m in ok),
-        "peak_speed": max((m.get("peak_speed_mps") or 0 for m in ok), default=None),
+        "peak_speed": max((m.get("true_peak_mps") or 0 for m in ok), default=None),
         "ends": ends,
         "verdicts": {k: v for k, v in verdicts.items() if v},
         "failed": failed,
@@ -176,7 +194,7 @@ def realtime(args: argparse.Namespace) -> None:
                 m = fly(case, backend, seed, base / f"{case}-{backend}-s{seed}")
                 ms.append(m)
                 print(json.dumps({k: m.get(k) for k in (
-                    "case", "backend", "seed", "verdict", "error", "peak_speed_mps",
+                    "case", "backend", "seed", "verdict", "error", "true_peak_mps",
                     "world_lag_max_s", "view_lag_p95_s", "motor_cuts_in_air", "final_state",
                 )}), flush=True)  # fmt: skip
             results.append({"case": case, "backend": backend, **row(ms)})
