@@ -31,16 +31,16 @@ from cflib.crtp.crtpstack import CRTPPacket
 from falconryd.errors import BackendError
 from falconryd.geometry import Quat, Vec
 from falconryd.latency_trace import LatencyTrace, Tag
-from falconryd.radio.base import Backend, Telemetry
+from falconryd.radio.base import Backend, Deliver, Lane, RadioProtocol
 from falconryd.radio.crtp import TELEMETRY_VARS, CrtpError, CrtpProtocol, crazyflie_params
-from falconryd.setpoint import ActionKind, RadioAction, Setpoint
+from falconryd.setpoint import ActionKind, RadioAction, Setpoint, Telemetry
 
 if TYPE_CHECKING:
     from falconryd.config import RadioSettings
 
 log = logging.getLogger(__name__)
 
-POLL_PERIOD_S = 0.05
+POLL_MAX_WAIT_S = 0.05  # re-read the protocol's deadline at least this often
 _drivers_ready = False
 _drivers_lock = threading.Lock()
 
@@ -158,18 +158,31 @@ class CrazyradioBackend(Backend):
     """A Crazyflie (Flapper) through cflib. Use as `async with open_backend(uri, settings)`."""
 
     def __init__(
-        self, uri: SplitResult, settings: RadioSettings, clock: Callable[[], float] = time.monotonic
+        self,
+        uri: SplitResult,
+        settings: RadioSettings,
+        *,
+        protocol: RadioProtocol | None = None,
+        on_datagram: Deliver | None = None,
+        clock: Callable[[], float] = time.monotonic,
     ) -> None:
-        super().__init__(uri, settings)
+        super().__init__(uri, settings, protocol=protocol, on_datagram=on_datagram)
         self.clock = clock
         self.link_uri = uri.geturl()
-        self.proto = CrtpProtocol(settings.pose_rate_hz, settings.link_timeout_s)
+        proto = protocol if protocol is not None else self.make_protocol(uri, settings)
+        if not isinstance(proto, CrtpProtocol):
+            raise BackendError(f"radio.uri {self.link_uri!r}: needs a CrtpProtocol")
+        self.proto = proto
         self._cf: Any = None
         self._sender: _Sender | None = None
         self._loop: asyncio.AbstractEventLoop | None = None
         self._poll_task: asyncio.Task[None] | None = None
         self._closed = False
         self.trace: LatencyTrace | None = None  # set by the daemon when tracing
+
+    @classmethod
+    def make_protocol(cls, uri: SplitResult, settings: RadioSettings) -> CrtpProtocol:
+        return CrtpProtocol.from_settings(settings)
 
     # --- lifetime -------------------------------------------------------------------------------
 
@@ -219,7 +232,8 @@ class CrazyradioBackend(Backend):
         self._sender.start()
         self.proto.tel.connected = True
         self.proto.tel.state = "connected"
-        self._poll_task = asyncio.create_task(self._poll_loop(), name="crazyradio-poll")
+        if self.owns_protocol:  # else the Station polls its protocol
+            self._poll_task = asyncio.create_task(self._poll_loop(), name="crazyradio-poll")
 
     def _cache_dir(self) -> str | None:
         path = os.path.expanduser(self.settings.toc_cache_dir or "")
@@ -267,7 +281,7 @@ class CrazyradioBackend(Backend):
         if None in ids.values():
             log.warning("crazyradio: log TOC lacks some of %s: no telemetry block", TELEMETRY_VARS)
         else:
-            for data in self.proto.telemetry_block(ids, period_ms=100):
+            for data in self.proto.start_telemetry(ids, self.clock(), period_ms=100):
                 self._sender_or_fail().queue(data)
 
     async def close(self) -> None:
@@ -307,7 +321,8 @@ class CrazyradioBackend(Backend):
         loop = self._loop
         if loop is not None and not loop.is_closed():
             with contextlib.suppress(RuntimeError):  # loop closing
-                loop.call_soon_threadsafe(self.proto.receive, data, self.clock())
+                deliver = self.on_datagram or self.proto.receive
+                loop.call_soon_threadsafe(deliver, data, self.clock())
 
     def _on_quality(self, percent: float) -> None:
         self.proto.tel.link_quality = max(0.0, min(1.0, percent / 100.0))
@@ -319,14 +334,11 @@ class CrazyradioBackend(Backend):
         tel.last_error = f"link lost: {msg.splitlines()[0] if msg else 'driver error'}"
 
     async def _poll_loop(self) -> None:
-        due = self.clock()
         while True:
-            due += POLL_PERIOD_S
-            await asyncio.sleep(max(0.0, due - self.clock()))
-            now = self.clock()
-            if now - due > POLL_PERIOD_S:  # overrun: skip, don't bunch
-                due = now
-            for data in self.proto.poll(now):
+            # When the protocol next needs to run (keep-alive, state request, link check).
+            wait = min(self.proto.next_deadline() - self.clock(), POLL_MAX_WAIT_S)
+            await asyncio.sleep(max(0.0, wait))
+            for data in self.proto.poll(self.clock()):
                 self._sender_or_fail().queue(data)
 
     def _sender_or_fail(self) -> _Sender:
@@ -364,8 +376,20 @@ class CrazyradioBackend(Backend):
     def emergency_stop(self) -> None:
         # Ahead of everything queued, and even when the link looks down: it costs nothing.
         if self._sender is not None:
-            for data in self.proto.action(RadioAction(ActionKind.EMERGENCY_STOP), self.clock()):
+            for data in self.proto.emergency_stop(self.clock()):
                 self._sender.urgent(data)
+
+    def transmit(self, data: bytes, lane: Lane) -> None:
+        sender = self._sender
+        if sender is None or self._closed:
+            return  # not connected (yet, or any more): dropped, as on a lost link
+        if lane is Lane.URGENT:
+            sender.urgent(data)
+        elif lane is Lane.ORDERED:
+            sender.queue(data)
+        else:
+            tag = None if self.trace is None else self.trace.take(lane.value)
+            sender.stream(lane.value, data, tag)
 
     def send_setpoint(self, setpoint: Setpoint) -> None:
         sender = self._sender_or_fail()

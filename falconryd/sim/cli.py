@@ -5,6 +5,8 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import shutil
+import textwrap
 from pathlib import Path
 
 from falconryd.sim.scenarios import Scenario, list_scenarios, load_scenario
@@ -118,9 +120,14 @@ def _scenarios(args: argparse.Namespace) -> int:
         print(json.dumps(rows))
         return 0
     width = max(len(r["name"]) for r in rows)
+    # Wrapped to the terminal, never cut: a description is the scenario's expectation.
+    columns = max(shutil.get_terminal_size((100, 24)).columns, width + 30)
     for r in rows:
         desc = " ".join(str(r["description"]).split())
-        print(f"{r['name']:<{width}}  {desc[:100]}")
+        lines = textwrap.wrap(desc, columns - width - 2, break_on_hyphens=False) or [""]
+        print(f"{r['name']:<{width}}  {lines[0]}")
+        for more in lines[1:]:
+            print(f"{'':<{width}}  {more}")
     return 0
 
 
@@ -171,6 +178,13 @@ def register(sub: argparse._SubParsersAction) -> None:
     s.add_argument("--out", metavar="DIR", help="where to keep the flight log and plots")
     s.add_argument("--no-plots", action="store_true", help="skip rendering the plots")
     s.add_argument("--quiet", action="store_true", help="no live progress")
+    s.add_argument(
+        "--live",
+        action="store_true",
+        help="serve the flight live to Foxglove (ws://127.0.0.1:PORT; lockstep runs paced to "
+        "real time); needs the live extra",
+    )
+    s.add_argument("--live-port", type=_port, default=8765, help="live view port (8765)")
     s.add_argument(
         "--mavlink-signing-key",
         metavar="FILE",

@@ -117,9 +117,22 @@ def run_lockstep_cli(args: argparse.Namespace, sc: Scenario) -> int:
         print(_progress_line(t, st), file=sys.stderr, flush=True)
 
     run = Lockstep(sc, seed=args.seed, planner=args.planner, backend=args.backend, log_path=log)
+    view = _live_view(args, run)
     wall0 = time.monotonic()
-    result = run.run(progress if live else None)
+
+    def paced(t: float, st: dict[str, Any]) -> None:
+        # A live viewer watches in real time: simulated time never runs ahead of the wall.
+        time.sleep(max(0.0, wall0 + t - time.monotonic()))
+        if live:
+            progress(t, st)
+
+    try:
+        result = run.run(paced if view is not None else progress if live else None)
+    finally:
+        if view is not None:
+            view.close()
     wall = time.monotonic() - wall0
+    _say(live and not args.no_plots, "rendering the plots …")
     plots = _plots(log, out, args)
     extra = {
         "scenario": sc.name,
@@ -135,6 +148,29 @@ def run_lockstep_cli(args: argparse.Namespace, sc: Scenario) -> int:
         "verdict": Verdict(result.checks).summary,
     }
     return _finish(args, result.metrics, log, plots, extra)
+
+
+def _say(enabled: bool, text: str) -> None:
+    """What the run is doing or waiting for, on stderr (the silent stretches)."""
+    if enabled:
+        print(text, file=sys.stderr, flush=True)
+
+
+def _live_view(args: argparse.Namespace, run: Any) -> Any:
+    """`--live` in lockstep: a live view fed by the run's flight-log tap, or None."""
+    if not getattr(args, "live", False):
+        return None
+    from falconryd.config import LiveSettings
+    from falconryd.flightlog.live import LiveView
+
+    view = LiveView(
+        LiveSettings(enabled=True, port=args.live_port),
+        epoch_offset_ns=run.recorder.epoch_offset_ns,
+    )
+    run.recorder.add_live(view)
+    print(f"live view: {view.url} (Foxglove: Open connection → Foxglove WebSocket)",
+          file=sys.stderr)  # fmt: skip
+    return view
 
 
 # ------------------------------------------------------------------ real time
@@ -247,12 +283,16 @@ def with_truth(flight: FlightLog, truth_log: Path, t0: float) -> FlightLog:
 
 
 def judge_realtime(
-    sc: Scenario, flight: FlightLog, report: dict[str, Any] | None, t_stop: float | None = None
+    sc: Scenario,
+    flight: FlightLog,
+    report: dict[str, Any] | None,
+    t_stop: float | None = None,
+    t0: float | None = None,
 ) -> tuple[dict[str, Any], Verdict]:
     """Metrics (on the truth, with the daemon's `final_state`) and verdict of a real-time
     flight, as lockstep judges one."""
     cfg, _ = config_of(flight)
-    metrics = compute_metrics(flight)
+    metrics = compute_metrics(flight, t0=t0)
     states = flight.channel("/flight/state")
     before = states.t <= t_stop if t_stop is not None else np.ones(len(states.t), dtype=bool)
     names = [s for s, ok in zip(states.strings("state"), before, strict=True) if ok and s]
@@ -367,6 +407,7 @@ def run_realtime_cli(args: argparse.Namespace, sc: Scenario) -> int:
         world_cmd += ["--mavlink-signing-key", key_file]  # and the daemon signs with it below
     world_log = (out / "world.log").open("w")
     daemon_log = (out / "daemon.log").open("w")
+    _say(live, "starting the world (fake Motive, drone endpoints) …")
     world = subprocess.Popen(
         world_cmd, stdout=subprocess.PIPE, stderr=world_log, text=True, preexec_fn=_world_priority
     )
@@ -381,6 +422,10 @@ def run_realtime_cli(args: argparse.Namespace, sc: Scenario) -> int:
         t0 = float(ready["t0_monotonic"])
         cfg_path = work / "falconryd.yaml"
         dcfg = daemon_config(resolved, ready, args.backend, args.planner, work)
+        if getattr(args, "live", False):
+            dcfg["live"] = {"enabled": True, "port": args.live_port}
+            print(f"live view: ws://127.0.0.1:{args.live_port} (Foxglove: Open connection → "
+                  "Foxglove WebSocket)", file=sys.stderr)  # fmt: skip
         if key_file:
             dcfg["radio"]["signing_key_file"] = str(Path(key_file).resolve())
         if _impaired(args):
@@ -388,6 +433,7 @@ def run_realtime_cli(args: argparse.Namespace, sc: Scenario) -> int:
         cfg_path.write_text(yaml.safe_dump(dcfg))
         sock = work / "control.sock"
         daemon_cmd = [sys.executable, "-m", "falconryd", "run", "--config", str(cfg_path)]
+        _say(live, "starting the daemon; waiting for its control socket …")
         daemon = subprocess.Popen(daemon_cmd, stdout=daemon_log, stderr=subprocess.STDOUT)
         deadline = time.monotonic() + DAEMON_READY_TIMEOUT_S
         while daemon_status(sock) is None:
@@ -446,6 +492,7 @@ def run_realtime_cli(args: argparse.Namespace, sc: Scenario) -> int:
                     break
             time.sleep(0.1)
         t_stop = time.monotonic()
+        _say(live, "flight over: stopping the daemon (SIGTERM: it lands if flying, then exits) …")
         daemon_rc = stop_process(daemon, 30.0)
         if sent_sigterm:  # judged after the daemon's own shutdown landing
             t_stop = time.monotonic()
@@ -454,6 +501,7 @@ def run_realtime_cli(args: argparse.Namespace, sc: Scenario) -> int:
             with contextlib.suppress(OSError):  # never leave it stopped
                 daemon.send_signal(signal.SIGCONT)
             daemon_rc = stop_process(daemon, 30.0)
+        _say(live, "stopping the world …")
         stop_process(world, 10.0)
         report = read_report(world)
         proxy_counters = None
@@ -471,11 +519,15 @@ def run_realtime_cli(args: argparse.Namespace, sc: Scenario) -> int:
         )
     log = out / "flight.mcap"
     log.write_bytes(logs[-1].read_bytes())
+    _say(live, "reading the flight log: metrics" + ("" if args.no_plots else " and plots") + " …")
     try:
         flight = with_truth(load_log(log), out / "truth.mcap", t0)
     except LogError as exc:
         raise FalconrydError(f"cannot judge the flight: {exc}") from None
-    metrics, v = judge_realtime(resolved, flight, report, t_stop)
+    # Times from the world's zero, as the live progress and the scenario count them; the
+    # daemon's log cannot know the scenario or the seed: this run does.
+    metrics, v = judge_realtime(resolved, flight, report, t_stop, t0=t0)
+    metrics.update(scenario=sc.name, seed=args.seed)
     plots = _plots(log, out, args)
     extra = {
         "scenario": sc.name,
