@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import shutil
 import textwrap
 from pathlib import Path
@@ -74,11 +75,32 @@ def _world(args: argparse.Namespace) -> int:
         truth_log=Path(args.truth_log) if args.truth_log else None,
         duration_s=args.duration,
         mavlink_signing_key=key,
+        hold=args.hold,
     )
     return run_world(_scenario(args), args.seed, opts)
 
 
 # ------------------------------------------------------------------ sim
+
+
+def _fraction(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        v = math.nan
+    if not 0.0 <= v <= 1.0:
+        raise argparse.ArgumentTypeError(f"expected a share in [0, 1], got {text!r}")
+    return v
+
+
+def _seconds(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        v = math.nan
+    if not 0.0 <= v <= 60.0:
+        raise argparse.ArgumentTypeError(f"expected seconds in [0, 60], got {text!r}")
+    return v
 
 
 def _sim(args: argparse.Namespace) -> int:
@@ -130,6 +152,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     w.add_argument("--rate-hz", type=float, default=120.0, help="mocap frame rate (120)")
     w.add_argument("--truth-log", metavar="FILE", help="also record the true state (MCAP)")
     w.add_argument(
+        "--hold", action="store_true",
+        help="serve at scenario time 0 until SIGUSR1 starts the scenario (prints its t0)",
+    )  # fmt: skip
+    w.add_argument(
         "--duration", type=_duration, metavar="S",
         help="quit after S s of world time (default: the scenario's + 30 s; 0: until stopped)",
     )  # fmt: skip
@@ -164,6 +190,15 @@ def register(sub: argparse._SubParsersAction) -> None:
         metavar="FILE",
         help="real time, mavlink backend: world and daemon sign the link with this key",
     )
+    stress = s.add_argument_group("stress (real time): a degraded radio, a stalled process")
+    for flag, kind, text in (
+        ("--radio-loss", _fraction, "a UDP proxy between daemon and drone loses this share"),
+        ("--radio-delay", _seconds, "... and delays every datagram by this, s"),
+        ("--radio-reorder", _seconds, "... plus a random 0–this s each: datagrams overtake"),
+        ("--stall-daemon", _seconds, "SIGSTOP the daemon this long, 1 s into the approach"),
+        ("--stall-world", _seconds, "SIGSTOP the world this long, 1 s into the approach"),
+    ):
+        stress.add_argument(flag, type=kind, default=0.0, metavar="X", help=text)
     s.set_defaults(func=_sim)
 
     sc = sub.add_parser("scenarios", help="list the built-in scenarios")

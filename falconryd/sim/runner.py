@@ -5,6 +5,12 @@ world (standing in for Motive and the drone) and the daemon as separate
 processes on loopback, waits for the daemon to come up, sends `start`
 through the control socket, watches `status` while the flight goes on, and
 finally stops the daemon with SIGTERM (which lands it if it still flies).
+
+It then judges the flight as lockstep does (`sim/verdict.py`): the world's
+truth log is merged into the daemon's flight log (so speed, keep-out and
+fence are measured on the true drone, not on what the daemon believed),
+every expectation of the scenario is checked, and a run whose world fell
+behind the wall clock is reported invalid, never passed.
 """
 
 from __future__ import annotations
@@ -23,14 +29,18 @@ import time
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import yaml
 
 from falconryd.errors import FalconrydError
 from falconryd.flightlog.cli import format_metrics
-from falconryd.flightlog.metrics import compute_metrics
+from falconryd.flightlog.metrics import compute_metrics, config_of
+from falconryd.flightlog.reader import ChannelData, FlightLog, LogError, load_log
 from falconryd.sim.scenarios import Scenario
+from falconryd.sim.verdict import Verdict, WorldEnd, evaluate, observe_log, verdict
 
 READY_TIMEOUT_S = 30.0
+DAEMON_READY_TIMEOUT_S = 90.0  # a loaded host (the stress bench) slows the daemon's start a lot
 LANDED_HOLD_S = 2.0
 
 
@@ -66,7 +76,10 @@ def _finish(
         print(format_metrics(metrics))
         print()
         for k, v in extra.items():
-            print(f"{k}: {v}")
+            if k != "verdict":
+                print(f"{k}: {v}")
+        if "verdict" in extra:
+            print(f"verdict: {extra['verdict']}")
         print(f"flight log: {log}")
         for p in plots:
             print(f"plot: {p}")
@@ -130,7 +143,9 @@ def run_lockstep_cli(args: argparse.Namespace, sc: Scenario) -> int:
         "sim_time_s": round(result.sim_time_s, 2),
         "speedup": round(result.sim_time_s / wall, 1) if wall > 0 else None,
         "checks": result.checks,
+        "failed": [k for k, ok in result.checks.items() if not ok],
         "passed": result.passed,
+        "verdict": Verdict(result.checks).summary,
     }
     return _finish(args, result.metrics, log, plots, extra)
 
@@ -179,22 +194,25 @@ def free_udp_port(pair: bool = False) -> int:
     raise FalconrydError("no free UDP port (pair) on 127.0.0.1")
 
 
-def read_ready(proc: subprocess.Popen[str], timeout_s: float) -> dict[str, Any]:
-    """The world's one-line JSON ready report (FalconrydError if it dies or stays silent)."""
+def read_ready(
+    proc: subprocess.Popen[str], timeout_s: float, what: str = "world", key: str = "ready"
+) -> dict[str, Any]:
+    """The one-line JSON ready report of the world (or the proxy); FalconrydError if it dies
+    or stays silent."""
     assert proc.stdout is not None
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
         if proc.poll() is not None:
-            raise FalconrydError(f"the world process exited early (code {proc.returncode})")
+            raise FalconrydError(f"the {what} process exited early (code {proc.returncode})")
         readable, _, _ = select.select([proc.stdout], [], [], 0.1)
         if not readable:
             continue
         line = proc.stdout.readline()
         with contextlib.suppress(json.JSONDecodeError):
             msg = json.loads(line)
-            if isinstance(msg, dict) and msg.get("ready"):
+            if isinstance(msg, dict) and msg.get(key):
                 return msg
-    raise FalconrydError(f"the world process did not report ready within {timeout_s:.0f} s")
+    raise FalconrydError(f"the {what} process did not report ready within {timeout_s:.0f} s")
 
 
 def daemon_config(
@@ -242,6 +260,98 @@ def status_body(resp: dict[str, Any] | None) -> dict[str, Any]:
     return inner if isinstance(inner, dict) else {}
 
 
+def read_report(proc: subprocess.Popen[str]) -> dict[str, Any] | None:
+    """The world's closing JSON line (`"done": true`) from its remaining stdout, once it ended."""
+    if proc.stdout is None:
+        return None
+    report = None
+    with contextlib.suppress(OSError, ValueError):
+        for line in proc.stdout.read().splitlines():
+            with contextlib.suppress(json.JSONDecodeError):
+                msg = json.loads(line)
+                if isinstance(msg, dict) and msg.get("done"):
+                    report = msg
+    return report
+
+
+def with_truth(flight: FlightLog, truth_log: Path, t0: float) -> FlightLog:
+    """The daemon's flight log with the world's /truth merged in, on the daemon's clock
+    (the world's time zero is `t0` on the shared monotonic clock)."""
+    truth = load_log(truth_log).channel("/truth")
+    flight.channels["/truth"] = ChannelData("/truth", truth.t + t0, truth.messages)
+    return flight
+
+
+def judge_realtime(
+    sc: Scenario,
+    flight: FlightLog,
+    report: dict[str, Any] | None,
+    t_stop: float | None = None,
+    t0: float | None = None,
+) -> tuple[dict[str, Any], Verdict]:
+    """Metrics (on the truth, with the daemon's `final_state`) and verdict of a real-time
+    flight, as lockstep judges one."""
+    cfg, _ = config_of(flight)
+    metrics = compute_metrics(flight, t0=t0)
+    states = flight.channel("/flight/state")
+    before = states.t <= t_stop if t_stop is not None else np.ones(len(states.t), dtype=bool)
+    names = [s for s, ok in zip(states.strings("state"), before, strict=True) if ok and s]
+    final_state = (names[-1] if names else "unknown").lower()
+    metrics["final_state"] = final_state
+    observed = observe_log(
+        cfg, states, flight.channel("/gesture"), flight.channel("/truth"), t_end=t_stop,
+        events=flight.channel("/events"),
+    )  # fmt: skip
+    if report is None:
+        end = WorldEnd(motors_on=True, locked=False, position=(np.nan, np.nan, np.nan))
+        checks = evaluate(sc, metrics, final_state, observed, end, sigterm_s=None)
+        return metrics, Verdict(checks, "the world process gave no closing report")
+    end = WorldEnd.from_report(report)
+    sigterm_s = min((f.t for f in sc.faults if f.kind == "sigterm"), default=None)
+    checks = evaluate(sc, metrics, final_state, observed, end, sigterm_s=sigterm_s)
+    return metrics, verdict(checks, end)
+
+
+STALL_AFTER_APPROACH_S = 1.0  # a stall is injected this long into the approach
+
+
+def args_f(args: argparse.Namespace, name: str) -> float:
+    return float(getattr(args, name, 0.0) or 0.0)
+
+
+def _impaired(args: argparse.Namespace) -> bool:
+    return any(args_f(args, k) > 0 for k in ("radio_loss", "radio_delay", "radio_reorder"))
+
+
+def stall_process(proc: subprocess.Popen[Any], seconds: float) -> None:
+    """SIGSTOP `proc` for `seconds`, then SIGCONT (the caller waits: it is the driver)."""
+    if proc.poll() is not None:
+        return
+    proc.send_signal(signal.SIGSTOP)
+    try:
+        time.sleep(seconds)
+    finally:
+        proc.send_signal(signal.SIGCONT)
+
+
+def start_proxy(dcfg: dict[str, Any], args: argparse.Namespace, out: Path) -> subprocess.Popen[str]:
+    """A degraded radio (`sim/udp_proxy.py`) in front of the drone endpoint; the daemon's
+    radio URI is pointed at it."""
+    scheme, _, hostport = dcfg["radio"]["uri"].partition("://")
+    cmd = [
+        sys.executable, "-m", "falconryd.sim.udp_proxy", "--target", hostport,
+        "--loss", str(args_f(args, "radio_loss")), "--delay", str(args_f(args, "radio_delay")),
+        "--reorder", str(args_f(args, "radio_reorder")), "--seed", str(args.seed),
+    ]  # fmt: skip
+    log = (out / "proxy.log").open("w")
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=log, text=True)
+    log.close()
+    msg = read_ready(proc, READY_TIMEOUT_S, what="radio proxy")
+    host, port = msg["listen"]
+    dcfg["radio"]["uri"] = f"{scheme}://{host}:{port}"
+    return proc
+
+
 def stop_process(proc: subprocess.Popen[Any], timeout_s: float) -> int | None:
     if proc.poll() is None:
         proc.send_signal(signal.SIGTERM)
@@ -287,6 +397,7 @@ def run_realtime_cli(args: argparse.Namespace, sc: Scenario) -> int:
         "--crtp-port", str(free_udp_port()),
         "--mavlink-port", str(free_udp_port()),
         "--truth-log", str(out / "truth.mcap"),
+        "--hold",  # the scenario starts once the daemon is up (a loaded host starts it slowly)
     ]  # fmt: skip
     world_cmd += (
         ["--scenario-file", args.scenario_file] if args.scenario_file else ["--scenario", sc.name]
@@ -302,6 +413,10 @@ def run_realtime_cli(args: argparse.Namespace, sc: Scenario) -> int:
     )
     daemon: subprocess.Popen[Any] | None = None
     daemon_rc: int | None = None
+    ready: dict[str, Any] | None = None
+    proxy: subprocess.Popen[str] | None = None
+    stalls: list[dict[str, Any]] = []
+    approach_t: float | None = None
     try:
         ready = read_ready(world, READY_TIMEOUT_S)
         t0 = float(ready["t0_monotonic"])
@@ -313,12 +428,14 @@ def run_realtime_cli(args: argparse.Namespace, sc: Scenario) -> int:
                   "Foxglove WebSocket)", file=sys.stderr)  # fmt: skip
         if key_file:
             dcfg["radio"]["signing_key_file"] = str(Path(key_file).resolve())
+        if _impaired(args):
+            proxy = start_proxy(dcfg, args, out)
         cfg_path.write_text(yaml.safe_dump(dcfg))
         sock = work / "control.sock"
         daemon_cmd = [sys.executable, "-m", "falconryd", "run", "--config", str(cfg_path)]
         _say(live, "starting the daemon; waiting for its control socket …")
         daemon = subprocess.Popen(daemon_cmd, stdout=daemon_log, stderr=subprocess.STDOUT)
-        deadline = time.monotonic() + READY_TIMEOUT_S
+        deadline = time.monotonic() + DAEMON_READY_TIMEOUT_S
         while daemon_status(sock) is None:
             if daemon.poll() is not None:
                 daemon_log.flush()
@@ -329,6 +446,15 @@ def run_realtime_cli(args: argparse.Namespace, sc: Scenario) -> int:
             if time.monotonic() > deadline:
                 raise FalconrydError("the daemon did not answer on its control socket in time")
             time.sleep(0.1)
+        # The daemon is up: let it become ready (mocap, radio) on the world at rest, then
+        # start the scenario's time, so its script meets a daemon that is there.
+        ready_by = time.monotonic() + DAEMON_READY_TIMEOUT_S
+        while not status_body(daemon_status(sock)).get("ready") and time.monotonic() < ready_by:
+            if daemon.poll() is not None:
+                break
+            time.sleep(0.2)
+        world.send_signal(signal.SIGUSR1)
+        t0 = float(read_ready(world, READY_TIMEOUT_S, key="started")["t0_monotonic"])
         if live:
             print(f"world and daemon up ({args.backend} backend, {args.planner} planner)",
                   file=sys.stderr)  # fmt: skip
@@ -348,6 +474,15 @@ def run_realtime_cli(args: argparse.Namespace, sc: Scenario) -> int:
                 daemon.send_signal(signal.SIGTERM)
                 sent_sigterm = True
             st = status_body(daemon_status(sock))
+            if st.get("state") == "approach" and approach_t is None:
+                approach_t = t
+            if approach_t is not None and t >= approach_t + STALL_AFTER_APPROACH_S:
+                # Host faults, once each: the process frozen as a busy or swapping PC would.
+                for who, proc, secs in (("daemon", daemon, args_f(args, "stall_daemon")),
+                                        ("world", world, args_f(args, "stall_world"))):  # fmt: skip
+                    if secs > 0 and not any(x["who"] == who for x in stalls):
+                        stalls.append({"who": who, "t": round(t, 2), "s": secs})
+                        stall_process(proc, secs)
             if live and t - last_print >= 0.5 and st:
                 print(_progress_line(t, st), file=sys.stderr, flush=True)
                 last_print = t
@@ -356,13 +491,25 @@ def run_realtime_cli(args: argparse.Namespace, sc: Scenario) -> int:
                 if t - landed_since >= LANDED_HOLD_S:
                     break
             time.sleep(0.1)
+        t_stop = time.monotonic()
         _say(live, "flight over: stopping the daemon (SIGTERM: it lands if flying, then exits) …")
         daemon_rc = stop_process(daemon, 30.0)
+        if sent_sigterm:  # judged after the daemon's own shutdown landing
+            t_stop = time.monotonic()
     finally:
         if daemon is not None and daemon.poll() is None:
+            with contextlib.suppress(OSError):  # never leave it stopped
+                daemon.send_signal(signal.SIGCONT)
             daemon_rc = stop_process(daemon, 30.0)
         _say(live, "stopping the world …")
         stop_process(world, 10.0)
+        report = read_report(world)
+        proxy_counters = None
+        if proxy is not None:
+            stop_process(proxy, 5.0)
+            proxy_counters = read_report(proxy)
+        # What the world said at its start and its end (t0, lag, touchdowns), for analysis.
+        (out / "world.json").write_text(json.dumps({"ready": ready, "report": report}))
         world_log.close()
         daemon_log.close()
     logs = sorted((work / "flights").glob("*.mcap"))
@@ -373,9 +520,13 @@ def run_realtime_cli(args: argparse.Namespace, sc: Scenario) -> int:
     log = out / "flight.mcap"
     log.write_bytes(logs[-1].read_bytes())
     _say(live, "reading the flight log: metrics" + ("" if args.no_plots else " and plots") + " …")
+    try:
+        flight = with_truth(load_log(log), out / "truth.mcap", t0)
+    except LogError as exc:
+        raise FalconrydError(f"cannot judge the flight: {exc}") from None
     # Times from the world's zero, as the live progress and the scenario count them; the
     # daemon's log cannot know the scenario or the seed: this run does.
-    metrics = compute_metrics(log, t0=t0)
+    metrics, v = judge_realtime(resolved, flight, report, t_stop, t0=t0)
     metrics.update(scenario=sc.name, seed=args.seed)
     plots = _plots(log, out, args)
     extra = {
@@ -384,6 +535,16 @@ def run_realtime_cli(args: argparse.Namespace, sc: Scenario) -> int:
         "backend": args.backend,
         "seed": args.seed,
         "daemon_exit": daemon_rc,
-        "passed": bool(metrics.get("landed")) or not resolved.expect.get("landed", False),
+        "world_lag_max_s": (report or {}).get("world_lag_max_s"),
+        "world_events": (report or {}).get("flapper_events"),
+        "motor_cuts_in_air": (report or {}).get("motor_cuts_in_air"),
+        "touchdowns": (report or {}).get("touchdowns"),
+        "stalls": stalls,
+        "radio_proxy": proxy_counters,
+        "checks": v.checks,
+        "failed": v.failed,
+        "valid": v.invalid is None,
+        "passed": v.passed,
+        "verdict": v.summary,
     }
     return _finish(args, metrics, log, plots, extra)

@@ -18,6 +18,17 @@ When everything listens, one JSON line goes to stdout:
 SIGTERM or SIGINT ends the process cleanly (exit 0). On stderr it says when it
 will quit and, at the end, when and why it did. A port already in use is one
 line naming the port and what to do (`WorldError`), not a traceback.
+At the end it prints a closing line on stdout:
+
+    {"done": true, "world_lag_max_s": 0.004, "world_lag_events": 0, "t": 47.1,
+     "motors_on": false, "locked": false, "position": [...], "touchdowns": [[12.3, "palm"]]}
+
+The world steps on its own fixed grid (`PHYSICS_PERIOD_S`), whatever the
+host does: a late wake-up catches up in the same fixed steps (recording the
+truth at every 10 ms on the way), never in one big step. How late it woke is
+measured on every step: `world_lag_max_s` is the worst, and a lag over
+`LAG_WARN_S` is logged, so a run on a starved host is reported as what it is
+(`sim/verdict.py` calls a run that lagged over 50 ms invalid).
 """
 
 from __future__ import annotations
@@ -27,6 +38,7 @@ import contextlib
 import errno
 import json
 import logging
+import math
 import signal
 import sys
 import time
@@ -43,8 +55,9 @@ from falconryd.sim.scenarios import Scenario
 from falconryd.sim.world import World
 
 log = logging.getLogger("falconryd.world")
-PHYSICS_PERIOD_S = 0.002
+PHYSICS_PERIOD_S = 0.002  # the world's grid: the Flapper's physics step (firmware every 5th)
 TRUTH_PERIOD_S = 0.01
+LAG_WARN_S = 0.05  # behind the wall clock by more than this: say so (once a second at most)
 END_MARGIN_S = 30.0  # by default the world outlives its scenario by this much, then quits
 
 
@@ -79,6 +92,7 @@ class WorldOptions:
     # None: the scenario's duration + END_MARGIN_S; 0 or inf: until stopped
     duration_s: float | None = None
     mavlink_signing_key: bytes | None = None  # the MAVLink vehicle signs and checks signatures
+    hold: bool = False  # serve, but keep the scenario at t = 0 until SIGUSR1 (a slow daemon)
 
     def run_for_s(self, scenario_s: float) -> float | None:
         """When the world quits by itself (s of world time), None: until stopped."""
@@ -98,24 +112,88 @@ class WorldProcess:
         self.seed = seed
         self.t0 = time.monotonic()
         self.recorder = Recorder(options.truth_log) if options.truth_log else None
-        self._next_truth = 0.0
+        self._k = 0  # grid steps done: world time is k · PHYSICS_PERIOD_S
+        self._truth_every = round(TRUTH_PERIOD_S / PHYSICS_PERIOD_S)
+        self.lag_max_s = 0.0
+        self.lag_events = 0  # wake-ups later than LAG_WARN_S
+        self.measuring = False  # set once the endpoints listen (the ready line)
+        self.held = options.hold
+        self.offset = 0.0  # the endpoints' clock when the scenario's time began (SIGUSR1)
+        self._lag_warned = -math.inf
+        self.motor_cuts: list[list[float]] = []  # [t, height]: motors stopped in the air
 
     def clock(self) -> float:
         """World time (s since t0)."""
         return time.monotonic() - self.t0
 
-    def advance(self, t: float) -> None:
-        """Step the world to t; record truth on its 100 Hz grid."""
-        if t <= self.world.t:
+    def world_t(self, t: float) -> float:
+        """Scenario time at endpoint time t (0 while held)."""
+        return 0.0 if self.held else max(0.0, t - self.offset)
+
+    def release(self) -> None:
+        """Start the scenario's time now (SIGUSR1 in `--hold`); say so on stdout."""
+        if not self.held:
             return
-        self.world.step_to(t)
-        if self.recorder is not None and t >= self._next_truth:
-            self.recorder.write("/truth", t, self.world.truth(t))
-            self._next_truth = max(self._next_truth + TRUTH_PERIOD_S, t)
+        self.offset = self.clock()
+        self.held = False
+        self.measuring = True
+        msg = {"started": True, "t0_monotonic": self.t0 + self.offset}
+        print(json.dumps(msg), file=self._out, flush=True)
+
+    def advance(self, t: float) -> None:
+        """Step the world on its grid up to endpoint time t (scenario time t − offset),
+        recording truth every 10 ms; measure the lag."""
+        if self.held:
+            return  # the drone rests, the user waits: nothing moves before the scenario starts
+        t = t - self.offset
+        k_end = math.floor(t / PHYSICS_PERIOD_S + 1e-9)
+        if k_end <= self._k:
+            return
+        # Due at (k+1)·P, stepped now at t: how late the host let the world run (counted
+        # from the ready line on: opening the endpoints is not the world running late).
+        lag = t - (self._k + 1) * PHYSICS_PERIOD_S
+        if self.measuring:
+            self.lag_max_s = max(self.lag_max_s, lag)
+        if self.measuring and lag > LAG_WARN_S:
+            self.lag_events += 1
+            if t - self._lag_warned >= 1.0:
+                self._lag_warned = t
+                log.warning(
+                    "world: %.0f ms behind the wall clock at t=%.2f s (host starved)", lag * 1e3, t
+                )
+        f = self.world.flapper
+        while self._k < k_end:
+            # Next stop: the next truth sample or the end, whichever comes first (fixed steps).
+            k = min(k_end, (self._k // self._truth_every + 1) * self._truth_every)
+            tk = k * PHYSICS_PERIOD_S
+            was_on = f.motors_on
+            self.world.step_to(tk)
+            self._k = k
+            if was_on and not f.motors_on and f.flying:
+                self.motor_cuts.append([round(tk, 3), round(float(f.pz), 3)])
+            if self.recorder is not None and k % self._truth_every == 0:
+                self.recorder.write("/truth", tk, self.world.truth(tk))
+
+    def report(self) -> dict[str, Any]:
+        """The closing JSON line: lag, and how the world ended."""
+        f = self.world.flapper
+        return {
+            "done": True,
+            "t": round(self.world.t, 3),
+            "t0_monotonic": self.t0 + self.offset,
+            "world_lag_max_s": round(self.lag_max_s, 4),
+            "world_lag_events": self.lag_events,
+            "motors_on": f.motors_on,
+            "locked": f.locked,
+            "position": [f.px, f.py, f.pz],
+            "touchdowns": [[round(t, 3), w] for t, w in self.world.touchdowns],
+            "flapper_events": [[round(t, 3), e] for t, e in f.events],
+            "motor_cuts_in_air": self.motor_cuts,
+        }
 
     def _samples(self, t: float) -> list[Any]:
         self.advance(t)
-        return self.world.mocap_samples(t)
+        return self.world.mocap_samples(self.world_t(t))
 
     async def run(self, ready_out: Any = sys.stdout) -> int:
         o = self.options
@@ -130,8 +208,8 @@ class WorldProcess:
             ),
             self._samples,
             clock=self.clock,
-            drop=self.world.mocap_frame_lost,
-            delay=lambda t: self.world.link_delay("mocap", t),
+            drop=lambda t: self.world.mocap_frame_lost(self.world_t(t)),
+            delay=lambda t: self.world.link_delay("mocap", self.world_t(t)),
             host=o.host,
         )  # fmt: skip
         loop = asyncio.get_running_loop()
@@ -139,6 +217,8 @@ class WorldProcess:
         signals: list[str] = []  # before the ready line: a driver may signal right after it
         for sig in (signal.SIGTERM, signal.SIGINT):
             loop.add_signal_handler(sig, lambda sig=sig: (signals.append(sig.name), stop.set()))
+        self._out = ready_out
+        loop.add_signal_handler(signal.SIGUSR1, self.release)
         try:
             await motive.start()
         except OSError as exc:
@@ -175,24 +255,29 @@ class WorldProcess:
             "scenario_duration_s": sc.duration_s,
             "duration_s": duration,
         }
+        self.advance(self.clock())  # catch up the set-up time, then every lag counts
+        self.measuring = not self.held
         print(json.dumps(ready), file=ready_out, flush=True)
         print(f"world: {self._plan(duration)}", file=sys.stderr, flush=True)
         end = float("inf") if duration is None else duration
         try:
-            while not stop.is_set() and self.clock() < end:
+            while not stop.is_set() and self.world_t(self.clock()) < end:
                 t = self.clock()
                 self.advance(t)
-                silent = self.world.radio_silent(t)
+                silent = self.world.radio_silent(self.world_t(t))
                 crtp.silent = silent
                 mav.paused = silent
+                # Wake at the next grid point (absolute, so sleeps never drift).
+                due = (self._k + 1) * PHYSICS_PERIOD_S + self.offset
                 with contextlib.suppress(TimeoutError):
-                    await asyncio.wait_for(stop.wait(), PHYSICS_PERIOD_S)
+                    await asyncio.wait_for(stop.wait(), max(0.0, due - self.clock()))
         finally:
             await motive.close()
             await crtp.close()
             await mav.close()
             if self.recorder is not None:
                 self.recorder.close()
+            print(json.dumps(self.report()), file=ready_out, flush=True)
         why = signals[0] if signals else self._why(duration)
         print(f"world: quit at {self.clock():.1f} s: {why}", file=sys.stderr, flush=True)
         return 0
