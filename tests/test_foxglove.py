@@ -189,3 +189,12 @@ def test_the_shipped_layout_shows_only_channels_a_flight_log_has(flight: dict[st
     assert used and used <= set(names), used - set(names)
     scene_fields = {p["value"] for c in layout["configById"].values() for p in c.get("paths", [])}
     assert "/scene.d" in scene_fields and "/flight/state.state" in scene_fields
+
+
+@pytest.mark.parametrize("name", ["FrameTransforms", "PoseInFrame", "SceneUpdate", "Log"])
+def test_the_vendored_schemas_are_the_published_definitions(name: str) -> None:
+    """Each vendored file is a valid JSON schema titled as the well-known message it defines."""
+    schema = json.loads((SCHEMAS / f"{name}.json").read_text())
+    jsonschema.validators.validator_for(schema).check_schema(schema)
+    assert schema["title"] == f"foxglove.{name}"
+    assert "foxglove-sdk" in schema.get("$comment", "")

@@ -26,6 +26,7 @@ SUBSET = (
     "tests/test_calibration.py::test_b_takeoff_follows_the_recorded_flight",
     "tests/test_scenarios.py::test_recorded_walk_comes_with_the_package",
     "tests/test_human.py::test_replay_follows_the_recorded_chest",
+    "tests/test_foxglove.py::test_the_vendored_schemas_are_the_published_definitions",
 )
 
 PLUGIN = textwrap.dedent(
