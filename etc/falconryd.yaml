@@ -28,7 +28,7 @@ mocap:  # motion capture (NatNet)
     chest: chest
   # palm centre relative to the wrist body, in the wrist body frame [m]; default [0.0, 0.0, 0.0]
   palm_offset_m: [0.0, 0.0, 0.0]
-  # the chest body's axis that points where the user faces (body frame); default [1.0, 0.0, 0.0]
+  # the chest body's axis that points where the user faces (body frame; not zero); default [1.0, 0.0, 0.0]
   chest_forward_axis: [1.0, 0.0, 0.0]
   # no frame for this long: reconnect (and the bodies age) [s]; default 1.0
   silence_timeout_s: 1.0
@@ -45,7 +45,7 @@ tracker:  # Kalman filter per body
   measurement_noise_m: 0.002
   # Mahalanobis gate: measurements further than this are outliers; default 5.0
   gate_sigma: 5.0
-  # re-initialise after this many rejects in a row; default 5
+  # re-initialise after this many rejects in a row (never onto a jump while airborne); default 5
   reset_after_rejects: 5
   # a body older than this is not trusted [s]; default 0.1
   trusted_age_s: 0.1
@@ -84,7 +84,7 @@ planner:  # approach planning, paper §IV
   v_max_mps: 1.0
   # constant approach speed beyond r_v [m/s]; default 0.5; paper §IV-E domain 1
   far_speed_mps: 0.5
-  # smooth planner acceleration limit [m/s²]; default 1.5
+  # smooth planner acceleration limit (≤ safety.a_max_mps2) [m/s²]; default 1.5
   a_max_mps2: 1.5
   # smooth planner jerk limit [m/s³]; default 4.0
   j_max_mps3: 4.0
@@ -117,7 +117,7 @@ safety:  # safety monitor (the last gate)
   keep_out_radius_m: 0.45
   # radius of the vertical landing corridor above the palm [m]; default 0.12
   corridor_radius_m: 0.12
-  # speed cap inside the landing corridor [m/s]; default 0.3
+  # speed cap inside the landing corridor (≤ v_max_mps) [m/s]; default 0.3
   corridor_speed_mps: 0.3
   # speed-and-separation: protective distance grows by closing speed × this [s]; default 0.3
   reaction_time_s: 0.3
@@ -132,6 +132,14 @@ safety:  # safety monitor (the last gate)
   drone_stale_land_s: 0.5
   # chest or palm older than this: STAY [s]; default 0.2
   user_stale_s: 0.2
+  # filtered battery voltage below this (held battery_hold_s): no new approach, land (on the palm if over it, else in place) [V]; default 6.4; paper crazyflie-firmware, Flapper platform: DEFAULT_BAT_LOW_VOLTAGE
+  battery_low_v: 6.4
+  # filtered battery voltage below this: land in place now [V]; default 6.0; paper crazyflie-firmware, Flapper platform: DEFAULT_BAT_CRITICAL_LOW_VOLTAGE
+  battery_critical_v: 6.0
+  # how long the filtered voltage stays below battery_low_v before it counts [s]; default 5.0; paper crazyflie-firmware, Flapper platform: DEFAULT_BAT_LOW_DURATION_TO_TRIGGER_SEC
+  battery_hold_s: 5.0
+  # time constant of the battery voltage low-pass (rejects the sag of a thrust burst) [s]; default 1.0
+  battery_filter_s: 1.0
 flight:  # takeoff and landing
   # high-level takeoff height [m]; default 1.0; paper authors' code: 1.0 m
   takeoff_height_m: 1.0
@@ -178,7 +186,7 @@ daemon:  # service
   tick_hz: 10.0
   # unix control socket path; default /run/falconryd/control.sock
   control_socket: /run/falconryd/control.sock
-  # control socket permissions (octal in YAML: 0660); default 0660
+  # control socket permissions (octal in YAML: 0660); owner rw, never world-writable; default 0660
   socket_mode: 0660
   # where flight logs are written; default /var/lib/falconryd/flights
   flightlog_dir: /var/lib/falconryd/flights
@@ -188,3 +196,12 @@ daemon:  # service
   log_level: info
   # timer: setpoints on a free-running planner.setpoint_rate_hz clock; frame: computed right after the mocap frame that makes one due (≤ that rate; the timer only covers mocap gaps), so a setpoint never waits for the next tick (see docs/operator.md); default timer
   setpoint_trigger: timer
+live:  # live view (Foxglove WebSocket)
+  # serve the flight-log channels live over the Foxglove WebSocket protocol (needs the live extra: pip install 'falconryd[live]'); default false
+  enabled: false
+  # address the live view listens on (loopback: only this machine); default 127.0.0.1
+  address: 127.0.0.1
+  # TCP port of the live view (Foxglove's default); default 8765
+  port: 8765
+  # messages buffered per viewer; a viewer that falls further behind loses the oldest; default 1024
+  backlog: 1024

@@ -37,11 +37,14 @@ def write_log(
     config: dict | None = None,
     truth_extra: Callable[[float], dict[str, Any]] | None = None,
     interventions: Sequence[tuple[float, str]] = (),
+    t_shift: float = 0.0,
 ) -> Path:
     """A log: /truth (or /scene) at `rate_hz`, /gesture at 10 Hz, /flight/state, /reference.
 
     `truth_extra(t)`: more fields of each body sample (the simulated human's `gesture`, the
-    world's `on_palm`); `interventions`: (t, kind) messages on /safety/intervention."""
+    world's `on_palm`); `interventions`: (t, kind) messages on /safety/intervention;
+    `t_shift` moves every message (the /run record too) later, as a daemon's log on the
+    monotonic clock is."""
     run: dict[str, Any] = {
         "scenario": "synthetic",
         "seed": 0,
@@ -52,7 +55,7 @@ def write_log(
         run["config"] = config
     dd = d or (lambda t: float(np.linalg.norm(np.subtract(palm(t), chest(t)))))
     with Recorder(path) as rec:
-        rec.write("/run", 0.0, run)
+        rec.write("/run", t_shift, run)
         events: list[tuple[float, int, str, dict]] = []
         prev = None
         for t, s in states:
@@ -84,7 +87,7 @@ def write_log(
             events.append((t, 4, "/safety/intervention", msg))
         events.sort(key=lambda e: (e[0], e[1]))
         for t, _, ch, msg in events:
-            rec.write(ch, t, msg)
+            rec.write(ch, t + t_shift, msg)
     return path
 
 

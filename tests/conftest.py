@@ -2,18 +2,55 @@
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import pytest
+from _data import DATA
+from hypothesis import settings
 
-ROOT = Path(__file__).resolve().parents[1]
-SHARED = ROOT.parent / "shared"
-DATA = SHARED / "data"
+# Property tests stay randomised on a developer's machine (a new counterexample is pinned
+# with @example where it was found); CI runs them derandomised, without an example
+# database, so a red build is never luck (`.ci/run` sets HYPOTHESIS_PROFILE=ci).
+settings.register_profile("ci", derandomize=True, database=None, print_blob=True)
+settings.register_profile("dev", print_blob=True)
+settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "ci" if os.environ.get("CI") else "dev"))
 
 
 @pytest.fixture
-def shared_data() -> Path:
-    """The real recordings in ../shared/data (read-only)."""
-    if not DATA.is_dir():
-        pytest.fail(f"shared data missing at {DATA}: tests need ../shared/data beside the repo")
+def test_data() -> Path:
+    """The real recordings bundled in tests/data (read-only)."""
     return DATA
+
+
+REALTIME_PRIORITY = 10  # the unit's CPUSchedulingPriority (systemd/falconryd.service)
+_saved_policy: list[tuple[int, os.sched_param]] = []
+
+
+def _wall_clock(item: pytest.Item) -> bool:
+    return any(item.get_closest_marker(m) for m in ("realtime", "wallclock"))
+
+
+# Tests that run on the wall clock (markers `realtime`, `wallclock`) run at SCHED_FIFO, as the
+# unit runs the daemon, where the OS allows it (root, or CAP_SYS_NICE): a machine loaded by
+# other jobs then cannot starve the world, the daemon or the test's loop for tens of ms, which
+# is what made them flake. Set before the test's fixtures (a module-scoped world process is
+# started by the first test's setup) and kept until after their teardown; the processes and
+# threads they start inherit it; the kernel's RT throttling still leaves 5 % of each second to
+# everything else. Where it is not allowed they run as ordinary processes, as before.
+@pytest.hookimpl(tryfirst=True)
+def pytest_runtest_setup(item: pytest.Item) -> None:
+    if not _wall_clock(item) or not hasattr(os, "sched_setscheduler") or _saved_policy:
+        return
+    before = (os.sched_getscheduler(0), os.sched_getparam(0))
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(REALTIME_PRIORITY))
+    except OSError:  # not permitted here: an ordinary process
+        return
+    _saved_policy.append(before)
+
+
+@pytest.hookimpl(trylast=True)
+def pytest_runtest_teardown(item: pytest.Item, nextitem: pytest.Item | None) -> None:
+    if _saved_policy and (nextitem is None or not _wall_clock(nextitem)):
+        os.sched_setscheduler(0, *_saved_policy.pop())

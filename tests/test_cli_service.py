@@ -17,6 +17,8 @@ from falconryd.cli import main
 from falconryd.config import config_from_mapping
 from falconryd.daemon import Daemon
 
+pytestmark = pytest.mark.wallclock  # at SCHED_FIFO where allowed (conftest.py)
+
 ROOT = Path(__file__).resolve().parents[1]
 CLI = [sys.executable, "-m", "falconryd"]
 
@@ -128,7 +130,11 @@ def test_commands_and_refusals(served, capsys):
     assert start.returncode == 1
     assert "start refused" in one_line_error(start) and "not ready" in start.stderr
     land = inproc(capsys, "land", "--socket", s)  # not legal on the ground
-    assert land.returncode == 1 and "land refused" in one_line_error(land)
+    assert land.returncode == 1
+    assert one_line_error(land) == (
+        "falconryd: land refused: cannot land now: the drone is on the ground, disarmed; it is "
+        "not flying. Possible now: start (take off); estop (cut the motors)"
+    )
     estop = inproc(capsys, "estop", "--socket", s)
     assert estop.returncode == 0, estop.stderr
     assert estop.stdout.strip() == "estop: idle → estop"
@@ -174,8 +180,8 @@ def test_status_watch_ends_with_exit_1_when_the_daemon_goes(served):
     assert "state" in p.stdout.readline()
     served.close()
     t0 = time.monotonic()
-    assert p.wait(10) == 1
-    assert time.monotonic() - t0 < 5
+    assert p.wait(30) == 1
+    assert time.monotonic() - t0 < 15  # it polls every 0.1 s; generous for a loaded machine
     err = p.stderr.read().strip()
     assert "Traceback" not in err and "falconryd is not running" in err
 

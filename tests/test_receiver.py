@@ -17,6 +17,8 @@ from falconryd.mocap import natnet as nn
 from falconryd.mocap.receiver import MocapError, MocapReceiver, multicast_socket
 from falconryd.scene import MocapFrame
 
+pytestmark = pytest.mark.wallclock  # at SCHED_FIFO where allowed (conftest.py)
+
 BODIES = {"flapper": 1, "hand": 2, "chest": 3}
 
 
@@ -246,7 +248,7 @@ def test_newest_frame_wins_without_a_queue() -> None:
         async with running(rx):
             await asyncio.wait_for(rx.ready.wait(), 3.0)
             for _ in range(20):  # a burst within one loop iteration of the receiver
-                rx._datagram(motive.frame(), ("127.0.0.1", port), "command")
+                rx.transport._datagram(motive.frame(), ("127.0.0.1", port))
             await until(lambda: len(got) >= 1)
             await asyncio.sleep(0.02)
             assert got[-1].frame_number == 20

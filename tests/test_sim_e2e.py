@@ -15,15 +15,24 @@ from pathlib import Path
 
 import pytest
 
+pytestmark = pytest.mark.wallclock  # at SCHED_FIFO where allowed (conftest.py)
+
 
 @pytest.mark.realtime
-@pytest.mark.parametrize("backend", ["crazyradio", "mavlink"])
+@pytest.mark.parametrize("backend", ["crazyradio", "mavlink", "mavlink-signed"])
 def test_sim_lands_on_the_palm(backend: str, tmp_path: Path) -> None:
     out = tmp_path / "run"
+    extra = []
+    # Signed: the world's vehicle drops unsigned packets and the daemon's link accepts only
+    # signed ones (no unsigned exceptions), so a landing means both sides signed every packet.
+    if backend == "mavlink-signed":
+        key = tmp_path / "mavlink.key"
+        key.write_text(bytes(range(32)).hex())
+        backend, extra = "mavlink", ["--mavlink-signing-key", str(key)]
     r = subprocess.run(
         [
             sys.executable, "-m", "falconryd", "sim", "--backend", backend, "--seed", "2",
-            "--out", str(out), "--json", "--no-plots",
+            "--out", str(out), "--json", "--no-plots", *extra,
         ],
         capture_output=True, text=True, timeout=150,
     )  # fmt: skip
@@ -35,6 +44,16 @@ def test_sim_lands_on_the_palm(backend: str, tmp_path: Path) -> None:
     assert not [v for v in m["violations"] if v["kind"] == "keep_out"]
     assert Path(m["log"]).is_file()
     assert (out / "truth.mcap").is_file()
+    # what the user reads: the run's scenario and seed; times from the world's zero (the
+    # scenario's clock, as the live progress counts it), not the machine's monotonic clock
+    assert (m["scenario"], m["seed"]) == ("palm-landing", 2)
+    assert 2.0 < m["approach_onset_s"] < m["touchdown_s"] < 45.0, m
+    assert all(0.0 <= v["t"] <= 60.0 for v in m["violations"]), m["violations"]
+    from falconryd.flightlog.reader import load_log
+
+    run = load_log(m["log"]).run
+    assert run["backend"] == backend  # a backend name; the URI in its own field
+    assert run["uri"].startswith("udp://" if backend == "crazyradio" else "mavlink+udp://")
 
 
 def test_sim_without_cflib_says_what_to_install(tmp_path: Path) -> None:

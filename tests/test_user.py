@@ -10,8 +10,10 @@ import pytest
 from falconryd.config import Config
 from falconryd.core import Core
 from falconryd.errors import ConfigError
+from falconryd.events import UserChanged
 from falconryd.flightlog.reader import load_log
 from falconryd.flightlog.recorder import Recorder
+from falconryd.flightlog.records import RecordWriter
 from falconryd.user import user_config
 
 
@@ -41,23 +43,25 @@ def test_bad_user_values_are_refused_by_name(arm, height, words) -> None:
 
 def test_core_changes_the_user_while_idle_and_refuses_in_flight(tmp_path: Path) -> None:
     rec = Recorder(tmp_path / "u.mcap")
-    core = Core(Config(), recorder=rec)
+    log = RecordWriter(rec)  # the drivers record what the Core returns
+    core = Core(Config())
     assert core.status(0.0)["user"]["source"] == "config"
-    reply = core.set_user(1.0, arm_length_m=0.68, height_m=1.75)
-    assert reply["ok"], reply
+    changed = core.set_user(1.0, arm_length_m=0.68, height_m=1.75)
+    assert isinstance(changed, UserChanged), changed
+    log.write([changed])
     assert core.pilot.geo.r_p == 0.68 and core.pilot.planner.geo.r_p == 0.68
     assert core.pilot.safety.eye_height == pytest.approx(0.936 * 1.75)
     st = core.status(1.0)["user"]
-    assert st == {
+    assert st == changed.user == {
         "arm_length_m": 0.68, "height_m": 1.75, "elbow_height_m": pytest.approx(1.1025),
         "eye_height_m": pytest.approx(1.638), "source": "user set",
     }  # fmt: skip
     bad = core.set_user(1.5, arm_length_m=2.0)
-    assert not bad["ok"] and "arm_length_m" in bad["error"]
+    assert isinstance(bad, str) and "arm_length_m" in bad
     assert core.pilot.geo.r_p == 0.68  # nothing changed
-    assert core.command("start", 2.0)["ok"]
+    assert core.command("start", 2.0).ok
     refused = core.set_user(2.1, arm_length_m=0.6)
-    assert not refused["ok"] and "takeoff" in refused["error"]
+    assert isinstance(refused, str) and "takeoff" in refused
     assert core.pilot.geo.r_p == 0.68 and core.pilot.state.value == "takeoff"
     rec.close()
     users = load_log(tmp_path / "u.mcap").channel("/user")

@@ -1,4 +1,4 @@
-"""The metrics of DESIGN.md §8 and the planner-neutral ones of issue 11, from a flight log.
+"""The metrics of a run (docs/metrics.md), planner-neutral ones included, from a flight log.
 
 `compute_metrics(log_or_path)` returns one JSON-able dict (`KEYS`, plus a few of
 context). Definitions and their exact reading are in `docs/metrics.md`. The
@@ -35,6 +35,7 @@ import numpy as np
 from falconryd.config import Config, config_from_mapping, replace
 from falconryd.errors import ConfigError
 from falconryd.flightlog.reader import ChannelData, FlightLog, load_log, nan_to_none
+from falconryd.fsm import flight
 from falconryd.geometry import quat_tilt
 from falconryd.planner.domains import Domain, Geometry
 
@@ -68,21 +69,7 @@ APPROACH_STATES = ("approach",)
 STAY_STATES = ("stay",)
 LANDED_STATES = ("landed_on_palm",)
 # States in which the drone is not flying: violations are not counted there.
-GROUND_STATES = (
-    "idle",
-    "init",
-    "ready",
-    "disarmed",
-    "armed",
-    "landed",
-    "landed_on_palm",
-    "stop",
-    "stopped",
-    "emergency",
-    "estop",
-    "emergency_stop",
-    "fault",
-)
+GROUND_STATES = tuple(sorted(s.value for s in flight.GROUND_STATES))
 
 # What the person near the drone experiences, the same for every planner (issue 11).
 NEUTRAL_KEYS = (
@@ -118,6 +105,16 @@ KEYS = (
 
 
 # --------------------------------------------------------------------------- helpers
+
+
+def _run_start(log: FlightLog) -> float:
+    """Log time of the /run record (the daemon's start; 0 in lockstep), 0 without one."""
+    run = log.channel("/run")
+    return float(run.t[0]) if len(run.t) else 0.0
+
+
+def _since(t: float | None, origin: float) -> float | None:
+    return None if t is None else _r(t - origin, 3)
 
 
 def _norm(a: np.ndarray) -> np.ndarray:
@@ -896,10 +893,13 @@ def compute_metrics(
     stay_states: Iterable[str] = STAY_STATES,
     landed_states: Iterable[str] = LANDED_STATES,
     ground_states: Iterable[str] = GROUND_STATES,
+    t0: float | None = None,
 ) -> dict[str, Any]:
-    """Every DESIGN §8 metric of one run, as a JSON-able dict (None where undefined).
+    """Every metric of docs/metrics.md for one run, as a JSON-able dict (None where undefined).
 
     `cfg`: the settings to judge against (default: the config recorded in /run).
+    `t0`: the log time that reported times (violations, onset, touchdown) count from
+    (default: the /run record's, the start of the run; 0 in lockstep).
     """
     if not isinstance(log, FlightLog):
         log = load_log(log)
@@ -931,7 +931,8 @@ def compute_metrics(
         if out["min_chest_distance_m"] is None
         else _r(out["min_chest_distance_m"] - view.s.keep_out)
     )
-    out["violations"] = _violations(view)
+    origin = t0 if t0 is not None else _run_start(log)
+    out["violations"] = [{**v, "t": _since(v["t"], origin)} for v in _violations(view)]
     out.update(_landing(view, out["violations"]))
     out["stop_distance_m"] = _stop_distance(view)
     out["closing_speed_max_mps"] = _closing_speed_max(view)
@@ -941,8 +942,8 @@ def compute_metrics(
     result = {k: out.get(k) for k in KEYS}
     result.update(
         {
-            "approach_onset_s": _r(view.onset, 3),
-            "touchdown_s": _r(view.touchdown, 3),
+            "approach_onset_s": _since(view.onset, origin),
+            "touchdown_s": _since(view.touchdown, origin),
             "planner": view.planner,
             "source": view.source,
             "scenario": log.run.get("scenario"),

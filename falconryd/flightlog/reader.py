@@ -19,10 +19,12 @@ from typing import Any
 
 import numpy as np
 from mcap.exceptions import InvalidMagic
-from mcap.records import Channel, Header, Message, Metadata, Schema
+from mcap.records import Channel, Footer, Header, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader
 
 from falconryd.errors import FalconrydError
+
+CLOCK_METADATA = "falconryd.clock"  # the recorder's epoch offset of the log times
 
 
 class LogError(FalconrydError):
@@ -147,6 +149,9 @@ class FlightLog:
         return min(float(t[0]) for t in ts), max(float(t[-1]) for t in ts)
 
 
+UNFINISHED = "not closed: the recorder stopped before its summary (killed, or the disk full)"
+
+
 def _records(path: Path) -> Iterator[Any]:
     with open(path, "rb") as f:
         yield from StreamReader(f, validate_crcs=True).records
@@ -184,6 +189,9 @@ def load_log(path: str | Path) -> FlightLog:
             channels[rec.id] = rec
         elif isinstance(rec, Metadata):
             metadata[rec.name] = dict(rec.metadata)
+        elif isinstance(rec, Footer) and rec.summary_start == 0:
+            # The recorder's interim tail: the process died, or the disk filled, before close.
+            truncated, problem = True, UNFINISHED
         elif isinstance(rec, Message):
             ch = channels.get(rec.channel_id)
             if ch is None:
@@ -199,11 +207,16 @@ def load_log(path: str | Path) -> FlightLog:
             rows.setdefault(ch.topic, []).append((rec.log_time, msg))
     if bad and problem is None:
         problem = f"{bad} undecodable message(s) skipped"
+    # Log times are Unix-epoch ns; t is the writer's loop clock (older logs: offset 0).
+    try:
+        offset = int(metadata.get(CLOCK_METADATA, {}).get("epoch_offset_ns", 0))
+    except ValueError:
+        offset, problem = 0, problem or f"bad {CLOCK_METADATA} metadata: times are epoch"
     out: dict[str, ChannelData] = {}
     for topic, items in rows.items():
         items.sort(key=lambda x: x[0])  # stable: equal times keep their order
         out[topic] = ChannelData(
-            topic, np.array([ns / 1e9 for ns, _ in items]), [m for _, m in items]
+            topic, np.array([(ns - offset) / 1e9 for ns, _ in items]), [m for _, m in items]
         )
     return FlightLog(p, out, metadata, truncated, problem)
 

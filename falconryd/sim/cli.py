@@ -4,6 +4,9 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
+import shutil
+import textwrap
 from pathlib import Path
 
 from falconryd.sim.scenarios import Scenario, list_scenarios, load_scenario
@@ -50,6 +53,16 @@ _positive_int = _int_at_least(1, "a whole number ≥ 1")
 _nonnegative_int = _int_at_least(0, "a whole number ≥ 0")
 
 
+def _duration(text: str) -> float:
+    try:
+        d = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected seconds, got {text!r}") from None
+    if not d >= 0:  # also rejects nan
+        raise argparse.ArgumentTypeError(f"duration {text} must be ≥ 0 (0: until stopped)")
+    return d
+
+
 def _add_scenario_args(p: argparse.ArgumentParser) -> None:
     g = p.add_mutually_exclusive_group()
     g.add_argument(
@@ -63,8 +76,10 @@ def _add_scenario_args(p: argparse.ArgumentParser) -> None:
 
 
 def _world(args: argparse.Namespace) -> int:
+    from falconryd.radio.mavlink_codec import read_signing_key
     from falconryd.sim.world_process import WorldOptions, run_world
 
+    key = read_signing_key(args.mavlink_signing_key) if args.mavlink_signing_key else None
     opts = WorldOptions(
         host=args.host,
         natnet_port=args.natnet_port,
@@ -76,11 +91,33 @@ def _world(args: argparse.Namespace) -> int:
         rate_hz=args.rate_hz,
         truth_log=Path(args.truth_log) if args.truth_log else None,
         duration_s=args.duration,
+        mavlink_signing_key=key,
+        hold=args.hold,
     )
     return run_world(_scenario(args), args.seed, opts)
 
 
 # ------------------------------------------------------------------ sim
+
+
+def _fraction(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        v = math.nan
+    if not 0.0 <= v <= 1.0:
+        raise argparse.ArgumentTypeError(f"expected a share in [0, 1], got {text!r}")
+    return v
+
+
+def _seconds(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        v = math.nan
+    if not 0.0 <= v <= 60.0:
+        raise argparse.ArgumentTypeError(f"expected seconds in [0, 60], got {text!r}")
+    return v
 
 
 def _sim(args: argparse.Namespace) -> int:
@@ -100,9 +137,14 @@ def _scenarios(args: argparse.Namespace) -> int:
         print(json.dumps(rows))
         return 0
     width = max(len(r["name"]) for r in rows)
+    # Wrapped to the terminal, never cut: a description is the scenario's expectation.
+    columns = max(shutil.get_terminal_size((100, 24)).columns, width + 30)
     for r in rows:
         desc = " ".join(str(r["description"]).split())
-        print(f"{r['name']:<{width}}  {desc[:100]}")
+        lines = textwrap.wrap(desc, columns - width - 2, break_on_hyphens=False) or [""]
+        print(f"{r['name']:<{width}}  {lines[0]}")
+        for more in lines[1:]:
+            print(f"{'':<{width}}  {more}")
     return 0
 
 
@@ -126,7 +168,20 @@ def register(sub: argparse._SubParsersAction) -> None:
     w.add_argument("--up-axis", choices=("y", "z"), default="y", help="Motive up axis (y)")
     w.add_argument("--rate-hz", type=float, default=120.0, help="mocap frame rate (120)")
     w.add_argument("--truth-log", metavar="FILE", help="also record the true state (MCAP)")
-    w.add_argument("--duration", type=float, help="stop after this many seconds")
+    w.add_argument(
+        "--hold", action="store_true",
+        help="serve at scenario time 0 until SIGUSR1 starts the scenario (prints its t0)",
+    )  # fmt: skip
+    w.add_argument(
+        "--duration", type=_duration, metavar="S",
+        help="quit after S s of world time (default: the scenario's + 30 s; 0: until stopped)",
+    )  # fmt: skip
+    w.add_argument(
+        "--mavlink-signing-key",
+        metavar="FILE",
+        help="the MAVLink vehicle signs with, and requires, this key (64 hex digits, as "
+        "radio.signing_key_file)",
+    )
     w.set_defaults(func=_world)
 
     s = sub.add_parser(
@@ -140,6 +195,27 @@ def register(sub: argparse._SubParsersAction) -> None:
     s.add_argument("--out", metavar="DIR", help="where to keep the flight log and plots")
     s.add_argument("--no-plots", action="store_true", help="skip rendering the plots")
     s.add_argument("--quiet", action="store_true", help="no live progress")
+    s.add_argument(
+        "--live",
+        action="store_true",
+        help="serve the flight live to Foxglove (ws://127.0.0.1:PORT; lockstep runs paced to "
+        "real time); needs the live extra",
+    )
+    s.add_argument("--live-port", type=_port, default=8765, help="live view port (8765)")
+    s.add_argument(
+        "--mavlink-signing-key",
+        metavar="FILE",
+        help="real time, mavlink backend: world and daemon sign the link with this key",
+    )
+    stress = s.add_argument_group("stress (real time): a degraded radio, a stalled process")
+    for flag, kind, text in (
+        ("--radio-loss", _fraction, "a UDP proxy between daemon and drone loses this share"),
+        ("--radio-delay", _seconds, "... and delays every datagram by this, s"),
+        ("--radio-reorder", _seconds, "... plus a random 0–this s each: datagrams overtake"),
+        ("--stall-daemon", _seconds, "SIGSTOP the daemon this long, 1 s into the approach"),
+        ("--stall-world", _seconds, "SIGSTOP the world this long, 1 s into the approach"),
+    ):
+        stress.add_argument(flag, type=kind, default=0.0, metavar="X", help=text)
     s.set_defaults(func=_sim)
 
     sc = sub.add_parser("scenarios", help="list the built-in scenarios")

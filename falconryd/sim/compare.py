@@ -19,12 +19,13 @@ import statistics
 import sys
 import tempfile
 import time
-from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
 from typing import Any
 
 from falconryd.errors import FalconrydError
-from falconryd.sim.lockstep import BEHIND_GRACE_S
+from falconryd.progress import flight_progress
+from falconryd.sim.verdict import BEHIND_GRACE_S
 
 PLANNERS = ("paper", "smooth")
 # Results are reported on these seeds; tuning uses any others (issue 11: disjoint sets).
@@ -313,14 +314,28 @@ def run_compare(
     backend: str = "crazyradio",
     workers: int | None = None,
     planners: tuple[str, ...] = PLANNERS,
+    progress: bool = False,
 ) -> list[dict[str, Any]]:
-    """Every (scenario, seed, planner) flight, in parallel worker processes."""
+    """Every (scenario, seed, planner) flight, in parallel worker processes, in job order.
+
+    `progress`: a bar on stderr with the flight count and the ETA.
+    """
     jobs = [(sc, seed, pl, backend) for sc in scenarios for seed in seeds for pl in planners]
     workers = workers or max(1, min(len(jobs), os.cpu_count() or 1))
-    if workers == 1:
-        return [fly(j) for j in jobs]
-    with ProcessPoolExecutor(max_workers=workers) as pool:
-        return list(pool.map(fly, jobs))
+    with flight_progress(len(jobs), "lockstep flights", enabled=progress) as advance:
+        if workers == 1:
+            rows = []
+            for j in jobs:
+                rows.append(fly(j))
+                advance()
+            return rows
+        with ProcessPoolExecutor(max_workers=workers) as pool:
+            futures = {pool.submit(fly, j): i for i, j in enumerate(jobs)}
+            done: dict[int, dict[str, Any]] = {}
+            for fut in as_completed(futures):
+                done[futures[fut]] = fut.result()
+                advance()
+        return [done[i] for i in range(len(jobs))]
 
 
 RESULTS_HEAD = """# Results: the paper's planner against the smooth planner
@@ -342,6 +357,13 @@ each planner against *its own command* — the paper's held goal, which sits k'�
 of the drone by design, or the smooth planner's internal reference — and does not
 compare the planners. Why the smooth planner departs from eq. 5 inside r_v, and what
 is behind each goal it misses: `docs/interaction.md` (§3, "Against the goals").
+
+Speed ripple, as `docs/metrics.md` defines it (RMS of the speed about its 0.5 s moving average),
+also counts the simulator's turbulence (calibrated to the real hover's 1–5 cm) and the
+smooth reference's own speed changes: the reference alone, with no drone, already scores
+0.004–0.006 m/s, so ≤ 10 % of the paper's (≈ 0.003 m/s) is out of reach by definition.
+The row "ripple at the 10 Hz update rate" (ripple × √(8–12 Hz share)) isolates the
+paper's Fig. 10 effect, the oscillation at the goal-update rate.
 
 """
 
@@ -389,7 +411,7 @@ def run_compare_cli(args: argparse.Namespace) -> int:
         n = len(scenarios) * len(seeds) * len(PLANNERS)
         print(f"flying {n} lockstep flights, seeds {seeds_label(seeds)} ...", file=sys.stderr,
               flush=True)  # fmt: skip
-    rows = run_compare(scenarios, seeds, args.backend)
+    rows = run_compare(scenarios, seeds, args.backend, progress=True)
     wall = time.monotonic() - t0
     summary = summarise(rows)
     if args.json:

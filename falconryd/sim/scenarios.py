@@ -19,7 +19,7 @@ from importlib import resources
 from pathlib import Path
 from typing import Any
 
-from falconryd.config import parse_yaml
+from falconryd.config import parse_yaml, quote, read_text_file
 from falconryd.errors import ConfigError, FalconrydError
 from falconryd.sim.human import HumanSpec, ScriptStep
 
@@ -28,6 +28,7 @@ FAULT_KINDS = (
     "occlusion",  # a body is streamed with tracking-valid off
     "mocap_latency",  # extra delay (+ jitter) on the mocap stream
     "mocap_freeze",  # Motive repeats the last frame
+    "mocap_offset",  # a body streamed displaced by `offset` (bad solve, swapped body, forgery)
     "packet_loss",  # datagrams dropped on a link (radio | mocap)
     "duplication",  # datagrams duplicated on a link
     "link_latency",  # extra delay (+ jitter) on a link
@@ -57,6 +58,7 @@ class Fault:
     extra_s: float = 0.0
     jitter_s: float = 0.0
     volts: float = 0.0
+    offset: tuple[float, float, float] = (0.0, 0.0, 0.0)  # mocap_offset: added to the pose [m]
 
     def active(self, t: float) -> bool:
         return self.t <= t < self.t + self.duration_s
@@ -90,6 +92,7 @@ class OperatorSpec:
 class DroneSpec:
     position: tuple[float, float, float] = (2.5, 0.0, 0.0)
     yaw_deg: float = 180.0
+    battery_charge: float = 1.0  # state of charge of the 2S LiPo at the start (0–1)
 
 
 @dataclass
@@ -139,13 +142,15 @@ class _Ctx:
                 or not all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in r)
                 or r[0] > r[1]
             ):
-                raise self.fail(path, f"range must be [lo, hi] numbers with lo ≤ hi, got {r!r}")
+                raise self.fail(
+                    path, f"range must be [lo, hi] numbers with lo ≤ hi, got {quote(r)}"
+                )
             lo, hi = float(r[0]), float(r[1])
             return (lo + hi) / 2 if self.rng is None else self.rng.uniform(lo, hi)
         if isinstance(v, dict) and set(v) == {"choice"}:
             c = v["choice"]
             if not isinstance(c, list) or not c:
-                raise self.fail(path, f"choice must be a non-empty list, got {c!r}")
+                raise self.fail(path, f"choice must be a non-empty list, got {quote(c)}")
             return c[0] if self.rng is None else self.rng.choice(c)
         return v
 
@@ -158,9 +163,9 @@ class _Ctx:
             return default
         v = self.value(m[key], where)
         if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
-            raise self.fail(where, f"expected a number, got {v!r}")
+            raise self.fail(where, f"expected a number, got {quote(v)}")
         if (lo is not None and v < lo) or (hi is not None and v > hi):
-            raise self.fail(where, f"expected a number in [{lo}, {hi}], got {v!r}")
+            raise self.fail(where, f"expected a number in [{lo}, {hi}], got {quote(v)}")
         return float(v)
 
     def vec(self, m: dict, key: str, path: str, n: tuple[int, ...], default: tuple) -> tuple:
@@ -170,13 +175,13 @@ class _Ctx:
         v = self.value(m[key], where)
         if not isinstance(v, list) or len(v) not in n:
             raise self.fail(
-                where, f"expected a list of {' or '.join(map(str, n))} numbers, got {v!r}"
+                where, f"expected a list of {' or '.join(map(str, n))} numbers, got {quote(v)}"
             )
         out = []
         for i, x in enumerate(v):
             x = self.value(x, f"{where}[{i}]")
             if isinstance(x, bool) or not isinstance(x, (int, float)):
-                raise self.fail(f"{where}[{i}]", f"expected a number, got {x!r}")
+                raise self.fail(f"{where}[{i}]", f"expected a number, got {quote(x)}")
             out.append(float(x))
         return tuple(out)
 
@@ -184,12 +189,13 @@ class _Ctx:
         if m is None:
             return {}
         if not isinstance(m, dict):
-            raise self.fail(path, f"expected a mapping, got {m!r}")
+            raise self.fail(path, f"expected a mapping, got {quote(m)}")
         for k in m:
             if k not in allowed:
-                near = difflib.get_close_matches(str(k), allowed, n=1)
+                near = difflib.get_close_matches(str(k)[:80], allowed, n=1)
                 hint = f" (did you mean '{near[0]}'?)" if near else ""
-                raise self.fail(f"{path}.{k}" if path else str(k), f"unknown key{hint}")
+                shown = k if isinstance(k, str) and len(k) <= 80 else quote(k)
+                raise self.fail(f"{path}.{shown}" if path else shown, f"unknown key{hint}")
         return m
 
 
@@ -205,7 +211,9 @@ def _script(ctx: _Ctx, items: Any, path: str) -> list[ScriptStep]:
         m = ctx.mapping(it, p, keys)
         action = ctx.value(m.get("action"), f"{p}.action")
         if action not in ACTIONS:
-            raise ctx.fail(f"{p}.action", f"expected one of {', '.join(ACTIONS)}, got {action!r}")
+            raise ctx.fail(
+                f"{p}.action", f"expected one of {', '.join(ACTIONS)}, got {quote(action)}"
+            )
         to = ctx.vec(m, "to", p, (2,), None) if "to" in m else None  # type: ignore[arg-type]
         path: list[tuple[float, float]] = []
         if "path" in m:
@@ -246,7 +254,7 @@ def _human(ctx: _Ctx, raw: Any) -> HumanSpec:
     m = ctx.mapping(raw, "human", keys)
     gesture = ctx.value(m.get("gesture", "bent"), "human.gesture")
     if gesture not in ("bent", "stretched"):
-        raise ctx.fail("human.gesture", f"expected 'bent' or 'stretched', got {gesture!r}")
+        raise ctx.fail("human.gesture", f"expected 'bent' or 'stretched', got {quote(gesture)}")
     replay = None
     offset_s = 0.0
     if "replay" in m:
@@ -262,7 +270,7 @@ def _human(ctx: _Ctx, raw: Any) -> HumanSpec:
             raise ctx.fail("human.replay.flight", str(exc)) from None
         body = r.get("body", "chest")
         if body not in flight.tracks:
-            raise ctx.fail("human.replay.body", f"flight {name} has no body {body!r}")
+            raise ctx.fail("human.replay.body", f"flight {name} has no body {quote(body)}")
         tr = flight.tracks[body]
         offset_s = ctx.num(r, "from_s", "human.replay", float(tr.t[0]))
         origin = ctx.vec(r, "origin", "human.replay", (2,), (0.0, 0.0))
@@ -295,20 +303,25 @@ def _faults(ctx: _Ctx, items: Any) -> list[Fault]:
         return []
     if not isinstance(items, list):
         raise ctx.fail("faults", "expected a list")
-    keys = ("kind", "t", "duration_s", "body", "link", "rate", "extra_s", "jitter_s", "volts")
+    keys = (
+        "kind", "t", "duration_s", "body", "link", "rate", "extra_s", "jitter_s", "volts",
+        "offset",
+    )  # fmt: skip
     out = []
     for i, it in enumerate(items):
         p = f"faults[{i}]"
         m = ctx.mapping(it, p, keys)
         kind = ctx.value(m.get("kind"), f"{p}.kind")
         if kind not in FAULT_KINDS:
-            raise ctx.fail(f"{p}.kind", f"expected one of {', '.join(FAULT_KINDS)}, got {kind!r}")
+            raise ctx.fail(
+                f"{p}.kind", f"expected one of {', '.join(FAULT_KINDS)}, got {quote(kind)}"
+            )
         body = ctx.value(m.get("body"), f"{p}.body")
-        if kind in ("mocap_dropout", "occlusion") and body not in BODIES:
-            raise ctx.fail(f"{p}.body", f"expected one of {', '.join(BODIES)}, got {body!r}")
+        if kind in ("mocap_dropout", "occlusion", "mocap_offset") and body not in BODIES:
+            raise ctx.fail(f"{p}.body", f"expected one of {', '.join(BODIES)}, got {quote(body)}")
         link = ctx.value(m.get("link"), f"{p}.link")
         if kind in ("packet_loss", "duplication", "link_latency") and link not in LINKS:
-            raise ctx.fail(f"{p}.link", f"expected one of {', '.join(LINKS)}, got {link!r}")
+            raise ctx.fail(f"{p}.link", f"expected one of {', '.join(LINKS)}, got {quote(link)}")
         out.append(
             Fault(
                 kind=kind,
@@ -320,6 +333,7 @@ def _faults(ctx: _Ctx, items: Any) -> list[Fault]:
                 extra_s=ctx.num(m, "extra_s", p, 0.0, lo=0, hi=5),
                 jitter_s=ctx.num(m, "jitter_s", p, 0.0, lo=0, hi=1),
                 volts=ctx.num(m, "volts", p, 0.0, lo=0, hi=5),
+                offset=ctx.vec(m, "offset", p, (3,), (0.0, 0.0, 0.0)),  # type: ignore[arg-type]
             )
         )
     return out
@@ -333,8 +347,14 @@ EXPECT_KEYS = (
     "landed", "max_landing_error_m", "no_violations", "min_chest_distance_m", "max_time_to_land_s",
     "final_states", "max_rmse_m", "max_lag_s", "stays_in_fence", "never_from_behind",
     "no_approach_while_bent", "lands_in_place", "lands_after_sigterm", "max_gesture_changes",
-    "no_lock", "failsafe_taken", "notes",
+    "no_lock", "failsafe_taken", "lands_on_low_battery", "notes",
 )  # fmt: skip
+
+
+def _text(ctx: _Ctx, v: Any, path: str) -> str:
+    if not isinstance(v, str):
+        raise ctx.fail(path, f"expected a string, got {quote(v)}")
+    return v.strip()
 
 
 def build_scenario(raw: Any, source: str = "scenario", seed: int | None = None) -> Scenario:
@@ -350,9 +370,9 @@ def build_scenario(raw: Any, source: str = "scenario", seed: int | None = None) 
         cm = ctx.mapping(c, f"operator.commands[{i}]", ("t", "command"))
         cmd = cm.get("command")
         if cmd not in ("start", "stop", "land", "estop", "reset"):
-            raise ctx.fail(f"operator.commands[{i}].command", f"unknown command {cmd!r}")
+            raise ctx.fail(f"operator.commands[{i}].command", f"unknown command {quote(cmd)}")
         cmds.append((ctx.num(cm, "t", f"operator.commands[{i}]", lo=0), cmd))
-    dr = ctx.mapping(m.get("drone"), "drone", ("position", "yaw_deg"))
+    dr = ctx.mapping(m.get("drone"), "drone", ("position", "yaw_deg", "battery_charge"))
     pos = ctx.vec(dr, "position", "drone", (2, 3), (2.5, 0.0, 0.0))
     if len(pos) == 2:
         pos = (*pos, 0.0)
@@ -379,12 +399,16 @@ def build_scenario(raw: Any, source: str = "scenario", seed: int | None = None) 
         expect[k] = ctx.value(v, f"expect.{k}")
     return Scenario(
         name=name,
-        description=str(m.get("description", "")).strip(),
+        description=_text(ctx, m.get("description", ""), "description"),
         duration_s=ctx.num(m, "duration_s", "", 40.0, lo=1, hi=3600),
         operator=OperatorSpec(
             start_s=ctx.num(op, "start_s", "operator", 2.0, lo=0), commands=tuple(cmds)
         ),
-        drone=DroneSpec(position=pos, yaw_deg=ctx.num(dr, "yaw_deg", "drone", 180.0)),  # type: ignore[arg-type]
+        drone=DroneSpec(
+            position=pos,  # type: ignore[arg-type]
+            yaw_deg=ctx.num(dr, "yaw_deg", "drone", 180.0),
+            battery_charge=ctx.num(dr, "battery_charge", "drone", 1.0, lo=0, hi=1),
+        ),
         human=_human(ctx, m.get("human")),
         mocap=mocap,
         radio=radio,
@@ -422,10 +446,7 @@ def load_scenario(name_or_path: str | Path, seed: int | None = None) -> Scenario
             )
         p = cand
     try:
-        text = p.read_text(encoding="utf-8")
-    except OSError as exc:
-        raise ScenarioError(f"cannot read scenario {p}: {exc}") from None
-    try:
+        text = read_text_file(p, "scenario file")  # the config's guards: size, type, UTF-8
         raw = parse_yaml(text, str(p))
     except ConfigError as exc:
         raise ScenarioError(str(exc)) from None

@@ -64,7 +64,7 @@ class World:
         self.human = Human(sc.human, seed=seed * 7919 + 1)
         self.flapper = Flapper(
             flapper_params, seed=seed * 7919 + 2, position=sc.drone.position,
-            yaw=math.radians(sc.drone.yaw_deg),
+            yaw=math.radians(sc.drone.yaw_deg), battery_charge=sc.drone.battery_charge,
         )  # fmt: skip
         self._noise = random.Random(seed * 7919 + 3)
         self._mocap_rng = np.random.default_rng(seed * 7919 + 4)  # batched draws: hot path
@@ -198,6 +198,10 @@ class World:
             p, q = poses[bid]
             if mo.noise_m > 0:
                 p = p + zp[3 * k : 3 * k + 3]
+            if faulty:
+                for f in self._active("mocap_offset", t):
+                    if f.body == role:
+                        p = p + np.asarray(f.offset)  # what Motive streams, not the truth
             if mo.noise_rad > 0:
                 q = _perturb(q, zq[3 * k], zq[3 * k + 1], zq[3 * k + 2])
             s = RigidBodySample(bid, p, q, mean_error_m=mo.noise_m, tracking_valid=True)
@@ -226,4 +230,5 @@ class World:
             "motors_on": f.motors_on,
             "locked": f.locked,
             "battery_v": f.battery_v,
+            "battery_soc": f.lipo.soc,
         }
