@@ -141,6 +141,15 @@ flight:  # takeoff and landing
   landing_duration_s: 3.0
   # speed of a failsafe land in place [m/s]; default 0.3
   landing_speed_mps: 0.3
+preflight:  # checks before `start`
+  # the drone counts as resting on the floor at or below this height [m]; default 0.15
+  floor_height_m: 0.15
+  # the drone counts as level below this tilt [°]; default 10.0
+  max_tilt_deg: 10.0
+  # the on-board position estimate must agree with the mocap within this (the estimator has converged) [m]; default 0.05
+  max_estimate_error_m: 0.05
+  # take-off needs at least this battery voltage (2S LiPo at rest) [V]; default 7.4
+  min_battery_v: 7.4
 radio:  # radio backend
   # backend URI: radio://…, udp://HOST:PORT (Crazyflie CRTP), mavlink+udp://HOST:PORT, mavlink+serial:///dev/ttyACM0?baud=921600; default radio://0/80/2M/E7E7E7E7E7
   uri: radio://0/80/2M/E7E7E7E7E7

@@ -398,6 +398,24 @@ class FlightSettings:
 
 
 @dataclass(frozen=True)
+class PreflightSettings:
+    floor_height_m: float = opt(
+        0.15, "the drone counts as resting on the floor at or below this height", unit="m",
+        lo=0, hi=1,
+    )  # fmt: skip
+    max_tilt_deg: float = opt(10.0, "the drone counts as level below this tilt", unit="°",
+                              lo=1, hi=45)  # fmt: skip
+    max_estimate_error_m: float = opt(
+        0.05, "the on-board position estimate must agree with the mocap within this "
+        "(the estimator has converged)", unit="m", lo=0.005, hi=1,
+    )  # fmt: skip
+    min_battery_v: float = opt(
+        7.4, "take-off needs at least this battery voltage (2S LiPo at rest)", unit="V",
+        lo=0, hi=30,
+    )  # fmt: skip
+
+
+@dataclass(frozen=True)
 class CrazyflieParams:
     estimator: int = opt(2, "stabilizer.estimator (2 = Kalman)", lo=1, hi=3)
     controller: int = opt(1, "stabilizer.controller (1 = PID)", lo=0, hi=4)
@@ -478,6 +496,7 @@ class Config:
     planner: PlannerSettings = section(PlannerSettings, "approach planning, paper §IV")
     safety: SafetySettings = section(SafetySettings, "safety monitor (the last gate)")
     flight: FlightSettings = section(FlightSettings, "takeoff and landing")
+    preflight: PreflightSettings = section(PreflightSettings, "checks before `start`")
     radio: RadioSettings = section(RadioSettings, "radio backend")
     daemon: DaemonSettings = section(DaemonSettings, "service")
 

@@ -1,0 +1,250 @@
+"""The pre-flight checklist: what must hold before `start` (in the spirit of PX4's arming checks).
+
+Pure: `run_checks(cfg, scene, telemetry, now, ...)` reads the tracker's scene
+and the backend's telemetry and returns a `Checklist` — every check with
+its value, its limit, and, when it fails, one sentence in the operator's
+words ("the drone is not level: tilted 14°, at most 10°"). `start` is
+refused unless every check passes; `falconryd preflight` prints the list;
+`status` says `ready` only when it passes.
+
+Checks, in the order the operator fixes them:
+
+* the radio link is up and the vehicle was heard within `radio.link_timeout_s`;
+* the vehicle is not locked (an emergency stop or its watchdog fired: only a
+  power cycle of the drone clears it, the firmware's rule);
+* drone, palm and chest are tracked and fresh;
+* the drone rests on the floor (not when relaunching from the palm), level,
+  inside the fence;
+* the on-board position estimate agrees with the mocap (the estimator has
+  converged on the forwarded pose);
+* the battery is at or above `preflight.min_battery_v`;
+* the user (chest and palm) stands inside the room's fence;
+* the flight-log directory is writable (when the caller checked it).
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from falconryd.config import Config
+from falconryd.geometry import is_finite, norm, quat_tilt
+from falconryd.radio.base import Telemetry
+from falconryd.scene import BodyState, Scene
+
+# Vehicle state words (radio backends) that mean: locked until cleared on the vehicle itself.
+LOCKED_STATES = frozenset({"locked", "crashed", "terminated"})
+
+
+@dataclass(frozen=True, slots=True)
+class Check:
+    """One line of the checklist."""
+
+    key: str  # stable identifier: "link", "drone_tracked", ...
+    label: str  # what is checked, in the operator's words
+    ok: bool
+    value: str  # what was measured ("–" when nothing could be)
+    limit: str  # what it must be
+    problem: str = ""  # when failed: one sentence for the operator
+
+    def as_dict(self) -> dict[str, Any]:
+        return {
+            "key": self.key,
+            "label": self.label,
+            "ok": self.ok,
+            "value": self.value,
+            "limit": self.limit,
+            "problem": self.problem or None,
+        }
+
+
+@dataclass(frozen=True, slots=True)
+class Checklist:
+    checks: tuple[Check, ...]
+
+    @property
+    def passed(self) -> bool:
+        return all(c.ok for c in self.checks)
+
+    @property
+    def failed(self) -> tuple[Check, ...]:
+        return tuple(c for c in self.checks if not c.ok)
+
+    def refusal(self) -> str:
+        """One line naming every failed check: why `start` is refused."""
+        problems = [c.problem for c in self.failed if c.problem]
+        return "not ready to fly: " + "; ".join(dict.fromkeys(problems))
+
+    def as_dict(self) -> dict[str, Any]:
+        return {
+            "passed": self.passed,
+            "failed": [c.key for c in self.failed],
+            "checks": [c.as_dict() for c in self.checks],
+        }
+
+
+def _fmt(x: float | None, unit: str, digits: int = 2) -> str:
+    if x is None or not math.isfinite(x):
+        return "–"
+    sep = "" if unit == "°" else " "
+    return f"{x:.{digits}f}{sep}{unit}".rstrip()
+
+
+def _check(key: str, label: str, ok: bool, value: str, limit: str, problem: str) -> Check:
+    return Check(key, label, ok, value, limit, "" if ok else problem)
+
+
+def _tracked(role: str, b: BodyState | None, max_age_s: float) -> Check:
+    label = f"{role} tracked and fresh"
+    limit = f"trusted, age ≤ {max_age_s * 1000:.0f} ms"
+    if b is None:
+        return _check(f"{role}_tracked", label, False, "never seen", limit,
+                      f"the {role} is not seen by the mocap")  # fmt: skip
+    age = b.age_s
+    value = f"{'trusted' if b.trusted else 'untrusted'}, age {_fmt(age * 1000, 'ms', 0)}"
+    ok = b.trusted and math.isfinite(age) and age <= max_age_s and is_finite(b.position)
+    if not b.trusted:
+        why = f"the {role} is not tracked reliably (markers hidden?)"
+    else:
+        why = f"the {role}'s mocap data is stale ({_fmt(age, 's')} old)"
+    return _check(f"{role}_tracked", label, ok, value, limit, why)
+
+
+def _inside(p: np.ndarray, lo: np.ndarray, hi: np.ndarray, axes: slice = slice(0, 3)) -> bool:
+    return bool(np.all(p[axes] >= lo[axes]) and np.all(p[axes] <= hi[axes]))
+
+
+def flightlog_writable(directory: str | os.PathLike[str]) -> str | None:
+    """None when a flight log can be written in `directory`, else why not (one line)."""
+    path = Path(directory)
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        return f"cannot create {path}: {exc.strerror or exc}"
+    if not os.access(path, os.W_OK | os.X_OK):
+        return f"{path} is not writable"
+    return None
+
+
+def run_checks(
+    cfg: Config,
+    scene: Scene,
+    telemetry: Telemetry | None,
+    now: float,
+    *,
+    from_palm: bool = False,
+    flightlog_error: str | None = None,
+) -> Checklist:
+    """Every pre-flight check as of `now`. `from_palm`: a relaunch (the floor check is skipped)."""
+    pf = cfg.preflight
+    checks: list[Check] = []
+    # --- the radio link and the vehicle's own state
+    timeout = cfg.radio.link_timeout_s
+    tel = telemetry
+    age = tel.age(now) if tel is not None else math.inf
+    link_ok = tel is not None and tel.connected and age <= timeout
+    if tel is None:
+        why = "the radio is not connected yet"
+    elif not math.isfinite(age):
+        why = "nothing heard from the drone over the radio"
+    else:
+        why = f"the radio link is down (nothing heard from the drone for {age:.1f} s)"
+    checks.append(_check("link", "radio link up", link_ok,
+                         "not connected" if tel is None else f"heard {_fmt(age, 's')} ago",
+                         f"≤ {timeout:.2f} s", why))  # fmt: skip
+    state = tel.state if tel is not None else "unknown"
+    locked = state in LOCKED_STATES
+    checks.append(_check("vehicle_unlocked", "drone not locked", not locked, state,
+                         "not locked",
+                         "the drone is locked (emergency stop or its watchdog fired): "
+                         "power-cycle it"))  # fmt: skip
+    # --- the bodies
+    s = cfg.safety
+    checks.append(_tracked("drone", scene.drone, s.drone_stale_brake_s))
+    checks.append(_tracked("palm", scene.palm, s.user_stale_s))
+    checks.append(_tracked("chest", scene.chest, s.user_stale_s))
+    lo = np.asarray(s.fence.min_m, dtype=float)
+    hi = np.asarray(s.fence.max_m, dtype=float)
+    d = scene.drone
+    dp = d.position if d is not None and is_finite(d.position) else None
+    # --- the drone's pose
+    if not from_palm:
+        z = float(dp[2]) if dp is not None else None
+        checks.append(_check("drone_on_floor", "drone on the floor",
+                             z is not None and z <= pf.floor_height_m, f"height {_fmt(z, 'm')}",
+                             f"≤ {pf.floor_height_m:.2f} m",
+                             "the drone is not on the floor" if z is not None else ""))  # fmt: skip
+    tilt = (
+        math.degrees(quat_tilt(d.quaternion))
+        if d is not None and is_finite(d.quaternion) and np.linalg.norm(d.quaternion) > 0.5
+        else None
+    )
+    checks.append(_check("drone_level", "drone level",
+                         tilt is not None and tilt < pf.max_tilt_deg, _fmt(tilt, "°", 1),
+                         f"< {pf.max_tilt_deg:g}°",
+                         f"the drone is not level (tilted {_fmt(tilt, '°', 0)})"
+                         if tilt is not None else ""))  # fmt: skip
+    inside = dp is not None and _inside(dp, lo, hi)
+    checks.append(_check("drone_in_fence", "drone inside the fence", inside,
+                         "–" if dp is None else "(" + ", ".join(f"{x:.2f}" for x in dp) + ") m",
+                         f"{tuple(lo)}..{tuple(hi)} m",
+                         "the drone is outside the fence" if dp is not None else ""))  # fmt: skip
+    # --- the on-board estimator against the mocap
+    est = tel.position if tel is not None else None
+    err = (
+        norm(np.asarray(est, dtype=float) - dp)
+        if est is not None and dp is not None and is_finite(np.asarray(est, dtype=float))
+        else None
+    )
+    checks.append(_check("estimate_agrees", "on-board estimate agrees with mocap",
+                         err is not None and err <= pf.max_estimate_error_m,
+                         _fmt(None if err is None else err * 100, "cm", 1),
+                         f"≤ {pf.max_estimate_error_m * 100:.0f} cm",
+                         f"the drone's own position estimate is {err * 100:.0f} cm off the mocap "
+                         "(estimator not converged)" if err is not None
+                         else "the drone reports no position estimate" if dp is not None
+                         else ""))  # fmt: skip
+    # --- the battery
+    v = tel.battery_v if tel is not None else None
+    v_ok = v is not None and math.isfinite(v) and v >= pf.min_battery_v
+    checks.append(_check("battery", "battery charged", v_ok, _fmt(v, "V"),
+                         f"≥ {pf.min_battery_v:.2f} V",
+                         f"the battery is low ({v:.2f} V)" if v is not None
+                         else "the drone reports no battery voltage"))  # fmt: skip
+    # --- the user
+    user = [b.position for b in (scene.chest, scene.palm) if b is not None]
+    room = bool(user) and all(is_finite(p) and _inside(p, lo, hi, slice(0, 2)) for p in user)
+    where = (
+        "–"
+        if scene.chest is None
+        else "chest (" + ", ".join(f"{x:.2f}" for x in scene.chest.position[:2]) + ") m"
+    )
+    checks.append(_check("user_in_room", "user inside the room", room, where,
+                         "chest and palm inside the fence",
+                         "the user is outside the room (fence)" if user
+                         else "the user is not seen"))  # fmt: skip
+    # --- the flight log
+    checks.append(_check("flightlog", "flight log writable", flightlog_error is None,
+                         "ok" if flightlog_error is None else "not writable",
+                         "daemon.flightlog_dir writable",
+                         f"the flight log cannot be written ({flightlog_error})"))  # fmt: skip
+    return Checklist(tuple(checks))
+
+
+def render(checklist: dict[str, Any]) -> str:
+    """A checklist (`Checklist.as_dict()`, as the daemon sends it) as the operator reads it."""
+    checks = checklist.get("checks") or []
+    width = max((len(str(c.get("label", ""))) for c in checks), default=0)
+    lines = []
+    for c in checks:
+        mark = "✓" if c.get("ok") else "✗"
+        lines.append(f"{mark} {c.get('label', ''):<{width}}  {c.get('value', ''):<24}  "
+                     f"limit {c.get('limit', '')}")  # fmt: skip
+    problems = list(dict.fromkeys(c.get("problem") for c in checks if c.get("problem")))
+    lines.append("ready to fly" if not problems else "not ready: " + "; ".join(map(str, problems)))
+    return "\n".join(lines)
