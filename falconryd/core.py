@@ -27,7 +27,7 @@ from falconryd.flightlog.messages import (
     setpoint_msg,
     telemetry_msg,
 )
-from falconryd.fsm.flight import FlightError, FlightState
+from falconryd.fsm.flight import OPERATOR_COMMANDS, FlightError, FlightState, refusal
 from falconryd.geometry import Quat, Vec
 from falconryd.mocap.tracker import Tracker
 from falconryd.pilot import Pilot
@@ -193,7 +193,9 @@ class Core:
         try:
             self.pilot.command(name, now)
         except FlightError as exc:
-            reply = {"ok": False, "command": name, "state": prev, "prev": prev, "error": str(exc)}
+            # The operator reads this: their words, not the table's event names.
+            why = refusal(name, self.pilot.state) if name in OPERATOR_COMMANDS else str(exc)
+            reply = {"ok": False, "command": name, "state": prev, "prev": prev, "error": why}
         else:
             reply = {"ok": True, "command": name, "state": self.pilot.state.value, "prev": prev}
         self._drain(now)

@@ -47,6 +47,7 @@ from falconryd.flightlog.messages import run_msg
 from falconryd.fsm.flight import FlightState
 from falconryd.latency_trace import LatencyTrace
 from falconryd.latency_trace import from_env as latency_trace_from_env
+from falconryd.preflight import Checklist, flightlog_writable, run_checks
 from falconryd.radio.base import Backend, open_backend, parse_uri
 from falconryd.scene import MocapFrame
 from falconryd.setpoint import ActionKind, RadioAction
@@ -152,6 +153,7 @@ class Daemon:
             "land": lambda req: self._flight_command("land"),
             "reset": lambda req: self._flight_command("reset"),
             "estop": lambda req: self._estop(),
+            "preflight": lambda req: self.preflight().as_dict(),
         }
         if self.test_hooks:
             cmds["_stall"] = self._stall
@@ -170,6 +172,10 @@ class Daemon:
                     + " and ".join(self._waiting_for())
                     + ")"
                 )
+            if self.core.pilot.state in (FlightState.IDLE, FlightState.LANDED_ON_PALM):
+                checklist = self.preflight()
+                if not checklist.passed:
+                    raise CommandError(checklist.refusal())
         reply = self.core.command(name, self.clock())
         if not reply["ok"]:
             raise CommandError(reply["error"])
@@ -207,6 +213,23 @@ class Daemon:
             self._crash_task = None
             raise RuntimeError(f"test hook: task {task!r} crashed on purpose")
 
+    def preflight(self) -> Checklist:
+        """The pre-flight checklist now (what `start` requires)."""
+        now = self.clock()
+        tel = self.backend.telemetry() if self.backend is not None else None
+        log_error = (
+            "the flight log is disabled" if self.recorder is None
+            else flightlog_writable(self.cfg.daemon.flightlog_dir)
+        )  # fmt: skip
+        return run_checks(
+            self.cfg,
+            self.core.scene(now),
+            tel,
+            now,
+            from_palm=self.core.pilot.state is FlightState.LANDED_ON_PALM,
+            flightlog_error=log_error,
+        )
+
     def _waiting_for(self) -> list[str]:
         out = []
         if self.receiver is None or not self.receiver.ready.is_set():
@@ -218,12 +241,20 @@ class Daemon:
     def status(self) -> dict[str, Any]:
         now = self.clock()
         st = self.core.status(now)
+        checklist = self.preflight()
+        st["preflight"] = checklist.as_dict()
+        # `ready` means ready to start: connected, and every pre-flight check passes.
+        ready = self.ready and checklist.passed
+        waiting = [] if self.ready else self._waiting_for()
+        if self.ready and not checklist.passed:
+            waiting = ["pre-flight checks (" + ", ".join(c.key for c in checklist.failed) + ")"]
         st["daemon"] = {
             "version": __version__,
             "pid": os.getpid(),
             "uptime_s": round(now - self.started_s, 3),
-            "ready": self.ready,
-            "waiting_for": [] if self.ready else self._waiting_for(),
+            "ready": ready,
+            "connected": self.ready,
+            "waiting_for": waiting,
             "stopping": self.stop_reason,
             "failed_tasks": list(self.failed),
             "tick": self.tick.stats(),

@@ -95,6 +95,10 @@ def _fmt(x: float | None, unit: str, digits: int = 2) -> str:
     return f"{x:.{digits}f}{sep}{unit}".rstrip()
 
 
+def _vec(v: np.ndarray) -> str:
+    return "(" + ", ".join(f"{float(x):.2f}" for x in v) + ")"
+
+
 def _check(key: str, label: str, ok: bool, value: str, limit: str, problem: str) -> Check:
     return Check(key, label, ok, value, limit, "" if ok else problem)
 
@@ -165,13 +169,15 @@ def run_checks(
                          "power-cycle it"))  # fmt: skip
     # --- the bodies
     s = cfg.safety
-    checks.append(_tracked("drone", scene.drone, s.drone_stale_brake_s))
+    drone_tracked = _tracked("drone", scene.drone, s.drone_stale_brake_s)
+    checks.append(drone_tracked)
     checks.append(_tracked("palm", scene.palm, s.user_stale_s))
     checks.append(_tracked("chest", scene.chest, s.user_stale_s))
     lo = np.asarray(s.fence.min_m, dtype=float)
     hi = np.asarray(s.fence.max_m, dtype=float)
     d = scene.drone
-    dp = d.position if d is not None and is_finite(d.position) else None
+    # The checks on the drone's pose say nothing more when it is not tracked (named above).
+    dp = d.position if drone_tracked.ok and d is not None else None
     # --- the drone's pose
     if not from_palm:
         z = float(dp[2]) if dp is not None else None
@@ -181,7 +187,10 @@ def run_checks(
                              "the drone is not on the floor" if z is not None else ""))  # fmt: skip
     tilt = (
         math.degrees(quat_tilt(d.quaternion))
-        if d is not None and is_finite(d.quaternion) and np.linalg.norm(d.quaternion) > 0.5
+        if dp is not None
+        and d is not None
+        and is_finite(d.quaternion)
+        and np.linalg.norm(d.quaternion) > 0.5
         else None
     )
     checks.append(_check("drone_level", "drone level",
@@ -191,8 +200,8 @@ def run_checks(
                          if tilt is not None else ""))  # fmt: skip
     inside = dp is not None and _inside(dp, lo, hi)
     checks.append(_check("drone_in_fence", "drone inside the fence", inside,
-                         "–" if dp is None else "(" + ", ".join(f"{x:.2f}" for x in dp) + ") m",
-                         f"{tuple(lo)}..{tuple(hi)} m",
+                         "–" if dp is None else f"{_vec(dp)} m",
+                         f"{_vec(lo)}..{_vec(hi)} m",
                          "the drone is outside the fence" if dp is not None else ""))  # fmt: skip
     # --- the on-board estimator against the mocap
     est = tel.position if tel is not None else None

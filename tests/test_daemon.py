@@ -40,8 +40,10 @@ def free_udp_port() -> int:
     return free_pair(pair=True)
 
 
-@pytest.fixture(scope="module")
-def world(tmp_path_factory):
+@pytest.fixture
+def world():
+    # One world per test: a flight's emergency-stop watchdog locks the simulated drone once its
+    # daemon has gone (as the firmware does), and only a power cycle (a new world) clears it.
     ports = [free_udp_port() for _ in range(3)]
     proc = subprocess.Popen(
         [sys.executable, "-c", WORLD_SCRIPT, "palm-landing", *map(str, ports)],
@@ -150,6 +152,18 @@ daemon:
     def call(self, cmd: str, **kw):
         return request(self.socket, cmd, **kw)
 
+    def wait_ready(self, timeout: float = 20.0) -> dict:
+        """READY=1, then `status` ready (every pre-flight check passes)."""
+        self.notify.wait_for("READY=1", timeout)
+        end = time.monotonic() + timeout
+        st: dict = {}
+        while time.monotonic() < end:
+            st = self.call("status")["result"]
+            if st["daemon"]["ready"]:
+                return st
+            time.sleep(0.1)
+        raise AssertionError(f"not ready: {st.get('preflight')}\n{self.log()[-3000:]}")
+
     def wait_state(self, states: set[str], timeout: float) -> dict:
         end = time.monotonic() + timeout
         st: dict = {}
@@ -240,13 +254,14 @@ def test_ready_status_watchdog_stall_and_sigterm(world, daemon_factory):
     assert "<" not in d.log().split("\n")[0][:3]  # not under journald: no priority prefix
 
 
-def test_estop_reset_then_sigterm_in_flight_lands_and_exits_0(world, daemon_factory):
+def test_estop_latches_and_the_locked_drone_blocks_start_until_power_cycled(world, daemon_factory):
     d = daemon_factory(world)
-    d.notify.wait_for("READY=1", 20)
+    d.wait_ready()
     reply = d.call("start")
     assert reply["ok"] and reply["result"]["state"] == "takeoff"
-    again = d.call("start")  # illegal now: an error response, the daemon carries on
-    assert again["ok"] is False and "start" in again["error"]
+    again = d.call("start")  # illegal now: an error response in the operator's words
+    assert again["ok"] is False and again["error"].startswith("cannot take off now: ")
+    assert "\n" not in again["error"] and "event" not in again["error"]
     # estop cuts the motors at once and latches until reset
     e = d.call("estop")
     assert e["ok"] and e["result"]["state"] == "estop" and e["result"]["sent"] is True
@@ -254,20 +269,34 @@ def test_estop_reset_then_sigterm_in_flight_lands_and_exits_0(world, daemon_fact
     r = d.call("reset")
     assert r["ok"] and r["result"]["state"] == "idle"
     time.sleep(1.0)  # the simulated drone falls and settles
+    # the vehicle itself is locked (its supervisor says so): start stays refused
+    refused = d.call("start")
+    assert refused["ok"] is False and "locked" in refused["error"], refused
+    assert "power-cycle" in refused["error"]
+    st = d.call("status")["result"]
+    assert st["daemon"]["ready"] is False and "vehicle_unlocked" in st["preflight"]["failed"]
+    rc, _ = d.terminate_and_wait(SHUTDOWN_TIMEOUT_S + 5)
+    log = d.log()
+    assert rc == 0, log[-3000:]
+    assert "EMERGENCY STOP" in log
+
+
+def test_sigterm_in_flight_lands_and_exits_0(world, daemon_factory):
+    d = daemon_factory(world)
+    d.wait_ready()
     assert d.call("start")["ok"]
     d.wait_state({"stay", "approach", "final"}, 15)
     rc, took = d.terminate_and_wait(SHUTDOWN_TIMEOUT_S + 5)
     log = d.log()
     assert rc == 0, log[-3000:]
     assert took <= SHUTDOWN_TIMEOUT_S + 1.0
-    assert "EMERGENCY STOP" in log
     assert "→ landing (land)" in log and "landing → idle" in log, log[-3000:]
     assert "radio: land" in log and "radio: disarm" in log
 
 
 def test_second_signal_forces_exit_after_a_last_safe_command(world, daemon_factory):
     d = daemon_factory(world)
-    d.notify.wait_for("READY=1", 20)
+    d.wait_ready()
     assert d.call("start")["ok"]
     d.wait_state({"stay", "approach", "final"}, 15)
     t0 = time.monotonic()
@@ -285,7 +314,7 @@ def test_second_signal_forces_exit_after_a_last_safe_command(world, daemon_facto
 
 def test_a_failing_task_is_logged_and_lands_the_drone_then_exit_1(world, daemon_factory):
     d = daemon_factory(world)
-    d.notify.wait_for("READY=1", 20)
+    d.wait_ready()
     assert d.call("start")["ok"]
     d.wait_state({"stay", "approach", "final"}, 15)
     assert d.call("_crash", task="status")["ok"]

@@ -169,6 +169,24 @@ def _status_loop(args: argparse.Namespace) -> int:
             print(flush=True)
 
 
+def _preflight(args: argparse.Namespace) -> int:
+    """The pre-flight checklist: exit 0 when every check passes, 1 when not, 2 without a daemon."""
+    from falconryd.preflight import render
+
+    try:
+        resp = request(_socket(args), "preflight")
+    except ControlError as exc:
+        print(f"falconryd: {exc}", file=sys.stderr)
+        return 2
+    if not resp.get("ok"):
+        print(f"falconryd: preflight refused: {resp.get('error', 'no reason given')}",
+              file=sys.stderr)  # fmt: skip
+        return 2
+    result = resp.get("result") or {}
+    print(json.dumps(result) if args.json else render(result))
+    return 0 if result.get("passed") else 1
+
+
 def _positive(text: str) -> float:
     try:
         x = float(text)
@@ -189,6 +207,12 @@ def register(sub: argparse._SubParsersAction) -> None:
         _add_common(p)
         p.add_argument("--json", action="store_true", help="print the daemon's reply as JSON")
         p.set_defaults(func=_flight)
+    pf = sub.add_parser(
+        "preflight", help="the pre-flight checklist (exit 0: ready to fly, 1: not, 2: no daemon)"
+    )
+    _add_common(pf)
+    pf.add_argument("--json", action="store_true", help="the checklist as one JSON object")
+    pf.set_defaults(func=_preflight)
     s = sub.add_parser("status", help="flight state, gesture, distances, link and mocap health")
     _add_common(s)
     s.add_argument("--json", action="store_true", help="one JSON object (per refresh)")

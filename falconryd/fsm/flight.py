@@ -135,3 +135,34 @@ class FlightMachine:
         t = Transition(self.state, ev, nxt)
         self.state = nxt
         return t
+
+
+# Operator words for each state, for refusals ("cannot start: the drone is flying (approach)").
+_STATE_WORDS: dict[FlightState, str] = {
+    S.IDLE: "the drone is on the ground, disarmed",
+    S.TAKEOFF: "the drone is taking off",
+    S.STAY: "the drone is flying (holding)",
+    S.APPROACH: "the drone is flying (approaching the palm)",
+    S.FINAL: "the drone is landing on the palm",
+    S.LANDED_ON_PALM: "the drone is on the palm",
+    S.LANDING: "the drone is landing",
+    S.FAILSAFE: "a failsafe is in force",
+    S.ESTOP: "the emergency stop is latched: `reset` first",
+}
+_COMMAND_HINT = {
+    "start": "take off",
+    "stop": "fly back and land",
+    "land": "land",
+    "reset": "reset",
+    "estop": "emergency-stop",
+}
+
+
+def refusal(command: str, state: FlightState) -> str:
+    """Why `command` is refused in `state`, in one line of the operator's words."""
+    legal = sorted(e for e in legal_events(state) if e in OPERATOR_COMMANDS)
+    what = _COMMAND_HINT.get(command, command)
+    return (
+        f"cannot {what} now: {_STATE_WORDS.get(state, state.value)}"
+        f" (possible now: {', '.join(legal) or 'nothing'})"
+    )
