@@ -165,6 +165,8 @@ radio:  # radio backend
   signing_key_file: null
   # the backend reports the link lost after this long without a packet from the vehicle [s]; default 0.5
   link_timeout_s: 0.5
+  # the link also counts as lost when the vehicle has answered none of our requests for this long (the uplink: CRTP supervisor replies, MAVLink TIMESYNC and command acks) [s]; default 1.0
+  ack_timeout_s: 1.0
   # Crazyflie: read-write cache of the log/param TOCs (cflib); null: download every time; default /var/lib/falconryd/toc-cache
   toc_cache_dir: /var/lib/falconryd/toc-cache
   crazyflie:  # Crazyflie parameters set on connect

@@ -458,6 +458,14 @@ class RadioSettings:
         lo=0.1,
         hi=5,
     )
+    ack_timeout_s: float = opt(
+        1.0,
+        "the link also counts as lost when the vehicle has answered none of our requests for "
+        "this long (the uplink: CRTP supervisor replies, MAVLink TIMESYNC and command acks)",
+        unit="s",
+        lo=0.2,
+        hi=5,
+    )
     toc_cache_dir: str | None = opt(
         "/var/lib/falconryd/toc-cache",
         "Crazyflie: read-write cache of the log/param TOCs (cflib); null: download every time",

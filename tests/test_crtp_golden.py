@@ -126,10 +126,13 @@ def test_protocol_actions_hand_over_to_high_level(cf: FakeCrazyflie) -> None:
     c.send_notify_setpoint_stop(0)
     hl.takeoff(1.0, 3.0, yaw=0.0)
     sup.send_emergency_stop_watchdog()
+    sup.send_emergency_stop_watchdog()  # each keep-alive goes out twice (loss)
     assert out == cf.sent
-    # watchdog keep-alive then runs on poll, at 4 Hz
-    sent = [d for t in np.arange(0.0, 2.01, 0.05) for d in proto.poll(float(t))]
-    assert sent.count(crtp.supervisor_watchdog()) == 8
+    # watchdog keep-alive then runs on poll, at 10 Hz, two copies each: 40 in 2 s
+    sent = [d for k in range(103) for d in proto.poll(k * 0.02)]  # 0 .. 2.04 s
+    assert sent.count(crtp.supervisor_watchdog()) == 40
+    # and the supervisor state request (the uplink probe) at 20 Hz
+    assert 40 <= sent.count(crtp.supervisor_bitfield_request()) <= 42
     assert proto.action(RadioAction(ActionKind.EMERGENCY_STOP), 2.0) == [
         crtp.supervisor_emergency_stop()
     ]
@@ -194,3 +197,37 @@ def test_hover_holds_the_point_where_it_began() -> None:
     proto.setpoint(Setpoint(SetpointKind.VELOCITY), 0.2)  # leaving HOVER re-latches next time
     (c,) = proto.setpoint(Setpoint(SetpointKind.HOVER), 0.3)
     assert c == crtp.position_setpoint(0.5, -0.1, 0.9, 0.0)
+
+
+def test_uplink_health_counts_supervisor_replies() -> None:
+    """The log block keeps arriving, but the drone answers none of our supervisor requests:
+    the link is lost after ack_timeout_s (the drone no longer hears us)."""
+    proto = CrtpProtocol(link_timeout_s=0.5, ack_timeout_s=1.0)
+    reply = crtp.packet(crtp.PORT_SUPERVISOR, 0, bytes((0x80 | crtp.SUP_GET_STATE_BITFIELD, 1, 0)))
+    log_data = crtp.packet(
+        crtp.PORT_LOG, crtp.LOG_CH_DATA, bytes((crtp.TELEMETRY_BLOCK_ID,)) + bytes(19)
+    )
+    for k in range(50):
+        t = k * 0.02
+        if crtp.supervisor_bitfield_request() in proto.poll(t):
+            proto.receive(reply, t + 0.001)
+        proto.receive(log_data, t)
+    assert proto.tel.connected and proto.tel.state == "disarmed"
+    assert proto.tel.counters["probes_acked"] >= 19
+    for k in range(50, 110):
+        t = k * 0.02
+        proto.poll(t)
+        proto.receive(log_data, t)
+        if t < 1.95:
+            assert proto.tel.connected, t
+    assert not proto.tel.connected and proto.tel.state == "link lost"
+    assert "answered none of our requests" in (proto.tel.last_error or "")
+    proto.receive(reply, 2.3)
+    assert proto.tel.connected and proto.tel.state == "disarmed"
+
+
+def test_a_locked_drone_reports_locked() -> None:
+    proto = CrtpProtocol()
+    bits = crtp.SUP_BIT_LOCKED
+    proto.receive(crtp.packet(crtp.PORT_SUPERVISOR, 0, bytes((0x8C, bits, 0))), 0.0)
+    assert proto.tel.state == "locked"

@@ -213,7 +213,9 @@ def test_commands_go_one_at_a_time_in_order_and_estop_jumps_the_queue() -> None:
     ]
     ack = M.MAVLink_command_ack_message(M.MAV_CMD_COMPONENT_ARM_DISARM, M.MAV_RESULT_ACCEPTED)
     proto.receive(vehicle_packet(ack), 0.05)
-    (param,) = [m for m in decode(proto.poll(0.06)) if m.get_type() != "HEARTBEAT"]
+    (param,) = [
+        m for m in decode(proto.poll(0.06)) if m.get_type() not in ("HEARTBEAT", "TIMESYNC")
+    ]
     assert param.get_type() == "PARAM_SET" and param.param_id == "MPC_TKO_SPEED"
     stop = decode(proto.emergency_stop(0.07))  # not behind the PARAM_SET still in flight
     assert [m.command for m in stop] == [M.MAV_CMD_DO_FLIGHTTERMINATION]
@@ -235,3 +237,46 @@ def test_a_forged_future_timestamp_does_not_lock_out_the_genuine_sender() -> Non
     assert len(vehicle.parse(replay)) == 1
     assert vehicle.parse(replay) == []
     assert vehicle.errors["bad signature"] == 2
+
+
+def test_link_health_counts_the_vehicles_answers_not_only_what_arrives() -> None:
+    """Heartbeats keep coming, but the vehicle stops answering our TIMESYNC probes (the
+    uplink died): the link is lost after ack_timeout_s, and back with the next answer."""
+    proto = MavlinkProtocol(link_timeout_s=0.5, ack_timeout_s=1.0)
+    hb = M.MAVLink_heartbeat_message(
+        M.MAV_TYPE_QUADROTOR, M.MAV_AUTOPILOT_PX4, 0x81, 6 << 16, M.MAV_STATE_ACTIVE, 3
+    )
+
+    def answer(probes: list, now: float) -> None:
+        for m in probes:
+            if m.get_type() == "TIMESYNC":
+                reply = M.MAVLink_timesync_message(int(now * 1e9) + 7, m.ts1)
+                proto.receive(vehicle_packet(reply), now)
+
+    for k in range(100):  # 1 s of a healthy link: every probe answered
+        t = k * 0.01
+        answer(decode(proto.poll(t)), t)
+        proto.receive(vehicle_packet(hb), t)
+    assert proto.telemetry.connected and proto.counters["probes_acked"] >= 9
+    assert proto.telemetry.ack_quality and proto.telemetry.ack_quality > 0.9
+    for k in range(100, 250):  # the uplink dies: heartbeats still arrive, no answers
+        t = k * 0.01
+        proto.poll(t)
+        proto.receive(vehicle_packet(hb), t)
+        if t < 1.85:  # the last answer came at 0.9 s
+            assert proto.telemetry.connected, t
+    assert not proto.telemetry.connected and proto.telemetry.state == "lost"
+    assert "answered none of our requests" in proto.telemetry.last_error
+    assert proto.telemetry.ack_quality < 0.5
+    answer(decode(proto.poll(2.6)), 2.6)
+    proto.receive(vehicle_packet(hb), 2.6)
+    assert proto.telemetry.connected
+
+
+def test_a_terminated_vehicle_reports_so() -> None:
+    proto = MavlinkProtocol()
+    hb = M.MAVLink_heartbeat_message(
+        M.MAV_TYPE_QUADROTOR, M.MAV_AUTOPILOT_PX4, 0x01, 0, M.MAV_STATE_FLIGHT_TERMINATION, 3
+    )
+    proto.receive(vehicle_packet(hb), 0.0)
+    assert proto.telemetry.state == "terminated"

@@ -201,7 +201,8 @@ def test_emergency_stop_terminates_the_flight() -> None:
     assert ls.flapper.locked and not ls.vehicle.armed
     assert ls.results[-1] == (M.MAV_CMD_DO_FLIGHTTERMINATION, M.MAV_RESULT_ACCEPTED)
     ls.run(ls.t + 1.0)
-    assert ls.proto.telemetry.state == "disarmed"
+    # PX4 reports MAV_STATE_FLIGHT_TERMINATION until a reboot: the ground shows it as such
+    assert ls.proto.telemetry.state == "terminated"
 
 
 @settings(max_examples=60, deadline=None)

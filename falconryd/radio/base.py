@@ -41,6 +41,10 @@ class Telemetry:
     connected: bool = False
     last_rx_s: float | None = None  # loop time of the last datagram from the vehicle
     link_quality: float | None = None  # 0..1 where the link reports it
+    # The vehicle's answers to what we send (CRTP supervisor replies, MAVLink TIMESYNC/ACKs):
+    # the uplink's health, which incoming telemetry alone cannot show.
+    last_ack_s: float | None = None
+    ack_quality: float | None = None  # 0..1, share of our probes answered (recent)
     battery_v: float | None = None
     state: str = "disconnected"  # backend-specific words: "disarmed", "armed", "flying", "locked"
     position: Vec | None = None  # the vehicle's own position estimate, world frame
@@ -50,6 +54,10 @@ class Telemetry:
     def age(self, now: float) -> float:
         """Seconds since anything was heard from the vehicle (inf if never)."""
         return float("inf") if self.last_rx_s is None else now - self.last_rx_s
+
+    def ack_age(self, now: float) -> float:
+        """Seconds since the vehicle last answered a request of ours (inf if never)."""
+        return float("inf") if self.last_ack_s is None else now - self.last_ack_s
 
 
 class Backend(abc.ABC):

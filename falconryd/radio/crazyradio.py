@@ -32,7 +32,13 @@ from falconryd.errors import BackendError
 from falconryd.geometry import Quat, Vec
 from falconryd.latency_trace import LatencyTrace, Tag
 from falconryd.radio.base import Backend, Telemetry
-from falconryd.radio.crtp import TELEMETRY_VARS, CrtpError, CrtpProtocol, crazyflie_params
+from falconryd.radio.crtp import (
+    TELEMETRY_VARS,
+    CrtpError,
+    CrtpProtocol,
+    crazyflie_params,
+    supervisor_watchdog,
+)
 from falconryd.setpoint import ActionKind, RadioAction, Setpoint
 
 if TYPE_CHECKING:
@@ -40,7 +46,14 @@ if TYPE_CHECKING:
 
 log = logging.getLogger(__name__)
 
-POLL_PERIOD_S = 0.05
+POLL_PERIOD_S = 0.02  # the keep-alive and the 20 Hz uplink probe come from this loop
+# Reconnect: first retry after 0.5 s, doubling up to 5 s; silence this long also reconnects
+# (a udp:// peer that went away without an error, a drone out of range).
+RECONNECT_BACKOFF_S = (0.5, 5.0)
+RECONNECT_SILENCE_S = 2.0
+KEEPALIVE = supervisor_watchdog()
+ARM_REPLY_TIMEOUT_S = 0.3
+ARM_TRIES = 4
 _drivers_ready = False
 _drivers_lock = threading.Lock()
 
@@ -143,22 +156,34 @@ class CrazyradioBackend(Backend):
         super().__init__(uri, settings)
         self.clock = clock
         self.link_uri = uri.geturl()
-        self.proto = CrtpProtocol(settings.pose_rate_hz, settings.link_timeout_s)
+        self.proto = CrtpProtocol(
+            settings.pose_rate_hz, settings.link_timeout_s, settings.ack_timeout_s
+        )
         self._cf: Any = None
         self._sender: _Sender | None = None
         self._loop: asyncio.AbstractEventLoop | None = None
         self._poll_task: asyncio.Task[None] | None = None
+        self._reconnect_task: asyncio.Task[None] | None = None
         self._closed = False
         self.trace: LatencyTrace | None = None  # set by the daemon when tracing
 
     # --- lifetime -------------------------------------------------------------------------------
 
     async def connect(self) -> None:
-        loop = self._loop = asyncio.get_running_loop()
+        self._loop = asyncio.get_running_loop()
+        await self._loop.run_in_executor(None, _init_drivers)
+        self._cf = await self._open_link()
+        self._sender = _Sender(self._send_now, self._traced)
+        self._sender.start()
+        self.proto.tel.connected = True
+        self.proto.tel.state = "connected"
+        self._poll_task = asyncio.create_task(self._poll_loop(), name="crazyradio-poll")
+
+    async def _open_link(self) -> Any:
+        """A new cflib Crazyflie with its link fully connected (TOCs); BackendError if not."""
+        loop = asyncio.get_running_loop()
         timeout = self.settings.connect_timeout_s
-        cache = self._cache_dir()
-        await loop.run_in_executor(None, _init_drivers)
-        self._cf = cf = Crazyflie(rw_cache=cache)
+        cf = Crazyflie(rw_cache=self._cache_dir())
         ready: asyncio.Future[None] = loop.create_future()
 
         def settle(exc: BaseException | None) -> None:
@@ -172,7 +197,7 @@ class CrazyradioBackend(Backend):
         cf.fully_connected.add_callback(lambda uri: loop.call_soon_threadsafe(settle, None))
         cf.connection_failed.add_callback(on_failed)
         cf.connection_lost.add_callback(
-            lambda uri, msg: loop.call_soon_threadsafe(self._on_lost, str(msg))
+            lambda uri, msg: loop.call_soon_threadsafe(self._on_lost, cf, str(msg))
         )
         cf.packet_received.add_callback(self._on_packet_thread)
         # radio:// only (the udp driver reports none): cflib's 0–100 link quality
@@ -185,19 +210,66 @@ class CrazyradioBackend(Backend):
         try:
             await asyncio.wait_for(ready, timeout)
         except TimeoutError:
-            await self.close()
+            await self._close_cf(cf)
             raise BackendError(
                 f"radio.uri {self.link_uri!r}: no Crazyflie answered within {timeout:g} s "
                 "(radio.connect_timeout_s); is it powered and on this channel/port?"
             ) from None
         except BackendError:
-            await self.close()
+            await self._close_cf(cf)
             raise
-        self._sender = _Sender(self._send_now, self._traced)
-        self._sender.start()
-        self.proto.tel.connected = True
-        self.proto.tel.state = "connected"
-        self._poll_task = asyncio.create_task(self._poll_loop(), name="crazyradio-poll")
+        return cf
+
+    async def _close_cf(self, cf: Any) -> None:
+        # A wedged driver must not hang shutdown: give cflib a few seconds, then walk away.
+        loop = asyncio.get_running_loop()
+        try:
+            await asyncio.wait_for(loop.run_in_executor(None, cf.close_link), 3.0)
+        except TimeoutError:
+            log.warning("crazyradio: cflib close_link did not return within 3 s; abandoned")
+        except Exception as exc:  # a driver already broken: nothing left to close
+            log.debug("crazyradio: close_link: %s", exc)
+
+    # --- reconnecting ---------------------------------------------------------------------------
+
+    def _want_reconnect(self, why: str) -> None:
+        if self._closed or (self._reconnect_task is not None and not self._reconnect_task.done()):
+            return
+        log.warning("crazyradio: link to %s lost (%s); reconnecting", self.link_uri, why)
+        self._reconnect_task = asyncio.get_running_loop().create_task(
+            self._reconnect(), name="crazyradio-reconnect"
+        )
+
+    async def _reconnect(self) -> None:
+        """Reopen the link with backoff until it is back, then configure the vehicle again
+        (a power-cycled drone has lost its parameters and our log block)."""
+        tel = self.proto.tel
+        delay = RECONNECT_BACKOFF_S[0]
+        attempt = 0
+        old, self._cf = self._cf, None  # nothing goes out on the dead link meanwhile
+        if old is not None:
+            await self._close_cf(old)
+        while not self._closed:
+            attempt += 1
+            tel.counters["reconnect_attempts"] = tel.counters.get("reconnect_attempts", 0) + 1
+            tel.state = f"reconnecting (attempt {attempt})"
+            try:
+                self._cf = await self._open_link()
+                await self.configure()
+            except (BackendError, OSError) as exc:
+                if self._cf is not None:
+                    cf, self._cf = self._cf, None
+                    await self._close_cf(cf)
+                tel.last_error = f"reconnect attempt {attempt} failed: {exc}"
+                log.info("crazyradio: %s; next try in %.1f s", tel.last_error, delay)
+                await asyncio.sleep(delay)
+                delay = min(delay * 2.0, RECONNECT_BACKOFF_S[1])
+                continue
+            tel.counters["reconnects"] = tel.counters.get("reconnects", 0) + 1
+            tel.state = self.proto._state_word()
+            tel.last_error = None
+            log.warning("crazyradio: link to %s back after %d attempt(s)", self.link_uri, attempt)
+            return
 
     def _cache_dir(self) -> str | None:
         path = os.path.expanduser(self.settings.toc_cache_dir or "")
@@ -260,12 +332,12 @@ class CrazyradioBackend(Backend):
         if self._sender is not None:
             self._sender.stop()
             await loop.run_in_executor(None, self._sender.join, 2.0)
+        if self._reconnect_task is not None:
+            self._reconnect_task.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await self._reconnect_task
         if self._cf is not None:
-            # A wedged driver must not hang shutdown: give cflib a few seconds, then walk away.
-            try:
-                await asyncio.wait_for(loop.run_in_executor(None, self._cf.close_link), 3.0)
-            except TimeoutError:
-                log.warning("crazyradio: cflib close_link did not return within 3 s; abandoned")
+            await self._close_cf(self._cf)
         self.proto.tel.connected = False
         self.proto.tel.state = "disconnected"
 
@@ -290,11 +362,14 @@ class CrazyradioBackend(Backend):
     def _on_quality(self, percent: float) -> None:
         self.proto.tel.link_quality = max(0.0, min(1.0, percent / 100.0))
 
-    def _on_lost(self, msg: str) -> None:
+    def _on_lost(self, cf: Any, msg: str) -> None:
+        if cf is not self._cf:
+            return  # a link we already replaced
         tel = self.proto.tel
         tel.connected = False
         tel.state = "link lost"
         tel.last_error = f"link lost: {msg.splitlines()[0] if msg else 'driver error'}"
+        self._want_reconnect(tel.last_error)
 
     async def _poll_loop(self) -> None:
         due = self.clock()
@@ -304,8 +379,14 @@ class CrazyradioBackend(Backend):
             now = self.clock()
             if now - due > POLL_PERIOD_S:  # overrun: skip, don't bunch
                 due = now
+            sender = self._sender_or_fail()
             for data in self.proto.poll(now):
-                self._sender_or_fail().queue(data)
+                if data == KEEPALIVE:
+                    sender.urgent(data)  # ahead of every queued action and stream
+                else:
+                    sender.queue(data)
+            if self.proto.tel.age(now) > RECONNECT_SILENCE_S and self._cf is not None:
+                self._want_reconnect(f"nothing heard for {self.proto.tel.age(now):.1f} s")
 
     def _sender_or_fail(self) -> _Sender:
         if self._sender is None or self._closed:
@@ -338,6 +419,35 @@ class CrazyradioBackend(Backend):
 
             sender.queue(data, done if last else None)
         await asyncio.wait_for(sent, 2.0)
+        if action.kind in (ActionKind.ARM, ActionKind.DISARM):
+            await self._await_arm_reply(action, packets, sender)
+
+    async def _await_arm_reply(
+        self, action: RadioAction, packets: list[bytes], sender: _Sender
+    ) -> None:
+        """The supervisor answers arm/disarm: a refusal or silence is the action's failure."""
+        want = action.kind is ActionKind.ARM
+        for _attempt in range(ARM_TRIES):
+            asked = self.clock()
+            end = asked + ARM_REPLY_TIMEOUT_S
+            while self.clock() < end:
+                reply = self.proto.arm_reply
+                if reply is not None and reply[0] >= asked:
+                    _, ok, armed = reply
+                    if ok and armed is want:
+                        return
+                    raise BackendError(
+                        f"{action.kind.value}: refused by the drone's supervisor"
+                        + (" (the drone is locked: power-cycle it)"
+                           if self.proto.tel.state in ("locked", "crashed") else "")
+                    )  # fmt: skip
+                await asyncio.sleep(0.01)
+            for data in packets:  # lost on the way (or its answer was): ask again
+                sender.queue(data)
+        raise BackendError(
+            f"{action.kind.value}: the drone did not answer ({ARM_TRIES} tries, "
+            f"{ARM_REPLY_TIMEOUT_S:g} s each)"
+        )
 
     def emergency_stop(self) -> None:
         # Ahead of everything queued, and even when the link looks down: it costs nothing.

@@ -81,9 +81,17 @@ PARAM_MISC_SETBYNAME = 0
 TELEMETRY_BLOCK_ID = 0x7A
 TELEMETRY_VARS = ("stateEstimate.x", "stateEstimate.y", "stateEstimate.z", "pm.vbat")
 
-# Supervisor's emergency-stop watchdog fires after 1 s without a keep-alive; 4 per second.
-WATCHDOG_PERIOD_S = 0.25
-BITFIELD_PERIOD_S = 0.2
+# Supervisor's emergency-stop watchdog fires after 1 s without a keep-alive. We send one every
+# 0.1 s, each twice: at 30 % loss, 100 ms delay and reordering, all 20 of a 1 s window are lost
+# with probability 0.3**20 ≈ 3e-11; the backend sends them ahead of every other packet.
+WATCHDOG_PERIOD_S = 0.1
+WATCHDOG_COPIES = 2
+# The supervisor state request doubles as the uplink probe: its reply is the vehicle's
+# acknowledgement of what we send (udp:// has no link-layer acks). 20 Hz: with 30 % loss each
+# way a request is answered half the time, so `ack_timeout_s` (1 s) sees ~16 tries.
+BITFIELD_PERIOD_S = 0.05
+# Vehicle lock bits (supervisor.h): locked or crashed stay so until a reboot.
+SUP_LOCK_BITS = SUP_BIT_LOCKED | SUP_BIT_CRASHED
 # Yaw hold for velocity setpoints: the firmware's velocity mode takes a yaw *rate*.
 YAW_HOLD_GAIN = 2.0  # (rad/s)/rad
 YAW_RATE_MAX_RPS = math.radians(90.0)
@@ -281,9 +289,12 @@ class CrtpProtocol:
       anything heard at all (link health).
     """
 
-    def __init__(self, pose_rate_hz: float = 100.0, link_timeout_s: float = 0.5) -> None:
+    def __init__(
+        self, pose_rate_hz: float = 100.0, link_timeout_s: float = 0.5, ack_timeout_s: float = 1.0
+    ) -> None:
         self.pose_period_s = 1.0 / pose_rate_hz
         self.link_timeout_s = link_timeout_s
+        self.ack_timeout_s = ack_timeout_s
         self.tel = Telemetry()
         self.tel.counters.update(
             setpoints_sent=0,
@@ -294,6 +305,9 @@ class CrtpProtocol:
             rx_bad=0,
             watchdog_sent=0,
             link_losses=0,
+            probes_sent=0,
+            probes_acked=0,
+            arm_replies=0,
         )
         self._next_pose_s = -math.inf
         self._yaw_est: float | None = None
@@ -303,6 +317,8 @@ class CrtpProtocol:
         self._bitfield_next_s = -math.inf
         self._bitfield: int | None = None
         self._link_lost = False
+        self._ack_ratio: float | None = None  # EWMA of answered probes, for link quality
+        self.arm_reply: tuple[float, bool, bool] | None = None  # (when, success, armed)
 
     # outgoing ----------------------------------------------------------------------------------
 
@@ -380,8 +396,8 @@ class CrtpProtocol:
             else:  # pragma: no cover - enum exhausted
                 raise CrtpError(f"unknown action {k}")
             if self._watchdog_next_s is None:
-                out.append(supervisor_watchdog())
-                self.tel.counters["watchdog_sent"] += 1
+                out += [supervisor_watchdog()] * WATCHDOG_COPIES
+                self.tel.counters["watchdog_sent"] += WATCHDOG_COPIES
                 self._watchdog_next_s = now + WATCHDOG_PERIOD_S
         self.tel.counters["actions_sent"] += 1
         return out
@@ -405,24 +421,50 @@ class CrtpProtocol:
         """Keep-alives and state requests due by `now`; updates link health."""
         out: list[bytes] = []
         if self._watchdog_next_s is not None and now >= self._watchdog_next_s:
-            out.append(supervisor_watchdog())
-            self.tel.counters["watchdog_sent"] += 1
+            out += [supervisor_watchdog()] * WATCHDOG_COPIES
+            self.tel.counters["watchdog_sent"] += WATCHDOG_COPIES
             self._watchdog_next_s = max(self._watchdog_next_s + WATCHDOG_PERIOD_S, now)
         if now >= self._bitfield_next_s:
             out.append(supervisor_bitfield_request())
-            self._bitfield_next_s = now + BITFIELD_PERIOD_S
+            self.tel.counters["probes_sent"] += 1
+            self._ack_ratio = 0.95 * (1.0 if self._ack_ratio is None else self._ack_ratio)
+            # on a grid (not "now + period"): polled at 50 Hz, that would be 16.7 Hz
+            self._bitfield_next_s = max(self._bitfield_next_s + BITFIELD_PERIOD_S, now)
         self.check_link(now)
         return out
 
+    @property
+    def keepalive_started(self) -> bool:
+        """True once the emergency-stop watchdog is being fed (it then runs for the session)."""
+        return self._watchdog_next_s is not None
+
     # incoming ----------------------------------------------------------------------------------
 
+    def ack_age(self, now: float) -> float:
+        """Seconds since the vehicle last answered a request of ours (inf if never)."""
+        return self.tel.ack_age(now)
+
+    def _uplink_ok(self, now: float) -> bool:
+        """The vehicle answers what we send, within `ack_timeout_s` (before its first answer
+        there is nothing to judge by: only what arrives counts)."""
+        last = self.tel.last_ack_s
+        return last is None or now - last <= self.ack_timeout_s
+
     def check_link(self, now: float) -> bool:
-        """Mark the link lost after `link_timeout_s` of silence; True while it is up."""
-        up = self.tel.age(now) <= self.link_timeout_s
+        """Mark the link lost after `link_timeout_s` of silence, or `ack_timeout_s` without an
+        answer to our requests (the vehicle no longer hears us); True while it is up."""
+        heard = self.tel.age(now) <= self.link_timeout_s
+        up = heard and self._uplink_ok(now)
         if not up and self.tel.last_rx_s is not None and not self._link_lost:
             self._link_lost = True
             self.tel.counters["link_losses"] += 1
-            self.tel.last_error = f"link lost: nothing heard for {self.tel.age(now):.2f} s"
+            if heard:
+                self.tel.last_error = (
+                    f"link lost: the drone answered none of our requests for "
+                    f"{self.ack_age(now):.2f} s"
+                )
+            else:
+                self.tel.last_error = f"link lost: nothing heard for {self.tel.age(now):.2f} s"
             self.tel.state = "link lost"
         self.tel.connected = up
         return up
@@ -436,14 +478,9 @@ class CrtpProtocol:
             return
         self.tel.counters["rx"] += 1
         self.tel.last_rx_s = now
-        self.tel.connected = True
-        if self._link_lost:
-            self._link_lost = False
-            self.tel.last_error = None
-            self.tel.state = self._state_word()
         try:
             if port == PORT_SUPERVISOR and payload and payload[0] & 0x80:
-                self._supervisor_reply(payload)
+                self._supervisor_reply(payload, now)
             elif (
                 port == PORT_LOG
                 and channel == LOG_CH_DATA
@@ -454,19 +491,41 @@ class CrtpProtocol:
                 self.tel.battery_v = vbat
         except (struct.error, IndexError):
             self.tel.counters["rx_bad"] += 1
+        if self._uplink_ok(now):
+            self.tel.connected = True
+            if self._link_lost:
+                self._link_lost = False
+                self.tel.last_error = None
+                self.tel.state = self._state_word()
 
-    def _supervisor_reply(self, payload: bytes) -> None:
+    def _supervisor_reply(self, payload: bytes, now: float) -> None:
         cmd = payload[0] & 0x7F
         if cmd == SUP_GET_STATE_BITFIELD and len(payload) >= 3:
-            self._bitfield = int.from_bytes(payload[1:], "little")
+            self._bitfield = int.from_bytes(payload[1:3], "little")
             self.tel.state = self._state_word()
-        elif cmd == SUP_ARM and len(payload) >= 3 and not payload[1]:
-            self.tel.last_error = "arming refused by the supervisor"
+            self._ack(now)
+        elif cmd == SUP_ARM and len(payload) >= 3:
+            self.arm_reply = (now, bool(payload[1]), bool(payload[2]))
+            self.tel.counters["arm_replies"] += 1
+            self._ack(now)
+            if not payload[1]:
+                self.tel.last_error = "arming refused by the supervisor"
+
+    def _ack(self, now: float) -> None:
+        self.tel.last_ack_s = now
+        self.tel.counters["probes_acked"] += 1
+        # Each probe decays the ratio by 5 %, each answer adds 5 %: a link answering every
+        # probe sits at 1, one answering none falls to 0 (udp:// reports no quality itself).
+        r = self._ack_ratio if self._ack_ratio is not None else 0.95
+        self._ack_ratio = min(1.0, r + 0.05)
+        self.tel.ack_quality = round(self._ack_ratio, 3)
 
     def _state_word(self) -> str:
         b = self._bitfield
         if b is None:
             return "connected"
+        if b & SUP_BIT_CRASHED:
+            return "crashed"
         if b & SUP_BIT_LOCKED:
             return "locked"
         if b & SUP_BIT_FLYING:

@@ -72,6 +72,7 @@ class MavlinkBackend(Backend):
             pose_rate_hz=settings.mavlink_pose_rate_hz,
             pose_message=settings.mavlink_pose_message,
             link_timeout_s=settings.link_timeout_s,
+            ack_timeout_s=settings.ack_timeout_s,
             pos_std_m=settings.crazyflie.ext_pos_std_dev,
             att_std_rad=settings.crazyflie.ext_quat_std_dev,
             signing_key=key,

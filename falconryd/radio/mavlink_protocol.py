@@ -62,6 +62,9 @@ OFFBOARD_RETRY_S = 1.0  # at most one OFFBOARD request per this long
 # Mode the vehicle is in once it accepts a command (until its next HEARTBEAT says so itself).
 _MODE_AFTER = {22: "AUTO.TAKEOFF", 21: "AUTO.LAND"}
 HEARTBEAT_PERIOD_S = 1.0
+# The uplink probe: a TIMESYNC request the vehicle answers (PX4 does), at 10 Hz; its answers,
+# and the COMMAND_ACKs and PARAM_VALUEs of what we asked, show the vehicle hears us.
+PROBE_PERIOD_S = 0.1
 
 PoseMessage = Literal["odometry", "vision_position_estimate"]
 
@@ -88,6 +91,7 @@ class MavlinkProtocol:
         pose_rate_hz: float = 50.0,
         pose_message: PoseMessage = "odometry",
         link_timeout_s: float = 1.0,
+        ack_timeout_s: float = 1.0,
         pos_std_m: float = 0.01,
         att_std_rad: float = 0.06,
         signing_key: bytes | None = None,
@@ -114,6 +118,7 @@ class MavlinkProtocol:
         self.pose_period_s = 1.0 / pose_rate_hz
         self.pose_message = pose_message
         self.link_timeout_s = link_timeout_s
+        self.ack_timeout_s = ack_timeout_s
         self.pos_var = pos_std_m**2
         self.att_var = att_std_rad**2
         self.target_system = target_system
@@ -147,6 +152,10 @@ class MavlinkProtocol:
         self._rx_ok = 0.0  # exponentially weighted packet counts, for link quality
         self._rx_lost = 0.0
         self._was_connected = False
+        self.terminated = False  # the vehicle's HEARTBEAT says MAV_STATE_FLIGHT_TERMINATION
+        self._next_probe = -math.inf
+        self._probes: dict[int, float] = {}  # ts1 → when sent (recent ones only)
+        self._ack_ratio = 0.95
 
     # ------------------------------------------------------------------ helpers
 
@@ -417,10 +426,16 @@ class MavlinkProtocol:
                     continue
                 self.armed = bool(msg.base_mode & M.MAV_MODE_FLAG_SAFETY_ARMED)
                 self.mode = mc.px4_mode_name(msg.custom_mode)
+                self.terminated = msg.system_status == M.MAV_STATE_FLIGHT_TERMINATION
                 self.counters["heartbeats_rx"] += 1
+            elif t == "TIMESYNC":
+                if msg.tc1 != 0 and self._probes.pop(int(msg.ts1), None) is not None:
+                    self._acked(now)
             elif t == "COMMAND_ACK":
+                self._acked(now)
                 self._on_ack(int(msg.command), int(msg.result))
             elif t == "PARAM_VALUE":
+                self._acked(now)
                 name = str(msg.param_id)
                 self.params[name] = float(msg.param_value)
                 self._pending.pop(("param", name), None)
@@ -485,17 +500,53 @@ class MavlinkProtocol:
         if self.on_command_result is not None:
             self.on_command_result(command, result)
 
+    def _acked(self, now: float) -> None:
+        self.telemetry.last_ack_s = now
+        self.counters["probes_acked"] += 1
+        self._ack_ratio = min(1.0, self._ack_ratio + 0.05)
+        self.telemetry.ack_quality = round(self._ack_ratio, 3)
+
+    def _uplink_ok(self, now: float) -> bool:
+        """The vehicle answers what we send. One that never answered a probe (no TIMESYNC
+        support) cannot be judged so: then only what arrives counts."""
+        last = self.telemetry.last_ack_s
+        return last is None or now - last <= self.ack_timeout_s
+
+    def _probe(self, now: float) -> list[bytes]:
+        """A TIMESYNC request when one is due (10 Hz, on a grid)."""
+        if now < self._next_probe:
+            return []
+        self._next_probe = max(self._next_probe + PROBE_PERIOD_S, now)
+        ts1 = int(now * 1e9) or 1
+        self._probes[ts1] = now
+        if len(self._probes) > 64:  # answers older than that are no news
+            for k in sorted(self._probes)[:-64]:
+                del self._probes[k]
+        self._ack_ratio *= 0.95
+        self.telemetry.ack_quality = round(self._ack_ratio, 3)
+        self.counters["probes_sent"] += 1
+        return [self._pack(M.MAVLink_timesync_message(0, ts1), now)]
+
     def update_state(self, now: float) -> None:
         """Link health and the `telemetry.state` word, as of `now`."""
         tel = self.telemetry
-        connected = tel.age(now) < self.link_timeout_s
+        heard = tel.age(now) < self.link_timeout_s
+        connected = heard and self._uplink_ok(now)
         if self._was_connected and not connected:
             self.counters["link_losses"] += 1
-            tel.last_error = f"link lost: nothing from the vehicle for {tel.age(now):.2f} s"
+            if heard:
+                tel.last_error = (
+                    f"link lost: the vehicle answered none of our requests for "
+                    f"{tel.ack_age(now):.2f} s"
+                )
+            else:
+                tel.last_error = f"link lost: nothing from the vehicle for {tel.age(now):.2f} s"
         self._was_connected = connected
         tel.connected = connected
         if not connected:
             tel.state = "lost" if tel.last_rx_s is not None else "disconnected"
+        elif self.terminated:
+            tel.state = "terminated"
         elif not self.armed:
             tel.state = "disarmed"
         elif self.landed_state in (None, M.MAV_LANDED_STATE_ON_GROUND):
@@ -518,6 +569,7 @@ class MavlinkProtocol:
                 M.MAV_TYPE_ONBOARD_CONTROLLER, M.MAV_AUTOPILOT_INVALID, 0, 0, M.MAV_STATE_ACTIVE, 3
             )
             out.append(self._pack(hb, now))
+        out += self._probe(now)
         for key, p in list(self._pending.items()):
             if now - p.sent_s < p.timeout_s:
                 continue

@@ -337,6 +337,14 @@ class MavlinkVehicle:
     def _on_heartbeat(self, msg: Any, now: float) -> list[bytes]:
         return []
 
+    def _on_timesync(self, msg: Any, now: float) -> list[bytes]:
+        """PX4 answers a TIMESYNC request (tc1 = 0) with its own time in tc1, ts1 echoed."""
+        if msg.tc1 != 0:
+            return []
+        self.stats["timesync replies"] += 1
+        reply = M.MAVLink_timesync_message(int(now * 1e9), msg.ts1)
+        return [self.codec.pack(reply, now)]
+
     def _on_pose(self, msg: Any, now: float) -> list[bytes]:
         if msg.get_type() == "ODOMETRY":
             if msg.frame_id not in (M.MAV_FRAME_LOCAL_NED, M.MAV_FRAME_LOCAL_FRD):
@@ -551,6 +559,7 @@ class MavlinkVehicle:
 
     _HANDLERS: ClassVar[dict[str, Callable[[MavlinkVehicle, Any, float], list[bytes]]]] = {
         "HEARTBEAT": _on_heartbeat,
+        "TIMESYNC": _on_timesync,
         "VISION_POSITION_ESTIMATE": _on_pose,
         "ODOMETRY": _on_pose,
         "SET_POSITION_TARGET_LOCAL_NED": _on_set_position_target,
@@ -572,7 +581,9 @@ class MavlinkVehicle:
                 base |= M.MAV_MODE_FLAG_SAFETY_ARMED
             if self.mode in (MODE_OFFBOARD, MODE_LOITER, MODE_TAKEOFF, MODE_LAND):
                 base |= M.MAV_MODE_FLAG_GUIDED_ENABLED | M.MAV_MODE_FLAG_STABILIZE_ENABLED
-            if self._failsafe:
+            if getattr(f, "locked", False):  # terminated / e-stopped: until a reboot (PX4)
+                status = M.MAV_STATE_FLIGHT_TERMINATION
+            elif self._failsafe:
                 status = M.MAV_STATE_CRITICAL
             elif self.armed:
                 status = M.MAV_STATE_ACTIVE
