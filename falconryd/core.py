@@ -44,7 +44,7 @@ EARLY_FRACTION = 0.2
 SCENE_LOG_RATE_HZ = 250.0  # metrics want ≥ 100 Hz: every frame of a 120 Hz stream
 RECENT_EVENTS = 20
 # States in which nothing is flying and `shutdown` has nothing to land.
-_AT_REST = (FlightState.IDLE, FlightState.ESTOP, FlightState.LANDING)
+_AT_REST = (FlightState.IDLE, FlightState.ESTOP, FlightState.LANDING, FlightState.HALTED)
 
 
 class _Writer(Protocol):
@@ -202,6 +202,11 @@ class Core:
         self._record("/events", now, {"kind": "command", **reply})
         return reply
 
+    def action_failed(self, action: RadioAction, error: str, now: float) -> None:
+        """A radio action the vehicle refused or never confirmed: a fault for the Pilot."""
+        self.pilot.action_failed(action, error, now)
+        self._drain(now)
+
     def shutdown(self, now: float) -> list[RadioAction]:
         """SIGTERM: land if anything flies (or disarm on the palm); the actions to send now."""
         if self.pilot.state in _AT_REST:
@@ -220,6 +225,7 @@ class Core:
         return self.pilot.state not in (
             FlightState.IDLE,
             FlightState.ESTOP,
+            FlightState.HALTED,
             FlightState.LANDED_ON_PALM,
         )
 

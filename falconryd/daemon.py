@@ -243,10 +243,18 @@ class Daemon:
         st = self.core.status(now)
         checklist = self.preflight()
         st["preflight"] = checklist.as_dict()
-        # `ready` means ready to start: connected, and every pre-flight check passes.
-        ready = self.ready and checklist.passed
+        # `ready` means ready to start: connected, at rest where `start` is legal, and every
+        # pre-flight check passes.
+        state = self.core.pilot.state
+        startable = state in (FlightState.IDLE, FlightState.LANDED_ON_PALM)
+        ready = self.ready and startable and checklist.passed
         waiting = [] if self.ready else self._waiting_for()
-        if self.ready and not checklist.passed:
+        if self.ready and not startable:
+            why = self.core.pilot.status().get("needs_reset")
+            waiting = [f"the flight to end ({state.value}{': ' + why if why else ''})"]
+            if state in (FlightState.ESTOP, FlightState.HALTED):
+                waiting = [f"reset ({state.value}{': ' + why if why else ''})"]
+        elif self.ready and not checklist.passed:
             waiting = ["pre-flight checks (" + ", ".join(c.key for c in checklist.failed) + ")"]
         st["daemon"] = {
             "version": __version__,
@@ -325,8 +333,10 @@ class Daemon:
                 await asyncio.wait_for(self.backend.perform(action), ACTION_TIMEOUT_S)
                 log.info("radio: %s", action.kind.value)
             except (BackendError, TimeoutError) as exc:
-                # A refused or unanswered action is the Pilot's to handle (link health).
-                log.error("radio: %s failed: %s", action.kind.value, exc or "timeout")
+                # A refused or unanswered action is a fault, never a success: the Pilot decides.
+                why = str(exc) or "no answer in time"
+                log.error("radio: %s failed: %s", action.kind.value, why)
+                self.core.action_failed(action, why, self.clock())
             finally:
                 self._actions.task_done()
 

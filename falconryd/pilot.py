@@ -66,6 +66,15 @@ RECOVER_S = 0.5
 TOUCHDOWN_XY_FACTOR = 0.45
 # FINAL: aligned when the altitude is within this of the hover point (m).
 ALIGN_HEIGHT_M = 0.08
+# Takeoff: airborne only when the vehicle says it flies and the mocap sees it this far up the
+# climb; not confirmed this long after the takeoff should have ended: a fault (land).
+TAKEOFF_CONFIRM_FRACTION = 0.5
+TAKEOFF_CONFIRM_S = 2.0
+# A land the vehicle did not take (command failed) is sent again this often (s).
+LAND_RETRY_S = 1.0
+# What the vehicle says when it rests (its own telemetry: the CRTP supervisor, PX4's state).
+VEHICLE_DOWN = frozenset({"disarmed", "armed", "locked", "crashed", "terminated"})
+VEHICLE_LOCKED = frozenset({"locked", "crashed", "terminated"})
 
 _AIRBORNE = (S.TAKEOFF, S.STAY, S.APPROACH, S.FINAL, S.LANDING, S.FAILSAFE)
 _PLANNED = (S.STAY, S.APPROACH, S.FINAL)
@@ -97,6 +106,12 @@ class Pilot:
         self._last_fault: str | None = None
         self._planning = False  # the planner owns the setpoints
         self._settle_until: float | None = None
+        self._telemetry: Telemetry | None = None
+        # A flight that lost its link or had a command fail never resumes by itself: it ends
+        # HALTED (needs `reset`), not IDLE; why, for status.
+        self._needs_reset: str | None = None
+        self._land_retry_at: float | None = None
+        self._retry: list[RadioAction] = []  # STOP_MOTORS / DISARM to send again
         # Touchdown counts only this close to the palm centre (horizontally): the motors stop
         # over the palm, never beside it.
         self._touch_xy = cfg.planner.final_align_m * TOUCHDOWN_XY_FACTOR
@@ -129,6 +144,12 @@ class Pilot:
                 }
             )
         self._reading = reading
+        self._telemetry = telemetry
+        if self._retry:
+            self._actions += self._retry
+            self._retry = []
+        if self.state in _AIRBORNE:
+            self._check_vehicle(telemetry, now)
         if self.state in _AIRBORNE:
             self._check_faults(scene, telemetry, now)
         self._advance(scene, reading, now)
@@ -178,6 +199,7 @@ class Pilot:
             "planner": self.planner.kind,
             "failsafe": self._failsafe.name.lower(),
             "last_fault": self._last_fault,
+            "needs_reset": self._needs_reset,
             "interventions": self.safety.interventions,
         }
 
@@ -227,17 +249,21 @@ class Pilot:
                     self._reset_planner(now)
             else:
                 self._land_in_place(now)
-        elif st is S.IDLE:
+        elif st in (S.IDLE, S.HALTED):
             self._planning = False
             self._hl_land_until = None
-            if prev is S.LANDED_ON_PALM or prev is S.LANDING or prev is S.FAILSAFE:
+            self._land_retry_at = None
+            if prev in (S.LANDED_ON_PALM, S.LANDING, S.FAILSAFE):
                 self._actions += [RadioAction(ActionKind.STOP_MOTORS)]
-            if prev is not S.ESTOP:
+            if prev not in (S.ESTOP, S.HALTED):
                 self._actions.append(RadioAction(ActionKind.DISARM))
+            if st is S.IDLE:
+                self._needs_reset = None
             self.gesture.reset()
         elif st is S.ESTOP:
             self._planning = False
             self._hl_land_until = None
+            self._land_retry_at = None
             self._actions.append(RadioAction(ActionKind.EMERGENCY_STOP))
 
     def _reset_planner(self, now: float) -> None:
@@ -263,12 +289,70 @@ class Pilot:
             duration = max(duration, max(height, 0.0) / fl.landing_speed_mps)
         self._actions.append(RadioAction(ActionKind.LAND, height_m=ground, duration_s=duration))
         self._hl_land_until = now + duration
+        self._land_retry_at = None
+
+    # --- the vehicle's word ------------------------------------------------------------
+
+    def action_failed(self, action: RadioAction, error: str, now: float) -> None:
+        """The vehicle refused or never confirmed `action`: a fault, never a success."""
+        kind = action.kind
+        self._last_fault = "command_failed"
+        self._events.append({"t": now, "kind": "safety", "intervention": "command_failed",
+                             "reason": f"{kind.value} failed: {error}", "value": None})  # fmt: skip
+        st = self.state
+        if st in (S.IDLE, S.ESTOP, S.HALTED, S.LANDED_ON_PALM) and kind in (
+            ActionKind.STOP_MOTORS,
+            ActionKind.DISARM,
+        ):
+            self._retry.append(action)  # the motors must stop: ask again at the next tick
+            return
+        if st not in _AIRBORNE:
+            return
+        self._needs_reset = self._needs_reset or f"{kind.value} failed"
+        if kind is ActionKind.LAND:
+            self._land_retry_at = now + LAND_RETRY_S  # keep asking; never "landed" meanwhile
+        elif kind in (ActionKind.ARM, ActionKind.TAKEOFF) or st is not S.FAILSAFE:
+            self._fail(now, "command_failed", f"{kind.value} failed: {error}")
+
+    def _fail(self, now: float, kind: str, reason: str) -> None:
+        """A fault that lands in place (FAILSAFE, on-board land) and ends the flight HALTED."""
+        self._last_fault = kind
+        self._needs_reset = self._needs_reset or reason
+        self.safety.interventions += 1
+        self._events.append({"t": now, "kind": "safety", "intervention": kind,
+                             "reason": f"{reason}: land", "value": None})  # fmt: skip
+        if self.state is not S.FAILSAFE or self._failsafe is not Action.LAND:
+            self._fire(Event.FAULT, now)
+            self._failsafe = Action.LAND
+            self._planning = False
+            self._land_in_place(now, slow=True)
+
+    def _check_vehicle(self, tel: Telemetry | None, now: float) -> None:
+        """What the vehicle itself reports: a lock it did not get from us is an event."""
+        if tel is None or not tel.connected or tel.state not in VEHICLE_LOCKED:
+            return
+        reason = f"the drone reports itself {tel.state}: its own emergency stop cut the motors"
+        self._last_fault = "vehicle_locked"
+        self.safety.interventions += 1
+        self._events.append({"t": now, "kind": "safety", "intervention": "vehicle_locked",
+                             "reason": reason, "value": None})  # fmt: skip
+        self._fire(Event.ESTOP, now)  # latched: `reset`, then a power cycle before `start`
+
+    def _vehicle_flying(self) -> bool:
+        tel = self._telemetry
+        return tel is not None and tel.connected and tel.state == "flying"
+
+    def _vehicle_down(self) -> bool:
+        tel = self._telemetry
+        return tel is not None and tel.connected and tel.state in VEHICLE_DOWN
 
     # --- each tick ----------------------------------------------------------------
 
     def _check_faults(self, scene: Scene, telemetry: Telemetry | None, now: float) -> None:
         a = self.safety.assess(scene, telemetry, now)
         self._assessment = a
+        if any(f.kind == "link_lost" for f in a.faults):
+            self._needs_reset = self._needs_reset or "the radio link was lost"
         if a.action >= Action.HOLD:
             self._clear_since = None
             worst = a.worst
@@ -284,7 +368,10 @@ class Pilot:
                 if a.action is Action.LAND:
                     self._land_in_place(now, slow=True)
         elif self.state is S.FAILSAFE and self._failsafe is not Action.LAND:
-            if self._clear_since is None:
+            if self._needs_reset is not None:
+                # The link is back, but a flight that lost it never resumes: land in place.
+                self._fail(now, "link_lost", f"{self._needs_reset}; back now")
+            elif self._clear_since is None:
                 self._clear_since = now
             elif now - self._clear_since >= RECOVER_S:
                 self._clear_since = None
@@ -295,8 +382,13 @@ class Pilot:
         stay_forced = self._assessment is not None and self._assessment.action >= Action.STAY
         go = reading.gesture is Gesture.APPROACH and not stay_forced
         if st is S.TAKEOFF:
-            if now - self._entered >= self.cfg.flight.takeoff_duration_s + TAKEOFF_SETTLE_S:
+            due = self._entered + self.cfg.flight.takeoff_duration_s + TAKEOFF_SETTLE_S
+            if now >= due and self._airborne_confirmed(scene):
                 self._fire(Event.AIRBORNE, now)
+            elif now >= due + TAKEOFF_CONFIRM_S:
+                tel = self._telemetry
+                said = tel.state if tel is not None else "nothing"
+                self._fail(now, "takeoff_failed", f"takeoff not confirmed (the drone says {said})")
         elif st is S.STAY:
             settling = self._settle_until is not None and now < self._settle_until
             if go and not settling:
@@ -324,8 +416,11 @@ class Pilot:
                     or now - self._entered > RETURN_TIMEOUT_S
                 ):
                     self._land_in_place(now)
-            elif self._hl_land_until is not None and self._on_ground(scene, now):
-                self._fire(Event.LANDED, now)
+            elif self._hl_land_until is not None:
+                if self._land_retry_at is not None and now >= self._land_retry_at:
+                    self._land_in_place(now, slow=True)  # the last one failed: again
+                elif self._on_ground(scene, now):
+                    self._fire(Event.HALT if self._needs_reset else Event.LANDED, now)
 
     def _plan(self, scene: Scene, reading: GestureReading, now: float) -> None:
         if not self._planning:
@@ -391,17 +486,30 @@ class Pilot:
             and rel <= p.touchdown_speed_mps
         )
 
-    def _on_ground(self, scene: Scene, now: float) -> bool:
-        assert self._hl_land_until is not None
-        if now >= self._hl_land_until + TAKEOFF_SETTLE_S:
-            return True
-        d = scene.drone
-        if d is None or self._takeoff_point is None:
+    def _airborne_confirmed(self, scene: Scene) -> bool:
+        """The vehicle says it flies, and the mocap (when it sees the drone) that it climbed."""
+        if not self._vehicle_flying():
             return False
-        return (
-            float(d.position[2]) - float(self._takeoff_point[2]) <= GROUND_HEIGHT_M
-            and d.speed <= GROUND_SPEED_MPS
-        )
+        d, tp = scene.drone, self._takeoff_point
+        if d is None or not d.trusted or tp is None:
+            return True
+        climb = self.cfg.flight.takeoff_height_m - float(tp[2])
+        return float(d.position[2]) - float(tp[2]) >= TAKEOFF_CONFIRM_FRACTION * climb
+
+    def _on_ground(self, scene: Scene, now: float) -> bool:
+        """Down: the vehicle says it rests; and the mocap, when it sees the drone, that it
+        is still (low near the takeoff point, or the landing time is over)."""
+        assert self._hl_land_until is not None
+        if not self._vehicle_down():
+            return False
+        d = scene.drone
+        if d is None or not d.trusted:
+            return True
+        if d.speed > GROUND_SPEED_MPS:
+            return False
+        if now >= self._hl_land_until + TAKEOFF_SETTLE_S or self._takeoff_point is None:
+            return True
+        return float(d.position[2]) - float(self._takeoff_point[2]) <= GROUND_HEIGHT_M
 
 
 def _pos(b: Any) -> Vec | None:

@@ -35,8 +35,11 @@ def scene(t, drone=AIR, palm=STRETCHED, drone_age=0.01, palm_ok=True, drone_v=(0
     return Scene(t, body(CHEST), body(palm, trusted=palm_ok), d)
 
 
-def tel(t) -> Telemetry:
-    return Telemetry(connected=True, last_rx_s=t)
+def tel(t, drone=AIR, state: str | None = None) -> Telemetry:
+    """The vehicle's own word, as a healthy link reports it: flying when up in the air."""
+    if state is None:
+        state = "flying" if drone is not None and drone[2] > 0.05 else "disarmed"
+    return Telemetry(connected=True, last_rx_s=t, state=state)
 
 
 def kinds(actions) -> list[ActionKind]:
@@ -50,9 +53,9 @@ class Run:
         self.p = Pilot(cfg)
         self.t = 0.0
 
-    def tick(self, **kw):
+    def tick(self, vehicle: str | None = None, **kw):
         self.t = round(self.t + 0.1, 6)
-        return self.p.tick(scene(self.t, **kw), tel(self.t), self.t)
+        return self.p.tick(scene(self.t, **kw), tel(self.t, kw.get("drone", AIR), vehicle), self.t)
 
     def until(self, state: FlightState, limit: float = 20.0, **kw) -> list:
         acts = []
@@ -292,3 +295,108 @@ def test_an_anticipated_bend_brakes_before_the_state_changes():
     assert r.p.planner.mode is Mode.BRAKE
     r.p.setpoint(bending, r.t + 0.3)
     assert np.linalg.norm(r.p.planner.v) < speed0  # slowing while still in APPROACH
+
+
+# --- believing the vehicle -----------------------------------------------------------------
+
+
+def silent(t: float, last_rx: float) -> Telemetry:
+    """The link as a dead vehicle leaves it: nothing heard since `last_rx`."""
+    return Telemetry(connected=False, last_rx_s=last_rx, state="link lost")
+
+
+def test_takeoff_the_vehicle_does_not_confirm_is_a_fault_not_airborne():
+    r = Run()
+    r.tick(drone=GROUND)
+    r.p.command("start", r.t)
+    r.tick(drone=GROUND)
+    # the drone never leaves the floor and says it is disarmed (arming refused)
+    acts = r.until(S.FAILSAFE, drone=GROUND, vehicle="disarmed")
+    assert r.p.state is S.FAILSAFE and ActionKind.LAND in kinds(acts)
+    assert r.p.status()["last_fault"] == "takeoff_failed"
+    assert not any(e.get("state") == "stay" for e in r.p.drain_events())
+    # once the vehicle confirms it is down: halted (a fault ended it), never idle by itself
+    r.until(S.HALTED, drone=GROUND)
+    with pytest.raises(FlightError):
+        r.p.command("start", r.t)
+    r.p.command("reset", r.t)
+    assert r.p.state is S.IDLE
+
+
+def test_a_dead_link_never_ends_landed_or_idle():
+    """The world killed mid-approach: LAND cannot be confirmed, so the daemon never says
+    `landed` (the issue's case ended `landed → idle` after 3.9 s)."""
+    r = Run()
+    r.airborne()
+    r.until(S.APPROACH, palm=STRETCHED)
+    t_dead = r.t
+    acts = []
+    for _ in range(100):  # 10 s with nothing from the vehicle, mocap still seeing it fall
+        r.t = round(r.t + 0.1, 6)
+        acts += r.p.tick(scene(r.t, drone=GROUND), silent(r.t, t_dead), r.t)
+    assert r.p.state is S.FAILSAFE, r.p.state
+    assert r.p.status()["last_fault"] == "link_lost" and r.p.status()["needs_reset"]
+    assert ActionKind.LAND not in kinds(acts)  # hold: nothing would reach the drone anyway
+    r.p.command("land", r.t)  # the operator asks for a landing: it cannot be sent
+    (land,) = r.p.tick(scene(r.t, drone=GROUND), silent(r.t, t_dead), r.t)
+    assert land.kind is ActionKind.LAND and r.p.state is S.LANDING
+    r.p.action_failed(land, "the link is down", r.t)
+    for _ in range(15):
+        r.t = round(r.t + 0.1, 6)
+        acts = r.p.tick(scene(r.t, drone=GROUND), silent(r.t, t_dead), r.t)
+        if ActionKind.LAND in kinds(acts):
+            break
+    else:
+        raise AssertionError("the failed LAND was not sent again")
+    for _ in range(50):
+        r.t = round(r.t + 0.1, 6)
+        r.p.tick(scene(r.t, drone=GROUND), silent(r.t, t_dead), r.t)
+    assert r.p.state is S.LANDING  # not confirmed: never landed
+    ev = r.p.drain_events()
+    assert any(e.get("intervention") == "command_failed" for e in ev)
+    assert not any(e.get("state") in ("idle", "halted") for e in ev)
+
+
+def test_a_flight_that_lost_its_link_lands_when_it_is_back_and_waits_for_reset():
+    r = Run()
+    r.airborne()
+    r.until(S.APPROACH, palm=STRETCHED)
+    t_lost = r.t
+    for _ in range(8):  # 0.8 s of silence: hold
+        r.t = round(r.t + 0.1, 6)
+        r.p.tick(scene(r.t), silent(r.t, t_lost), r.t)
+    assert r.p.state is S.FAILSAFE and r.p.status()["failsafe"] == "hold"
+    # the link is back: no resuming the flight; land in place
+    acts = r.tick(palm=STRETCHED)
+    assert ActionKind.LAND in kinds(acts) and r.p.state is S.FAILSAFE
+    for _ in range(30):
+        r.tick(palm=STRETCHED)
+        assert r.p.state is S.FAILSAFE  # never back to stay / approach
+    r.until(S.HALTED, drone=GROUND, palm=STRETCHED)
+    assert r.p.status()["needs_reset"] == "the radio link was lost"
+    with pytest.raises(FlightError):
+        r.p.command("start", r.t)
+    r.p.command("reset", r.t)
+    assert r.p.state is S.IDLE and r.p.status()["needs_reset"] is None
+
+
+def test_a_lock_the_vehicle_reports_in_flight_is_an_event_and_latches():
+    r = Run()
+    r.airborne()
+    r.tick(palm=BENT, vehicle="locked")  # its emergency-stop watchdog cut the motors
+    assert r.p.state is S.ESTOP and r.p.status()["last_fault"] == "vehicle_locked"
+    ev = r.p.drain_events()
+    locked = [e for e in ev if e.get("intervention") == "vehicle_locked"]
+    assert locked and "locked" in locked[0]["reason"]
+
+
+def test_landing_is_confirmed_by_the_vehicle_not_by_the_clock():
+    r = Run()
+    r.airborne()
+    r.p.command("land", r.t)
+    # mocap sees the drone still up, the vehicle says it flies: no "landed" whatever the time
+    for _ in range(80):
+        r.tick(palm=BENT)
+    assert r.p.state is S.LANDING
+    acts = r.until(S.IDLE, drone=GROUND, palm=BENT)
+    assert kinds(acts) == [ActionKind.STOP_MOTORS, ActionKind.DISARM]

@@ -40,6 +40,7 @@ class FlightState(enum.Enum):
     LANDING = "landing"  # to the ground: `stop` at the takeoff point, `land` in place
     FAILSAFE = "failsafe"  # a safety action is in force
     ESTOP = "estop"  # emergency stop, latched until `reset`
+    HALTED = "halted"  # a fault ended the flight (link lost, a command failed): down, `reset`
 
 
 class Event(enum.Enum):
@@ -59,6 +60,7 @@ class Event(enum.Enum):
     LANDED = "landed"  # on the ground
     FAULT = "fault"  # a safety action (brake, land in place, hold) took over
     RECOVERED = "recovered"  # the fault cleared
+    HALT = "halt"  # down after a fault that needs the operator (no flight resumes by itself)
 
 
 OPERATOR_COMMANDS = frozenset({"start", "stop", "land", "estop", "reset"})
@@ -87,6 +89,9 @@ TRANSITIONS: dict[tuple[FlightState, Event], FlightState] = {
     (S.FAILSAFE, E.STOP): S.LANDING,
     (S.FAILSAFE, E.LAND): S.LANDING,
     (S.ESTOP, E.RESET): S.IDLE,
+    (S.LANDING, E.HALT): S.HALTED,
+    (S.FAILSAFE, E.HALT): S.HALTED,
+    (S.HALTED, E.RESET): S.IDLE,
 }
 for _s in _AIRBORNE:
     TRANSITIONS[(_s, E.STOP)] = S.LANDING
@@ -148,6 +153,7 @@ _STATE_WORDS: dict[FlightState, str] = {
     S.LANDING: "the drone is landing",
     S.FAILSAFE: "a failsafe is in force",
     S.ESTOP: "the emergency stop is latched: `reset` first",
+    S.HALTED: "a fault ended the flight: check the drone, then `reset`",
 }
 _COMMAND_HINT = {
     "start": "take off",

@@ -66,6 +66,15 @@ def _init_drivers() -> None:
             _drivers_ready = True
 
 
+def _one_line(msg: str) -> str:
+    """cflib's error text (a message, "Exception: ...", then a traceback) as one line."""
+    lines = [ln.strip() for ln in msg.splitlines() if ln.strip()]
+    if not lines:
+        return "driver error"
+    exc = next((ln for ln in lines if ln.startswith("Exception:")), None)
+    return lines[0] + (f" ({exc.removeprefix('Exception:').strip()})" if exc else "")
+
+
 class _QuietUnknownBlocks(logging.Filter):
     """cflib's Log warns for every packet of a log block it did not create (ours)."""
 
@@ -191,7 +200,7 @@ class CrazyradioBackend(Backend):
                 ready.set_exception(exc) if exc else ready.set_result(None)
 
         def on_failed(uri: str, msg: str) -> None:
-            err = BackendError(f"radio.uri {self.link_uri!r}: connection failed: {msg.strip()}")
+            err = BackendError(f"radio.uri {self.link_uri!r}: connection failed: {_one_line(msg)}")
             loop.call_soon_threadsafe(settle, err)
 
         cf.fully_connected.add_callback(lambda uri: loop.call_soon_threadsafe(settle, None))
@@ -368,7 +377,7 @@ class CrazyradioBackend(Backend):
         tel = self.proto.tel
         tel.connected = False
         tel.state = "link lost"
-        tel.last_error = f"link lost: {msg.splitlines()[0] if msg else 'driver error'}"
+        tel.last_error = f"link lost: {_one_line(msg) if msg else 'driver error'}"
         self._want_reconnect(tel.last_error)
 
     async def _poll_loop(self) -> None:

@@ -150,6 +150,10 @@ class SafetyMonitor:
             link_age = telemetry.age(now)
             if link_age > self.link_timeout_s:
                 faults.append(Fault("link_lost", Action.HOLD, "radio link silent", link_age))
+            elif telemetry.last_rx_s is not None and not telemetry.connected:
+                # heard, but the vehicle no longer answers what we send (the backend's verdict)
+                ack = telemetry.ack_age(now)
+                faults.append(Fault("link_lost", Action.HOLD, "the drone does not answer", ack))
         for role in ("chest", "palm"):
             b = getattr(scene, role)
             if b is None:

@@ -3,10 +3,11 @@ name: radio-loss
 description: >
   At 10.5 s the radio link is silent for 0.8 s: the firmware levels out after
   500 ms of no setpoints (holding its height); the PC must see the link as lost
-  (radio.link_timeout_s, 0.5 s) and hold (FAILSAFE); once the link has been
-  back for 1 s it returns to STAY and follows the arm again. A silence over 1 s would cut the motors: the emergency-stop
-  watchdog the backend feeds from the first high-level phase on (and over 2 s
-  the setpoint watchdog would lock the drone).
+  (radio.link_timeout_s, 0.5 s) and hold (FAILSAFE). A flight that lost its link
+  never resumes by itself: once the link is back the drone lands in place and the
+  daemon waits in `halted` for the operator's `reset`. A silence over 1 s would cut
+  the motors: the emergency-stop watchdog the backend feeds from the first
+  high-level phase on (and over 2 s the setpoint watchdog would lock the drone).
 duration_s: 40
 operator:
   start_s: 2.0
@@ -27,4 +28,4 @@ expect:
   failsafe_taken: true
   no_violations: true
   no_lock: true
-  final_states: [landed, idle, landed_on_palm]
+  final_states: [halted]
