@@ -33,6 +33,7 @@ from falconryd.config import MocapSettings
 from falconryd.errors import FalconrydError
 from falconryd.mocap import natnet
 from falconryd.mocap.frames import frame_latency_s, to_mocap_frame
+from falconryd.mocap.staleness import LateFilter
 from falconryd.scene import MocapFrame
 
 log = logging.getLogger(__name__)
@@ -114,6 +115,7 @@ class MocapReceiver:
         self._latest: MocapFrame | None = None
         self._wake = asyncio.Event()
         self._last_frame_number: int | None = None
+        self._late = LateFilter()  # frames that waited in the socket buffer (a stall)
         self._last_frame_s = -math.inf
         self._streaming_since = -math.inf
         self._last_modeldef_request = -math.inf
@@ -123,6 +125,7 @@ class MocapReceiver:
         self.counters: dict[str, int] = dict.fromkeys(
             (
                 "datagrams", "frames", "delivered", "superseded", "duplicates", "malformed",
+                "late_dropped",
                 "foreign", "early", "reconnects", "modeldef_requests", "server_infos",
             ),
             0,
@@ -321,6 +324,7 @@ class MocapReceiver:
         self.version = version
         self._decoder = natnet.FastFrameDecoder(version)
         self._last_frame_number = None  # a (re)started Motive numbers its frames afresh
+        self._late = LateFilter()  # and restarts its clock
         if restarted:
             log.info("mocap: Motive announced itself again (restart?); re-reading models")
         if self.state in ("connecting", "streaming"):
@@ -351,6 +355,9 @@ class MocapReceiver:
         last = self._last_frame_number
         if last is not None and fast.frame_number <= last and last - fast.frame_number < 60:
             self.counters["duplicates"] += 1  # unicast copies, UDP reordering
+            return
+        if self._late.late(fast.timestamp_s, now):
+            self.counters["late_dropped"] += 1  # queued during a stall: never replayed
             return
         self._last_frame_number = fast.frame_number
         self._last_frame_s = now

@@ -1,0 +1,59 @@
+"""Late frames: tell a datagram that waited in the socket buffer from a fresh one.
+
+After the daemon stalled (a busy host, SIGSTOP), the kernel hands over every
+frame that queued meanwhile, one per loop turn, each stamped with the time it
+was *read*: replayed so, old poses would look fresh and drive setpoints. The
+sender's own frame time (NatNet `fTimestamp`) tells them apart: the smallest
+(read time − frame time) seen is the link's own latency; a frame read later
+than that by more than `max_delay_s` waited in the buffer and is dropped.
+
+The reference follows slow clock drift (`drift` s/s) and a restarted sender
+(frames late for longer than `resync_s` of our own time are the new normal,
+not a burst: a burst after a stall is read within milliseconds).
+"""
+
+from __future__ import annotations
+
+import math
+
+MAX_DELAY_S = 0.1
+DRIFT = 1e-3  # the reference may rise this fast (s per s): 1000 ppm, far above real clocks
+RESYNC_S = 0.5
+
+
+class LateFilter:
+    """`late(sent_s, received_s)` → True for a frame that waited in the buffer (drop it)."""
+
+    def __init__(self, max_delay_s: float = MAX_DELAY_S, resync_s: float = RESYNC_S) -> None:
+        self.max_delay_s = max_delay_s
+        self.resync_s = resync_s
+        self.offset: float | None = None  # reference (received − sent), s
+        self._offset_at: float = 0.0
+        self._late_since: float | None = None
+        self.dropped = 0
+
+    def late(self, sent_s: float, received_s: float) -> bool:
+        if not (math.isfinite(sent_s) and math.isfinite(received_s)):
+            return False
+        d = received_s - sent_s
+        ref = self.offset
+        if ref is not None:
+            ref += DRIFT * max(0.0, received_s - self._offset_at)
+        if ref is None or d <= ref:
+            self._reference(d, received_s)
+            return False
+        if d - ref <= self.max_delay_s:
+            self._late_since = None
+            return False
+        if self._late_since is None:
+            self._late_since = received_s
+        elif received_s - self._late_since >= self.resync_s:
+            self._reference(d, received_s)  # the sender's clock jumped: start over
+            return False
+        self.dropped += 1
+        return True
+
+    def _reference(self, d: float, now: float) -> None:
+        self.offset = d
+        self._offset_at = now
+        self._late_since = None
