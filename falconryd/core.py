@@ -29,9 +29,11 @@ from falconryd.flightlog.messages import (
 )
 from falconryd.fsm.flight import OPERATOR_COMMANDS, FlightError, FlightState, refusal
 from falconryd.geometry import Quat, Vec
+from falconryd.loop_watchdog import FAULT_HOLD_S
 from falconryd.mocap.tracker import Tracker
 from falconryd.pilot import Pilot
 from falconryd.radio.base import Telemetry
+from falconryd.safety.monitor import Action, Fault
 from falconryd.scene import MocapFrame, Scene, finite_or_none
 from falconryd.setpoint import RadioAction, Setpoint
 
@@ -102,6 +104,7 @@ class Core:
         self.telemetry: Telemetry | None = None
         self.recent_events: deque[dict[str, Any]] = deque(maxlen=RECENT_EVENTS)
         self.counters = dict.fromkeys(("frames", "poses", "ticks", "setpoints", "commands"), 0)
+        self.timing: dict[str, float] = {}  # the daemon's own timing faults: counts, worst
         self._names_by_id: dict[int, str] = {}
         self._last_tick_s: float | None = None
         self.set_body_names({})
@@ -202,6 +205,22 @@ class Core:
         self._record("/events", now, {"kind": "command", **reply})
         return reply
 
+    def timing_fault(
+        self, kind: str, action: Action, reason: str, value: float, now: float
+    ) -> None:
+        """The daemon's own timing went wrong (a stall, a late tick, a thin setpoint stream):
+        a fault in the monitor's ranked table for `FAULT_HOLD_S`, counted and logged."""
+        self.timing[kind] = self.timing.get(kind, 0) + 1
+        key = f"{kind}_max_s"
+        self.timing[key] = round(max(float(self.timing.get(key, 0.0)), value), 4)
+        self.pilot.safety.report(Fault(kind, action, reason, value), now, FAULT_HOLD_S)
+        ev = {"t": now, "kind": "timing", "fault": kind, "reason": reason,
+              "value": round(value, 4), "action": action.name.lower()}  # fmt: skip
+        self.recent_events.append(ev)
+        self._record("/events", now, ev)
+        level = logging.WARNING if self.flying else logging.INFO
+        log.log(level, "timing: %s (%s)", reason, action.name.lower() if self.flying else "idle")
+
     def action_failed(self, action: RadioAction, error: str, now: float) -> None:
         """A radio action the vehicle refused or never confirmed: a fault for the Pilot."""
         self.pilot.action_failed(action, error, now)
@@ -272,6 +291,7 @@ class Core:
             "bodies": bodies,
             "unresolved_bodies": list(self.unresolved),
             "counters": dict(self.counters),
+            "timing": dict(self.timing),
             "recent_events": list(self.recent_events)[-5:],
         }
 

@@ -47,8 +47,18 @@ from falconryd.flightlog.messages import run_msg
 from falconryd.fsm.flight import FlightState
 from falconryd.latency_trace import LatencyTrace
 from falconryd.latency_trace import from_env as latency_trace_from_env
+from falconryd.loop_watchdog import (
+    BEAT_PERIOD_S,
+    LoopWatchdog,
+    StallMonitor,
+    StreamMonitor,
+    TimingFault,
+    classify_stall,
+    classify_tick,
+)
 from falconryd.preflight import Checklist, flightlog_writable, run_checks
 from falconryd.radio.base import Backend, open_backend, parse_uri
+from falconryd.safety.monitor import Action
 from falconryd.scene import MocapFrame
 from falconryd.setpoint import ActionKind, RadioAction
 from falconryd.systemd import Notifier, watchdog_loop
@@ -117,6 +127,11 @@ class Daemon:
         self.trace: LatencyTrace | None = latency_trace_from_env()
         self._newest_arrival_ns = 0
         self._traced_arrival_ns = 0
+        # The daemon watches itself: loop stalls (and a thread that sees them while they
+        # last), late ticks, a setpoint stream thinner than its rate.
+        self.stall = StallMonitor()
+        self.loop_watchdog: LoopWatchdog | None = None
+        self.setpoint_gaps = StreamMonitor(1.0 / cfg.planner.setpoint_rate_hz)
         self._frame_setpoints = cfg.daemon.setpoint_trigger == "frame"
         self._next_frame_setpoint_s = -math.inf
         self._last_setpoint_s = -math.inf
@@ -268,6 +283,13 @@ class Daemon:
             "tick": self.tick.stats(),
             "setpoint_stream": self.stream.stats(),
             "tick_healthy": self.tick.healthy(now),
+            "loop": {
+                "stalls": self.stall.stalls,
+                "max_stall_s": round(self.stall.max_stall_s, 4),
+                "stalls_seen_by_thread": self.loop_watchdog.seen if self.loop_watchdog else 0,
+                "setpoint_gaps": self.setpoint_gaps.gaps,
+                "max_setpoint_gap_s": round(self.setpoint_gaps.max_gap_s, 4),
+            },
             "radio_uri": self.cfg.radio.uri,
             "flight_log": None if self.recorder is None else str(self.recorder.path),
         }
@@ -309,6 +331,17 @@ class Daemon:
                     # Leave it to the timer path, whose failure stops the daemon safely.
                     self._last_setpoint_s = -math.inf
 
+    def _timing_fault(self, f: TimingFault) -> None:
+        self.core.timing_fault(f.kind, f.action, f.reason, f.value, self.clock())
+
+    async def _beat(self) -> None:
+        """The loop's heartbeat: a gap between beats is a stall of the whole event loop."""
+        while True:
+            gap = self.stall.beat(self.clock())
+            if gap is not None:
+                self._timing_fault(classify_stall(gap))
+            await asyncio.sleep(BEAT_PERIOD_S)
+
     async def _on_tick(self, tick: Tick) -> None:
         if self._stall_s > 0:
             stall, self._stall_s = self._stall_s, 0.0
@@ -316,6 +349,9 @@ class Daemon:
             await asyncio.sleep(stall)
         self._maybe_crash("tick")
         assert self.backend is not None
+        late = classify_tick(tick.lateness_s, self.tick.period_s)
+        if late is not None:
+            self._timing_fault(late)
         for action in self.core.on_tick(tick.fired_s, self.backend.telemetry()):
             self._queue_action(action)
 
@@ -356,6 +392,15 @@ class Daemon:
     def _send_setpoint(self, now: float, start_ns: int) -> None:
         self._last_setpoint_s = now
         sp = self.core.setpoint(now)
+        if sp is None:
+            self.setpoint_gaps.reset()  # the on-board commander flies: no stream to judge
+        else:
+            gap = self.setpoint_gaps.sent(now)
+            if gap is not None and self.core.flying:
+                self._timing_fault(TimingFault(
+                    "setpoint_gap", Action.BRAKE,
+                    f"no setpoint for {gap * 1000:.0f} ms (stream below its rate)", gap,
+                ))  # fmt: skip
         if sp is not None and self.backend is not None:
             tr = self.trace
             if tr is not None and self._newest_arrival_ns != self._traced_arrival_ns:
@@ -506,6 +551,8 @@ class Daemon:
         for sig in (signal.SIGTERM, signal.SIGINT):
             loop.add_signal_handler(sig, self._on_signal, sig.name)
         self.receiver = MocapReceiver(self.cfg.mocap, self._on_frame, clock=self.clock)
+        self.loop_watchdog = LoopWatchdog(self.stall, clock=self.clock)
+        self.loop_watchdog.start()
         self.notifier.status("starting: waiting for mocap and radio")
         log.info(
             "falconryd %s: mocap %s:%d, radio %s, control %s",
@@ -523,6 +570,7 @@ class Daemon:
                 tg.create_task(self._guard("ready", self._ready()))
                 tg.create_task(self._guard("watchdog", watchdog_loop(self.notifier, self._healthy)))
                 tg.create_task(self._guard("status", self._status_loop()))
+                tg.create_task(self._guard("beat", self._beat()))
                 tg.create_task(self._supervisor())
                 if self.trace is not None:
                     tg.create_task(self._guard("trace", self.trace.run()))
@@ -531,6 +579,7 @@ class Daemon:
         except* Exception:
             self.exit_code = 1  # already logged by _guard
         finally:
+            self.loop_watchdog.stop()
             for sig in (signal.SIGTERM, signal.SIGINT):
                 loop.remove_signal_handler(sig)
             if self.recorder is not None:

@@ -88,7 +88,8 @@ def test_commands_ticks_and_shutdown():
     feed(core, 0.0, 1.0)
     assert core.on_tick(1.0, telemetry(1.0)) == []
     bad = core.command("land", 1.0)
-    assert bad["ok"] is False and "idle" in bad["error"] and bad["state"] == "idle"
+    assert bad["ok"] is False and bad["state"] == "idle"
+    assert bad["error"].startswith("cannot land now: the drone is on the ground")
     assert core.shutdown(1.0) == []  # nothing flies
     ok = core.command("start", 1.05)
     assert ok == {"ok": True, "command": "start", "state": "takeoff", "prev": "idle"}

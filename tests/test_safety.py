@@ -12,7 +12,7 @@ from hypothesis import strategies as st
 from falconryd.config import Config, replace
 from falconryd.geometry import horizontal_distance, norm
 from falconryd.radio.base import Telemetry
-from falconryd.safety.monitor import RESPONSE_S, Action, SafetyMonitor
+from falconryd.safety.monitor import RESPONSE_S, Action, Fault, SafetyMonitor
 from falconryd.scene import BodyState, Scene
 from falconryd.setpoint import Setpoint, SetpointKind
 
@@ -352,3 +352,22 @@ def test_over_the_palm_the_user_may_not_walk_into_the_drone_fast():
     rel = s.drone.position - s.chest.position
     closing = -np.dot(out.velocity - s.chest.velocity, rel / norm(rel))
     assert closing <= S.corridor_speed_mps + 1e-9 and out.velocity[0] > 0.0
+
+
+def test_a_reported_timing_fault_ranks_with_the_others_while_it_holds():
+    mon = SafetyMonitor(CFG)
+    scene = nominal(drone=body([1.5, 0, 1.3]))
+    assert mon.assess(scene, link(), 10.0).action is Action.NONE
+    mon.report(Fault("loop_stall", Action.BRAKE, "the daemon stalled for 0.30 s", 0.3), 10.0, 0.5)
+    a = mon.assess(scene, link(10.2), 10.2)
+    assert a.action is Action.BRAKE and a.worst.kind == "loop_stall"
+    mon.report(Fault("loop_stall_long", Action.LAND, "stalled 0.8 s", 0.8), 10.2, 0.5)
+    assert mon.assess(scene, link(10.3), 10.3).action is Action.LAND
+    assert mon.assess(scene, link(10.8), 10.8).action is Action.NONE  # both expired
+
+
+def test_a_vehicle_that_stopped_answering_is_a_lost_link_even_if_heard():
+    tel = Telemetry(connected=False, last_rx_s=9.95, last_ack_s=8.5)  # the backend's verdict
+    a = SafetyMonitor(CFG).assess(nominal(drone=body([1.5, 0, 1.3])), tel, 10.0)
+    assert a.action is Action.HOLD and a.worst.kind == "link_lost"
+    assert a.worst.value == pytest.approx(1.5)

@@ -18,7 +18,14 @@ Two jobs, both pure:
                                                                     firmware watchdog
                                                                     acts on board)
   user_stale            chest or palm missing/untrusted/stale       STAY
+  loop_stall_long       the daemon's event loop stalled ≥ 0.5 s     LAND (in place)
+  loop_stall            it stalled > 150 ms (a watchdog thread)     BRAKE
+  tick_late             a planner tick > half a period late         BRAKE
+  setpoint_gap          no setpoint for 3 periods while streaming   BRAKE
   ====================  ==========================================  ==============
+
+  The daemon's own timing faults (`falconryd/loop_watchdog.py`) are reported
+  with `report(fault, now, hold_s)` and stay active for `hold_s`.
 
 * `filter(sp, scene, now)` makes any setpoint safe: speed ≤ v_max, change
   of commanded velocity ≤ a_max, the room fence, and a keep-out sphere
@@ -128,6 +135,7 @@ class SafetyMonitor:
         self._events: list[dict] = []
         self._last_v: Vec | None = None
         self._last_t: float | None = None
+        self._reported: dict[str, tuple[Fault, float]] = {}  # kind → (fault, active until)
 
     # --- faults ----------------------------------------------------------------
 
@@ -150,7 +158,7 @@ class SafetyMonitor:
             link_age = telemetry.age(now)
             if link_age > self.link_timeout_s:
                 faults.append(Fault("link_lost", Action.HOLD, "radio link silent", link_age))
-            elif telemetry.last_rx_s is not None and not telemetry.connected:
+            elif telemetry.last_ack_s is not None and not telemetry.connected:
                 # heard, but the vehicle no longer answers what we send (the backend's verdict)
                 ack = telemetry.ack_age(now)
                 faults.append(Fault("link_lost", Action.HOLD, "the drone does not answer", ack))
@@ -162,8 +170,19 @@ class SafetyMonitor:
                 faults.append(Fault("user_stale", Action.STAY, f"{role} stale", b.age_s))
             elif not is_finite(b.position, b.velocity):
                 faults.append(Fault("not_finite", Action.STAY, f"{role} not finite", None))
+        for kind, (fault, until) in list(self._reported.items()):
+            if now < until:
+                faults.append(fault)
+            else:
+                del self._reported[kind]
         action = max((f.action for f in faults), default=Action.NONE)
         return Assessment(action, tuple(faults))
+
+    def report(self, fault: Fault, now: float, hold_s: float) -> None:
+        """A fault seen outside the scene (the daemon's own timing), active for `hold_s`."""
+        prev = self._reported.get(fault.kind)
+        if prev is None or prev[0].action <= fault.action or prev[1] <= now:
+            self._reported[fault.kind] = (fault, now + hold_s)
 
     # --- the gate ------------------------------------------------------------------
 
