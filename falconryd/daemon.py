@@ -44,6 +44,7 @@ from falconryd.control import CommandError, ControlServer
 from falconryd.core import Core
 from falconryd.errors import BackendError, FalconrydError
 from falconryd.flightlog.messages import run_msg
+from falconryd.flightlog.recorder import flight_log_problem
 from falconryd.fsm.flight import FlightState
 from falconryd.latency_trace import LatencyTrace
 from falconryd.latency_trace import from_env as latency_trace_from_env
@@ -56,7 +57,7 @@ from falconryd.loop_watchdog import (
     classify_stall,
     classify_tick,
 )
-from falconryd.preflight import Checklist, flightlog_writable, run_checks
+from falconryd.preflight import Checklist, run_checks
 from falconryd.radio.base import Backend, open_backend, parse_uri
 from falconryd.safety.monitor import Action
 from falconryd.scene import MocapFrame
@@ -100,6 +101,7 @@ class Daemon:
             os.environ.get(TEST_HOOKS_ENV) == "1" if test_hooks is None else test_hooks
         )
         self.started_s = clock()
+        self.flight_log_error: str | None = None  # why the log could not be opened
         self.recorder = self._open_recorder()
         scheme = parse_uri(cfg.radio.uri).scheme
         pose_rate = cfg.radio.mavlink_pose_rate_hz if scheme.startswith("mavlink") else None
@@ -155,7 +157,8 @@ class Daemon:
                 ),
             )  # fmt: skip
         except (FalconrydError, OSError) as exc:
-            log.error("flight log disabled: %s (daemon.flightlog_dir)", exc)
+            self.flight_log_error = str(exc)
+            log.error("flight log disabled: %s (daemon.flightlog_dir); 'start' is refused", exc)
             return None
         log.info("flight log: %s", path)
         return rec
@@ -188,7 +191,7 @@ class Daemon:
                     + ")"
                 )
             if self.core.pilot.state in (FlightState.IDLE, FlightState.LANDED_ON_PALM):
-                checklist = self.preflight()
+                checklist = self.preflight()  # the flight log's own check is one of them
                 if not checklist.passed:
                     raise CommandError(checklist.refusal())
         reply = self.core.command(name, self.clock())
@@ -232,10 +235,7 @@ class Daemon:
         """The pre-flight checklist now (what `start` requires)."""
         now = self.clock()
         tel = self.backend.telemetry() if self.backend is not None else None
-        log_error = (
-            "the flight log is disabled" if self.recorder is None
-            else flightlog_writable(self.cfg.daemon.flightlog_dir)
-        )  # fmt: skip
+        log_error = flight_log_problem(self.recorder, self.flight_log_error)
         return run_checks(
             self.cfg,
             self.core.scene(now),
@@ -292,6 +292,11 @@ class Daemon:
             },
             "radio_uri": self.cfg.radio.uri,
             "flight_log": None if self.recorder is None else str(self.recorder.path),
+            "flight_log_error": (
+                self.flight_log_error if self.recorder is None else self.recorder.failure
+            ),
+            "flight_log_lost": 0 if self.recorder is None else self.recorder.lost,
+            "control": self.control.stats(),
         }
         st["mocap"] = None if self.receiver is None else self.receiver.stats(now)
         return st

@@ -3,7 +3,7 @@
 Pure: `run_checks(cfg, scene, telemetry, now, ...)` reads the tracker's scene
 and the backend's telemetry and returns a `Checklist` — every check with
 its value, its limit, and, when it fails, one sentence in the operator's
-words ("the drone is not level: tilted 14°, at most 10°"). `start` is
+words ("the drone is not level (tilted 14°)"). `start` is
 refused unless every check passes; `falconryd preflight` prints the list;
 `status` says `ready` only when it passes.
 
@@ -19,15 +19,13 @@ Checks, in the order the operator fixes them:
   converged on the forwarded pose);
 * the battery is at or above `preflight.min_battery_v`;
 * the user (chest and palm) stands inside the room's fence;
-* the flight-log directory is writable (when the caller checked it).
+* the flight log is recording (`flightlog.recorder.flight_log_problem`, passed in).
 """
 
 from __future__ import annotations
 
 import math
-import os
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -123,18 +121,6 @@ def _inside(p: np.ndarray, lo: np.ndarray, hi: np.ndarray, axes: slice = slice(0
     return bool(np.all(p[axes] >= lo[axes]) and np.all(p[axes] <= hi[axes]))
 
 
-def flightlog_writable(directory: str | os.PathLike[str]) -> str | None:
-    """None when a flight log can be written in `directory`, else why not (one line)."""
-    path = Path(directory)
-    try:
-        path.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        return f"cannot create {path}: {exc.strerror or exc}"
-    if not os.access(path, os.W_OK | os.X_OK):
-        return f"{path} is not writable"
-    return None
-
-
 def run_checks(
     cfg: Config,
     scene: Scene,
@@ -144,7 +130,7 @@ def run_checks(
     from_palm: bool = False,
     flightlog_error: str | None = None,
 ) -> Checklist:
-    """Every pre-flight check as of `now`. `from_palm`: a relaunch (the floor check is skipped)."""
+    """`flightlog_error`: why no flight log is being written (None: it is)."""
     pf = cfg.preflight
     checks: list[Check] = []
     # --- the radio link and the vehicle's own state
@@ -238,10 +224,10 @@ def run_checks(
                          "the user is outside the room (fence)" if user
                          else "the user is not seen"))  # fmt: skip
     # --- the flight log
-    checks.append(_check("flightlog", "flight log writable", flightlog_error is None,
-                         "ok" if flightlog_error is None else "not writable",
-                         "daemon.flightlog_dir writable",
-                         f"the flight log cannot be written ({flightlog_error})"))  # fmt: skip
+    checks.append(_check("flightlog", "flight log recording", flightlog_error is None,
+                         "recording" if flightlog_error is None else "not recording",
+                         "recording to daemon.flightlog_dir",
+                         f"{flightlog_error}"))  # fmt: skip
     return Checklist(tuple(checks))
 
 

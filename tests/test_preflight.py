@@ -9,7 +9,7 @@ import pytest
 
 from falconryd.config import Config
 from falconryd.geometry import quat_from_euler
-from falconryd.preflight import flightlog_writable, render, run_checks
+from falconryd.preflight import render, run_checks
 from falconryd.radio.base import Telemetry
 from falconryd.scene import BodyState, Scene
 
@@ -82,11 +82,12 @@ def test_each_failure_is_named_in_operator_words(scene_over, tel_over, key, word
 
 
 def test_several_failures_all_named_in_one_line() -> None:
-    cl = run_checks(Config(), good_scene(drone=None), None, NOW, flightlog_error="disk full")
+    cl = run_checks(Config(), good_scene(drone=None), None, NOW,
+                    flightlog_error="the flight log failed (disk full)")  # fmt: skip
     assert {"link", "drone_tracked", "battery", "flightlog"} <= failed(cl)
     line = cl.refusal()
     assert "radio is not connected" in line and "drone is not seen" in line
-    assert "flight log cannot be written (disk full)" in line
+    assert "the flight log failed (disk full)" in line
 
 
 def test_relaunch_from_the_palm_skips_the_floor_check() -> None:
@@ -94,10 +95,3 @@ def test_relaunch_from_the_palm_skips_the_floor_check() -> None:
     tel = good_tel(position=np.array([0.3, 0.2, 1.15]))
     assert "drone_on_floor" in failed(run_checks(Config(), good_scene(drone=up), tel, NOW))
     assert run_checks(Config(), good_scene(drone=up), tel, NOW, from_palm=True).passed
-
-
-def test_flightlog_writable(tmp_path) -> None:
-    assert flightlog_writable(tmp_path / "new") is None
-    blocker = tmp_path / "file"
-    blocker.write_text("x")
-    assert "cannot create" in (flightlog_writable(blocker / "sub") or "")
