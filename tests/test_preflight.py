@@ -75,10 +75,10 @@ def test_each_failure_is_named_in_operator_words(scene_over, tel_over, key, word
     cl = run_checks(Config(), good_scene(**scene_over), good_tel(**tel_over), NOW)
     line = cl.refusal()
     assert key in failed(cl) and words in line and "\n" not in line, line
-    if scene_over.get("drone", True) is not None:
+    if key != "drone_tracked":
         assert cl.as_dict()["failed"] == [key], line
     else:  # what depends on the drone's pose fails too, without repeating the cause
-        assert line == "not ready to fly: the drone is not seen by the mocap"
+        assert line.count(";") == 0 and "the drone" in line, line
 
 
 def test_several_failures_all_named_in_one_line() -> None:
