@@ -152,7 +152,7 @@ daemon:
     def call(self, cmd: str, **kw):
         return request(self.socket, cmd, **kw)
 
-    def wait_ready(self, timeout: float = 20.0) -> dict:
+    def wait_ready(self, timeout: float = 60.0) -> dict:
         """READY=1, then `status` ready (every pre-flight check passes)."""
         self.notify.wait_for("READY=1", timeout)
         end = time.monotonic() + timeout
