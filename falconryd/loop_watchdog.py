@@ -7,8 +7,9 @@ Pure parts (injected clocks, tested on simulated time):
   loop runs again. `stalled_for(now)` is how long the loop has been silent.
 * `StreamMonitor` — the setpoint stream's gaps: `sent(now)` returns the gap
   when one is over `gap_periods` periods.
-* `classify(...)` — which failsafe a timing fault asks for: a short stall or
-  a late tick brakes and hovers, a long stall lands in place.
+* `classify_stall`, `classify_tick` — which failsafe a timing fault asks
+  for: a short stall or a tick a period late brakes and hovers, a long stall
+  lands in place.
 
 The edge: `LoopWatchdog`, a thread that notices the loop not running while
 it is stalled (a blocking call, a starved process) and says so in the log at
@@ -33,8 +34,11 @@ log = logging.getLogger("falconryd.watchdog")
 BEAT_PERIOD_S = 0.02
 STALL_THRESHOLD_S = 0.15  # the loop not running longer than this is a stall
 LONG_STALL_S = 0.5  # a stall this long lands in place (shorter: brake and hover)
-TICK_LATE_FRACTION = 0.5  # a tick later than half its period is a fault (brake)
-SETPOINT_GAP_PERIODS = 3.0  # no setpoint for this many periods: the stream is too thin
+# A tick a whole period late (its deadline missed: an overrun) is a fault (brake). Less is
+# the ordinary jitter of a busy host: braking on it would stop every loaded flight.
+TICK_LATE_FRACTION = 1.0
+# No setpoint for this many periods (150 ms at 50 Hz, as long as a stall): too thin a stream.
+SETPOINT_GAP_PERIODS = 7.5
 FAULT_HOLD_S = 0.5  # a timing fault stays active this long after it was seen
 
 
@@ -56,7 +60,7 @@ def classify_stall(gap_s: float) -> TimingFault:
 
 
 def classify_tick(lateness_s: float, period_s: float) -> TimingFault | None:
-    """A tick later than `TICK_LATE_FRACTION` of its period brakes; None when on time."""
+    """A tick later than `TICK_LATE_FRACTION` periods brakes; None when on time."""
     if lateness_s <= TICK_LATE_FRACTION * period_s:
         return None
     return TimingFault(

@@ -15,6 +15,7 @@ import signal
 import socket
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -67,22 +68,35 @@ def world():
 
 
 class Notify:
-    """A test NOTIFY_SOCKET: collects (monotonic time, message) pairs."""
+    """A test NOTIFY_SOCKET: collects (monotonic time, message) pairs.
+
+    A thread drains the socket as messages come: a unix datagram queue holds only ~10
+    messages, so a test busy elsewhere (a slow CLI call on a loaded host) would otherwise
+    lose pings and see a gap the daemon never made."""
 
     def __init__(self, path: Path) -> None:
         self.path = path
         self.sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
         self.sock.bind(str(path))
-        self.sock.setblocking(False)
+        self.sock.settimeout(0.1)
         self.messages: list[tuple[float, str]] = []
+        self._lock = threading.Lock()
+        self._open = True
+        self._thread = threading.Thread(target=self._drain, daemon=True)
+        self._thread.start()
 
-    def poll(self) -> list[tuple[float, str]]:
-        while True:
+    def _drain(self) -> None:
+        while self._open:
             try:
                 data = self.sock.recv(4096)
-            except BlockingIOError:
-                return self.messages
-            self.messages.append((time.monotonic(), data.decode()))
+            except (TimeoutError, OSError):
+                continue
+            with self._lock:
+                self.messages.append((time.monotonic(), data.decode()))
+
+    def poll(self) -> list[tuple[float, str]]:
+        with self._lock:
+            return list(self.messages)
 
     def wait_for(self, text: str, timeout: float) -> float:
         end = time.monotonic() + timeout
@@ -97,6 +111,8 @@ class Notify:
         return [t for t, m in self.poll() if text in m.split("\n")]
 
     def close(self) -> None:
+        self._open = False
+        self._thread.join(1.0)
         self.sock.close()
 
 

@@ -35,8 +35,8 @@ def test_short_stalls_brake_long_ones_land() -> None:
     assert classify_stall(0.2).action is Action.BRAKE
     assert classify_stall(LONG_STALL_S).action is Action.LAND
     assert classify_stall(1.0).kind == "loop_stall_long" and "1.00 s" in classify_stall(1.0).reason
-    assert classify_tick(0.02, 0.1) is None
-    late = classify_tick(0.08, 0.1)
+    assert classify_tick(0.08, 0.1) is None  # jitter of a busy host
+    late = classify_tick(0.12, 0.1)
     assert late is not None and late.action is Action.BRAKE and late.kind == "tick_late"
 
 
@@ -45,7 +45,8 @@ def test_stream_gaps() -> None:
     assert s.sent(0.0) is None
     for k in range(1, 10):
         assert s.sent(k * 0.02) is None
-    assert s.sent(0.18 + 0.1) is not None and s.gaps == 1
+    assert s.sent(0.18 + 0.1) is None  # 100 ms: thin, not yet a fault
+    assert s.sent(0.28 + 0.2) is not None and s.gaps == 1
     s.reset()  # paused on purpose (the on-board commander flies): no gap
     assert s.sent(5.0) is None and s.gaps == 1
 
@@ -81,7 +82,7 @@ def test_frames_queued_during_a_stall_are_dropped_fresh_ones_pass() -> None:
     resume = 1000.0 + 1.5
     burst = [120 + k for k in range(60)]
     dropped = [f.late(n / 120, resume + 0.0001 * i) for i, n in enumerate(burst)]
-    assert sum(dropped) >= 45  # all but the last ~0.1 s worth
+    assert sum(dropped) >= 40  # all but the last 0.15 s worth
     assert not dropped[-1]  # the newest is fresh enough
     assert not f.late(180 / 120, 1000.0 + 180 / 120 + latency)  # and the stream goes on
 

@@ -16,9 +16,9 @@ from __future__ import annotations
 
 import math
 
-MAX_DELAY_S = 0.1
+MAX_DELAY_S = 0.15  # as long as a loop stall (loop_watchdog.STALL_THRESHOLD_S)
 DRIFT = 1e-3  # the reference may rise this fast (s per s): 1000 ppm, far above real clocks
-RESYNC_S = 0.5
+RESYNC_S = 0.3
 
 
 class LateFilter:

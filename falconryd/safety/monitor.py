@@ -20,8 +20,8 @@ Two jobs, both pure:
   user_stale            chest or palm missing/untrusted/stale       STAY
   loop_stall_long       the daemon's event loop stalled ≥ 0.5 s     LAND (in place)
   loop_stall            it stalled > 150 ms (a watchdog thread)     BRAKE
-  tick_late             a planner tick > half a period late         BRAKE
-  setpoint_gap          no setpoint for 3 periods while streaming   BRAKE
+  tick_late             a planner tick a whole period late          BRAKE
+  setpoint_gap          no setpoint for 150 ms while streaming      BRAKE
   ====================  ==========================================  ==============
 
   The daemon's own timing faults (`falconryd/loop_watchdog.py`) are reported
