@@ -129,7 +129,17 @@ def render_status(st: dict[str, Any]) -> str:
             f"id {_fmt(b.get('id'))} ({b.get('ref')})  {_fmt(b.get('rate_hz'), 'Hz', 1)}  "
             f"age {_fmt(b.get('age_s'), 's', 3)}  {trust}",
         )
-    row("last fault", f"{_fmt(st.get('last_fault'))}   interventions {st.get('interventions')}")
+    row("last fault", f"{_fmt(st.get('last_fault'))}   interventions {st.get('interventions')}"
+        + (f"   NEEDS RESET: {st['needs_reset']}" if st.get("needs_reset") else ""))  # fmt: skip
+    pf = st.get("preflight") or {}
+    if pf:
+        failed = pf.get("failed") or []
+        row("preflight", "all checks pass" if pf.get("passed") else "✗ " + ", ".join(failed))
+    timing = {k: v for k, v in (st.get("timing") or {}).items() if not k.endswith("_max_s")}
+    loop = (st.get("daemon") or {}).get("loop") or {}
+    if timing or loop.get("stalls"):
+        row("timing", ", ".join(f"{k} {v}" for k, v in timing.items())
+            + f"   worst stall {_fmt(loop.get('max_stall_s'), 's', 3)}")  # fmt: skip
     d = st.get("daemon") or {}
     tick = d.get("tick") or {}
     ready = "ready" if d.get("ready") else "waiting for " + ", ".join(d.get("waiting_for") or [])
