@@ -53,7 +53,7 @@ def fly(path: Path, seed: int, backend: str) -> dict:
         "seed": seed,
         "final": r.final_state,
         "lock": lock,
-        "landed": bool(r.metrics.get("landed")),
+        "landed": r.final_state == "landed_on_palm",
     }
 
 
