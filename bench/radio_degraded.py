@@ -49,11 +49,14 @@ def fly(path: Path, seed: int, backend: str) -> dict:
             lock.update(t=t, z=float(f.pz), flying=bool(f.flying))
 
     r = ls.run(progress=watch)
+    st = ls.core.pilot.status()
+    why = f"last fault {st['last_fault']}, needs reset: {st['needs_reset']}"
     return {
         "seed": seed,
         "final": r.final_state,
         "lock": lock,
         "landed": r.final_state == "landed_on_palm",
+        "why": why,
     }
 
 
@@ -83,6 +86,9 @@ def main() -> None:
                     for r in in_air))  # fmt: skip
     print(f"landed on the palm: {sum(r['landed'] for r in rows)}/{len(rows)}; final states: "
           f"{dict(finals)}")  # fmt: skip
+    for r in rows:
+        if not r["landed"]:
+            print(f"  seed {r['seed']}: {r['final']}: {r['why']}")
 
 
 if __name__ == "__main__":
