@@ -32,8 +32,8 @@ import numpy as np
 
 from falconryd.config import Config
 from falconryd.geometry import is_finite, norm, quat_tilt
-from falconryd.radio.base import Telemetry
 from falconryd.scene import BodyState, Scene
+from falconryd.setpoint import Telemetry
 
 # Vehicle state words (radio backends) that mean: locked until cleared on the vehicle itself.
 LOCKED_STATES = frozenset({"locked", "crashed", "terminated"})

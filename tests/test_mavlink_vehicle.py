@@ -110,7 +110,7 @@ def test_flies_takeoff_offboard_setpoints_and_landing() -> None:
         "AUTO.READY",
     ]
     assert all(r == M.MAV_RESULT_ACCEPTED for _, r in ls.results)
-    assert ls.proto.telemetry.state == "disarmed"
+    assert ls.proto.tel.state == "disarmed"
 
 
 def test_velocity_feed_forward_reaches_the_firmware_velocity_loop() -> None:
@@ -202,7 +202,7 @@ def test_emergency_stop_terminates_the_flight() -> None:
     assert ls.results[-1] == (M.MAV_CMD_DO_FLIGHTTERMINATION, M.MAV_RESULT_ACCEPTED)
     ls.run(ls.t + 1.0)
     # PX4 reports MAV_STATE_FLIGHT_TERMINATION until a reboot: the ground shows it as such
-    assert ls.proto.telemetry.state == "terminated"
+    assert ls.proto.tel.state == "terminated"
 
 
 @settings(max_examples=60, deadline=None)
@@ -260,7 +260,7 @@ def test_pose_reaches_the_estimator_in_the_world_frame(
 def test_signing_rejects_unsigned_replayed_and_foreign_commands() -> None:
     ls = Lockstep(key=KEY)
     ls.run(0.5)  # signed poses and heartbeats flow
-    assert ls.proto.telemetry.connected
+    assert ls.proto.tel.connected
     arm = M.MAV_CMD_COMPONENT_ARM_DISARM
     signed = ls.proto.action(RadioAction(ActionKind.ARM), ls.t)
     ls.send(signed)

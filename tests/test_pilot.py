@@ -11,9 +11,8 @@ from falconryd.config import Config, replace
 from falconryd.fsm.flight import FlightError, FlightState
 from falconryd.pilot import HOVER_SETTLE_S, TAKEOFF_SETTLE_S, Pilot
 from falconryd.planner.domains import Mode
-from falconryd.radio.base import Telemetry
 from falconryd.scene import BodyState, Scene
-from falconryd.setpoint import ActionKind, SetpointKind
+from falconryd.setpoint import ActionKind, SetpointKind, Telemetry
 
 S = FlightState
 CFG = Config()
@@ -235,11 +234,16 @@ def test_between_ticks_a_stale_pose_hovers_at_once():
     assert sp.kind is SetpointKind.HOVER
 
 
-def test_setpoints_go_through_the_safety_monitor():
-    r = Run(replace(CFG, **{"safety.v_max_mps": 0.5, "planner.v_max_mps": 0.5}))
+def test_setpoints_go_through_the_gate():
+    from falconryd.safety.gate import Gate
+
+    cfg = replace(CFG, **{"safety.v_max_mps": 0.5, "planner.v_max_mps": 0.5})
+    r = Run(cfg)
+    gate = Gate(cfg, r.p.safety)
     r.airborne()
     # the drone is far from its reference: the trim alone would ask for > v_max
-    sp = r.p.setpoint(scene(r.t, drone=AIR + np.array([3.0, 0.0, 0.0]), palm=BENT), r.t)
+    sc = scene(r.t, drone=AIR + np.array([3.0, 0.0, 0.0]), palm=BENT)
+    sp = gate.setpoint(r.p.setpoint(sc, r.t), sc, r.t)
     assert np.linalg.norm(sp.velocity) <= 0.5 + 1e-9
     assert r.p.status()["interventions"] >= 1
 
@@ -252,7 +256,7 @@ def test_status_and_events_are_json():
     json.dumps(st)
     assert st["state"] == "approach" and st["planner"] == "smooth" and st["gesture"] == "approach"
     assert st["d"] == pytest.approx(np.linalg.norm(STRETCHED - CHEST))
-    ev = r.p.drain_events()
+    ev = [e.as_dict() for e in r.p.drain_events()]
     json.dumps(ev)
     states = [(e["prev"], e["state"], e["event"]) for e in ev if e["kind"] == "state"]
     assert states == [
@@ -314,7 +318,7 @@ def test_takeoff_the_vehicle_does_not_confirm_is_a_fault_not_airborne():
     acts = r.until(S.FAILSAFE, drone=GROUND, vehicle="disarmed")
     assert r.p.state is S.FAILSAFE and ActionKind.LAND in kinds(acts)
     assert r.p.status()["last_fault"] == "takeoff_failed"
-    assert not any(e.get("state") == "stay" for e in r.p.drain_events())
+    assert not any(getattr(e, "state", None) == "stay" for e in r.p.drain_events())
     # once the vehicle confirms it is down: halted (a fault ended it), never idle by itself
     r.until(S.HALTED, drone=GROUND)
     with pytest.raises(FlightError):
@@ -353,8 +357,8 @@ def test_a_dead_link_never_ends_landed_or_idle():
         r.p.tick(scene(r.t, drone=GROUND), silent(r.t, t_dead), r.t)
     assert r.p.state is S.LANDING  # not confirmed: never landed
     ev = r.p.drain_events()
-    assert any(e.get("intervention") == "command_failed" for e in ev)
-    assert not any(e.get("state") in ("idle", "halted") for e in ev)
+    assert any(getattr(e, "intervention", None) == "command_failed" for e in ev)
+    assert not any(getattr(e, "state", None) in ("idle", "halted") for e in ev)
 
 
 def test_a_flight_that_lost_its_link_lands_when_it_is_back_and_waits_for_reset():
@@ -386,8 +390,8 @@ def test_a_lock_the_vehicle_reports_in_flight_is_an_event_and_latches():
     r.tick(palm=BENT, vehicle="locked")  # its emergency-stop watchdog cut the motors
     assert r.p.state is S.ESTOP and r.p.status()["last_fault"] == "vehicle_locked"
     ev = r.p.drain_events()
-    locked = [e for e in ev if e.get("intervention") == "vehicle_locked"]
-    assert locked and "locked" in locked[0]["reason"]
+    locked = [e for e in ev if getattr(e, "intervention", None) == "vehicle_locked"]
+    assert locked and "locked" in locked[0].reason
 
 
 def test_landing_is_confirmed_by_the_vehicle_not_by_the_clock():

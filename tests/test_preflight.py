@@ -10,8 +10,8 @@ import pytest
 from falconryd.config import Config
 from falconryd.geometry import quat_from_euler
 from falconryd.preflight import render, run_checks
-from falconryd.radio.base import Telemetry
 from falconryd.scene import BodyState, Scene
+from falconryd.setpoint import Telemetry
 
 NOW = 100.0
 

@@ -1,4 +1,4 @@
-"""The metrics of DESIGN.md §8, computed from a flight log.
+"""The metrics of a run (defined in docs/metrics.md), computed from a flight log.
 
 `compute_metrics(log_or_path)` returns one JSON-able dict with the §8 keys
 (plus a few of context). Definitions and their exact reading are in
@@ -29,6 +29,7 @@ import numpy as np
 from falconryd.config import Config, config_from_mapping
 from falconryd.errors import ConfigError
 from falconryd.flightlog.reader import ChannelData, FlightLog, load_log, nan_to_none
+from falconryd.fsm import flight
 from falconryd.geometry import quat_tilt
 from falconryd.planner.domains import Domain, Geometry
 
@@ -52,21 +53,7 @@ APPROACH_STATES = ("approach",)
 STAY_STATES = ("stay",)
 LANDED_STATES = ("landed_on_palm",)
 # States in which the drone is not flying: violations are not counted there.
-GROUND_STATES = (
-    "idle",
-    "init",
-    "ready",
-    "disarmed",
-    "armed",
-    "landed",
-    "landed_on_palm",
-    "stop",
-    "stopped",
-    "emergency",
-    "estop",
-    "emergency_stop",
-    "fault",
-)
+GROUND_STATES = tuple(sorted(s.value for s in flight.GROUND_STATES))
 
 KEYS = (
     "rmse_m",
@@ -719,7 +706,7 @@ def compute_metrics(
     landed_states: Iterable[str] = LANDED_STATES,
     ground_states: Iterable[str] = GROUND_STATES,
 ) -> dict[str, Any]:
-    """Every DESIGN §8 metric of one run, as a JSON-able dict (None where undefined).
+    """Every metric of docs/metrics.md for one run, as a JSON-able dict (None where undefined).
 
     `cfg`: the settings to judge against (default: the config recorded in /run).
     """

@@ -31,7 +31,7 @@ from cflib.crtp.crtpstack import CRTPPacket
 from falconryd.errors import BackendError
 from falconryd.geometry import Quat, Vec
 from falconryd.latency_trace import LatencyTrace, Tag
-from falconryd.radio.base import Backend, Telemetry
+from falconryd.radio.base import Backend, Deliver, Lane, RadioProtocol
 from falconryd.radio.crtp import (
     TELEMETRY_VARS,
     CrtpError,
@@ -39,14 +39,14 @@ from falconryd.radio.crtp import (
     crazyflie_params,
     supervisor_watchdog,
 )
-from falconryd.setpoint import ActionKind, RadioAction, Setpoint
+from falconryd.setpoint import ActionKind, RadioAction, Setpoint, Telemetry
 
 if TYPE_CHECKING:
     from falconryd.config import RadioSettings
 
 log = logging.getLogger(__name__)
 
-POLL_PERIOD_S = 0.02  # the keep-alive and the 20 Hz uplink probe come from this loop
+POLL_MAX_WAIT_S = 0.05  # re-read the protocol's deadline at least this often
 # Reconnect: first retry after 0.5 s, doubling up to 5 s; silence this long also reconnects
 # (a udp:// peer that went away without an error, a drone out of range).
 RECONNECT_BACKOFF_S = (0.5, 5.0)
@@ -66,15 +66,6 @@ def _init_drivers() -> None:
             _drivers_ready = True
 
 
-def _one_line(msg: str) -> str:
-    """cflib's error text (a message, "Exception: ...", then a traceback) as one line."""
-    lines = [ln.strip() for ln in msg.splitlines() if ln.strip()]
-    if not lines:
-        return "driver error"
-    exc = next((ln for ln in lines if ln.startswith("Exception:")), None)
-    return lines[0] + (f" ({exc.removeprefix('Exception:').strip()})" if exc else "")
-
-
 class _QuietUnknownBlocks(logging.Filter):
     """cflib's Log warns for every packet of a log block it did not create (ours)."""
 
@@ -84,6 +75,26 @@ class _QuietUnknownBlocks(logging.Filter):
 
 
 logging.getLogger("cflib.crazyflie.log").addFilter(_QuietUnknownBlocks())
+
+
+class _QuietFailedOpen(logging.Filter):
+    """cflib logs a failed `open_link` with its whole traceback, then hands the same text to
+    `connection_failed`, which we report as one line: drop the duplicate."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        return not str(record.msg).startswith("Couldn't load link driver")
+
+
+logging.getLogger("cflib.crazyflie").addFilter(_QuietFailedOpen())
+
+
+def failure_reason(msg: str) -> str:
+    """cflib's `connection_failed` text (a message, often a traceback after it) → one phrase."""
+    first = msg.strip().split("\n", 1)[0].strip()
+    first = first.removeprefix("Couldn't load link driver: ").strip()
+    if "Cannot find a Crazyradio Dongle" in first:
+        return "no Crazyradio dongle found (is it plugged in, and may this user open it?)"
+    return first or "the link failed"
 
 
 class _Sender(threading.Thread):
@@ -160,21 +171,33 @@ class CrazyradioBackend(Backend):
     """A Crazyflie (Flapper) through cflib. Use as `async with open_backend(uri, settings)`."""
 
     def __init__(
-        self, uri: SplitResult, settings: RadioSettings, clock: Callable[[], float] = time.monotonic
+        self,
+        uri: SplitResult,
+        settings: RadioSettings,
+        *,
+        protocol: RadioProtocol | None = None,
+        on_datagram: Deliver | None = None,
+        clock: Callable[[], float] = time.monotonic,
     ) -> None:
-        super().__init__(uri, settings)
+        super().__init__(uri, settings, protocol=protocol, on_datagram=on_datagram)
         self.clock = clock
         self.link_uri = uri.geturl()
-        self.proto = CrtpProtocol(
-            settings.pose_rate_hz, settings.link_timeout_s, settings.ack_timeout_s
-        )
+        proto = protocol if protocol is not None else self.make_protocol(uri, settings)
+        if not isinstance(proto, CrtpProtocol):
+            raise BackendError(f"radio.uri {self.link_uri!r}: needs a CrtpProtocol")
+        self.proto = proto
         self._cf: Any = None
         self._sender: _Sender | None = None
         self._loop: asyncio.AbstractEventLoop | None = None
         self._poll_task: asyncio.Task[None] | None = None
         self._reconnect_task: asyncio.Task[None] | None = None
+        self._watch_task: asyncio.Task[None] | None = None
         self._closed = False
         self.trace: LatencyTrace | None = None  # set by the daemon when tracing
+
+    @classmethod
+    def make_protocol(cls, uri: SplitResult, settings: RadioSettings) -> CrtpProtocol:
+        return CrtpProtocol.from_settings(settings)
 
     # --- lifetime -------------------------------------------------------------------------------
 
@@ -186,7 +209,9 @@ class CrazyradioBackend(Backend):
         self._sender.start()
         self.proto.tel.connected = True
         self.proto.tel.state = "connected"
-        self._poll_task = asyncio.create_task(self._poll_loop(), name="crazyradio-poll")
+        if self.owns_protocol:  # else the Station polls its protocol
+            self._poll_task = asyncio.create_task(self._poll_loop(), name="crazyradio-poll")
+        self._watch_task = asyncio.create_task(self._watch_loop(), name="crazyradio-watch")
 
     async def _open_link(self) -> Any:
         """A new cflib Crazyflie with its link fully connected (TOCs); BackendError if not."""
@@ -200,7 +225,9 @@ class CrazyradioBackend(Backend):
                 ready.set_exception(exc) if exc else ready.set_result(None)
 
         def on_failed(uri: str, msg: str) -> None:
-            err = BackendError(f"radio.uri {self.link_uri!r}: connection failed: {_one_line(msg)}")
+            err = BackendError(
+                f"radio.uri {self.link_uri!r}: no Crazyflie answered: {failure_reason(msg)}"
+            )
             loop.call_soon_threadsafe(settle, err)
 
         cf.fully_connected.add_callback(lambda uri: loop.call_soon_threadsafe(settle, None))
@@ -326,7 +353,7 @@ class CrazyradioBackend(Backend):
         if None in ids.values():
             log.warning("crazyradio: log TOC lacks some of %s: no telemetry block", TELEMETRY_VARS)
         else:
-            for data in self.proto.telemetry_block(ids, period_ms=100):
+            for data in self.proto.start_telemetry(ids, self.clock(), period_ms=100):
                 self._sender_or_fail().queue(data)
 
     async def close(self) -> None:
@@ -341,10 +368,11 @@ class CrazyradioBackend(Backend):
         if self._sender is not None:
             self._sender.stop()
             await loop.run_in_executor(None, self._sender.join, 2.0)
-        if self._reconnect_task is not None:
-            self._reconnect_task.cancel()
-            with contextlib.suppress(asyncio.CancelledError):
-                await self._reconnect_task
+        for task in (self._watch_task, self._reconnect_task):
+            if task is not None:
+                task.cancel()
+                with contextlib.suppress(asyncio.CancelledError):
+                    await task
         if self._cf is not None:
             await self._close_cf(self._cf)
         self.proto.tel.connected = False
@@ -366,7 +394,8 @@ class CrazyradioBackend(Backend):
         loop = self._loop
         if loop is not None and not loop.is_closed():
             with contextlib.suppress(RuntimeError):  # loop closing
-                loop.call_soon_threadsafe(self.proto.receive, data, self.clock())
+                deliver = self.on_datagram or self.proto.receive
+                loop.call_soon_threadsafe(deliver, data, self.clock())
 
     def _on_quality(self, percent: float) -> None:
         self.proto.tel.link_quality = max(0.0, min(1.0, percent / 100.0))
@@ -377,25 +406,24 @@ class CrazyradioBackend(Backend):
         tel = self.proto.tel
         tel.connected = False
         tel.state = "link lost"
-        tel.last_error = f"link lost: {_one_line(msg) if msg else 'driver error'}"
+        tel.last_error = f"link lost: {failure_reason(msg) if msg else 'driver error'}"
         self._want_reconnect(tel.last_error)
 
     async def _poll_loop(self) -> None:
-        due = self.clock()
         while True:
-            due += POLL_PERIOD_S
-            await asyncio.sleep(max(0.0, due - self.clock()))
-            now = self.clock()
-            if now - due > POLL_PERIOD_S:  # overrun: skip, don't bunch
-                due = now
-            sender = self._sender_or_fail()
-            for data in self.proto.poll(now):
-                if data == KEEPALIVE:
-                    sender.urgent(data)  # ahead of every queued action and stream
-                else:
-                    sender.queue(data)
-            if self.proto.tel.age(now) > RECONNECT_SILENCE_S and self._cf is not None:
-                self._want_reconnect(f"nothing heard for {self.proto.tel.age(now):.1f} s")
+            # When the protocol next needs to run (keep-alive, state request, link check).
+            wait = min(self.proto.next_deadline() - self.clock(), POLL_MAX_WAIT_S)
+            await asyncio.sleep(max(0.0, wait))
+            for data in self.proto.poll(self.clock()):
+                self.transmit(data, Lane.ORDERED)
+
+    async def _watch_loop(self) -> None:
+        """Silence over RECONNECT_SILENCE_S reconnects (cflib's udp:// reports no loss)."""
+        while True:
+            await asyncio.sleep(0.25)
+            age = self.proto.tel.age(self.clock())
+            if age > RECONNECT_SILENCE_S and self._cf is not None:
+                self._want_reconnect(f"nothing heard for {age:.1f} s")
 
     def _sender_or_fail(self) -> _Sender:
         if self._sender is None or self._closed:
@@ -461,8 +489,20 @@ class CrazyradioBackend(Backend):
     def emergency_stop(self) -> None:
         # Ahead of everything queued, and even when the link looks down: it costs nothing.
         if self._sender is not None:
-            for data in self.proto.action(RadioAction(ActionKind.EMERGENCY_STOP), self.clock()):
+            for data in self.proto.emergency_stop(self.clock()):
                 self._sender.urgent(data)
+
+    def transmit(self, data: bytes, lane: Lane) -> None:
+        sender = self._sender
+        if sender is None or self._closed:
+            return  # not connected (yet, or any more): dropped, as on a lost link
+        if lane is Lane.URGENT or data == KEEPALIVE:
+            sender.urgent(data)  # the emergency-stop keep-alive goes ahead of everything
+        elif lane is Lane.ORDERED:
+            sender.queue(data)
+        else:
+            tag = None if self.trace is None else self.trace.take(lane.value)
+            sender.stream(lane.value, data, tag)
 
     def send_setpoint(self, setpoint: Setpoint) -> None:
         sender = self._sender_or_fail()
