@@ -200,6 +200,7 @@ class Core:
 
     def action_failed(self, action: RadioAction, error: str, now: float) -> None:
         """A radio action the vehicle refused or never confirmed: a fault for the Pilot."""
+        log.error("radio: %s failed: %s", action.kind.value, error)
         self.pilot.action_failed(action, error, now)
 
     def shutdown(self, now: float) -> tuple[CommandHandled | None, CoreOutput]:
