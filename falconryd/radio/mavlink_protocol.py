@@ -630,7 +630,8 @@ class MavlinkProtocol:
             t = min(t, self.tel.last_rx_s + self.link_timeout_s)
         t = min(t, self._next_probe)  # the uplink probe (TIMESYNC)
         if self.tel.last_ack_s is not None and self._was_connected:
-            t = min(t, self.tel.last_ack_s + self.ack_timeout_s)
+            # just past it: the uplink counts as lost strictly after ack_timeout_s
+            t = min(t, self.tel.last_ack_s + self.ack_timeout_s + 1e-6)
         return t
 
     def poll(self, now: float) -> list[bytes]:
