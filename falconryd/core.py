@@ -30,7 +30,8 @@ from falconryd.events import (
     StateChanged,
     TelemetrySample,
 )
-from falconryd.fsm.flight import OPERATOR_COMMANDS, ROWS, FlightError, refusal
+from falconryd.fsm.flight import ROWS, FlightError
+from falconryd.fsm.refusal import operator_refusal
 from falconryd.geometry import Quat, Vec
 from falconryd.loop_watchdog import FAULT_HOLD_S
 from falconryd.mocap.tracker import Tracker
@@ -177,9 +178,8 @@ class Core:
         try:
             self.pilot.command(name, now)
         except FlightError as exc:
-            # The operator reads this: their words, not the table's event names.
-            why = refusal(name, self.pilot.state) if name in OPERATOR_COMMANDS else str(exc)
-            rec = CommandHandled(now, name, False, prev, prev, why)
+            # the operator's words, not internal events
+            rec = CommandHandled(now, name, False, prev, prev, operator_refusal(name, exc.state))
         else:
             rec = CommandHandled(now, name, True, self.pilot.state.value, prev)
         self.recent_events.append(rec)

@@ -52,7 +52,7 @@ from falconryd.latency_trace import from_env as latency_trace_from_env
 from falconryd.loop_watchdog import BEAT_PERIOD_S, LoopWatchdog, StallMonitor, classify_stall
 from falconryd.mocap.receiver import MocapTransport
 from falconryd.preflight import Checklist, run_checks
-from falconryd.radio.base import Backend, Lane, backend_row, parse_uri
+from falconryd.radio.base import Backend, Lane, backend_name, backend_row, parse_uri
 from falconryd.station import Dest, Output, Source, Station
 from falconryd.systemd import Notifier, watchdog_loop
 from falconryd.ticker import Schedule
@@ -127,7 +127,7 @@ class Daemon:
 
     # ------------------------------------------------------------------ set-up
 
-    def _open_recorder(self) -> Recorder | None:
+    def _open_recorder(self) -> Any:  # a FoxgloveTap around the Recorder, or None
         stamp = datetime.now(UTC).strftime("%Y%m%dT%H%M%SZ")
         path = Path(self.cfg.daemon.flightlog_dir) / f"flight-{stamp}-{os.getpid()}.mcap"
         try:
@@ -137,8 +137,8 @@ class Daemon:
                 "/run",
                 self.clock(),
                 run_msg(
-                    self.cfg, backend=self.cfg.radio.uri, mode="daemon", version=__version__,
-                    started_utc=stamp,
+                    self.cfg, backend=backend_name(self.cfg.radio.uri), uri=self.cfg.radio.uri,
+                    mode="daemon", version=__version__, started_utc=stamp,
                 ),
             )  # fmt: skip
         except (FalconrydError, OSError) as exc:
@@ -146,7 +146,9 @@ class Daemon:
             log.error("flight log disabled: %s (daemon.flightlog_dir); 'start' is refused", exc)
             return None
         log.info("flight log: %s", path)
-        return rec
+        from falconryd.flightlog.live import tap
+
+        return tap(rec, self.cfg)  # + the Foxglove channels, and the live view (live.enabled)
 
     def _commands(self) -> dict[str, Callable[[dict[str, Any]], Any]]:
         cmds: dict[str, Callable[[dict[str, Any]], Any]] = {

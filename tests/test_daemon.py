@@ -24,6 +24,8 @@ import pytest
 from falconryd.control import request
 from falconryd.sim.runner import free_udp_port as free_pair
 
+pytestmark = pytest.mark.wallclock  # at SCHED_FIFO where allowed (conftest.py)
+
 ROOT = Path(__file__).resolve().parents[1]
 WORLD_SCRIPT = """
 import sys
@@ -276,7 +278,7 @@ def test_estop_latches_and_the_locked_drone_blocks_start_until_power_cycled(worl
     reply = d.call("start")
     assert reply["ok"] and reply["result"]["state"] == "takeoff"
     again = d.call("start")  # illegal now: an error response in the operator's words
-    assert again["ok"] is False and again["error"].startswith("cannot take off now: ")
+    assert again["ok"] is False and again["error"].startswith("cannot start now: ")
     assert "\n" not in again["error"] and "event" not in again["error"]
     # estop cuts the motors at once and latches until reset
     e = d.call("estop")

@@ -87,7 +87,7 @@ def test_world_killed_in_flight_never_ends_landed_or_ready(room):
     assert st["daemon"]["ready"] is False and st["needs_reset"] == "the radio link was lost"
     assert st["link"]["healthy"] is False
     start = d.call("start")
-    assert start["ok"] is False and "cannot take off now" in start["error"]
+    assert start["ok"] is False and "cannot start now" in start["error"]
     # the operator asks for a landing: it cannot reach the drone, and it is no success
     assert d.call("land")["ok"]
     time.sleep(4.0)

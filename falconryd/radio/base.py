@@ -242,6 +242,12 @@ def _load(ref: str, row: BackendRow) -> Any:
     return getattr(module, attr)
 
 
+def backend_name(uri: str) -> str | None:
+    """'crazyradio' or 'mavlink' (as `falconryd sim --backend` names them); None if unknown."""
+    row = BACKENDS.get(urlsplit(uri).scheme)
+    return row.name if row else None
+
+
 def parse_uri(uri: str) -> SplitResult:
     """Split a backend URI; BackendError if it has no known scheme."""
     parts = urlsplit(uri)
