@@ -73,6 +73,7 @@ def fly(kind: str, palm_fn, start=(2.5, 0.3, 0.0), t_end=40.0, seed=1, log_every
             body(fl.position, fl.velocity, fl.quaternion),
         )
         tel.last_rx_s = t
+        tel.state = "flying" if fl.flying else "disarmed"  # the vehicle's own word (supervisor)
         if k % pose_every == 0:
             fl.external_pose(fl.position, fl.quaternion)
         if not started and t >= 0.2:

@@ -253,6 +253,7 @@ def fly(kind: str, palm_fn, seconds: float, seed: int = 1):
         )
         prev = palm
         tel.last_rx_s = t
+        tel.state = "flying" if fl.flying else "disarmed"  # the vehicle's own word (supervisor)
         if k % 5 == 0:
             fl.external_pose(fl.position, fl.quaternion)
         if k == 100:

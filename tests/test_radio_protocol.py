@@ -63,4 +63,5 @@ def test_next_deadline_moves_on_after_each_poll(row) -> None:
         nxt = proto.next_deadline()
         assert nxt > now, (row.name, now, nxt)
         now = nxt
-    assert polls < 5.0 * 20  # a keep-alive or heartbeat rate, not a spin
+    # a keep-alive, uplink-probe (CRTP 20 Hz) or heartbeat rate, not a spin
+    assert polls < 5.0 * 25
