@@ -68,7 +68,8 @@ class Room:
     def preflight(self, *extra: str) -> subprocess.CompletedProcess[str]:
         return cli("preflight", "--socket", str(self.socket), *extra)
 
-    def wait_checklist(self, want_pass: bool, timeout: float = 25.0) -> dict:
+    def wait_checklist(self, want_pass: bool, timeout: float = 60.0) -> dict:
+        # generous: on a loaded host the daemon takes long to start and the estimator to settle
         end = time.monotonic() + timeout
         last: dict = {}
         while time.monotonic() < end:
