@@ -149,6 +149,15 @@ flight:  # takeoff and landing
   landing_duration_s: 3.0
   # speed of a failsafe land in place [m/s]; default 0.3
   landing_speed_mps: 0.3
+preflight:  # checks before `start`
+  # the drone counts as resting on the floor at or below this height [m]; default 0.15
+  floor_height_m: 0.15
+  # the drone counts as level below this tilt [°]; default 10.0
+  max_tilt_deg: 10.0
+  # the on-board position estimate must agree with the mocap within this (the estimator has converged) [m]; default 0.05
+  max_estimate_error_m: 0.05
+  # take-off needs at least this battery voltage (2S LiPo at rest) [V]; default 7.4
+  min_battery_v: 7.4
 radio:  # radio backend
   # backend URI: radio://…, udp://HOST:PORT (Crazyflie CRTP), mavlink+udp://HOST:PORT, mavlink+serial:///dev/ttyACM0?baud=921600; default radio://0/80/2M/E7E7E7E7E7
   uri: radio://0/80/2M/E7E7E7E7E7
@@ -164,6 +173,8 @@ radio:  # radio backend
   signing_key_file: null
   # the backend reports the link lost after this long without a packet from the vehicle [s]; default 0.5
   link_timeout_s: 0.5
+  # the link also counts as lost when the vehicle has answered none of our requests for this long (the uplink: CRTP supervisor replies, MAVLink TIMESYNC and command acks) [s]; default 1.0
+  ack_timeout_s: 1.0
   # Crazyflie: read-write cache of the log/param TOCs (cflib); null: download every time; default /var/lib/falconryd/toc-cache
   toc_cache_dir: /var/lib/falconryd/toc-cache
   crazyflie:  # Crazyflie parameters set on connect

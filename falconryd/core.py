@@ -33,6 +33,7 @@ from falconryd.events import (
 from falconryd.fsm.flight import ROWS, FlightError
 from falconryd.fsm.refusal import operator_refusal
 from falconryd.geometry import Quat, Vec
+from falconryd.loop_watchdog import FAULT_HOLD_S
 from falconryd.mocap.tracker import Tracker
 from falconryd.pilot import Pilot
 from falconryd.safety.monitor import Action, Fault
@@ -93,6 +94,7 @@ class Core:
         # Every drone pose passes the gate before the tracker and the drone's estimator.
         self.pose_gate = PoseGate(GateLimits.from_config(cfg))
         self.mocap_fault: str | None = None  # the stream's own fault (receiver), set per tick
+        self.timing: dict[str, float] = {}  # the daemon's own timing faults: counts, worst
         self._names_by_id: dict[int, str] = {}
         self._last_tick_s: float | None = None
         self.set_body_names({})
@@ -210,6 +212,24 @@ class Core:
         self.recent_events.append(rec)
         return rec
 
+    def timing_fault(
+        self, kind: str, action: Action, reason: str, value: float, now: float
+    ) -> None:
+        """The daemon's own timing went wrong (a stall, a late tick, a thin setpoint stream):
+        a fault in the monitor's ranked table for `FAULT_HOLD_S`, counted and logged."""
+        self.timing[kind] = self.timing.get(kind, 0) + 1
+        key = f"{kind}_max_s"
+        self.timing[key] = round(max(float(self.timing.get(key, 0.0)), value), 4)
+        # The monitor records it as an intervention (flight log, with the next tick's records).
+        self.pilot.safety.report(Fault(kind, action, reason, value), now, FAULT_HOLD_S)
+        level = logging.WARNING if self.flying else logging.INFO
+        log.log(level, "timing: %s (%s)", reason, action.name.lower() if self.flying else "idle")
+
+    def action_failed(self, action: RadioAction, error: str, now: float) -> None:
+        """A radio action the vehicle refused or never confirmed: a fault for the Pilot."""
+        log.error("radio: %s failed: %s", action.kind.value, error)
+        self.pilot.action_failed(action, error, now)
+
     def shutdown(self, now: float) -> tuple[CommandHandled | None, CoreOutput]:
         """SIGTERM: land if anything flies (or disarm on the palm), by the state's row; the
         command it fired and the tick run at once so the landing actions go out now."""
@@ -273,6 +293,7 @@ class Core:
             "counters": dict(self.counters),
             "pose_gate": self.pose_gate.stats(),
             "mocap_fault": self.mocap_fault,
+            "timing": dict(self.timing),
             "recent_events": [e.as_dict() for e in list(self.recent_events)[-5:]],
         }
 

@@ -51,16 +51,25 @@ EXPECTED = {
         E.ESTOP: S.ESTOP,
     },
     S.LANDED_ON_PALM: {E.START: S.TAKEOFF, E.STOP: S.IDLE, E.LAND: S.IDLE, E.ESTOP: S.ESTOP},
-    S.LANDING: {E.LAND: S.LANDING, E.LANDED: S.IDLE, E.FAULT: S.FAILSAFE, E.ESTOP: S.ESTOP},
+    S.LANDING: {
+        E.LAND: S.LANDING,
+        E.LANDED: S.IDLE,
+        E.HALT: S.HALTED,
+        E.FAULT: S.FAILSAFE,
+        E.ESTOP: S.ESTOP,
+    },
     S.FAILSAFE: {
         E.FAULT: S.FAILSAFE,
         E.RECOVERED: S.STAY,
         E.LANDED: S.IDLE,
+        E.HALT: S.HALTED,
         E.STOP: S.LANDING,
         E.LAND: S.LANDING,
         E.ESTOP: S.ESTOP,
     },
     S.ESTOP: {E.RESET: S.IDLE},
+    # down after a fault that needs the operator: only `reset` (or `estop`) leaves it
+    S.HALTED: {E.RESET: S.IDLE, E.ESTOP: S.ESTOP},
 }
 
 PAIRS = [(s, e) for s in FlightState for e in Event]
@@ -140,7 +149,7 @@ def test_every_state_has_one_row_and_the_sets_follow_from_it() -> None:
 
     assert set(ROWS) == set(FlightState)
     assert {S.TAKEOFF, S.STAY, S.APPROACH, S.FINAL, S.LANDING, S.FAILSAFE} == AIRBORNE_STATES
-    assert {S.IDLE, S.LANDED_ON_PALM, S.ESTOP} == GROUND_STATES
+    assert {S.IDLE, S.LANDED_ON_PALM, S.ESTOP, S.HALTED} == GROUND_STATES
     assert ROWS[S.TAKEOFF].on_entry == (A.ARM, A.TAKEOFF)
     assert ROWS[S.ESTOP].on_entry == (A.EMERGENCY_STOP,)
     assert S.ESTOP in ROWS[S.IDLE].quiet_after  # reset after an e-stop sends nothing
@@ -149,4 +158,9 @@ def test_every_state_has_one_row_and_the_sets_follow_from_it() -> None:
     for state, row in ROWS.items():
         if row.on_shutdown is not None:
             assert (state, row.on_shutdown) in TRANSITIONS, state
-    assert {s for s, r in ROWS.items() if r.on_shutdown is None} == {S.IDLE, S.LANDING, S.ESTOP}
+    assert {s for s, r in ROWS.items() if r.on_shutdown is None} == {
+        S.IDLE,
+        S.LANDING,
+        S.ESTOP,
+        S.HALTED,
+    }

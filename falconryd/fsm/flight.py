@@ -44,6 +44,7 @@ class FlightState(enum.Enum):
     LANDING = "landing"  # to the ground: `stop` at the takeoff point, `land` in place
     FAILSAFE = "failsafe"  # a safety action is in force
     ESTOP = "estop"  # emergency stop, latched until `reset`
+    HALTED = "halted"  # a fault ended the flight (link lost, a command failed): down, `reset`
 
 
 class Event(enum.Enum):
@@ -63,6 +64,7 @@ class Event(enum.Enum):
     LANDED = "landed"  # on the ground
     FAULT = "fault"  # a safety action (brake, land in place, hold) took over
     RECOVERED = "recovered"  # the fault cleared
+    HALT = "halt"  # down after a fault that needs the operator (no flight resumes by itself)
 
 
 OPERATOR_COMMANDS = frozenset({"start", "stop", "land", "estop", "reset"})
@@ -91,6 +93,9 @@ TRANSITIONS: dict[tuple[FlightState, Event], FlightState] = {
     (S.FAILSAFE, E.STOP): S.LANDING,
     (S.FAILSAFE, E.LAND): S.LANDING,
     (S.ESTOP, E.RESET): S.IDLE,
+    (S.LANDING, E.HALT): S.HALTED,
+    (S.FAILSAFE, E.HALT): S.HALTED,
+    (S.HALTED, E.RESET): S.IDLE,
 }
 for _s in _AIRBORNE:
     TRANSITIONS[(_s, E.STOP)] = S.LANDING
@@ -117,7 +122,9 @@ class StateRow:
 
 ROWS: dict[FlightState, StateRow] = {
     # After ESTOP the motors are latched off on board: `reset` sends nothing.
-    S.IDLE: StateRow(False, on_entry=(A.STOP_MOTORS, A.DISARM), quiet_after=frozenset({S.ESTOP})),
+    S.IDLE: StateRow(
+        False, on_entry=(A.STOP_MOTORS, A.DISARM), quiet_after=frozenset({S.ESTOP, S.HALTED})
+    ),
     S.TAKEOFF: StateRow(True, on_entry=(A.ARM, A.TAKEOFF), on_shutdown=E.LAND),
     S.STAY: StateRow(True, Mode.STAY, on_shutdown=E.LAND),
     # APPROACH plans BRAKE instead while the gesture detector anticipates a bend.
@@ -129,6 +136,8 @@ ROWS: dict[FlightState, StateRow] = {
     S.LANDING: StateRow(True, Mode.GOTO),
     S.FAILSAFE: StateRow(True, on_shutdown=E.LAND),
     S.ESTOP: StateRow(False, on_entry=(A.EMERGENCY_STOP,)),
+    # A fault ended the flight (link lost, a command failed): down, motors off, `reset` needed.
+    S.HALTED: StateRow(False, on_entry=(A.STOP_MOTORS, A.DISARM)),
 }
 AIRBORNE_STATES = frozenset(s for s, row in ROWS.items() if row.airborne)
 GROUND_STATES = frozenset(s for s, row in ROWS.items() if not row.airborne)

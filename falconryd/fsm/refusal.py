@@ -23,6 +23,7 @@ _DOING = {
     S.LANDING: "the drone is landing",
     S.FAILSAFE: "a safety action has control of the drone",
     S.ESTOP: "the emergency stop is latched",
+    S.HALTED: "a problem ended the flight (status says which)",
 }
 
 # What each command does (docs/operator.md, "Flying").
@@ -43,6 +44,7 @@ _WHY = {
     ("start", S.LANDING): "wait until it is down",
     ("start", S.FAILSAFE): "wait until the problem clears or the drone is down",
     ("start", S.ESTOP): "`reset` it first",
+    ("start", S.HALTED): "check the drone, then `reset`",
     ("stop", S.IDLE): "it is not flying",
     ("land", S.IDLE): "it is not flying",
     ("reset", S.IDLE): "there is no emergency stop to clear",

@@ -37,6 +37,7 @@ from falconryd.config import MocapSettings
 from falconryd.errors import FalconrydError
 from falconryd.mocap import natnet
 from falconryd.mocap.frames import frame_latency_s, to_mocap_frame
+from falconryd.mocap.staleness import LateFilter
 from falconryd.mocap.stream_guard import StreamGuard
 from falconryd.scene import MocapFrame
 
@@ -119,6 +120,7 @@ class NatNetClient:
         )
         self._decoder: natnet.FastFrameDecoder | None = None
         self._last_frame_number: int | None = None
+        self._late = LateFilter()  # frames that waited in the socket buffer (a stall)
         self._last_frame_s = -math.inf
         self._streaming_since = -math.inf
         self._last_modeldef_request = -math.inf
@@ -132,6 +134,7 @@ class NatNetClient:
         self.counters: dict[str, int] = dict.fromkeys(
             (
                 "datagrams", "frames", "delivered", "superseded", "duplicates", "malformed",
+                "late_dropped",
                 "foreign", "early", "reconnects", "modeldef_requests", "server_infos",
             ),
             0,
@@ -242,6 +245,7 @@ class NatNetClient:
         self._decoder = natnet.FastFrameDecoder(version)
         self._last_frame_number = None  # a (re)started Motive numbers its frames afresh
         self.guard.restart_numbering()
+        self._late = LateFilter()  # and restarts its clock
         if restarted:
             log.info("mocap: Motive announced itself again (restart?); re-reading models")
         if self.state in ("connecting", "streaming"):
@@ -274,6 +278,9 @@ class NatNetClient:
         if not self.guard.frame_ok(fast.frame_number, now):
             # a duplicate, reordered, or a wild number held until the next frame confirms it
             self.counters["duplicates"] = self.guard.counters["duplicates"]
+            return [], None
+        if self._late.late(fast.timestamp_s, now):
+            self.counters["late_dropped"] += 1  # queued during a stall: never replayed
             return [], None
         self._last_frame_number = fast.frame_number
         self._last_frame_s = now
