@@ -15,7 +15,8 @@ import textwrap
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-DATA_DIRS = ("tests/data", "falconryd/data")
+# the real recordings this subset covers (other helpers' fixtures under tests/data have theirs)
+DATA_DIRS = ("tests/data/natnet", "tests/data/flapper-flights", "falconryd/data")
 DOCS = {".md", ""}  # provenance files and LICENSE-*: read by people, not tests
 
 # One test per data file at least (the hook below checks that they are all opened).
