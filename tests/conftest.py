@@ -31,6 +31,16 @@ def _wall_clock(item: pytest.Item) -> bool:
     return any(item.get_closest_marker(m) for m in ("realtime", "wallclock"))
 
 
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    """Under pytest-xdist (`--dist loadgroup`, the README's command) the wall-clock tests form
+    one group, so they fly one at a time on one worker while the other runs the lockstep and
+    unit tests: two real-time flights side by side on 2 cores starved each other's daemons.
+    Every other test is grouped by its file, as `--dist loadfile` would (module fixtures)."""
+    for item in items:
+        group = "wall-clock" if _wall_clock(item) else item.nodeid.split("::", 1)[0]
+        item.add_marker(pytest.mark.xdist_group(group))
+
+
 # Tests that run on the wall clock (markers `realtime`, `wallclock`) run at SCHED_FIFO, as the
 # unit runs the daemon, where the OS allows it (root, or CAP_SYS_NICE): a machine loaded by
 # other jobs then cannot starve the world, the daemon or the test's loop for tens of ms, which

@@ -54,7 +54,8 @@ def test_unwritable_log_dir_refuses_start_and_says_why(daemon_in):
     assert "flights" in st["daemon"]["flight_log_error"]
     refused = d.call("start")
     assert refused["ok"] is False
-    assert "refusing 'start': no flight log" in refused["error"], refused
+    # the pre-flight gate names the failed check in the operator's words
+    assert refused["error"].startswith("not ready to fly: ") and "no flight log" in refused["error"]
     assert d.call("status")["result"]["state"] == "idle"
     log = d.log()
     assert "flight log disabled" in log and "Traceback" not in log
@@ -62,7 +63,9 @@ def test_unwritable_log_dir_refuses_start_and_says_why(daemon_in):
 
 def test_sigkill_in_flight_leaves_a_log_the_standard_reader_opens(daemon_in):
     d = daemon_in()
-    assert d.call("start")["ok"]
+    d.wait_ready()  # every pre-flight check passes (the estimator has converged)
+    started = d.call("start")
+    assert started["ok"], started
     d.wait_state({"stay", "approach", "final"}, 20)
     time.sleep(1.5)  # a few flushes (every 0.5 s)
     path = d.call("status")["result"]["daemon"]["flight_log"]
@@ -80,6 +83,7 @@ def test_full_disk_in_flight_keeps_flying_and_says_so(daemon_in):
     d = daemon_in()
     limit = 150_000  # bytes per file: the flight log hits it within seconds
     resource.prlimit(d.proc.pid, resource.RLIMIT_FSIZE, (limit, limit))
+    d.wait_ready()  # every pre-flight check passes (the estimator has converged)
     assert d.call("start")["ok"]
     d.wait_state({"stay", "approach", "final"}, 20)
     end = time.monotonic() + 30
