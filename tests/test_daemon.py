@@ -236,6 +236,7 @@ def test_ready_status_watchdog_stall_and_sigterm(world, daemon_factory):
     assert out.returncode == 0, out.stderr
     st = json.loads(out.stdout)
     assert st["state"] == "idle"  # comes up disarmed
+    st = d.wait_ready()  # ready once every pre-flight check passes (estimator converged)
     assert st["daemon"]["ready"] is True and st["mocap"]["state"] == "streaming"
     assert st["link"]["connected"] is True
     assert st["bodies"]["drone"]["id"] == 1 and st["bodies"]["chest"]["trusted"]

@@ -150,9 +150,10 @@ def test_real_run_writes_well_formed_records(backend, trigger, tmp_path):
     assert 1.0 < sp_rate < 52.0
     # timer: a setpoint waits for the next 50 Hz tick (0 … 8.3 ms after the 120 Hz frame,
     # ~4 ms median); frame: it is computed right after the frame that made it due (~0.1 ms).
-    # 2 ms between them: a loaded machine only lengthens the timer's wait.
+    # 3 ms between them (the Station takes the newest frame one loop turn after it arrived):
+    # a loaded machine only lengthens the timer's wait.
     wait_ms = np.median(sp[:, 2] - sp[:, 0]) / 1e6
-    assert (wait_ms > 2.0) if trigger == "timer" else (wait_ms < 2.0), wait_ms
+    assert (wait_ms > 3.0) if trigger == "timer" else (wait_ms < 3.0), wait_ms
     # poses go out at the backend's forwarding rate, never above it
     rate = 1e9 * (len(d["pose"]) - 1) / (d["pose"][-1, 1] - d["pose"][0, 1])
     assert 1.0 < rate <= 101.0  # the decimation itself: test_core, on simulated time

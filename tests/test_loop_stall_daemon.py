@@ -43,7 +43,9 @@ def test_sigstop_short_brakes_then_goes_on_long_lands_in_place(world, daemon_fac
     # brake and hover, then the flight goes on (no landing for a short stall)
     d.wait_state({"stay", "approach", "final"}, 10)
     time.sleep(1.0)
-    stop_for(d, 0.7)
+    # 0.55 s: past the long-stall threshold (0.5 s) with 0.45 s to spare before the drone's
+    # own 1 s keep-alive watchdog cuts the motors (a busy machine resumes the process late)
+    stop_for(d, 0.55)
     st = d.wait_state({"failsafe", "landing", "idle", "halted"}, 5)
     assert st["timing"].get("loop_stall_long", 0) >= 1, st["timing"]
     # landed in place, confirmed by the vehicle; nothing was heard from the drone for the
@@ -54,5 +56,6 @@ def test_sigstop_short_brakes_then_goes_on_long_lands_in_place(world, daemon_fac
     assert "timing: the daemon stalled for" in log
     assert "radio: land" in log
     d.terminate_and_wait(15)
-    kinds = [e.get("fault") for e in events(d) if e.get("kind") == "timing"]
+    # the monitor records each timing fault as one of its interventions
+    kinds = [e.get("intervention") for e in events(d) if e.get("kind") == "safety"]
     assert "loop_stall" in kinds and "loop_stall_long" in kinds, kinds

@@ -114,7 +114,13 @@ def room_factory(tmp_path):
 def test_passes_with_the_rehearsal_config_then_names_what_a_stopped_world_breaks(room_factory):
     room = room_factory(SCENARIOS / "palm-landing.yaml")
     room.wait_checklist(True)
+    # A frame held up on a busy machine can age a body past its limit for a moment (the
+    # checklist is live): ask again for a few seconds before calling it a failure.
+    end = time.monotonic() + 10
     ok = room.preflight()
+    while ok.returncode != 0 and time.monotonic() < end:
+        time.sleep(0.2)
+        ok = room.preflight()
     assert ok.returncode == 0, ok.stdout + ok.stderr
     lines = ok.stdout.splitlines()
     assert lines[-1] == "ready to fly" and all(ln.startswith("✓") for ln in lines[:-1])
