@@ -46,9 +46,12 @@ from falconryd.events import ActionSent
 from falconryd.flightlog.messages import run_msg
 from falconryd.flightlog.recorder import Recorder, flight_log_problem
 from falconryd.flightlog.records import RecordWriter
+from falconryd.fsm.flight import FlightState
 from falconryd.latency_trace import LatencyTrace
 from falconryd.latency_trace import from_env as latency_trace_from_env
+from falconryd.loop_watchdog import BEAT_PERIOD_S, LoopWatchdog, StallMonitor, classify_stall
 from falconryd.mocap.receiver import MocapTransport
+from falconryd.preflight import Checklist, run_checks
 from falconryd.radio.base import Backend, Lane, backend_name, backend_row, parse_uri
 from falconryd.station import Dest, Output, Source, Station
 from falconryd.systemd import Notifier, watchdog_loop
@@ -111,6 +114,9 @@ class Daemon:
         self._stall_s = 0.0
         self._crash_task: str | None = None
         self._signals = 0
+        # The daemon watches itself: a loop heartbeat, and a thread that sees it stop.
+        self.stall = StallMonitor()
+        self.loop_watchdog: LoopWatchdog | None = None
         self._timer_busy_since: float | None = None
         self._last_tick_s: float | None = None
         self._ticks_seen = 0
@@ -154,6 +160,7 @@ class Daemon:
             "reset": lambda req: self._flight_command("reset"),
             "estop": lambda req: self._flight_command("estop"),
             "user_set": self._user_set,
+            "preflight": lambda req: self.preflight().as_dict(),
         }
         if self.test_hooks:
             cmds["_stall"] = self._stall
@@ -240,10 +247,11 @@ class Daemon:
                 + " and ".join(self._waiting_for())
                 + ")"
             )
-        if name == "start":
-            problem = flight_log_problem(self.recorder, self.flight_log_error)
-            if problem is not None:  # no flight without its record
-                raise CommandError(f"refusing 'start': {problem}")
+        startable = (FlightState.IDLE, FlightState.LANDED_ON_PALM)
+        if name == "start" and self.stop_reason is None and self.station.state in startable:
+            checklist = self.preflight()  # the flight log's own check is one of them
+            if not checklist.passed:
+                raise CommandError(checklist.refusal())
         out = self.station.command(name, self.clock())
         self._apply(out)
         reply = out.reply or {}
@@ -289,6 +297,28 @@ class Daemon:
             self._crash_task = None
             raise RuntimeError(f"test hook: task {task!r} crashed on purpose")
 
+    def preflight(self) -> Checklist:
+        """The pre-flight checklist now (what `start` requires)."""
+        now = self.clock()
+        tel = self.station.protocol.telemetry() if self.connected else None
+        return run_checks(
+            self.cfg,
+            self.core.scene(now),
+            tel,
+            now,
+            from_palm=self.station.state is FlightState.LANDED_ON_PALM,
+            flightlog_error=flight_log_problem(self.recorder, self.flight_log_error),
+        )
+
+    async def _beat(self) -> None:
+        """The loop's heartbeat: a gap between beats is a stall of the whole event loop."""
+        while True:
+            now = self.clock()
+            gap = self.stall.beat(now)
+            if gap is not None:
+                self._apply(self.station.timing_fault(classify_stall(gap), now))
+            await asyncio.sleep(BEAT_PERIOD_S)
+
     def _waiting_for(self) -> list[str]:
         out = []
         if not self.station.mocap_ready:
@@ -302,12 +332,35 @@ class Daemon:
         st = self.station.status(now)
         st["mocap"] = {**st["mocap"], **self.mocap.counters}
         tick, stream = self.station.tick, self.station.stream
+        checklist = self.preflight()
+        st["preflight"] = checklist.as_dict()
+        # `ready` means ready to start: connected, at rest where `start` is legal, and every
+        # pre-flight check passes.
+        state = self.station.state
+        startable = state in (FlightState.IDLE, FlightState.LANDED_ON_PALM)
+        ready = self.ready and startable and checklist.passed
+        waiting = [] if self.ready else self._waiting_for()
+        if self.ready and not startable:
+            why = self.core.pilot.status().get("needs_reset")
+            what = f"{state.value}{': ' + why if why else ''}"
+            latched = state in (FlightState.ESTOP, FlightState.HALTED)
+            waiting = [f"reset ({what})" if latched else f"the flight to end ({what})"]
+        elif self.ready and not checklist.passed:
+            waiting = ["pre-flight checks (" + ", ".join(c.key for c in checklist.failed) + ")"]
         st["daemon"] = {
             "version": __version__,
             "pid": os.getpid(),
             "uptime_s": round(now - self.started_s, 3),
-            "ready": self.ready,
-            "waiting_for": [] if self.ready else self._waiting_for(),
+            "ready": ready,
+            "connected": self.ready,
+            "waiting_for": waiting,
+            "loop": {
+                "stalls": self.stall.stalls,
+                "max_stall_s": round(self.stall.max_stall_s, 4),
+                "stalls_seen_by_thread": self.loop_watchdog.seen if self.loop_watchdog else 0,
+                "setpoint_gaps": self.station.setpoint_gaps.gaps,
+                "max_setpoint_gap_s": round(self.station.setpoint_gaps.max_gap_s, 4),
+            },
             "stopping": self.stop_reason,
             "failed_tasks": list(self.failed),
             "tick": _schedule_stats("tick", tick),
@@ -486,6 +539,8 @@ class Daemon:
             self.cfg.daemon.control_socket,
         )
         self._apply(self.station.start(self.clock()))
+        self.loop_watchdog = LoopWatchdog(self.stall, clock=self.clock)
+        self.loop_watchdog.start()
         try:
             async with asyncio.TaskGroup() as tg:
                 tg.create_task(self._guard("control", self.control.serve()))
@@ -495,6 +550,7 @@ class Daemon:
                 tg.create_task(self._guard("ready", self._ready()))
                 tg.create_task(self._guard("watchdog", watchdog_loop(self.notifier, self._healthy)))
                 tg.create_task(self._guard("status", self._status_loop()))
+                tg.create_task(self._guard("beat", self._beat()))
                 tg.create_task(self._supervisor())
                 if self.trace is not None:
                     tg.create_task(self._guard("trace", self.trace.run()))
@@ -503,6 +559,7 @@ class Daemon:
         except* Exception:
             self.exit_code = 1  # already logged by _guard
         finally:
+            self.loop_watchdog.stop()
             for sig in (signal.SIGTERM, signal.SIGINT):
                 loop.remove_signal_handler(sig)
             if self.recorder is not None:

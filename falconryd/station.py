@@ -47,9 +47,11 @@ from falconryd.events import (
     ShutdownBegun,
 )
 from falconryd.fsm.flight import ROWS, FlightState
+from falconryd.loop_watchdog import StreamMonitor, TimingFault, classify_tick
 from falconryd.mocap.receiver import NatNetClient
 from falconryd.radio.base import BackendRow, Lane, RadioProtocol
 from falconryd.safety.gate import Gate
+from falconryd.safety.monitor import Action
 from falconryd.scene import MocapFrame
 from falconryd.setpoint import ActionKind, RadioAction
 from falconryd.ticker import Decimator, Schedule
@@ -132,6 +134,7 @@ class Station:
         self.stopping: str | None = None
         self.radio_accepted: int | None = None  # what the protocol said of the last datagram
         self._frame: MocapFrame | None = None  # the newest frame, not yet ingested
+        self.setpoint_gaps = StreamMonitor(self.setpoint_period_s)  # the stream's own timing
 
     # ------------------------------------------------------------------ driver API
 
@@ -204,7 +207,12 @@ class Station:
             out.mocap(self.natnet.poll(now))
         if now >= self.protocol.next_deadline():
             self._radio(out, "poll", lambda: self.protocol.poll(now), Lane.ORDERED, now)
-        if self.tick.due(now) is not None:
+        self._vehicle_refusals(now)
+        tick = self.tick.due(now)
+        if tick is not None:
+            late = classify_tick(tick.lateness_s, self.tick_period_s)
+            if late is not None:
+                self._timing(late, now)
             self.core.mocap_fault = self.natnet.fault(now)  # "mocap stream corrupt", ranked
             co = self.core.on_tick(now, self.protocol.telemetry())
             self._emit(out, co, now)
@@ -247,6 +255,13 @@ class Station:
         self.gate.monitor = self.core.pilot.safety  # the new Pilot's monitor filters now
         out.records.append(rec)
         out.reply = {"ok": True, "user": rec.user}
+        return out
+
+    def timing_fault(self, fault: TimingFault, now: float) -> Output:
+        """The driver saw its own timing fail (an event-loop stall): a fault for the monitor."""
+        out = Output()
+        self._timing(fault, now)
+        out.records += self.core.drain()
         return out
 
     def shutdown(self, reason: str, now: float) -> Output:
@@ -308,6 +323,20 @@ class Station:
         lane = Lane.URGENT if a.kind is ActionKind.EMERGENCY_STOP else Lane.ORDERED
         if self._radio(out, a.kind.value, lambda: self.protocol.action(a, now), lane, now):
             out.records.append(ActionSent(now, a))
+            if a.kind is not ActionKind.EMERGENCY_STOP and not self.protocol.telemetry().connected:
+                # Sent into a dead link: no success to wait for. The Pilot decides (LAND again).
+                self.core.action_failed(a, "the link to the drone is down", now)
+        else:
+            self.core.action_failed(a, "the radio protocol refused it", now)
+
+    def _vehicle_refusals(self, now: float) -> None:
+        """What the vehicle refused or never acknowledged (the protocol's word): faults."""
+        take = getattr(self.protocol, "take_refusals", None)
+        for kind, why in take() if take is not None else ():
+            self.core.action_failed(RadioAction(kind), why, now)
+
+    def _timing(self, fault: TimingFault, now: float) -> None:
+        self.core.timing_fault(fault.kind, fault.action, fault.reason, fault.value, now)
 
     def _setpoint(self, out: Output, now: float) -> None:
         self._last_setpoint_s = now
@@ -316,7 +345,13 @@ class Station:
         sp = self.gate.setpoint(co.setpoint, self.core.scene(now), now)
         out.records += self.core.drain()  # the gate's interventions
         if sp is None:
+            self.setpoint_gaps.reset()  # the on-board commander flies: no stream to judge
             return
+        gap = self.setpoint_gaps.sent(now)
+        if gap is not None and self.flying:
+            self._timing(TimingFault("setpoint_gap", Action.BRAKE,
+                                     f"no setpoint for {gap * 1000:.0f} ms (stream below its rate)",
+                                     gap), now)  # fmt: skip
         encode = lambda: self.protocol.setpoint(sp, now)  # noqa: E731
         if self._radio(out, "setpoint", encode, Lane.SETPOINT, now):
             out.records.append(SetpointSample(now, sp))

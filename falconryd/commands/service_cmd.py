@@ -166,7 +166,17 @@ def render_status(st: dict[str, Any]) -> str:
         f"(elbow {_fmt(u.get('elbow_height_m'), 'm')}, eye {_fmt(u.get('eye_height_m'), 'm')}; "
         f"{u.get('source', 'config')})",
     )
-    row("last fault", f"{_fmt(st.get('last_fault'))}   interventions {st.get('interventions')}")
+    row("last fault", f"{_fmt(st.get('last_fault'))}   interventions {st.get('interventions')}"
+        + (f"   NEEDS RESET: {st['needs_reset']}" if st.get("needs_reset") else ""))  # fmt: skip
+    pf = st.get("preflight") or {}
+    if pf:
+        failed = pf.get("failed") or []
+        row("preflight", "all checks pass" if pf.get("passed") else "✗ " + ", ".join(failed))
+    timing = {k: v for k, v in (st.get("timing") or {}).items() if not k.endswith("_max_s")}
+    loop = (st.get("daemon") or {}).get("loop") or {}
+    if timing or loop.get("stalls"):
+        row("timing", ", ".join(f"{k} {v}" for k, v in timing.items())
+            + f"   worst stall {_fmt(loop.get('max_stall_s'), 's', 3)}")  # fmt: skip
     d = st.get("daemon") or {}
     tick = d.get("tick") or {}
     ready = "ready" if d.get("ready") else "waiting for " + ", ".join(d.get("waiting_for") or [])
@@ -210,6 +220,24 @@ def _status_loop(args: argparse.Namespace) -> int:
             print(flush=True)
 
 
+def _preflight(args: argparse.Namespace) -> int:
+    """The pre-flight checklist: exit 0 when every check passes, 1 when not, 2 without a daemon."""
+    from falconryd.preflight import render
+
+    try:
+        resp = request(_socket(args), "preflight")
+    except ControlError as exc:
+        print(f"falconryd: {exc}", file=sys.stderr)
+        return 2
+    if not resp.get("ok"):
+        print(f"falconryd: preflight refused: {resp.get('error', 'no reason given')}",
+              file=sys.stderr)  # fmt: skip
+        return 2
+    result = resp.get("result") or {}
+    print(json.dumps(result) if args.json else render(result))
+    return 0 if result.get("passed") else 1
+
+
 def _positive(text: str) -> float:
     try:
         x = float(text)
@@ -239,6 +267,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     us.add_argument("--height", type=_metres, metavar="M", help="standing height")
     us.add_argument("--json", action="store_true", help="print the user as JSON")
     us.set_defaults(func=_user_set)
+    pf = sub.add_parser(
+        "preflight", help="the pre-flight checklist (exit 0: ready to fly, 1: not, 2: no daemon)"
+    )
+    _add_common(pf)
+    pf.add_argument("--json", action="store_true", help="the checklist as one JSON object")
+    pf.set_defaults(func=_preflight)
     s = sub.add_parser("status", help="flight state, gesture, distances, link and mocap health")
     _add_common(s)
     s.add_argument("--json", action="store_true", help="one JSON object (per refresh)")

@@ -68,12 +68,20 @@ OFFBOARD_RETRY_S = 1.0  # at most one OFFBOARD request per this long
 # Mode the vehicle is in once it accepts a command (until its next HEARTBEAT says so itself).
 _MODE_AFTER = {22: "AUTO.TAKEOFF", 21: "AUTO.LAND"}
 HEARTBEAT_PERIOD_S = 1.0
+# The uplink probe: a TIMESYNC request the vehicle answers (PX4 does), at 10 Hz; its answers,
+# and the COMMAND_ACKs and PARAM_VALUEs of what we asked, show the vehicle hears us.
+PROBE_PERIOD_S = 0.1
 # The vehicle's horizontal position gain (MPC_XY_P, 1/s) the setpoint gate assumes: what
 # falconryd's simulated vehicle and the lab's PX4 configuration set (the Crazyflie's
 # posCtlPid.xKp, so both backends fly the same loop); PX4's default 0.95 is within 5 %.
 MPC_XY_P = 1.0
 
 PoseMessage = Literal["odometry", "vision_position_estimate"]
+# The action a refused command was (ARM_DISARM: by its first parameter).
+_ACTION_OF: dict[int, ActionKind] = {
+    M.MAV_CMD_NAV_TAKEOFF: ActionKind.TAKEOFF,
+    M.MAV_CMD_NAV_LAND: ActionKind.LAND,
+}
 
 
 @dataclass(slots=True)
@@ -98,6 +106,7 @@ class MavlinkProtocol:
         pose_rate_hz: float = 50.0,
         pose_message: PoseMessage = "odometry",
         link_timeout_s: float = 1.0,
+        ack_timeout_s: float = 1.0,
         pos_std_m: float = 0.01,
         att_std_rad: float = 0.06,
         signing_key: bytes | None = None,
@@ -125,6 +134,7 @@ class MavlinkProtocol:
         self._pose_gate = Decimator(pose_rate_hz)
         self.pose_message = pose_message
         self.link_timeout_s = link_timeout_s
+        self.ack_timeout_s = ack_timeout_s
         self.pos_var = pos_std_m**2
         self.att_var = att_std_rad**2
         self.target_system = target_system
@@ -157,6 +167,11 @@ class MavlinkProtocol:
         self._rx_ok = 0.0  # exponentially weighted packet counts, for link quality
         self._rx_lost = 0.0
         self._was_connected = False
+        self.terminated = False  # the vehicle's HEARTBEAT says MAV_STATE_FLIGHT_TERMINATION
+        self._refusals: list[tuple[ActionKind, str]] = []  # refused / unacknowledged actions
+        self._next_probe = -math.inf
+        self._probes: dict[int, float] = {}  # ts1 → when sent (recent ones only)
+        self._ack_ratio = 0.95
 
     # ------------------------------------------------------------------ helpers
 
@@ -404,6 +419,7 @@ class MavlinkProtocol:
             pose_rate_hz=settings.mavlink_pose_rate_hz,
             pose_message=settings.mavlink_pose_message,
             link_timeout_s=settings.link_timeout_s,
+            ack_timeout_s=settings.ack_timeout_s,
             pos_std_m=settings.crazyflie.ext_pos_std_dev,
             att_std_rad=settings.crazyflie.ext_quat_std_dev,
             position_gain_per_s=MPC_XY_P,
@@ -456,10 +472,16 @@ class MavlinkProtocol:
                     continue
                 self.armed = bool(msg.base_mode & M.MAV_MODE_FLAG_SAFETY_ARMED)
                 self.mode = mc.px4_mode_name(msg.custom_mode)
+                self.terminated = msg.system_status == M.MAV_STATE_FLIGHT_TERMINATION
                 self.counters["heartbeats_rx"] += 1
+            elif t == "TIMESYNC":
+                if msg.tc1 != 0 and self._probes.pop(int(msg.ts1), None) is not None:
+                    self._acked(now)
             elif t == "COMMAND_ACK":
+                self._acked(now)
                 self._on_ack(int(msg.command), int(msg.result))
             elif t == "PARAM_VALUE":
+                self._acked(now)
                 name = str(msg.param_id)
                 self.params[name] = float(msg.param_value)
                 self._pending.pop(("param", name), None)
@@ -508,6 +530,8 @@ class MavlinkProtocol:
             self.counters["acks_unexpected"] += 1
             return
         self.results[command] = result
+        if result != M.MAV_RESULT_ACCEPTED:
+            self._refused(command, sent.params, mc.result_name(result))
         # Until the next HEARTBEAT says so itself, an accepted command's effect is known.
         if result == M.MAV_RESULT_ACCEPTED:
             if command == M.MAV_CMD_COMPONENT_ARM_DISARM:
@@ -525,17 +549,66 @@ class MavlinkProtocol:
         if self.on_command_result is not None:
             self.on_command_result(command, result)
 
+    def _refused(self, command: int, params: tuple[float, ...], why: str) -> None:
+        kind = _ACTION_OF.get(command)
+        if command == M.MAV_CMD_COMPONENT_ARM_DISARM:
+            kind = ActionKind.ARM if params and params[0] >= 0.5 else ActionKind.DISARM
+        if kind is not None:
+            self._refusals.append((kind, f"{mc.command_name(command)}: {why}"))
+
+    def take_refusals(self) -> list[tuple[ActionKind, str]]:
+        """The actions the vehicle refused or never acknowledged since the last call."""
+        out, self._refusals = self._refusals, []
+        return out
+
+    def _acked(self, now: float) -> None:
+        self.tel.last_ack_s = now
+        self.counters["probes_acked"] += 1
+        self._ack_ratio = min(1.0, self._ack_ratio + 0.05)
+        self.tel.ack_quality = round(self._ack_ratio, 3)
+
+    def _uplink_ok(self, now: float) -> bool:
+        """The vehicle answers what we send. One that never answered a probe (no TIMESYNC
+        support) cannot be judged so: then only what arrives counts."""
+        last = self.tel.last_ack_s
+        return last is None or now - last <= self.ack_timeout_s
+
+    def _probe(self, now: float) -> list[bytes]:
+        """A TIMESYNC request when one is due (10 Hz, on a grid)."""
+        if now < self._next_probe:
+            return []
+        nxt = self._next_probe + PROBE_PERIOD_S
+        self._next_probe = nxt if nxt > now else now + PROBE_PERIOD_S
+        ts1 = int(now * 1e9) or 1
+        self._probes[ts1] = now
+        if len(self._probes) > 64:  # answers older than that are no news
+            for k in sorted(self._probes)[:-64]:
+                del self._probes[k]
+        self._ack_ratio *= 0.95
+        self.tel.ack_quality = round(self._ack_ratio, 3)
+        self.counters["probes_sent"] += 1
+        return [self._pack(M.MAVLink_timesync_message(0, ts1), now)]
+
     def update_state(self, now: float) -> None:
         """Link health and the `telemetry.state` word, as of `now`."""
         tel = self.tel
-        connected = tel.age(now) < self.link_timeout_s
+        heard = tel.age(now) < self.link_timeout_s
+        connected = heard and self._uplink_ok(now)
         if self._was_connected and not connected:
             self.counters["link_losses"] += 1
-            tel.last_error = f"link lost: nothing from the vehicle for {tel.age(now):.2f} s"
+            if heard:
+                tel.last_error = (
+                    f"link lost: the vehicle answered none of our requests for "
+                    f"{tel.ack_age(now):.2f} s"
+                )
+            else:
+                tel.last_error = f"link lost: nothing from the vehicle for {tel.age(now):.2f} s"
         self._was_connected = connected
         tel.connected = connected
         if not connected:
             tel.state = "lost" if tel.last_rx_s is not None else "disconnected"
+        elif self.terminated:
+            tel.state = "terminated"
         elif not self.armed:
             tel.state = "disarmed"
         elif self.landed_state in (None, M.MAV_LANDED_STATE_ON_GROUND):
@@ -556,6 +629,10 @@ class MavlinkProtocol:
             return -math.inf  # a queued command may go out now
         if self.tel.last_rx_s is not None and self._was_connected:
             t = min(t, self.tel.last_rx_s + self.link_timeout_s)
+        t = min(t, self._next_probe)  # the uplink probe (TIMESYNC)
+        if self.tel.last_ack_s is not None and self._was_connected:
+            # just past it: the uplink counts as lost strictly after ack_timeout_s
+            t = min(t, self.tel.last_ack_s + self.ack_timeout_s + 1e-6)
         return t
 
     def poll(self, now: float) -> list[bytes]:
@@ -571,6 +648,7 @@ class MavlinkProtocol:
                 M.MAV_TYPE_ONBOARD_CONTROLLER, M.MAV_AUTOPILOT_INVALID, 0, 0, M.MAV_STATE_ACTIVE, 3
             )
             out.append(self._pack(hb, now))
+        out += self._probe(now)
         for key, p in list(self._pending.items()):
             if now - p.sent_s < p.timeout_s:
                 continue
@@ -581,6 +659,7 @@ class MavlinkProtocol:
                 self.counters["commands_timed_out"] += 1
                 if key[0] == "cmd":
                     self.results[key[1]] = None
+                    self._refused(key[1], p.params, f"no acknowledgement after {p.attempts} tries")
                     if self.on_command_result is not None:
                         self.on_command_result(key[1], None)
                 continue

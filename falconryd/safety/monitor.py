@@ -30,6 +30,10 @@ Two jobs, both pure:
   battery_low           filtered voltage < safety.battery_low_v     LAND (the Pilot
                         for safety.battery_hold_s                   finishes a descent
                                                                     onto the palm)
+  loop_stall_long       the daemon's event loop stalled ≥ 0.5 s     LAND (in place)
+  loop_stall            it stalled > 150 ms (a watchdog thread)     BRAKE
+  tick_late             a planner tick a whole period late          BRAKE
+  setpoint_gap          no setpoint for 150 ms while streaming      BRAKE
   ====================  ==========================================  ==============
 
   The two mocap faults are found at the edges (`safety.pose_gate`,
@@ -38,6 +42,9 @@ Two jobs, both pure:
   overspeed and above_ceiling watch the drone itself, not the commands: whatever the
   planner wants, a drone measured breaking the caps is braked or brought
   down (a starved host, a wound-up controller, a stale pose fed on board).
+
+  The daemon's own timing faults (`falconryd/loop_watchdog.py`) are reported
+  with `report(fault, now, hold_s)` and stay active for `hold_s`.
 
 * `filter(sp, scene, now)` makes any setpoint safe: speed ≤ v_max, change
   of commanded velocity ≤ a_max, the room fence, and a keep-out sphere
@@ -169,6 +176,7 @@ class SafetyMonitor:
         self._events: list[dict] = []
         self._last_v: Vec | None = None
         self._last_t: float | None = None
+        self._reported: dict[str, tuple[Fault, float]] = {}  # kind → (fault, active until)
 
     # --- faults ----------------------------------------------------------------
 
@@ -202,6 +210,10 @@ class SafetyMonitor:
             link_age = telemetry.age(now)
             if link_age > self.link_timeout_s:
                 faults.append(Fault("link_lost", Action.HOLD, "radio link silent", link_age))
+            elif telemetry.last_ack_s is not None and not telemetry.connected:
+                # heard, but the vehicle no longer answers what we send (the backend's verdict)
+                ack = telemetry.ack_age(now)
+                faults.append(Fault("link_lost", Action.HOLD, "the drone does not answer", ack))
         for role in ("chest", "palm"):
             b = getattr(scene, role)
             if b is None:
@@ -210,6 +222,11 @@ class SafetyMonitor:
                 faults.append(Fault("user_stale", Action.STAY, f"{role} stale", b.age_s))
             elif not is_finite(b.position, b.velocity):
                 faults.append(Fault("not_finite", Action.STAY, f"{role} not finite", None))
+        for kind, (fault, until) in list(self._reported.items()):
+            if now < until:
+                faults.append(fault)
+            else:
+                del self._reported[kind]
         action = max((f.action for f in faults), default=Action.NONE)
         return Assessment(action, tuple(faults))
 
@@ -254,6 +271,16 @@ class SafetyMonitor:
         if z > self.fmax[2] or (over_user and z > hi[2] + LOOM_FAULT_MARGIN_M):
             out.append(Fault("above_ceiling", Action.LAND, "drone above the ceiling", z))
         return out
+
+    def report(self, fault: Fault, now: float, hold_s: float) -> None:
+        """A fault seen outside the scene (the daemon's own timing), active for `hold_s`."""
+        prev = self._reported.get(fault.kind)
+        if prev is None or prev[0].action <= fault.action or prev[1] <= now:
+            self._reported[fault.kind] = (fault, now + hold_s)
+        val = fault.value if fault.value is None or math.isfinite(fault.value) else None
+        self._events.append({"t": now, "kind": "safety", "intervention": fault.kind,
+                             "reason": f"{fault.reason}: {fault.action.name.lower()}",
+                             "value": val})  # fmt: skip
 
     # --- the gate ------------------------------------------------------------------
 
