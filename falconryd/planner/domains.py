@@ -172,6 +172,24 @@ class Geometry:
         rest = arc + abs(self.r_p - horizontal_distance(palm, chest)) + abs(float(drone[2]) - z)
         return Aim(dom, target, hover, self.weber_speed(rest), yaw, rest)
 
+    def into_view(self, drone: Vec, chest: Vec, palm: Vec, facing: Vec | None) -> Aim:
+        """Inside r_v but out of the user's sight (at their side): along the circle through
+        the drone — never closer to the chest than it is, nor than r_p — toward the front,
+        where the user sees it. Waiting there instead never ends if the user, arm out,
+        keeps facing the palm: the drone must come into view by itself."""
+        hover = self.hover_point(chest, palm)
+        z = float(hover[2])
+        r = max(horizontal_distance(drone, chest), self.r_p)
+        th_d = _bearing(drone, chest)
+        f = np.asarray(facing, dtype=float) if facing is not None else palm - chest
+        turn = _angle_diff(math.atan2(float(f[1]), float(f[0])), th_d)
+        step = math.copysign(min(abs(turn), CIRCLE_STEP_RAD), turn)
+        target = _on_circle(chest, r, th_d + step, z)
+        rest = r * abs(turn) + norm(hover - target)
+        return Aim(
+            Domain.CIRCLE, target, hover, self.weber_speed(rest), yaw_towards(drone, chest), rest
+        )
+
 
 # --- helpers ------------------------------------------------------------------
 

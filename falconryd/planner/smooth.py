@@ -97,8 +97,8 @@ DESCENT_SHARE = 0.85
 # old reference coast 0.25 m. Well inside the safety monitor's a_max (3 m/s²).
 BRAKE_ACCEL_MPS2, BRAKE_JERK_MPS3 = 2.0, 12.0
 # Inside r_v, a drone the user cannot see (bearing beyond this from the facing direction,
-# cos 75°) does not close in: it comes to rest and waits; beyond the paper's side line it
-# goes around (domains.AROUND).
+# cos 75°) does not close in: it moves sideways along its circle into view
+# (`Geometry.into_view`); beyond the paper's side line it goes around (domains.AROUND).
 SEEN_COS = 0.26
 # Tracking error beyond which the reference is re-anchored at the drone (m).
 RESYNC_M = 0.15
@@ -246,8 +246,10 @@ class SmoothPlanner:
                 aim.domain in (Domain.WEBER, Domain.CIRCLE)
                 and facing_cos(self.p, inp.chest, inp.facing) < SEEN_COS
             )
-            if aim.domain is Domain.HOLD or unseen:
-                self.mode = Mode.BRAKE  # domain 4, or out of the user's sight: rest and wait
+            if unseen:  # at the user's side: sideways into sight, never closer
+                aim = self.geo.into_view(self.p, inp.chest, inp.palm, inp.facing)
+            if aim.domain is Domain.HOLD:
+                self.mode = Mode.BRAKE  # domain 4: rest and wait
             else:
                 self._target = aim.target
                 self._limit = aim.speed_limit
