@@ -29,9 +29,11 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import faulthandler
 import logging
 import os
 import signal
+import sys
 import time
 from collections.abc import Awaitable, Callable
 from datetime import UTC, datetime
@@ -39,6 +41,7 @@ from pathlib import Path
 from typing import Any
 
 from falconryd import __version__
+from falconryd.aio import wait_event
 from falconryd.config import Config
 from falconryd.control import CommandError, ControlServer
 from falconryd.errors import FalconrydError
@@ -63,6 +66,9 @@ TEST_HOOKS_ENV = "FALCONRYD_TEST_HOOKS"  # "1" enables the hidden `_stall` contr
 STATUS_PERIOD_S = 1.0
 LAST_COMMAND_TIMEOUT_S = 1.0
 DRAIN_TIMEOUT_S = 3.0  # after the landing: wait this long for the protocol's last answers
+# A stop that has not ended this long after its own bounds dumps every thread's stack to
+# stderr (the journal): a hung shutdown names where it hangs before systemd kills it.
+HUNG_STOP_MARGIN_S = 5.0
 TIMER_SPIN_S = 0.0015  # the last stretch before a deadline: a blocking high-resolution sleep
 HEALTH_PERIODS = 3.0  # the watchdog: the tick may be this many periods late before it is sick
 
@@ -216,8 +222,7 @@ class Daemon:
                 self._wake.clear()
                 wait = due - now - TIMER_SPIN_S
                 if wait > 0:
-                    with contextlib.suppress(TimeoutError):
-                        await asyncio.wait_for(self._wake.wait(), wait)
+                    await wait_event(self._wake, wait)
                     continue  # woken (the deadline may have moved) or nearly due
                 time.sleep(max(0.0, due - now))  # sub-ms precision; blocks ≤ TIMER_SPIN_S
             if self._stall_s > 0:
@@ -419,15 +424,17 @@ class Daemon:
         reason = self.stop_reason or "stop"
         self.notifier.stopping(f"stopping: {reason}")
         log.info("stopping: %s", reason)
+        faulthandler.dump_traceback_later(
+            self.cfg.daemon.shutdown_timeout_s + DRAIN_TIMEOUT_S + HUNG_STOP_MARGIN_S,
+            file=sys.stderr,
+        )
         now = self.clock()
         if self.backend is not None:
             self._apply(self.station.shutdown(reason, now))
             deadline = now + self.cfg.daemon.shutdown_timeout_s
             # The timer keeps running (its own task) until the drone is down or time is up.
             while self.station.flying and self.backend is not None and self.clock() < deadline:
-                with contextlib.suppress(TimeoutError):
-                    await asyncio.wait_for(self._force.wait(), 0.05)
-                if self._force.is_set():
+                if await wait_event(self._force, 0.05):
                     break
             if self.station.flying:
                 log.warning("stopping with the drone still %s", self.station.state.value)
@@ -438,6 +445,9 @@ class Daemon:
                     break
                 await asyncio.sleep(0.02)
             await asyncio.sleep(0.1)  # the sender thread's queue
+        # The heartbeat task ends with the TaskGroup: its silence is not a stalled loop.
+        if self.loop_watchdog is not None:
+            self.loop_watchdog.stop()
         raise _Shutdown
 
     async def _last_safe_command(self) -> None:
@@ -554,6 +564,7 @@ class Daemon:
             if self.trace is not None:
                 self.trace.close()
             self.notifier.close()
+            faulthandler.cancel_dump_traceback_later()
         log.info("exit %d", self.exit_code)
         return self.exit_code
 

@@ -16,14 +16,18 @@ it is stalled (a blocking call, a starved process) and says so in the log at
 once — the loop itself can only tell afterwards. When the whole process is
 stopped (SIGSTOP) the thread stops too; the loop's own beat then reports the
 stall on SIGCONT. The daemon acts on the loop's report (it is the one that
-can command the drone).
+can command the drone). A stall that lasts past `STACK_AFTER_S` also logs where
+the loop thread is stuck (its Python stack), once per stall: the one clue a
+hung process leaves for whoever reads the journal.
 """
 
 from __future__ import annotations
 
 import logging
+import sys
 import threading
 import time
+import traceback
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -125,6 +129,9 @@ class StreamMonitor:
         self.last_s = None
 
 
+STACK_AFTER_S = 2.0  # a stall this long logs the loop thread's stack
+
+
 class LoopWatchdog(threading.Thread):
     """Notices, from outside the event loop, that it has not run for `threshold_s`."""
 
@@ -142,20 +149,40 @@ class LoopWatchdog(threading.Thread):
         self.period_s = period_s
         self.on_stall = on_stall
         self.seen = 0  # stalls this thread saw while they lasted
+        self.loop_thread_id = threading.get_ident()  # built on the loop's thread
         self._stop_event = threading.Event()
 
     def run(self) -> None:
-        in_stall = False
+        in_stall = stack_logged = False
         while not self._stop_event.wait(self.period_s):
             stalled = self.monitor.stalled_for(self.clock())
             if stalled > self.monitor.threshold_s and not in_stall:
-                in_stall = True
+                in_stall, stack_logged = True, False
                 self.seen += 1
                 log.warning("event loop not running for %.0f ms (watchdog thread)", stalled * 1e3)
                 if self.on_stall is not None:
                     self.on_stall(stalled)
             elif stalled <= self.monitor.threshold_s:
                 in_stall = False
+            if in_stall and not stack_logged and stalled > STACK_AFTER_S:
+                stack_logged = True
+                log.warning(
+                    "event loop stuck for %.1f s, in:\n%s", stalled, self.loop_stack().rstrip()
+                )
+
+    def loop_stack(self) -> str:
+        """Where the loop thread is right now (its Python stack, innermost last), then every
+        other thread's: the one holding the interpreter may be the reason."""
+        frames = sys._current_frames()
+        names = {t.ident: t.name for t in threading.enumerate()}
+        order = sorted(frames, key=lambda ident: ident != self.loop_thread_id)
+        parts = []
+        for ident in order:
+            if ident == threading.get_ident():
+                continue  # this watchdog thread itself
+            head = "loop thread" if ident == self.loop_thread_id else names.get(ident, ident)
+            parts.append(f"--- {head}:\n" + "".join(traceback.format_stack(frames[ident])))
+        return "".join(parts) or "(no frame)\n"
 
     def stop(self) -> None:
         self._stop_event.set()

@@ -20,6 +20,7 @@ import time
 from pathlib import Path
 
 import pytest
+from _world import spawn_world
 
 from falconryd.control import request
 from falconryd.sim.runner import free_udp_port as free_pair
@@ -27,14 +28,6 @@ from falconryd.sim.runner import free_udp_port as free_pair
 pytestmark = pytest.mark.wallclock  # at SCHED_FIFO where allowed (conftest.py)
 
 ROOT = Path(__file__).resolve().parents[1]
-WORLD_SCRIPT = """
-import sys
-from falconryd.sim.scenarios import load_scenario
-from falconryd.sim.world_process import WorldOptions, run_world
-natnet, crtp, mav = (int(x) for x in sys.argv[2:5])
-opts = WorldOptions(natnet_port=natnet, crtp_port=crtp, mavlink_port=mav, duration_s=300.0)
-raise SystemExit(run_world(load_scenario(sys.argv[1]), 0, opts))
-"""
 SHUTDOWN_TIMEOUT_S = 8.0
 
 
@@ -44,23 +37,10 @@ def free_udp_port() -> int:
 
 
 @pytest.fixture
-def world():
+def world(tmp_path):
     # One world per test: a flight's emergency-stop watchdog locks the simulated drone once its
     # daemon has gone (as the firmware does), and only a power cycle (a new world) clears it.
-    ports = [free_udp_port() for _ in range(3)]
-    proc = subprocess.Popen(
-        [sys.executable, "-c", WORLD_SCRIPT, "palm-landing", *map(str, ports)],
-        stdout=subprocess.PIPE,
-        stderr=subprocess.DEVNULL,
-        text=True,
-        cwd=ROOT,
-    )
-    line = proc.stdout.readline()
-    if not line:
-        proc.kill()
-        pytest.fail("the world process did not start")
-    info = json.loads(line)
-    assert info["ready"]
+    proc, _, ports = spawn_world(log_path=tmp_path / "world.log")
     yield {"natnet": ports[0], "crtp": ports[1]}
     proc.send_signal(signal.SIGTERM)
     try:

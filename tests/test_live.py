@@ -146,7 +146,10 @@ def test_a_viewer_receives_the_scene_at_10_hz_during_a_flight_and_a_stuck_one_is
     log_ns = {round(t * 1e9) + view.epoch_offset_ns for t in log.channel(SCENE_TOPIC).t}
     assert set(stamps) <= log_ns
     offered = sum(len(log.channel(c)) for c in (SCENE_TOPIC, "/mocap/bodies", "/foxglove/tf"))
-    assert out["stuck"] < offered / 4  # its messages were dropped, not waited for
+    # Its messages were dropped, not waited for: it got at most what the kernel's socket
+    # buffers and the server's per-viewer backlog held (a third on an idle host; loopback
+    # buffers grow with load), never everything.
+    assert out["stuck"] < offered / 2
 
 
 def test_a_taken_port_is_one_clear_error() -> None:

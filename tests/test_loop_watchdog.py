@@ -3,11 +3,13 @@ and the frames a stall leaves queued in the socket buffer."""
 
 from __future__ import annotations
 
+import logging
 import threading
 import time
 
 import pytest
 
+from falconryd import loop_watchdog
 from falconryd.loop_watchdog import (
     LONG_STALL_S,
     LoopWatchdog,
@@ -70,6 +72,28 @@ def test_the_watchdog_thread_notices_a_blocked_loop_while_it_lasts() -> None:
     finally:
         wd.stop()
         wd.join(2.0)
+
+
+def test_a_long_stall_logs_where_the_loop_thread_is_stuck(caplog, monkeypatch) -> None:
+    monkeypatch.setattr(loop_watchdog, "STACK_AFTER_S", 0.3)
+    m = StallMonitor()
+    wd = LoopWatchdog(m)  # built on this thread: the "loop" thread
+
+    def a_blocking_call_in_the_loop() -> None:
+        end = time.monotonic() + 5.0
+        while time.monotonic() < end and "stuck for" not in caplog.text:
+            time.sleep(0.01)  # nobody beats
+
+    m.beat(time.monotonic())
+    with caplog.at_level(logging.WARNING, logger="falconryd"):
+        wd.start()
+        try:
+            a_blocking_call_in_the_loop()
+        finally:
+            wd.stop()
+            wd.join(2.0)
+    stuck = [r.getMessage() for r in caplog.records if "stuck for" in r.getMessage()]
+    assert len(stuck) == 1 and "a_blocking_call_in_the_loop" in stuck[0], caplog.text
 
 
 def test_frames_queued_during_a_stall_are_dropped_fresh_ones_pass() -> None:

@@ -18,9 +18,9 @@ from pathlib import Path
 
 import pytest
 import yaml
+from _world import spawn_world
 
 from falconryd.control import request
-from falconryd.sim.runner import free_udp_port
 
 ROOT = Path(__file__).resolve().parents[1]
 SCENARIOS = ROOT / "falconryd" / "sim" / "scenarios"
@@ -40,15 +40,9 @@ class Room:
     """`falconryd world` + `falconryd run` with the rehearsal config (own ports and paths)."""
 
     def __init__(self, tmp: Path, scenario_file: Path) -> None:
-        natnet, crtp, mav = free_udp_port(pair=True), free_udp_port(), free_udp_port()
-        self.world = subprocess.Popen(
-            [sys.executable, "-m", "falconryd", "world", "--scenario-file", str(scenario_file),
-             "--natnet-port", str(natnet), "--crtp-port", str(crtp), "--mavlink-port", str(mav),
-             "--duration", "120"],
-            stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True, cwd=ROOT,
-        )  # fmt: skip
-        line = self.world.stdout.readline() if self.world.stdout else ""
-        assert line and json.loads(line)["ready"], "the world did not start"
+        self.world, _, (natnet, crtp, _mav) = spawn_world(
+            "--scenario-file", str(scenario_file), duration_s=120.0
+        )
         self.socket = tmp / "control.sock"
         cfg = {
             "mocap": {"server_address": "127.0.0.1", "local_interface": "127.0.0.1",
@@ -164,10 +158,17 @@ def test_a_drone_outside_the_fence_is_named(room_factory, tmp_path):
         time.sleep(0.3)  # the mocap and the estimator settle; only the fence stays failed
         checklist = request(room.socket, "preflight")["result"]
     assert checklist["failed"] == ["drone_in_fence"], checklist
-    out = room.preflight()
-    assert out.returncode == 1
-    row = next(ln for ln in out.stdout.splitlines() if "drone inside the fence" in ln)
-    assert row.startswith("✗") and "(3.4" in row, row
+    # The printed checklist is read again a few times: on a loaded host one late mocap frame
+    # can leave the drone untracked for an instant, and the fence row then shows no position.
+    for _ in range(10):
+        out = room.preflight()
+        assert out.returncode == 1
+        row = next(ln for ln in out.stdout.splitlines() if "drone inside the fence" in ln)
+        assert row.startswith("✗"), row
+        if "(3.4" in row:
+            break
+        time.sleep(0.5)
+    assert "(3.4" in row, row
     start = cli("start", "--socket", str(room.socket))
     assert start.returncode == 1 and "the drone is outside the fence" in start.stderr
 

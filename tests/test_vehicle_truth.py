@@ -11,31 +11,26 @@ cflib over udp:// to the simulated Crazyflie.
 
 from __future__ import annotations
 
-import json
 import signal
 import subprocess
-import sys
 import time
 
 import pytest
-from test_daemon import ROOT, WORLD_SCRIPT, DaemonProc, free_udp_port
+from _world import spawn_world
+from test_daemon import DaemonProc
 
 
 class World:
     """The simulated room as a process, restartable on the same ports (a power cycle)."""
 
     def __init__(self) -> None:
-        self.ports = [free_udp_port() for _ in range(3)]
+        self.ports: tuple[int, int, int] | None = None
         self.proc: subprocess.Popen[str] | None = None
         self.start()
 
     def start(self) -> None:
-        self.proc = subprocess.Popen(
-            [sys.executable, "-c", WORLD_SCRIPT, "palm-landing", *map(str, self.ports)],
-            stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True, cwd=ROOT,
-        )  # fmt: skip
-        line = self.proc.stdout.readline() if self.proc.stdout else ""
-        assert line and json.loads(line)["ready"], "the world did not start"
+        # The first start picks free ports; a power cycle comes back on the same ones.
+        self.proc, _, self.ports = spawn_world(ports=self.ports)
 
     def kill(self) -> None:
         assert self.proc is not None

@@ -121,9 +121,7 @@ def _line(
     }
 
 
-def _entity(
-    ts: dict[str, int], eid: str, frame: str = WORLD, **prims: Any
-) -> dict[str, Any]:
+def _entity(ts: dict[str, int], eid: str, frame: str = WORLD, **prims: Any) -> dict[str, Any]:
     ent: dict[str, Any] = {
         "timestamp": ts,
         "frame_id": frame,

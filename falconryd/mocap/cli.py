@@ -14,6 +14,7 @@ import time
 from pathlib import Path
 from typing import Any
 
+from falconryd.aio import wait_event
 from falconryd.config import MocapSettings, load_config
 from falconryd.errors import FalconrydError
 from falconryd.mocap import natnet
@@ -189,8 +190,7 @@ async def _listen_async(s: MocapSettings, args: argparse.Namespace) -> int:
     print(f"# positions: {axes_note(s.up_axis)}", file=sys.stderr)
     try:
         while not done.is_set():
-            with contextlib.suppress(TimeoutError):
-                await asyncio.wait_for(done.wait(), 1.0)
+            await wait_event(done, 1.0)
             now = time.monotonic()
             if not args.json:
                 print_status(rx.stats(now), latest[0] if latest else None, rx.body_ids)

@@ -26,6 +26,7 @@ from urllib.parse import SplitResult, parse_qs
 
 from pymavlink.dialects.v20 import common as mavlink2
 
+from falconryd.aio import wait_event
 from falconryd.errors import BackendError
 from falconryd.geometry import Quat, Vec
 from falconryd.latency_trace import Tag
@@ -283,8 +284,7 @@ class MavlinkBackend(Backend):
             if left <= 0:
                 break
             self._changed.clear()
-            with contextlib.suppress(TimeoutError):
-                await asyncio.wait_for(self._changed.wait(), left)
+            await wait_event(self._changed, left)
         missing = [n for n, v in params.items() if abs(self.proto.params.get(n, v + 1) - v) > 1e-6]
         if missing:
             raise BackendError(f"MAVLink: the vehicle did not confirm parameter(s) {missing}")

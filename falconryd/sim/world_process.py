@@ -34,7 +34,6 @@ measured on every step: `world_lag_max_s` is the worst, and a lag over
 from __future__ import annotations
 
 import asyncio
-import contextlib
 import errno
 import json
 import logging
@@ -46,6 +45,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from falconryd.aio import wait_event
 from falconryd.errors import FalconrydError
 from falconryd.flightlog.recorder import Recorder
 from falconryd.sim.crtp_vehicle import CrtpVehicle, serve_crtp
@@ -269,8 +269,7 @@ class WorldProcess:
                 mav.paused = silent
                 # Wake at the next grid point (absolute, so sleeps never drift).
                 due = (self._k + 1) * PHYSICS_PERIOD_S + self.offset
-                with contextlib.suppress(TimeoutError):
-                    await asyncio.wait_for(stop.wait(), max(0.0, due - self.clock()))
+                await wait_event(stop, due - self.clock())
         finally:
             await motive.close()
             await crtp.close()
