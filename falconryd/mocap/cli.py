@@ -101,7 +101,7 @@ def _print(
             out["error"] = err
         else:
             out["version"] = f"{version[0]}.{version[1]}"
-            out["message"] = natnet.to_jsonable(msg)
+            out["message"] = to_jsonable(msg)
         print(json.dumps(out))
         return
     prefix = " ".join(str(v) for v in where.values())
@@ -109,6 +109,31 @@ def _print(
         print(f"{prefix} ERROR {err}")
     else:
         print(f"{prefix} [{version[0]}.{version[1]}] {summary(msg)}")
+
+
+def to_jsonable(obj: object) -> object:
+    """A message as plain JSON-able data (`falconryd mocap decode --json`)."""
+    if isinstance(obj, tuple) and hasattr(obj, "_asdict"):
+        d: dict[str, object] = (
+            {"type": type(obj).__name__} if isinstance(obj, natnet.MESSAGE_TYPES) else {}
+        )
+        d.update({k: to_jsonable(v) for k, v in obj._asdict().items()})
+        for prop in ("tracking_valid", "model_id", "marker_id"):
+            if hasattr(obj, prop):
+                d[prop] = getattr(obj, prop)
+        return d
+    if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
+        d = {"type": type(obj).__name__} if isinstance(obj, natnet.MESSAGE_TYPES) else {}
+        for f in dataclasses.fields(obj):
+            d[f.name] = to_jsonable(getattr(obj, f.name))
+        return d
+    if isinstance(obj, tuple | list):
+        return [to_jsonable(x) for x in obj]
+    if isinstance(obj, bytes):
+        return obj.hex()
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return None
+    return obj
 
 
 def summary(msg: natnet.Message) -> str:

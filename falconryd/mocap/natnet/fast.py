@@ -1,0 +1,141 @@
+"""Fast decode: the rigid bodies and timing of a FRAMEOFDATA only, for the Station's hot path.
+
+It walks the frame layout of `sections.py` like the full decode, but builds
+only the rigid bodies: from 4.1 every other section is skipped with its byte
+count in O(1); 3.x/4.0 frames (no byte counts) are walked with each
+section's `skip`, every bound checked.
+"""
+
+from __future__ import annotations
+
+import functools
+import struct
+from typing import NamedTuple
+
+from falconryd.mocap.natnet.messages import MessageId, Quat4, Vec3, Version, check_version, is_sized
+from falconryd.mocap.natnet.sections import AFTER_RIGID_BODIES, RIGID_BODIES, SECTIONS
+from falconryd.mocap.natnet.wire import (
+    I32,
+    RB,
+    SUFFIX3,
+    SUFFIX41_TAG,
+    I32x2,
+    NatNetError,
+    Reader,
+    tuple_new,
+)
+
+
+class FastBody(NamedTuple):
+    id: int
+    position: Vec3
+    orientation: Quat4
+    mean_error: float
+    valid: bool
+
+
+class FastFrame(NamedTuple):
+    frame_number: int
+    timestamp_s: float
+    bodies: list[FastBody]
+    params: int
+
+
+class FastFrameDecoder:
+    """Rigid bodies and timing of a FRAMEOFDATA only (the module docstring).
+
+    It checks the header length, every bound it reads through and the
+    end-of-data tag. After each decode, `stamps` holds the frame's
+    (mid-exposure, data-received, transmit) clock ticks for latency.
+    """
+
+    __slots__ = ("_sized", "stamps", "version")
+
+    def __init__(self, version: Version = (4, 1)) -> None:
+        self.version = check_version(version)
+        self._sized = is_sized(self.version)
+        self.stamps: tuple[int, int, int] = (0, 0, 0)
+
+    def decode(self, data: bytes) -> FastFrame:
+        n = len(data)
+        if n < 8:
+            raise NatNetError(f"frame datagram of {n} bytes is too short", 0)
+        msg_id, n_bytes, frame_number = _FAST_HEAD.unpack_from(data, 0)
+        if msg_id != MessageId.FRAMEOFDATA:
+            raise NatNetError(f"message id {msg_id} is not FRAMEOFDATA", 0)
+        if n_bytes != n - 4:
+            raise NatNetError(f"header says {n_bytes} payload bytes, datagram has {n - 4}", 2)
+        try:
+            if self._sized:
+                return self._decode_sized(data, n, frame_number)
+            return self._decode_walk(data, n, frame_number)
+        except struct.error:
+            raise NatNetError("frame truncated", n) from None
+
+    def _decode_sized(self, data: bytes, n: int, frame_number: int) -> FastFrame:
+        # Every section header is (count, byte count); a negative value or one running past
+        # the end raises (struct.error past the end becomes NatNetError in decode()).
+        u2 = I32x2.unpack_from
+        c1, s1 = u2(data, 8)  # marker sets
+        pos = 16 + s1
+        c2, s2 = u2(data, pos)  # legacy markers
+        pos += 8 + s2
+        count, size = u2(data, pos)  # rigid bodies
+        if c1 < 0 or s1 < 0 or c2 < 0 or s2 < 0 or count < 0 or size != 38 * count:
+            raise NatNetError("frame section header out of range", pos)
+        pos += 8
+        if pos + size > n:
+            raise NatNetError(f"rigid body section of {size} bytes runs past the end", pos)
+        flat = _rb_block(count).unpack_from(data, pos) if count else ()
+        bodies = [
+            tuple_new(FastBody, (flat[i], flat[i + 1 : i + 4], flat[i + 4 : i + 8], flat[i + 8],
+                                 flat[i + 9] & 1 == 1))
+            for i in range(0, 10 * count, 10)
+        ]  # fmt: skip
+        pos += size
+        for _ in range(AFTER_RIGID_BODIES):  # skeletons, assets, labeled markers, plates, devices
+            c, sz = u2(data, pos)
+            if c < 0 or sz < 0:
+                raise NatNetError(f"frame section count {c} / size {sz} out of range", pos)
+            pos += 8 + sz
+        if pos + 54 != n:  # suffix 50 bytes + end tag
+            raise NatNetError(f"frame suffix expected 54 bytes, {n - pos} left", pos)
+        _tc, _sub, ts, mid, rec, tx, _ps, _pf, params, tag = SUFFIX41_TAG.unpack_from(data, pos)
+        if tag != 0:
+            raise NatNetError("end-of-data tag is not 0", n - 4)
+        self.stamps = (mid, rec, tx)
+        return tuple_new(FastFrame, (frame_number, ts, bodies, params))
+
+    def _decode_walk(self, data: bytes, n: int, frame_number: int) -> FastFrame:
+        # 3.x/4.0 have no byte counts: walk the sections before and after the rigid bodies.
+        r = Reader(data, 8, n)
+        bodies: list[FastBody] = []
+        for sec in SECTIONS:
+            if sec.since_41:
+                continue
+            count = r.count(sec.name, sec.item_min)
+            if sec is RIGID_BODIES:
+                p = r.need(RB.size * count, "rigid bodies")
+                bodies = [
+                    FastBody(t[0], t[1:4], t[4:8], t[8], bool(t[9] & 1))
+                    for t in RB.iter_unpack(memoryview(data)[p : p + RB.size * count])
+                ]
+            else:
+                assert sec.skip is not None
+                sec.skip(r, count)
+        if r.pos + SUFFIX3.size + 4 != n:
+            raise r.fail(f"frame suffix expected {SUFFIX3.size + 4} bytes, {n - r.pos} left")
+        _tc, _sub, ts, mid, rec, tx, params = SUFFIX3.unpack_from(data, r.pos)
+        if I32.unpack_from(data, n - 4)[0] != 0:
+            raise NatNetError("end-of-data tag is not 0", n - 4)
+        self.stamps = (mid, rec, tx)
+        return FastFrame(frame_number, ts, bodies, params)
+
+
+_FAST_HEAD = struct.Struct("<HHi")
+
+
+@functools.lru_cache(maxsize=256)
+def _rb_block(n: int) -> struct.Struct:
+    """One precompiled struct for n consecutive rigid bodies."""
+    return struct.Struct("<" + "iffffffffh" * n)
