@@ -45,7 +45,7 @@ from falconryd.aio import wait_event
 from falconryd.config import Config
 from falconryd.control import CommandError, ControlServer
 from falconryd.errors import FalconrydError
-from falconryd.events import ActionSent
+from falconryd.events import ActionSent, VehicleRefused
 from falconryd.flightlog.messages import run_msg
 from falconryd.flightlog.recorder import Recorder, flight_log_problem
 from falconryd.flightlog.records import RecordWriter
@@ -192,6 +192,8 @@ class Daemon:
         for r in out.records:
             if isinstance(r, ActionSent):
                 log.info("radio: %s", r.action.kind.value)
+            elif isinstance(r, VehicleRefused):
+                log.warning("radio: the vehicle refused %s: %s", r.request, r.reason)
         self.log.write(out.records)
         self._wake.set()
 

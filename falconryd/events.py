@@ -12,7 +12,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from falconryd.scene import MocapFrame, Scene
-from falconryd.setpoint import RadioAction, Setpoint, Telemetry
+from falconryd.setpoint import ActionKind, RadioAction, Setpoint, Telemetry
 
 
 def _finite(x: float | None) -> float | None:
@@ -108,6 +108,26 @@ class RadioError:
 
 
 @dataclass(frozen=True, slots=True)
+class VehicleRefused:
+    """The vehicle refused, or never acknowledged, a command or parameter write of ours.
+
+    The radio protocol makes it (`take_refusals`); the Station records it and, when it
+    carried a flight action, hands that to the Pilot as a failure (never a success).
+    """
+
+    t: float
+    request: str  # what was asked, by its wire name: "MAV_CMD_NAV_LAND", "PARAM_SET MPC_TKO_SPEED"
+    action: ActionKind | None  # the flight action it carried (None: a mode change, a parameter)
+    result: str | None  # the vehicle's answer ("MAV_RESULT_DENIED"); None: no answer at all
+    reason: str  # one line for the operator
+
+    def as_dict(self) -> dict[str, Any]:
+        return {"t": self.t, "kind": "vehicle_refused", "request": self.request,
+                "action": self.action.value if self.action is not None else None,
+                "result": self.result, "reason": self.reason}  # fmt: skip
+
+
+@dataclass(frozen=True, slots=True)
 class ShutdownBegun:
     """SIGTERM (or a failed task): the one landing path began."""
 
@@ -177,6 +197,7 @@ FlightEvent = (
     | ActionSent
     | CommandHandled
     | RadioError
+    | VehicleRefused
     | ShutdownBegun
     | UserChanged
 )

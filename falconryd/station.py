@@ -207,7 +207,7 @@ class Station:
             out.mocap(self.natnet.poll(now))
         if now >= self.protocol.next_deadline():
             self._radio(out, "poll", lambda: self.protocol.poll(now), Lane.ORDERED, now)
-        self._vehicle_refusals(now)
+        self._vehicle_refusals(out, now)
         tick = self.tick.due(now)
         if tick is not None:
             late = classify_tick(tick.lateness_s, self.tick_period_s)
@@ -329,11 +329,13 @@ class Station:
         else:
             self.core.action_failed(a, "the radio protocol refused it", now)
 
-    def _vehicle_refusals(self, now: float) -> None:
-        """What the vehicle refused or never acknowledged (the protocol's word): faults."""
-        take = getattr(self.protocol, "take_refusals", None)
-        for kind, why in take() if take is not None else ():
-            self.core.action_failed(RadioAction(kind), why, now)
+    def _vehicle_refusals(self, out: Output, now: float) -> None:
+        """What the vehicle refused or never acknowledged (the protocol's records): each is
+        recorded; one that carried a flight action is that action's failure, for the Pilot."""
+        for refusal in self.protocol.take_refusals():
+            out.records.append(refusal)
+            if refusal.action is not None:
+                self.core.action_failed(RadioAction(refusal.action), refusal.reason, now)
 
     def _timing(self, fault: TimingFault, now: float) -> None:
         self.core.timing_fault(fault.kind, fault.action, fault.reason, fault.value, now)

@@ -132,6 +132,39 @@ def test_ack_stops_the_retries() -> None:
     assert "MAV_RESULT_DENIED" in proto.tel.last_error
 
 
+def test_refusals_are_typed_records_commands_and_parameters() -> None:
+    """A DENIED land, an ARM never acknowledged and a PARAM_SET never echoed: each one typed
+    record (what was asked, the action it carried, the vehicle's answer or None)."""
+    proto = MavlinkProtocol()
+    proto.tel.position = np.array([0.0, 0.0, 1.0])
+    proto.action(RadioAction(ActionKind.LAND, height_m=0.0, duration_s=2.0), 0.0)  # +PARAM_SET
+    for k in range(1, 106):  # the PARAM_SET (first in line) is never echoed; then the LAND goes
+        proto.poll(k * 0.01)
+    assert proto.pending() == ["MAV_CMD_NAV_LAND"]
+    ack = M.MAVLink_command_ack_message(M.MAV_CMD_NAV_LAND, M.MAV_RESULT_DENIED)
+    proto.receive(vehicle_packet(ack), 1.1)
+    proto.action(RadioAction(ActionKind.ARM), 2.0)
+    for k in range(1, 200):
+        proto.poll(2.0 + k * 0.01)
+    got = proto.take_refusals()
+    assert proto.take_refusals() == []  # taken once
+    by = {r.request: r for r in got}
+    assert len(got) == 3 and set(by) == {
+        "MAV_CMD_NAV_LAND",
+        "PARAM_SET MPC_LAND_SPEED",
+        "MAV_CMD_COMPONENT_ARM_DISARM",
+    }
+    land, param, arm = (
+        by["MAV_CMD_NAV_LAND"],
+        by["PARAM_SET MPC_LAND_SPEED"],
+        by["MAV_CMD_COMPONENT_ARM_DISARM"],
+    )
+    assert land.action is ActionKind.LAND and land.result == "MAV_RESULT_DENIED" and land.t == 1.1
+    assert param.action is None and param.result is None and "no acknowledgement" in param.reason
+    assert arm.action is ActionKind.ARM and arm.result is None and arm.t > 2.0
+    assert arm.as_dict()["kind"] == "vehicle_refused" and arm.as_dict()["action"] == "arm"
+
+
 def test_heartbeat_1hz_and_link_loss_after_timeout() -> None:
     proto = MavlinkProtocol(link_timeout_s=0.5)
     beats = [m for k in range(300) for m in decode(proto.poll(k * 0.01))]

@@ -8,11 +8,17 @@ import pytest
 
 from falconryd.config import Config, replace
 from falconryd.errors import ConfigError
-from falconryd.events import ActionSent, CommandHandled, SafetyIntervention, ShutdownBegun
+from falconryd.events import (
+    ActionSent,
+    CommandHandled,
+    SafetyIntervention,
+    ShutdownBegun,
+    VehicleRefused,
+)
 from falconryd.fsm.flight import FlightState
 from falconryd.radio.base import BACKENDS_BY_NAME, Lane
 from falconryd.setpoint import ActionKind, RadioAction
-from falconryd.station import Dest, Station
+from falconryd.station import Dest, Source, Station
 
 
 def station(**changes: object) -> Station:
@@ -78,3 +84,32 @@ def test_the_gate_sees_every_action() -> None:
     fl = st2.final_land(1.0)
     sent = [r for r in fl.records if isinstance(r, ActionSent)]
     assert sent and sent[0].action.kind is ActionKind.LAND and st2.gate.actions_seen == 1
+
+
+def test_a_refusal_is_recorded_and_fails_the_action_it_carried() -> None:
+    """MAVLink: the vehicle denies TAKEOFF (a fault: the Pilot lands) and a mode change (only
+    recorded); both come out of the Station as typed records."""
+    st = Station(Config(), BACKENDS_BY_NAME["mavlink"])
+    st.start(0.0)
+    st.core.pilot.fsm.state = FlightState.TAKEOFF  # as if taking off
+    proto = st.protocol
+    proto.action(RadioAction(ActionKind.TAKEOFF, height_m=1.0, duration_s=0.0), 0.0)
+    from falconryd.radio.mavlink_codec import MavCodec, mavlink2
+
+    vehicle = MavCodec(1, 1)
+    for cmd in (mavlink2.MAV_CMD_NAV_TAKEOFF, mavlink2.MAV_CMD_DO_SET_MODE):
+        if cmd == mavlink2.MAV_CMD_DO_SET_MODE:
+            proto._command(0.1, cmd, 1.0)  # an OFFBOARD request of the stream
+        ack = mavlink2.MAVLink_command_ack_message(cmd, mavlink2.MAV_RESULT_DENIED)
+        st.datagram_received(Source.RADIO, vehicle.pack(ack, 0.1), 0.1)
+    out = st.handle_deadline(0.1)
+    refused = [r for r in out.records if isinstance(r, VehicleRefused)]
+    assert [(r.request, r.action) for r in refused] == [
+        ("MAV_CMD_NAV_TAKEOFF", ActionKind.TAKEOFF),
+        ("MAV_CMD_DO_SET_MODE", None),
+    ]
+    faults = [r for r in out.records if isinstance(r, SafetyIntervention)]
+    assert [f.intervention for f in faults[:1]] == ["command_failed"]
+    assert "MAV_CMD_NAV_TAKEOFF: MAV_RESULT_DENIED" in faults[0].reason
+    # A failed takeoff lands, never "airborne"; the vehicle says it rests: down, halted at once.
+    assert st.state is FlightState.HALTED and st.core.pilot.status()["needs_reset"]

@@ -32,6 +32,7 @@ from typing import TYPE_CHECKING, Any, Literal, Protocol
 from urllib.parse import SplitResult, urlsplit
 
 from falconryd.errors import BackendError
+from falconryd.events import VehicleRefused
 from falconryd.geometry import Quat, Vec
 from falconryd.latency_trace import LatencyTrace
 from falconryd.setpoint import RadioAction, Setpoint, Telemetry
@@ -160,6 +161,7 @@ class RadioProtocol(Protocol):
     def receive(self, datagram: bytes, now: float) -> int | None: ...
     def telemetry(self) -> Telemetry: ...
     def busy(self) -> bool: ...
+    def take_refusals(self) -> list[VehicleRefused]: ...
 
 
 BackendName = Literal["crazyradio", "mavlink"]

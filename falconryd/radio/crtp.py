@@ -21,6 +21,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from falconryd.errors import BackendError
+from falconryd.events import VehicleRefused
 from falconryd.geometry import Quat, Vec, is_finite, quat_yaw, wrap_angle
 from falconryd.setpoint import ActionKind, RadioAction, Setpoint, SetpointKind, Telemetry
 from falconryd.ticker import Decimator
@@ -349,7 +350,7 @@ class CrtpProtocol:
         self._link_lost = False
         self._ack_ratio: float | None = None  # EWMA of answered probes, for link quality
         self.arm_reply: tuple[float, bool, bool] | None = None  # (when, success, armed)
-        self._refusals: list[tuple[ActionKind, str]] = []
+        self._refusals: list[VehicleRefused] = []
 
     # outgoing ----------------------------------------------------------------------------------
 
@@ -568,7 +569,10 @@ class CrtpProtocol:
             if not payload[1]:
                 self.tel.last_error = "arming refused by the supervisor"
                 locked = " (the drone is locked: power-cycle it)" if self._locked() else ""
-                self._refusals.append((ActionKind.ARM, f"refused by the supervisor{locked}"))
+                self._refusals.append(
+                    VehicleRefused(now, "SUPERVISOR_ARM", ActionKind.ARM, "refused",
+                                   f"refused by the supervisor{locked}")
+                )  # fmt: skip
 
     def _ack(self, now: float) -> None:
         self.tel.last_ack_s = now
@@ -582,7 +586,7 @@ class CrtpProtocol:
     def _locked(self) -> bool:
         return self._bitfield is not None and bool(self._bitfield & SUP_LOCK_BITS)
 
-    def take_refusals(self) -> list[tuple[ActionKind, str]]:
+    def take_refusals(self) -> list[VehicleRefused]:
         """The actions the vehicle refused since the last call (the supervisor's arm reply)."""
         out, self._refusals = self._refusals, []
         return out

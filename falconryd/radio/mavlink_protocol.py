@@ -19,7 +19,9 @@ asyncio backend (`radio/mavlink.py`) and the lockstep simulation share it.
   `ticker.Decimator` (the only pose decimator on the way to the vehicle).
 - Commands: COMMAND_LONG with retries (`confirmation` counts them) until
   COMMAND_ACK or `COMMAND_RETRIES` timeouts; each outcome goes to
-  `on_command_result(command, result | None)` (None: no ACK).
+  `on_command_result(command, result | None)` (None: no ACK). A refused or
+  unacknowledged command, and a PARAM_SET never echoed, is a typed
+  `events.VehicleRefused` record (`take_refusals`).
 - Heartbeat at 1 Hz; the link counts as lost when nothing came from the
   vehicle for `link_timeout_s`; `telemetry()` is kept current;
   `next_deadline()` says when `poll` must next run.
@@ -29,7 +31,7 @@ from __future__ import annotations
 
 import math
 from collections import Counter, deque
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any, Literal
 
@@ -37,6 +39,7 @@ import numpy as np
 from pymavlink.dialects.v20 import common as mavlink2
 
 from falconryd.errors import BackendError
+from falconryd.events import VehicleRefused
 from falconryd.geometry import (
     Quat,
     Vec,
@@ -65,6 +68,7 @@ PARAM_TIMEOUT_S = 0.25
 OFFBOARD_MIN_SETPOINTS = 5
 OFFBOARD_MIN_STREAM_S = 0.2
 OFFBOARD_RETRY_S = 1.0  # at most one OFFBOARD request per this long
+MAX_REFUSALS = 64  # refusals kept until taken (the newest)
 # Mode the vehicle is in once it accepts a command (until its next HEARTBEAT says so itself).
 _MODE_AFTER = {22: "AUTO.TAKEOFF", 21: "AUTO.LAND"}
 HEARTBEAT_PERIOD_S = 1.0
@@ -84,12 +88,39 @@ _ACTION_OF: dict[int, ActionKind] = {
 }
 
 
+@dataclass(frozen=True, slots=True)
+class _Command:
+    """The key of a COMMAND_LONG in flight (one per command id)."""
+
+    command: int
+
+    @property
+    def wire_name(self) -> str:
+        return mc.command_name(self.command)
+
+
+@dataclass(frozen=True, slots=True)
+class _ParamSet:
+    """The key of a PARAM_SET in flight (one per parameter)."""
+
+    name: str
+
+    @property
+    def wire_name(self) -> str:
+        return f"PARAM_SET {self.name}"
+
+
+_Key = _Command | _ParamSet
+# pymavlink's messages are untyped: a message is what its generated classes build.
+MavMessage = Any
+
+
 @dataclass(slots=True)
 class _Pending:
     """A command or parameter write waiting for its acknowledgement."""
 
-    key: tuple[str, Any]
-    build: Any  # (confirmation) -> message
+    key: _Key
+    build: Callable[[int], MavMessage]  # (confirmation) -> message
     sent_s: float
     attempts: int
     timeout_s: float
@@ -153,7 +184,7 @@ class MavlinkProtocol:
         # In flight: at most one ordinary command or parameter write at a time (plus urgent
         # ones), so the vehicle sees ARM before TAKEOFF even when datagrams overtake each
         # other; the rest wait in order in the queue and go out from poll().
-        self._pending: dict[tuple[str, Any], _Pending] = {}
+        self._pending: dict[_Key, _Pending] = {}
         self._queue: deque[_Pending] = deque()
         self._next_heartbeat = -math.inf
         self._stream_first_s: float | None = None  # first setpoint of the current stream
@@ -168,14 +199,15 @@ class MavlinkProtocol:
         self._rx_lost = 0.0
         self._was_connected = False
         self.terminated = False  # the vehicle's HEARTBEAT says MAV_STATE_FLIGHT_TERMINATION
-        self._refusals: list[tuple[ActionKind, str]] = []  # refused / unacknowledged actions
+        # Refused / unacknowledged since last taken; bounded: a standalone backend never takes.
+        self._refusals: deque[VehicleRefused] = deque(maxlen=MAX_REFUSALS)
         self._next_probe = -math.inf
         self._probes: dict[int, float] = {}  # ts1 → when sent (recent ones only)
         self._ack_ratio = 0.95
 
     # ------------------------------------------------------------------ helpers
 
-    def _pack(self, msg: Any, now: float) -> bytes:
+    def _pack(self, msg: MavMessage, now: float) -> bytes:
         return self.codec.pack(msg, now)
 
     def _boot_ms(self, now: float) -> int:
@@ -189,7 +221,7 @@ class MavlinkProtocol:
             return []
         entry.sent_s = now
         self._pending[entry.key] = entry
-        if entry.key[0] == "cmd":
+        if isinstance(entry.key, _Command):
             self.counters["commands_sent"] += 1
         return [self._pack(entry.build(0), now)]
 
@@ -204,19 +236,18 @@ class MavlinkProtocol:
         """COMMAND_LONG, tracked for retries until its ACK (queued behind earlier ones)."""
         p = [*params, *([0.0] * (7 - len(params)))]
 
-        def build(confirmation: int) -> Any:
+        def build(confirmation: int) -> MavMessage:
             return M.MAVLink_command_long_message(
                 self.target_system, self.target_component, command, confirmation, *p
             )
 
-        k = ("cmd", command)
-        entry = _Pending(k, build, now, 1, COMMAND_TIMEOUT_S, tuple(p), urgent)
+        entry = _Pending(_Command(command), build, now, 1, COMMAND_TIMEOUT_S, tuple(p), urgent)
         return self._submit(entry, now)
 
     def _param_set(self, now: float, name: str, value: float) -> list[bytes]:
         """PARAM_SET, tracked until the vehicle echoes PARAM_VALUE."""
 
-        def build(_confirmation: int) -> Any:
+        def build(_confirmation: int) -> MavMessage:
             return M.MAVLink_param_set_message(
                 self.target_system,
                 self.target_component,
@@ -225,15 +256,13 @@ class MavlinkProtocol:
                 M.MAV_PARAM_TYPE_REAL32,
             )
 
-        k = ("param", name)
-        return self._submit(_Pending(k, build, now, 1, PARAM_TIMEOUT_S), now)
+        return self._submit(_Pending(_ParamSet(name), build, now, 1, PARAM_TIMEOUT_S), now)
 
     def pending(self) -> list[str]:
         """What still waits for an acknowledgement, in flight then queued (for status, errors)."""
-        keys = [*self._pending, *(e.key for e in self._queue)]
-        return [mc.command_name(k[1]) if k[0] == "cmd" else f"PARAM_SET {k[1]}" for k in keys]
+        return [k.wire_name for k in (*self._pending, *(e.key for e in self._queue))]
 
-    def _waiting_for(self, key: tuple[str, Any]) -> bool:
+    def _waiting_for(self, key: _Key) -> bool:
         return key in self._pending or any(e.key == key for e in self._queue)
 
     # ------------------------------------------------------------------ outgoing
@@ -297,7 +326,7 @@ class MavlinkProtocol:
     def _maybe_offboard(self, now: float) -> list[bytes]:
         if not self._want_offboard or self.mode == "OFFBOARD":
             return []
-        if self._waiting_for(("cmd", M.MAV_CMD_DO_SET_MODE)):
+        if self._waiting_for(_Command(M.MAV_CMD_DO_SET_MODE)):
             return []
         if now - self._last_offboard_request < OFFBOARD_RETRY_S:
             return []  # asked recently (refused, or the vehicle fell back to hold): not every tick
@@ -408,8 +437,8 @@ class MavlinkProtocol:
         dropped, self._queue = self._queue, deque()
         for e in dropped:
             self.counters["commands_cancelled"] += 1
-            if e.key[0] == "cmd" and self.on_command_result is not None:
-                self.on_command_result(e.key[1], None)
+            if isinstance(e.key, _Command) and self.on_command_result is not None:
+                self.on_command_result(e.key.command, None)
         return self._command(now, M.MAV_CMD_DO_FLIGHTTERMINATION, 1.0, urgent=True)
 
     @classmethod
@@ -439,7 +468,7 @@ class MavlinkProtocol:
 
     def waiting_for_param(self, name: str) -> bool:
         """True while a PARAM_SET of `name` waits for the vehicle's PARAM_VALUE."""
-        return self._waiting_for(("param", name))
+        return self._waiting_for(_ParamSet(name))
 
     def configure(self, params: Mapping[str, float], now: float) -> list[bytes]:
         """PARAM_SETs, each tracked until echoed."""
@@ -479,12 +508,12 @@ class MavlinkProtocol:
                     self._acked(now)
             elif t == "COMMAND_ACK":
                 self._acked(now)
-                self._on_ack(int(msg.command), int(msg.result))
+                self._on_ack(int(msg.command), int(msg.result), now)
             elif t == "PARAM_VALUE":
                 self._acked(now)
                 name = str(msg.param_id)
                 self.params[name] = float(msg.param_value)
-                self._pending.pop(("param", name), None)
+                self._pending.pop(_ParamSet(name), None)
             elif t == "LOCAL_POSITION_NED":
                 self.tel.position = ned_to_enu(np.array([msg.x, msg.y, msg.z], dtype=float))
             elif t == "ATTITUDE":
@@ -499,7 +528,7 @@ class MavlinkProtocol:
         self.update_state(now)
         return accepted
 
-    def _count_seq(self, msg: Any) -> None:
+    def _count_seq(self, msg: MavMessage) -> None:
         seq = msg.get_seq()
         step = 1 if self._last_seq is None else (seq - self._last_seq) % 256
         if step == 0:  # a duplicate
@@ -519,19 +548,19 @@ class MavlinkProtocol:
         if lost:
             self.counters["rx_lost_packets"] += lost
 
-    def _on_ack(self, command: int, result: int) -> None:
+    def _on_ack(self, command: int, result: int, now: float) -> None:
         if result == M.MAV_RESULT_IN_PROGRESS:
-            p = self._pending.get(("cmd", command))
+            p = self._pending.get(_Command(command))
             if p is not None:
                 p.attempts = 0  # the vehicle is on it: keep waiting, do not resend soon
             return
-        sent = self._pending.pop(("cmd", command), None)
+        sent = self._pending.pop(_Command(command), None)
         if sent is None:
             self.counters["acks_unexpected"] += 1
             return
         self.results[command] = result
         if result != M.MAV_RESULT_ACCEPTED:
-            self._refused(command, sent.params, mc.result_name(result))
+            self._refused(sent, mc.result_name(result), now)
         # Until the next HEARTBEAT says so itself, an accepted command's effect is known.
         if result == M.MAV_RESULT_ACCEPTED:
             if command == M.MAV_CMD_COMPONENT_ARM_DISARM:
@@ -549,16 +578,24 @@ class MavlinkProtocol:
         if self.on_command_result is not None:
             self.on_command_result(command, result)
 
-    def _refused(self, command: int, params: tuple[float, ...], why: str) -> None:
-        kind = _ACTION_OF.get(command)
-        if command == M.MAV_CMD_COMPONENT_ARM_DISARM:
-            kind = ActionKind.ARM if params and params[0] >= 0.5 else ActionKind.DISARM
-        if kind is not None:
-            self._refusals.append((kind, f"{mc.command_name(command)}: {why}"))
+    def _refused(self, p: _Pending, result: str | None, now: float) -> VehicleRefused:
+        """Record a refusal (`result`: the vehicle's answer) or the silence (None) of `p`."""
+        kind: ActionKind | None = None
+        if isinstance(p.key, _Command):
+            kind = _ACTION_OF.get(p.key.command)
+            if p.key.command == M.MAV_CMD_COMPONENT_ARM_DISARM:
+                kind = ActionKind.ARM if p.params and p.params[0] >= 0.5 else ActionKind.DISARM
+        why = result if result is not None else f"no acknowledgement after {p.attempts} tries"
+        reason = f"{p.key.wire_name}: {why}"
+        refusal = VehicleRefused(now, p.key.wire_name, kind, result, reason)
+        self._refusals.append(refusal)
+        return refusal
 
-    def take_refusals(self) -> list[tuple[ActionKind, str]]:
-        """The actions the vehicle refused or never acknowledged since the last call."""
-        out, self._refusals = self._refusals, []
+    def take_refusals(self) -> list[VehicleRefused]:
+        """What the vehicle refused or never acknowledged since the last call: commands (those
+        carrying a flight action name it) and parameter writes."""
+        out = list(self._refusals)
+        self._refusals.clear()
         return out
 
     def _acked(self, now: float) -> None:
@@ -654,14 +691,12 @@ class MavlinkProtocol:
                 continue
             if p.attempts >= COMMAND_RETRIES:
                 del self._pending[key]
-                what = mc.command_name(key[1]) if key[0] == "cmd" else f"PARAM_SET {key[1]}"
-                self.tel.last_error = f"{what}: no acknowledgement after {p.attempts} tries"
+                self.tel.last_error = self._refused(p, None, now).reason
                 self.counters["commands_timed_out"] += 1
-                if key[0] == "cmd":
-                    self.results[key[1]] = None
-                    self._refused(key[1], p.params, f"no acknowledgement after {p.attempts} tries")
+                if isinstance(key, _Command):
+                    self.results[key.command] = None
                     if self.on_command_result is not None:
-                        self.on_command_result(key[1], None)
+                        self.on_command_result(key.command, None)
                 continue
             p.attempts += 1
             p.sent_s = now
