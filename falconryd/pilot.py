@@ -21,7 +21,8 @@ Events (`drain_events()`) are typed records of `falconryd.events`:
 from __future__ import annotations
 
 import math
-from typing import Any
+from collections.abc import Callable
+from typing import Any, NamedTuple
 
 import numpy as np
 
@@ -30,10 +31,12 @@ from falconryd.events import FlightEvent, GestureChanged, SafetyIntervention, St
 from falconryd.fsm.flight import (
     OPERATOR_COMMANDS,
     ROWS,
+    Act,
     Event,
     FlightError,
     FlightMachine,
     FlightState,
+    Guard,
 )
 from falconryd.fsm.gesture import Gesture, GestureDetector, GestureReading
 from falconryd.geometry import (
@@ -54,6 +57,7 @@ from falconryd.scene import Scene, finite_or_none
 from falconryd.setpoint import ActionKind, RadioAction, Setpoint, SetpointKind, Telemetry
 
 S = FlightState
+G = Guard
 # After the takeoff duration, let the on-board commander settle this long (s).
 TAKEOFF_SETTLE_S = 0.5
 # After takeoff, hover this long in STAY before an APPROACH is honoured: the
@@ -93,6 +97,14 @@ VEHICLE_DOWN = frozenset({"disarmed", "armed", "locked", "crashed", "terminated"
 VEHICLE_LOCKED = frozenset({"locked", "crashed", "terminated"})
 
 
+class _Tick(NamedTuple):
+    """What a guard sees of the tick: the scene, the time, whether the gesture says go."""
+
+    scene: Scene
+    now: float
+    go: bool  # the gesture says approach and nothing forces STAY
+
+
 class Pilot:
     """The interaction core. Pure: no sockets, no clocks."""
 
@@ -130,6 +142,7 @@ class Pilot:
         # over the palm, never beside it.
         self._touch_xy = cfg.planner.final_align_m * TOUCHDOWN_XY_FACTOR
         self._contact_xy = cfg.safety.corridor_radius_m * TOUCHDOWN_CONTACT_SHARE
+        self.guards = self._guards()  # the table's guards (fsm.flight.Guard), evaluated here
 
     # --- public API --------------------------------------------------------------
 
@@ -385,49 +398,53 @@ class Pilot:
                 self._fire(Event.RECOVERED, now)
 
     def _advance(self, scene: Scene, reading: GestureReading, now: float) -> None:
-        st = self.state
+        """The state's rules (`fsm.flight.ROWS`), in order: the first whose guard holds acts."""
         stay_forced = self._assessment is not None and self._assessment.action >= Action.STAY
-        go = reading.gesture is Gesture.APPROACH and not stay_forced
-        if st is S.TAKEOFF:
-            due = self._entered + self.cfg.flight.takeoff_duration_s + TAKEOFF_SETTLE_S
-            if now >= due and self._airborne_confirmed(scene):
-                self._fire(Event.AIRBORNE, now)
-            elif now >= due + TAKEOFF_CONFIRM_S:
-                tel = self._telemetry
-                said = tel.state if tel is not None else "nothing"
-                self._fail(now, "takeoff_failed", f"takeoff not confirmed (the drone says {said})")
-        elif st is S.STAY:
-            settling = self._settle_until is not None and now < self._settle_until
-            if go and not settling:
-                self._fire(Event.STRETCH, now)
-        elif st is S.APPROACH:
-            if not go:
-                self._fire(Event.BEND, now)
-            elif self._aligned(scene):
-                self._fire(Event.ALIGNED, now)
-        elif st is S.FINAL:
-            if not go:
-                self._fire(Event.BEND, now)
-            elif self._touchdown(scene):
-                self._fire(Event.TOUCHDOWN, now)
-            elif self._misaligned(scene):
-                self._fire(Event.MISALIGNED, now)
-        elif st in (S.LANDING, S.FAILSAFE):
-            if self._return and st is S.LANDING:
-                p = self._drone_pos()
-                tp = self._takeoff_point
-                if (
-                    p is None
-                    or tp is None
-                    or horizontal_distance(p, tp) < RETURN_DONE_M
-                    or now - self._entered > RETURN_TIMEOUT_S
-                ):
-                    self._land_in_place(now)
-            elif self._hl_land_until is not None:
-                if self._land_retry_at is not None and now >= self._land_retry_at:
-                    self._land_in_place(now, slow=True)  # the last one failed: again
-                elif self._on_ground(scene, now):
-                    self._fire(Event.HALT if self._needs_reset else Event.LANDED, now)
+        tick = _Tick(scene, now, reading.gesture is Gesture.APPROACH and not stay_forced)
+        for rule in ROWS[self.state].rules:
+            if self.guards[rule.guard](tick):
+                if rule.event is not None:
+                    self._fire(rule.event, now)
+                elif rule.act is not None:
+                    self._act(rule.act, now)
+                return
+
+    def _act(self, act: Act, now: float) -> None:
+        if act is Act.FAIL_TAKEOFF:
+            tel = self._telemetry
+            said = tel.state if tel is not None else "nothing"
+            self._fail(now, "takeoff_failed", f"takeoff not confirmed (the drone says {said})")
+        elif act is Act.LAND_IN_PLACE:
+            self._land_in_place(now)
+        elif act is Act.LAND_AGAIN:
+            self._land_in_place(now, slow=True)  # the last one failed: again
+
+    def _guards(self) -> dict[Guard, Callable[[_Tick], bool]]:
+        """Each guard of the table as a predicate on this Pilot and the tick."""
+        return {
+            G.TAKEOFF_CONFIRMED: lambda t: (
+                t.now >= self._takeoff_due() and self._airborne_confirmed(t.scene)
+            ),
+            G.TAKEOFF_OVERDUE: lambda t: t.now >= self._takeoff_due() + TAKEOFF_CONFIRM_S,
+            G.STRETCHED: lambda t: t.go and not self._settling(t.now),
+            G.NOT_STRETCHED: lambda t: not t.go,
+            G.ALIGNED: lambda t: self._aligned(t.scene),
+            G.TOUCHED_DOWN: lambda t: self._touchdown(t.scene),
+            G.MISALIGNED: lambda t: self._misaligned(t.scene),
+            G.RETURNED: lambda t: self._return and self._return_over(t.now),
+            G.RETURNING: lambda t: self._return,
+            G.LAND_UNCONFIRMED: lambda t: (
+                self._hl_land_until is not None
+                and self._land_retry_at is not None
+                and t.now >= self._land_retry_at
+            ),
+            G.DOWN_AFTER_FAULT: lambda t: (
+                self._hl_land_until is not None
+                and bool(self._needs_reset)
+                and self._on_ground(t.scene, t.now)
+            ),
+            G.DOWN: lambda t: self._hl_land_until is not None and self._on_ground(t.scene, t.now),
+        }
 
     def _plan(self, scene: Scene, reading: GestureReading, now: float) -> None:
         if not self._planning:
@@ -462,6 +479,25 @@ class Pilot:
         self.planner.tick(inp, now)
 
     # --- predicates ---------------------------------------------------------------
+
+    def _takeoff_due(self) -> float:
+        """When the climb (and the on-board commander's settling) should be over."""
+        return self._entered + self.cfg.flight.takeoff_duration_s + TAKEOFF_SETTLE_S
+
+    def _settling(self, now: float) -> bool:
+        """Just after takeoff (or a recovery): the hover settles before an APPROACH."""
+        return self._settle_until is not None and now < self._settle_until
+
+    def _return_over(self, now: float) -> bool:
+        """`stop`'s return leg ends: at the takeoff point, or after RETURN_TIMEOUT_S."""
+        p = self._drone_pos()
+        tp = self._takeoff_point
+        return (
+            p is None
+            or tp is None
+            or horizontal_distance(p, tp) < RETURN_DONE_M
+            or now - self._entered > RETURN_TIMEOUT_S
+        )
 
     def _drone_pos(self) -> Vec | None:
         d = self._scene.drone if self._scene else None

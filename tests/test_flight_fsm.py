@@ -164,3 +164,27 @@ def test_every_state_has_one_row_and_the_sets_follow_from_it() -> None:
         S.ESTOP,
         S.HALTED,
     }
+
+
+def test_the_rules_fire_only_legal_events_and_every_guard_is_evaluated() -> None:
+    """Each state's tick rules: an event a rule fires is legal in that state, a rule does one
+    thing (an event, an act, or — holding — nothing more), every guard is used and the Pilot
+    evaluates each one."""
+    from falconryd.config import Config
+    from falconryd.fsm.flight import ROWS, Guard
+    from falconryd.pilot import Pilot
+
+    used = set()
+    for state, row in ROWS.items():
+        for rule in row.rules:
+            used.add(rule.guard)
+            assert rule.event is None or rule.act is None, (state, rule)
+            if rule.event is not None:
+                assert (state, rule.event) in TRANSITIONS, (state, rule)
+    assert used == set(Guard)
+    assert set(Pilot(Config()).guards) == set(Guard)
+    # The flight's own events come from the rules (or the fault path), never from a string.
+    fired = {r.event for row in ROWS.values() for r in row.rules if r.event is not None}
+    assert fired == {E.AIRBORNE, E.STRETCH, E.BEND, E.ALIGNED, E.TOUCHDOWN, E.MISALIGNED,
+                     E.HALT, E.LANDED}  # fmt: skip
+    assert not ROWS[S.IDLE].rules and not ROWS[S.LANDED_ON_PALM].rules  # only commands move them

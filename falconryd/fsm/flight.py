@@ -4,8 +4,11 @@ Every legal move is one row of `TRANSITIONS`; anything else raises
 `FlightError` naming the event and the state, and leaves the state as it was.
 Every state has one row of `ROWS`: whether the drone may be in the air,
 which planner mode the PC flies it in, the radio actions sent on entering
-it and the event SIGTERM fires in it. The Pilot interprets these rows; no
-other module keeps its own set of states.
+it, the event SIGTERM fires in it and its `rules` — what each tick checks,
+in order: the first rule whose `Guard` holds fires its event (or does its
+`Act`), and nothing after it is checked that tick. Guards are named here and
+evaluated by the Pilot, which interprets the rows; no other module keeps its
+own set of states or its own transition conditions.
 
 After a palm landing (LANDED_ON_PALM) the motors are off and the drone
 stays on the palm until the operator says `start` (relaunch from the palm:
@@ -109,6 +112,49 @@ for _s in FlightState:
 A = ActionKind
 
 
+class Guard(enum.Enum):
+    """A condition a tick checks; the Pilot evaluates each (`Pilot.guards`)."""
+
+    TAKEOFF_CONFIRMED = "takeoff_confirmed"  # the climb is over, the vehicle flies, mocap agrees
+    TAKEOFF_OVERDUE = "takeoff_overdue"  # still not confirmed well after the climb should end
+    STRETCHED = "stretched"  # the gesture says approach, nothing forces STAY, the hover settled
+    NOT_STRETCHED = "not_stretched"  # the gesture no longer says approach (or STAY is forced)
+    ALIGNED = "aligned"  # over the palm, at the hover point's height
+    TOUCHED_DOWN = "touched_down"  # resting on the palm
+    MISALIGNED = "misaligned"  # off the palm: out of the corridor, or low beside it
+    RETURNED = "returned"  # `stop`'s return leg is over (at the takeoff point, or too long)
+    RETURNING = "returning"  # `stop`'s return leg still flies
+    LAND_UNCONFIRMED = "land_unconfirmed"  # the last on-board land failed: time to ask again
+    DOWN_AFTER_FAULT = "down_after_fault"  # landed, after a fault that needs the operator
+    DOWN = "down"  # the on-board land is over: on the ground
+
+
+class Act(enum.Enum):
+    """What a rule does instead of firing an event (the Pilot performs it)."""
+
+    FAIL_TAKEOFF = "fail_takeoff"  # a fault: land in place slowly, end HALTED
+    LAND_IN_PLACE = "land_in_place"  # hand over to the on-board land where the drone is
+    LAND_AGAIN = "land_again"  # send the on-board land again (slowly)
+
+
+@dataclass(frozen=True, slots=True)
+class Rule:
+    """When `guard` holds: fire `event`, or do `act`; neither: nothing more this tick."""
+
+    guard: Guard
+    event: Event | None = None
+    act: Act | None = None
+
+
+G = Guard
+# On the way down (LANDING, FAILSAFE) once the on-board land was sent.
+_LANDING_DOWN = (
+    Rule(G.LAND_UNCONFIRMED, act=Act.LAND_AGAIN),
+    Rule(G.DOWN_AFTER_FAULT, E.HALT),
+    Rule(G.DOWN, E.LANDED),
+)
+
+
 @dataclass(frozen=True, slots=True)
 class StateRow:
     """What a flight state means beyond its transitions (interpreted by the Pilot)."""
@@ -118,6 +164,7 @@ class StateRow:
     on_entry: tuple[ActionKind, ...] = ()  # radio actions sent on entering the state
     quiet_after: frozenset[FlightState] = frozenset()  # entering from these sends no on_entry
     on_shutdown: Event | None = None  # what SIGTERM fires here (None: nothing to land)
+    rules: tuple[Rule, ...] = ()  # checked each tick, in order; the first that holds wins
 
 
 ROWS: dict[FlightState, StateRow] = {
@@ -125,16 +172,42 @@ ROWS: dict[FlightState, StateRow] = {
     S.IDLE: StateRow(
         False, on_entry=(A.STOP_MOTORS, A.DISARM), quiet_after=frozenset({S.ESTOP, S.HALTED})
     ),
-    S.TAKEOFF: StateRow(True, on_entry=(A.ARM, A.TAKEOFF), on_shutdown=E.LAND),
-    S.STAY: StateRow(True, Mode.STAY, on_shutdown=E.LAND),
+    S.TAKEOFF: StateRow(
+        True,
+        on_entry=(A.ARM, A.TAKEOFF),
+        on_shutdown=E.LAND,
+        rules=(
+            Rule(G.TAKEOFF_CONFIRMED, E.AIRBORNE),
+            Rule(G.TAKEOFF_OVERDUE, act=Act.FAIL_TAKEOFF),
+        ),
+    ),
+    S.STAY: StateRow(True, Mode.STAY, on_shutdown=E.LAND, rules=(Rule(G.STRETCHED, E.STRETCH),)),
     # APPROACH plans BRAKE instead while the gesture detector anticipates a bend.
-    S.APPROACH: StateRow(True, Mode.APPROACH, on_shutdown=E.LAND),
-    S.FINAL: StateRow(True, Mode.FINAL, on_shutdown=E.LAND),
+    S.APPROACH: StateRow(
+        True,
+        Mode.APPROACH,
+        on_shutdown=E.LAND,
+        rules=(Rule(G.NOT_STRETCHED, E.BEND), Rule(G.ALIGNED, E.ALIGNED)),
+    ),
+    S.FINAL: StateRow(
+        True,
+        Mode.FINAL,
+        on_shutdown=E.LAND,
+        rules=(
+            Rule(G.NOT_STRETCHED, E.BEND),
+            Rule(G.TOUCHED_DOWN, E.TOUCHDOWN),
+            Rule(G.MISALIGNED, E.MISALIGNED),
+        ),
+    ),
     S.LANDED_ON_PALM: StateRow(False, on_entry=(A.STOP_MOTORS,), on_shutdown=E.LAND),
     # `stop` flies back to the takeoff point (GOTO) before the on-board land; already
     # landing, SIGTERM has nothing to add.
-    S.LANDING: StateRow(True, Mode.GOTO),
-    S.FAILSAFE: StateRow(True, on_shutdown=E.LAND),
+    S.LANDING: StateRow(
+        True,
+        Mode.GOTO,
+        rules=(Rule(G.RETURNED, act=Act.LAND_IN_PLACE), Rule(G.RETURNING), *_LANDING_DOWN),
+    ),
+    S.FAILSAFE: StateRow(True, on_shutdown=E.LAND, rules=_LANDING_DOWN),
     S.ESTOP: StateRow(False, on_entry=(A.EMERGENCY_STOP,)),
     # A fault ended the flight (link lost, a command failed): down, motors off, `reset` needed.
     S.HALTED: StateRow(False, on_entry=(A.STOP_MOTORS, A.DISARM)),
