@@ -88,6 +88,13 @@ TAKEOFF_CONFIRM_S = 2.0
 # STOP_MOTORS / DISARM at most this many times per state.
 LAND_RETRY_S = 1.0
 MAX_RETRIES = 5
+# After the motors were stopped (a touchdown, a landing, a halt) the vehicle must stop flying.
+# A setpoint that overtook the stop on the link, or a stop that was lost, starts them again:
+# once the vehicle still says it flies this long after the stop (its state reports come at
+# 20 Hz), the stop is sent again, every MOTORS_OFF_RETRY_S, MAX_RETRIES times; then an
+# emergency stop (the drone is on or just over the palm, or on the ground).
+MOTORS_OFF_GRACE_S = 0.3
+MOTORS_OFF_RETRY_S = 0.3
 # What the vehicle says when it rests (its own telemetry: the CRTP supervisor, PX4's state).
 VEHICLE_DOWN = frozenset({"disarmed", "armed", "locked", "crashed", "terminated"})
 VEHICLE_LOCKED = frozenset({"locked", "crashed", "terminated"})
@@ -126,6 +133,7 @@ class Pilot:
         self._land_retry_at: float | None = None
         self._retry: list[RadioAction] = []  # STOP_MOTORS / DISARM to send again
         self._retries = 0
+        self._motors_off_retry_at = 0.0  # the next "motors still on" stop, at the earliest
         # Touchdown counts only this close to the palm centre (horizontally): the motors stop
         # over the palm, never beside it.
         self._touch_xy = cfg.planner.final_align_m * TOUCHDOWN_XY_FACTOR
@@ -166,6 +174,8 @@ class Pilot:
             self._retry = []
         if ROWS[self.state].airborne:
             self._check_vehicle(telemetry, now)
+        else:
+            self._check_motors_off(now)
         if ROWS[self.state].airborne:
             self._check_faults(scene, telemetry, now)
         self._advance(scene, reading, now)
@@ -228,6 +238,7 @@ class Pilot:
         tr = self.fsm.handle(event)  # raises FlightError, state unchanged
         self._entered = now
         self._retries = 0
+        self._motors_off_retry_at = 0.0
         self._events.append(StateChanged(now, tr.state.value, tr.prev.value, tr.event.value))
         self._on_enter(tr.prev, event, tr.state, now)
 
@@ -342,6 +353,32 @@ class Pilot:
         self.safety.interventions += 1
         self._events.append(SafetyIntervention(now, "vehicle_locked", reason, None))
         self._fire(Event.ESTOP, now)  # latched: `reset`, then a power cycle before `start`
+
+    def _check_motors_off(self, now: float) -> None:
+        """On the ground or the palm with the motors stopped, the vehicle flies no more."""
+        row = ROWS[self.state]
+        if ActionKind.STOP_MOTORS not in row.on_entry or not self._vehicle_flying():
+            return
+        if now - self._entered < MOTORS_OFF_GRACE_S or now < self._motors_off_retry_at:
+            return
+        self._motors_off_retry_at = now + MOTORS_OFF_RETRY_S
+        self._last_fault = "motors_still_on"
+        self.safety.interventions += 1
+        if self._retries < MAX_RETRIES:
+            self._retries += 1
+            kind, what = ActionKind.STOP_MOTORS, "stop sent again"
+        else:
+            kind, what = ActionKind.EMERGENCY_STOP, "emergency stop"
+        self._events.append(
+            SafetyIntervention(
+                now,
+                "motors_still_on",
+                f"the drone still flies {now - self._entered:.1f} s after its motors were "
+                f"stopped ({self.state.value}): {what}",
+                None,
+            )
+        )
+        self._actions.append(RadioAction(kind))
 
     def _vehicle_flying(self) -> bool:
         tel = self._telemetry

@@ -320,7 +320,7 @@ class Station:
     def _action(self, out: Output, action: RadioAction, now: float) -> None:
         a, notes = self.gate.action(action, now)
         out.records += notes
-        lane = Lane.URGENT if a.kind is ActionKind.EMERGENCY_STOP else Lane.ORDERED
+        lane = Lane.URGENT if a.kind is ActionKind.EMERGENCY_STOP else Lane.ACTION
         if self._radio(out, a.kind.value, lambda: self.protocol.action(a, now), lane, now):
             out.records.append(ActionSent(now, a))
             if a.kind is not ActionKind.EMERGENCY_STOP and not self.protocol.telemetry().connected:

@@ -253,3 +253,39 @@ daemon: {{control_socket: {tmp_path / "control.sock"}, flightlog_dir: {tmp_path 
         "radio.uri 'radio://0/80/2M/E7E7E7E7E7': no Crazyflie answered: "
         "no Crazyradio dongle found (is it plugged in, and may this user open it?)"
     ), failed[0]
+
+
+def test_an_action_supersedes_the_setpoint_still_queued_before_it() -> None:
+    # The sender sends actions before streams: a setpoint computed before a stop, still
+    # queued, would otherwise go out after it and start the motors again on the palm.
+    from falconryd.radio.base import Lane
+    from falconryd.radio.crazyradio import CrazyradioBackend, _Sender
+    from falconryd.radio.crtp import stop_setpoint
+
+    sent: list[bytes] = []
+    sender = _Sender(sent.append)
+    backend = CrazyradioBackend.__new__(CrazyradioBackend)  # only its transmit() lane rule
+    backend._sender, backend._closed, backend.trace = sender, False, None
+    backend.transmit(b"\x30setpoint", Lane.SETPOINT)
+    backend.transmit(b"\x20poll", Lane.ORDERED)  # a poll leaves the stream alone
+    backend.transmit(stop_setpoint(), Lane.ACTION)
+    sender.start()
+    deadline = time.monotonic() + 5.0
+    while len(sent) < 2 and time.monotonic() < deadline:
+        time.sleep(0.01)
+    sender.stop()
+    sender.join(2.0)
+    assert sent == [b"\x20poll", stop_setpoint()]
+    # a setpoint queued after the action goes out (flight resumes only by a new command)
+    sent.clear()
+    again = _Sender(sent.append)
+    backend._sender = again
+    backend.transmit(stop_setpoint(), Lane.ACTION)
+    backend.transmit(b"\x30next", Lane.SETPOINT)
+    again.start()
+    deadline = time.monotonic() + 5.0
+    while len(sent) < 2 and time.monotonic() < deadline:
+        time.sleep(0.01)
+    again.stop()
+    again.join(2.0)
+    assert sent == [stop_setpoint(), b"\x30next"]

@@ -404,3 +404,39 @@ def test_landing_is_confirmed_by_the_vehicle_not_by_the_clock():
     assert r.p.state is S.LANDING
     acts = r.until(S.IDLE, drone=GROUND, palm=BENT)
     assert kinds(acts) == [ActionKind.STOP_MOTORS, ActionKind.DISARM]
+
+
+def test_motors_that_start_again_after_the_touchdown_are_stopped_again_then_estopped():
+    # A setpoint that overtook the stop on the link restarts the motors on the palm: the
+    # vehicle's own word (still flying) brings the stop again, then an emergency stop.
+    r = Run()
+    r.airborne()
+    r.until(S.APPROACH, palm=STRETCHED)
+    hover = STRETCHED + np.array([0.0, 0.0, 0.25])
+    r.until(S.FINAL, drone=hover + np.array([0.02, 0.0, 0.0]))
+    on_palm = STRETCHED + np.array([0.01, 0.0, 0.01])
+    r.until(S.LANDED_ON_PALM, drone=on_palm)
+    landed_at = r.t
+    stops: list[tuple[float, ActionKind]] = []
+    for _ in range(40):  # 4 s of "flying" on the palm
+        stops += [(r.t, k) for k in kinds(r.tick(vehicle="flying", drone=on_palm))]
+    first = stops[0][0] - landed_at
+    assert 0.3 <= first <= 0.5, stops  # not before the vehicle could have answered the stop
+    sent = [k for _, k in stops]
+    assert sent == [ActionKind.STOP_MOTORS] * 5 + [ActionKind.EMERGENCY_STOP] * (len(sent) - 5)
+    assert len(sent) > 5
+    ev = [e for e in r.p.drain_events() if getattr(e, "intervention", None) == "motors_still_on"]
+    assert ev and "still flies" in ev[0].reason and ev[-1].reason.endswith("emergency stop")
+    assert r.p.status()["last_fault"] == "motors_still_on"
+
+
+def test_a_vehicle_that_rests_after_the_touchdown_gets_no_second_stop():
+    r = Run()
+    r.airborne()
+    r.until(S.APPROACH, palm=STRETCHED)
+    hover = STRETCHED + np.array([0.0, 0.0, 0.25])
+    r.until(S.FINAL, drone=hover + np.array([0.02, 0.0, 0.0]))
+    on_palm = STRETCHED + np.array([0.01, 0.0, 0.01])
+    r.until(S.LANDED_ON_PALM, drone=on_palm)
+    acts = [a for _ in range(30) for a in r.tick(vehicle="armed", drone=on_palm)]
+    assert acts == []

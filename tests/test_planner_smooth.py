@@ -392,10 +392,17 @@ def test_the_command_stays_inside_the_monitors_envelope_so_it_never_intervenes()
     assert pl.shaped > 0  # it had something to shape
 
 
-def test_out_of_the_users_sight_inside_r_v_it_comes_to_rest():
-    pl = planner_at(at(1.0, 80.0))  # 80° off the user's facing, inside r_v
-    pl.tick(PlanInput(Mode.APPROACH, pl.p.copy(), np.zeros(3), CHEST, PALM, FACING), 0.0)
-    assert pl.mode is Mode.BRAKE
+def test_out_of_the_users_sight_inside_r_v_it_comes_into_view_never_closer():
+    # 80° off the user's facing, inside r_v, the user holding the palm out in front: the
+    # drone moves sideways along its circle toward the front, never closer to the chest.
+    start = at(1.0, 80.0)
+    pl = planner_at(start)
+    rows = run_ref(pl, seconds=6.0)
+    bearings = [math.degrees(math.atan2(r[1][1], r[1][0])) for r in rows]
+    seen = next(i for i, b in enumerate(bearings) if b < 75.0)  # it came into sight
+    radii = [math.hypot(r[1][0], r[1][1]) for r in rows[: seen + 1]]
+    assert min(radii) >= 1.0 - 0.02  # not closer while unseen (but the chords of its 0.3-rad steps)
+    assert bearings[seen] < bearings[0]
     pl = planner_at(at(1.0, 30.0))  # seen: approaches
     pl.tick(PlanInput(Mode.APPROACH, pl.p.copy(), np.zeros(3), CHEST, PALM, FACING), 0.0)
     assert pl.mode is Mode.APPROACH

@@ -44,7 +44,11 @@ class Lane(enum.Enum):
     """How a transport queues a radio datagram."""
 
     URGENT = "urgent"  # ahead of everything (emergency stop)
-    ORDERED = "ordered"  # in order: actions, keep-alives, parameters
+    ORDERED = "ordered"  # in order: keep-alives, parameters, polls
+    # In order, and it supersedes a setpoint still queued from before it: a setpoint sent
+    # after a stop, a land or a take-off hand-over would take the vehicle back (the
+    # firmware obeys the newest streamed setpoint: motors on again on the palm).
+    ACTION = "action"
     SETPOINT = "setpoint"  # a stream: only the newest counts
     POSE = "pose"  # a stream: only the newest counts
 

@@ -129,8 +129,14 @@ class _Sender(threading.Thread):
             self._urgent.append(data)
             self._cond.notify()
 
-    def queue(self, data: bytes, done: Callable[[], None] | None = None) -> None:
+    def queue(
+        self, data: bytes, done: Callable[[], None] | None = None, supersede: str | None = None
+    ) -> None:
+        """In order after what is queued; `supersede` drops that stream's pending packet
+        (it was computed before this one and must not follow it)."""
         with self._cond:
+            if supersede is not None:
+                self._streams.pop(supersede, None)
             self._fifo.append((data, done))
             self._cond.notify()
 
@@ -502,6 +508,8 @@ class CrazyradioBackend(Backend):
             return  # not connected (yet, or any more): dropped, as on a lost link
         if lane is Lane.URGENT or data == KEEPALIVE:
             sender.urgent(data)  # the emergency-stop keep-alive goes ahead of everything
+        elif lane is Lane.ACTION:
+            sender.queue(data, supersede="setpoint")
         elif lane is Lane.ORDERED:
             sender.queue(data)
         else:
