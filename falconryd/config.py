@@ -23,11 +23,16 @@ import types
 import typing
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Literal
+from typing import TYPE_CHECKING, Any, Literal, TypeVar
 
 import yaml
 
 from falconryd.errors import ConfigError, FalconrydError
+
+if TYPE_CHECKING:
+    from _typeshed import DataclassInstance
+
+_Settings = TypeVar("_Settings", bound="DataclassInstance")  # Config or one of its sections
 
 # --------------------------------------------------------------------------- fields
 
@@ -648,9 +653,11 @@ class _StrictLoader(yaml.SafeLoader):
     """SafeLoader that rejects duplicate keys (safe_load silently keeps the last)."""
 
 
-def _construct_mapping(loader: _StrictLoader, node: yaml.MappingNode, deep: bool = False) -> dict:
+def _construct_mapping(
+    loader: _StrictLoader, node: yaml.MappingNode, deep: bool = False
+) -> dict[Any, Any]:
     loader.flatten_mapping(node)
-    out: dict = {}
+    out: dict[Any, Any] = {}
     for key_node, value_node in node.value:
         key = loader.construct_object(key_node, deep=deep)
         if not isinstance(key, typing.Hashable):
@@ -668,7 +675,7 @@ def _construct_mapping(loader: _StrictLoader, node: yaml.MappingNode, deep: bool
 
 _StrictLoader.add_constructor(
     yaml.resolver.BaseResolver.DEFAULT_MAPPING_TAG,
-    _construct_mapping,  # type: ignore[arg-type]
+    _construct_mapping,
 )
 
 
@@ -930,7 +937,7 @@ def _one_line(exc: Exception, fallback: str) -> str:
 def config_from_mapping(data: Any, source: str = "config") -> Config:
     """Build and validate a Config from parsed YAML; ConfigError lists every problem."""
     problems: list[str] = []
-    cfg = _build(Config, data, "", problems)
+    cfg: Config = _build(Config, data, "", problems)
     if not problems:
         problems = _cross_checks(cfg)
     if not problems:
@@ -949,7 +956,7 @@ def load_config(path: str | Path | None) -> Config:
     return config_from_mapping(parse_yaml(text, str(p)), str(p))
 
 
-def replace(cfg: Any, **changes: Any) -> Any:
+def replace(cfg: _Settings, **changes: Any) -> _Settings:
     """A copy of settings with dotted-path changes: `replace(cfg, **{"planner.kind": "paper"})`."""
     nested: dict[str, dict[str, Any]] = {}
     flat: dict[str, Any] = {}
@@ -981,12 +988,20 @@ def to_mapping(cfg: Any) -> dict[str, Any]:
 # --------------------------------------------------------------------------- rendering
 
 
+def _field_default(f: dataclasses.Field[Any]) -> Any:
+    """A settings field's default value (every field has one, plain or from a factory)."""
+    if f.default is not dataclasses.MISSING:
+        return f.default
+    if f.default_factory is not dataclasses.MISSING:
+        return f.default_factory()
+    raise TypeError(f"settings field {f.name} has no default")
+
+
 def _yaml_scalar(v: Any, name: str) -> str:
     if name == "socket_mode" and isinstance(v, int):
         return f"0{v:o}"  # YAML 1.1 octal, as PyYAML reads it
-    return (
-        yaml.safe_dump(v, default_flow_style=True, width=1000).strip().removesuffix("...").strip()
-    )
+    text: str = yaml.safe_dump(v, default_flow_style=True, width=1000)
+    return text.strip().removesuffix("...").strip()
 
 
 def render_yaml(cfg: Config | None = None) -> str:
@@ -1050,7 +1065,7 @@ def render_markdown() -> str:
                 subs.append((f, hints[f.name]))
                 continue
             meta = f.metadata
-            default = f.default if f.default is not dataclasses.MISSING else f.default_factory()  # type: ignore[misc]
+            default = _field_default(f)
             want = _describe_type(hints[f.name]) + meta["check"].describe()
             rows.append(
                 f"| `{f.name}` | {_yaml_scalar(default, f.name)} | {meta.get('unit', '')} "

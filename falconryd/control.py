@@ -448,8 +448,7 @@ class ControlServer:
             try:
                 line = await reader.readline()
             except (ValueError, asyncio.LimitOverrunError):
-                err = {"ok": False, "error": f"request longer than {MAX_LINE} bytes"}
-                await conn.pending.put(self._refuse({}, err["error"]))
+                await conn.pending.put(self._refuse({}, f"request longer than {MAX_LINE} bytes"))
                 return  # framing is lost: close this connection (the daemon carries on)
             if not line:
                 return
@@ -567,6 +566,8 @@ def request(path: str | Path, cmd: str, *, timeout_s: float = 5.0, **args: Any) 
     return resp
 
 
-async def arequest(path: str | Path, cmd: str, *, timeout_s: float = 5.0, **args: Any) -> dict:
+async def arequest(
+    path: str | Path, cmd: str, *, timeout_s: float = 5.0, **args: Any
+) -> dict[str, Any]:
     """`request` for asyncio code (tests, tools)."""
     return await asyncio.to_thread(request, path, cmd, timeout_s=timeout_s, **args)

@@ -9,6 +9,7 @@ the named functions here.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 
 import numpy as np
 
@@ -148,7 +149,7 @@ _SQRT_HALF = math.sqrt(0.5)
 _Q_YUP_TO_ZUP = np.array([_SQRT_HALF, 0.0, 0.0, _SQRT_HALF])
 
 
-def yup_to_zup_position(p: Vec) -> Vec:
+def yup_to_zup_position(p: Vec | Sequence[float]) -> Vec:
     """Motive Y-up position → world Z-up position."""
     return np.array([p[0], -p[2], p[1]], dtype=float)
 
@@ -158,7 +159,7 @@ def zup_to_yup_position(p: Vec) -> Vec:
     return np.array([p[0], p[2], -p[1]], dtype=float)
 
 
-def yup_to_zup_quat(q: Quat) -> Quat:
+def yup_to_zup_quat(q: Quat | Sequence[float]) -> Quat:
     """Attitude streamed by Motive in Y-up → attitude in world Z-up.
 
     The body's own axes are the ones Motive defined for the rigid body, so

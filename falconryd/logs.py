@@ -14,6 +14,7 @@ import logging
 import os
 import sys
 from collections.abc import Mapping
+from typing import TextIO
 
 # logging level -> syslog priority (sd-daemon.h: SD_ERR 3, SD_WARNING 4, SD_INFO 6, SD_DEBUG 7)
 _PRIORITY = {
@@ -60,15 +61,18 @@ def under_journal(env: Mapping[str, str] | None = None) -> bool:
     return bool(env.get("JOURNAL_STREAM"))
 
 
+class _Handler(logging.StreamHandler[TextIO]):
+    """falconryd's own stderr handler (so a second setup replaces it, not others')."""
+
+
 def setup_logging(level: str = "info", *, journal: bool | None = None) -> None:
     """Configure the root logger for the daemon or a CLI command (idempotent)."""
-    handler = logging.StreamHandler(sys.stderr)
+    handler = _Handler(sys.stderr)
     handler.setFormatter(JournalFormatter(under_journal() if journal is None else journal))
     root = logging.getLogger()
     for h in list(root.handlers):
-        if getattr(h, "_falconryd", False):
+        if isinstance(h, _Handler):
             root.removeHandler(h)
-    handler._falconryd = True  # type: ignore[attr-defined]
     root.addHandler(handler)
     root.setLevel(getattr(logging, level.upper(), logging.INFO))
     # cflib logs every supervisor poll (5 Hz) at INFO: keep the journal readable unless debugging.

@@ -219,10 +219,7 @@ class Pilot:
     def drain_events(self) -> list[FlightEvent]:
         """State changes, gesture changes and safety interventions since the last call."""
         out: list[FlightEvent] = list(self._events)
-        out += [
-            SafetyIntervention(e["t"], e["intervention"], e["reason"], e["value"])
-            for e in self.safety.drain_events()
-        ]
+        out += self.safety.drain_events()
         self._events = []
         return sorted(out, key=lambda e: e.t)
 

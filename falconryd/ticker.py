@@ -182,7 +182,6 @@ class Ticker:
         """Tick until cancelled (or `count` ticks); the first deadline is `t0` (default: now)."""
         start = self.clock() if t0 is None else t0
         self.schedule = sched = Schedule(self.period_s, start)
-        is_coro = inspect.iscoroutinefunction(fn)
         done = 0
         while count is None or done < count:
             now = await self._wait_until(sched.deadline())
@@ -191,12 +190,9 @@ class Ticker:
                 continue
             self.busy_since_s = now
             try:
-                if is_coro:
-                    await fn(tick)  # type: ignore[misc]
-                else:
-                    result = fn(tick)
-                    if inspect.isawaitable(result):
-                        await result
+                result = fn(tick)  # a coroutine function's call is awaitable: awaited here
+                if inspect.isawaitable(result):
+                    await result
             finally:
                 self.busy_since_s = None
                 self.last_tick_s = self.clock()

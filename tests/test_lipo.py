@@ -105,8 +105,8 @@ def test_monitor_ranks_the_battery_faults_and_logs_them() -> None:
         tel = Telemetry(connected=True, last_rx_s=now, battery_v=6.2)
         a = mon.assess(s, tel, now)
     assert a.action is Action.LAND and a.worst.kind == "battery_low"
-    ev = [e for e in mon.drain_events() if e["intervention"].startswith("battery")]
-    assert [e["intervention"] for e in ev] == ["battery_low"]
+    ev = [e for e in mon.drain_events() if e.intervention.startswith("battery")]
+    assert [e.intervention for e in ev] == ["battery_low"]
     for _ in range(30):
         now += 0.1
         a = mon.assess(s, Telemetry(connected=True, last_rx_s=now, battery_v=5.5), now)

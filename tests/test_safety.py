@@ -135,7 +135,7 @@ def test_velocity_outputs_are_always_safe(scene, v, dt):
     if corridor(scene, p) and norm(w) <= S.corridor_speed_mps + 1e-9:
         return  # the only way in: slowly, down the corridor over the palm
     # No velocity keeps out inside the fence: a controlled stop or a fenced escape, logged.
-    kinds = {e["intervention"] for e in mon.drain_events()}
+    kinds = {e.intervention for e in mon.drain_events()}
     assert "conflict" in kinds, kinds
     assert np.dot(w, p - c) >= -1e-9  # it never flies toward the chest
 
@@ -153,7 +153,7 @@ def test_conflict_keep_out_against_the_wall_flees_along_it():
     w = out.velocity
     assert in_fence(s.drone.position + w * T) and norm(w) <= S.v_max_mps + 1e-9
     assert w[1] >= -1e-9 and w[0] < -0.3  # along the wall, away from the chest's side
-    kinds = {e["intervention"] for e in mon.drain_events()}
+    kinds = {e.intervention for e in mon.drain_events()}
     assert kinds & {"fallback", "conflict"}, kinds
 
 
@@ -169,7 +169,7 @@ def test_conflict_with_no_way_out_is_a_controlled_stop():
     )
     out = mon.filter(Setpoint(SetpointKind.VELOCITY, velocity=np.zeros(3)), s, 10.0)
     assert out.velocity == pytest.approx(np.zeros(3))
-    assert "conflict" in {e["intervention"] for e in mon.drain_events()}
+    assert "conflict" in {e.intervention for e in mon.drain_events()}
 
 
 def test_measured_overspeed_brakes_and_above_ceiling_descends():
@@ -263,7 +263,7 @@ def test_speed_is_clamped_along_its_direction_and_logged():
     out = mon.filter(Setpoint(SetpointKind.VELOCITY, velocity=np.array([0.0, 3.0, 0.0])), s, 10.0)
     assert out.velocity == pytest.approx([0.0, S.v_max_mps, 0.0])
     ev = mon.drain_events()
-    assert mon.interventions == 1 and ev[0]["intervention"] == "speed" and ev[0]["value"] == 3.0
+    assert mon.interventions == 1 and ev[0].intervention == "speed" and ev[0].value == 3.0
 
 
 def test_acceleration_is_limited_between_commands():

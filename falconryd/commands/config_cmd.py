@@ -31,7 +31,7 @@ def _reference(args: argparse.Namespace) -> int:
     return 0
 
 
-def register(sub: argparse._SubParsersAction) -> None:
+def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p = sub.add_parser("check-config", help="validate a configuration file")
     p.add_argument("file", help="YAML file, e.g. etc/falconryd.yaml")
     p.set_defaults(func=_check)

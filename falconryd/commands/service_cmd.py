@@ -27,7 +27,7 @@ FLIGHT_COMMANDS = {
 
 def _socket(args: argparse.Namespace) -> str:
     if args.socket:
-        return args.socket
+        return str(args.socket)
     cfg = load_config(args.config) if args.config else Config()
     return cfg.daemon.control_socket
 
@@ -248,7 +248,7 @@ def _positive(text: str) -> float:
     return x
 
 
-def register(sub: argparse._SubParsersAction) -> None:
+def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     r = sub.add_parser("run", help="run the service (systemd: Type=notify)")
     r.add_argument("--config", metavar="FILE", help="configuration file (default: built-in)")
     r.add_argument("--socket", metavar="PATH", help="override daemon.control_socket")

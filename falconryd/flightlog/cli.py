@@ -118,7 +118,7 @@ def _plot(args: argparse.Namespace) -> int:
     return 0
 
 
-def register(sub: argparse._SubParsersAction) -> None:
+def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     lg = sub.add_parser("log", help="flight log tools (MCAP)")
     lsub = lg.add_subparsers(dest="log_command", metavar="ACTION")
     lsub.required = True

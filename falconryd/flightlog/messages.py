@@ -22,7 +22,9 @@ def _v(x: Any) -> list[float] | None:
     return None if x is None else np.asarray(x, dtype=float).ravel().tolist()
 
 
-def _body(b: BodyState | None) -> tuple[list | None, list | None, list | None, float | None]:
+def _body(
+    b: BodyState | None,
+) -> tuple[list[float] | None, list[float] | None, list[float] | None, float | None]:
     if b is None:
         return None, None, None, None
     return _v(b.position), _v(b.velocity), _v(b.quaternion), float(b.age_s)

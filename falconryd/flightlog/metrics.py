@@ -118,11 +118,13 @@ def _since(t: float | None, origin: float) -> float | None:
 
 
 def _norm(a: np.ndarray) -> np.ndarray:
-    return np.sqrt(np.sum(a * a, axis=-1))
+    n: np.ndarray = np.sqrt(np.sum(a * a, axis=-1))
+    return n
 
 
 def _hnorm(a: np.ndarray) -> np.ndarray:
-    return np.sqrt(a[..., 0] ** 2 + a[..., 1] ** 2)
+    n: np.ndarray = np.sqrt(a[..., 0] ** 2 + a[..., 1] ** 2)
+    return n
 
 
 def _interp_vec(t_new: np.ndarray, t: np.ndarray, x: np.ndarray) -> np.ndarray:
@@ -374,7 +376,7 @@ class _View:
     def facing_at(self, times: np.ndarray) -> np.ndarray | None:
         return self.at(self.facing, times) if len(self.facing[0]) else None
 
-    def law(self, times: np.ndarray, drone: np.ndarray) -> tuple[np.ndarray, list]:
+    def law(self, times: np.ndarray, drone: np.ndarray) -> tuple[np.ndarray, list[Domain | None]]:
         """`planned_speed` along a drone track."""
         return planned_speed(
             self.geo,
@@ -446,7 +448,8 @@ class _View:
         if hold:
             return p
         tau = np.clip(times - self.ref_t[idx], 0.0, REF_EXTRAPOLATE_MAX_S)[:, None]
-        return p + self.ref_v[idx] * tau + 0.5 * self.ref_a[idx] * tau * tau
+        ref: np.ndarray = p + self.ref_v[idx] * tau + 0.5 * self.ref_a[idx] * tau * tau
+        return ref
 
 
 # --------------------------------------------------------------------------- metrics
@@ -644,7 +647,7 @@ def _rest_on_palm(v: _View) -> tuple[float | None, bool | None]:
     return (float(np.median(off)) if len(off) else None), on_palm
 
 
-def _landing(v: _View, violations: list) -> dict[str, Any]:
+def _landing(v: _View, violations: list[dict[str, Any]]) -> dict[str, Any]:
     out: dict[str, Any] = {
         "landed": False,
         "landing_error_m": None,

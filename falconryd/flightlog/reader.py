@@ -58,7 +58,7 @@ class ChannelData:
 
     name: str
     t: np.ndarray
-    messages: list[dict]
+    messages: list[dict[str, Any]]
 
     def __len__(self) -> int:
         return len(self.messages)
@@ -136,7 +136,7 @@ class FlightLog:
         return bool(self.channels.get(name))
 
     @property
-    def run(self) -> dict:
+    def run(self) -> dict[str, Any]:
         """The `/run` message (scenario, seed, planner, backend, config), or {}."""
         ch = self.channels.get("/run")
         return dict(ch.messages[0]) if ch else {}
@@ -164,7 +164,7 @@ def load_log(path: str | Path) -> FlightLog:
         raise LogError(f"flight log not found: {p}")
     channels: dict[int, Channel] = {}
     schemas: dict[int, Schema] = {}
-    rows: dict[str, list[tuple[int, dict]]] = {}
+    rows: dict[str, list[tuple[int, dict[str, Any]]]] = {}
     metadata: dict[str, dict[str, str]] = {}
     truncated, problem, bad = False, None, 0
     seen_header = False

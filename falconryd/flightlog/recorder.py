@@ -150,12 +150,13 @@ def flight_log_problem(recorder: Recorder | None, open_error: str | None = None)
 
 # --------------------------------------------------------------------------- schemas
 
+JsonSchema = dict[str, Any]
 _NUM = {"type": "number"}
 _STR = {"type": "string"}
 _BOOL = {"type": "boolean"}
 
 
-def _vec(n: int = 3, doc: str = "") -> dict:
+def _vec(n: int = 3, doc: str = "") -> JsonSchema:
     s: dict[str, Any] = {
         "type": ["array", "null"],
         "items": {"type": "number"},
@@ -167,11 +168,11 @@ def _vec(n: int = 3, doc: str = "") -> dict:
     return s
 
 
-def _num(doc: str) -> dict:
+def _num(doc: str) -> JsonSchema:
     return {"type": ["number", "null"], "description": doc}
 
 
-def _obj(title: str, props: dict[str, dict]) -> dict:
+def _obj(title: str, props: dict[str, JsonSchema]) -> JsonSchema:
     return {
         "$schema": "https://json-schema.org/draft/2020-12/schema",
         "title": title,
@@ -182,7 +183,7 @@ def _obj(title: str, props: dict[str, dict]) -> dict:
 
 # The flight-log channels (docs/metrics.md reads them); a channel not listed gets a schema
 # inferred from its first message. Producers may add fields (JSON schema allows extra properties).
-CHANNEL_SCHEMAS: dict[str, dict] = {
+CHANNEL_SCHEMAS: dict[str, JsonSchema] = {
     "/mocap/bodies": _obj(
         "falconryd.MocapBody",
         {
@@ -269,7 +270,7 @@ CHANNEL_SCHEMAS: dict[str, dict] = {
 }
 
 
-def _infer(value: Any) -> dict:
+def _infer(value: Any) -> JsonSchema:
     """A permissive JSON schema for `value` (used for channels not in CHANNEL_SCHEMAS)."""
     if isinstance(value, bool):
         return _BOOL
@@ -434,7 +435,7 @@ class Recorder:
         self._metadata[CLOCK_METADATA] = {"epoch_offset_ns": str(self.epoch_offset_ns)}
         self._writer.add_metadata(CLOCK_METADATA, self._metadata[CLOCK_METADATA])
         # Schemas a caller declared for its own channels (the Foxglove tap's well-known ones).
-        self._declared: dict[str, dict] = {}
+        self._declared: dict[str, JsonSchema] = {}
         if metadata:
             self._metadata["falconryd"] = {
                 str(k): v if isinstance(v, str) else json.dumps(_finite(v), default=_default)
@@ -453,7 +454,7 @@ class Recorder:
         self._queue_size = int(queue_size)
         # SimpleQueue: put/qsize are C calls (no lock dance on the loop); the bound is
         # enforced by the one producer through qsize().
-        self._queue: queue.SimpleQueue[tuple] = queue.SimpleQueue()
+        self._queue: queue.SimpleQueue[tuple[Any, ...]] = queue.SimpleQueue()
         self._error: BaseException | None = None
         self._thread: threading.Thread | None = None
         if self.background:

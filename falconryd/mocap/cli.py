@@ -95,20 +95,22 @@ def _print(
     as_json: bool,
     where: dict[str, Any],
 ) -> None:
+    decoded = None if err is not None or msg is None or version is None else (msg, version)
     if as_json:
         out: dict[str, Any] = dict(where)
-        if err is not None:
+        if decoded is None:
             out["error"] = err
         else:
-            out["version"] = f"{version[0]}.{version[1]}"
-            out["message"] = to_jsonable(msg)
+            out["version"] = f"{decoded[1][0]}.{decoded[1][1]}"
+            out["message"] = to_jsonable(decoded[0])
         print(json.dumps(out))
         return
     prefix = " ".join(str(v) for v in where.values())
-    if err is not None:
+    if decoded is None:
         print(f"{prefix} ERROR {err}")
     else:
-        print(f"{prefix} [{version[0]}.{version[1]}] {summary(msg)}")
+        (major, minor) = decoded[1]
+        print(f"{prefix} [{major}.{minor}] {summary(decoded[0])}")
 
 
 def to_jsonable(obj: object) -> object:
@@ -275,7 +277,7 @@ def axes_note(up_axis: str) -> str:
     )
 
 
-def print_status(st: dict, f: MocapFrame | None, names: dict[str, int]) -> None:
+def print_status(st: dict[str, Any], f: MocapFrame | None, names: dict[str, int]) -> None:
     lat = st["latency_s"]
     print(
         f"{st['state']:<10} frames={st['frames']} malformed={st['malformed']} "
@@ -300,7 +302,7 @@ def print_status(st: dict, f: MocapFrame | None, names: dict[str, int]) -> None:
 # --------------------------------------------------------------------------- parsers
 
 
-def register(sub: argparse._SubParsersAction) -> None:
+def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     m = sub.add_parser("mocap", help="motion-capture tools (NatNet)")
     msub = m.add_subparsers(dest="mocap_command", metavar="ACTION")
     msub.required = True

@@ -50,7 +50,7 @@ def _sample(
 
 
 def to_mocap_frame(
-    frame: FrameOfData | FastFrame | tuple,
+    frame: FrameOfData | FastFrame,
     up_axis: Literal["y", "z"],
     received_s: float,
     latency_s: float | None = None,

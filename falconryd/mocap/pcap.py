@@ -34,10 +34,14 @@ class UdpDatagram:
 LINK_NULL, LINK_ETHERNET, LINK_RAW, LINK_RAW_IPV4, LINK_SLL, LINK_SLL2 = 0, 1, 101, 228, 113, 276
 
 
+# An IPv4 datagram's fragments: (source, destination, identification).
+_FragKey = tuple[bytes, bytes, int]
+
+
 def read_udp(path: str | Path) -> Iterator[UdpDatagram]:
     """Every IPv4/UDP datagram of a pcap or pcapng file, in file order."""
     data = Path(path).read_bytes()
-    frags: dict[tuple, dict[int, bytes]] = {}
+    frags: dict[_FragKey, dict[int, bytes]] = {}
     for t, link, frame in _frames(data, str(path)):
         ip = _ip_packet(link, frame)
         if ip is None:
@@ -139,7 +143,7 @@ def _ip_packet(link: int, frame: bytes) -> bytes | None:
     return None
 
 
-def _udp(ip: bytes, t: float, frags: dict[tuple, dict[int, bytes]]) -> UdpDatagram | None:
+def _udp(ip: bytes, t: float, frags: dict[_FragKey, dict[int, bytes]]) -> UdpDatagram | None:
     if len(ip) < 20 or ip[0] >> 4 != 4:
         return None
     ihl = (ip[0] & 0x0F) * 4

@@ -31,6 +31,7 @@ from __future__ import annotations
 import math
 from collections.abc import Mapping
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from filterpy.common import Q_discrete_white_noise
@@ -254,9 +255,9 @@ class Tracker:
         n = float(np.linalg.norm(f))
         return f / n if n > 1e-6 else None
 
-    def stats(self, now: float) -> dict:
+    def stats(self, now: float) -> dict[str, Any]:
         """JSON-able counters per role."""
-        out: dict = {
+        out: dict[str, Any] = {
             "frames": self.frames,
             "frames_ignored": self.frames_ignored,
             "restarts": self.restarts,

@@ -329,14 +329,14 @@ class SmoothPlanner:
             self._fallback_step()
             return
         out = self._out
-        p, v, a = (
+        p, v, acc = (
             np.array(x, dtype=float)
             for x in (out.new_position, out.new_velocity, out.new_acceleration)
         )
-        if not (np.all(np.isfinite(p)) and np.all(np.isfinite(v)) and np.all(np.isfinite(a))):
+        if not (np.all(np.isfinite(p)) and np.all(np.isfinite(v)) and np.all(np.isfinite(acc))):
             self.errors += 1
             return
-        self.p, self.v, self.a = p, v, a
+        self.p, self.v, self.a = p, v, acc
 
     def _corridor_limit(self) -> float:
         """Arrive at the landing corridor's edge slow enough for its speed cap."""
@@ -524,4 +524,5 @@ def _shares(direction: Vec, floor: float = _AXIS_FLOOR) -> Vec:
     n = norm(direction)
     if n < 1e-9 or not math.isfinite(n):
         return np.ones(3)
-    return np.maximum(np.abs(direction) / n, floor)
+    shares: Vec = np.maximum(np.abs(direction) / n, floor)
+    return shares

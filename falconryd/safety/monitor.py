@@ -80,11 +80,13 @@ from __future__ import annotations
 
 import enum
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
 
 from falconryd.config import Config
+from falconryd.events import SafetyIntervention
 from falconryd.geometry import Vec, horizontal_distance, is_finite, norm
 from falconryd.safety.battery import CRITICAL, LOW, BatteryWatch
 from falconryd.scene import Scene
@@ -173,7 +175,7 @@ class SafetyMonitor:
         self.battery = BatteryWatch.from_config(cfg)
         self.interventions = 0
         self.mocap_faults: tuple[Fault, ...] = ()  # set by the Core before each tick
-        self._events: list[dict] = []
+        self._events: list[SafetyIntervention] = []
         self._last_v: Vec | None = None
         self._last_t: float | None = None
         self._reported: dict[str, tuple[Fault, float]] = {}  # kind → (fault, active until)
@@ -247,12 +249,8 @@ class SafetyMonitor:
         level = self.battery.update(telemetry.battery_v if telemetry else None, now)
         if level != before:
             fv = self.battery.filtered_v
-            self._events.append(
-                {
-                    "t": now, "kind": "safety", "intervention": f"battery_{level}",
-                    "reason": f"battery {level}: {fv:.2f} V (filtered)", "value": fv,
-                }
-            )  # fmt: skip
+            reason = f"battery {level}: {fv:.2f} V (filtered)"
+            self._events.append(SafetyIntervention(now, f"battery_{level}", reason, fv))
         return level
 
     def _drone_out_of_bounds(self, scene: Scene) -> list[Fault]:
@@ -278,9 +276,9 @@ class SafetyMonitor:
         if prev is None or prev[0].action <= fault.action or prev[1] <= now:
             self._reported[fault.kind] = (fault, now + hold_s)
         val = fault.value if fault.value is None or math.isfinite(fault.value) else None
-        self._events.append({"t": now, "kind": "safety", "intervention": fault.kind,
-                             "reason": f"{fault.reason}: {fault.action.name.lower()}",
-                             "value": val})  # fmt: skip
+        self._events.append(
+            SafetyIntervention(now, fault.kind, f"{fault.reason}: {fault.action.name.lower()}", val)
+        )
 
     # --- the gate ------------------------------------------------------------------
 
@@ -311,7 +309,8 @@ class SafetyMonitor:
         c = scene.chest
         if c is None or not is_finite(c.velocity):
             return np.zeros(3)
-        return np.clip(np.asarray(c.velocity, dtype=float), -3.0, 3.0)
+        clipped: Vec = np.clip(np.asarray(c.velocity, dtype=float), -3.0, 3.0)
+        return clipped
 
     def protective_radius(self, scene: Scene, drone: Vec) -> float:
         """For POSITION targets: the base radius plus the chest's closing speed × T."""
@@ -478,7 +477,8 @@ class SafetyMonitor:
         """v with every axis cut so that, flown for T, it stays in [lo, hi] (or, from outside,
         does not go further out)."""
         T = self.horizon
-        return np.clip(v, np.minimum((lo - p) / T, 0.0), np.maximum((hi - p) / T, 0.0))
+        fenced: Vec = np.clip(v, np.minimum((lo - p) / T, 0.0), np.maximum((hi - p) / T, 0.0))
+        return fenced
 
     def _velocity_ok(
         self, v: Vec, scene: Scene, p: Vec, corridor: bool, *, ceiling: bool = True
@@ -569,7 +569,7 @@ class SafetyMonitor:
 
     # --- bookkeeping ------------------------------------------------------------
 
-    def _clamp_speed(self, v: Vec, cap: float, reasons: list) -> Vec:
+    def _clamp_speed(self, v: Vec, cap: float, reasons: list[tuple[str, str, float]]) -> Vec:
         s = norm(v)
         if s > cap:
             reasons.append(("speed", "speed clamped", s))
@@ -585,7 +585,7 @@ class SafetyMonitor:
         self._remember(None, now)
         return Setpoint(SetpointKind.HOVER)
 
-    def _record(self, reasons: list[tuple[str, str, float | None]], now: float) -> None:
+    def _record(self, reasons: Sequence[tuple[str, str, float | None]], now: float) -> None:
         if not reasons:
             return
         self.interventions += 1
@@ -595,24 +595,18 @@ class SafetyMonitor:
                 continue
             kinds.append(kind)
             val = value if value is None or math.isfinite(value) else None
-            self._events.append(
-                {"t": now, "kind": "safety", "intervention": kind, "reason": reason, "value": val}
-            )
+            self._events.append(SafetyIntervention(now, kind, reason, val))
 
     def record_fault(self, fault: Fault, now: float) -> None:
         """Log a failsafe action taking over (called by the Pilot on a new fault)."""
         self.interventions += 1
+        val = fault.value if fault.value is None or math.isfinite(fault.value) else None
         self._events.append(
-            {
-                "t": now,
-                "kind": "safety",
-                "intervention": fault.kind,
-                "reason": f"{fault.reason}: {fault.action.name.lower()}",
-                "value": fault.value if fault.value is None or math.isfinite(fault.value) else None,
-            }
+            SafetyIntervention(now, fault.kind, f"{fault.reason}: {fault.action.name.lower()}", val)
         )
 
-    def drain_events(self) -> list[dict]:
+    def drain_events(self) -> list[SafetyIntervention]:
+        """The interventions and failsafe actions since the last call, typed records."""
         out, self._events = self._events, []
         return out
 

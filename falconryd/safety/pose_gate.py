@@ -51,8 +51,8 @@ class GateLimits:
     def from_config(cls, cfg: Config) -> GateLimits:
         f = cfg.safety.fence
         return cls(
-            fence_min=tuple(f.min_m),  # type: ignore[arg-type]
-            fence_max=tuple(f.max_m),  # type: ignore[arg-type]
+            fence_min=(float(f.min_m[0]), float(f.min_m[1]), float(f.min_m[2])),
+            fence_max=(float(f.max_m[0]), float(f.max_m[1]), float(f.max_m[2])),
             max_age_s=cfg.safety.drone_stale_brake_s,
         )
 

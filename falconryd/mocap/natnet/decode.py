@@ -92,6 +92,7 @@ def decode(data: bytes, version: Version = (4, 1)) -> Message:
     if type(version) is not tuple:
         version = cast(Version, tuple(version))  # a list (from a config file): that version
     if msg_id == 7 and version >= (4, 1) and version in _OK_VERSIONS:
+        msg: Message
         msg, pos = _dec_frame_sized(data, n)  # the hot path, without a Reader
     else:
         handler = _DECODERS.get(msg_id)

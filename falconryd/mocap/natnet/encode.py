@@ -152,8 +152,8 @@ def _enc_frame(m: FrameOfData, version: Version) -> bytes:
     section(len(m.labeled_markers), _pack_lms(m.labeled_markers))
     section(len(m.force_plates), _pack_analog(m.force_plates))
     section(len(m.devices), _pack_analog(m.devices))
-    stamps = (m.timecode, m.timecode_sub, m.timestamp, m.stamp_mid_exposure)
-    stamps += (m.stamp_data_received, m.stamp_transmit)
+    stamps = (m.timecode, m.timecode_sub, m.timestamp, m.stamp_mid_exposure,
+              m.stamp_data_received, m.stamp_transmit)  # fmt: skip
     if sized:
         out.append(
             SUFFIX41.pack(*stamps, m.precision_timestamp_s, m.precision_timestamp_frac, m.params)
