@@ -13,7 +13,13 @@ import struct
 from typing import NamedTuple
 
 from falconryd.mocap.natnet.messages import MessageId, Quat4, Vec3, Version, check_version, is_sized
-from falconryd.mocap.natnet.sections import AFTER_RIGID_BODIES, RIGID_BODIES, SECTIONS
+from falconryd.mocap.natnet.sections import (
+    AFTER_RIGID_BODIES,
+    RIGID_BODIES,
+    SECTIONS,
+    Section,
+    Skip,
+)
 from falconryd.mocap.natnet.wire import (
     I32,
     RB,
@@ -109,20 +115,16 @@ class FastFrameDecoder:
     def _decode_walk(self, data: bytes, n: int, frame_number: int) -> FastFrame:
         # 3.x/4.0 have no byte counts: walk the sections before and after the rigid bodies.
         r = Reader(data, 8, n)
-        bodies: list[FastBody] = []
-        for sec in SECTIONS:
-            if sec.since_41:
-                continue
-            count = r.count(sec.name, sec.item_min)
-            if sec is RIGID_BODIES:
-                p = r.need(RB.size * count, "rigid bodies")
-                bodies = [
-                    FastBody(t[0], t[1:4], t[4:8], t[8], bool(t[9] & 1))
-                    for t in RB.iter_unpack(memoryview(data)[p : p + RB.size * count])
-                ]
-            else:
-                assert sec.skip is not None
-                sec.skip(r, count)
+        for what, item_min, skip in _WALK_BEFORE:
+            skip(r, r.count(what, item_min))
+        count = r.count(RIGID_BODIES.name, RIGID_BODIES.item_min)
+        p = r.need(RB.size * count, "rigid bodies")
+        bodies = [
+            FastBody(t[0], t[1:4], t[4:8], t[8], bool(t[9] & 1))
+            for t in RB.iter_unpack(memoryview(data)[p : p + RB.size * count])
+        ]
+        for what, item_min, skip in _WALK_AFTER:
+            skip(r, r.count(what, item_min))
         if r.pos + SUFFIX3.size + 4 != n:
             raise r.fail(f"frame suffix expected {SUFFIX3.size + 4} bytes, {n - r.pos} left")
         _tc, _sub, ts, mid, rec, tx, params = SUFFIX3.unpack_from(data, r.pos)
@@ -133,6 +135,17 @@ class FastFrameDecoder:
 
 
 _FAST_HEAD = struct.Struct("<HHi")
+
+
+def _walk(sections: tuple[Section, ...]) -> tuple[tuple[str, int, Skip], ...]:
+    """(name, smallest item, skip) of the sections a 3.x/4.0 frame has (assets, 4.1+, have no
+    skip: 4.1+ frames skip by byte count)."""
+    return tuple((s.name, s.item_min, s.skip) for s in sections if s.skip is not None)
+
+
+_RB_AT = SECTIONS.index(RIGID_BODIES)
+_WALK_BEFORE = _walk(SECTIONS[:_RB_AT])
+_WALK_AFTER = _walk(SECTIONS[_RB_AT + 1 :])
 
 
 @functools.lru_cache(maxsize=256)
