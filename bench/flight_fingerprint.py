@@ -15,6 +15,8 @@ from __future__ import annotations
 import argparse
 import hashlib
 import json
+import tempfile
+from pathlib import Path
 
 from falconryd.radio.base import BackendName
 from falconryd.sim.lockstep import run_scenario
@@ -29,8 +31,9 @@ RUNS: tuple[tuple[str, int, BackendName], ...] = (
 )
 
 
-def fingerprint(name: str, seed: int, backend: BackendName) -> str:
-    r = run_scenario(name, seed=seed, backend=backend)
+def fingerprint(name: str, seed: int, backend: BackendName, log_dir: Path) -> str:
+    # With a flight log: the metrics (and so the verdict) are computed from it.
+    r = run_scenario(name, seed=seed, backend=backend, log_path=log_dir / f"{name}-{seed}.mcap")
     events = [e for e in r.events if e.get("kind") != "vehicle_refused"]
     refused = len(r.events) - len(events)
     blob = json.dumps([r.metrics, r.final_state, events], sort_keys=True, default=str)
@@ -41,8 +44,9 @@ def fingerprint(name: str, seed: int, backend: BackendName) -> str:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.parse_args()
-    for name, seed, backend in RUNS:
-        print(fingerprint(name, seed, backend), flush=True)
+    with tempfile.TemporaryDirectory() as tmp:
+        for name, seed, backend in RUNS:
+            print(fingerprint(name, seed, backend, Path(tmp)), flush=True)
 
 
 if __name__ == "__main__":
