@@ -120,9 +120,13 @@ async def test_unicast_stream_and_dropped_frames() -> None:
     loop = asyncio.get_running_loop()
     got: list[bytes] = []
 
+    sources: set[tuple[str, int]] = set()
+
     class Client(asyncio.DatagramProtocol):
         def datagram_received(self, data, addr):
             got.append(data)
+            if isinstance(natnet.decode(data), natnet.FrameOfData):
+                sources.add(addr)
 
     transport, _ = await loop.create_datagram_endpoint(Client, local_addr=("127.0.0.1", 0))
     try:
@@ -143,6 +147,9 @@ async def test_unicast_stream_and_dropped_frames() -> None:
     assert lost and not lost & set(numbers)  # a dropped frame never arrives ...
     sent = set(range(numbers[0], numbers[-1] + 1)) - lost
     assert set(numbers) == sent  # ... and every other one does (loopback)
+    # Frames leave from the command port, one SERVERINFO announces: a receiver pins its
+    # source check to it and a forger on another port of the same host is foreign.
+    assert sources == {tuple(svc.command_address)}
 
 
 async def test_multicast_on_a_chosen_interface() -> None:

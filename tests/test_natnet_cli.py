@@ -82,6 +82,7 @@ async def test_listen_shows_the_rate_motive_streams_and_says_which_axes(capsys) 
 
     motive, port = await start_motive(multicast=False)
     now = [100.0]
+    motive.clock = lambda: now[0]  # Motive stamps its frames on the same (injected) clock
     got: list = []
     rx = MocapReceiver(settings(port), got.append, clock=lambda: now[0])
     async with running(rx):

@@ -33,6 +33,11 @@ class FakeMotive(asyncio.DatagramProtocol):
         self.client: tuple[str, int] | None = None
         self.seen: list[type] = []
         self.frame_number = 0
+        # Motive's clock runs whether or not a test sends frames: a stamp from frame counts
+        # (n / 120) would make a frame sent a second after the last one look a second late,
+        # and the receiver rightly drops late frames (a stale backlog).
+        self.clock: Callable[[], float] = time.monotonic  # a test with its own clock sets it
+        self._t0: float | None = None
 
     def connection_made(self, transport: asyncio.BaseTransport) -> None:
         self.transport = transport  # type: ignore[assignment]
@@ -59,7 +64,9 @@ class FakeMotive(asyncio.DatagramProtocol):
 
     def frame(self, params: int = 0, y: float = 1.5) -> bytes:
         self.frame_number += 1
-        t = self.frame_number / 120
+        if self._t0 is None:
+            self._t0 = self.clock()
+        t = self.clock() - self._t0
         rbs = tuple(
             nn.RigidBody(i, 0.1 * i, y, -0.2, 0.0, 0.0, 0.0, 1.0, 0.0005, 1) for i in (1, 2, 3)
         )

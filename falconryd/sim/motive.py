@@ -344,21 +344,34 @@ class MotiveService:
                 # server address see it; they must join the group on that interface).
                 iface = socket.inet_aton(s.multicast_interface)
                 sock.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_IF, iface)
-                sock.bind((s.multicast_interface, 0))
+                self._bind_data_port(sock, s.multicast_interface)
             else:  # the kernel's default route picks the NIC, as for a client joining on 0.0.0.0
-                sock.bind(("", 0))
+                self._bind_data_port(sock, "")
+            self.data_sock = sock
         else:
-            sock.bind((self.host, 0))
-        self.data_sock = sock
+            # Unicast frames leave from the command socket: one of the two ports SERVERINFO
+            # announces, so a receiver can pin its source check to them (its own data
+            # socket holds the data port when both run on one host).
+            sock.close()
         self._task = asyncio.create_task(self._stream(), name="motive-stream")
         return self
 
+    def _bind_data_port(self, sock: socket.socket, iface: str) -> None:
+        """Multicast frames leave from the data port, as Motive's do (a capture of the real
+        traffic shows it); where that port is taken without sharing, from any port."""
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            sock.bind((iface, self.core.settings.data_port))
+        except OSError:
+            sock.bind((iface, 0))
+
     def _send_frame(self, data: bytes) -> None:
-        if self.data_sock is None:
-            return
         for to in self.core.data_destinations(self.clock()):
             with contextlib.suppress(OSError):  # a vanished client must not stop the stream
-                self.data_sock.sendto(data, to)
+                if self.data_sock is not None:
+                    self.data_sock.sendto(data, to)
+                elif self.cmd_transport is not None:  # unicast
+                    self.cmd_transport.sendto(data, to)
 
     async def _stream(self) -> None:
         loop = asyncio.get_running_loop()
