@@ -97,9 +97,13 @@ DESCENT_SHARE = 0.85
 # old reference coast 0.25 m. Well inside the safety monitor's a_max (3 m/s²).
 BRAKE_ACCEL_MPS2, BRAKE_JERK_MPS3 = 2.0, 12.0
 # Inside r_v, a drone the user cannot see (bearing beyond this from the facing direction,
-# cos 75°) does not close in: it moves sideways along its circle into view
-# (`Geometry.into_view`); beyond the paper's side line it goes around (domains.AROUND).
+# cos 75°) does not close in. While the user walks (chest faster than USER_STILL_MPS) it
+# rests and waits: moving while they walk at it brought it inside the keep-out (moving-user
+# seed 1004). Once they stand it moves sideways along its circle into view
+# (`Geometry.into_view`): resting then never ended if they kept facing the palm. Beyond the
+# paper's side line it goes around (domains.AROUND).
 SEEN_COS = 0.26
+USER_STILL_MPS = 0.15
 # Tracking error beyond which the reference is re-anchored at the drone (m).
 RESYNC_M = 0.15
 # More than this many missed steps at once (a stalled loop): jump, do not replay.
@@ -246,10 +250,11 @@ class SmoothPlanner:
                 aim.domain in (Domain.WEBER, Domain.CIRCLE)
                 and facing_cos(self.p, inp.chest, inp.facing) < SEEN_COS
             )
-            if unseen:  # at the user's side: sideways into sight, never closer
+            walking = inp.chest_vel is not None and math.hypot(*inp.chest_vel[:2]) > USER_STILL_MPS
+            if unseen and not walking:  # at the side of a user who stands: sideways into sight
                 aim = self.geo.into_view(self.p, inp.chest, inp.palm, inp.facing)
-            if aim.domain is Domain.HOLD:
-                self.mode = Mode.BRAKE  # domain 4: rest and wait
+            if aim.domain is Domain.HOLD or (unseen and walking):
+                self.mode = Mode.BRAKE  # domain 4, or unseen by a walking user: rest and wait
             else:
                 self._target = aim.target
                 self._limit = aim.speed_limit
