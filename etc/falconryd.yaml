@@ -201,6 +201,14 @@ daemon:  # service
   socket_mode: 0660
   # where flight logs are written; default /var/lib/falconryd/flights
   flightlog_dir: /var/lib/falconryd/flights
+  # retention: the daemon's logs in daemon.flightlog_dir may take this much in total; the oldest are deleted first (never the one being written) [GB]; default 5.0
+  flightlog_max_gb: 5.0
+  # a flight's log goes on this long after it ends (on the ground, on the palm, e-stop): the rest on the palm and the fall after an e-stop are in it [s]; default 3.0
+  flight_tail_s: 3.0
+  # between flights: samples (mocap, scene, telemetry) recorded at most this often per channel; events are all recorded [Hz]; default 2.0
+  idle_log_hz: 2.0
+  # an idle log is closed and a new one begun after this long, so retention can reclaim a daemon left idle for days [s]; default 3600.0
+  idle_log_max_s: 3600.0
   # on SIGTERM: land, and exit after at most this long [s]; default 15.0
   shutdown_timeout_s: 15.0
   # log verbosity; default info

@@ -20,6 +20,7 @@ from falconryd.errors import FalconrydError
 COMMAND_MODULES = [
     "falconryd.commands.config_cmd",
     "falconryd.commands.service_cmd",
+    "falconryd.commands.session_cmd",
     "falconryd.console",
     "falconryd.flightlog.cli",
     "falconryd.mocap.cli",

@@ -549,6 +549,38 @@ class DaemonSettings:
         hi=0o777,
     )
     flightlog_dir: str = opt("/var/lib/falconryd/flights", "where flight logs are written")
+    flightlog_max_gb: float = opt(
+        5.0,
+        "retention: the daemon's logs in daemon.flightlog_dir may take this much in total; "
+        "the oldest are deleted first (never the one being written)",
+        unit="GB",
+        lo=0.001,
+        hi=100000,
+    )
+    flight_tail_s: float = opt(
+        3.0,
+        "a flight's log goes on this long after it ends (on the ground, on the palm, e-stop): "
+        "the rest on the palm and the fall after an e-stop are in it",
+        unit="s",
+        lo=0,
+        hi=60,
+    )
+    idle_log_hz: float = opt(
+        2.0,
+        "between flights: samples (mocap, scene, telemetry) recorded at most this often per "
+        "channel; events are all recorded",
+        unit="Hz",
+        lo=0.01,
+        hi=1000,
+    )
+    idle_log_max_s: float = opt(
+        3600.0,
+        "an idle log is closed and a new one begun after this long, so retention can reclaim "
+        "a daemon left idle for days",
+        unit="s",
+        lo=10,
+        hi=604800,
+    )
     shutdown_timeout_s: float = opt(
         15.0, "on SIGTERM: land, and exit after at most this long", unit="s", lo=1, hi=300
     )

@@ -36,8 +36,6 @@ import signal
 import sys
 import time
 from collections.abc import Awaitable, Callable
-from datetime import UTC, datetime
-from pathlib import Path
 from typing import Any
 
 from falconryd import __version__
@@ -46,9 +44,10 @@ from falconryd.config import Config
 from falconryd.control import CommandError, ControlServer
 from falconryd.errors import FalconrydError
 from falconryd.events import ActionSent
+from falconryd.flightlog.flights import FlightLogs, Kind
 from falconryd.flightlog.messages import run_msg
-from falconryd.flightlog.recorder import Recorder, flight_log_problem
-from falconryd.flightlog.records import RecordWriter
+from falconryd.flightlog.recorder import flight_log_problem
+from falconryd.flightlog.session import SessionError, SessionStore, check_label, utc_stamp
 from falconryd.fsm.flight import FlightState
 from falconryd.latency_trace import LatencyTrace
 from falconryd.latency_trace import from_env as latency_trace_from_env
@@ -59,6 +58,7 @@ from falconryd.radio.base import Backend, Lane, backend_name, backend_row, parse
 from falconryd.station import Dest, Output, Source, Station
 from falconryd.systemd import Notifier, watchdog_loop
 from falconryd.ticker import Schedule
+from falconryd.user import user_status
 
 log = logging.getLogger("falconryd.daemon")
 
@@ -101,9 +101,15 @@ class Daemon:
         self.backend_class = row.transport_class()
         self.station = Station(cfg, row, self.backend_class.make_protocol(uri, cfg.radio))
         self.core = self.station.core
-        self.flight_log_error: str | None = None  # why the log could not be opened
-        self.recorder = self._open_recorder()
-        self.log = RecordWriter(self.recorder)
+        self.started_utc = utc_stamp()
+        # A study session open when the daemon stopped goes on (its trial count, its user).
+        self.sessions = SessionStore(cfg.daemon.flightlog_dir)
+        resumed = self._resume_session()
+        # One log per flight, an idle log between flights (flightlog/flights.py).
+        self.flightlogs = self._open_flight_logs()
+        self.recorder = self.flightlogs  # closed at exit
+        self.log = self.flightlogs  # the Station's records go here (`write(records)`)
+        self.log.write(resumed)
         self.mocap = MocapTransport(cfg.mocap, self._mocap_in, clock=clock)
         self.backend: Backend | None = None
         self.connected = False
@@ -134,28 +140,36 @@ class Daemon:
 
     # ------------------------------------------------------------------ set-up
 
-    def _open_recorder(self) -> Any:  # a FoxgloveTap around the Recorder, or None
-        stamp = datetime.now(UTC).strftime("%Y%m%dT%H%M%SZ")
-        path = Path(self.cfg.daemon.flightlog_dir) / f"flight-{stamp}-{os.getpid()}.mcap"
-        try:
-            rec = Recorder(path, background=True)  # chunk flushes off the loop
-            # On the loop clock like every other channel (monotonic), with the wall-clock start.
-            rec.write(
-                "/run",
-                self.clock(),
-                run_msg(
-                    self.cfg, backend=backend_name(self.cfg.radio.uri), uri=self.cfg.radio.uri,
-                    mode="daemon", version=__version__, started_utc=stamp,
-                ),
-            )  # fmt: skip
-        except (FalconrydError, OSError) as exc:
-            self.flight_log_error = str(exc)
-            log.error("flight log disabled: %s (daemon.flightlog_dir); 'start' is refused", exc)
-            return None
-        log.info("flight log: %s", path)
-        from falconryd.flightlog.live import tap
+    def _open_flight_logs(self) -> FlightLogs:
+        from falconryd.flightlog.live import open_live_view
 
-        return tap(rec, self.cfg)  # + the Foxglove channels, and the live view (live.enabled)
+        offset = time.time_ns() - time.monotonic_ns()  # the loop clock's, as Recorder's own
+        view = open_live_view(self.cfg.live, offset)  # one live view across every file
+        return FlightLogs(
+            self.cfg, run_msg=self._run_record, next_trial=self.sessions.next_trial,
+            clock=self.clock, live=[view] if view is not None else [], epoch_offset_ns=offset,
+        )  # fmt: skip
+
+    def _run_record(self, kind: Kind, stamp: str, tags: Any) -> dict[str, Any]:
+        """The `/run` record that begins each log: config (with the user), versions, session."""
+        cfg, core = self.station.cfg, self.core
+        return run_msg(
+            cfg, backend=backend_name(cfg.radio.uri), uri=cfg.radio.uri, mode="daemon",
+            version=__version__, started_utc=self.started_utc, log_kind=kind.value,
+            log_started_utc=stamp, user=user_status(cfg, core.user_height_m, core.user_source),
+            session=None if tags is None else dict(tags),
+        )  # fmt: skip
+
+    def _resume_session(self) -> list[Any]:
+        """After a restart mid-study: the open session's user again (records to log)."""
+        s = self.sessions.current
+        if s is None or (s.arm_length_m is None and s.height_m is None):
+            return []
+        out = self.station.set_user(self.clock(), s.arm_length_m, s.height_m)
+        if not (out.reply or {}).get("ok"):
+            log.error("session %s: its user not restored: %s", s.id, (out.reply or {}).get("error"))
+        self.cfg = self.station.cfg
+        return out.records
 
     def _commands(self) -> dict[str, Callable[[dict[str, Any]], Any]]:
         cmds: dict[str, Callable[[dict[str, Any]], Any]] = {
@@ -166,6 +180,9 @@ class Daemon:
             "reset": lambda req: self._flight_command("reset"),
             "estop": lambda req: self._flight_command("estop"),
             "user_set": self._user_set,
+            "session_start": self._session_start,
+            "session_end": self._session_end,
+            "session": lambda req: {"session": self.sessions.status()},
             "preflight": lambda req: self.preflight().as_dict(),
         }
         if self.test_hooks:
@@ -283,6 +300,40 @@ class Daemon:
         self.cfg = self.station.cfg
         return reply
 
+    def _session_start(self, req: dict[str, Any]) -> dict[str, Any]:
+        """`falconryd session start`: participant, condition, and the user set for them."""
+        if self.station.flying:
+            raise CommandError(f"refusing 'session start' in state {self.station.state.value}: "
+                               "not while flying")  # fmt: skip
+        try:
+            participant = check_label("participant", req.get("participant"))
+            condition = check_label("condition", req.get("condition"))
+            self.sessions.refuse_if_open()
+        except SessionError as exc:
+            raise CommandError(str(exc)) from None
+        user = None
+        if req.get("arm_length_m") is not None or req.get("height_m") is not None:
+            user = self._user_set(req)["user"]
+        try:
+            s = self.sessions.start(participant, condition, req.get("arm_length_m"),
+                                    req.get("height_m"))  # fmt: skip
+        except SessionError as exc:
+            raise CommandError(str(exc)) from None
+        log.info("session %s started: participant %s, condition %s", s.id, participant, condition)
+        return {"session": self.sessions.status(), "user": user}
+
+    def _session_end(self, req: dict[str, Any]) -> dict[str, Any]:
+        """`falconryd session end` (not while flying: the trial in progress is the session's)."""
+        if self.station.flying:
+            raise CommandError(f"refusing 'session end' in state {self.station.state.value}: "
+                               "not while flying")  # fmt: skip
+        try:
+            s = self.sessions.end()
+        except SessionError as exc:
+            raise CommandError(str(exc)) from None
+        log.info("session %s ended after %d trial(s)", s.id, s.trials)
+        return {"session": self.sessions.status()}
+
     async def _stall(self, req: dict[str, Any]) -> dict[str, Any]:
         """Test hook: the next tick hangs for `seconds` (the watchdog must notice)."""
         self._stall_s = float(req.get("seconds", 5.0))
@@ -312,7 +363,9 @@ class Daemon:
             tel,
             now,
             from_palm=self.station.state is FlightState.LANDED_ON_PALM,
-            flightlog_error=flight_log_problem(self.recorder, self.flight_log_error),
+            flightlog_error=flight_log_problem(
+                self.flightlogs.recorder, self.flightlogs.open_error
+            ),
         )
 
     async def _beat(self) -> None:
@@ -372,11 +425,8 @@ class Daemon:
             "setpoint_stream": _schedule_stats("setpoint", stream),
             "tick_healthy": self._tick_healthy(now),
             "radio_uri": self.cfg.radio.uri,
-            "flight_log": None if self.recorder is None else str(self.recorder.path),
-            "flight_log_error": (
-                self.flight_log_error if self.recorder is None else self.recorder.failure
-            ),
-            "flight_log_lost": 0 if self.recorder is None else self.recorder.lost,
+            **self.flightlogs.status(),  # the file being written: a flight's or idle
+            "session": self.sessions.status(),
             "control": self.control.stats(),
         }
         return st
@@ -572,9 +622,8 @@ class Daemon:
             self.loop_watchdog.stop()
             for sig in (signal.SIGTERM, signal.SIGINT):
                 loop.remove_signal_handler(sig)
-            if self.recorder is not None:
-                with contextlib.suppress(Exception):
-                    self.recorder.close()
+            with contextlib.suppress(Exception):
+                self.flightlogs.close()
             if self.trace is not None:
                 self.trace.close()
             self.notifier.close()

@@ -25,7 +25,7 @@ def stop_for(d: DaemonProc, seconds: float) -> None:
 
 
 def events(d: DaemonProc) -> list[dict]:
-    path = next((d.tmp / "flights").glob("*.mcap"))
+    path = next((d.tmp / "flights").glob("flight-*.mcap"))  # the flight's own log
     return list(load_log(path).channel("/events").messages)
 
 

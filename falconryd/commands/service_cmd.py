@@ -190,6 +190,10 @@ def render_status(st: dict[str, Any]) -> str:
         row("flight log", f"LOST: {d['flight_log_error']} ({d.get('flight_log_lost', 0)} lost)")
     elif "flight_log" in d:
         row("flight log", str(d.get("flight_log")))
+    sess = d.get("session")
+    if sess and sess.get("open"):
+        row("session", f"{sess.get('participant')} ({sess.get('condition')}), "
+            f"{sess.get('trials')} trial(s) so far  [{sess.get('id')}]")  # fmt: skip
     return "\n".join(lines)
 
 

@@ -1,4 +1,9 @@
-"""`falconryd log info|metrics|export FILE` and `falconryd plot FILE`."""
+"""`falconryd log list|info|metrics|export FLIGHT` and `falconryd plot FLIGHT`.
+
+FLIGHT is a path, a file name in the flight-log directory, or an index from
+`falconryd log list` (1 = the oldest flight, -1 the newest); the directory is
+`--dir`, else `daemon.flightlog_dir` of `--config`, else the default.
+"""
 
 from __future__ import annotations
 
@@ -9,7 +14,22 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from falconryd.config import Config, load_config
 from falconryd.flightlog.reader import FlightLog, load_log
+
+
+def _directory(args: argparse.Namespace) -> Path:
+    if getattr(args, "dir", None):
+        return Path(args.dir)
+    cfg = load_config(args.config) if getattr(args, "config", None) else Config()
+    return Path(cfg.daemon.flightlog_dir)
+
+
+def _flight(args: argparse.Namespace) -> Path:
+    """The flight log `args.file` names (path, name or index; LogError when none)."""
+    from falconryd.flightlog.catalog import resolve
+
+    return resolve(args.file, _directory(args))
 
 
 def export_csv(log: FlightLog, out_dir: str | Path) -> list[Path]:
@@ -58,7 +78,8 @@ def format_metrics(m: dict[str, Any]) -> str:
 def _metrics(args: argparse.Namespace) -> int:
     from falconryd.flightlog.metrics import compute_metrics
 
-    log = load_log(args.file)
+    path = _flight(args)
+    log = load_log(path)
     m = compute_metrics(log)
     if args.json:
         print(json.dumps(m))
@@ -66,21 +87,21 @@ def _metrics(args: argparse.Namespace) -> int:
         print(format_metrics(m))
     if log.truncated:
         print(
-            f"note: {args.file} ends early ({log.problem}); metrics cover what was recorded",
+            f"note: {path} ends early ({log.problem}); metrics cover what was recorded",
             file=sys.stderr,
         )
     return 0
 
 
 def _export(args: argparse.Namespace) -> int:
-    log = load_log(args.file)
+    log = load_log(_flight(args))
     for p in export_csv(log, args.csv):
         print(p)
     return 0
 
 
 def _info(args: argparse.Namespace) -> int:
-    log = load_log(args.file)
+    log = load_log(_flight(args))
     span = log.t_range
     print(
         f"{log.path}: {sum(len(c) for c in log.channels.values())} messages"
@@ -112,26 +133,56 @@ def _recover(args: argparse.Namespace) -> int:
 def _plot(args: argparse.Namespace) -> int:
     from falconryd.flightlog.plots import plot_log
 
-    out = args.out or str(Path(args.file).with_suffix("")) + "-plots"
-    for p in plot_log(args.file, out):
+    path = _flight(args)
+    out = args.out or str(path.with_suffix("")) + "-plots"
+    for p in plot_log(path, out):
         print(p)
     return 0
+
+
+def _list(args: argparse.Namespace) -> int:
+    from falconryd.flightlog.catalog import format_table, list_logs
+
+    d = Path(args.directory) if args.directory else _directory(args)
+    entries = list_logs(d, idle=args.all)
+    if args.json:
+        print(json.dumps([e.as_dict() for e in entries]))
+    elif not entries:
+        print(f"no flight logs in {d}")
+    else:
+        print(format_table(entries))
+    return 0
+
+
+_FLIGHT_HELP = "flight log: a path, a file name in the directory, or an index from `log list`"
+
+
+def _add_flight(p: argparse.ArgumentParser) -> None:
+    p.add_argument("file", metavar="FLIGHT", help=_FLIGHT_HELP)
+    p.add_argument("--dir", metavar="DIR", help="flight-log directory (default from the config)")
+    p.add_argument("--config", metavar="FILE", help="read daemon.flightlog_dir from this file")
 
 
 def register(sub: argparse._SubParsersAction) -> None:
     lg = sub.add_parser("log", help="flight log tools (MCAP)")
     lsub = lg.add_subparsers(dest="log_command", metavar="ACTION")
     lsub.required = True
+    ls = lsub.add_parser("list", help="the flights of a flight-log directory, with outcomes")
+    ls.add_argument("directory", nargs="?", metavar="DIR", help="default: daemon.flightlog_dir")
+    ls.add_argument("--config", metavar="FILE", help="read daemon.flightlog_dir from this file")
+    ls.add_argument("--all", action="store_true", help="the idle logs between flights too")
+    ls.add_argument("--json", action="store_true", help="one JSON array of the entries")
+    ls.set_defaults(func=_list)
     m = lsub.add_parser("metrics", help="the metrics of a flight log (docs/metrics.md)")
-    m.add_argument("file", help="flight log (.mcap)")
+    _add_flight(m)
     m.add_argument("--json", action="store_true", help="one JSON object with the metric keys")
     m.set_defaults(func=_metrics)
     e = lsub.add_parser("export", help="export a flight log as one CSV per channel")
-    e.add_argument("file", help="flight log (.mcap)")
+    _add_flight(e)
     e.add_argument("--csv", required=True, metavar="DIR", help="directory for the CSV files")
     e.set_defaults(func=_export)
     i = lsub.add_parser("info", help="channels, message counts and rates of a flight log")
-    i.add_argument("file", help="flight log (.mcap)")
+    _add_flight(i)
     i.set_defaults(func=_info)
     r = lsub.add_parser(
         "recover", help="rewrite a torn or unfinished flight log as a finished MCAP file"
@@ -140,6 +191,6 @@ def register(sub: argparse._SubParsersAction) -> None:
     r.add_argument("--out", metavar="FILE", help="output (default: FILE.recovered.mcap)")
     r.set_defaults(func=_recover)
     p = sub.add_parser("plot", help="the paper's figures from a flight log (needs matplotlib)")
-    p.add_argument("file", help="flight log (.mcap)")
+    _add_flight(p)
     p.add_argument("--out", metavar="DIR", help="output directory (default: FILE-plots/)")
     p.set_defaults(func=_plot)

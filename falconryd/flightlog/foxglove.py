@@ -458,6 +458,12 @@ class FoxgloveTap:
         for topic, schema in SCHEMAS.items():
             sink.declare(topic, schema)
 
+    def set_recorder(self, recorder: Any) -> None:
+        """Write to `recorder` from now on (the daemon's next flight log), schemas declared."""
+        if recorder is not None:
+            self._declare(recorder)
+        self.recorder = recorder
+
     def add_live(self, sink: Sink) -> None:
         """Feed `sink` too from now on (a live view opened after the recorder)."""
         self._declare(sink)

@@ -512,7 +512,11 @@ def run_realtime_cli(args: argparse.Namespace, sc: Scenario) -> int:
         (out / "world.json").write_text(json.dumps({"ready": ready, "report": report}))
         world_log.close()
         daemon_log.close()
-    logs = sorted((work / "flights").glob("*.mcap"))
+    # One log per flight (flightlog/flights.py): the run's flight, else (no flight began)
+    # the newest idle log, which holds what the daemon saw.
+    logs = sorted((work / "flights").glob("flight-*.mcap")) or sorted(
+        (work / "flights").glob("idle-*.mcap")
+    )
     if not logs:
         raise FalconrydError(
             f"the daemon wrote no flight log in {work / 'flights'}; see {out / 'daemon.log'}"
