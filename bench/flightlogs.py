@@ -87,13 +87,15 @@ def rotations(flights: int, flight_s: float, out: Path) -> None:
     logs = make(out, 2.0, clock)
     ordinary: list[float] = []
     rotating: list[float] = []
+    rotating_cpu: list[float] = []  # the caller's own CPU: without the waits of a busy host
     k = 0
     for _ in range(flights):
         k = feed(logs, clock, 1.0, k)
         recs = [ev.StateChanged(clock.t, "takeoff", "idle", "start"), *_records(clock.t, k)]
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.thread_time()
         logs.write(recs)
         rotating.append(time.perf_counter() - t0)
+        rotating_cpu.append(time.thread_time() - c0)
         for _ in range(int(flight_s * RATE_HZ)):
             clock.t += 1.0 / RATE_HZ
             k += 1
@@ -107,11 +109,12 @@ def rotations(flights: int, flight_s: float, out: Path) -> None:
         logs.write([ev.StateChanged(clock.t, "idle", "landing", "landed")])
         k = feed(logs, clock, 4.0, k)  # the tail, then idle: a second rotation
     logs.close()
-    o, r = np.array(ordinary) * 1e6, np.array(rotating) * 1e6
+    o, r, rc = (np.array(x) * 1e6 for x in (ordinary, rotating, rotating_cpu))
     print(f"  ordinary write(): p50 {np.median(o):6.0f} µs  p99 {np.percentile(o, 99):6.0f} µs"
           f"  max {o.max():6.0f} µs  ({len(o)} calls)")  # fmt: skip
     print(f"  rotating write(): p50 {np.median(r):6.0f} µs  max {r.max():6.0f} µs"
-          f"  ({len(r)} flights begun)")  # fmt: skip
+          f"  ({len(r)} flights begun); its own CPU p50 {np.median(rc):.0f} µs, "
+          f"max {rc.max():.0f} µs (the rest: waiting for the writer thread to run)")  # fmt: skip
 
 
 def listing(d: Path, flight_s: float) -> None:

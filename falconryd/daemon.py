@@ -147,7 +147,8 @@ class Daemon:
         view = open_live_view(self.cfg.live, offset)  # one live view across every file
         return FlightLogs(
             self.cfg, run_msg=self._run_record, next_trial=self.sessions.next_trial,
-            clock=self.clock, live=[view] if view is not None else [], epoch_offset_ns=offset,
+            config=lambda: self.station.cfg, clock=self.clock,
+            live=[view] if view is not None else [], epoch_offset_ns=offset,
         )  # fmt: skip
 
     def _run_record(self, kind: Kind, stamp: str, tags: Any) -> dict[str, Any]:

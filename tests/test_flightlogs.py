@@ -234,6 +234,22 @@ def test_a_directory_that_fails_while_rotating_keeps_the_flight_then_recovers(
     assert list(d.glob("idle-*.mcap"))
 
 
+def test_a_log_whose_writer_died_is_listed_unfinished_with_what_it_has(tmp_path: Path) -> None:
+    from falconryd.flightlog.recorder import Recorder
+
+    rec = Recorder(tmp_path / "flight-20261217T130501Z.mcap", flush_period_s=0.1)
+    rec.write("/run", 1.0, {"log_kind": "flight", "log_started_utc": "20261217T130501Z"})
+    for i, state in enumerate(("takeoff", "stay", "approach")):
+        rec.write("/flight/state", 1.0 + i, {"state": state})
+    rec.flush()  # on disk with the interim tail; never closed (SIGKILL)
+    e = read_entry(tmp_path / "flight-20261217T130501Z.mcap")
+    assert e.truncated and e.outcome == "in flight at log end" and e.duration_s == 2.0
+    assert e.kind == "flight" and e.start_utc == "20261217T130501Z"
+    rec.close()
+    done = read_entry(tmp_path / "flight-20261217T130501Z.mcap")  # through its summary now
+    assert not done.truncated and done.outcome == e.outcome and done.duration_s == 2.0
+
+
 # --------------------------------------------------------------------------- retention
 
 

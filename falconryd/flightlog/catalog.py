@@ -18,7 +18,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from mcap.records import Channel, Message
+from mcap.reader import make_reader
+from mcap.records import Channel, Footer, Message
 from mcap.stream_reader import StreamReader
 
 from falconryd.flightlog.reader import LogError
@@ -77,7 +78,7 @@ class Entry:
     outcome: str
     size: int
     session: dict[str, Any] | None  # the /session record (participant, condition, trial)
-    truncated: bool
+    truncated: bool  # no summary: still being written, or its writer died
     first_ns: int | None = None  # the first message's log time (Unix epoch ns): the order
 
     @property
@@ -102,44 +103,32 @@ class Entry:
 
 
 def read_entry(path: str | Path) -> Entry:
-    """The catalog entry of one log (LogError when it is not a readable MCAP file)."""
+    """The catalog entry of one log (LogError when it is not a readable MCAP file).
+
+    A finished file is read through its summary: only the chunks that hold `/run`,
+    `/session` or `/flight/state` are decompressed (a few of a flight's). A torn or
+    unfinished one (no summary) is scanned from the start as far as it goes.
+    """
     p = Path(path)
     try:
         size = p.stat().st_size
         f = open(p, "rb")  # noqa: SIM115 (closed below)
     except OSError as exc:
         raise LogError(f"cannot read flight log {p}: {exc}") from None
-    topics: dict[int, str] = {}
-    found: dict[str, list[dict[str, Any]]] = {t: [] for t in _WANTED}
-    first = last = None
-    truncated = False
     with f:
-        try:
-            for rec in StreamReader(f, validate_crcs=False).records:
-                if isinstance(rec, Channel):
-                    topics[rec.id] = rec.topic
-                elif isinstance(rec, Message):
-                    first = rec.log_time if first is None else min(first, rec.log_time)
-                    last = rec.log_time if last is None else max(last, rec.log_time)
-                    topic = topics.get(rec.channel_id)
-                    if topic in found:
-                        try:
-                            msg = json.loads(rec.data)
-                        except ValueError:
-                            continue
-                        if isinstance(msg, dict):
-                            found[topic].append(msg)
-        except Exception as exc:  # a torn tail: what came before counts
-            if first is None and not topics:
-                raise LogError(f"{p}: not a readable MCAP flight log ({exc})") from None
-            truncated = True
+        indexed = _read_indexed(f)
+        if indexed is not None:
+            found, first, last = indexed
+            truncated = False
+        else:
+            f.seek(0)
+            found, first, last, truncated = _scan(f, p)
     run = found["/run"][0] if found["/run"] else {}
     sess = found["/session"][0] if found["/session"] else None
-    kind = str(run.get("log_kind") or "log")
     states = [m.get("state") for m in found["/flight/state"]]
     return Entry(
         path=p,
-        kind=kind,
+        kind=str(run.get("log_kind") or "log"),
         start_utc=run.get("log_started_utc") or run.get("started_utc"),
         duration_s=None if first is None or last is None else (last - first) / 1e9,
         outcome=flight_outcome(states),
@@ -148,6 +137,64 @@ def read_entry(path: str | Path) -> Entry:
         truncated=truncated,
         first_ns=first,
     )
+
+
+_Found = dict[str, list[dict[str, Any]]]
+
+
+def _decode(data: bytes) -> dict[str, Any] | None:
+    try:
+        msg = json.loads(data)
+    except ValueError:
+        return None
+    return msg if isinstance(msg, dict) else None
+
+
+def _read_indexed(f: Any) -> tuple[_Found, int | None, int | None] | None:
+    """Through the summary (None when the file has none, or it is unusable)."""
+    try:
+        reader = make_reader(f)
+        summary = reader.get_summary()
+        if summary is None or summary.statistics is None or not summary.chunk_indexes:
+            return None
+        found: _Found = {t: [] for t in _WANTED}
+        for _, channel, message in reader.iter_messages(topics=list(_WANTED)):
+            msg = _decode(message.data)
+            if msg is not None:
+                found[channel.topic].append(msg)
+    except Exception:  # a damaged summary: scan instead
+        return None
+    stats = summary.statistics
+    if stats.message_count == 0:
+        return found, None, None
+    return found, stats.message_start_time, stats.message_end_time
+
+
+def _scan(f: Any, p: Path) -> tuple[_Found, int | None, int | None, bool]:
+    """Record by record from the start; a torn tail ends it (what came before counts)."""
+    topics: dict[int, str] = {}
+    found: _Found = {t: [] for t in _WANTED}
+    first = last = None
+    unfinished = False
+    try:
+        for rec in StreamReader(f, validate_crcs=False).records:
+            if isinstance(rec, Footer) and rec.summary_start == 0:
+                unfinished = True  # the recorder's interim tail: still written, or killed
+            elif isinstance(rec, Channel):
+                topics[rec.id] = rec.topic
+            elif isinstance(rec, Message):
+                first = rec.log_time if first is None else min(first, rec.log_time)
+                last = rec.log_time if last is None else max(last, rec.log_time)
+                topic = topics.get(rec.channel_id)
+                if topic in found:
+                    msg = _decode(rec.data)
+                    if msg is not None:
+                        found[topic].append(msg)
+    except Exception as exc:  # a torn tail
+        if first is None and not topics:
+            raise LogError(f"{p}: not a readable MCAP flight log ({exc})") from None
+        return found, first, last, True
+    return found, first, last, unfinished
 
 
 def list_logs(directory: str | Path, *, idle: bool = False) -> list[Entry]:
@@ -225,7 +272,7 @@ def format_table(entries: Sequence[Entry]) -> str:
     n = 0
     for e in entries:
         n += e.kind != "idle"
-        outcome = e.outcome + (" (torn)" if e.truncated else "")
+        outcome = e.outcome + (" (unfinished)" if e.truncated else "")
         if e.kind == "idle":
             outcome = "idle"
         rows.append(

@@ -29,6 +29,7 @@ from __future__ import annotations
 import contextlib
 import enum
 import logging
+import queue
 import threading
 import time
 from collections.abc import Callable, Iterable, Mapping
@@ -53,8 +54,14 @@ EVENT_CHANNELS = frozenset(
     {"/events", "/flight/state", "/gesture", "/safety/intervention", "/user", "/run",
      "/session", "/foxglove/log"}
 )  # fmt: skip
+# Idle logs flush a chunk this often (flights: the recorder's 0.5 s): at 2 Hz a 0.5 s chunk
+# holds a handful of messages and compresses poorly; a crash loses at most this much idle.
+IDLE_FLUSH_PERIOD_S = 5.0
 RETIRE_TIMEOUT_S = 10.0  # at exit: how long to wait for the logs still being closed
 REOPEN_PERIOD_S = 10.0  # without a log: how often to try opening one again
+
+
+_STOP = object()  # the retire worker's end
 
 
 class Kind(enum.Enum):
@@ -167,7 +174,8 @@ class FlightLogs:
     """The daemon's flight-log writer: `write(records)` as `RecordWriter`, one file per flight.
 
     `run_msg(kind, stamp, tags)` makes each file's `/run` record; `next_trial()` is asked
-    once per flight for its session tags (None outside a session); `clock` is the daemon's.
+    once per flight for its session tags (None outside a session); `config()` is the config
+    flown now (the Foxglove scene's geometry: the user's r_p); `clock` is the daemon's.
     The Foxglove channels and the live view (`live`, kept across files) go through one
     `FoxgloveTap` whose recorder is swapped at each boundary.
     """
@@ -178,6 +186,7 @@ class FlightLogs:
         *,
         run_msg: Callable[[Kind, str, Mapping[str, Any] | None], Mapping[str, Any]],
         next_trial: Callable[[], Mapping[str, Any] | None] = lambda: None,
+        config: Callable[[], Config] | None = None,
         clock: Callable[[], float],
         live: Iterable[Any] = (),
         epoch_offset_ns: int | None = None,
@@ -190,6 +199,8 @@ class FlightLogs:
         self.background = background
         self._run_msg = run_msg
         self._next_trial = next_trial
+        self._config = config or (lambda: cfg)
+        self._scene_cfg = cfg
         self.clock = clock
         now = clock()
         if epoch_offset_ns is None:  # one offset for every file: the daemon's loop clock
@@ -202,7 +213,9 @@ class FlightLogs:
         self.tags: Mapping[str, Any] | None = None  # the flight's session tags
         self.open_error: str | None = None  # why the last log could not be opened
         self._writer = RecordWriter(None)
-        self._retiring: list[threading.Thread] = []
+        # Closing old files and retention: a worker thread, fed through a queue.
+        self._retire_queue: queue.SimpleQueue[Any] = queue.SimpleQueue()
+        self._retirer: threading.Thread | None = None
         self._closing: set[Path] = set()  # files a retiring thread still closes
         self._writing: Path | None = None  # the newest file opened (retention spares it)
         self._lock = threading.Lock()
@@ -277,7 +290,9 @@ class FlightLogs:
         try:
             self.directory.mkdir(parents=True, exist_ok=True)
             path = _unique(self.directory / log_name(kind, stamp, self.tags))
-            rec = Recorder(path, background=self.background, epoch_offset_ns=self.epoch_offset_ns)
+            flush = IDLE_FLUSH_PERIOD_S if kind is Kind.IDLE else 0.5
+            rec = Recorder(path, background=self.background, epoch_offset_ns=self.epoch_offset_ns,
+                           flush_period_s=flush)  # fmt: skip
         except (FalconrydError, OSError) as exc:
             again = kind is Kind.IDLE and self.open_error == str(exc)  # a retry: said once
             self.open_error = str(exc)
@@ -296,10 +311,16 @@ class FlightLogs:
         self.opened += 1
         self.tap.set_recorder(IdleWriter(rec, self.idle_hz) if kind is Kind.IDLE else rec)
         self._writer = RecordWriter(self.tap)
+        cfg = self._config()
+        if cfg is not self._scene_cfg:  # a user set since: the scene's circles follow
+            self.tap.scene.set_config(cfg)
+            self._scene_cfg = cfg
         try:
-            self.tap.write("/run", now, self._run_msg(kind, stamp, self.tags))
+            # Straight to the file: through the tap, the scene would parse the /run config
+            # again (tens of ms on the loop at every flight's start).
+            self.tap.recorder.write("/run", now, self._run_msg(kind, stamp, self.tags))
             if self.tags is not None:
-                self.tap.write("/session", now, dict(self.tags))
+                self.tap.recorder.write("/session", now, dict(self.tags))
         except FalconrydError as exc:  # a closed or failed recorder: the flight flies on
             log.error("flight log %s: %s", rec.path, exc)
         what = "flight" if kind is Kind.FLIGHT else "idle"
@@ -313,10 +334,21 @@ class FlightLogs:
                 self._closing.add(old.path)
             if new is not None:
                 self._writing = new.path
-        t = threading.Thread(target=self._retire, args=(old,), name="flightlog-retire",
-                             daemon=True)  # fmt: skip
-        self._retiring = [x for x in self._retiring if x.is_alive()] + [t]
-        t.start()
+        if self._retirer is None:  # one worker for the daemon's life: no thread start per file
+            self._retirer = threading.Thread(target=self._retire_loop, name="flightlog-retire",
+                                             daemon=True)  # fmt: skip
+            self._retirer.start()
+        self._retire_queue.put(old)
+
+    def _retire_loop(self) -> None:
+        while True:
+            item = self._retire_queue.get()
+            if item is _STOP:
+                return
+            try:
+                self._retire(item)
+            except Exception:  # never lose the worker: the next file must still be closed
+                log.exception("flight log: closing or retention failed")
 
     def _retire(self, old: Recorder | None) -> None:
         if old is not None:
@@ -351,5 +383,7 @@ class FlightLogs:
                 if close is not None:
                     with contextlib.suppress(Exception):
                         close()
-            for t in self._retiring:
-                t.join(RETIRE_TIMEOUT_S)
+            if self._retirer is not None:
+                self._retire_queue.put(_STOP)
+                self._retirer.join(RETIRE_TIMEOUT_S)
+                self._retirer = None

@@ -188,6 +188,11 @@ class FoxgloveScene:
         self._next_scene = -math.inf
         self._next_room = -math.inf
 
+    def set_config(self, cfg: Config) -> None:
+        """Draw this config's geometry from now on (what a `/run` record's config does, without
+        parsing it: the daemon's next flight, its user set)."""
+        self._set_config(cfg)
+
     def _set_config(self, cfg: Config) -> None:
         geo = Geometry.from_config(cfg)
         self.radii = (("r_s", geo.r_s), ("r_p", geo.r_p), ("r_v", geo.r_v))
