@@ -318,3 +318,38 @@ def test_log_list_and_flights_named_by_index_or_name(tmp_path: Path, capsys) -> 
     assert err.startswith("falconryd: no flight 7") and len(err.splitlines()) == 1
     assert main(["log", "list", str(tmp_path / "missing")]) == 2
     assert "no flight-log directory" in capsys.readouterr().err
+
+
+def test_a_restarted_daemon_resumes_the_session_and_its_user(tmp_path: Path) -> None:
+    from falconryd.control import CommandError
+    from falconryd.daemon import Daemon
+
+    flights = tmp_path / "flights"
+    SessionStore(flights).start("P07", "smooth", arm_length_m=0.66, height_m=1.75)
+    store = SessionStore(flights)
+    store.next_trial()  # trial 1 flew before the crash
+    cfg = replace(Config(), **{"daemon.flightlog_dir": str(flights),
+                               "daemon.control_socket": str(tmp_path / "c.sock"),
+                               "radio.uri": "udp://127.0.0.1:9"})  # fmt: skip
+    d = Daemon(cfg, test_hooks=False)
+    try:
+        assert d.station.cfg.user.arm_length_m == 0.66  # the participant's arm, set again
+        sess = d.status()["daemon"]["session"]
+        assert sess["open"] and sess["trials"] == 1 and sess["participant"] == "P07"
+        assert d.flightlogs.status()["flight_log_kind"] == "idle"
+        cmds = d._commands()
+        with pytest.raises(CommandError, match="end it first"):
+            cmds["session_start"]({"participant": "P08", "condition": "paper"})
+        with pytest.raises(CommandError, match="participant must be"):
+            cmds["session_start"]({"participant": "P 8", "condition": "paper"})
+        assert cmds["session_end"]({})["session"]["open"] is False
+        with pytest.raises(CommandError, match="arm_length_m"):  # through `user set`: checked
+            cmds["session_start"]({"participant": "P08", "condition": "paper",
+                                   "arm_length_m": 1.5})  # fmt: skip
+        assert SessionStore(flights).current is None  # a refused start opens nothing
+        r = cmds["session_start"]({"participant": "P08", "condition": "paper", "height_m": 1.6})
+        assert r["session"]["participant"] == "P08" and r["user"]["height_m"] == 1.6
+    finally:
+        d.flightlogs.close()
+    idle_log = load_log(next(flights.glob("idle-*.mcap")))
+    assert idle_log.run["user"]["arm_length_m"] == 0.66  # its /run has the resumed user
