@@ -303,7 +303,7 @@ def test_log_list_and_flights_named_by_index_or_name(tmp_path: Path, capsys) -> 
     assert resolve("1", tmp_path) == flights[0].path
     assert resolve("-1", tmp_path) == flights[1].path
     assert resolve(flights[0].path.name, tmp_path) == flights[0].path
-    with pytest.raises(LogError, match=r"no flight 3 in .* \(2 flights"):
+    with pytest.raises(LogError, match=r"no flight 3 in .* \(2 flight\(s\)"):
         resolve("3", tmp_path)
     with pytest.raises(LogError, match="flight log not found: 'nope'"):
         resolve("nope", tmp_path)

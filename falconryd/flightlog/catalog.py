@@ -237,7 +237,7 @@ def resolve(arg: str, directory: str | Path) -> Path:
             return flights[index - 1 if index > 0 else index].path
         except IndexError:
             raise LogError(
-                f"no flight {index} in {d} ({len(flights)} flights; see falconryd log list)"
+                f"no flight {index} in {d} ({len(flights)} flight(s); see falconryd log list)"
             ) from None
     raise LogError(
         f"flight log not found: {arg!r} (a path, a file name in {d} or an index from "
