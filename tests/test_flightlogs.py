@@ -128,6 +128,8 @@ def test_log_names_carry_time_participant_and_trial() -> None:
         (["takeoff", "stay", "landing", "idle"], "landed"),
         (["takeoff", "stay", "failsafe", "landing", "idle"], "failsafe landing"),
         (["takeoff", "stay", "estop", "idle"], "e-stop"),
+        (["takeoff", "final", "landed_on_palm", "estop"], "landed on palm, then e-stop"),
+        (["takeoff", "landed_on_palm", "takeoff", "estop"], "landed on palm"),
         (["takeoff", "failsafe", "halted"], "halted"),
         (["takeoff", "stay"], "in flight at log end"),
         (["estop", "idle"], "no flight"),

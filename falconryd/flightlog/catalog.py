@@ -47,23 +47,30 @@ def flight_outcome(states: Iterable[Any]) -> str:
     """What a flight came to, from its state changes in order.
 
     The first rest state after it was airborne names it: landed on palm, landed
-    (failsafe landing when a failsafe took over on the way), e-stop, halted. A log that
-    ends airborne says `in flight at log end`; one that never flew, `no flight`.
+    (failsafe landing when a failsafe took over on the way), e-stop, halted; an e-stop
+    after that rest, still in the flight's log (motors that would not stop on the palm),
+    is added: `landed on palm, then e-stop`. A log that ends airborne says `in flight
+    at log end`; one that never flew, `no flight`.
     """
     airborne = failsafe = False
+    out: str | None = None
     for name in states:
         st = _state(name)
         if st is None:
             continue
+        if out is not None:  # after the rest: only an e-stop still changes the story
+            if st in AIRBORNE_STATES:
+                break
+            if st is FlightState.ESTOP and not out.endswith("e-stop"):
+                out += ", then e-stop"
+            continue
         if st in AIRBORNE_STATES:
             airborne = True
             failsafe = failsafe or st is FlightState.FAILSAFE
-            continue
-        if airborne:
-            out = OUTCOMES[st]
-            if st is FlightState.IDLE and failsafe:
-                return "failsafe landing"
-            return out
+        elif airborne:
+            out = "failsafe landing" if st is FlightState.IDLE and failsafe else OUTCOMES[st]
+    if out is not None:
+        return out
     return "in flight at log end" if airborne else "no flight"
 
 
