@@ -133,6 +133,8 @@ def fly_one(d: DaemonProc, trial: int) -> str:
     assert fl["flight_log_kind"] == "flight" and fl["flight_log_trial"] == trial
     assert fl["flight_log"].endswith(f"-P07-t{trial:03d}.mcap")  # status names it
     assert fl["session"]["trials"] == trial and fl["session"]["open"]
+    table = cli(d, "status").stdout  # the operator's table names the log, the session
+    assert f"(flight, trial {trial})" in table and f"P07 (smooth), {trial} trial(s)" in table
     if trial == 1:  # no session change in flight: one line
         refused = cli(d, "session", "end")
         assert refused.returncode == 1 and "not while flying" in one_line(refused)

@@ -189,7 +189,9 @@ def render_status(st: dict[str, Any]) -> str:
     if d.get("flight_log_error"):
         row("flight log", f"LOST: {d['flight_log_error']} ({d.get('flight_log_lost', 0)} lost)")
     elif "flight_log" in d:
-        row("flight log", str(d.get("flight_log")))
+        kind = d.get("flight_log_kind")
+        trial = f", trial {d['flight_log_trial']}" if d.get("flight_log_trial") else ""
+        row("flight log", str(d.get("flight_log")) + (f"  ({kind}{trial})" if kind else ""))
     sess = d.get("session")
     if sess and sess.get("open"):
         row("session", f"{sess.get('participant')} ({sess.get('condition')}), "
