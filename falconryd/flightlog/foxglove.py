@@ -188,6 +188,11 @@ class FoxgloveScene:
         self._next_scene = -math.inf
         self._next_room = -math.inf
 
+    def set_config(self, cfg: Config) -> None:
+        """Draw this config's geometry from now on (what a `/run` record's config does, without
+        parsing it: the daemon's next flight, its user set)."""
+        self._set_config(cfg)
+
     def _set_config(self, cfg: Config) -> None:
         geo = Geometry.from_config(cfg)
         self.radii = (("r_s", geo.r_s), ("r_p", geo.r_p), ("r_v", geo.r_v))
@@ -457,6 +462,12 @@ class FoxgloveTap:
     def _declare(sink: Sink) -> None:
         for topic, schema in SCHEMAS.items():
             sink.declare(topic, schema)
+
+    def set_recorder(self, recorder: Any) -> None:
+        """Write to `recorder` from now on (the daemon's next flight log), schemas declared."""
+        if recorder is not None:
+            self._declare(recorder)
+        self.recorder = recorder
 
     def add_live(self, sink: Sink) -> None:
         """Feed `sink` too from now on (a live view opened after the recorder)."""
