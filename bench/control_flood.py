@@ -110,15 +110,18 @@ def main() -> int:
         )  # fmt: skip
         while not status_body(daemon_status(sock)).get("daemon", {}).get("ready"):
             time.sleep(0.2)
-        # baseline on the ground, nothing flooding: the machine's own latency
-        base_estop, base_status = [], []
+        # Baseline, nothing flooding: `status` now; `estop` only after the flight (the
+        # simulated drone, as the firmware, stays locked after an emergency stop until
+        # it is power-cycled, and `start` is then refused).
+        base_status = []
         for _ in range(20):
-            base_estop.append(timed(sock, "estop")[0])
-            timed(sock, "reset")
             base_status.append(timed(sock, "status")[0])
             time.sleep(0.05)
-        time.sleep(1.0)
-        assert request(sock, "start")["ok"]
+        while True:  # the pre-flight checklist passes once the estimator has converged
+            started = request(sock, "start")
+            if started["ok"]:
+                break
+            time.sleep(0.5)
         while status_body(daemon_status(sock)).get("state") not in ("stay", "approach"):
             time.sleep(0.2)
         rss0 = rss_kb(daemon.pid)
@@ -142,6 +145,11 @@ def main() -> int:
         while status_body(daemon_status(sock)).get("state") != "idle":
             time.sleep(0.2)
         flying_state = "landed in place"
+        base_estop = []
+        for _ in range(20):
+            base_estop.append(timed(sock, "estop")[0])
+            timed(sock, "reset")
+            time.sleep(0.05)
         procs = attack(a.probes * 0.15 + 2.0)  # sustained for the whole probe
         estop_ms, reset_ms = [], []
         for _ in range(a.probes):
