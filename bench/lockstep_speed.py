@@ -1,173 +1,271 @@
-"""How much faster than real time the lockstep simulation runs (issue 7 goal: ≥ 50×).
+"""How much faster than real time the lockstep simulation runs (issue 16 goal: ≥ 50× with the
+flight log, ≥ 100× without, in CPU time, on both backends).
 
     python3 bench/lockstep_speed.py [--scenario palm-landing] [--seeds 3] [--no-breakdown]
+                                    [--baseline DIR] [--json]
 
-Prints, for each backend, with and without the flight log: simulated seconds,
-wall seconds, CPU seconds and the speed-up in CPU time (wall time is noisy on
-a shared machine) and in wall time, side by side. Then one more (instrumented)
-run per backend with the log, its CPU time split by component: every function
-of a component is wrapped and charged its exclusive time (time in a nested call
-of another component is charged there), so the columns add up to the total.
-The wrappers themselves cost a little, which lands in "loop".
+Prints, for each backend and log mode, simulated seconds, wall seconds, CPU
+seconds and the speed-up in CPU time (wall time is noisy on a shared machine)
+and in wall time. Log modes: `full` (what `falconryd sim --lockstep` writes),
+`battery` (the batteries' log: every channel the metrics and the verdict read,
+`/mocap/bodies` at 10 Hz and no derived Foxglove channels) and `none`.
+
+Then one cProfile run per backend with the full log, its CPU time split by
+component: each function's own time goes to the component of its file;
+library and helper code (numpy, the stdlib, geometry) is charged to the
+components that called it, in proportion to the time spent through each
+caller, so the columns add up to the profiled total.
+
+`--baseline DIR`: the same measurements of another source tree (e.g. the
+commit before, `git archive REV | tar -x -C DIR`), run in a subprocess with
+that tree first on the path, printed beside these: before → after in one run.
 """
 
 from __future__ import annotations
 
 import argparse
-import importlib
+import cProfile
+import json
+import os
+import pstats
+import subprocess
+import sys
 import tempfile
 import time
-from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-from falconryd.sim.lockstep import Lockstep
-
-# component → (module, attribute path) of what it is charged for
-COMPONENTS: dict[str, list[tuple[str, str]]] = {
-    "tracker": [
-        ("falconryd.mocap.tracker", "Tracker.ingest"),
-        ("falconryd.mocap.tracker", "Tracker.scene"),
-        ("falconryd.mocap.tracker", "Tracker.body"),
-        ("falconryd.mocap.tracker", "Tracker.chest_forward"),
-    ],
-    "natnet": [
-        ("falconryd.mocap.natnet", "decode"),
-        ("falconryd.mocap.natnet", "encode"),
-        ("falconryd.sim.motive", "MotiveServer.frame"),
-        ("falconryd.sim.lockstep", "to_mocap_frame"),
-    ],
-    "radio": [
-        ("falconryd.radio.crtp", "CrtpProtocol.pose"),
-        ("falconryd.radio.crtp", "CrtpProtocol.setpoint"),
-        ("falconryd.radio.crtp", "CrtpProtocol.action"),
-        ("falconryd.radio.crtp", "CrtpProtocol.receive"),
-        ("falconryd.radio.crtp", "CrtpProtocol.poll"),
-        ("falconryd.radio.mavlink_protocol", "MavlinkProtocol.pose"),
-        ("falconryd.radio.mavlink_protocol", "MavlinkProtocol.setpoint"),
-        ("falconryd.radio.mavlink_protocol", "MavlinkProtocol.action"),
-        ("falconryd.radio.mavlink_protocol", "MavlinkProtocol.receive"),
-        ("falconryd.radio.mavlink_protocol", "MavlinkProtocol.poll"),
-        ("falconryd.sim.crtp_vehicle", "CrtpVehicle.receive"),
-        ("falconryd.sim.crtp_vehicle", "CrtpVehicle.poll"),
-        ("falconryd.sim.mavlink_vehicle", "MavlinkVehicle.receive"),
-        ("falconryd.sim.mavlink_vehicle", "MavlinkVehicle.poll"),
-    ],
-    "world": [
-        ("falconryd.sim.world", "World.step_to"),
-        ("falconryd.sim.world", "World.mocap_samples"),
-        ("falconryd.sim.world", "World.truth"),
-        ("falconryd.sim.world", "World.mocap_frame_lost"),
-        ("falconryd.sim.lockstep", "_Link.carry"),
-    ],
-    "core": [
-        ("falconryd.station", "Station.datagram_received"),
-        ("falconryd.station", "Station.handle_deadline"),
-        ("falconryd.core", "Core.on_frame"),
-        ("falconryd.core", "Core.on_tick"),
-        ("falconryd.core", "Core.setpoint"),
-        ("falconryd.core", "Core.command"),
-    ],
-    "pilot": [  # planner, gesture, FSM, safety: not this bench's files, shown for the record
-        ("falconryd.pilot", "Pilot.tick"),
-        ("falconryd.pilot", "Pilot.setpoint"),
-        ("falconryd.pilot", "Pilot.reference"),
-    ],
-    "recorder": [
-        ("falconryd.flightlog.recorder", "Recorder.write"),
-        ("falconryd.flightlog.recorder", "Recorder.close"),
-        ("falconryd.flightlog.records", "mocap_msgs"),
-        ("falconryd.flightlog.records", "scene_msg"),
-        ("falconryd.flightlog.records", "setpoint_msg"),
-        ("falconryd.flightlog.records", "reference_msg"),
-        ("falconryd.flightlog.records", "telemetry_msg"),
-    ],
-    "metrics": [("falconryd.sim.lockstep", "compute_metrics")],
-}
-
-
-class Breakdown:
-    """Exclusive CPU time per component, by wrapping the components' functions."""
-
-    def __init__(self) -> None:
-        self.cpu: dict[str, float] = dict.fromkeys(COMPONENTS, 0.0)
-        self._stack: list[list[Any]] = []  # [component, start, child time]
-        self._undo: list[Callable[[], None]] = []
-
-    def _wrap(self, comp: str, fn: Callable) -> Callable:
-        clock, stack, cpu = time.process_time, self._stack, self.cpu
-
-        def timed(*a: Any, **kw: Any) -> Any:
-            frame = [comp, clock(), 0.0]
-            stack.append(frame)
-            try:
-                return fn(*a, **kw)
-            finally:
-                stack.pop()
-                spent = clock() - frame[1]
-                cpu[comp] += spent - frame[2]
-                if stack:
-                    stack[-1][2] += spent
-
-        return timed
-
-    def __enter__(self) -> Breakdown:
-        for comp, targets in COMPONENTS.items():
-            for mod_name, path in targets:
-                owner: Any = importlib.import_module(mod_name)
-                *outer, name = path.split(".")
-                for part in outer:
-                    owner = getattr(owner, part)
-                original = owner.__dict__[name]
-                setattr(owner, name, self._wrap(comp, original))
-                self._undo.append(lambda o=owner, n=name, f=original: setattr(o, n, f))
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        for undo in reversed(self._undo):
-            undo()
+# component → path fragments of its files (first match wins; order matters)
+COMPONENTS: list[tuple[str, tuple[str, ...]]] = [
+    ("tracker", ("falconryd/mocap/tracker.py", "/filterpy/")),
+    ("natnet", ("falconryd/mocap/", "falconryd/sim/motive.py")),
+    (
+        "radio",
+        (
+            "falconryd/radio/",
+            "falconryd/sim/crtp_vehicle.py",
+            "falconryd/sim/mavlink_vehicle.py",
+            "/pymavlink/",
+            "/cflib/",
+        ),
+    ),
+    (
+        "world",
+        (
+            "falconryd/sim/world.py",
+            "falconryd/sim/flapper.py",
+            "falconryd/sim/firmware.py",
+            "falconryd/sim/human.py",
+            "falconryd/sim/lipo.py",
+        ),
+    ),
+    (
+        "pilot",
+        (
+            "falconryd/pilot.py",
+            "falconryd/fsm/",
+            "falconryd/planner/",
+            "falconryd/safety/",
+            "falconryd/user.py",
+            "ruckig",
+        ),
+    ),
+    (
+        "core",
+        (
+            "falconryd/station.py",
+            "falconryd/core.py",
+            "falconryd/ticker.py",
+            "falconryd/loop_watchdog.py",
+            "falconryd/scene.py",
+            "falconryd/setpoint.py",
+            "falconryd/events.py",
+        ),
+    ),
+    (
+        "recorder",
+        (
+            "falconryd/flightlog/recorder.py",
+            "falconryd/flightlog/records.py",
+            "falconryd/flightlog/messages.py",
+            "falconryd/flightlog/foxglove.py",
+            "/mcap/",
+            "orjson",
+            "zstandard",
+        ),
+    ),
+    (
+        "metrics",
+        (
+            "falconryd/flightlog/metrics.py",
+            "falconryd/flightlog/reader.py",
+            "falconryd/sim/verdict.py",
+        ),
+    ),
+    ("loop", ("falconryd/sim/lockstep.py",)),
+]
+NAMES = [c for c, _ in COMPONENTS]
+LOG_MODES = ("full", "battery", "none")
 
 
-def one(scenario: str, seed: int, backend: str, log: bool) -> tuple[float, float, float]:
+def component(filename: str) -> str | None:
+    f = filename.replace(os.sep, "/")
+    for name, parts in COMPONENTS:
+        if any(p in f for p in parts):
+            return name
+    return None  # a library or helper: charged to its callers
+
+
+def breakdown(stats: pstats.Stats) -> dict[str, float]:
+    """CPU seconds per component (see the module docstring)."""
+    raw: dict[Any, Any] = stats.stats  # type: ignore[attr-defined]
+    shares: dict[Any, dict[str, float]] = {}  # function → how its time splits over components
+    busy: set[Any] = set()  # on the current path: a recursive edge is left out
+
+    def share(func: Any) -> dict[str, float]:
+        if func in shares:
+            return shares[func]
+        comp = component(func[0])
+        if comp is not None:
+            shares[func] = {comp: 1.0}
+            return shares[func]
+        busy.add(func)
+        callers = {
+            c: e[3]
+            for c, e in (raw[func][4] if func in raw else {}).items()
+            if c not in busy and e[3] > 0
+        }
+        total = sum(callers.values())
+        out: dict[str, float] = {} if total > 0 else {"other": 1.0}
+        for c, w in callers.items():
+            for k, v in share(c).items():
+                out[k] = out.get(k, 0.0) + v * w / total
+        busy.discard(func)
+        shares[func] = out
+        return out
+
+    parts = dict.fromkeys([*NAMES, "other"], 0.0)
+    for func, (_cc, _nc, tt, _ct, _callers) in raw.items():
+        if tt > 0:
+            for k, v in share(func).items():
+                parts[k] += tt * v
+    return parts
+
+
+def one(scenario: str, seed: int, backend: str, log: str, profile: bool = False) -> dict:
+    from falconryd.sim.lockstep import Lockstep
+
     with tempfile.TemporaryDirectory() as tmp:
-        path = Path(tmp) / "f.mcap" if log else None
-        run = Lockstep(scenario, seed=seed, backend=backend, log_path=path)  # type: ignore[arg-type]
+        path = Path(tmp) / "f.mcap" if log != "none" else None
+        kw = {"log_detail": log} if log == "battery" else {}
+        run = Lockstep(scenario, seed=seed, backend=backend, log_path=path, **kw)  # type: ignore[arg-type]
+        prof = cProfile.Profile(time.process_time) if profile else None
         w0, c0 = time.perf_counter(), time.process_time()
+        if prof is not None:
+            prof.enable()
         r = run.run()
-        return r.sim_time_s, time.perf_counter() - w0, time.process_time() - c0
+        if prof is not None:
+            prof.disable()
+        out = {
+            "sim": r.sim_time_s,
+            "wall": time.perf_counter() - w0,
+            "cpu": time.process_time() - c0,
+            "metrics": r.metrics,
+        }
+        if prof is not None:
+            out["parts"] = breakdown(pstats.Stats(prof))
+        return out
+
+
+def measure(scenario: str, seeds: int, breakdown_too: bool) -> dict:
+    """Speed per backend and log mode, and the breakdown; JSON-able."""
+    import falconryd.sim.lockstep as ls
+
+    modes = [
+        m
+        for m in LOG_MODES
+        if m != "battery" or "log_detail" in ls.Lockstep.__init__.__code__.co_varnames
+    ]
+    speed = {}
+    for backend in ("crazyradio", "mavlink"):
+        for log in modes:
+            sim = wall = cpu = 0.0
+            for seed in range(seeds):
+                r = one(scenario, seed, backend, log)
+                sim, wall, cpu = sim + r["sim"], wall + r["wall"], cpu + r["cpu"]
+            speed[f"{backend}/{log}"] = {"sim": sim, "wall": wall, "cpu": cpu}
+    parts = {}
+    if breakdown_too:
+        for backend in ("crazyradio", "mavlink"):
+            r = one(scenario, 0, backend, "full", profile=True)
+            parts[backend] = {"parts": r["parts"], "cpu": r["cpu"]}
+    return {"speed": speed, "breakdown": parts}
+
+
+def _baseline(src: str, args: argparse.Namespace) -> dict:
+    env = {**os.environ, "PYTHONPATH": os.path.abspath(src)}
+    cmd = [
+        sys.executable,
+        __file__,
+        "--json",
+        "--scenario",
+        args.scenario,
+        "--seeds",
+        str(args.seeds),
+    ] + (["--no-breakdown"] if args.no_breakdown else [])
+    p = subprocess.run(cmd, env=env, capture_output=True, text=True, check=True, cwd=src)
+    return json.loads(p.stdout)
+
+
+def _print(title: str, res: dict, before: dict | None) -> None:
+    print(f"\n{title}")
+    print(
+        f"{'backend':<11} {'log':<8} {'sim s':>7} {'wall s':>7} {'cpu s':>7} "
+        f"{'× real (cpu)':>13} {'× real (wall)':>14}" + ("   before (cpu)" if before else "")
+    )
+    for key, s in res["speed"].items():
+        backend, log = key.split("/")
+        line = (
+            f"{backend:<11} {log:<8} {s['sim']:7.1f} {s['wall']:7.2f} {s['cpu']:7.2f} "
+            f"{s['sim'] / s['cpu']:12.1f}× {s['sim'] / s['wall']:13.1f}×"
+        )
+        b = (before or {}).get("speed", {}).get(key)
+        if b:
+            line += f"   {b['sim'] / b['cpu']:12.1f}×"
+        print(line)
+    if res["breakdown"]:
+        print("\nCPU seconds by component (cProfile, full log, seed 0; profiling slows it):")
+        cols = [*NAMES, "other"]
+        print(f"{'backend':<11} " + " ".join(f"{n:>8}" for n in cols) + f" {'total':>8}")
+        for side, r in (("after", res), ("before", before)):
+            if r is None:
+                continue
+            for backend, b in r["breakdown"].items():
+                parts = b["parts"]
+                label = backend if side == "after" else f"{backend[:4]} (bef)"
+                print(
+                    f"{label:<11} "
+                    + " ".join(f"{parts.get(n, 0.0):8.3f}" for n in cols)
+                    + f" {sum(parts.values()):8.3f}"
+                )
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__)
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     ap.add_argument("--scenario", default="palm-landing")
     ap.add_argument("--seeds", type=int, default=3)
     ap.add_argument("--no-breakdown", action="store_true")
+    ap.add_argument("--baseline", metavar="DIR", help="also measure this source tree (before)")
+    ap.add_argument("--json", action="store_true")
     args = ap.parse_args()
-    print(
-        f"{'backend':<11} {'log':<4} {'sim s':>7} {'wall s':>7} {'cpu s':>7} "
-        f"{'× real (cpu)':>13} {'× real (wall)':>14}"
-    )
-    for backend in ("crazyradio", "mavlink"):
-        for log in (True, False):
-            sim = wall = cpu = 0.0
-            for seed in range(args.seeds):
-                s, w, c = one(args.scenario, seed, backend, log)
-                sim, wall, cpu = sim + s, wall + w, cpu + c
-            print(
-                f"{backend:<11} {'yes' if log else 'no':<4} {sim:7.1f} {wall:7.2f} {cpu:7.2f} "
-                f"{sim / cpu:12.1f}× {sim / wall:13.1f}×"
-            )
-    if args.no_breakdown:
+    before = _baseline(args.baseline, args) if args.baseline else None
+    res = measure(args.scenario, args.seeds, not args.no_breakdown)
+    if args.json:
+        print(json.dumps(res, default=str))
         return
-    print("\nCPU seconds by component (one instrumented run with the log, seed 0):")
-    names = [*COMPONENTS, "loop"]
-    print(f"{'backend':<11} " + " ".join(f"{n:>8}" for n in names) + f" {'total':>8}")
-    for backend in ("crazyradio", "mavlink"):
-        with Breakdown() as b:
-            _sim, _wall, total = one(args.scenario, 0, backend, True)
-        parts = [b.cpu[n] for n in COMPONENTS]
-        parts.append(total - sum(parts))
-        print(f"{backend:<11} " + " ".join(f"{x:8.3f}" for x in parts) + f" {total:8.3f}")
+    if before is not None:
+        _print(f"before ({args.baseline}):", before, None)
+    _print("after (this tree):" if before else "this tree:", res, before)
 
 
 if __name__ == "__main__":

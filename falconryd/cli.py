@@ -24,6 +24,7 @@ COMMAND_MODULES = [
     "falconryd.flightlog.cli",
     "falconryd.mocap.cli",
     "falconryd.sim.cli",
+    "falconryd.sim.battery",
 ]
 
 

@@ -21,11 +21,14 @@ import tempfile
 import time
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from falconryd.errors import FalconrydError
 from falconryd.progress import flight_progress
 from falconryd.sim.verdict import BEHIND_GRACE_S
+
+if TYPE_CHECKING:
+    from falconryd.sim.lockstep import LockstepResult
 
 PLANNERS = ("paper", "smooth")
 # Results are reported on these seeds; tuning uses any others (issue 11: disjoint sets).
@@ -85,6 +88,11 @@ def fly(job: tuple[str, int, str, str]) -> dict[str, Any]:
             scenario, seed=seed, planner=planner, backend=backend,  # type: ignore[arg-type]
             log_path=Path(tmp) / "f.mcap",
         )  # fmt: skip
+    return flight_row(r)
+
+
+def flight_row(r: LockstepResult) -> dict[str, Any]:
+    """A finished lockstep flight → the row `fly` gives (also `falconryd battery`'s source)."""
     m = dict(r.metrics)
     # The part of the ripple at the goal-update rate (8–12 Hz): what the paper's Fig. 10 shows.
     ripple, share = m.get("ripple_mps"), m.get("ripple_band_share")
@@ -93,9 +101,9 @@ def fly(job: tuple[str, int, str, str]) -> dict[str, Any]:
     # Time spent closing in on the user from behind (the world's truth, every scenario).
     m["behind_s"] = round(r.observed.behind_s, 3)
     return {
-        "scenario": scenario,
-        "seed": seed,
-        "planner": planner,
+        "scenario": r.scenario,
+        "seed": r.seed,
+        "planner": r.planner,
         "metrics": m,
         "passed": r.passed,
         "failed_checks": sorted(k for k, ok in r.checks.items() if not ok),

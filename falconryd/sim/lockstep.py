@@ -11,6 +11,13 @@ transports (a seeded link model); bytes pass through every codec:
 
 Link faults of the scenario (loss, duplication, latency, silence) are
 applied by the seeded link model; the run is deterministic for a seed.
+
+`log_detail="battery"` (the batteries: `falconryd battery`, `falconryd compare`)
+writes the flight log the metrics and the verdict read, lighter: `/mocap/bodies`
+(55 % of the messages, read by no metric) at `BATTERY_MOCAP_LOG_HZ` and none of
+the derived Foxglove channels. Every other channel is the full log's, so the
+metrics are the same (`tests/test_lockstep_identical.py`). `falconryd sim` keeps
+the full log.
 """
 
 from __future__ import annotations
@@ -27,7 +34,7 @@ from pathlib import Path
 from typing import Any, Literal
 
 from falconryd.config import Config, replace
-from falconryd.events import FlightEvent
+from falconryd.events import FlightEvent, FrameSample
 from falconryd.flightlog.foxglove import FoxgloveTap
 from falconryd.flightlog.messages import run_msg
 from falconryd.flightlog.metrics import compute_metrics
@@ -43,12 +50,15 @@ from falconryd.sim.scenarios import Scenario, load_scenario
 from falconryd.sim.verdict import Observed, Observer, WorldEnd
 from falconryd.sim.world import BODY_IDS, BODY_NAMES, World
 from falconryd.station import Dest, Lane, Output, Source, Station
+from falconryd.ticker import Decimator
 
 MOTIVE_ADDR = ("127.0.0.1", 1510)
 CLIENT_ADDR = ("127.0.0.1", 50000)
 TRUTH_RATE_HZ = 100.0
 VEHICLE_POLL_HZ = 100.0
 SETTLE_AFTER_LANDING_S = 2.0  # keep simulating this long after a touchdown, then stop
+BATTERY_MOCAP_LOG_HZ = 10.0  # log_detail="battery": raw mocap bodies logged at this rate
+LogDetail = Literal["full", "battery"]
 Progress = Callable[[float, dict[str, Any]], None]
 FLIGHT_EVENTS = typing.get_args(FlightEvent)
 
@@ -117,7 +127,10 @@ class Lockstep:
         randomize: bool = True,
         natnet_version: tuple[int, int] = (4, 1),
         up_axis: Literal["y", "z"] = "y",
+        log_detail: LogDetail = "full",
     ) -> None:
+        if log_detail not in typing.get_args(LogDetail):
+            raise ValueError(f"log_detail {log_detail!r}: one of {typing.get_args(LogDetail)}")
         sc = load_scenario(scenario) if isinstance(scenario, str) else scenario
         self.world = World(sc, seed, randomize=randomize)
         self.scenario = self.world.scenario
@@ -134,11 +147,13 @@ class Lockstep:
         self.log_path = Path(log_path) if log_path is not None else None
         # keep=True: the metrics at the end read the flight from memory, not back from the file.
         # Simulated t = 0 is now (Unix epoch) in the log times; the tap adds the Foxglove channels.
-        self.recorder: FoxgloveTap | None = None
+        self.recorder: FoxgloveTap | Recorder | None = None
         if self.log_path is not None:
             rec = Recorder(self.log_path, keep=True, epoch_offset_ns=time.time_ns())
-            self.recorder = FoxgloveTap(rec, self.cfg)
+            self.recorder = FoxgloveTap(rec, self.cfg) if log_detail == "full" else rec
         self.log = RecordWriter(self.recorder)
+        self.log_detail = log_detail
+        self._mocap_log = Decimator(BATTERY_MOCAP_LOG_HZ) if log_detail == "battery" else None
         self.motive = MotiveServer(
             MotiveSettings(version=natnet_version, up_axis=up_axis, rate_hz=sc.mocap.rate_hz)
         )
@@ -196,7 +211,11 @@ class Lockstep:
             else:
                 for t, data in self._mocap_link.carry(d.data, now):
                     self._at(t, lambda t, data=data: self._motive_rx(data, t))
-        self.log.write(out.records)
+        records = out.records
+        if self._mocap_log is not None and records:
+            keep = self._mocap_log
+            records = [r for r in records if not isinstance(r, FrameSample) or keep.due(r.t)]
+        self.log.write(records)
         for r in out.records:
             if isinstance(r, FLIGHT_EVENTS):
                 self.events.append(r.as_dict())
@@ -410,11 +429,13 @@ def run_scenario(
     log_path: str | Path | None = None,
     cfg: Config | None = None,
     randomize: bool = True,
+    log_detail: LogDetail = "full",
 ) -> LockstepResult:
-    """Run one scenario in lockstep; the log (if a path is given) holds the whole flight."""
+    """Run one scenario in lockstep; the log (if a path is given) holds the whole flight
+    (`log_detail="battery"`: what the metrics read, see the module docstring)."""
     return Lockstep(
         scenario, seed=seed, cfg=cfg, planner=planner, backend=backend, log_path=log_path,
-        randomize=randomize,
+        randomize=randomize, log_detail=log_detail,
     ).run()  # fmt: skip
 
 
