@@ -40,7 +40,15 @@ def horizontal_distance(a: Vec, b: Vec) -> float:
 
 def is_finite(*arrays: np.ndarray | float) -> bool:
     """True when every number in every argument is finite (no NaN, no inf)."""
-    return all(bool(np.all(np.isfinite(a))) for a in arrays)
+    for a in arrays:
+        # The hot case (a position, a quaternion: ~25 000 calls a lockstep flight): Python
+        # floats, without numpy's per-call reduction machinery. The same answer.
+        if type(a) is np.ndarray and a.dtype.kind == "f" and a.size <= 8:
+            if not all(map(math.isfinite, a.tolist() if a.ndim == 1 else a.ravel().tolist())):
+                return False
+        elif not np.all(np.isfinite(a)):
+            return False
+    return True
 
 
 def wrap_angle(a: float) -> float:

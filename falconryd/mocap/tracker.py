@@ -34,7 +34,7 @@ from dataclasses import dataclass
 
 import numpy as np
 from filterpy.common import Q_discrete_white_noise
-from filterpy.kalman import predict
+from numpy import dot
 
 from falconryd.config import MocapSettings, TrackerSettings
 from falconryd.geometry import Vec, quat_continuous, quat_rotate
@@ -45,6 +45,15 @@ RESTART_BACKWARDS_FRAMES = 60  # a backwards jump this large means Motive restar
 RESTART_CLOCK_BACK_S = 0.5  # ... or its frame clock going back this much
 MAX_GAP_S = 1.0  # longer than this without a measurement: restart the filter at the next one
 MAX_EXTRAPOLATION_S = 0.5  # scene() predicts ahead at most this far
+
+
+def predict(
+    x: np.ndarray, P: np.ndarray, F: np.ndarray, Q: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """filterpy's `kalman.predict` (no control input, alpha 1), without its per-call checks:
+    the same `dot` products in the same order, so the same numbers to the last bit
+    (`tests/test_lockstep_identical.py` flies it against filterpy's) at a quarter of the cost."""
+    return dot(F, x), dot(dot(F, P), F.T) + Q
 
 
 @dataclass
@@ -78,6 +87,7 @@ class Tracker:
         self._tracks: dict[str, _Track] = {r: _Track() for r in ROLES}
         self._last_frame: int | None = None
         self._last_timestamp = -math.inf
+        self._scene: Scene | None = None  # the last scene(), until a frame or reset changes it
         self.frames_ignored = 0
         self.frames = 0
         self.restarts = 0
@@ -95,6 +105,7 @@ class Tracker:
         if unknown:
             raise ValueError(f"unknown body role(s) {sorted(unknown)}; roles are {ROLES}")
         changed = {r for r in roles if self.body_ids.get(r) != roles[r]}
+        self._scene = None
         self.body_ids.update({r: int(i) for r, i in roles.items()})
         for r in changed:  # a different body now plays this role: forget the old one
             self._tracks[r] = _Track()
@@ -103,6 +114,7 @@ class Tracker:
         """Forget every track (e.g. Motive restarted); body ids stay."""
         for r in ROLES:
             self._tracks[r] = _Track(resets=self._tracks[r].resets + 1)
+        self._scene = None
         self._last_frame = None
         self._last_timestamp = -math.inf
 
@@ -110,6 +122,7 @@ class Tracker:
         """One mocap frame (world frame). Repeated or backwards frames are ignored.
 
         `skip`: a body id to treat as absent from this frame (a pose the gate refused)."""
+        self._scene = None
         last = self._last_frame
         if last is not None and frame.frame_number <= last:
             # Motive restarted when its frame numbers jump far back or its clock went back;
@@ -168,10 +181,11 @@ class Tracker:
         # filterpy's update for H = [1 0 (0)], R = r²: K = P Hᵀ / S, x += K y,
         # P = (I - K H) P (I - K H)ᵀ + K R Kᵀ (Joseph form).
         K = P[:, 0] / S
-        tr.x = x + K[:, None] * y  # np.outer(K, y), without its overhead
+        Kc = K[:, None]
+        tr.x = x + Kc * y  # np.outer(K, y), without its overhead
         I_KH = self._eye.copy()
         I_KH[:, 0] -= K
-        tr.P = I_KH @ P @ I_KH.T + r2 * (K[:, None] * K)
+        tr.P = dot(dot(I_KH, P), I_KH.T) + r2 * (Kc * K)  # = I_KH @ P @ I_KH.T, bit for bit
         self._accept(tr, s, t, received_s, dt=dt)
 
     def _accept(
@@ -229,7 +243,13 @@ class Tracker:
         return BodyState(p, v, tr.quaternion.copy(), age, trusted)
 
     def scene(self, now: float) -> Scene:
-        """Chest, palm (wrist + configured offset) and drone at `now`."""
+        """Chest, palm (wrist + configured offset) and drone at `now`.
+
+        The same call again before the next frame gives the same (immutable) Scene: a
+        deadline asks for it up to four times (frame log, setpoint, gate, tick)."""
+        cached = self._scene
+        if cached is not None and cached.now == now:
+            return cached
         chest = self.body("chest", now)
         wrist = self.body("palm", now)
         drone = self.body("drone", now)
@@ -242,7 +262,8 @@ class Tracker:
             for r, b in (("chest", chest), ("palm", palm), ("drone", drone))
             if b is not None
         }
-        return Scene(now, chest, palm, drone, extras)
+        self._scene = Scene(now, chest, palm, drone, extras)
+        return self._scene
 
     def chest_forward(self, now: float) -> Vec | None:
         """Unit horizontal vector the user faces (the chest's forward axis in the world)."""

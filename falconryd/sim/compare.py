@@ -86,7 +86,7 @@ def fly(job: tuple[str, int, str, str]) -> dict[str, Any]:
     with tempfile.TemporaryDirectory(prefix="falconryd-cmp-") as tmp:
         r = run_scenario(
             scenario, seed=seed, planner=planner, backend=backend,  # type: ignore[arg-type]
-            log_path=Path(tmp) / "f.mcap",
+            log_path=Path(tmp) / "f.mcap", log_detail="battery",  # what the metrics read
         )  # fmt: skip
     return flight_row(r)
 

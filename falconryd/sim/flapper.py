@@ -430,70 +430,84 @@ class Flapper:
             self.eyaw += self._gyro_bias * h
 
     def _physics(self, dt: float) -> None:
+        # The hot loop (500 Hz): attributes read once into locals, every expression the same
+        # as the plain form, in the same order, so the same numbers to the last bit.
         p = self.params
         # Actuators.
         wn, z = p.pitch_wn, p.pitch_zeta
-        self.pitch_rate += (
-            wn * wn * (self.cmd_pitch - self.pitch) - 2 * z * wn * self.pitch_rate
-        ) * dt
-        self.pitch += self.pitch_rate * dt
+        pitch_rate = (
+            self.pitch_rate
+            + (wn * wn * (self.cmd_pitch - self.pitch) - 2 * z * wn * self.pitch_rate) * dt
+        )
+        pitch = self.pitch + pitch_rate * dt
         wn, z = p.roll_wn, p.roll_zeta
-        self.roll_rate += (wn * wn * (self.cmd_roll - self.roll) - 2 * z * wn * self.roll_rate) * dt
-        self.roll += self.roll_rate * dt
-        self.thrust_pwm += (self.cmd_thrust - self.thrust_pwm) * (dt / p.thrust_tau_s)
-        self.yaw_rate += (self.cmd_yaw_rate - self.yaw_rate) * (dt / p.yaw_servo_tau_s)
+        roll_rate = (
+            self.roll_rate
+            + (wn * wn * (self.cmd_roll - self.roll) - 2 * z * wn * self.roll_rate) * dt
+        )
+        roll = self.roll + roll_rate * dt
+        thrust_pwm = self.thrust_pwm + (self.cmd_thrust - self.thrust_pwm) * (dt / p.thrust_tau_s)
+        yaw_rate = self.yaw_rate + (self.cmd_yaw_rate - self.yaw_rate) * (dt / p.yaw_servo_tau_s)
+        self.pitch_rate, self.pitch, self.roll_rate, self.roll = pitch_rate, pitch, roll_rate, roll
+        self.thrust_pwm, self.yaw_rate = thrust_pwm, yaw_rate
         # Forces.
-        cr, sr = math.cos(self.roll), math.sin(self.roll)
-        cp, sp = math.cos(self.pitch), math.sin(self.pitch)
-        cy, sy = math.cos(self.yaw), math.sin(self.yaw)
-        volt = self.battery_v / p.battery_ref_v
-        thrust = G * (self.thrust_pwm / p.hover_pwm * volt) ** p.thrust_exponent
+        cr, sr = math.cos(roll), math.sin(roll)
+        cp, sp = math.cos(pitch), math.sin(pitch)
+        yaw = self.yaw
+        cy, sy = math.cos(yaw), math.sin(yaw)
+        lipo = self.lipo
+        volt = (lipo.voltage() - self.battery_sag_v) / p.battery_ref_v  # battery_v
+        thrust = G * (thrust_pwm / p.hover_pwm * volt) ** p.thrust_exponent
         bx, by, bz = p.drag
-        vbx = cy * self.vx + sy * self.vy
-        vby = -sy * self.vx + cy * self.vy
+        vx, vy, vz = self.vx, self.vy, self.vz
+        vbx = cy * vx + sy * vy
+        vby = -sy * vx + cy * vy
         dbx, dby = bx * vbx, by * vby
         ax = thrust * (cy * sp * cr + sy * sr) - (cy * dbx - sy * dby)
         ay = thrust * (sy * sp * cr - cy * sr) - (sy * dbx + cy * dby)
-        az = thrust * cp * cr - G - bz * self.vz
+        az = thrust * cp * cr - G - bz * vz
         if self.motors_on:  # the flapping wake's disturbance
             turb = self._turb
             ax += turb[0]
             ay += turb[1]
             az += turb[2]
-            self.lipo.draw(self.lipo.flapping_current(self.thrust_pwm / p.hover_pwm), dt)
+            lipo.draw(lipo.flapping_current(thrust_pwm / p.hover_pwm), dt)
         else:
-            self.lipo.draw(p.battery.idle_current_a, dt)
+            lipo.draw(p.battery.idle_current_a, dt)
         # Contact with the floor or a palm.
         h = self._support(self.px, self.py)
         self._support_h = h
-        if self.resting:
+        resting = self.resting
+        if resting:
             if az > 0.0:
-                self.resting = False
+                resting = self.resting = False
             else:
                 ax = ay = az = 0.0
-                self.vx = self.vy = self.vz = 0.0
+                vx = vy = vz = self.vx = self.vy = self.vz = 0.0
                 self.roll_rate = self.pitch_rate = self.yaw_rate = 0.0
                 self.roll = self.pitch = 0.0
-        if not self.resting:
-            self.vx += ax * dt
-            self.vy += ay * dt
-            self.vz += az * dt
-            self.px += self.vx * dt
-            self.py += self.vy * dt
-            self.pz += self.vz * dt
+        if not resting:
+            vx += ax * dt
+            vy += ay * dt
+            vz += az * dt
+            self.vx, self.vy, self.vz = vx, vy, vz
+            self.px += vx * dt
+            self.py += vy * dt
+            self.pz += vz * dt
             self.yaw += self.yaw_rate * dt
-            if h is not None and self.pz <= h and self.vz <= 0.0:
+            if h is not None and self.pz <= h and vz <= 0.0:
                 self.pz = h
                 self.vx = self.vy = self.vz = 0.0
-                self.resting = True
+                self.resting = resting = True
         self.ax, self.ay, self.az = ax, ay, az
         # Estimator prediction with the accelerometer (true acceleration + bias).
         b = self._bias
-        self.evx += (ax + b[0]) * dt
-        self.evy += (ay + b[1]) * dt
-        self.evz += (az + b[2]) * dt
-        self.ex += self.evx * dt
-        self.ey += self.evy * dt
-        self.ez += self.evz * dt
-        if self.resting:
+        evx = self.evx + (ax + b[0]) * dt
+        evy = self.evy + (ay + b[1]) * dt
+        evz = self.evz + (az + b[2]) * dt
+        self.evx, self.evy, self.evz = evx, evy, evz
+        self.ex += evx * dt
+        self.ey += evy * dt
+        self.ez += evz * dt
+        if resting:
             self.yaw_rate = 0.0

@@ -261,7 +261,7 @@ class Human:
             self.gesture = (
                 STRETCHED if self._g_to >= 0.999 else (BENT if self._g_to <= 0.001 else "partial")
             )
-        self._palm_prev = self._palm.copy()
+        self._palm_prev = self._palm  # _update_bodies makes new arrays: no copy needed
         self.t = t
         self._update_bodies(t)
         if dt > 0:

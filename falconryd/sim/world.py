@@ -89,16 +89,19 @@ class World:
     def step_to(self, t: float) -> None:
         """Advance the human and the drone to time t (s)."""
         f, hu = self.flapper, self.human
+        faulty = bool(self.scenario.faults)
         while self.t < t - 1e-9:
             tc = min(round(self.t + CHUNK_S, 9), t)
             was_resting = f.resting
-            palm0 = hu.palm_position
+            carried = was_resting and self._on_palm  # the human's step does not change these
+            palm0 = hu.palm_position if carried else None
             hu.drone_xy = (f.px, f.py)
             hu.step_to(tc)
-            if f.resting and self._on_palm:
+            if palm0 is not None:
                 d = hu.palm_position - palm0
                 f.carry(float(d[0]), float(d[1]), float(d[2]))
-            f.battery_sag_v = sum(x.volts for x in self._active("battery_sag", tc))
+            if faulty:
+                f.battery_sag_v = sum(x.volts for x in self._active("battery_sag", tc))
             f.step_to(tc)
             if f.resting and not was_resting:
                 self.touchdowns.append((tc, "palm" if self._on_palm else "floor"))
