@@ -126,6 +126,7 @@ class Human:
         self._g_t0, self._g_dur = 0.0, 1e-9
         self.g = g0
         self.gesture = spec.gesture
+        self._offset_cache: tuple[float, tuple[float, float, float]] | None = None
         self._palm = np.zeros(3)
         self._palm_prev = np.zeros(3)
         self._chest = np.zeros(3)
@@ -180,6 +181,14 @@ class Human:
 
     def palm_offset_local(self, g: float) -> tuple[float, float, float]:
         """Palm relative to the chest in the chest frame (forward, left, up) for gesture g∈[0,1]."""
+        cached = self._offset_cache
+        if cached is not None and cached[0] == g:  # g holds still between gestures
+            return cached[1]
+        out = self._palm_offset(g)
+        self._offset_cache = (g, out)
+        return out
+
+    def _palm_offset(self, g: float) -> tuple[float, float, float]:
         s = self.spec
         lat = -s.palm_lateral_m
         # Bent: palm in front of the chest, lower (d ≈ 0.25 m).

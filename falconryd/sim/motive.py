@@ -50,7 +50,6 @@ from typing import Any, Literal
 import numpy as np
 
 from falconryd.errors import FalconrydError
-from falconryd.geometry import zup_to_yup_position, zup_to_yup_quat
 from falconryd.mocap import natnet
 from falconryd.mocap.natnet import NatNetError
 from falconryd.scene import RigidBodySample
@@ -215,15 +214,13 @@ class MotiveServer:
         yup = self.settings.up_axis == "y"
         bodies = []
         for smp in samples:
-            p = np.asarray(smp.position, dtype=float)
-            q = np.asarray(smp.quaternion, dtype=float)
-            if yup:
-                p, q = zup_to_yup_position(p), zup_to_yup_quat(q)
-            px, py, pz = p.tolist()
+            px, py, pz = np.asarray(smp.position, dtype=float).tolist()
+            qx, qy, qz, qw = np.asarray(smp.quaternion, dtype=float).tolist()
+            if yup:  # zup_to_yup_position / zup_to_yup_quat on floats (mocap rate × bodies)
+                px, py, pz = px, pz, -py
+                qx, qy, qz = qx, qz, -qy
             valid = bool(smp.tracking_valid) and all(map(math.isfinite, (px, py, pz)))
-            if valid:
-                qx, qy, qz, qw = q.tolist()
-            else:  # Motive sends zeros for a body it lost
+            if not valid:  # Motive sends zeros for a body it lost
                 px = py = pz = qx = qy = qz = 0.0
                 qw = 1.0
             bodies.append(
