@@ -177,3 +177,13 @@ def test_without_dask_a_clear_line_and_one_worker_still_runs(tmp_path: Path) -> 
     p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert p.returncode == 2 and "Traceback" not in p.stderr
     assert p.stderr.strip().splitlines()[-1].startswith("falconryd: Dask is not installed")
+
+
+def test_compare_write_keeps_the_hand_written_sections(tmp_path: Path) -> None:
+    from falconryd.sim.compare import kept_sections
+
+    page = tmp_path / "results.md"
+    assert kept_sections(page) == ""  # no page yet
+    block = "<!-- kept: battery -->\n## Battery\n\n1 flight\n<!-- /kept -->"
+    page.write_text(f"# old tables\n\n{block}\n\nold rest\n")
+    assert kept_sections(page).strip() == block

@@ -407,6 +407,24 @@ def update_readme(path: Path, block: str) -> None:
     path.write_text(text[:a] + block + text[b + len(README_END) :])
 
 
+KEEP_START, KEEP_END = "<!-- kept: ", "<!-- /kept -->"
+
+
+def kept_sections(path: Path) -> str:
+    """The blocks of an existing results page that `--write` keeps (the battery and speed
+    figures, written by hand from their benches), each between `<!-- kept: NAME -->` and
+    `<!-- /kept -->`; '' when there are none."""
+    try:
+        text = path.read_text()
+    except OSError:
+        return ""
+    out, at = [], 0
+    while (a := text.find(KEEP_START, at)) >= 0 and (b := text.find(KEEP_END, a)) >= 0:
+        out.append(text[a : b + len(KEEP_END)])
+        at = b + len(KEEP_END)
+    return "".join(f"\n{block}\n" for block in out)
+
+
 def run_compare_cli(args: argparse.Namespace) -> int:
     scenarios = [s.strip() for s in args.scenarios.split(",") if s.strip()]
     seeds = eval_seeds(args.seeds, args.first_seed)
@@ -442,7 +460,8 @@ def run_compare_cli(args: argparse.Namespace) -> int:
             command=f"{cmd} --write {args.write}", date=time.strftime("%Y-%m-%d"), wall=wall,
             seeds=seeds_label(seeds),
         )  # fmt: skip
-        Path(args.write).write_text(head + goals(summary, rows) + "\n" + table(summary))
+        page = head + goals(summary, rows) + "\n" + table(summary)
+        Path(args.write).write_text(page + kept_sections(Path(args.write)))
         if args.readme:
             update_readme(Path(args.readme), readme_block(summary, rows, cmd))
     return 0

@@ -94,8 +94,19 @@ class _Link:
         self.name = name
         self.rng = rng
         self.dropped = 0
+        # Without faults the link's figures are the scenario's constants: the world's queries
+        # (which scan the fault list) answer the same, and the RNG draws are the same.
+        sc = world.scenario
+        self._steady = not sc.faults
+        radio = name == "radio"
+        link = sc.radio if radio else sc.mocap
+        self._loss = sc.radio.loss_rate if radio else 0.0
+        self._dup = sc.radio.duplicate_rate if radio else 0.0
+        self._latency, self._jitter = link.latency_s, link.jitter_s
 
     def carry(self, data: bytes, now: float) -> list[tuple[float, bytes]]:
+        if self._steady:
+            return self._carry_steady(data, now)
         w = self.world
         if self.name == "radio" and w.radio_silent(now):
             self.dropped += 1
@@ -108,6 +119,21 @@ class _Link:
         out = [(t, data)]
         dup = w.link_duplicate_rate(self.name, now)
         if dup > 0 and self.rng.random() < dup:
+            out.append((t + 0.0005, data))
+        return out
+
+    def _carry_steady(self, data: bytes, now: float) -> list[tuple[float, bytes]]:
+        """`carry` of a scenario without faults (World.link_* with nothing active)."""
+        rng = self.rng
+        loss = self._loss
+        if loss > 0 and rng.random() < loss:
+            self.dropped += 1
+            return []
+        jit = self._jitter
+        t = now + max(0.0, self._latency + (rng.gauss(0.0, jit) if jit > 0 else 0.0))
+        out = [(t, data)]
+        dup = self._dup
+        if dup > 0 and rng.random() < dup:
             out.append((t + 0.0005, data))
         return out
 
