@@ -187,3 +187,11 @@ def test_compare_write_keeps_the_hand_written_sections(tmp_path: Path) -> None:
     block = "<!-- kept: battery -->\n## Battery\n\n1 flight\n<!-- /kept -->"
     page.write_text(f"# old tables\n\n{block}\n\nold rest\n")
     assert kept_sections(page).strip() == block
+
+
+def test_a_csv_with_only_the_header_is_a_battery_that_never_flew(tmp_path: Path) -> None:
+    out = tmp_path / "h.csv"
+    out.write_text(",".join(COLUMNS) + "\n")  # e.g. the scheduler was unreachable
+    run = run_battery([], out, workers=1)  # no --resume needed
+    assert (run.flown, run.summary.n) == (0, 0)
+    assert out.read_text() == ",".join(COLUMNS) + "\n"  # no second header

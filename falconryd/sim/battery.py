@@ -148,7 +148,8 @@ class RowFile:
         self.path = path
         self.done: dict[tuple[str, str, str, str], dict[str, str]] = {}
         if path.exists() and path.stat().st_size > 0:
-            if not resume:
+            header_only = _read_head(path) == ",".join(COLUMNS) + "\n"  # a battery that never flew
+            if not resume and not header_only:
                 raise BatteryError(f"{path} exists: --resume to continue it, or another --out")
             self._read_existing()
         elif resume and not path.exists():
@@ -187,6 +188,11 @@ class RowFile:
 
     def close(self) -> None:
         self._f.close()
+
+
+def _read_head(path: Path) -> str:
+    with open(path, encoding="utf-8", errors="replace") as f:
+        return f.read(len(",".join(COLUMNS)) + 2)
 
 
 def read_rows(path: str | Path) -> list[dict[str, str]]:
