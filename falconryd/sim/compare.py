@@ -21,11 +21,14 @@ import tempfile
 import time
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from falconryd.errors import FalconrydError
 from falconryd.progress import flight_progress
 from falconryd.sim.verdict import BEHIND_GRACE_S
+
+if TYPE_CHECKING:
+    from falconryd.sim.lockstep import LockstepResult
 
 PLANNERS = ("paper", "smooth")
 # Results are reported on these seeds; tuning uses any others (issue 11: disjoint sets).
@@ -83,8 +86,13 @@ def fly(job: tuple[str, int, str, str]) -> dict[str, Any]:
     with tempfile.TemporaryDirectory(prefix="falconryd-cmp-") as tmp:
         r = run_scenario(
             scenario, seed=seed, planner=planner, backend=backend,  # type: ignore[arg-type]
-            log_path=Path(tmp) / "f.mcap",
+            log_path=Path(tmp) / "f.mcap", log_detail="battery",  # what the metrics read
         )  # fmt: skip
+    return flight_row(r)
+
+
+def flight_row(r: LockstepResult) -> dict[str, Any]:
+    """A finished lockstep flight → the row `fly` gives (also `falconryd battery`'s source)."""
     m = dict(r.metrics)
     # The part of the ripple at the goal-update rate (8–12 Hz): what the paper's Fig. 10 shows.
     ripple, share = m.get("ripple_mps"), m.get("ripple_band_share")
@@ -93,9 +101,9 @@ def fly(job: tuple[str, int, str, str]) -> dict[str, Any]:
     # Time spent closing in on the user from behind (the world's truth, every scenario).
     m["behind_s"] = round(r.observed.behind_s, 3)
     return {
-        "scenario": scenario,
-        "seed": seed,
-        "planner": planner,
+        "scenario": r.scenario,
+        "seed": r.seed,
+        "planner": r.planner,
         "metrics": m,
         "passed": r.passed,
         "failed_checks": sorted(k for k, ok in r.checks.items() if not ok),
@@ -399,6 +407,24 @@ def update_readme(path: Path, block: str) -> None:
     path.write_text(text[:a] + block + text[b + len(README_END) :])
 
 
+KEEP_START, KEEP_END = "<!-- kept: ", "<!-- /kept -->"
+
+
+def kept_sections(path: Path) -> str:
+    """The blocks of an existing results page that `--write` keeps (the battery and speed
+    figures, written by hand from their benches), each between `<!-- kept: NAME -->` and
+    `<!-- /kept -->`; '' when there are none."""
+    try:
+        text = path.read_text()
+    except OSError:
+        return ""
+    out, at = [], 0
+    while (a := text.find(KEEP_START, at)) >= 0 and (b := text.find(KEEP_END, a)) >= 0:
+        out.append(text[a : b + len(KEEP_END)])
+        at = b + len(KEEP_END)
+    return "".join(f"\n{block}\n" for block in out)
+
+
 def run_compare_cli(args: argparse.Namespace) -> int:
     scenarios = [s.strip() for s in args.scenarios.split(",") if s.strip()]
     seeds = eval_seeds(args.seeds, args.first_seed)
@@ -434,7 +460,8 @@ def run_compare_cli(args: argparse.Namespace) -> int:
             command=f"{cmd} --write {args.write}", date=time.strftime("%Y-%m-%d"), wall=wall,
             seeds=seeds_label(seeds),
         )  # fmt: skip
-        Path(args.write).write_text(head + goals(summary, rows) + "\n" + table(summary))
+        page = head + goals(summary, rows) + "\n" + table(summary)
+        Path(args.write).write_text(page + kept_sections(Path(args.write)))
         if args.readme:
             update_readme(Path(args.readme), readme_block(summary, rows, cmd))
     return 0
