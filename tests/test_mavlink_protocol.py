@@ -120,6 +120,22 @@ def test_command_retries_then_times_out_with_a_named_error() -> None:
     assert proto.pending() == []
 
 
+@pytest.mark.parametrize("sent_at", [15.9, 0.1, 1.7, 3.3, 7.05])
+def test_polled_at_its_own_deadline_the_protocol_moves_it(sent_at: float) -> None:
+    # 15.9 + 0.25 is 16.15 exactly, while 16.15 − 15.9 < 0.25 in floating point: the retry
+    # was due by next_deadline() and not by poll(), so the deadline never moved — lockstep
+    # stopped ("station deadline did not advance", radio_degraded MAVLink seed 5), and the
+    # daemon's timer would have spun on it.
+    proto = MavlinkProtocol()
+    proto.action(RadioAction(ActionKind.DISARM), sent_at)
+    now = sent_at
+    for _ in range(100):  # heartbeats, probes, the retries and the timeout, each at its instant
+        now = max(proto.next_deadline(), now)
+        proto.poll(now)
+        assert proto.next_deadline() > now, (now, proto.pending())
+    assert proto.pending() == [] and proto.counters["commands_timed_out"] == 1
+
+
 def test_ack_stops_the_retries() -> None:
     results = []
     proto = MavlinkProtocol(on_command_result=lambda c, r: results.append((c, r)))

@@ -162,6 +162,7 @@ class Tracker:
         if dt <= 0.0:  # same instant (or out of order within a frame): nothing new
             return
         F, Q = self._model(dt)
+        assert tr.P is not None  # a track with a state has its covariance (_restart)
         x, P = predict(tr.x, tr.P, F, Q)
         r2 = r_std * r_std
         y = z - x[0]

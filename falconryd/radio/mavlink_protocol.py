@@ -665,7 +665,8 @@ class MavlinkProtocol:
         if self._queue and not any(not p.urgent for p in self._pending.values()):
             return -math.inf  # a queued command may go out now
         if self.tel.last_rx_s is not None and self._was_connected:
-            t = min(t, self.tel.last_rx_s + self.link_timeout_s)
+            # just past it: heard means strictly younger than link_timeout_s
+            t = min(t, self.tel.last_rx_s + self.link_timeout_s + 1e-6)
         t = min(t, self._next_probe)  # the uplink probe (TIMESYNC)
         if self.tel.last_ack_s is not None and self._was_connected:
             # just past it: the uplink counts as lost strictly after ack_timeout_s
@@ -687,8 +688,8 @@ class MavlinkProtocol:
             out.append(self._pack(hb, now))
         out += self._probe(now)
         for key, p in list(self._pending.items()):
-            if now - p.sent_s < p.timeout_s:
-                continue
+            if now < p.sent_s + p.timeout_s:  # the same sum as next_deadline's: at that
+                continue  # instant it is due (now − sent < timeout can round the other way)
             if p.attempts >= COMMAND_RETRIES:
                 del self._pending[key]
                 self.tel.last_error = self._refused(p, None, now).reason
