@@ -406,16 +406,24 @@ def test_landing_is_confirmed_by_the_vehicle_not_by_the_clock():
     assert kinds(acts) == [ActionKind.STOP_MOTORS, ActionKind.DISARM]
 
 
-def test_motors_that_start_again_after_the_touchdown_are_stopped_again_then_estopped():
-    # A setpoint that overtook the stop on the link restarts the motors on the palm: the
-    # vehicle's own word (still flying) brings the stop again, then an emergency stop.
+ON_PALM = STRETCHED + np.array([0.01, 0.0, 0.01])
+
+
+def landed_on_the_palm() -> tuple[Run, np.ndarray]:
+    """A Pilot that flew the approach and touched down on the stretched palm."""
     r = Run()
     r.airborne()
     r.until(S.APPROACH, palm=STRETCHED)
     hover = STRETCHED + np.array([0.0, 0.0, 0.25])
     r.until(S.FINAL, drone=hover + np.array([0.02, 0.0, 0.0]))
-    on_palm = STRETCHED + np.array([0.01, 0.0, 0.01])
-    r.until(S.LANDED_ON_PALM, drone=on_palm)
+    r.until(S.LANDED_ON_PALM, drone=ON_PALM)
+    return r, ON_PALM
+
+
+def test_motors_that_start_again_after_the_touchdown_are_stopped_again_then_estopped():
+    # A setpoint that overtook the stop on the link restarts the motors on the palm: the
+    # vehicle's own word (still flying) brings the stop again, then an emergency stop.
+    r, on_palm = landed_on_the_palm()
     landed_at = r.t
     stops: list[tuple[float, ActionKind]] = []
     for _ in range(40):  # 4 s of "flying" on the palm
@@ -431,12 +439,6 @@ def test_motors_that_start_again_after_the_touchdown_are_stopped_again_then_esto
 
 
 def test_a_vehicle_that_rests_after_the_touchdown_gets_no_second_stop():
-    r = Run()
-    r.airborne()
-    r.until(S.APPROACH, palm=STRETCHED)
-    hover = STRETCHED + np.array([0.0, 0.0, 0.25])
-    r.until(S.FINAL, drone=hover + np.array([0.02, 0.0, 0.0]))
-    on_palm = STRETCHED + np.array([0.01, 0.0, 0.01])
-    r.until(S.LANDED_ON_PALM, drone=on_palm)
+    r, on_palm = landed_on_the_palm()
     acts = [a for _ in range(30) for a in r.tick(vehicle="armed", drone=on_palm)]
     assert acts == []
