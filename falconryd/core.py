@@ -39,6 +39,7 @@ from falconryd.geometry import Quat, Vec
 from falconryd.loop_watchdog import FAULT_HOLD_S
 from falconryd.mocap.tracker import Tracker
 from falconryd.pilot import Pilot
+from falconryd.safety.estimate_check import EstimateCheck
 from falconryd.safety.monitor import Action, Fault
 from falconryd.safety.pose_gate import GateLimits, PoseGate
 from falconryd.scene import MocapFrame, Scene, finite_or_none
@@ -98,6 +99,7 @@ class Core:
         )
         # Every drone pose passes the gate before the tracker and the drone's estimator.
         self.pose_gate = PoseGate(GateLimits.from_config(cfg))
+        self.estimate_check = EstimateCheck()  # and the vehicle's estimate must agree, in flight
         self.mocap_fault: str | None = None  # the stream's own fault (receiver), set per tick
         self.timing: dict[str, float] = {}  # the daemon's own timing faults: counts, worst
         self._names_by_id: dict[int, str] = {}
@@ -163,10 +165,17 @@ class Core:
         out.pose = (sample.position, sample.quaternion, t)
         return out
 
-    def _mocap_faults(self) -> tuple[Fault, ...]:
+    def _mocap_faults(self, now: float) -> tuple[Fault, ...]:
         """The mocap path's own faults, ranked by the monitor like a dropout (BRAKE, then LAND
-        once the refused drone pose is old enough)."""
+        once the refused drone pose is old enough); a sustained disagreement with the
+        vehicle's own estimate lands in place at once."""
         faults = []
+        drone = self.tracker.scene(now).drone
+        disagree = self.estimate_check.update(drone, self.telemetry, now, self.flying)
+        if disagree is not None:
+            faults.append(
+                Fault("estimate_disagrees", Action.LAND, disagree, self.estimate_check.error_m)
+            )
         gate = self.pose_gate.fault
         if gate is not None:
             faults.append(Fault("mocap_implausible", Action.BRAKE, gate, None))
@@ -183,7 +192,7 @@ class Core:
         self.telemetry = telemetry
         self._last_tick_s = now
         self.tracker.airborne = self.flying
-        self.pilot.safety.mocap_faults = self._mocap_faults()
+        self.pilot.safety.mocap_faults = self._mocap_faults(now)
         out = CoreOutput(actions=self.pilot.tick(self.tracker.scene(now), telemetry, now))
         out.records += self._drain()
         if telemetry is not None:

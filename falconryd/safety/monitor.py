@@ -23,6 +23,8 @@ Two jobs, both pure:
   mocap_implausible     a run of drone poses the pose gate refused  BRAKE (then the
                                                                     pose ages: LAND)
   mocap_corrupt         a burst of malformed NatNet datagrams       BRAKE
+  estimate_disagrees    mocap and the drone's own estimate > 0.3 m  LAND (in place)
+                        apart (+ speed × telemetry age) for 0.5 s
   overspeed             measured drone speed > v_max + 0.3 m/s      BRAKE
   above_ceiling         drone above the room's ceiling, or 0.3 m    LAND (descend
                         above the ceiling over the user's head      in place)
@@ -36,8 +38,9 @@ Two jobs, both pure:
   setpoint_gap          no setpoint for 150 ms while streaming      BRAKE
   ====================  ==========================================  ==============
 
-  The two mocap faults are found at the edges (`safety.pose_gate`,
-  `mocap.stream_guard`) and handed in as `mocap_faults` before each tick.
+  The mocap faults are found at the edges (`safety.pose_gate`,
+  `mocap.stream_guard`, `safety.estimate_check`) and handed in as `mocap_faults`
+  before each tick.
 
   overspeed and above_ceiling watch the drone itself, not the commands: whatever the
   planner wants, a drone measured breaking the caps is braked or brought
