@@ -159,7 +159,11 @@ class LoopWatchdog(threading.Thread):
             if stalled > self.monitor.threshold_s and not in_stall:
                 in_stall, stack_logged = True, False
                 self.seen += 1
-                log.warning("event loop not running for %.0f ms (watchdog thread)", stalled * 1e3)
+                log.warning(
+                    "event loop not running for %.0f ms (watchdog thread), at %s",
+                    stalled * 1e3,
+                    self.loop_where(),
+                )
                 if self.on_stall is not None:
                     self.on_stall(stalled)
             elif stalled <= self.monitor.threshold_s:
@@ -169,6 +173,18 @@ class LoopWatchdog(threading.Thread):
                 log.warning(
                     "event loop stuck for %.1f s, in:\n%s", stalled, self.loop_stack().rstrip()
                 )
+
+    def loop_where(self, depth: int = 3) -> str:
+        """The loop thread's innermost `depth` frames on one line, innermost first: where a
+        short stall is spent (a blocking write, a lazy import), cheap enough for every stall."""
+        frame = sys._current_frames().get(self.loop_thread_id)
+        if frame is None:
+            return "(no frame)"
+        where = [
+            f"{f.f_code.co_filename.rsplit('/', 1)[-1]}:{lineno} {f.f_code.co_name}"
+            for f, lineno in traceback.walk_stack(frame)
+        ][:depth]
+        return " < ".join(where)
 
     def loop_stack(self) -> str:
         """Where the loop thread is right now (its Python stack, innermost last), then every

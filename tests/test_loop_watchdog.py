@@ -94,6 +94,10 @@ def test_a_long_stall_logs_where_the_loop_thread_is_stuck(caplog, monkeypatch) -
             wd.join(2.0)
     stuck = [r.getMessage() for r in caplog.records if "stuck for" in r.getMessage()]
     assert len(stuck) == 1 and "a_blocking_call_in_the_loop" in stuck[0], caplog.text
+    # the first warning, as the stall begins, already names where in one line
+    first = [r.getMessage() for r in caplog.records if "not running for" in r.getMessage()]
+    assert len(first) == 1 and "a_blocking_call_in_the_loop" in first[0], caplog.text
+    assert "\n" not in first[0]
 
 
 def test_frames_queued_during_a_stall_are_dropped_fresh_ones_pass() -> None:
