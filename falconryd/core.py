@@ -28,6 +28,7 @@ from falconryd.events import (
     FrameSample,
     Record,
     ReferenceSample,
+    SafetyIntervention,
     SceneSample,
     StateChanged,
     TelemetrySample,
@@ -347,8 +348,27 @@ class Core:
 
     def _drain(self) -> list[FlightEvent]:
         out = self.pilot.drain_events()
+        # A fault's state change names the fault (kind and reason): "failsafe (fault)" alone
+        # leaves whoever reads the journal guessing which of a dozen faults it was.
+        faults = {
+            e.t: e
+            for e in out
+            if isinstance(e, SafetyIntervention) and e.intervention == self.pilot.last_fault
+        }
         for ev in out:
             self.recent_events.append(ev)
-            if isinstance(ev, StateChanged):
+            if not isinstance(ev, StateChanged):
+                continue
+            why = faults.get(ev.t) if ev.event in ("fault", "estop") else None
+            if why is None:
                 log.info("flight: %s → %s (%s)", ev.prev, ev.state, ev.event)
+            else:
+                log.warning(
+                    "flight: %s → %s (%s: %s — %s)",
+                    ev.prev,
+                    ev.state,
+                    ev.event,
+                    why.intervention,
+                    why.reason,
+                )
         return out

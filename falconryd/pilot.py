@@ -216,6 +216,11 @@ class Pilot:
         """The planner's (p, v, a) for the log, while it flies."""
         return self.planner.reference() if self._planning else None
 
+    @property
+    def last_fault(self) -> str | None:
+        """The kind of the newest fault (`status`'s `last_fault`)."""
+        return self._last_fault
+
     def drain_events(self) -> list[FlightEvent]:
         """State changes, gesture changes and safety interventions since the last call."""
         out: list[FlightEvent] = list(self._events)

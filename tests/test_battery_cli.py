@@ -127,7 +127,9 @@ def test_resume_flies_only_what_is_missing_and_survives_a_torn_row(tmp_path: Pat
 
 def test_a_worker_killed_mid_flight_loses_nothing(tmp_path: Path) -> None:
     pytest.importorskip("distributed")
-    jobs = battery.jobs_of(["palm-landing"], [0, 1], ["smooth"], ["crazyradio"])
+    # Three flights on two workers: when the first row arrives the third is running (with two,
+    # both could end together on a busy host and leave nothing to kill).
+    jobs = battery.jobs_of(["palm-landing"], [0, 1, 2], ["smooth"], ["crazyradio"])
     with battery.dask_client(2, None) as client:
         pids = client.run(os.getpid)
         killed: list[int] = []
@@ -144,9 +146,9 @@ def test_a_worker_killed_mid_flight_loses_nothing(tmp_path: Path) -> None:
                         os.kill(killed[0], signal.SIGKILL)
                         break
                     time.sleep(0.05)
-        if not killed:  # the first row came after every flight had started: kill before
+        if not killed:
             pytest.fail("no running flight to kill")
-    assert len(rows) == 2
+    assert len(rows) == 3
     assert all(r["error"] == "" for r in rows), [r["error"] for r in rows]
     reference = [battery.fly_row(j) for j in jobs]
     assert _by_job(rows) == _by_job(reference)  # the retried flight is the same flight

@@ -165,8 +165,11 @@ def test_status_watch_refreshes_until_interrupted(served):
     uptimes = [json.loads(x)["daemon"]["uptime_s"] for x in lines]
     assert uptimes == sorted(uptimes) and uptimes[-1] > uptimes[0]
     p.send_signal(signal.SIGINT)
-    assert p.wait(10) == 0
-    assert "Traceback" not in p.stderr.read()
+    # communicate, not wait: the watch may have filled the pipe meanwhile (a busy host), and
+    # its exit flushes stdout — unread, that flush would block it for good.
+    _, err = p.communicate(timeout=20)
+    assert p.returncode == 0
+    assert "Traceback" not in err
 
 
 def test_status_watch_ends_with_exit_1_when_the_daemon_goes(served):
@@ -180,9 +183,10 @@ def test_status_watch_ends_with_exit_1_when_the_daemon_goes(served):
     assert "state" in p.stdout.readline()
     served.close()
     t0 = time.monotonic()
-    assert p.wait(30) == 1
+    _, err = p.communicate(timeout=30)  # draining stdout: a full pipe would block its exit
+    assert p.returncode == 1
     assert time.monotonic() - t0 < 15  # it polls every 0.1 s; generous for a loaded machine
-    err = p.stderr.read().strip()
+    err = err.strip()
     assert "Traceback" not in err and "falconryd is not running" in err
 
 

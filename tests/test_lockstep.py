@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import logging
 from pathlib import Path
 
 import pytest
@@ -76,3 +77,14 @@ def test_the_planners_r_p_is_the_simulated_users_arm() -> None:
         assert ls.core.pilot.geo.r_p == ls.world.human.arm_length
         arms.add(ls.cfg.user.arm_length_m)
     assert len(arms) == 3 and all(0.55 <= a <= 0.75 for a in arms)
+
+
+def test_a_fault_is_named_in_the_log_with_its_state_change(caplog, tmp_path: Path) -> None:
+    """`flight: approach → failsafe (fault)` alone does not say which fault it was."""
+    with caplog.at_level(logging.INFO, logger="falconryd"):
+        r = run_scenario("drone-mocap-dropout", seed=3, log_path=tmp_path / "f.mcap")
+    assert r.passed, r.checks
+    lines = [m.getMessage() for m in caplog.records if "(fault" in m.getMessage()]
+    assert lines, caplog.text
+    assert all(" — " in ln for ln in lines), lines
+    assert any("drone_stale" in ln for ln in lines), lines
