@@ -153,6 +153,13 @@ def test_socket_from_config_file(served, tmp_path, capsys):
     assert proc.returncode == 0 and json.loads(proc.stdout)["state"] == "idle"
 
 
+def _sigint_as_on_a_terminal() -> None:
+    # A suite started in the background by a non-interactive shell (`cmd &`) inherits SIGINT
+    # ignored, and Python then leaves it ignored: Ctrl-C could never reach the child. The
+    # test is of a user's terminal, where SIGINT has its default action.
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def test_status_watch_refreshes_until_interrupted(served):
     p = subprocess.Popen(
         [*CLI, "status", "--watch", "0.2", "--json", "--socket", str(served.socket)],
@@ -160,14 +167,13 @@ def test_status_watch_refreshes_until_interrupted(served):
         stderr=subprocess.PIPE,
         text=True,
         cwd=ROOT,
+        preexec_fn=_sigint_as_on_a_terminal,
     )
     lines = [p.stdout.readline() for _ in range(3)]
     uptimes = [json.loads(x)["daemon"]["uptime_s"] for x in lines]
     assert uptimes == sorted(uptimes) and uptimes[-1] > uptimes[0]
     p.send_signal(signal.SIGINT)
-    # communicate, not wait: the watch may have filled the pipe meanwhile (a busy host), and
-    # its exit flushes stdout — unread, that flush would block it for good.
-    _, err = p.communicate(timeout=20)
+    _, err = p.communicate(timeout=20)  # draining stdout meanwhile
     assert p.returncode == 0
     assert "Traceback" not in err
 
@@ -183,7 +189,7 @@ def test_status_watch_ends_with_exit_1_when_the_daemon_goes(served):
     assert "state" in p.stdout.readline()
     served.close()
     t0 = time.monotonic()
-    _, err = p.communicate(timeout=30)  # draining stdout: a full pipe would block its exit
+    _, err = p.communicate(timeout=30)  # draining stdout meanwhile
     assert p.returncode == 1
     assert time.monotonic() - t0 < 15  # it polls every 0.1 s; generous for a loaded machine
     err = err.strip()
