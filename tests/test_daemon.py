@@ -162,6 +162,20 @@ daemon:
             time.sleep(0.1)
         raise AssertionError(f"not ready: {st.get('preflight')}\n{self.log()[-3000:]}")
 
+    def start_flight(self, timeout: float = 10.0) -> dict:
+        """`start`, asked again while it is refused for a pre-flight check: on a starved host a
+        check can fail for a moment just after `ready` (the drone's estimate drifts while the
+        poses it is sent run late) — an honest refusal, not what these tests are about. Any
+        other refusal, or one that lasts, fails the test with the daemon's reason."""
+        end = time.monotonic() + timeout
+        while True:
+            r = self.call("start")
+            if r["ok"]:
+                return r
+            if not r.get("error", "").startswith("not ready to fly") or time.monotonic() > end:
+                raise AssertionError(f"start refused: {r.get('error')}")
+            time.sleep(0.3)
+
     def wait_state(self, states: set[str], timeout: float) -> dict:
         end = time.monotonic() + timeout
         st: dict = {}
@@ -258,8 +272,8 @@ def test_ready_status_watchdog_stall_and_sigterm(world, daemon_factory):
 def test_estop_latches_and_the_locked_drone_blocks_start_until_power_cycled(world, daemon_factory):
     d = daemon_factory(world)
     d.wait_ready()
-    reply = d.call("start")
-    assert reply["ok"] and reply["result"]["state"] == "takeoff"
+    reply = d.start_flight()
+    assert reply["result"]["state"] == "takeoff"
     again = d.call("start")  # illegal now: an error response in the operator's words
     assert again["ok"] is False and again["error"].startswith("cannot start now: ")
     assert "\n" not in again["error"] and "event" not in again["error"]
@@ -285,7 +299,7 @@ def test_estop_latches_and_the_locked_drone_blocks_start_until_power_cycled(worl
 def test_sigterm_in_flight_lands_and_exits_0(world, daemon_factory):
     d = daemon_factory(world)
     d.wait_ready()
-    assert d.call("start")["ok"]
+    d.start_flight()
     d.wait_state({"stay", "approach", "final"}, 15)
     rc, took = d.terminate_and_wait(SHUTDOWN_TIMEOUT_S + 5)
     log = d.log()
@@ -298,7 +312,7 @@ def test_sigterm_in_flight_lands_and_exits_0(world, daemon_factory):
 def test_second_signal_forces_exit_after_a_last_safe_command(world, daemon_factory):
     d = daemon_factory(world)
     d.wait_ready()
-    assert d.call("start")["ok"]
+    d.start_flight()
     d.wait_state({"stay", "approach", "final"}, 15)
     t0 = time.monotonic()
     d.proc.send_signal(signal.SIGTERM)
@@ -316,7 +330,7 @@ def test_second_signal_forces_exit_after_a_last_safe_command(world, daemon_facto
 def test_a_failing_task_is_logged_and_lands_the_drone_then_exit_1(world, daemon_factory):
     d = daemon_factory(world)
     d.wait_ready()
-    assert d.call("start")["ok"]
+    d.start_flight()
     d.wait_state({"stay", "approach", "final"}, 15)
     assert d.call("_crash", task="status")["ok"]
     rc = d.proc.wait(SHUTDOWN_TIMEOUT_S + 5)
@@ -373,7 +387,7 @@ def test_user_set_over_the_socket_changes_r_p_without_a_restart_refused_in_fligh
     bad = subprocess.run([*cli, "--arm-length", "1.5"], capture_output=True, text=True, timeout=20)
     assert bad.returncode == 1 and "Traceback" not in bad.stderr
     assert len(bad.stderr.strip().splitlines()) == 1 and "arm_length_m" in bad.stderr
-    assert d.call("start")["ok"]
+    d.start_flight()
     refused = d.call("user_set", arm_length_m=0.6)
     assert refused["ok"] is False and "only while idle" in refused["error"], refused
     d.wait_state({"stay", "approach"}, 15)

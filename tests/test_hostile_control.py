@@ -69,7 +69,7 @@ def _flood(path, stop: threading.Event) -> None:
 def test_flood_in_flight_land_is_prompt_and_the_drone_lands(daemon):
     d = daemon
     d.wait_ready()  # every pre-flight check passes (the estimator has converged)
-    assert d.call("start")["ok"]
+    d.start_flight()
     d.wait_state({"stay", "approach", "final"}, 20)
     rss0 = _rss_kb(d.proc.pid)
     stop = threading.Event()

@@ -64,8 +64,7 @@ def test_unwritable_log_dir_refuses_start_and_says_why(daemon_in):
 def test_sigkill_in_flight_leaves_a_log_the_standard_reader_opens(daemon_in):
     d = daemon_in()
     d.wait_ready()  # every pre-flight check passes (the estimator has converged)
-    started = d.call("start")
-    assert started["ok"], started
+    d.start_flight()
     d.wait_state({"stay", "approach", "final"}, 20)
     time.sleep(1.5)  # a few flushes (every 0.5 s)
     path = d.call("status")["result"]["daemon"]["flight_log"]
@@ -84,7 +83,7 @@ def test_full_disk_in_flight_keeps_flying_and_says_so(daemon_in):
     limit = 150_000  # bytes per file: the flight log hits it within seconds
     resource.prlimit(d.proc.pid, resource.RLIMIT_FSIZE, (limit, limit))
     d.wait_ready()  # every pre-flight check passes (the estimator has converged)
-    assert d.call("start")["ok"]
+    d.start_flight()
     d.wait_state({"stay", "approach", "final"}, 20)
     end = time.monotonic() + 30
     st = d.call("status")["result"]

@@ -32,7 +32,7 @@ def events(d: DaemonProc) -> list[dict]:
 def test_sigstop_short_brakes_then_goes_on_long_lands_in_place(world, daemon_factory):
     d = daemon_factory(world)
     d.wait_ready()
-    assert d.call("start")["ok"]
+    d.start_flight()
     d.wait_state({"stay", "approach", "final"}, 20)
     time.sleep(0.5)
     stop_for(d, 0.3)

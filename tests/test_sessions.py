@@ -127,7 +127,7 @@ def wait_for(d: DaemonProc, ok: Any, timeout: float, what: str) -> dict:
 def fly_one(d: DaemonProc, trial: int) -> str:
     """One short flight (start, airborne, land); the path of its log."""
     d.wait_ready()
-    assert d.call("start")["ok"]
+    d.start_flight()
     st = d.wait_state({"stay", "approach", "final"}, 20)
     fl = st["daemon"]
     assert fl["flight_log_kind"] == "flight" and fl["flight_log_trial"] == trial

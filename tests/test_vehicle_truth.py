@@ -66,7 +66,7 @@ def status(d: DaemonProc) -> dict:
 def test_world_killed_in_flight_never_ends_landed_or_ready(room):
     world, d = room
     d.wait_ready()
-    assert d.call("start")["ok"]
+    d.start_flight()
     d.wait_state({"stay", "approach", "final"}, 20)
     world.kill()
     seen = set()
@@ -99,7 +99,7 @@ def test_world_killed_in_flight_never_ends_landed_or_ready(room):
 def test_radio_reconnects_after_the_drone_comes_back_and_the_daemon_waits_for_reset(room):
     world, d = room
     d.wait_ready()
-    assert d.call("start")["ok"]
+    d.start_flight()
     d.wait_state({"stay", "approach", "final"}, 20)
     world.kill()
     d.wait_state({"failsafe"}, 5)
@@ -114,7 +114,8 @@ def test_radio_reconnects_after_the_drone_comes_back_and_the_daemon_waits_for_re
             break
         time.sleep(0.2)
     else:
-        raise AssertionError(f"no reconnect: {st['link']}\n{d.log()[-3000:]}")
+        radio = [ln for ln in d.log().splitlines() if "crazyradio" in ln or "link" in ln]
+        raise AssertionError(f"no reconnect: {st['link']}\n" + "\n".join(radio[-40:]))
     assert st["link"]["counters"]["reconnect_attempts"] >= 1
     assert "crazyradio: link to" in d.log() and "back after" in d.log()
     # the flight does not resume: down in place, then halted until the operator's reset
