@@ -127,12 +127,12 @@ class Human:
         self.g = g0
         self.gesture = spec.gesture
         self._offset_cache: tuple[float, tuple[float, float, float]] | None = None
-        self._palm = np.zeros(3)
-        self._palm_prev = np.zeros(3)
-        self._chest = np.zeros(3)
-        self.palm_velocity = np.zeros(3)
+        # Bodies as float triples (the hot path reads them element-wise); arrays on demand.
+        self._palm: tuple[float, float, float] = (0.0, 0.0, 0.0)
+        self._chest: tuple[float, float, float] = (0.0, 0.0, 0.0)
         self._update_bodies(0.0)
-        self._palm_prev = self._palm.copy()
+        # The last step with dt > 0 (palm before, palm after, dt): palm_velocity, on demand.
+        self._palm_step: tuple[tuple[float, ...], tuple[float, ...], float] | None = None
 
     # ----------------------------------------------------------------- derived geometry
 
@@ -154,11 +154,29 @@ class Human:
 
     @property
     def chest_position(self) -> Vec:
-        return self._chest.copy()
+        return np.array(self._chest)
 
     @property
     def palm_position(self) -> Vec:
-        return self._palm.copy()
+        return np.array(self._palm)
+
+    @property
+    def chest_xyz(self) -> tuple[float, float, float]:
+        """The chest as floats."""
+        return self._chest
+
+    @property
+    def palm_xyz(self) -> tuple[float, float, float]:
+        """The palm as floats (no array: the world reads it at the physics rate)."""
+        return self._palm
+
+    @property
+    def palm_velocity(self) -> Vec:
+        """Palm velocity over the last step that advanced time (m/s)."""
+        if self._palm_step is None:
+            return np.zeros(3)
+        p0, p1, dt = self._palm_step
+        return (np.array(p1) - np.array(p0)) / dt
 
     @property
     def facing(self) -> Vec:
@@ -176,7 +194,7 @@ class Human:
     @property
     def hand_distance(self) -> float:
         """d: chest–palm distance (m)."""
-        v = self._palm - self._chest
+        v = np.array(self._palm) - np.array(self._chest)
         return math.sqrt(float(v @ v))  # = np.linalg.norm(v), without its overhead
 
     def palm_offset_local(self, g: float) -> tuple[float, float, float]:
@@ -270,13 +288,16 @@ class Human:
             self.gesture = (
                 STRETCHED if self._g_to >= 0.999 else (BENT if self._g_to <= 0.001 else "partial")
             )
-        self._palm_prev = self._palm  # _update_bodies makes new arrays: no copy needed
+        palm_prev = self._palm
         self.t = t
         self._update_bodies(t)
         if dt > 0:
-            self.palm_velocity = (self._palm - self._palm_prev) / dt
+            self._palm_step = (palm_prev, self._palm, dt)
 
     def _walk(self, dt: float) -> None:
+        if self._walk_to is None:  # standing (what the code below comes to, without its work)
+            self.speed = 0.0
+            return
         s = self.spec
         target_speed = 0.0
         heading = None
@@ -342,13 +363,11 @@ class Human:
         chest = (self.x + sway_x, self.y + sway_y, s.chest_height_m)
         f, lft, up = self.palm_offset_local(self.g)
         tr = s.tremor_m
-        self._chest = np.array(chest)
-        self._palm = np.array(
-            [
-                chest[0] + cy * f - sy * lft + tr * math.sin(w * fr[0] * t + ph[0]),
-                chest[1] + sy * f + cy * lft + tr * math.sin(w * fr[1] * t + ph[1]),
-                chest[2] + up + tr * math.sin(w * fr[2] * t + ph[2]),
-            ]
+        self._chest = chest
+        self._palm = (
+            chest[0] + cy * f - sy * lft + tr * math.sin(w * fr[0] * t + ph[0]),
+            chest[1] + sy * f + cy * lft + tr * math.sin(w * fr[1] * t + ph[1]),
+            chest[2] + up + tr * math.sin(w * fr[2] * t + ph[2]),
         )
 
     # ----------------------------------------------------------------- landing surface
@@ -357,14 +376,14 @@ class Human:
         """Height of the palm's surface if (x, y) is over it, else None."""
         p = self._palm
         if math.hypot(x - p[0], y - p[1]) <= self.spec.palm_radius_m:
-            return float(p[2])
+            return p[2]
         return None
 
     def state(self) -> dict[str, Any]:
         """A JSON-able snapshot (for logs and the world's status)."""
         return {
-            "chest": self._chest.tolist(),
-            "palm": self._palm.tolist(),
+            "chest": list(self._chest),
+            "palm": list(self._palm),
             "facing": self.facing.tolist(),
             "gesture": self.gesture,
             "d": self.hand_distance,

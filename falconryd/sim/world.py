@@ -88,18 +88,20 @@ class World:
 
     def step_to(self, t: float) -> None:
         """Advance the human and the drone to time t (s)."""
+        if self.t >= t - 1e-9:  # most events find the world already there
+            return
         f, hu = self.flapper, self.human
         faulty = bool(self.scenario.faults)
         while self.t < t - 1e-9:
             tc = min(round(self.t + CHUNK_S, 9), t)
             was_resting = f.resting
-            carried = was_resting and self._on_palm  # the human's step does not change these
-            palm0 = hu.palm_position if carried else None
+            # The human's step does not change these: a drone resting on the palm rides it.
+            palm0 = hu.palm_xyz if was_resting and self._on_palm else None
             hu.drone_xy = (f.px, f.py)
             hu.step_to(tc)
             if palm0 is not None:
-                d = hu.palm_position - palm0
-                f.carry(float(d[0]), float(d[1]), float(d[2]))
+                p1 = hu.palm_xyz
+                f.carry(p1[0] - palm0[0], p1[1] - palm0[1], p1[2] - palm0[2])
             if faulty:
                 f.battery_sag_v = sum(x.volts for x in self._active("battery_sag", tc))
             f.step_to(tc)
@@ -166,12 +168,12 @@ class World:
 
     # ----------------------------------------------------------------- observations
 
-    def _true_poses(self) -> dict[int, tuple[np.ndarray, np.ndarray]]:
+    def _true_poses(self) -> dict[int, tuple[tuple[float, float, float], np.ndarray]]:
         f, h = self.flapper, self.human
         return {
-            1: (f.position, f.quaternion),
-            2: (h.palm_position, h.palm_quaternion),
-            3: (h.chest_position, h.chest_quaternion),
+            1: ((f.px, f.py, f.pz), f.quaternion),
+            2: (h.palm_xyz, h.palm_quaternion),
+            3: (h.chest_xyz, h.chest_quaternion),
         }
 
     def mocap_samples(self, t: float) -> list[RigidBodySample]:
@@ -185,7 +187,8 @@ class World:
             return list(self._last.values())
         mo = self.scenario.mocap
         z = self._mocap_rng.standard_normal(18)
-        zp = z[:9] * mo.noise_m
+        # float64 products and sums element by element: the numbers numpy's vector ops give
+        zp = (z[:9] * mo.noise_m).tolist()
         zq = (z[9:] * mo.noise_rad).tolist()
         poses = self._true_poses()
         out = []
@@ -198,9 +201,11 @@ class World:
                 quat = last.quaternion if last is not None else np.array([0.0, 0.0, 0.0, 1.0])
                 out.append(RigidBodySample(bid, pos, quat, 0.0, False))
                 continue
-            p, q = poses[bid]
+            (x, y, z_), q = poses[bid]
             if mo.noise_m > 0:
-                p = p + zp[3 * k : 3 * k + 3]
+                i = 3 * k
+                x, y, z_ = x + zp[i], y + zp[i + 1], z_ + zp[i + 2]
+            p = np.array((x, y, z_))
             if faulty:
                 for f in self._active("mocap_offset", t):
                     if f.body == role:
@@ -221,11 +226,11 @@ class World:
         f, h = self.flapper, self.human
         return {
             "t": self.t if t is None else t,
-            "drone": f.position.tolist(),
-            "drone_vel": f.velocity.tolist(),
+            "drone": [f.px, f.py, f.pz],
+            "drone_vel": [f.vx, f.vy, f.vz],
             "drone_quat": f.quaternion.tolist(),
-            "chest": h.chest_position.tolist(),
-            "palm": h.palm_position.tolist(),
+            "chest": list(h.chest_xyz),
+            "palm": list(h.palm_xyz),
             "facing": h.facing.tolist(),
             "gesture": h.gesture,
             "d": h.hand_distance,
