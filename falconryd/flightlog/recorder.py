@@ -340,6 +340,15 @@ def encode(msg: Mapping[str, Any]) -> bytes:
         return _LENIENT.encode(_finite(msg)).encode()
 
 
+def _decode_array(data: bytes) -> list[Any]:
+    """A JSON array as `json.loads` reads it: orjson (a third of the time; the same values,
+    floats correctly rounded both ways), the stdlib for what orjson refuses (e.g. huge ints)."""
+    try:
+        return orjson.loads(data)  # type: ignore[no-any-return]
+    except orjson.JSONDecodeError:
+        return json.loads(data)  # type: ignore[no-any-return]
+
+
 # --------------------------------------------------------------------------- recorder
 
 # Queue items: a message is (channel, log_time_ns, t, data, sequence); a control item
@@ -701,7 +710,7 @@ class Recorder:
         channels = {}
         for topic, items in self._kept.items():
             items = sorted(items, key=lambda x: x[0])  # stable, as load_log's
-            msgs = json.loads(b"[" + b",".join(d for _, d in items) + b"]")
+            msgs = _decode_array(b"[" + b",".join(d for _, d in items) + b"]")
             channels[topic] = ChannelData(topic, np.array([ns / 1e9 for ns, _ in items]), msgs)
         return FlightLog(self.path, channels, {k: dict(v) for k, v in self._metadata.items()})
 
