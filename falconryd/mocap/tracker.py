@@ -94,6 +94,7 @@ class Tracker:
         self.restarts = 0
         self.airborne = False  # set by the Core: no re-initialisation of the drone on a jump
         self._palm_offset = np.array(mocap.palm_offset_m, dtype=float)
+        self._has_palm_offset = bool(np.any(self._palm_offset))  # asked at every scene()
         axis = np.array(mocap.chest_forward_axis, dtype=float)
         n = float(np.linalg.norm(axis))
         self._forward_axis = axis / n if n > 1e-9 else np.array([1.0, 0.0, 0.0])
@@ -256,7 +257,7 @@ class Tracker:
         wrist = self.body("palm", now)
         drone = self.body("drone", now)
         palm = wrist
-        if wrist is not None and np.any(self._palm_offset):
+        if wrist is not None and self._has_palm_offset:
             p = wrist.position + quat_rotate(wrist.quaternion, self._palm_offset)
             palm = BodyState(p, wrist.velocity, wrist.quaternion, wrist.age_s, wrist.trusted)
         extras = {
@@ -299,10 +300,15 @@ class Tracker:
         return out
 
 
+def _floats(v: Any) -> Any:
+    """A flat array as a list of floats (iterating the array itself is slower), else `v`."""
+    return v.tolist() if isinstance(v, np.ndarray) and v.ndim == 1 else v
+
+
 def _finite_pose(s: RigidBodySample) -> bool:
-    q = s.quaternion
+    q = _floats(s.quaternion)
     try:
-        finite = all(map(math.isfinite, s.position)) and all(map(math.isfinite, q))
+        finite = all(map(math.isfinite, _floats(s.position))) and all(map(math.isfinite, q))
     except TypeError:  # not a flat sequence of numbers
         return False
     return finite and q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3] > 1e-12

@@ -238,13 +238,14 @@ class Lockstep:
                 for t, data in self._mocap_link.carry(d.data, now):
                     self._at(t, lambda t, data=data: self._motive_rx(data, t))
         records = out.records
-        if self._mocap_log is not None and records:
-            keep = self._mocap_log
-            records = [r for r in records if not isinstance(r, FrameSample) or keep.due(r.t)]
-        self.log.write(records)
-        for r in out.records:
-            if isinstance(r, FLIGHT_EVENTS):
-                self.events.append(r.as_dict())
+        if records:
+            if self._mocap_log is not None:
+                keep = self._mocap_log
+                records = [r for r in records if not isinstance(r, FrameSample) or keep.due(r.t)]
+            self.log.write(records)
+            for r in out.records:
+                if isinstance(r, FLIGHT_EVENTS):
+                    self.events.append(r.as_dict())
         self._arm(now)
 
     def _arm(self, now: float) -> None:
@@ -258,9 +259,9 @@ class Lockstep:
             return  # superseded by an earlier deadline that already ran
         self._station_due = math.inf
         self.world.step_to(now)
-        self._apply(self.station.handle_deadline(now), now)
+        self._apply(self.station.handle_deadline(now), now)  # re-arms: due = max(deadline, now)
         self._after_station(now)
-        if self.station.next_deadline() <= now:  # a protocol that would spin: never seen
+        if self._station_due <= now:  # a protocol that would spin: never seen
             raise RuntimeError(f"station deadline did not advance at t={now:.6f}")
 
     def _vehicle_rx(self, data: bytes, now: float) -> None:
