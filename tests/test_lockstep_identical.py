@@ -3,7 +3,8 @@
 Computed here, both ways, in the same run (nothing pinned by hand):
 
 * the batteries' light flight log (`log_detail="battery"`: raw mocap bodies at 10 Hz, no
-  Foxglove channels) against the full log `falconryd sim` writes;
+  Foxglove channels) against the full log `falconryd sim` writes, and the same light log
+  kept in memory only (`log_detail="memory"`, `falconryd battery`'s) against both;
 * the tracker's own `predict` (numpy's `dot`, no per-call checks) against filterpy's
   `kalman.predict`, which it replaces.
 """
@@ -40,6 +41,9 @@ def test_the_battery_log_gives_the_full_logs_metrics(
     )  # fmt: skip
     _same_flight(full, light)
     assert (tmp_path / "light.mcap").stat().st_size < (tmp_path / "full.mcap").stat().st_size
+    memory = run_scenario(scenario, seed=seed, backend=backend, log_detail="memory")  # type: ignore[arg-type]
+    _same_flight(light, memory)
+    assert memory.log_path is None and not list(tmp_path.glob("*.mcap"))[2:]  # no third file
 
 
 def test_the_trackers_predict_is_filterpys_to_the_bit(

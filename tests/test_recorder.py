@@ -17,7 +17,7 @@ import pytest
 from mcap.reader import make_reader
 
 from falconryd.flightlog.reader import LogError, load_log
-from falconryd.flightlog.recorder import CHANNEL_SCHEMAS, Recorder, RecorderError
+from falconryd.flightlog.recorder import CHANNEL_SCHEMAS, MemoryRecorder, Recorder, RecorderError
 
 ROOT = Path(__file__).resolve().parents[1]
 EPOCH_NS = 1_765_900_800 * 10**9  # t = 0 of the sample logs: 2025-12-16 16:00 UTC
@@ -587,3 +587,38 @@ def test_log_recover_makes_a_torn_file_readable_by_the_standard_reader(tmp_path:
         capture_output=True, text=True, timeout=60,
     )  # fmt: skip
     assert again.returncode == 2 and "not overwritten" in again.stderr
+
+
+def test_the_memory_recorder_reads_back_what_the_file_does(tmp_path: Path) -> None:
+    msgs = [
+        ("/truth", 0.5, {"drone": [0.1, 0.2, 1 / 3], "on_palm": False, "v": float("nan")}),
+        ("/scene", 0.25, {"drone": np.array([1.0, 2.0, 3.0]), "n": 2**70}),
+        ("/truth", 0.1, {"drone": [0.0, 0.0, 0.0], "on_palm": True, "v": 1.5}),
+    ]
+    rec, mem = Recorder(tmp_path / "f.mcap", keep=True, epoch_offset_ns=7), MemoryRecorder()
+    for channel, t, msg in msgs:
+        rec.write(channel, t, msg)
+        mem.write(channel, t, msg)
+    rec.close()
+    mem.close()
+    on_disk, kept = load_log(tmp_path / "f.mcap"), mem.flight_log()
+    assert set(kept.channels) == set(on_disk.channels) == {"/truth", "/scene"}
+    for name, ch in on_disk.channels.items():
+        assert repr(kept.channel(name).messages) == repr(ch.messages)
+        assert np.array_equal(kept.channel(name).t, ch.t)
+    assert not list(tmp_path.glob("*"))[1:]  # the memory recorder wrote no file
+
+
+def test_the_memory_recorder_refuses_what_the_recorder_refuses() -> None:
+    mem = MemoryRecorder()
+    for channel, t, msg in [
+        ("/x", -1.0, {}),
+        ("/x", math.nan, {}),
+        ("", 0.0, {}),
+        ("/x", 0, {"o": object()}),
+    ]:
+        with pytest.raises(RecorderError):
+            mem.write(channel, t, msg)
+    mem.close()
+    with pytest.raises(RecorderError, match="closed"):
+        mem.write("/x", 0.0, {})

@@ -330,23 +330,30 @@ _orjson_default = _default
 
 def encode(msg: Mapping[str, Any]) -> bytes:
     """One message as compact JSON bytes (NaN → null, numpy → lists)."""
+    return _encode(msg)[0]
+
+
+def _encode(msg: Mapping[str, Any]) -> tuple[bytes, bool]:
+    """`encode`, and whether orjson wrote the bytes (else the stdlib did)."""
     try:
-        return orjson.dumps(msg, default=_orjson_default, option=_ORJSON_OPTS)
+        return orjson.dumps(msg, default=_orjson_default, option=_ORJSON_OPTS), True
     except orjson.JSONEncodeError:  # what orjson refuses: the stdlib path, with its errors
         pass
     try:
-        return _STRICT.encode(msg).encode()
+        return _STRICT.encode(msg).encode(), False
     except ValueError:  # a NaN or inf somewhere: rare, so only then walk the message
-        return _LENIENT.encode(_finite(msg)).encode()
+        return _LENIENT.encode(_finite(msg)).encode(), False
 
 
-def _decode_array(data: bytes) -> list[Any]:
-    """A JSON array as `json.loads` reads it: orjson (a third of the time; the same values,
-    floats correctly rounded both ways), the stdlib for what orjson refuses (e.g. huge ints)."""
-    try:
-        return orjson.loads(data)  # type: ignore[no-any-return]
-    except orjson.JSONDecodeError:
-        return json.loads(data)  # type: ignore[no-any-return]
+def _decode_array(data: bytes, orjson_made: bool) -> list[Any]:
+    """A JSON array of kept messages as `json.loads` reads it. Bytes orjson wrote (ints
+    within 64 bits, floats in shortest form, no NaN) orjson reads back to the same values in
+    a third of the time; anything the stdlib wrote (an int beyond 64 bits, which orjson
+    would read as a float) goes back through the stdlib."""
+    if orjson_made:
+        with contextlib.suppress(orjson.JSONDecodeError):
+            return orjson.loads(data)  # type: ignore[no-any-return]
+    return json.loads(data)  # type: ignore[no-any-return]
 
 
 # --------------------------------------------------------------------------- recorder
@@ -436,6 +443,7 @@ class Recorder:
         self._seq = 0  # MCAP sequence, counting dropped ones too: a gap marks a drop
         self._next_drop_warn_t = -math.inf
         self._kept: dict[str, list[tuple[int, bytes]]] | None = {} if keep else None
+        self._stdlib_made: set[str] = set()  # channels with a message the stdlib encoded
         self._metadata: dict[str, dict[str, str]] = {}
         # The one place times are stamped: log_time = round(t · 1e9) + this offset.
         if epoch_offset_ns is None:
@@ -597,9 +605,11 @@ class Recorder:
         if channel not in self._channels:
             self._announce(channel, msg)
         try:
-            data = encode(msg)
+            data, by_orjson = _encode(msg)
         except TypeError as exc:
             raise RecorderError(f"flight log {channel}: {exc}") from None
+        if not by_orjson:
+            self._stdlib_made.add(channel)
         ns = round(t * 1e9)
         seq = self._seq
         self._seq += 1
@@ -707,12 +717,7 @@ class Recorder:
         """
         if self._kept is None:
             raise RecorderError(f"flight log {self.path}: opened without keep=True")
-        channels = {}
-        for topic, items in self._kept.items():
-            items = sorted(items, key=lambda x: x[0])  # stable, as load_log's
-            msgs = _decode_array(b"[" + b",".join(d for _, d in items) + b"]")
-            channels[topic] = ChannelData(topic, np.array([ns / 1e9 for ns, _ in items]), msgs)
-        return FlightLog(self.path, channels, {k: dict(v) for k, v in self._metadata.items()})
+        return _kept_log(self.path, self._kept, self._metadata, self._stdlib_made)
 
     @property
     def closed(self) -> bool:
@@ -723,3 +728,77 @@ class Recorder:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+def _kept_log(
+    path: Path,
+    kept: dict[str, list[tuple[int, bytes]]],
+    metadata: dict[str, dict[str, str]],
+    stdlib_made: set[str],
+) -> FlightLog:
+    """The FlightLog of kept (log time ns, JSON bytes) messages, as `reader.load_log` reads it."""
+    channels = {}
+    for topic, items in kept.items():
+        items = sorted(items, key=lambda x: x[0])  # stable, as load_log's
+        blob = b"[" + b",".join(d for _, d in items) + b"]"
+        msgs = _decode_array(blob, orjson_made=topic not in stdlib_made)
+        channels[topic] = ChannelData(topic, np.array([ns / 1e9 for ns, _ in items]), msgs)
+    return FlightLog(path, channels, {k: dict(v) for k, v in metadata.items()})
+
+
+class MemoryRecorder:
+    """A flight log kept in memory only, for `flight_log()`: no file, no MCAP.
+
+    For runs whose file nobody keeps (a battery's flights: their metrics are all
+    that is read). Each message is checked and encoded as `Recorder.write` does and
+    kept the same way, so `flight_log()` gives what the file would have given.
+    """
+
+    path = Path("(memory)")
+
+    def __init__(self, *, epoch_offset_ns: int = 0) -> None:
+        self.epoch_offset_ns = int(epoch_offset_ns)
+        self._kept: dict[str, list[tuple[int, bytes]]] = {}
+        self._stdlib_made: set[str] = set()
+        self._metadata = {CLOCK_METADATA: {"epoch_offset_ns": str(self.epoch_offset_ns)}}
+        self._open = True
+        self.count = 0
+        self.failure: str | None = None
+        self.lost = self.dropped = 0
+
+    def declare(self, channel: str, schema: Mapping[str, Any]) -> None:
+        """Schemas are for the file's readers: nothing to do."""
+
+    def write(self, channel: str, t: float, msg: Mapping[str, Any]) -> None:
+        """Keep `msg` on `channel` at time `t` (the checks and bytes of `Recorder.write`)."""
+        if not self._open:
+            raise RecorderError(f"in-memory flight log is closed (write to {channel})")
+        if not channel or not isinstance(channel, str):
+            raise RecorderError(f"flight log channel must be a non-empty string, got {channel!r}")
+        if not (t >= 0.0 and math.isfinite(t)):
+            raise RecorderError(f"flight log {channel}: time must be finite and ≥ 0, got {t!r}")
+        try:
+            data, by_orjson = _encode(msg)
+        except TypeError as exc:
+            raise RecorderError(f"flight log {channel}: {exc}") from None
+        if not by_orjson:
+            self._stdlib_made.add(channel)
+        self.count += 1
+        kept = self._kept.get(channel)
+        if kept is None:
+            kept = self._kept[channel] = []
+        kept.append((round(t * 1e9), data))
+
+    def flush(self) -> None:
+        """Nothing to flush."""
+
+    def close(self) -> None:
+        self._open = False
+
+    @property
+    def closed(self) -> bool:
+        return not self._open
+
+    def flight_log(self) -> FlightLog:
+        """The kept messages as `reader.load_log` would read them from a file."""
+        return _kept_log(self.path, self._kept, self._metadata, self._stdlib_made)

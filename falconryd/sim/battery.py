@@ -71,18 +71,17 @@ def fly_row(job: Job) -> dict[str, str]:
     A flight that raises is a row with the error (and not passed): a bug in the
     simulator must show in the battery, not stop it.
     """
-    import tempfile
-
     from falconryd.sim.compare import flight_row
     from falconryd.sim.lockstep import run_scenario
 
     scenario, seed, planner, backend = job
     try:
-        with tempfile.TemporaryDirectory(prefix="falconryd-battery-") as tmp:
-            r = run_scenario(
-                scenario, seed=seed, planner=planner, backend=backend,  # type: ignore[arg-type]
-                log_path=Path(tmp) / "f.mcap", log_detail="battery",
-            )  # fmt: skip
+        # The battery log's messages, in memory: the metrics read them, no file is kept
+        # (`falconryd sim --lockstep` replays any row with its full log).
+        r = run_scenario(
+            scenario, seed=seed, planner=planner, backend=backend,  # type: ignore[arg-type]
+            log_detail="memory",
+        )  # fmt: skip
         flight = flight_row(r)
     except Exception as exc:  # (any failure of the flight is the row's)
         return error_row(job, f"{type(exc).__name__}: {exc}")

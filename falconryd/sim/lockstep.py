@@ -17,7 +17,8 @@ writes the flight log the metrics and the verdict read, lighter: `/mocap/bodies`
 (55 % of the messages, read by no metric) at `BATTERY_MOCAP_LOG_HZ` and none of
 the derived Foxglove channels. Every other channel is the full log's, so the
 metrics are the same (`tests/test_lockstep_identical.py`). `falconryd sim` keeps
-the full log.
+the full log. `log_detail="memory"` (`falconryd battery`, whose flights' files nobody
+keeps): the battery log's messages kept in memory for the metrics, no file written.
 """
 
 from __future__ import annotations
@@ -38,7 +39,7 @@ from falconryd.events import FlightEvent, FrameSample
 from falconryd.flightlog.foxglove import FoxgloveTap
 from falconryd.flightlog.messages import run_msg
 from falconryd.flightlog.metrics import compute_metrics
-from falconryd.flightlog.recorder import Recorder
+from falconryd.flightlog.recorder import MemoryRecorder, Recorder
 from falconryd.flightlog.records import RecordWriter
 from falconryd.fsm.flight import GROUND_STATES, FlightState
 from falconryd.radio.base import BACKENDS_BY_NAME, BackendName
@@ -58,7 +59,7 @@ TRUTH_RATE_HZ = 100.0
 VEHICLE_POLL_HZ = 100.0
 SETTLE_AFTER_LANDING_S = 2.0  # keep simulating this long after a touchdown, then stop
 BATTERY_MOCAP_LOG_HZ = 10.0  # log_detail="battery": raw mocap bodies logged at this rate
-LogDetail = Literal["full", "battery"]
+LogDetail = Literal["full", "battery", "memory"]
 Progress = Callable[[float, dict[str, Any]], None]
 FLIGHT_EVENTS = typing.get_args(FlightEvent)
 
@@ -170,16 +171,21 @@ class Lockstep:
             changes["planner.kind"] = planner
         self.cfg = replace(cfg, **changes)
         self.backend = backend
+        if log_detail == "memory" and log_path is not None:
+            raise ValueError('log_detail "memory" writes no file: give no log_path')
         self.log_path = Path(log_path) if log_path is not None else None
         # keep=True: the metrics at the end read the flight from memory, not back from the file.
         # Simulated t = 0 is now (Unix epoch) in the log times; the tap adds the Foxglove channels.
-        self.recorder: FoxgloveTap | Recorder | None = None
-        if self.log_path is not None:
+        self.recorder: FoxgloveTap | Recorder | MemoryRecorder | None = None
+        if log_detail == "memory":
+            self.recorder = MemoryRecorder(epoch_offset_ns=time.time_ns())
+        elif self.log_path is not None:
             rec = Recorder(self.log_path, keep=True, epoch_offset_ns=time.time_ns())
             self.recorder = FoxgloveTap(rec, self.cfg) if log_detail == "full" else rec
         self.log = RecordWriter(self.recorder)
         self.log_detail = log_detail
-        self._mocap_log = Decimator(BATTERY_MOCAP_LOG_HZ) if log_detail == "battery" else None
+        light = log_detail != "full"
+        self._mocap_log = Decimator(BATTERY_MOCAP_LOG_HZ) if light else None
         self.motive = MotiveServer(
             MotiveSettings(version=natnet_version, up_axis=up_axis, rate_hz=sc.mocap.rate_hz)
         )
@@ -459,7 +465,8 @@ def run_scenario(
     log_detail: LogDetail = "full",
 ) -> LockstepResult:
     """Run one scenario in lockstep; the log (if a path is given) holds the whole flight
-    (`log_detail="battery"`: what the metrics read, see the module docstring)."""
+    (`log_detail="battery"`: what the metrics read; `"memory"`: that, in memory only — see
+    the module docstring)."""
     return Lockstep(
         scenario, seed=seed, cfg=cfg, planner=planner, backend=backend, log_path=log_path,
         randomize=randomize, log_detail=log_detail,
