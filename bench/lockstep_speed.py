@@ -7,8 +7,10 @@ flight log, ≥ 100× without, in CPU time, on both backends).
 Prints, for each backend and log mode, simulated seconds, wall seconds, CPU
 seconds and the speed-up in CPU time (wall time is noisy on a shared machine)
 and in wall time. Log modes: `full` (what `falconryd sim --lockstep` writes),
-`battery` (the batteries' log: every channel the metrics and the verdict read,
-`/mocap/bodies` at 10 Hz and no derived Foxglove channels) and `none`.
+`battery` (the light log: every channel the metrics and the verdict read,
+`/mocap/bodies` at 10 Hz and no derived Foxglove channels), `memory` (that log
+kept in memory for the metrics, no file: `falconryd battery`'s) and `none`.
+A tree without a mode (an older baseline) skips it.
 
 Then one cProfile run per backend with the full log, its CPU time split by
 component: each function's own time goes to the component of its file;
@@ -32,6 +34,7 @@ import subprocess
 import sys
 import tempfile
 import time
+import typing
 from pathlib import Path
 from typing import Any
 
@@ -105,7 +108,7 @@ COMPONENTS: list[tuple[str, tuple[str, ...]]] = [
     ("loop", ("falconryd/sim/lockstep.py",)),
 ]
 NAMES = [c for c, _ in COMPONENTS]
-LOG_MODES = ("full", "battery", "none")
+LOG_MODES = ("full", "battery", "memory", "none")
 
 
 def component(filename: str) -> str | None:
@@ -156,8 +159,8 @@ def one(scenario: str, seed: int, backend: str, log: str, profile: bool = False)
     from falconryd.sim.lockstep import Lockstep
 
     with tempfile.TemporaryDirectory() as tmp:
-        path = Path(tmp) / "f.mcap" if log != "none" else None
-        kw = {"log_detail": log} if log == "battery" else {}
+        path = Path(tmp) / "f.mcap" if log in ("full", "battery") else None
+        kw = {"log_detail": log} if log in ("battery", "memory") else {}
         run = Lockstep(scenario, seed=seed, backend=backend, log_path=path, **kw)  # type: ignore[arg-type]
         prof = cProfile.Profile(time.process_time) if profile else None
         w0, c0 = time.perf_counter(), time.process_time()
@@ -181,11 +184,8 @@ def measure(scenario: str, seeds: int, breakdown_too: bool) -> dict:
     """Speed per backend and log mode, and the breakdown; JSON-able."""
     import falconryd.sim.lockstep as ls
 
-    modes = [
-        m
-        for m in LOG_MODES
-        if m != "battery" or "log_detail" in ls.Lockstep.__init__.__code__.co_varnames
-    ]
+    details = typing.get_args(getattr(ls, "LogDetail", None)) or ("full",)
+    modes = [m for m in LOG_MODES if m in ("full", "none") or m in details]
     speed = {}
     for backend in ("crazyradio", "mavlink"):
         for log in modes:
