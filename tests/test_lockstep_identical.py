@@ -61,3 +61,9 @@ def test_the_trackers_predict_is_filterpys_to_the_bit(
     monkeypatch.setattr(tracker_module, "predict", filterpy.kalman.predict)
     slow = run_scenario("palm-landing", seed=5, log_path=tmp_path / "b.mcap", log_detail="battery")
     _same_flight(fast, slow)
+
+
+def test_the_memory_log_takes_no_file(tmp_path: Path) -> None:
+    with pytest.raises(ValueError, match="memory"):
+        run_scenario("palm-landing", log_path=tmp_path / "x.mcap", log_detail="memory")
+    assert not (tmp_path / "x.mcap").exists()
