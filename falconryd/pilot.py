@@ -503,13 +503,14 @@ class Pilot:
                 goal = np.array([*self._takeoff_point[:2], float(d.position[2])])
             else:
                 mode = Mode.STAY
-        chest_vel = None
-        if mode in (Mode.APPROACH, Mode.BRAKE) and scene.chest is not None:
-            vc = scene.chest.velocity
-            chest_vel = vc if vc is not None and is_finite(vc) else None
+        chest_vel = palm_vel = None
+        if mode in (Mode.APPROACH, Mode.BRAKE, Mode.FINAL):
+            chest_vel = _vel(scene.chest)
+            palm_vel = _vel(scene.palm)
         inp = PlanInput(
-            mode, d.position, d.velocity, chest, palm, facing_v, goal, chest_vel=chest_vel
-        )
+            mode, d.position, d.velocity, chest, palm, facing_v, goal,
+            chest_vel=chest_vel, palm_vel=palm_vel,
+        )  # fmt: skip
         self.planner.tick(inp, now)
 
     # --- predicates ---------------------------------------------------------------
@@ -600,6 +601,11 @@ class Pilot:
 
 def _pos(b: Any) -> Vec | None:
     return b.position if b is not None and is_finite(b.position) else None
+
+
+def _vel(b: Any) -> Vec | None:
+    v = b.velocity if b is not None else None
+    return v if v is not None and is_finite(v) else None
 
 
 def chest_facing(scene: Scene, forward_axis: tuple[float, float, float]) -> Vec | None:

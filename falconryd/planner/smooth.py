@@ -42,8 +42,9 @@ from ruckig import (
 
 from falconryd.config import Config
 from falconryd.fsm.gesture import bend_predicted
-from falconryd.geometry import Vec, horizontal_distance, is_finite, norm
+from falconryd.geometry import Vec, horizontal, horizontal_distance, is_finite, norm
 from falconryd.planner.domains import (
+    AROUND_MARGIN_M,
     Domain,
     Geometry,
     Mode,
@@ -104,6 +105,27 @@ BRAKE_ACCEL_MPS2, BRAKE_JERK_MPS3 = 2.0, 12.0
 # paper's side line it goes around (domains.AROUND).
 SEEN_COS = 0.26
 USER_STILL_MPS = 0.15
+# The user's frame (issue 11: speed and separation with a walking user). Near the user the
+# reference is planned relative to them: it moves with a frame velocity v_f (horizontal) and
+# ruckig plans the motion relative to it, so a user walking at the drone pushes the drone
+# back instead of into the monitor's keep-out, and the drone keeps station over a moving
+# palm. v_f is the chest's velocity within r_v + FRAME_NEAR_M (fading out over FRAME_FADE_M
+# beyond), blended into the palm's velocity as the reference nears the palm (fully within
+# FRAME_PALM_NEAR_M, not at all beyond FRAME_PALM_FAR_M). It changes at most FRAME_ACCEL_MPS2
+# (the reference's own a_max plus this stays inside the monitor's a_max) and is at most
+# FRAME_MAX_MPS; a soft dead band (FRAME_DEADBAND_MPS) keeps tracker noise and the palm's
+# tremor out of a standing user's frame. STAY, a bend and domain 4 brake in the room.
+FRAME_NEAR_M, FRAME_FADE_M = 0.25, 0.5
+FRAME_PALM_NEAR_M, FRAME_PALM_FAR_M = 0.2, 0.5
+FRAME_ACCEL_MPS2, FRAME_MAX_MPS, FRAME_DEADBAND_MPS = 1.2, 0.9, 0.06
+# A palm moving faster than this (m/s; back below PALM_SLOW_MPS) cannot be followed inside the
+# landing corridor (the monitor caps the speed there at its corridor speed): the reference
+# keeps station STANDOFF_M further out from the chest than the hover point, outside it.
+PALM_FAST_MPS, PALM_SLOW_MPS, STANDOFF_EXTRA_M = 0.22, 0.12, 0.1
+# The facing direction is led by its own turn rate over this time (s) when that makes the
+# drone less visible: the tick's phase and the tracker's filter made a user turning away at
+# 90–180 °/s see the drone keep closing for 0.4 s (turn-away).
+FACING_LEAD_S = 0.15
 # Tracking error beyond which the reference is re-anchored at the drone (m).
 RESYNC_M = 0.15
 # More than this many missed steps at once (a stalled loop): jump, do not replay.
@@ -177,6 +199,13 @@ class SmoothPlanner:
         self.shaped = 0  # commands the envelope changed by more than 1 cm/s (for status)
         self._gesture = cfg.gesture
         self.early_brakes = 0  # bends caught between ticks (at the setpoint rate)
+        self._vf = np.zeros(3)  # the user's frame: velocity of the frame the reference moves in
+        self._vf_goal = np.zeros(3)
+        self._carry_target = False  # the target moves with the frame between ticks
+        self._standoff = False  # the palm moves too fast to follow in the corridor
+        self._unseen = False  # inside r_v out of the user's sight (brakes at BRAKE limits)
+        self._facing_prev: Vec | None = None
+        self._t_facing: float | None = None
 
     # --- lifecycle -----------------------------------------------------------
 
@@ -194,6 +223,9 @@ class SmoothPlanner:
         self._limit = 0.0
         self._last_cmd = None
         self._t_cmd = None
+        self._vf = np.zeros(3)
+        self._vf_goal = np.zeros(3)
+        self._unseen = self._standoff = False
         self._otg.reset()
 
     # --- the 10 Hz tick: move the target -----------------------------------
@@ -209,7 +241,8 @@ class SmoothPlanner:
             # user walking into it, a gust): re-anchor at the drone, or the reference would
             # run on alone and the trim would yank the drone back along a stale path.
             self.p = np.array(inp.drone, dtype=float)
-            self.v = np.where(np.isfinite(inp.drone_vel), np.asarray(inp.drone_vel, float), 0.0)
+            v = np.where(np.isfinite(inp.drone_vel), np.asarray(inp.drone_vel, float), 0.0)
+            self.v = v - self._vf  # relative to the frame, which keeps its velocity
             self.a = np.zeros(3)
             self._i = np.zeros(3)
             self._otg.reset()
@@ -219,7 +252,10 @@ class SmoothPlanner:
         self._chest = None if inp.chest is None else np.array(inp.chest, dtype=float)
         self._palm = None if inp.palm is None else np.array(inp.palm, dtype=float)
         self._weber = self._lateral = False
+        self._carry_target = self._unseen = False
         self.domain = None
+        facing = self._led_facing(inp, now)
+        rest_in_frame = False
         if inp.mode is Mode.GOTO:
             assert inp.goal is not None
             self._target, self._limit = np.asarray(inp.goal, dtype=float), self.geo.far_speed
@@ -239,24 +275,29 @@ class SmoothPlanner:
             if not self._descend:
                 target[2] = max(float(inp.drone[2]), float(self.p[2]))  # hold where it is
             self._target, self._limit = target, self.final_lateral
-            self._lateral = True
+            self._lateral = self._carry_target = True
         elif inp.mode is Mode.APPROACH:
             assert inp.chest is not None and inp.palm is not None
             # Plan from where the reference is, so the geometry sees the commanded path.
-            aim = self.geo.aim(self.p, inp.chest, inp.palm, inp.facing, self._around)
+            aim = self.geo.aim(self.p, inp.chest, inp.palm, facing, self._around)
             self._around = aim.domain is Domain.AROUND
             self.domain = aim.domain
+            # Out of sight inside r_v — or just outside it, where braking would end inside.
+            near = horizontal_distance(self.p, inp.chest) <= self.geo.r_v + AROUND_MARGIN_M
             unseen = (
                 aim.domain in (Domain.WEBER, Domain.CIRCLE)
-                and facing_cos(self.p, inp.chest, inp.facing) < SEEN_COS
-            )
+                or (aim.domain is Domain.FAR and near)
+            ) and facing_cos(self.p, inp.chest, facing) < SEEN_COS
+            self._unseen = unseen
             walking = inp.chest_vel is not None and math.hypot(*inp.chest_vel[:2]) > USER_STILL_MPS
             if unseen and not walking:  # at the side of a user who stands: sideways into sight
-                aim = self.geo.into_view(self.p, inp.chest, inp.palm, inp.facing)
+                aim = self.geo.into_view(self.p, inp.chest, inp.palm, facing)
             if aim.domain is Domain.HOLD or (unseen and walking):
                 self.mode = Mode.BRAKE  # domain 4, or unseen by a walking user: rest and wait
+                rest_in_frame = unseen  # at rest relative to the walking user
             else:
-                self._target = aim.target
+                self._target = self._standoff_target(aim.target, aim.hover, inp)
+                self._carry_target = True
                 self._limit = aim.speed_limit
                 walk = 0.0 if inp.chest_vel is None else math.hypot(*inp.chest_vel[:2])
                 self._cap = min(
@@ -264,6 +305,86 @@ class SmoothPlanner:
                 )
                 # Weber speed law tracks the reference's own distance on every step.
                 self._weber = aim.domain in (Domain.WEBER, Domain.CIRCLE)
+        self._vf_goal = self._frame_goal(inp, rest_in_frame)
+        if not np.any(self._vf_goal) and self.mode in (Mode.STAY, Mode.BRAKE, Mode.GOTO, None):
+            # Braking in the room: the frame's velocity becomes the reference's own, which
+            # brakes it at the braking limits (continuous: no jump in the command).
+            self.v = self.v + self._vf
+            self._vf = np.zeros(3)
+
+    def _frame_goal(self, inp: PlanInput, rest_in_frame: bool) -> Vec:
+        """The frame velocity to head for (see FRAME_NEAR_M): the user's, near the user."""
+        zero = np.zeros(3)
+        if self.p is None or inp.chest is None or inp.chest_vel is None:
+            return zero
+        if not (self.mode in (Mode.APPROACH, Mode.FINAL) or rest_in_frame):
+            return zero  # STAY, a bend, domain 4, the return leg: brake in the room
+        r = horizontal_distance(self.p, inp.chest)
+        w_c = min(max((self.geo.r_v + FRAME_NEAR_M + FRAME_FADE_M - r) / FRAME_FADE_M, 0.0), 1.0)
+        vc = horizontal(np.asarray(inp.chest_vel, dtype=float))
+        goal = w_c * vc
+        if inp.palm is not None and inp.palm_vel is not None and not rest_in_frame:
+            if self.mode is Mode.FINAL:
+                w_p = 1.0
+            else:
+                d = horizontal_distance(self.p, inp.palm)
+                span = FRAME_PALM_FAR_M - FRAME_PALM_NEAR_M
+                w_p = min(max((FRAME_PALM_FAR_M - d) / span, 0.0), 1.0)
+            # The palm's motion as the user turns: its velocity across the arm. Along the arm
+            # it is the gesture (a bend pulls the palm in), which the drone must not follow.
+            rel = horizontal(np.asarray(inp.palm, dtype=float) - np.asarray(inp.chest, dtype=float))
+            turn = horizontal(np.asarray(inp.palm_vel, dtype=float)) - vc
+            n = norm(rel)
+            if n > 1e-6:
+                u = rel / n
+                turn = turn - float(turn @ u) * u
+            goal = (1.0 - w_p) * goal + w_p * (vc + turn)
+        s = norm(goal)
+        if not math.isfinite(s) or s <= FRAME_DEADBAND_MPS:
+            return zero
+        scaled: Vec = goal * (min(s, FRAME_MAX_MPS) - FRAME_DEADBAND_MPS) / s
+        return scaled
+
+    def _standoff_target(self, target: Vec, hover: Vec, inp: PlanInput) -> Vec:
+        """While the palm moves faster than the corridor lets the drone follow, keep station
+        outside the corridor: the hover point pushed out from the chest (hysteresis)."""
+        if inp.palm_vel is None or inp.chest is None or inp.palm is None:
+            self._standoff = False
+            return target
+        speed = math.hypot(float(inp.palm_vel[0]), float(inp.palm_vel[1]))
+        if speed > PALM_FAST_MPS:
+            self._standoff = True
+        elif speed < PALM_SLOW_MPS:
+            self._standoff = False
+        if not self._standoff or horizontal_distance(target, hover) > 1e-6:
+            return target
+        out = horizontal(np.asarray(inp.palm, dtype=float) - np.asarray(inp.chest, dtype=float))
+        n = norm(out)
+        if n < 1e-6:
+            return target
+        pushed: Vec = target + out / n * (self.corridor_r + STANDOFF_EXTRA_M)
+        return pushed
+
+    def _led_facing(self, inp: PlanInput, now: float) -> Vec | None:
+        """The facing direction, led by its turn rate (FACING_LEAD_S) when that hides the
+        drone more (from the reference): never less careful than the measured facing."""
+        if inp.facing is None:
+            self._facing_prev = self._t_facing = None
+            return None
+        f = np.asarray(inp.facing, dtype=float)
+        prev, t_prev = self._facing_prev, self._t_facing
+        self._facing_prev, self._t_facing = f, now
+        if prev is None or t_prev is None or not (0.0 < now - t_prev <= 0.3) or self.p is None:
+            return inp.facing
+        turn = math.atan2(float(prev[0] * f[1] - prev[1] * f[0]), float(np.dot(prev[:2], f[:2])))
+        rate = max(-math.pi, min(math.pi, turn / (now - t_prev)))
+        th = math.atan2(float(f[1]), float(f[0])) + rate * FACING_LEAD_S
+        led = np.array([math.cos(th), math.sin(th), 0.0])
+        if inp.chest is not None and facing_cos(self.p, inp.chest, led) < facing_cos(
+            self.p, inp.chest, f
+        ):
+            return led
+        return inp.facing
 
     # --- sampling -------------------------------------------------------------
 
@@ -279,7 +400,23 @@ class SmoothPlanner:
             n = _MAX_CATCHUP_STEPS
         for _ in range(n):
             self._step()
+            self._move_frame()
             self.t += self.step_s
+
+    def _move_frame(self) -> None:
+        """The frame's own step: its velocity slews toward the goal; the reference (and the
+        target, which belongs to the user) move with it."""
+        assert self.p is not None
+        dt = self.step_s
+        dv = self._vf_goal - self._vf
+        lim = FRAME_ACCEL_MPS2 * dt
+        n = norm(dv)
+        self._vf = self._vf_goal.copy() if n <= lim else self._vf + dv * (lim / n)
+        if not np.any(self._vf):
+            return
+        self.p = self.p + self._vf * dt
+        if self._carry_target:
+            self._target = self._target + self._vf * dt
 
     def _step(self) -> None:
         assert self.p is not None
@@ -313,7 +450,10 @@ class SmoothPlanner:
             inp.target_velocity = [0.0, 0.0, 0.0]
             inp.target_acceleration = [0.0, 0.0, 0.0]
             if self._lateral:
-                vmax = np.array([limit, limit, self.descent_speed])
+                # The descent and the palm's own motion share the corridor's speed cap.
+                room = (0.9 * self.corridor_speed) ** 2 - float(self._vf @ self._vf)
+                descent = min(self.descent_speed, math.sqrt(max(room, 0.0)))
+                vmax = np.array([limit, limit, descent])
                 share = np.ones(3)
             else:
                 vmax = limit * _shares(delta)
@@ -324,8 +464,8 @@ class SmoothPlanner:
             inp.max_velocity = np.maximum(vmax, 1e-4).tolist()
             a, j = self.a_max, self.j_max
             closing = self._chest is not None and float(np.dot(self.v, self._chest - self.p)) > 0
-            if self._around and closing:
-                a, j = BRAKE_ACCEL_MPS2, BRAKE_JERK_MPS3  # behind the user: stop closing now
+            if (self._around or self._unseen) and closing:
+                a, j = BRAKE_ACCEL_MPS2, BRAKE_JERK_MPS3  # unseen by the user: stop closing now
             inp.max_acceleration = (a * share).tolist()
             inp.max_jerk = (j * share).tolist()
         res = self._update(inp)
@@ -409,27 +549,28 @@ class SmoothPlanner:
             self.early_brakes += 1
         self.advance(now)
         err = self.p - drone
+        v_ref = self.v + self._vf  # in the room
         if self._t_sp is not None and 0.0 < now - self._t_sp <= 0.2:
             dt = now - self._t_sp
-            speed = math.hypot(self.v[0], self.v[1])
+            speed = math.hypot(v_ref[0], v_ref[1])
             if speed > FF_MOVING_MPS:  # horizontal motion only: the drag deficit is horizontal
-                along = float(err[0] * self.v[0] + err[1] * self.v[1]) / speed
+                along = float(err[0] * v_ref[0] + err[1] * v_ref[1]) / speed
                 g = self.ff_gain + FF_ADAPT_RATE * along * dt
                 self.ff_gain = min(max(g, FF_GAIN_MIN), FF_GAIN_MAX)
             # Conditional integration. Vertically always: the offset there is the firmware's
             # velocity-mode thrust offset, present at any speed. Horizontally only while the
             # reference is nearly still, so the lag of a moving reference cannot wind it up.
-            still = np.array([math.hypot(self.v[0], self.v[1]) < I_STILL_MPS] * 2 + [True])
+            still = np.array([math.hypot(v_ref[0], v_ref[1]) < I_STILL_MPS] * 2 + [True])
             di = np.where(still, KI_TRACK * err * dt, 0.0)
             self._i = np.clip(self._i + di, -I_MAX_MPS, I_MAX_MPS)
         self._t_sp = now
-        ff = self.v * np.array([self.ff_gain, self.ff_gain, 1.0])
+        ff = v_ref * np.array([self.ff_gain, self.ff_gain, 1.0])
         v_cmd = ff + self.ka * self.a + self.kp * err + self._i
         if self.mode in (None, Mode.STAY, Mode.BRAKE):
             hold = np.zeros(3)
             hold[:2] = (self.kp_hold - self.kp) * err[:2]
             if drone_vel is not None and is_finite(drone_vel):
-                hold[:2] += self.kd_hold * (self.v[:2] - np.asarray(drone_vel, dtype=float)[:2])
+                hold[:2] += self.kd_hold * (v_ref[:2] - np.asarray(drone_vel, dtype=float)[:2])
             v_cmd = v_cmd + hold
         # Stay inside what the safety monitor allows, so it has nothing to clamp in normal
         # flight: the corridor's speed over the palm, v_max elsewhere.
@@ -447,7 +588,7 @@ class SmoothPlanner:
             d = self._chest - drone
             r2 = float(d[0] ** 2 + d[1] ** 2)
             if r2 > 0.01:
-                rate = float(-d[0] * self.v[1] + d[1] * self.v[0]) / r2
+                rate = float(-d[0] * v_ref[1] + d[1] * v_ref[0]) / r2
                 rate = max(-YAW_RATE_MAX, min(YAW_RATE_MAX, rate))
         return Setpoint(
             SetpointKind.VELOCITY,
@@ -516,7 +657,7 @@ class SmoothPlanner:
         """(p_ref, v_ref, a_ref) now."""
         if self.p is None:
             return None
-        return self.p.copy(), self.v.copy(), self.a.copy()
+        return self.p.copy(), self.v + self._vf, self.a.copy()
 
 
 def _cap_norm(v: Vec, cap: float) -> Vec:
