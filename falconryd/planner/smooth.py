@@ -53,7 +53,7 @@ from falconryd.planner.domains import (
     facing_cos,
     final_target,
 )
-from falconryd.safety.monitor import SafetyMonitor, allowed_closing_speed
+from falconryd.safety.monitor import RESPONSE_S, SafetyMonitor, allowed_closing_speed
 from falconryd.scene import Scene
 from falconryd.setpoint import Setpoint, SetpointKind
 
@@ -83,8 +83,10 @@ FINAL_NEAR_M, FINAL_NEAR_TOL = 0.12, 0.4
 # the speed relative to them, which the separation rule bounds).
 WEBER_CAP_FACTOR = 1.0
 # Toward the chest, fly at most this share of the closing speed the safety monitor's
-# separation rule allows, with the keep-out grown by a margin for data age (m).
-SEPARATION_SHARE, SEPARATION_MARGIN_M = 0.7, 0.06
+# separation rule allows, with the keep-out grown by a margin (m) for the data's age and
+# for the noise of the drone's measured velocity: the monitor's radius grows with it × 0.6 s,
+# and ±0.2 m/s of tracker noise in hover turbulence moved it 0.1 m in one setpoint step.
+SEPARATION_SHARE, SEPARATION_MARGIN_M = 0.7, 0.12
 # Entering the landing corridor, the safety monitor caps the speed at its corridor speed:
 # the reference arrives at this share of it, braking at a_max on the way (a speed limit
 # that falls as sqrt(v_c² + 2·a·s) with the horizontal distance s to the corridor's edge).
@@ -136,6 +138,8 @@ _MAX_CATCHUP_STEPS = 50
 # separation rule allows; margin inside the fence and the ceiling (m).
 ENV_SPEED_SHARE, ENV_ACCEL_SHARE = 0.96, 0.95
 ENV_KEEP_OUT_M, ENV_CLOSING_SHARE, ENV_FENCE_M = 0.06, 0.75, 0.05
+# Toward the landing corridor the speed cap falls by this much per metre to its edge (1/s).
+ENV_CORRIDOR_RAMP = 4.0
 
 
 class SmoothPlanner:
@@ -502,7 +506,10 @@ class SmoothPlanner:
         share = -float(np.dot(delta, rel)) / (n_d * dist)  # cos of heading toward the chest
         if share <= 0.05:
             return math.inf
+        # The command flies g·v_ref (the adapted feed-forward gain): the monitor sees that.
+        reaction = self.reaction * max(self.ff_gain, 1.0) - self.reaction
         allowed = allowed_closing_speed(dist, self.keep_out + SEPARATION_MARGIN_M, self.reaction)
+        allowed *= (self.reaction + RESPONSE_S) / (self.reaction + RESPONSE_S + reaction)
         return SEPARATION_SHARE * allowed / share
 
     def _update(self, inp: InputParameter) -> Result:
@@ -616,7 +623,15 @@ class SmoothPlanner:
         )
         corridor = near and g.in_corridor(scene, p)
         cap = ENV_SPEED_SHARE * (g.s.corridor_speed_mps if corridor else self._v_cap)
-        # Within a step of the corridor, the corridor's cap already applies.
+        if near and not corridor and scene.palm is not None:
+            # Toward the corridor the cap falls to the corridor's with the distance to its edge
+            # (ENV_CORRIDOR_RAMP): a cap that dropped at the edge would be a step in the command.
+            palm = scene.palm.position
+            edge = np.array([palm[0], palm[1], p[2]], dtype=float)
+            if g.in_corridor(scene, edge):
+                gap = horizontal_distance(p, palm) - g.s.corridor_radius_m
+                ramp = ENV_SPEED_SHARE * g.s.corridor_speed_mps + ENV_CORRIDOR_RAMP * max(gap, 0.0)
+                cap = min(cap, ramp)
         v = _cap_norm(v, cap)
         T = g.horizon
         bmin, bmax = g.box(scene, p)
