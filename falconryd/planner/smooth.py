@@ -119,11 +119,17 @@ USER_STILL_MPS = 0.15
 # tremor out of a standing user's frame. STAY, a bend and domain 4 brake in the room.
 FRAME_NEAR_M, FRAME_FADE_M = 0.25, 0.5
 FRAME_PALM_NEAR_M, FRAME_PALM_FAR_M = 0.2, 0.5
-FRAME_ACCEL_MPS2, FRAME_MAX_MPS, FRAME_DEADBAND_MPS = 1.2, 0.9, 0.06
+FRAME_ACCEL_MPS2, FRAME_MAX_MPS, FRAME_DEADBAND_MPS = 1.5, 0.9, 0.06
+FRAME_TURN_MPS = 0.2
 # A palm moving faster than this (m/s; back below PALM_SLOW_MPS) cannot be followed inside the
 # landing corridor (the monitor caps the speed there at its corridor speed): the reference
 # keeps station STANDOFF_M further out from the chest than the hover point, outside it.
 PALM_FAST_MPS, PALM_SLOW_MPS, STANDOFF_EXTRA_M = 0.22, 0.12, 0.1
+# While the user walks (faster than USER_STILL_MPS) the reference keeps this many seconds of
+# their speed beyond the keep-out (and SEPARATION_MARGIN_M) from the chest: the monitor's
+# separation radius grows by the closing speed × (T + RESPONSE_S) = 0.9 s, and a walking user
+# who turns a corner at the drone closes at their full speed before any command can respond.
+WALK_SEPARATION_S = 0.9
 # The facing direction is led by its own turn rate over this time (s) when that makes the
 # drone less visible: the tick's phase and the tracker's filter made a user turning away at
 # 90–180 °/s see the drone keep closing for 0.4 s (turn-away).
@@ -138,8 +144,9 @@ _MAX_CATCHUP_STEPS = 50
 # separation rule allows; margin inside the fence and the ceiling (m).
 ENV_SPEED_SHARE, ENV_ACCEL_SHARE = 0.96, 0.95
 ENV_KEEP_OUT_M, ENV_CLOSING_SHARE, ENV_FENCE_M = 0.06, 0.75, 0.05
-# Toward the landing corridor the speed cap falls by this much per metre to its edge (1/s).
-ENV_CORRIDOR_RAMP = 4.0
+# Toward the landing corridor the speed cap falls to the corridor's as a braking curve at this
+# deceleration to its edge (m/s²), inside the change of command the envelope allows.
+ENV_CORRIDOR_DECEL = 2.0
 
 
 class SmoothPlanner:
@@ -342,7 +349,10 @@ class SmoothPlanner:
             if n > 1e-6:
                 u = rel / n
                 turn = turn - float(turn @ u) * u
-            goal = (1.0 - w_p) * goal + w_p * (vc + turn)
+            # At most FRAME_TURN_MPS: a user who turns to face the drone moves the palm, which a
+            # drone that followed it fully would chase round them (the palm is beside the line
+            # they face); what is followed is what the corridor's speed leaves room for.
+            goal = (1.0 - w_p) * goal + w_p * (vc + _cap_norm(turn, FRAME_TURN_MPS))
         s = norm(goal)
         if not math.isfinite(s) or s <= FRAME_DEADBAND_MPS:
             return zero
@@ -350,23 +360,34 @@ class SmoothPlanner:
         return scaled
 
     def _standoff_target(self, target: Vec, hover: Vec, inp: PlanInput) -> Vec:
-        """While the palm moves faster than the corridor lets the drone follow, keep station
-        outside the corridor: the hover point pushed out from the chest (hysteresis)."""
-        if inp.palm_vel is None or inp.chest is None or inp.palm is None:
+        """Keep station further out while the user moves: never nearer the chest
+        (horizontally) than the separation a walking user needs (WALK_SEPARATION_S × their
+        speed beyond the keep-out and its margin), and outside the landing corridor while the
+        palm moves faster than the corridor lets the drone follow (hysteresis on both)."""
+        if inp.chest is None or inp.palm is None:
             self._standoff = False
             return target
-        speed = math.hypot(float(inp.palm_vel[0]), float(inp.palm_vel[1]))
-        if speed > PALM_FAST_MPS:
+        chest = np.asarray(inp.chest, dtype=float)
+        radius = 0.0
+        walk = 0.0 if inp.chest_vel is None else math.hypot(*inp.chest_vel[:2])
+        if walk > USER_STILL_MPS:
+            radius = self.keep_out + SEPARATION_MARGIN_M + WALK_SEPARATION_S * min(walk, 1.5)
+        palm_speed = 0.0 if inp.palm_vel is None else math.hypot(*inp.palm_vel[:2])
+        if palm_speed > PALM_FAST_MPS:
             self._standoff = True
-        elif speed < PALM_SLOW_MPS:
+        elif palm_speed < PALM_SLOW_MPS:
             self._standoff = False
-        if not self._standoff or horizontal_distance(target, hover) > 1e-6:
-            return target
-        out = horizontal(np.asarray(inp.palm, dtype=float) - np.asarray(inp.chest, dtype=float))
+        if self._standoff:
+            arm = horizontal_distance(inp.palm, chest)
+            radius = max(radius, arm + self.corridor_r + STANDOFF_EXTRA_M)
+        out = horizontal(target - chest)
         n = norm(out)
-        if n < 1e-6:
+        if n >= radius:
             return target
-        pushed: Vec = target + out / n * (self.corridor_r + STANDOFF_EXTRA_M)
+        if n < 1e-6:
+            out, n = horizontal(np.asarray(inp.palm, dtype=float) - chest), 1.0
+            n = max(norm(out), 1e-6)
+        pushed: Vec = target + out / n * (radius - norm(horizontal(target - chest)))
         return pushed
 
     def _led_facing(self, inp: PlanInput, now: float) -> Vec | None:
@@ -630,8 +651,8 @@ class SmoothPlanner:
             edge = np.array([palm[0], palm[1], p[2]], dtype=float)
             if g.in_corridor(scene, edge):
                 gap = horizontal_distance(p, palm) - g.s.corridor_radius_m
-                ramp = ENV_SPEED_SHARE * g.s.corridor_speed_mps + ENV_CORRIDOR_RAMP * max(gap, 0.0)
-                cap = min(cap, ramp)
+                v_c = ENV_SPEED_SHARE * g.s.corridor_speed_mps
+                cap = min(cap, math.sqrt(v_c**2 + 2.0 * ENV_CORRIDOR_DECEL * max(gap, 0.0)))
         v = _cap_norm(v, cap)
         T = g.horizon
         bmin, bmax = g.box(scene, p)
