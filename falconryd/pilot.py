@@ -51,7 +51,7 @@ from falconryd.geometry import (
 )
 from falconryd.planner.domains import Domain, Geometry, Mode, PlanInput
 from falconryd.planner.paper import PaperPlanner
-from falconryd.planner.smooth import SmoothPlanner
+from falconryd.planner.smooth import PALM_FAST_MPS, SmoothPlanner
 from falconryd.safety.monitor import Action, Assessment, SafetyMonitor
 from falconryd.scene import Scene, finite_or_none
 from falconryd.setpoint import ActionKind, RadioAction, Setpoint, SetpointKind, Telemetry
@@ -545,6 +545,11 @@ class Pilot:
         if self.geo.domain(d.position, chest.position, palm.position) is Domain.HOLD:
             return False
         hover = self.geo.hover_point(chest.position, palm.position)
+        # The smooth planner: not onto a palm moving faster than the corridor lets it follow.
+        pv = palm.velocity
+        fast = pv is not None and is_finite(pv) and math.hypot(pv[0], pv[1]) > PALM_FAST_MPS
+        if fast and isinstance(self.planner, SmoothPlanner):
+            return False
         return (
             self.geo.aligned(d.position, palm.position)
             and abs(float(d.position[2]) - float(hover[2])) <= ALIGN_HEIGHT_M

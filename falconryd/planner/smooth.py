@@ -63,6 +63,8 @@ _AXIS_FLOOR = 0.08
 _AXIS_FLOOR_ACCEL = 0.5
 # Below this speed and acceleration the reference counts as at rest.
 _REST_V, _REST_A = 1e-3, 1e-2
+# A speed limit below this (m/s) toward the target: brake instead of planning a move.
+_MIN_PLAN_MPS = 0.01
 # Cap of the yaw-rate feed-forward (rad/s).
 YAW_RATE_MAX = 1.5
 # PC-side integral gain on (p_ref − p) (1/s²) and its bound (m/s): the firmware's
@@ -86,11 +88,14 @@ WEBER_CAP_FACTOR = 1.0
 # separation rule allows, with the keep-out grown by a margin (m) for the data's age and
 # for the noise of the drone's measured velocity: the monitor's radius grows with it × 0.6 s,
 # and ±0.2 m/s of tracker noise in hover turbulence moved it 0.1 m in one setpoint step.
-SEPARATION_SHARE, SEPARATION_MARGIN_M = 0.7, 0.12
+SEPARATION_SHARE, SEPARATION_MARGIN_M = 0.7, 0.08
 # Entering the landing corridor, the safety monitor caps the speed at its corridor speed:
 # the reference arrives at this share of it, braking at a_max on the way (a speed limit
 # that falls as sqrt(v_c² + 2·a·s) with the horizontal distance s to the corridor's edge).
 CORRIDOR_ARRIVAL_SHARE = 0.85
+# The separation limit gives way to the corridor's this far inside its edge (m): the drone
+# trails its reference by a centimetre or two, and the gate judges the drone.
+CORRIDOR_INSIDE_M = 0.03
 # FINAL: the descent onto the palm at this share of the corridor speed (the paper's
 # descent speed, `planner.descent_speed_mps`, if that is faster): the jerk-limited
 # reference tracked with feed-forward touches down gently at it.
@@ -215,6 +220,7 @@ class SmoothPlanner:
         self._carry_target = False  # the target moves with the frame between ticks
         self._standoff = False  # the palm moves too fast to follow in the corridor
         self._unseen = False  # inside r_v out of the user's sight (brakes at BRAKE limits)
+        self._walk = 0.0  # the user's walking speed (m/s) when above USER_STILL_MPS, else 0
         self._facing_prev: Vec | None = None
         self._t_facing: float | None = None
 
@@ -265,6 +271,8 @@ class SmoothPlanner:
         self._weber = self._lateral = False
         self._carry_target = self._unseen = False
         self.domain = None
+        walk = 0.0 if inp.chest_vel is None else math.hypot(*inp.chest_vel[:2])
+        self._walk = min(walk, 1.5) if walk > USER_STILL_MPS and math.isfinite(walk) else 0.0
         facing = self._led_facing(inp, now)
         rest_in_frame = False
         if inp.mode is Mode.GOTO:
@@ -369,9 +377,8 @@ class SmoothPlanner:
             return target
         chest = np.asarray(inp.chest, dtype=float)
         radius = 0.0
-        walk = 0.0 if inp.chest_vel is None else math.hypot(*inp.chest_vel[:2])
-        if walk > USER_STILL_MPS:
-            radius = self.keep_out + SEPARATION_MARGIN_M + WALK_SEPARATION_S * min(walk, 1.5)
+        if self._walk > 0.0:
+            radius = self.keep_out + SEPARATION_MARGIN_M + WALK_SEPARATION_S * self._walk
         palm_speed = 0.0 if inp.palm_vel is None else math.hypot(*inp.palm_vel[:2])
         if palm_speed > PALM_FAST_MPS:
             self._standoff = True
@@ -449,7 +456,21 @@ class SmoothPlanner:
         inp.current_position = self.p.tolist()
         inp.current_velocity = self.v.tolist()
         inp.current_acceleration = self.a.tolist()
-        if self.mode in (None, Mode.STAY, Mode.BRAKE):
+        braking = self.mode in (None, Mode.STAY, Mode.BRAKE)
+        delta = self._target - self.p
+        limit = 0.0
+        if not braking:
+            limit = self._limit
+            if self._weber:
+                # Inside r_v the Weber law is a limit that never exceeds the speed the
+                # drone arrived with (§IV-A: slow down near a person, never speed up).
+                limit = min(self.geo.weber_speed(norm(delta)), self._cap)
+            limit = max(min(limit, self.geo.v_max), 0.0)
+            limit = min(limit, self._separation_limit(delta), self._corridor_limit())
+            # No speed left toward the target (a walking user's separation): stop, relative to
+            # the user, at the braking limits — a position move at ~0 m/s has no solution.
+            braking = limit < _MIN_PLAN_MPS and not self._lateral
+        if braking:
             if norm(self.v) < _REST_V and norm(self.a) < _REST_A:
                 self.v[:] = 0.0
                 self.a[:] = 0.0
@@ -462,14 +483,6 @@ class SmoothPlanner:
             inp.max_acceleration = (BRAKE_ACCEL_MPS2 * share).tolist()
             inp.max_jerk = (BRAKE_JERK_MPS3 * share).tolist()
         else:
-            delta = self._target - self.p
-            limit = self._limit
-            if self._weber:
-                # Inside r_v the Weber law is a limit that never exceeds the speed the
-                # drone arrived with (§IV-A: slow down near a person, never speed up).
-                limit = min(self.geo.weber_speed(norm(delta)), self._cap)
-            limit = max(min(limit, self.geo.v_max), 0.0)
-            limit = min(limit, self._separation_limit(delta), self._corridor_limit())
             inp.control_interface = ControlInterface.Position
             inp.target_position = self._target.tolist()
             inp.target_velocity = [0.0, 0.0, 0.0]
@@ -520,6 +533,13 @@ class SmoothPlanner:
         safety monitor's speed-and-separation rule (with a margin)."""
         if self._chest is None or self.p is None or self._lateral:
             return math.inf
+        palm = self._palm
+        if (
+            palm is not None
+            and horizontal_distance(self.p, palm) < self.corridor_r - CORRIDOR_INSIDE_M
+            and float(self.p[2]) >= float(palm[2])
+        ):
+            return math.inf  # in the landing corridor: its own speed cap governs, as in the gate
         rel = self.p - self._chest
         dist, n_d = norm(rel), norm(delta)
         if dist < 1e-6 or n_d < 1e-9:
@@ -529,7 +549,8 @@ class SmoothPlanner:
             return math.inf
         # The command flies g·v_ref (the adapted feed-forward gain): the monitor sees that.
         reaction = self.reaction * max(self.ff_gain, 1.0) - self.reaction
-        allowed = allowed_closing_speed(dist, self.keep_out + SEPARATION_MARGIN_M, self.reaction)
+        radius = self.keep_out + SEPARATION_MARGIN_M + WALK_SEPARATION_S * self._walk
+        allowed = allowed_closing_speed(dist, radius, self.reaction)
         allowed *= (self.reaction + RESPONSE_S) / (self.reaction + RESPONSE_S + reaction)
         return SEPARATION_SHARE * allowed / share
 
@@ -539,7 +560,7 @@ class SmoothPlanner:
             inp.synchronization = sync
             try:
                 return self._otg.update(inp, self._out)
-            except RuckigError:
+            except (RuckigError, ValueError):  # ValueError: a result code the binding lacks
                 self._otg.reset()
         return Result.Error
 
