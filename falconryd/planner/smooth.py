@@ -115,17 +115,16 @@ USER_STILL_MPS = 0.15
 # The user's frame (issue 11: speed and separation with a walking user). Near the user the
 # reference is planned relative to them: it moves with a frame velocity v_f (horizontal) and
 # ruckig plans the motion relative to it, so a user walking at the drone pushes the drone
-# back instead of into the monitor's keep-out, and the drone keeps station over a moving
-# palm. v_f is the chest's velocity within r_v + FRAME_NEAR_M (fading out over FRAME_FADE_M
-# beyond), blended into the palm's velocity as the reference nears the palm (fully within
-# FRAME_PALM_NEAR_M, not at all beyond FRAME_PALM_FAR_M). It changes at most FRAME_ACCEL_MPS2
-# (the reference's own a_max plus this stays inside the monitor's a_max) and is at most
-# FRAME_MAX_MPS; a soft dead band (FRAME_DEADBAND_MPS) keeps tracker noise and the palm's
-# tremor out of a standing user's frame. STAY, a bend and domain 4 brake in the room.
+# back instead of into the monitor's keep-out. v_f is the chest's velocity within
+# r_v + FRAME_NEAR_M (fading out over FRAME_FADE_M beyond). It changes at most
+# FRAME_ACCEL_MPS2 (with the reference's own a_max inside the monitor's a_max) and is at most
+# FRAME_MAX_MPS; a soft dead band (FRAME_DEADBAND_MPS) keeps the tracker's noise and the
+# body's sway out of a standing user's frame. STAY, a bend and domain 4 brake in the room.
+# Not the palm's velocity: its tremor and noise (~0.1 m/s) shook the final descent, and a
+# user who turns to face the drone moves a palm held beside the line they face, which a drone
+# following it would chase round them.
 FRAME_NEAR_M, FRAME_FADE_M = 0.25, 0.5
-FRAME_PALM_NEAR_M, FRAME_PALM_FAR_M = 0.2, 0.5
 FRAME_ACCEL_MPS2, FRAME_MAX_MPS, FRAME_DEADBAND_MPS = 1.5, 0.9, 0.06
-FRAME_TURN_MPS = 0.2
 # A palm moving faster than this (m/s; back below PALM_SLOW_MPS) cannot be followed inside the
 # landing corridor (the monitor caps the speed there at its corridor speed): the reference
 # keeps station STANDOFF_M further out from the chest than the hover point, outside it.
@@ -342,29 +341,12 @@ class SmoothPlanner:
         w_c = min(max((self.geo.r_v + FRAME_NEAR_M + FRAME_FADE_M - r) / FRAME_FADE_M, 0.0), 1.0)
         vc = horizontal(np.asarray(inp.chest_vel, dtype=float))
         goal = w_c * vc
-        if inp.palm is not None and inp.palm_vel is not None and not rest_in_frame:
-            if self.mode is Mode.FINAL:
-                w_p = 1.0
-            else:
-                d = horizontal_distance(self.p, inp.palm)
-                span = FRAME_PALM_FAR_M - FRAME_PALM_NEAR_M
-                w_p = min(max((FRAME_PALM_FAR_M - d) / span, 0.0), 1.0)
-            # The palm's motion as the user turns: its velocity across the arm. Along the arm
-            # it is the gesture (a bend pulls the palm in), which the drone must not follow.
-            rel = horizontal(np.asarray(inp.palm, dtype=float) - np.asarray(inp.chest, dtype=float))
-            turn = horizontal(np.asarray(inp.palm_vel, dtype=float)) - vc
-            n = norm(rel)
-            if n > 1e-6:
-                u = rel / n
-                turn = turn - float(turn @ u) * u
-            # At most FRAME_TURN_MPS: a user who turns to face the drone moves the palm, which a
-            # drone that followed it fully would chase round them (the palm is beside the line
-            # they face); what is followed is what the corridor's speed leaves room for.
-            goal = (1.0 - w_p) * goal + w_p * (vc + _cap_norm(turn, FRAME_TURN_MPS))
         s = norm(goal)
         if not math.isfinite(s) or s <= FRAME_DEADBAND_MPS:
             return zero
-        scaled: Vec = goal * (min(s, FRAME_MAX_MPS) - FRAME_DEADBAND_MPS) / s
+        # Soft: nothing up to the dead band, the full velocity from twice it.
+        fade = min((s - FRAME_DEADBAND_MPS) / FRAME_DEADBAND_MPS, 1.0)
+        scaled: Vec = goal * (fade * min(s, FRAME_MAX_MPS) / s)
         return scaled
 
     def _standoff_target(self, target: Vec, hover: Vec, inp: PlanInput) -> Vec:
