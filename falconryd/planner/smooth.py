@@ -303,8 +303,7 @@ class SmoothPlanner:
             # Out of sight inside r_v — or just outside it, where braking would end inside.
             near = horizontal_distance(self.p, inp.chest) <= self.geo.r_v + AROUND_MARGIN_M
             unseen = (
-                aim.domain in (Domain.WEBER, Domain.CIRCLE)
-                or (aim.domain is Domain.FAR and near)
+                aim.domain in (Domain.WEBER, Domain.CIRCLE) or (aim.domain is Domain.FAR and near)
             ) and facing_cos(self.p, inp.chest, facing) < SEEN_COS
             self._unseen = unseen
             walking = inp.chest_vel is not None and math.hypot(*inp.chest_vel[:2]) > USER_STILL_MPS
