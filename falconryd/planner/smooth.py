@@ -127,7 +127,8 @@ FRAME_NEAR_M, FRAME_FADE_M = 0.25, 0.5
 FRAME_ACCEL_MPS2, FRAME_MAX_MPS, FRAME_DEADBAND_MPS = 1.5, 0.9, 0.06
 # A palm moving faster than this (m/s; back below PALM_SLOW_MPS) cannot be followed inside the
 # landing corridor (the monitor caps the speed there at its corridor speed): the reference
-# keeps station STANDOFF_M further out from the chest than the hover point, outside it.
+# keeps station outside it, the corridor's radius + STANDOFF_EXTRA_M further out from the
+# chest than the palm (and the Pilot does not start FINAL).
 PALM_FAST_MPS, PALM_SLOW_MPS, STANDOFF_EXTRA_M = 0.22, 0.12, 0.1
 # While the user walks (faster than USER_STILL_MPS) the reference keeps this many seconds of
 # their speed beyond the keep-out (and SEPARATION_MARGIN_M) from the chest: the monitor's
@@ -469,7 +470,7 @@ class SmoothPlanner:
             inp.target_velocity = [0.0, 0.0, 0.0]
             inp.target_acceleration = [0.0, 0.0, 0.0]
             if self._lateral:
-                # The descent and the palm's own motion share the corridor's speed cap.
+                # The descent and the frame's motion (a walking user's) share the corridor's cap.
                 room = (0.9 * self.corridor_speed) ** 2 - float(self._vf @ self._vf)
                 descent = min(self.descent_speed, math.sqrt(max(room, 0.0)))
                 vmax = np.array([limit, limit, descent])
@@ -528,7 +529,8 @@ class SmoothPlanner:
         share = -float(np.dot(delta, rel)) / (n_d * dist)  # cos of heading toward the chest
         if share <= 0.05:
             return math.inf
-        # The command flies g·v_ref (the adapted feed-forward gain): the monitor sees that.
+        # The command flies g·v_ref (the adapted feed-forward gain), and the monitor's rule
+        # judges the command's closing speed over T: slower by (T + R)/(g·T + R), extra = (g − 1)·T.
         reaction = self.reaction * max(self.ff_gain, 1.0) - self.reaction
         radius = self.keep_out + SEPARATION_MARGIN_M + WALK_SEPARATION_S * self._walk
         allowed = allowed_closing_speed(dist, radius, self.reaction)
