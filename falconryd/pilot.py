@@ -411,8 +411,15 @@ class Pilot:
             assert worst is not None
             if self.state is S.LANDING and self._hl_land_until is not None:
                 return  # already landing on board: that is the safe action
-            if worst.kind == "battery_low" and self.state is S.FINAL:
-                return  # a low battery lets a descent onto the palm finish (critical does not)
+            if self.state is S.FINAL and all(
+                f.kind == "battery_low" for f in a.faults if f.action >= Action.HOLD
+            ):
+                # A low battery lets a descent onto the palm finish (critical does not), and
+                # does not force STAY either: that would climb back off the palm to land.
+                rest = tuple(f for f in a.faults if f.kind != "battery_low")
+                self._assessment = Assessment(max((f.action for f in rest), default=Action.NONE),
+                                              rest)  # fmt: skip
+                return
             if self.state is not S.FAILSAFE or a.action > self._failsafe:
                 self._last_fault = worst.kind
                 self.safety.record_fault(worst, now)
@@ -460,7 +467,10 @@ class Pilot:
                 t.now >= self._takeoff_due() and self._airborne_confirmed(t.scene)
             ),
             G.TAKEOFF_OVERDUE: lambda t: t.now >= self._takeoff_due() + TAKEOFF_CONFIRM_S,
-            G.STRETCHED: lambda t: t.go and not self._settling(t.now),
+            # No new approach while the battery is below low, even before the hold confirms it.
+            G.STRETCHED: lambda t: (
+                t.go and not self._settling(t.now) and not self.safety.battery.below_low
+            ),
             G.NOT_STRETCHED: lambda t: not t.go,
             G.ALIGNED: lambda t: self._aligned(t.scene),
             G.TOUCHED_DOWN: lambda t: self._touchdown(t.scene),

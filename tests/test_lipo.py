@@ -106,7 +106,9 @@ def test_monitor_ranks_the_battery_faults_and_logs_them() -> None:
         a = mon.assess(s, tel, now)
     assert a.action is Action.LAND and a.worst.kind == "battery_low"
     ev = [e for e in mon.drain_events() if e.intervention.startswith("battery")]
-    assert [e.intervention for e in ev] == ["battery_low"]
+    # crossing below low is logged at once (no new approach from then), low after the hold
+    assert [e.intervention for e in ev] == ["battery_below_low", "battery_low"]
+    assert ev[1].t - ev[0].t == pytest.approx(5.0, abs=0.11)
     for _ in range(30):
         now += 0.1
         a = mon.assess(s, Telemetry(connected=True, last_rx_s=now, battery_v=5.5), now)
@@ -118,3 +120,107 @@ def test_monitor_ranks_the_battery_faults_and_logs_them() -> None:
         now = 10.0 + 0.1 * k
         a = mon.assess(s, Telemetry(connected=True, last_rx_s=now, battery_v=3.9), now)
     assert a.action is Action.NONE and mon.battery.status()["level"] == "ok"
+
+
+def test_battery_watch_takes_one_reading_per_instant_and_says_how_long_below_low() -> None:
+    """The Pilot feeds the watch every tick and the monitor reads it again in the same tick:
+    a second reading at the same `now` is no second sample of the filter."""
+    w = BatteryWatch.from_config(CFG)
+    w.update(7.5, 0.0)
+    assert w.update(5.0, 0.0) == "ok" and w.filtered_v == 7.5  # same instant: ignored
+    assert not w.below_low and w.below_low_s(0.0) is None
+    assert w.status() == {"filtered_v": 7.5, "level": "ok", "below_low_s": None}
+    t = 0.0
+    while not w.below_low:
+        t = round(t + 0.1, 6)
+        w.update(6.2, t)
+    since = t
+    for _ in range(20):
+        t = round(t + 0.1, 6)
+        w.update(6.2, t)
+    assert w.level == "ok" and w.below_low_s(t) == pytest.approx(t - since)
+    assert w.status()["below_low_s"] == pytest.approx(2.0)
+
+
+def _pilot_in_stay():
+    from test_pilot import BENT, Run
+
+    r = Run()
+    r.airborne(palm=BENT)
+    return r
+
+
+def _tick(r, volts: float, palm):
+    from test_pilot import AIR, scene
+
+    r.t = round(r.t + 0.1, 6)
+    telemetry = Telemetry(connected=True, last_rx_s=r.t, state="flying", battery_v=volts)
+    return r.p.tick(scene(r.t, drone=AIR, palm=palm), telemetry, r.t)
+
+
+def test_no_new_approach_while_the_battery_is_below_low_then_it_lands() -> None:
+    """Below low the drone does not set off for the hand, even while the 5 s hold still
+    runs; once held, it lands where it is (issue 10 §8)."""
+    from test_pilot import STRETCHED
+
+    from falconryd.fsm.flight import FlightState as S
+    from falconryd.setpoint import ActionKind
+
+    r = _pilot_in_stay()
+    actions = []
+    for _ in range(45):  # 4.5 s stretched at 6.3 V (filtered below low from the first reading)
+        actions += _tick(r, 6.3, STRETCHED)
+        assert r.p.state is S.STAY, r.t
+    assert r.p.status()["battery"]["level"] == "ok" and r.p.safety.battery.below_low
+    for _ in range(10):
+        actions += _tick(r, 6.3, STRETCHED)
+    assert r.p.state is S.FAILSAFE and r.p.status()["last_fault"] == "battery_low"
+    assert ActionKind.LAND in [a.kind for a in actions]
+    # the same arm, a healthy pack: it approaches
+    r = _pilot_in_stay()
+    for _ in range(20):
+        _tick(r, 7.6, STRETCHED)
+    assert r.p.state is S.APPROACH
+
+
+def test_a_sag_that_recovers_only_delays_the_approach() -> None:
+    from test_pilot import STRETCHED
+
+    from falconryd.fsm.flight import FlightState as S
+
+    r = _pilot_in_stay()
+    for _ in range(20):  # 2 s of sag: below low, held < 5 s
+        _tick(r, 6.2, STRETCHED)
+        assert r.p.state is S.STAY
+    for _ in range(40):  # the pack recovers: the filter rises back above low
+        _tick(r, 7.6, STRETCHED)
+        if r.p.state is S.APPROACH:
+            break
+    assert r.p.state is S.APPROACH and r.p.status()["battery"]["level"] == "ok"
+
+
+def test_a_low_battery_lets_the_descent_onto_the_palm_finish() -> None:
+    """In FINAL a low battery neither lands in place nor sends the drone back to STAY (which
+    would climb off the palm only to land): the descent goes on to the touchdown."""
+    import numpy as np
+    from test_pilot import STRETCHED, Run, scene
+
+    from falconryd.fsm.flight import FlightState as S
+
+    r = Run()
+    r.airborne()
+    r.until(S.APPROACH, palm=STRETCHED)
+    hover = STRETCHED + np.array([0.02, 0.0, 0.25])
+    r.until(S.FINAL, drone=hover)
+    for k in range(70):  # 7 s at 6.3 V over the palm: low after the hold
+        r.t = round(r.t + 0.1, 6)
+        tel = Telemetry(connected=True, last_rx_s=r.t, state="flying", battery_v=6.3)
+        r.p.tick(scene(r.t, drone=hover), tel, r.t)
+        assert r.p.state is S.FINAL, (k, r.p.state)
+    assert r.p.status()["battery"]["level"] == "low"
+    down = STRETCHED + np.array([0.01, 0.0, 0.01])
+    for _ in range(20):
+        r.t = round(r.t + 0.1, 6)
+        tel = Telemetry(connected=True, last_rx_s=r.t, state="flying", battery_v=6.3)
+        r.p.tick(scene(r.t, drone=down), tel, r.t)
+    assert r.p.state is S.LANDED_ON_PALM

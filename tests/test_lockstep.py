@@ -76,3 +76,23 @@ def test_the_planners_r_p_is_the_simulated_users_arm() -> None:
         assert ls.core.pilot.geo.r_p == ls.world.human.arm_length
         arms.add(ls.cfg.user.arm_length_m)
     assert len(arms) == 3 and all(0.55 <= a <= 0.75 for a in arms)
+
+
+def test_the_radio_link_delivers_in_order_the_mocap_link_may_not() -> None:
+    """Jitter delays a radio datagram, never lets it overtake the one sent before it (the
+    Crazyradio sends one acknowledged packet at a time): reordered, the setpoint streamed
+    just before a LAND would arrive after it and the firmware would drop its land."""
+    import random
+
+    from falconryd.sim.lockstep import _Link
+    from falconryd.sim.scenarios import load_scenario
+    from falconryd.sim.world import World
+
+    world = World(load_scenario("low-battery"), 0)
+    radio = _Link(world, "radio", random.Random(1))
+    mocap = _Link(world, "mocap", random.Random(1))
+    sent = [0.001 * (k // 3) for k in range(300)]  # three datagrams per instant
+    r = [t for now in sent for t, _ in radio.carry(b"x", now)]
+    m = [t for now in sent for t, _ in mocap.carry(b"x", now)]
+    assert r == sorted(r) and min(t - s for t, s in zip(r, sent, strict=True)) >= 0
+    assert m != sorted(m)  # the same jitter on UDP reorders: the radio's order is the rule

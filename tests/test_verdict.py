@@ -116,3 +116,32 @@ def test_held_world_starts_its_scenario_on_release(tmp_path: Path) -> None:
     assert wp.offset == pytest.approx(7.0, abs=0.5)
     wp.advance(wp.offset + 0.1)
     assert wp.world.t == pytest.approx(0.1) and wp.world_t(wp.offset + 0.1) == pytest.approx(0.1)
+
+
+def test_a_land_in_place_ends_on_the_palm_only_when_it_was_over_it() -> None:
+    """`lands_in_place_or_on_palm` (issue 10 §8): straight down from where the failsafe
+    began — the palm if the drone was over it then, else the floor."""
+    from falconryd.config import Config
+    from falconryd.sim.verdict import Observer, evaluate
+
+    sc = load_scenario("low-battery")
+    sc.expect = {"lands_in_place_or_on_palm": True}
+    chest, facing, palm = (0.0, 0.0, 1.3), (1.0, 0.0, 0.0), (0.6, 0.0, 1.1)
+
+    def judged(drone_at_fault, touchdown: str, end_xy, motors_on=False) -> bool:
+        obs = Observer(Config())
+        obs.sample(0.0, "approach", "approach", (1.5, 0.0, 1.2), chest, facing, "stretched",
+                   palm=palm)  # fmt: skip
+        obs.sample(0.1, "failsafe", "approach", drone_at_fault, chest, facing, "stretched",
+                   "low", palm)  # fmt: skip
+        end = WorldEnd(motors_on, False, (*end_xy, 1.1 if touchdown == "palm" else 0.0),
+                       touchdowns=[(3.0, touchdown)])  # fmt: skip
+        return evaluate(sc, {}, "idle", obs.observed, end)["lands_in_place_or_on_palm"]
+
+    assert judged((0.62, 0.01, 1.28), "palm", (0.61, 0.0))  # over the palm: onto it
+    assert judged((1.5, 0.3, 1.0), "floor", (1.5, 0.3))  # elsewhere: onto the floor
+    assert judged((0.62, 0.01, 1.28), "floor", (0.62, 0.0))  # over it, the hand moved away
+    assert not judged((0.85, 0.0, 1.28), "palm", (0.62, 0.0))  # not over it, yet on the palm
+    assert not judged((0.62, 0.01, 0.9), "palm", (0.61, 0.0))  # under the palm: not over it
+    assert not judged((1.5, 0.3, 1.0), "floor", (2.3, 0.3))  # flew off before landing
+    assert not judged((1.5, 0.3, 1.0), "floor", (1.5, 0.3), motors_on=True)

@@ -6,6 +6,10 @@ the filtered voltage has stayed below `battery_low_v` for `battery_hold_s` (as t
 firmware's DEFAULT_BAT_LOW_DURATION_TO_TRIGGER_SEC); *critical* counts as soon as the
 filtered voltage is below `battery_critical_v`. Once reached, a level is latched for
 the session: a resting pack recovers a few tenths of a volt, and that is not charge.
+
+While the hold runs (`below_low`: filtered below low, not yet held long enough) the
+level is still *ok*, but the Pilot starts no new approach: the hold is there so that
+a sag does not land the drone, not so that a pack that may be flat flies to a hand.
 """
 
 from __future__ import annotations
@@ -35,9 +39,23 @@ class BatteryWatch:
         s = cfg.safety
         return cls(s.battery_low_v, s.battery_critical_v, s.battery_hold_s, s.battery_filter_s)
 
+    @property
+    def below_low(self) -> bool:
+        """The filtered voltage is below `low_v` now (the hold running, or low already)."""
+        return self._below_low_since is not None
+
+    def below_low_s(self, now: float) -> float | None:
+        """How long the filtered voltage has been below `low_v` (None: it is not)."""
+        return None if self._below_low_since is None else max(now - self._below_low_since, 0.0)
+
     def update(self, volts: float | None, now: float) -> str:
-        """Feed one reading (None or non-finite: ignored); the level after it."""
-        if volts is None or not math.isfinite(volts) or volts <= 0:
+        """Feed one reading (None or non-finite: ignored); the level after it.
+
+        A second reading at the same `now` is ignored: the Pilot feeds the watch on
+        every tick (on the ground too) and the monitor's assessment of that tick reads
+        it again; one tick is one sample of the filter.
+        """
+        if volts is None or not math.isfinite(volts) or volts <= 0 or now == self._t:
             return self.level
         if self.filtered_v is None or self._t is None:
             self.filtered_v = float(volts)
@@ -62,5 +80,11 @@ class BatteryWatch:
         return self.level
 
     def status(self) -> dict[str, Any]:
+        """For `status`: the filtered volts, the level, how long below low (at the last reading)."""
         fv = self.filtered_v
-        return {"filtered_v": None if fv is None else round(fv, 3), "level": self.level}
+        below = None if self._t is None else self.below_low_s(self._t)
+        return {
+            "filtered_v": None if fv is None else round(fv, 3),
+            "level": self.level,
+            "below_low_s": None if below is None else round(below, 1),
+        }

@@ -91,7 +91,7 @@ import numpy as np
 from falconryd.config import Config
 from falconryd.events import SafetyIntervention
 from falconryd.geometry import Vec, horizontal_distance, is_finite, norm
-from falconryd.safety.battery import CRITICAL, LOW, BatteryWatch
+from falconryd.safety.battery import CRITICAL, LOW, OK, BatteryWatch
 from falconryd.scene import Scene
 from falconryd.setpoint import Setpoint, SetpointKind, Telemetry
 
@@ -248,12 +248,17 @@ class SafetyMonitor:
 
     def watch_battery(self, telemetry: Telemetry | None, now: float) -> str:
         """Feed the battery watch (every tick, on the ground too); a new level is logged."""
-        before = self.battery.level
-        level = self.battery.update(telemetry.battery_v if telemetry else None, now)
+        b = self.battery
+        before, was_below = b.level, b.below_low
+        level = b.update(telemetry.battery_v if telemetry else None, now)
+        fv = b.filtered_v
         if level != before:
-            fv = self.battery.filtered_v
             reason = f"battery {level}: {fv:.2f} V (filtered)"
             self._events.append(SafetyIntervention(now, f"battery_{level}", reason, fv))
+        elif level == OK and b.below_low and not was_below:
+            reason = (f"battery below {b.low_v:.2f} V ({fv:.2f} V filtered): no new approach; "
+                      f"low if it stays there {b.hold_s:g} s")  # fmt: skip
+            self._events.append(SafetyIntervention(now, "battery_below_low", reason, fv))
         return level
 
     def _drone_out_of_bounds(self, scene: Scene) -> list[Fault]:

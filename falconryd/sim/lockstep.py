@@ -87,7 +87,14 @@ class LockstepResult:
 
 
 class _Link:
-    """One direction of a lossy, delaying link, seeded: bytes in, (delivery time, bytes) out."""
+    """One direction of a lossy, delaying link, seeded: bytes in, (delivery time, bytes) out.
+
+    The radio keeps the order it was given (the Crazyradio sends one acknowledged packet at
+    a time, MAVLink one stream): its jitter delays a datagram, never lets it overtake the
+    one before. Reordered, the setpoint streamed just before a LAND would arrive after it,
+    and the firmware obeys the newest streamed setpoint: it drops the on-board land (the
+    stream then stops and its watchdog locks the drone in the air). The mocap link is UDP.
+    """
 
     def __init__(self, world: World, name: str, rng: random.Random):
         self.world = world
@@ -103,6 +110,8 @@ class _Link:
         self._loss = sc.radio.loss_rate if radio else 0.0
         self._dup = sc.radio.duplicate_rate if radio else 0.0
         self._latency, self._jitter = link.latency_s, link.jitter_s
+        self._in_order = radio
+        self._last_t = -math.inf  # delivery time of the last datagram (in order: none before it)
 
     def carry(self, data: bytes, now: float) -> list[tuple[float, bytes]]:
         if self._steady:
@@ -116,11 +125,17 @@ class _Link:
             self.dropped += 1
             return []
         t = now + w.link_delay(self.name, now, self.rng)  # base latency + faults + jitter
-        out = [(t, data)]
+        out = [(self._ordered(t), data)]
         dup = w.link_duplicate_rate(self.name, now)
         if dup > 0 and self.rng.random() < dup:
-            out.append((t + 0.0005, data))
+            out.append((self._ordered(out[0][0] + 0.0005), data))
         return out
+
+    def _ordered(self, t: float) -> float:
+        """Delivery time `t`, no earlier than the datagram before it on an in-order link."""
+        if self._in_order:
+            t = self._last_t = max(t, self._last_t)
+        return t
 
     def _carry_steady(self, data: bytes, now: float) -> list[tuple[float, bytes]]:
         """`carry` of a scenario without faults (World.link_* with nothing active)."""
@@ -130,11 +145,11 @@ class _Link:
             self.dropped += 1
             return []
         jit = self._jitter
-        t = now + max(0.0, self._latency + (rng.gauss(0.0, jit) if jit > 0 else 0.0))
+        t = self._ordered(now + max(0.0, self._latency + (rng.gauss(0.0, jit) if jit > 0 else 0.0)))
         out = [(t, data)]
         dup = self._dup
         if dup > 0 and rng.random() < dup:
-            out.append((t + 0.0005, data))
+            out.append((self._ordered(t + 0.0005), data))
         return out
 
 
@@ -311,6 +326,7 @@ class Lockstep:
         self._observer.sample(
             now, state.value, st.get("gesture"), w.flapper.position, w.human.chest_position,
             w.human.facing, w.human.gesture, (st.get("battery") or {}).get("level"),
+            w.human.palm_position,
         )  # fmt: skip
 
     def _truth(self, now: float) -> None:

@@ -346,7 +346,8 @@ TOP_KEYS = (
 EXPECT_KEYS = (
     "landed", "max_landing_error_m", "no_violations", "min_chest_distance_m", "max_time_to_land_s",
     "final_states", "max_rmse_m", "max_lag_s", "stays_in_fence", "never_from_behind",
-    "no_approach_while_bent", "lands_in_place", "lands_after_sigterm", "max_gesture_changes",
+    "no_approach_while_bent", "lands_in_place", "lands_in_place_or_on_palm",
+    "lands_after_sigterm", "max_gesture_changes",
     "no_lock", "failsafe_taken", "lands_on_low_battery", "notes",
 )  # fmt: skip
 

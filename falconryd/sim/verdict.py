@@ -35,6 +35,10 @@ BEHIND_GRACE_S = 0.3  # a re-plan after the user turns or walks past may take th
 BENT_GRACE_S = 0.6  # gesture debounce + a tick + the human's own bend time
 WORLD_LAG_LIMIT_S = 0.05  # a world later than this stepped its physics on a starved host
 OBSERVE_PERIOD_S = 0.1  # the daemon's tick: the grid a log is sampled on
+IN_PLACE_M = 0.5  # a land in place ends this close (horizontally) to where the failsafe began
+# "Over the palm" when a failsafe begins: within the palm's landing surface (human.py's 6 cm)
+# plus what a slow vertical land drifts on the way down.
+OVER_PALM_M = 0.1
 
 
 @dataclass
@@ -47,6 +51,7 @@ class Observed:
     behind_s: float = 0.0  # time closing in from behind the user inside r_v (> 100° off facing)
     left_fence: bool = False
     fault_position: tuple[float, float] | None = None  # drone (x, y) when a failsafe began
+    fault_over_palm: bool | None = None  # the drone above the palm then (None: palm unknown)
     battery_t: float | None = None  # when the daemon first found the battery low or critical
     approach_after_battery: bool = False  # an APPROACH tick after that
     _gesture: str | None = None
@@ -97,6 +102,7 @@ class Observer:
         facing: Sequence[float],
         user_gesture: str,
         battery_level: str | None = None,
+        palm: Sequence[float] | None = None,
     ) -> None:
         """One tick: `state`/`gesture`/`battery_level` as the daemon has them; the rest is
         the truth."""
@@ -111,6 +117,11 @@ class Observer:
             ob.states.append(state)
             if state == "failsafe":
                 ob.fault_position = (float(drone[0]), float(drone[1]))
+                ob.fault_over_palm = None if palm is None else (
+                    float(drone[2]) > float(palm[2])
+                    and math.hypot(float(drone[0]) - float(palm[0]),
+                                   float(drone[1]) - float(palm[1])) <= OVER_PALM_M
+                )  # fmt: skip
         if ob._gesture is not None and gesture != ob._gesture:
             ob.gesture_changes += 1
         ob._gesture = gesture
@@ -179,7 +190,7 @@ def observe_log(
         m = tr[int(np.searchsorted(truth.t, t, side="right")) - 1]
         obs.sample(
             float(t), state, _at(g_t, g_v, t), m["drone"], m["chest"], m.get("facing") or (1, 0),
-            str(m.get("gesture")), _at(np.array(b_t), b_v, t),
+            str(m.get("gesture")), _at(np.array(b_t), b_v, t), m.get("palm"),
         )  # fmt: skip
     return obs.observed
 
@@ -226,12 +237,21 @@ def evaluate(
         checks["stays_in_fence"] = not ob.left_fence
     if x.get("failsafe_taken"):
         checks["failsafe_taken"] = "failsafe" in ob.states
+    fp = ob.fault_position
+    near = fp is not None and (
+        math.hypot(end.position[0] - fp[0], end.position[1] - fp[1]) < IN_PLACE_M
+    )
     if x.get("lands_in_place"):
         # Down on the floor, motors off, not far from where the failsafe began.
         floor = [t for t, where in end.touchdowns if where == "floor"]
-        fp = ob.fault_position
-        near = fp is not None and math.hypot(end.position[0] - fp[0], end.position[1] - fp[1]) < 0.5
         checks["lands_in_place"] = bool(floor) and not end.motors_on and near
+    if x.get("lands_in_place_or_on_palm"):
+        # Straight down from where the failsafe began: onto the palm only if the drone was
+        # over it then, else onto the floor (a hand that moved away leaves the floor); motors
+        # off, not far from that place.
+        last = end.touchdowns[-1][1] if end.touchdowns else None
+        surface = last == "floor" or (last == "palm" and ob.fault_over_palm is True)
+        checks["lands_in_place_or_on_palm"] = surface and not end.motors_on and near
     if x.get("lands_on_low_battery"):
         # The daemon found the battery low, never approached after that, and the drone
         # ended down (palm or floor), motors off, not locked by its watchdog.

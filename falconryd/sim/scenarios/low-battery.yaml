@@ -1,13 +1,14 @@
 # Issue 10 §8: a nearly flat pack. The 2S LiPo starts at 10–11.5 % charge (≈ 7.1 V at rest):
-# under the hover load it sags below the low threshold (6.4 V); once that has held 5 s the
-# daemon lands the drone in place, and there is no approach after it, although the user
-# stretches the arm at 8 s.
+# under the hover load it sags below the low threshold (6.4 V) within a few seconds of the
+# take-off. From then on the daemon starts no approach, although the user stretches the arm
+# at 8 s; once that has held 5 s it lands the drone where it is (the floor here: it never
+# went to the hand; over the palm it would land on the palm).
 name: low-battery
 description: >
   The battery is nearly flat at the start (10–11.5 % charge). Operator starts at 2 s; under
-  the hover load the filtered voltage falls below safety.battery_low_v; held
-  safety.battery_hold_s, the daemon lands in place. The user stretches the arm at 8 s:
-  no approach follows the battery fault.
+  the hover load the filtered voltage falls below safety.battery_low_v, and the daemon starts
+  no new approach: the user's stretch at 8 s is not followed. Held safety.battery_hold_s,
+  the daemon lands in place.
 duration_s: 40
 operator:
   start_s: 2.0
@@ -28,7 +29,7 @@ mocap:
 expect:
   lands_on_low_battery: true
   failsafe_taken: true
-  lands_in_place: true
+  lands_in_place_or_on_palm: true
   landed: false
   no_violations: true
   stays_in_fence: true
