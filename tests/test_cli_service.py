@@ -121,6 +121,7 @@ def test_status_json_and_table(served):
     assert lines[0].split()[:2] == ["state", "idle"]
     for key in ("state", "gesture", "link", "mocap", "drone", "palm", "chest", "daemon"):
         assert key in table.stdout
+    assert any(ln.split()[:2] == ["battery", "ok,"] for ln in lines)  # the watch's level
     assert "waiting for" in table.stdout
 
 

@@ -146,6 +146,14 @@ def render_status(st: dict[str, Any]) -> str:
         f"age {_fmt(link.get('age_s'), 's', 3)}, vehicle {_fmt(link.get('vehicle'))}, "
         f"battery {_fmt(link.get('battery_v'), 'V')}",
     )
+    bat = st.get("battery") or {}
+    if bat:
+        below = bat.get("below_low_s")
+        row(
+            "battery",
+            f"{_fmt(bat.get('level'))}, filtered {_fmt(bat.get('filtered_v'), 'V')}"
+            + (f", below low for {below:.1f} s: no new approach" if below is not None else ""),
+        )
     mocap = st.get("mocap") or {}
     row(
         "mocap",

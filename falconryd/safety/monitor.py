@@ -30,8 +30,8 @@ Two jobs, both pure:
                         above the ceiling over the user's head      in place)
   battery_critical      filtered voltage < safety.battery_critical  LAND in place now
   battery_low           filtered voltage < safety.battery_low_v     LAND (the Pilot
-                        for safety.battery_hold_s                   finishes a descent
-                                                                    onto the palm)
+                        for safety.battery_hold_s (below it, before finishes a descent
+                        the hold: no new approach, the Pilot's)     onto the palm)
   loop_stall_long       the daemon's event loop stalled ≥ 0.5 s     LAND (in place)
   loop_stall            it stalled > 150 ms (a watchdog thread)     BRAKE
   tick_late             a planner tick a whole period late          BRAKE
