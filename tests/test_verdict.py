@@ -28,7 +28,7 @@ from falconryd.sim.world_process import PHYSICS_PERIOD_S, WorldOptions, WorldPro
 def test_log_judged_like_memory(tmp_path: Path) -> None:
     """The runner's path (flight log with /truth + the world's closing report) gives the
     checks lockstep computes from memory, on a passing and on a failing scenario."""
-    for name, seed in (("palm-landing", 3), ("radio-loss", 1)):
+    for name, seed in (("palm-landing", 3), ("radio-loss", 1), ("low-battery", 1005)):
         log = tmp_path / f"{name}.mcap"
         run = Lockstep(name, seed=seed, log_path=log)
         r = run.run()
