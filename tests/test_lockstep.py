@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import logging
 from pathlib import Path
 
 import pytest
@@ -96,3 +97,14 @@ def test_the_radio_link_delivers_in_order_the_mocap_link_may_not() -> None:
     m = [t for now in sent for t, _ in mocap.carry(b"x", now)]
     assert r == sorted(r) and min(t - s for t, s in zip(r, sent, strict=True)) >= 0
     assert m != sorted(m)  # the same jitter on UDP reorders: the radio's order is the rule
+
+
+def test_a_fault_is_named_in_the_log_with_its_state_change(caplog, tmp_path: Path) -> None:
+    """`flight: approach → failsafe (fault)` alone does not say which fault it was."""
+    with caplog.at_level(logging.INFO, logger="falconryd"):
+        r = run_scenario("drone-mocap-dropout", seed=3, log_path=tmp_path / "f.mcap")
+    assert r.passed, r.checks
+    lines = [m.getMessage() for m in caplog.records if "(fault" in m.getMessage()]
+    assert lines, caplog.text
+    assert all(" — " in ln for ln in lines), lines
+    assert any("drone_stale" in ln for ln in lines), lines
