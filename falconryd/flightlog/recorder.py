@@ -369,6 +369,20 @@ _CLOSE = "close"
 DROP_WARN_PERIOD_S = 5.0
 
 
+def _check_time(channel: str, t: float) -> None:
+    """A message's time must be finite and ≥ 0 (the comparison also rejects NaN)."""
+    if not (t >= 0.0 and math.isfinite(t)):
+        raise RecorderError(f"flight log {channel}: time must be finite and ≥ 0, got {t!r}")
+
+
+def _encode_for(channel: str, msg: Mapping[str, Any]) -> tuple[bytes, bool]:
+    """`_encode`, with a message that is not JSON-able named by its channel."""
+    try:
+        return _encode(msg)
+    except TypeError as exc:
+        raise RecorderError(f"flight log {channel}: {exc}") from None
+
+
 class Recorder:
     """Writes a flight log (MCAP, JSON channels).
 
@@ -600,14 +614,10 @@ class Recorder:
         if self._error is not None:  # already said once; the flight must not notice
             self.lost += 1
             return
-        if not (t >= 0.0 and math.isfinite(t)):  # also rejects NaN
-            raise RecorderError(f"flight log {channel}: time must be finite and ≥ 0, got {t!r}")
+        _check_time(channel, t)
         if channel not in self._channels:
             self._announce(channel, msg)
-        try:
-            data, by_orjson = _encode(msg)
-        except TypeError as exc:
-            raise RecorderError(f"flight log {channel}: {exc}") from None
+        data, by_orjson = _encode_for(channel, msg)
         if not by_orjson:
             self._stdlib_made.add(channel)
         ns = round(t * 1e9)
@@ -775,12 +785,8 @@ class MemoryRecorder:
             raise RecorderError(f"in-memory flight log is closed (write to {channel})")
         if not channel or not isinstance(channel, str):
             raise RecorderError(f"flight log channel must be a non-empty string, got {channel!r}")
-        if not (t >= 0.0 and math.isfinite(t)):
-            raise RecorderError(f"flight log {channel}: time must be finite and ≥ 0, got {t!r}")
-        try:
-            data, by_orjson = _encode(msg)
-        except TypeError as exc:
-            raise RecorderError(f"flight log {channel}: {exc}") from None
+        _check_time(channel, t)
+        data, by_orjson = _encode_for(channel, msg)
         if not by_orjson:
             self._stdlib_made.add(channel)
         self.count += 1
