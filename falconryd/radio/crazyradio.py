@@ -293,6 +293,14 @@ class CrazyradioBackend(Backend):
         delay = RECONNECT_BACKOFF_S[0]
         attempt = 0
         old, self._cf = self._cf, None  # nothing goes out on the dead link meanwhile
+        # A new sender thread too: the old one can be wedged for good inside the dead link's
+        # driver (cflib's udp driver reports a send error with the link's send lock held, and
+        # its error handling can wait on a thread that waits on that lock) — then nothing we
+        # queued would ever leave again, on the new link either. It is abandoned with the link.
+        wedged, self._sender = self._sender, _Sender(self._send_now, self._traced)
+        self._sender.start()
+        if wedged is not None:
+            wedged.stop()
         if old is not None:
             await self._close_cf(old)
         while not self._closed:
