@@ -223,27 +223,7 @@ class SessionStore:
 
 # --------------------------------------------------------------------------- summary
 
-# One tidy row per trial: identifiers, then the metrics (docs/metrics.md names them).
-SUMMARY_COLUMNS = (
-    "session",
-    "participant",
-    "condition",
-    "trial",
-    "log_file",
-    "start_utc",
-    "duration_s",
-    "outcome",
-    "time_to_land_s",
-    "stop_distance_m",
-    "closing_speed_max_mps",
-    "min_chest_distance_m",
-    "interventions",
-    "landing_error_m",
-    "landing_success",
-    "planner",
-    "arm_length_m",
-    "height_m",
-)
+# The metrics of a trial's row (docs/metrics.md names them).
 METRIC_COLUMNS = (
     "time_to_land_s",
     "stop_distance_m",
@@ -253,6 +233,20 @@ METRIC_COLUMNS = (
     "landing_error_m",
     "landing_success",
     "planner",
+)
+# One tidy row per trial: identifiers, then the metrics, then the user.
+SUMMARY_COLUMNS = (
+    "session",
+    "participant",
+    "condition",
+    "trial",
+    "log_file",
+    "start_utc",
+    "duration_s",
+    "outcome",
+    *METRIC_COLUMNS,
+    "arm_length_m",
+    "height_m",
 )
 
 
