@@ -369,6 +369,7 @@ class Daemon:
             flightlog_error=flight_log_problem(
                 self.flightlogs.recorder, self.flightlogs.open_error
             ),
+            held_faults=self.core.pilot.safety.held_faults(now),
         )
 
     async def _beat(self) -> None:

@@ -19,7 +19,10 @@ Checks, in the order the operator fixes them:
   converged on the forwarded pose);
 * the battery is at or above `preflight.min_battery_v`;
 * the user (chest and palm) stands inside the room's fence;
-* the flight log is recording (`flightlog.recorder.flight_log_problem`, passed in).
+* the flight log is recording (`flightlog.recorder.flight_log_problem`, passed in);
+* the daemon itself runs on time: no fault of its own timing (a loop stall, a late
+  tick) is still held by the monitor — a flight started then would go straight to
+  its failsafe (`held_faults`, passed in: `Monitor.held_faults`).
 """
 
 from __future__ import annotations
@@ -32,6 +35,7 @@ import numpy as np
 
 from falconryd.config import Config
 from falconryd.geometry import is_finite, norm, quat_tilt
+from falconryd.safety.monitor import Fault
 from falconryd.scene import BodyState, Scene
 from falconryd.setpoint import Telemetry
 
@@ -129,8 +133,10 @@ def run_checks(
     *,
     from_palm: bool = False,
     flightlog_error: str | None = None,
+    held_faults: tuple[Fault, ...] = (),
 ) -> Checklist:
-    """`flightlog_error`: why no flight log is being written (None: it is)."""
+    """`flightlog_error`: why no flight log is being written (None: it is); `held_faults`:
+    the monitor's faults reported from outside the scene and still held."""
     pf = cfg.preflight
     checks: list[Check] = []
     # --- the radio link and the vehicle's own state
@@ -228,6 +234,15 @@ def run_checks(
                          "recording" if flightlog_error is None else "not recording",
                          "recording to daemon.flightlog_dir",
                          f"{flightlog_error}"))  # fmt: skip
+    # --- the daemon's own timing: a stall seen just now is still held as a fault, and a
+    # flight started under it would brake or land at once (seen: cflib's connect-time work
+    # stalled the loop 0.74 s right before a `start`).
+    worst = max(held_faults, key=lambda f: f.action, default=None)
+    checks.append(_check("daemon_on_time", "daemon running on time", worst is None,
+                         "on time" if worst is None else worst.reason,
+                         "no timing fault held",
+                         f"{worst.reason} just now (a busy computer?): try again in a moment"
+                         if worst is not None else ""))  # fmt: skip
     return Checklist(tuple(checks))
 
 

@@ -95,3 +95,24 @@ def test_relaunch_from_the_palm_skips_the_floor_check() -> None:
     tel = good_tel(position=np.array([0.3, 0.2, 1.15]))
     assert "drone_on_floor" in failed(run_checks(Config(), good_scene(drone=up), tel, NOW))
     assert run_checks(Config(), good_scene(drone=up), tel, NOW, from_palm=True).passed
+
+
+def test_a_timing_fault_still_held_refuses_start_then_clears() -> None:
+    """Seen: a 0.74 s loop stall right after connecting, `start` 0.25 s later accepted, and
+    the flight went straight to its failsafe. The stall is named instead, and once the
+    monitor no longer holds it, `start` is allowed."""
+    from falconryd.loop_watchdog import FAULT_HOLD_S, classify_stall
+    from falconryd.safety.monitor import Fault, SafetyMonitor
+
+    monitor = SafetyMonitor(Config())
+    stall = classify_stall(0.74)
+    monitor.report(Fault(stall.kind, stall.action, stall.reason, stall.value), NOW - 0.25,
+                   FAULT_HOLD_S)  # fmt: skip
+    cl = run_checks(Config(), good_scene(), good_tel(), NOW, held_faults=monitor.held_faults(NOW))
+    assert failed(cl) == {"daemon_on_time"}
+    assert cl.refusal() == ("not ready to fly: the daemon stalled for 0.74 s just now "
+                            "(a busy computer?): try again in a moment")  # fmt: skip
+    later = NOW - 0.25 + FAULT_HOLD_S + 0.01
+    assert monitor.held_faults(later) == ()
+    assert run_checks(Config(), good_scene(), good_tel(), later,
+                      held_faults=monitor.held_faults(later)).passed  # fmt: skip

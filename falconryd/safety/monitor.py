@@ -288,6 +288,11 @@ class SafetyMonitor:
             SafetyIntervention(now, fault.kind, f"{fault.reason}: {fault.action.name.lower()}", val)
         )
 
+    def held_faults(self, now: float) -> tuple[Fault, ...]:
+        """The faults `report`ed from outside the scene that are still held at `now` — what
+        would act on a flight starting now (the pre-flight checklist refuses `start` on them)."""
+        return tuple(fault for fault, until in self._reported.values() if now < until)
+
     # --- the gate ------------------------------------------------------------------
 
     def base_radius(self, scene: Scene) -> float:
