@@ -52,6 +52,7 @@ from falconryd.geometry import (
 from falconryd.planner.domains import Domain, Geometry, Mode, PlanInput
 from falconryd.planner.paper import PaperPlanner
 from falconryd.planner.smooth import SmoothPlanner
+from falconryd.safety.land_watch import LandWatch
 from falconryd.safety.monitor import Action, Assessment, SafetyMonitor
 from falconryd.scene import Scene, finite_or_none
 from falconryd.setpoint import ActionKind, RadioAction, Setpoint, SetpointKind, Telemetry
@@ -92,6 +93,12 @@ TAKEOFF_CONFIRM_S = 2.0
 # STOP_MOTORS / DISARM at most this many times per state.
 LAND_RETRY_S = 1.0
 MAX_RETRIES = 5
+# A land the vehicle did not follow (`safety.land_watch`: a late streamed setpoint won on board)
+# is sent again at once, this many times (each an event); then the fault `land_not_taken`: the
+# daemon streams the descent itself (the stream is what wins on board). This close above the
+# ground a land that does not take stops the motors instead (a drop the Flapper survives).
+MAX_LAND_TRIES = 2
+LAND_CUT_HEIGHT_M = 0.15
 # After the motors were stopped (a touchdown, a landing, a halt) the vehicle must stop flying.
 # A setpoint that overtook the stop on the link, or a stop that was lost, starts them again:
 # once the vehicle still says it flies this long after the stop (its state reports come at
@@ -143,6 +150,10 @@ class Pilot:
         # HALTED (needs `reset`), not IDLE; why, for status.
         self._needs_reset: str | None = None
         self._land_retry_at: float | None = None
+        self._land_watch = LandWatch(cfg.flight.landing_speed_mps)
+        self._land_tries = 0  # LANDs sent again because the last one did not take
+        self._descent = False  # `land_not_taken`: the PC streams the descent
+        self._motors_cut = False  # ... and stopped the motors near the floor
         self._retry: list[RadioAction] = []  # STOP_MOTORS / DISARM to send again
         self._retries = 0
         self._motors_off_retry_at = 0.0  # the next "motors still on" stop, at the earliest
@@ -191,6 +202,8 @@ class Pilot:
             self._check_motors_off(now)
         if ROWS[self.state].airborne:
             self._check_faults(scene, telemetry, now)
+        if ROWS[self.state].airborne and self._hl_land_until is not None:
+            self._check_land(scene, now)
         self._advance(scene, reading, now)
         self._plan(scene, reading, now)
         out, self._actions = self._actions, []
@@ -201,6 +214,8 @@ class Pilot:
         st = self.state
         if st is S.FAILSAFE and self._failsafe in (Action.HOLD, Action.BRAKE):
             return Setpoint(SetpointKind.HOVER)
+        if self._descent and not self._motors_cut and ROWS[st].airborne:
+            return self._descent_setpoint(scene)
         if not self._planning or self._hl_land_until is not None:
             return None
         d = scene.drone
@@ -267,6 +282,8 @@ class Pilot:
             self._planning = False  # the on-board commander flies, or nothing does
             self._hl_land_until = None
             self._land_retry_at = None
+            self._land_tries = 0
+            self._descent = self._motors_cut = False
         if prev not in row.quiet_after:
             self._actions += [self._entry_action(kind, prev, drone) for kind in row.on_entry]
         if st is S.TAKEOFF and prev is not S.LANDED_ON_PALM and drone is not None:
@@ -318,8 +335,11 @@ class Pilot:
         if slow:
             duration = max(duration, max(height, 0.0) / fl.landing_speed_mps)
         self._actions.append(RadioAction(ActionKind.LAND, height_m=ground, duration_s=duration))
+        if self._hl_land_until is None:
+            self._land_tries = 0  # a new land, not one sent again
         self._hl_land_until = now + duration
         self._land_retry_at = None
+        self._land_watch.begin(now, None if drone is None else float(drone[2]), ground, duration)
 
     # --- the vehicle's word ------------------------------------------------------------
 
@@ -358,6 +378,75 @@ class Pilot:
             self._failsafe = Action.LAND
             self._planning = False
             self._land_in_place(now, slow=True)
+
+    def _check_land(self, scene: Scene, now: float) -> None:
+        """During an on-board land: did the vehicle take it (`safety.land_watch`)?"""
+        d = scene.drone
+        fresh = (
+            d is not None
+            and d.trusted
+            and is_finite(d.position)
+            and d.age_s <= self.cfg.safety.drone_stale_brake_s
+        )
+        z = float(d.position[2]) if fresh and d is not None else None
+        above = None if z is None else z - self._land_watch.ground_m
+        near_floor = above is not None and above <= LAND_CUT_HEIGHT_M
+        if self._descent:
+            if near_floor and not self._motors_cut:
+                self._cut_motors(now, "the daemon's own descent reached the floor", above)
+            return
+        reason = self._land_watch.check(z, now, resting=self._resting_on_palm(scene))
+        if reason is None:
+            return
+        self.safety.interventions += 1
+        if near_floor:
+            self._cut_motors(now, f"the land did not take ({reason})", above)
+            return
+        if self._land_tries < MAX_LAND_TRIES:
+            self._land_tries += 1
+            self._land_retry_at = now  # the table's LAND_UNCONFIRMED sends it again, this tick
+            what = f"LAND sent again ({self._land_tries} of {MAX_LAND_TRIES})"
+            self._events.append(SafetyIntervention(now, "land_not_taken", f"{reason}: {what}",
+                                                   above))  # fmt: skip
+            return
+        # The vehicle keeps following something else: fly the descent from here, streamed.
+        self._last_fault = "land_not_taken"
+        self._needs_reset = self._needs_reset or "a land did not take"
+        self._descent = True
+        self._events.append(SafetyIntervention(
+            now, "land_not_taken",
+            f"{reason} after {MAX_LAND_TRIES + 1} LANDs: the daemon streams the descent", above,
+        ))  # fmt: skip
+
+    def _cut_motors(self, now: float, why: str, above: float | None) -> None:
+        """Near the floor, a land that does not take ends with the motors stopped."""
+        self._motors_cut = True
+        self._descent = True  # stream nothing more (the stop is a streamed setpoint on CRTP)
+        self._last_fault = "land_not_taken"
+        self._needs_reset = self._needs_reset or "a land did not take"
+        self._events.append(SafetyIntervention(
+            now, "land_not_taken", f"{why}: motors stopped {above or 0.0:.2f} m above the floor",
+            above,
+        ))  # fmt: skip
+        self._actions.append(RadioAction(ActionKind.STOP_MOTORS))
+
+    def _descent_setpoint(self, scene: Scene) -> Setpoint:
+        """`land_not_taken`: straight down at the failsafe landing speed, heading held."""
+        d = scene.drone
+        yaw = quat_yaw(d.quaternion) if d is not None and is_finite(d.quaternion) else 0.0
+        v = np.array([0.0, 0.0, -self.cfg.flight.landing_speed_mps])
+        return Setpoint(SetpointKind.VELOCITY, velocity=v, yaw_rad=yaw)
+
+    def _resting_on_palm(self, scene: Scene) -> bool:
+        """Down on the palm (a land may end there): it stopped above the ground on purpose."""
+        d, palm = scene.drone, scene.palm
+        if d is None or palm is None or not is_finite(d.position, palm.position):
+            return False
+        dz = float(d.position[2]) - float(palm.position[2])
+        return (
+            dz <= self.cfg.planner.touchdown_height_m
+            and horizontal_distance(d.position, palm.position) <= self.cfg.safety.corridor_radius_m
+        )
 
     def _check_vehicle(self, tel: Telemetry | None, now: float) -> None:
         """What the vehicle itself reports: a lock it did not get from us is an event."""

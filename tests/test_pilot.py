@@ -9,8 +9,9 @@ import pytest
 
 from falconryd.config import Config, replace
 from falconryd.fsm.flight import FlightError, FlightState
-from falconryd.pilot import HOVER_SETTLE_S, TAKEOFF_SETTLE_S, Pilot
+from falconryd.pilot import HOVER_SETTLE_S, MAX_LAND_TRIES, TAKEOFF_SETTLE_S, Pilot
 from falconryd.planner.domains import Mode
+from falconryd.safety.land_watch import smooth_fraction
 from falconryd.scene import BodyState, Scene
 from falconryd.setpoint import ActionKind, SetpointKind, Telemetry
 
@@ -398,9 +399,9 @@ def test_landing_is_confirmed_by_the_vehicle_not_by_the_clock():
     r = Run()
     r.airborne()
     r.p.command("land", r.t)
-    # mocap sees the drone still up, the vehicle says it flies: no "landed" whatever the time
+    # mocap sees the drone down, the vehicle says it flies: no "landed" whatever the time
     for _ in range(80):
-        r.tick(palm=BENT)
+        r.tick(vehicle="flying", drone=GROUND, palm=BENT)
     assert r.p.state is S.LANDING
     acts = r.until(S.IDLE, drone=GROUND, palm=BENT)
     assert kinds(acts) == [ActionKind.STOP_MOTORS, ActionKind.DISARM]
@@ -442,3 +443,94 @@ def test_a_vehicle_that_rests_after_the_touchdown_gets_no_second_stop():
     r, on_palm = landed_on_the_palm()
     acts = [a for _ in range(30) for a in r.tick(vehicle="armed", drone=on_palm)]
     assert acts == []
+
+
+# --- a land that did not take (safety.land_watch) ------------------------------------------
+
+
+def landing(r: Run) -> tuple[float, float]:
+    """`land` in STAY at AIR: the LAND's time and duration."""
+    r.airborne()
+    r.p.command("land", r.t)
+    acts = r.tick(palm=BENT)
+    assert kinds(acts) == [ActionKind.LAND]
+    return r.t, acts[0].duration_s
+
+
+def following(z0: float, t0: float, dur: float, t: float) -> np.ndarray:
+    """Where a drone that takes the land is at t: the on-board 7th-order descent."""
+    return np.array([AIR[0], AIR[1], z0 * (1.0 - smooth_fraction((t - t0) / dur))])
+
+
+def land_events(r: Run) -> list:
+    return [e for e in r.p.drain_events() if getattr(e, "intervention", "") == "land_not_taken"]
+
+
+def test_a_land_the_drone_follows_is_left_alone():
+    r = Run()
+    t0, dur = landing(r)
+    acts = []
+    while r.t < t0 + dur + 0.3:
+        acts += r.tick(drone=following(float(AIR[2]), t0, dur, r.t + 0.1), palm=BENT)
+    assert land_events(r) == [] and ActionKind.LAND not in kinds(acts)
+    assert r.p.state is S.IDLE and kinds(acts) == [ActionKind.STOP_MOTORS, ActionKind.DISARM]
+
+
+def test_a_land_the_drone_does_not_follow_is_sent_again_then_the_daemon_flies_the_descent():
+    # A streamed setpoint that reached the drone after the LAND won on board: the drone holds.
+    r = Run()
+    t0, _ = landing(r)
+    sent: list[tuple[float, ActionKind]] = []
+    while r.t < t0 + 6.0:
+        sent += [(r.t - t0, k) for k in kinds(r.tick(palm=BENT))]
+    lands = [t for t, k in sent if k is ActionKind.LAND]
+    assert len(lands) == MAX_LAND_TRIES
+    assert lands[0] < 1.6  # well before the firmware's 2 s streamed-setpoint watchdog
+    ev = land_events(r)
+    assert [e.reason.endswith(f"LAND sent again ({i} of {MAX_LAND_TRIES})")
+            for i, e in enumerate(ev[:-1], 1)] == [True] * MAX_LAND_TRIES  # fmt: skip
+    assert "the daemon streams the descent" in ev[-1].reason
+    assert r.p.status()["last_fault"] == "land_not_taken"
+    sp = r.p.setpoint(scene(r.t, palm=BENT), r.t)
+    assert sp is not None and sp.kind is SetpointKind.VELOCITY
+    assert sp.velocity[2] == -CFG.flight.landing_speed_mps and sp.velocity[:2].tolist() == [0, 0]
+    # Down to the floor on its own stream, then the motors stop; the flight ends HALTED.
+    low = np.array([AIR[0], AIR[1], 0.12])
+    assert kinds(r.tick(drone=low, palm=BENT)) == [ActionKind.STOP_MOTORS]
+    assert r.p.setpoint(scene(r.t, drone=low, palm=BENT), r.t) is None
+    r.until(S.HALTED, drone=GROUND, palm=BENT)
+    assert r.p.status()["needs_reset"] == "a land did not take"
+
+
+def test_a_drone_that_climbs_during_the_land_gets_it_again_at_once():
+    r = Run()
+    t0, _ = landing(r)
+    acts = r.tick(drone=AIR + np.array([0.0, 0.0, 0.1]), palm=BENT)
+    acts += r.tick(drone=AIR + np.array([0.0, 0.0, 0.12]), palm=BENT)
+    assert kinds(acts) == [ActionKind.LAND] and r.t - t0 <= 0.25
+    assert "climbs" in land_events(r)[0].reason
+
+
+def test_near_the_floor_a_land_that_does_not_take_stops_the_motors():
+    r = Run()
+    r.airborne()
+    low = np.array([AIR[0], AIR[1], 0.14])
+    r.tick(drone=low, palm=BENT)
+    r.p.command("land", r.t)
+    acts = []
+    for _ in range(40):
+        acts += r.tick(drone=low, palm=BENT)
+    assert kinds(acts) == [ActionKind.LAND, ActionKind.STOP_MOTORS]
+    assert "motors stopped 0.14 m above the floor" in land_events(r)[0].reason
+    r.until(S.HALTED, drone=GROUND, palm=BENT)
+
+
+def test_a_land_that_ends_on_the_palm_is_not_judged():
+    # A failsafe land over the stretched palm stops on it: above the floor, on purpose.
+    r = Run()
+    r.airborne()
+    r.p.command("land", r.t)
+    assert kinds(r.tick(drone=ON_PALM, palm=STRETCHED)) == [ActionKind.LAND]
+    for _ in range(60):
+        assert ActionKind.LAND not in kinds(r.tick(drone=ON_PALM, palm=STRETCHED))
+    assert land_events(r) == []

@@ -50,7 +50,7 @@ from falconryd.sim.motive import MotiveServer, MotiveSettings
 from falconryd.sim.scenarios import Scenario, load_scenario
 from falconryd.sim.verdict import Observed, Observer, WorldEnd
 from falconryd.sim.world import BODY_IDS, BODY_NAMES, World
-from falconryd.station import Dest, Lane, Output, Source, Station
+from falconryd.station import Datagram, Dest, Lane, Output, Source, Station
 from falconryd.ticker import Decimator
 
 MOTIVE_ADDR = ("127.0.0.1", 1510)
@@ -62,6 +62,9 @@ BATTERY_MOCAP_LOG_HZ = 10.0  # log_detail="battery": raw mocap bodies logged at 
 LogDetail = Literal["full", "battery", "memory"]
 Progress = Callable[[float, dict[str, Any]], None]
 FLIGHT_EVENTS = typing.get_args(FlightEvent)
+# A test's radio fault: the uplink datagram, its deliveries as the link model made them
+# [(time, bytes)] and now → the deliveries to make instead (reordering, replay, ...).
+RadioFault = Callable[[Datagram, list[tuple[float, bytes]], float], list[tuple[float, bytes]]]
 
 
 @dataclass
@@ -230,6 +233,7 @@ class Lockstep:
         self._observer = Observer(self.cfg, self.observed)
         self._station_due = math.inf
         self._ticks_observed = 0
+        self.radio_fault: RadioFault | None = None  # a test's hook on the uplink, after the link
 
     # ------------------------------------------------------------------ scheduling
 
@@ -253,7 +257,10 @@ class Lockstep:
         """Carry the Station's datagrams, record its records, re-arm its timer."""
         for d in out.datagrams:
             if d.dest is Dest.RADIO:
-                for t, data in self._up.carry(d.data, now):
+                deliveries = self._up.carry(d.data, now)
+                if self.radio_fault is not None:
+                    deliveries = self.radio_fault(d, deliveries, now)
+                for t, data in deliveries:
                     self._at(t, lambda t, data=data: self._vehicle_rx(data, t))
             else:
                 for t, data in self._mocap_link.carry(d.data, now):

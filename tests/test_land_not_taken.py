@@ -1,0 +1,114 @@
+"""A land that did not take, in lockstep: a streamed setpoint delivered after the LAND.
+
+The reordering radio of the stress harness (real time, udp://) can hand the drone the
+setpoint streamed just before the LAND after it; the simulated firmware, like commander.c,
+lets it win and forgets the on-board land. Here the lockstep radio replays that setpoint
+(real CRTP bytes) 30 ms after the LAND, and the daemon must see the drone not descend,
+send the land again, and in the end fly the descent itself — never leave it to the
+firmware's watchdog to cut the motors in the air.
+"""
+
+from __future__ import annotations
+
+from importlib import resources
+
+import pytest
+import yaml
+
+from falconryd.radio import crtp
+from falconryd.sim.lockstep import Lockstep
+from falconryd.sim.scenarios import build_scenario
+from falconryd.station import Datagram, Lane
+
+LAND_AT_S = 7.0
+
+
+def scenario() -> dict:
+    """Take off, hover, the operator's `land` at 7 s (the user keeps the arm bent)."""
+    text = (resources.files("falconryd.sim") / "scenarios" / "stay-approach.yaml").read_text()
+    raw = yaml.safe_load(text)
+    raw.update(name="late-setpoint", duration_s=20.0, expect={})
+    raw["operator"]["commands"] = [{"t": LAND_AT_S, "command": "land"}]
+    raw["human"]["script"] = []
+    return raw
+
+
+class LateSetpoint:
+    """The uplink fault: the last streamed setpoint delivered again 30 ms after each of the
+    first `times` LANDs (CRTP high-level LAND_2)."""
+
+    def __init__(self, times: int) -> None:
+        self.times = times
+        self.replayed: list[float] = []
+        self._last: bytes | None = None
+
+    def __call__(
+        self, d: Datagram, deliveries: list[tuple[float, bytes]], now: float
+    ) -> list[tuple[float, bytes]]:
+        if d.lane is Lane.SETPOINT:
+            self._last = d.data
+            return deliveries
+        port, _ch, payload = crtp.split(d.data)
+        is_land = port == crtp.PORT_SETPOINT_HL and payload[:1] == bytes([crtp.HL_LAND_2])
+        if not is_land or self._last is None or len(self.replayed) >= self.times:
+            return deliveries
+        self.replayed.append(now)
+        t = max((t for t, _ in deliveries), default=now)
+        return [*deliveries, (t + 0.03, self._last)]
+
+
+def fly(times: int, seed: int = 3) -> tuple[Lockstep, LateSetpoint, list[float]]:
+    ls = Lockstep(build_scenario(scenario(), "late-setpoint.yaml", seed), seed=seed)
+    fault = LateSetpoint(times)
+    ls.radio_fault = fault
+    ls.begin()
+    heights_locked: list[float] = []  # the drone's height whenever it was locked or cut
+    f = ls.world.flapper
+    while ls.step():
+        if (f.locked or not f.motors_on) and ls.now > LAND_AT_S:
+            heights_locked.append(f.pz)
+    ls.finish()
+    return ls, fault, heights_locked
+
+
+def not_taken(ls: Lockstep) -> list[dict]:
+    return [e for e in ls.events if e.get("intervention") == "land_not_taken"]
+
+
+@pytest.mark.parametrize("seed", [3, 11])
+def test_a_setpoint_after_the_land_gets_the_land_sent_again_and_the_drone_lands(seed):
+    ls, fault, cut = fly(times=1, seed=seed)
+    assert len(fault.replayed) == 1
+    ev = not_taken(ls)
+    assert len(ev) == 1 and "LAND sent again (1 of 2)" in ev[0]["reason"], ev
+    assert ev[0]["t"] - LAND_AT_S < 1.6  # before the firmware's 2 s watchdog (at ≈ 2.03 s)
+    f = ls.world.flapper
+    assert not f.locked and cut and max(cut) < 0.03  # the motors stopped on the floor only
+    assert ls.station.state.value == "idle"
+
+
+def test_without_the_late_setpoint_the_drone_locks_in_the_air():
+    """The fault is real: with the land watch's verdict never coming, the replayed setpoint
+    wins and the firmware's watchdog cuts the motors a metre up (what the watch prevents)."""
+    from falconryd.safety import land_watch
+
+    orig = land_watch.LandWatch.check
+    land_watch.LandWatch.check = lambda self, *a, **k: None  # type: ignore[method-assign]
+    try:
+        ls, _fault, cut = fly(times=1)
+    finally:
+        land_watch.LandWatch.check = orig  # type: ignore[method-assign]
+    assert ls.world.flapper.locked and max(cut) > 0.5
+
+
+def test_a_land_that_never_takes_is_a_fault_the_daemon_flies_the_descent_and_cuts_low():
+    ls, fault, cut = fly(times=10)
+    assert len(fault.replayed) == 3  # the LAND and the two sent again
+    ev = not_taken(ls)
+    assert "the daemon streams the descent" in ev[2]["reason"]
+    assert "motors stopped" in ev[-1]["reason"]
+    f = ls.world.flapper
+    assert not f.locked and cut and max(cut) <= 0.16  # cut only near the floor
+    assert f.pz < 0.01
+    st = ls.station.status(ls.now)
+    assert ls.station.state.value == "halted" and st["last_fault"] == "land_not_taken"
