@@ -191,7 +191,7 @@ class Pilot:
             )
         self._reading = reading
         # The battery is watched on the ground too (status, the pre-flight check).
-        self.safety.watch_battery(telemetry, now)
+        self.safety.watch_battery(telemetry, now, landed=not ROWS[self.state].airborne)
         self._telemetry = telemetry
         if self._retry:
             self._actions += self._retry

@@ -224,3 +224,95 @@ def test_a_low_battery_lets_the_descent_onto_the_palm_finish() -> None:
         tel = Telemetry(connected=True, last_rx_s=r.t, state="flying", battery_v=6.3)
         r.p.tick(scene(r.t, drone=down), tel, r.t)
     assert r.p.state is S.LANDED_ON_PALM
+
+
+# --- a battery swap clears the latch (on the ground only) ----------------------------------
+
+
+def _watch_tick(mon: SafetyMonitor, t: float, volts: float, connected: bool = True,
+                landed: bool = True) -> str:  # fmt: skip
+    tel = Telemetry(connected=connected, last_rx_s=t, battery_v=volts)
+    return mon.watch_battery(tel, t, landed=landed)
+
+
+def _latched_low(mon: SafetyMonitor) -> float:
+    t = 0.0
+    while mon.battery.level == "ok":
+        t = round(t + 0.1, 6)
+        _watch_tick(mon, t, 6.2)
+        assert t < 20
+    return t
+
+
+def test_a_battery_swap_on_the_ground_clears_the_latched_level() -> None:
+    mon = SafetyMonitor(CFG)
+    t = _latched_low(mon)
+    assert mon.battery.swap_v == CFG.preflight.min_battery_v  # 7.4 V: what a take-off needs
+    for _ in range(5):  # unplugged: the link drops, the old reading is stale
+        t = round(t + 0.1, 6)
+        _watch_tick(mon, t, 6.2, connected=False)
+    swapped = None
+    for _ in range(80):  # a fresh pack, 8.2 V at rest
+        t = round(t + 0.1, 6)
+        if _watch_tick(mon, t, 8.2) == "ok" and swapped is None:
+            swapped = t
+    assert swapped is not None and mon.battery.filtered_v == pytest.approx(8.2)
+    ev = [e for e in mon.drain_events() if e.intervention == "battery_swapped"]
+    assert len(ev) == 1 and "the low level is cleared" in ev[0].reason
+    assert ev[0].t == swapped and swapped - t + 8.0 >= CFG.safety.battery_hold_s
+
+
+@pytest.mark.parametrize(
+    "why", ["no link drop", "the old pack, recovered", "a drop in the air", "took off", "too short"]
+)
+def test_nothing_but_a_swap_held_on_the_ground_clears_it(why: str) -> None:
+    mon = SafetyMonitor(CFG)
+    t = _latched_low(mon)
+    volts, drop, landed_at_drop, steps, air_after = 8.2, True, True, 80, None
+    if why == "no link drop":
+        drop = False
+    elif why == "the old pack, recovered":
+        volts = 7.0  # a flat pack at rest recovers a few tenths: not charge
+    elif why == "a drop in the air":
+        landed_at_drop = False
+    elif why == "took off":
+        air_after = 20  # 2 s after the reconnect the drone is in the air again
+    elif why == "too short":
+        steps = 45  # under the 5 s hold
+    for _ in range(5):
+        t = round(t + 0.1, 6)
+        _watch_tick(mon, t, 6.2, connected=not drop, landed=landed_at_drop)
+    for k in range(steps):
+        t = round(t + 0.1, 6)
+        level = _watch_tick(mon, t, volts, landed=air_after is None or k < air_after)
+        assert level == "low", (why, k)
+    assert not [e for e in mon.drain_events() if e.intervention == "battery_swapped"]
+
+
+def test_after_a_swap_the_next_flight_approaches() -> None:
+    """The Pilot end to end: a flight landed on a low battery; on the ground the pack is
+    swapped (the link drops and comes back); the next flight approaches the palm."""
+    from test_pilot import AIR, GROUND, STRETCHED, scene
+
+    from falconryd.fsm.flight import FlightState as S
+
+    r = _pilot_in_stay()
+    while r.p.state is not S.FAILSAFE:
+        _tick(r, 6.2, STRETCHED)
+    assert r.p.status()["battery"]["level"] == "low"
+    while r.p.state is not S.IDLE:
+        r.t = round(r.t + 0.1, 6)
+        tel = Telemetry(connected=True, last_rx_s=r.t, state="armed", battery_v=6.9)
+        r.p.tick(scene(r.t, drone=GROUND, palm=STRETCHED), tel, r.t)
+        assert r.t < 100
+    for k in range(70):  # 0.5 s unplugged, then the new pack for 6.5 s
+        r.t = round(r.t + 0.1, 6)
+        tel = Telemetry(connected=k >= 5, last_rx_s=r.t, state="disarmed", battery_v=8.2)
+        r.p.tick(scene(r.t, drone=GROUND, palm=STRETCHED), tel, r.t)
+    assert r.p.status()["battery"]["level"] == "ok"
+    r.p.command("start", r.t)
+    for _ in range(80):
+        r.t = round(r.t + 0.1, 6)
+        tel = Telemetry(connected=True, last_rx_s=r.t, state="flying", battery_v=8.0)
+        r.p.tick(scene(r.t, drone=AIR, palm=STRETCHED), tel, r.t)
+    assert r.p.state is S.APPROACH

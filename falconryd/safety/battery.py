@@ -4,8 +4,14 @@ Sans-IO: `update(volts, now)` on every tick. The filter (first order, time const
 `safety.battery_filter_s`) rejects the sag of a thrust burst; *low* counts only once
 the filtered voltage has stayed below `battery_low_v` for `battery_hold_s` (as the
 firmware's DEFAULT_BAT_LOW_DURATION_TO_TRIGGER_SEC); *critical* counts as soon as the
-filtered voltage is below `battery_critical_v`. Once reached, a level is latched for
-the session: a resting pack recovers a few tenths of a volt, and that is not charge.
+filtered voltage is below `battery_critical_v`. Once reached, a level is latched: a
+resting pack recovers a few tenths of a volt, and that is not charge.
+
+Only a battery swap clears the latch: the link drops with the drone on the ground (the
+pack is unplugged), comes back, and the pack then reads at least `swap_v` — the
+take-off threshold `preflight.min_battery_v`, and `SWAP_MARGIN_V` above low; a flat pack
+at rest stays well below it — for `battery_hold_s`, the drone still on the ground. A
+link drop in the air, or a take-off before the hold is over, clears nothing.
 
 While the hold runs (`below_low`: filtered below low, not yet held long enough) the
 level is still *ok*, but the Pilot starts no new approach: the hold is there so that
@@ -21,6 +27,7 @@ from typing import Any
 from falconryd.config import Config
 
 OK, LOW, CRITICAL = "ok", "low", "critical"
+SWAP_MARGIN_V = 0.5  # a new pack reads at least this far above the low threshold (V)
 
 
 @dataclass
@@ -29,15 +36,28 @@ class BatteryWatch:
     critical_v: float
     hold_s: float
     tau_s: float
+    swap_v: float = math.inf  # a latched level clears for a new pack reading this (see above)
     filtered_v: float | None = None
     level: str = OK
     _t: float | None = None
     _below_low_since: float | None = None
+    _swap_pending: bool = False  # the link dropped on the ground: maybe a new pack
+    _swap_since: float | None = None  # ... reading swap_v since then
 
     @classmethod
     def from_config(cls, cfg: Config) -> BatteryWatch:
         s = cfg.safety
-        return cls(s.battery_low_v, s.battery_critical_v, s.battery_hold_s, s.battery_filter_s)
+        swap_v = max(cfg.preflight.min_battery_v, s.battery_low_v + SWAP_MARGIN_V)
+        return cls(
+            s.battery_low_v, s.battery_critical_v, s.battery_hold_s, s.battery_filter_s, swap_v
+        )
+
+    def link_dropped(self) -> None:
+        """The link went down with the drone on the ground: the pack may be swapped. The
+        filter starts again from the next reading (never averaging two packs)."""
+        self._swap_pending = True
+        self._swap_since = None
+        self.filtered_v = self._t = None
 
     @property
     def below_low(self) -> bool:
@@ -48,8 +68,9 @@ class BatteryWatch:
         """How long the filtered voltage has been below `low_v` (None: it is not)."""
         return None if self._below_low_since is None else max(now - self._below_low_since, 0.0)
 
-    def update(self, volts: float | None, now: float) -> str:
-        """Feed one reading (None or non-finite: ignored); the level after it.
+    def update(self, volts: float | None, now: float, landed: bool = False) -> str:
+        """Feed one reading (None or non-finite: ignored); the level after it. `landed`:
+        the drone is on the ground (a swap may clear a latched level only then).
 
         A second reading at the same `now` is ignored: the Pilot feeds the watch on
         every tick (on the ground too) and the monitor's assessment of that tick reads
@@ -77,7 +98,24 @@ class BatteryWatch:
             and now - self._below_low_since >= self.hold_s
         ):
             self.level = LOW
+        if self.level != OK and self._swap_pending:
+            self._check_swap(v, now, landed)
         return self.level
+
+    def _check_swap(self, v: float, now: float, landed: bool) -> None:
+        """After a link drop on the ground: a new pack, held `hold_s`, clears the latch."""
+        if not landed:
+            self._swap_pending = False  # took off on the old latch: no swap to wait for
+            self._swap_since = None
+            return
+        if v < self.swap_v:
+            self._swap_since = None
+            return
+        self._swap_since = now if self._swap_since is None else self._swap_since
+        if now - self._swap_since >= self.hold_s:
+            self.level = OK
+            self._swap_pending = False
+            self._swap_since = None
 
     def status(self) -> dict[str, Any]:
         """For `status`: the filtered volts, the level, how long below low (at the last reading)."""

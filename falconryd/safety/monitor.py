@@ -176,6 +176,7 @@ class SafetyMonitor:
         self.eye_height = cfg.user.eye_height_m
         self.near_r = cfg.planner.r_v_m
         self.battery = BatteryWatch.from_config(cfg)
+        self._link_up = False  # the battery watch's view of the link (a drop may be a swap)
         self.interventions = 0
         self.mocap_faults: tuple[Fault, ...] = ()  # set by the Core before each tick
         self._events: list[SafetyIntervention] = []
@@ -246,13 +247,23 @@ class SafetyMonitor:
             return 0.0
         return float(np.max(np.maximum(self.fmin - q, q - self.fmax).clip(min=0.0)))
 
-    def watch_battery(self, telemetry: Telemetry | None, now: float) -> str:
-        """Feed the battery watch (every tick, on the ground too); a new level is logged."""
+    def watch_battery(self, telemetry: Telemetry | None, now: float, landed: bool = False) -> str:
+        """Feed the battery watch (every tick, on the ground too; `landed`: the drone is on
+        the ground); a new level is logged. A link that drops on the ground may be a battery
+        swap (`BatteryWatch.link_dropped`); readings while it is down are stale."""
         b = self.battery
+        connected = telemetry is not None and telemetry.connected
+        if self._link_up and not connected and landed:
+            b.link_dropped()
+        self._link_up = connected
         before, was_below = b.level, b.below_low
-        level = b.update(telemetry.battery_v if telemetry else None, now)
+        level = b.update(telemetry.battery_v if telemetry and connected else None, now, landed)
         fv = b.filtered_v
-        if level != before:
+        if level != before and level == OK:
+            reason = (f"battery swapped: {fv:.2f} V (filtered) for {b.hold_s:g} s after a "
+                      f"reconnect on the ground; the {before} level is cleared")  # fmt: skip
+            self._events.append(SafetyIntervention(now, "battery_swapped", reason, fv))
+        elif level != before:
             reason = f"battery {level}: {fv:.2f} V (filtered)"
             self._events.append(SafetyIntervention(now, f"battery_{level}", reason, fv))
         elif level == OK and b.below_low and not was_below:
