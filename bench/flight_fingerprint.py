@@ -8,6 +8,11 @@ One line per flight: scenario, seed, backend, final state, passed, and a hash
 of its metrics, final state and events (the typed `vehicle_refused` records
 are left out of the hash and counted apart: they only add to the log). Same
 seed, same code path → same line; ~40 s for the default six flights.
+
+`--messages`: a stronger print, also a hash of every message the flight logged
+(kept in memory, every mocap frame as the full log has it; the derived Foxglove
+channels aside, since they carry wall-clock stamps) and the message count: one
+bit changed anywhere in the flight changes the line.
 """
 
 from __future__ import annotations
@@ -19,7 +24,7 @@ import tempfile
 from pathlib import Path
 
 from falconryd.radio.base import BackendName
-from falconryd.sim.lockstep import run_scenario
+from falconryd.sim.lockstep import Lockstep, run_scenario
 
 RUNS: tuple[tuple[str, int, BackendName], ...] = (
     ("palm-landing", 3, "crazyradio"),
@@ -41,12 +46,33 @@ def fingerprint(name: str, seed: int, backend: BackendName, log_dir: Path) -> st
     return f"{name} {seed} {backend} {r.final_state} {r.passed} {digest} refusals={refused}"
 
 
+def message_print(name: str, seed: int, backend: BackendName) -> str:
+    """Every logged message of the flight (time and bytes, channel by channel), hashed."""
+    run = Lockstep(name, seed=seed, backend=backend, log_detail="memory")
+    run._mocap_log = None  # every mocap frame, as the full log
+    r = run.run()
+    h = hashlib.sha256()
+    kept = run.recorder._kept  # type: ignore[union-attr]
+    n = 0
+    for channel in sorted(kept):
+        for t_ns, data in kept[channel]:
+            h.update(f"{channel} {t_ns} ".encode() + data)
+            n += 1
+    blob = json.dumps([r.metrics, r.final_state, r.events], sort_keys=True, default=str)
+    h.update(blob.encode())
+    return f"{name} {seed} {backend} {r.final_state} {r.passed} {h.hexdigest()[:16]} messages={n}"
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.parse_args()
+    ap.add_argument("--messages", action="store_true", help="hash every logged message too")
+    args = ap.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
         for name, seed, backend in RUNS:
-            print(fingerprint(name, seed, backend, Path(tmp)), flush=True)
+            if args.messages:
+                print(message_print(name, seed, backend), flush=True)
+            else:
+                print(fingerprint(name, seed, backend, Path(tmp)), flush=True)
 
 
 if __name__ == "__main__":

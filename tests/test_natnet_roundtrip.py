@@ -86,3 +86,24 @@ def test_commands() -> None:
     assert nn.decode(nn.encode(c)).sender.natnet_version == (4, 1, 0, 0)
     for n in (0, 1, 100, 263, 270, 273):  # a server must accept every CONNECT length
         assert nn.decode(nn.encode(nn.Connect(bytes(n)))) == nn.Connect(bytes(n))
+
+
+@pytest.mark.parametrize("version", VERSIONS, ids=lambda v: f"{v[0]}.{v[1]}")
+@FAST
+@given(data=st.data())
+def test_the_fast_rigid_body_frame_is_encodes(version: nn.Version, data: st.DataObject) -> None:
+    """The simulated Motive's one-struct frame: byte for byte what `encode` makes of it."""
+    frame = data.draw(frames(version))._replace(
+        marker_sets=(), legacy_markers=(), skeletons=(), assets=(), labeled_markers=(),
+        force_plates=(), devices=(),
+    )  # fmt: skip
+    flat = [v for rb in frame.rigid_bodies for v in rb]
+    stamps = (frame.timecode, frame.timecode_sub, frame.timestamp, frame.stamp_mid_exposure,
+              frame.stamp_data_received, frame.stamp_transmit)  # fmt: skip
+    fast = nn.fast.encode_rigid_body_frame(
+        version, frame.frame_number, flat, len(frame.rigid_bodies), stamps,
+        (frame.precision_timestamp_s, frame.precision_timestamp_frac), frame.params,
+    )  # fmt: skip
+    assert fast == nn.encode(frame, version)
+    with pytest.raises(nn.NatNetError, match="cannot encode"):
+        nn.fast.encode_rigid_body_frame(version, 2**31, flat, len(frame.rigid_bodies), stamps)

@@ -155,3 +155,61 @@ def test_mocap_freeze_drop_rate_and_delays() -> None:
     assert w.link_delay("mocap", 3.5) == pytest.approx(base, abs=0.004)
     assert w.link_loss_rate("mocap", 2.5) == pytest.approx(0.3)
     assert w.link_loss_rate("radio", 2.5) == 0.0
+
+
+def _reference_frame(version: tuple[int, int], yup: bool, n: int, samples, t: float) -> bytes:
+    """The fake Motive's frame as it was built before the one-struct fast path: `RigidBody`s
+    from the samples, a `FrameOfData`, the codec's reference `encode`."""
+    import math
+
+    from falconryd.mocap import natnet
+
+    bodies = []
+    for s in samples:
+        px, py, pz = np.asarray(s.position, dtype=float).tolist()
+        qx, qy, qz, qw = np.asarray(s.quaternion, dtype=float).tolist()
+        if yup:
+            px, py, pz, qx, qy, qz = px, pz, -py, qx, qz, -qy
+        valid = bool(s.tracking_valid) and all(map(math.isfinite, (px, py, pz)))
+        if not valid:
+            px = py = pz = qx = qy = qz = 0.0
+            qw = 1.0
+        err, flag = float(s.mean_error_m), 1 if valid else 0
+        bodies.append(natnet.RigidBody(int(s.body_id), px, py, pz, qx, qy, qz, qw, err, flag))
+    ticks = int(t * 10_000_000)
+    frac, whole = math.modf(max(t, 0.0))
+    msg = natnet.FrameOfData(
+        frame_number=n, rigid_bodies=tuple(bodies), timestamp=t,
+        stamp_mid_exposure=max(ticks - 20_000, 0), stamp_data_received=ticks,
+        stamp_transmit=ticks, precision_timestamp_s=int(whole),
+        precision_timestamp_frac=int(frac * 2**32) & 0xFFFFFFFF,
+    )  # fmt: skip
+    return natnet.encode(msg, version)
+
+
+@pytest.mark.parametrize(("version", "up"), [((4, 1), "y"), ((3, 0), "z"), ((4, 2), "y")])
+def test_lockstep_mocap_rows_make_the_reference_frames(version, up) -> None:
+    """World.mocap_rows → MotiveServer.frame_of_rows (lockstep's hot path) gives the bytes of
+    mocap_samples → the reference encoder, through occlusion, dropout, freeze and offset."""
+    from falconryd.sim.motive import MotiveServer, MotiveSettings
+
+    OFFSET = [0.1, 0, -0.05]
+    faults = [
+        {"kind": "occlusion", "body": "palm", "t": 0.3, "duration_s": 0.2},
+        {"kind": "mocap_dropout", "body": "drone", "t": 0.6, "duration_s": 0.2},
+        {"kind": "mocap_freeze", "t": 0.9, "duration_s": 0.1},
+        {"kind": "mocap_offset", "body": "chest", "t": 1.1, "duration_s": 0.2, "offset": OFFSET},
+        {"kind": "occlusion", "body": "drone", "t": 0.0, "duration_s": 0.05},  # none valid yet
+    ]
+    fast, ref = _custom(faults), _custom(faults)  # the same seed: the same noise draws
+    motive = MotiveServer(MotiveSettings(version=version, up_axis=up))
+    kinds = set()
+    for k in range(1, 180):
+        t = k / 120
+        fast.step_to(t)
+        ref.step_to(t)
+        rows, samples = fast.mocap_rows(t), ref.mocap_samples(t)
+        kinds.add((len(rows), all(r[4] for r in rows)))
+        want = _reference_frame(version, up == "y", k, samples, t)
+        assert motive.frame_of_rows(rows, t) == want
+    assert kinds >= {(3, True), (3, False), (2, True)}  # every fault was seen

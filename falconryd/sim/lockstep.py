@@ -309,7 +309,7 @@ class Lockstep:
         w.step_to(now)
         if w.mocap_frame_lost(now):
             return
-        data = self.motive.frame(w.mocap_samples(now), now)
+        data = self.motive.frame_of_rows(w.mocap_rows(now), now)
         for t, d in self._mocap_link.carry(data, now):
             self._at(t, lambda t, d=d: self._received(Source.MOCAP, d, t))
 

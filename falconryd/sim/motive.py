@@ -52,6 +52,7 @@ import numpy as np
 from falconryd.errors import FalconrydError
 from falconryd.mocap import natnet
 from falconryd.mocap.natnet import NatNetError
+from falconryd.mocap.natnet.fast import encode_rigid_body_frame
 from falconryd.scene import RigidBodySample
 
 log = logging.getLogger(__name__)
@@ -211,46 +212,43 @@ class MotiveServer:
 
     def frame(self, samples: Iterable[RigidBodySample], t: float) -> bytes:
         """One FRAMEOFDATA of world (Z-up) samples at frame time `t` (s), in Motive's frame."""
+        rows = [
+            (
+                int(smp.body_id),
+                tuple(np.asarray(smp.position, dtype=float).tolist()),
+                tuple(np.asarray(smp.quaternion, dtype=float).tolist()),
+                float(smp.mean_error_m),
+                bool(smp.tracking_valid),
+            )
+            for smp in samples
+        ]
+        return self.frame_of_rows(rows, t)
+
+    def frame_of_rows(self, rows: Iterable[tuple[Any, ...]], t: float) -> bytes:
+        """`frame` of (id, (x, y, z), (qx, qy, qz, qw), mean error, valid) rows of floats
+        (`World.mocap_rows`), packed in one precompiled struct (`natnet.fast`)."""
         yup = self.settings.up_axis == "y"
-        bodies = []
-        for smp in samples:
-            px, py, pz = np.asarray(smp.position, dtype=float).tolist()
-            qx, qy, qz, qw = np.asarray(smp.quaternion, dtype=float).tolist()
+        flat: list[int | float] = []
+        n = 0
+        isfinite = math.isfinite
+        for body_id, (px, py, pz), (qx, qy, qz, qw), err, tracked in rows:
             if yup:  # zup_to_yup_position / zup_to_yup_quat on floats (mocap rate × bodies)
                 px, py, pz = px, pz, -py
                 qx, qy, qz = qx, qz, -qy
-            valid = bool(smp.tracking_valid) and all(map(math.isfinite, (px, py, pz)))
+            valid = tracked and isfinite(px) and isfinite(py) and isfinite(pz)
             if not valid:  # Motive sends zeros for a body it lost
                 px = py = pz = qx = qy = qz = 0.0
                 qw = 1.0
-            bodies.append(
-                natnet.RigidBody(
-                    int(smp.body_id),
-                    px,
-                    py,
-                    pz,
-                    qx,
-                    qy,
-                    qz,
-                    qw,
-                    float(smp.mean_error_m),
-                    0x01 if valid else 0x00,
-                )
-            )
+            flat += (body_id, px, py, pz, qx, qy, qz, qw, err, 0x01 if valid else 0x00)
+            n += 1
         self.frame_number += 1
         ticks = int(t * self.settings.clock_hz)
         frac, whole = math.modf(max(t, 0.0))
-        msg = natnet.FrameOfData(
-            frame_number=self.frame_number,
-            rigid_bodies=tuple(bodies),
-            timestamp=t,
-            stamp_mid_exposure=max(ticks - self.settings.clock_hz // 500, 0),  # ~2 ms earlier
-            stamp_data_received=ticks,
-            stamp_transmit=ticks,
-            precision_timestamp_s=int(whole),
-            precision_timestamp_frac=int(frac * 2**32) & 0xFFFFFFFF,
-        )
-        data = natnet.encode(msg, self.version)
+        mid = max(ticks - self.settings.clock_hz // 500, 0)  # ~2 ms earlier
+        data = encode_rigid_body_frame(
+            self.version, self.frame_number, flat, n, (0, 0, t, mid, ticks, ticks),
+            (int(whole), int(frac * 2**32) & 0xFFFFFFFF),
+        )  # fmt: skip
         self.last_frame = data
         self.counters["frames"] += 1
         return data

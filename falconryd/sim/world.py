@@ -26,20 +26,20 @@ from falconryd.sim.scenarios import Fault, Scenario
 BODY_IDS = {"drone": 1, "palm": 2, "chest": 3}
 BODY_NAMES = {1: "flapper", 2: "hand", 3: "chest"}  # as in the authors' lab
 CHUNK_S = 0.01
+# One body of a mocap frame: id, position, quaternion (x, y, z, w), mean error, tracking valid.
+BodyRow = tuple[int, tuple[float, float, float], tuple[float, float, float, float], float, bool]
 
 
-def _perturb(q: np.ndarray, rx: float, ry: float, rz: float) -> np.ndarray:
+def _perturb(q: np.ndarray, rx: float, ry: float, rz: float) -> tuple[float, float, float, float]:
     """q rotated by the small world-frame rotation vector (rx, ry, rz) rad; scalar (hot path)."""
     ax, ay, az = 0.5 * rx, 0.5 * ry, 0.5 * rz
     aw = math.sqrt(max(0.0, 1.0 - ax * ax - ay * ay - az * az))
     bx, by, bz, bw = q.tolist() if isinstance(q, np.ndarray) else (float(c) for c in q)
-    return np.array(
-        [
-            aw * bx + ax * bw + ay * bz - az * by,
-            aw * by - ax * bz + ay * bw + az * bx,
-            aw * bz + ax * by - ay * bx + az * bw,
-            aw * bw - ax * bx - ay * by - az * bz,
-        ]
+    return (
+        aw * bx + ax * bw + ay * bz - az * by,
+        aw * by - ax * bz + ay * bw + az * bx,
+        aw * bz + ax * by - ay * bx + az * bw,
+        aw * bw - ax * bx - ay * by - az * bz,
     )
 
 
@@ -70,7 +70,7 @@ class World:
         self._mocap_rng = np.random.default_rng(seed * 7919 + 4)  # batched draws: hot path
         self.t = 0.0
         self._on_palm = False
-        self._last: dict[int, RigidBodySample] = {}
+        self._last: dict[int, BodyRow] = {}  # the last valid row of each body
         self.touchdowns: list[tuple[float, str]] = []  # (t, "palm" | "floor")
         self.flapper.set_support(self._support)
 
@@ -182,6 +182,13 @@ class World:
         Dropped bodies are missing; occluded ones come with tracking_valid False
         and their last valid pose; `mocap_freeze` repeats the last frame.
         """
+        return [
+            RigidBodySample(bid, np.array(p), np.array(q), err, valid)
+            for bid, p, q, err, valid in self.mocap_rows(t)
+        ]
+
+    def mocap_rows(self, t: float) -> list[BodyRow]:
+        """`mocap_samples` as plain tuples of floats, for the fake Motive's frame (hot path)."""
         faulty = bool(self.scenario.faults)
         if faulty and self._active("mocap_freeze", t) and self._last:
             return list(self._last.values())
@@ -191,30 +198,33 @@ class World:
         zp = (z[:9] * mo.noise_m).tolist()
         zq = (z[9:] * mo.noise_rad).tolist()
         poses = self._true_poses()
-        out = []
+        out: list[BodyRow] = []
         for k, (role, bid) in enumerate(BODY_IDS.items()):
             if faulty and self.body_dropped(role, t):
                 continue
             if faulty and self.body_occluded(role, t):
                 last = self._last.get(bid)
-                pos = last.position if last is not None else np.zeros(3)
-                quat = last.quaternion if last is not None else np.array([0.0, 0.0, 0.0, 1.0])
-                out.append(RigidBodySample(bid, pos, quat, 0.0, False))
+                if last is not None:
+                    out.append((bid, last[1], last[2], 0.0, False))
+                else:
+                    out.append((bid, (0.0, 0.0, 0.0), (0.0, 0.0, 0.0, 1.0), 0.0, False))
                 continue
             (x, y, z_), q = poses[bid]
             if mo.noise_m > 0:
                 i = 3 * k
                 x, y, z_ = x + zp[i], y + zp[i + 1], z_ + zp[i + 2]
-            p = np.array((x, y, z_))
             if faulty:
                 for f in self._active("mocap_offset", t):
-                    if f.body == role:
-                        p = p + np.asarray(f.offset)  # what Motive streams, not the truth
+                    if f.body == role:  # what Motive streams, not the truth
+                        ox, oy, oz = (float(c) for c in f.offset)
+                        x, y, z_ = x + ox, y + oy, z_ + oz
             if mo.noise_rad > 0:
-                q = _perturb(q, zq[3 * k], zq[3 * k + 1], zq[3 * k + 2])
-            s = RigidBodySample(bid, p, q, mean_error_m=mo.noise_m, tracking_valid=True)
-            self._last[bid] = s
-            out.append(s)
+                quat = _perturb(q, zq[3 * k], zq[3 * k + 1], zq[3 * k + 2])
+            else:
+                quat = tuple(q.tolist()) if isinstance(q, np.ndarray) else tuple(map(float, q))
+            row: BodyRow = (bid, (x, y, z_), quat, mo.noise_m, True)
+            self._last[bid] = row
+            out.append(row)
         return out
 
     @property

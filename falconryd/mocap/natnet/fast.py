@@ -1,9 +1,14 @@
-"""Fast decode: the rigid bodies and timing of a FRAMEOFDATA only, for the Station's hot path.
+"""Fast paths for frames of rigid bodies only: decode for the Station, encode for the fake Motive.
 
-It walks the frame layout of `sections.py` like the full decode, but builds
+Decode walks the frame layout of `sections.py` like the full decode, but builds
 only the rigid bodies: from 4.1 every other section is skipped with its byte
 count in O(1); 3.x/4.0 frames (no byte counts) are walked with each
 section's `skip`, every bound checked.
+
+Encode (`encode_rigid_body_frame`) packs a frame whose only content is rigid
+bodies — what the simulated Motive streams at the mocap rate — with one
+precompiled struct per (layout, body count): the same bytes as `encode` of
+the equivalent `FrameOfData` (`tests/test_natnet_roundtrip.py` checks it).
 """
 
 from __future__ import annotations
@@ -12,7 +17,15 @@ import functools
 import struct
 from typing import NamedTuple
 
-from falconryd.mocap.natnet.messages import MessageId, Quat4, Vec3, Version, check_version, is_sized
+from falconryd.mocap.natnet.messages import (
+    MAX_PAYLOAD,
+    MessageId,
+    Quat4,
+    Vec3,
+    Version,
+    check_version,
+    is_sized,
+)
 from falconryd.mocap.natnet.sections import (
     AFTER_RIGID_BODIES,
     RIGID_BODIES,
@@ -24,6 +37,7 @@ from falconryd.mocap.natnet.wire import (
     I32,
     RB,
     SUFFIX3,
+    SUFFIX3_TAG,
     SUFFIX41_TAG,
     I32x2,
     NatNetError,
@@ -152,3 +166,55 @@ _WALK_AFTER = _walk(SECTIONS[_RB_AT + 1 :])
 def _rb_block(n: int) -> struct.Struct:
     """One precompiled struct for n consecutive rigid bodies."""
     return struct.Struct("<" + "iffffffffh" * n)
+
+
+# --------------------------------------------------------------------------- encode
+
+# Sections other than the rigid bodies, empty: (count) before 4.1, (count, bytes) from 4.1.
+_BEFORE_RB = _RB_AT  # marker sets, legacy markers
+_AFTER_RB_SIZED = AFTER_RIGID_BODIES  # skeletons, assets, labeled markers, plates, devices
+_AFTER_RB_WALKED = len(_WALK_AFTER)  # the same without assets
+
+
+@functools.lru_cache(maxsize=64)
+def _frame_struct(sized: bool, n: int) -> struct.Struct:
+    """Header, frame number, the sections (rigid bodies only) and suffix + end tag in one."""
+    empty = "ii" if sized else "i"
+    after = _AFTER_RB_SIZED if sized else _AFTER_RB_WALKED
+    suffix = (SUFFIX41_TAG if sized else SUFFIX3_TAG).format.lstrip("<")
+    rb = "ii" if sized else "i"
+    return struct.Struct(
+        "<HHi" + empty * _BEFORE_RB + rb + "iffffffffh" * n + empty * after + suffix
+    )
+
+
+def encode_rigid_body_frame(
+    version: Version,
+    frame_number: int,
+    bodies: list[int | float],
+    n: int,
+    stamps: tuple[int, int, float, int, int, int],
+    precision: tuple[int, int] = (0, 0),
+    params: int = 0,
+) -> bytes:
+    """A FRAMEOFDATA datagram of `n` rigid bodies and nothing else.
+
+    `bodies`: the n bodies' `RigidBody` fields one after the other (id, x, y, z, qx, qy,
+    qz, qw, mean error, params); `stamps`: timecode, sub-frame, timestamp (s) and the
+    mid-exposure, data-received and transmit ticks; `precision`: the 4.1+ precision
+    timestamp (seconds, fraction). Raises NatNetError as `encode` does."""
+    sized = is_sized(check_version(version))
+    st = _frame_struct(sized, n)
+    size = st.size - 4
+    if size > MAX_PAYLOAD:
+        raise NatNetError(f"FrameOfData payload of {size} bytes exceeds {MAX_PAYLOAD}")
+    if sized:
+        head = (MessageId.FRAMEOFDATA, size, frame_number, 0, 0, 0, 0, n, 38 * n)
+        tail = (0, 0) * _AFTER_RB_SIZED + stamps + precision + (params, 0)
+    else:
+        head = (MessageId.FRAMEOFDATA, size, frame_number, 0, 0, n)
+        tail = (0,) * _AFTER_RB_WALKED + stamps + (params, 0)
+    try:
+        return st.pack(*head, *bodies, *tail)
+    except struct.error as exc:
+        raise NatNetError(f"cannot encode FrameOfData: {exc}") from None
