@@ -12,6 +12,7 @@ from hypothesis import strategies as st
 
 from falconryd.errors import BackendError
 from falconryd.geometry import quat_from_yaw
+from falconryd.radio import mavlink_codec
 from falconryd.radio import mavlink_protocol as mp
 from falconryd.radio.mavlink_codec import MavCodec, mavlink2, read_signing_key, signing_timestamp
 from falconryd.radio.mavlink_protocol import MavlinkProtocol
@@ -329,3 +330,62 @@ def test_a_terminated_vehicle_reports_so() -> None:
     )
     proto.receive(vehicle_packet(hb), 0.0)
     assert proto.tel.state == "terminated"
+
+
+class _Sink:
+    def __init__(self) -> None:
+        self.out: list[bytes] = []
+
+    def write(self, data: bytes) -> None:
+        self.out.append(bytes(data))
+
+
+_RANGES = {
+    "int8_t": (-128, 127), "uint8_t": (0, 255), "int16_t": (-(2**15), 2**15 - 1),
+    "uint16_t": (0, 2**16 - 1), "int32_t": (-(2**31), 2**31 - 1), "uint32_t": (0, 2**32 - 1),
+    "int64_t": (-(2**63), 2**63 - 1), "uint64_t": (0, 2**64 - 1),
+}  # fmt: skip
+
+
+def _random_message(cls: type, rng: np.random.Generator) -> object:
+    lengths = dict(zip(cls.ordered_fieldnames, cls.array_lengths, strict=True))  # type: ignore[attr-defined]
+
+    def value(kind: str) -> float | int:
+        if rng.random() < 0.3:
+            return 0  # zeros, trailing ones too: MAVLink 2 trims them
+        if kind in ("float", "double"):
+            return float(rng.normal(0.0, 100.0))
+        lo, hi = _RANGES[kind]
+        return int(rng.integers(lo, hi, endpoint=True, dtype=np.int64 if lo < 0 else np.uint64))
+
+    args = []
+    for name, kind in zip(cls.fieldnames, cls.fieldtypes, strict=True):  # type: ignore[attr-defined]
+        n = lengths[name]
+        args.append([value(kind) for _ in range(n)] if n else value(kind))
+    return cls(*args)
+
+
+def test_the_codecs_own_packing_is_pymavlinks_byte_for_byte() -> None:
+    """Every message without string fields, packed unsigned by MavCodec and by pymavlink's own
+    `send` (the reference), over sequence numbers that wrap: the same bytes."""
+    classes = sorted(
+        (c for c in vars(M).values()
+         if isinstance(c, type) and issubclass(c, M.MAVLink_message) and "pack" in vars(c)
+         and c is not M.MAVLink_message),
+        key=lambda c: c.id,
+    )  # fmt: skip
+    rng = np.random.default_rng(16)
+    codec, sink = MavCodec(7, 42), _Sink()
+    reference = M.MAVLink(sink, 7, 42)
+    fast = 0
+    for _ in range(2):
+        for cls in classes:
+            if "char" in cls.fieldtypes:
+                continue
+            msg = _random_message(cls, rng)
+            reference.send(msg)
+            assert codec.pack(msg, 0.0) == sink.out[-1], cls.msgname
+            assert mavlink_codec._layout(cls) is not None  # packed by the codec itself
+            fast += 1
+    assert fast > 300 and codec.mav.seq == reference.seq
+    assert decode([codec.pack(M.MAVLink_heartbeat_message(2, 12, 0, 0, 3, 3), 0.0)])

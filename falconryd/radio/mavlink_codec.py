@@ -11,12 +11,21 @@ CRC, a bad prefix or a rejected signature comes back as `bad_data` and is
 counted by reason, never raised. A UDP datagram holds whole packets, so
 bytes left over after one (a truncated packet) are dropped rather than
 glued to the next datagram.
+
+Unsigned packets of messages without string fields (every message this
+project sends at a rate) are packed here, not by pymavlink's `send`: the
+same payload struct, header, CRC and sequence number without its
+per-packet header and CRC objects — the same bytes
+(`tests/test_mavlink_protocol.py` compares them with pymavlink's, message
+by message).
 """
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import hmac
+import struct
 import time
 from collections import Counter
 from collections.abc import Callable, Iterable
@@ -26,6 +35,12 @@ from typing import Any
 from pymavlink.dialects.v20 import common as mavlink2
 
 from falconryd.errors import BackendError
+
+# pymavlink's CRC function when fastcrc is there (what its x25crc calls), else its class.
+_MCRF4XX: Callable[[bytes, int], int] | None = getattr(mavlink2, "mcrf4xx", None)
+_HEADER2 = struct.Struct("<BBBBBBBHB")  # magic, len, incompat, compat, seq, sys, comp, id
+_CRC = struct.Struct("<H")
+Layout = tuple[int, int, struct.Struct, tuple[tuple[str, int], ...]]
 
 # Signing timestamps count 10 µs units since 2015-01-01 00:00:00 UTC.
 SIGNING_EPOCH_UNIX_S = 1420070400.0
@@ -129,8 +144,43 @@ class MavCodec:
             # pymavlink only adds 1 per packet; keep the stamp near real time as the spec asks.
             s = self.mav.signing
             s.timestamp = max(s.timestamp, signing_timestamp(now + self._unix_offset_s))
+        else:
+            layout = _layout(type(msg))
+            if layout is not None:
+                return self._pack_unsigned(msg, layout)
         self.mav.send(msg)
         return self._out.pop()
+
+    def _pack_unsigned(self, msg: Any, layout: Layout) -> bytes:
+        """pymavlink's MAVLink 2 `pack` + `send` of an unsigned packet, without its objects."""
+        msg_id, crc_extra, payload_struct, fields = layout
+        values: list[Any] = []
+        for name, n in fields:
+            v = getattr(msg, name)
+            if n:
+                values += [v[i] for i in range(n)]
+            else:
+                values.append(v)
+        payload = payload_struct.pack(*values)
+        plen = len(payload)
+        while plen > 1 and payload[plen - 1] == 0:  # MAVLink 2 trims trailing zeros
+            plen -= 1
+        mav = self.mav
+        head = _HEADER2.pack(
+            253, plen, 0, 0, mav.seq, mav.srcSystem, mav.srcComponent, msg_id & 0xFFFF, msg_id >> 16
+        )
+        buf = head + payload[:plen]
+        if _MCRF4XX is not None:
+            crc = _MCRF4XX(buf[1:] + bytes((crc_extra,)), 0xFFFF)
+        else:
+            x = mavlink2.x25crc(buf[1:])
+            x.accumulate(bytes((crc_extra,)))
+            crc = x.crc
+        data = buf + _CRC.pack(crc)
+        mav.seq = (mav.seq + 1) % 256
+        mav.total_packets_sent += 1
+        mav.total_bytes_sent += len(data)
+        return data
 
     def parse(self, datagram: bytes) -> list[Any]:
         """The messages in one datagram; bad packets are counted in `errors` and skipped."""
@@ -156,6 +206,17 @@ class MavCodec:
         self.mav.buf = bytearray()
         self.mav.buf_index = 0
         self.mav.expected_length = mavlink2.HEADER_LEN_V1 + 2
+
+
+@functools.cache
+def _layout(cls: type) -> Layout | None:
+    """(id, CRC extra, payload struct, (field, array length)…) of a message class whose
+    generated `pack` is its struct of the ordered fields; None for string fields (and for
+    anything but a generated message class)."""
+    if "pack" not in vars(cls) or "char" in getattr(cls, "fieldtypes", ("char",)):
+        return None
+    fields = tuple(zip(cls.ordered_fieldnames, cls.array_lengths, strict=True))  # type: ignore[attr-defined]
+    return (cls.id, cls.crc_extra, cls.unpacker, fields)  # type: ignore[attr-defined]
 
 
 def command_name(command: int) -> str:
