@@ -168,3 +168,26 @@ def test_non_finite_samples_never_reach_the_filter() -> None:
 def test_unknown_role_is_refused() -> None:
     with pytest.raises(ValueError, match="unknown body role"):
         tracker().set_body_ids({"wing": 4})
+
+
+@pytest.mark.parametrize("model", ["ca", "cv"])
+def test_the_float_prediction_is_numpys_to_the_bit(model: str) -> None:
+    """body() predicts on floats: the numbers of numpy's x[0] + h·x[1] (+ h²/2·x[2])."""
+    rng = np.random.default_rng(3)
+    trk = tracker(model=model)
+    for k in range(1, 200):
+        p, _ = truth(k / RATE)
+        trk.ingest(frame(k, p + rng.normal(0.0, 0.0004, 3)))
+        x = trk._tracks["drone"].x
+        assert x is not None
+        for ahead in (0.0, rng.uniform(0.0, 0.02), 0.7):  # 0.7: clamped at MAX_EXTRAPOLATION_S
+            now = k / RATE + ahead
+            b = trk.body("drone", now)
+            assert b is not None
+            h = min(now - k / RATE, 0.5)  # the frame's time is its received time here
+            if model == "ca":
+                want_p, want_v = x[0] + h * x[1] + (0.5 * h * h) * x[2], x[1] + h * x[2]
+            else:
+                want_p, want_v = x[0] + h * x[1], x[1]
+            assert b.position.tolist() == want_p.tolist()
+            assert b.velocity.tolist() == want_v.tolist()

@@ -62,6 +62,7 @@ class _Track:
     """One body's filter and bookkeeping."""
 
     x: np.ndarray | None = None  # k×3: rows position, velocity (, acceleration); a column per axis
+    rows: list[list[float]] | None = None  # x as floats (set with x), for the prediction in body()
     P: np.ndarray | None = None  # k×k covariance, shared by the three axes
     t: float = 0.0  # frame timestamp of the last accepted measurement (server clock)
     received_s: float = -math.inf  # local time of that measurement
@@ -186,6 +187,7 @@ class Tracker:
         K = P[:, 0] / S
         Kc = K[:, None]
         tr.x = x + Kc * y  # np.outer(K, y), without its overhead
+        tr.rows = tr.x.tolist()
         I_KH = self._eye.copy()
         I_KH[:, 0] -= K
         tr.P = dot(dot(I_KH, P), I_KH.T) + r2 * (Kc * K)  # = I_KH @ P @ I_KH.T, bit for bit
@@ -222,6 +224,7 @@ class Tracker:
         k = self._k
         tr.x = np.zeros((k, 3))
         tr.x[0] = z
+        tr.rows = tr.x.tolist()
         # Unknown velocity (and acceleration) at start: wide priors (people and drones
         # move < 3 m/s and accelerate < 10 m/s² here).
         tr.P = np.diag([r_std**2, 2.0**2, 5.0**2][:k])
@@ -231,17 +234,23 @@ class Tracker:
     def body(self, role: str, now: float) -> BodyState | None:
         """The filtered body of a role at `now` (loop clock), predicted ahead from its last fix."""
         tr = self._tracks[role]
-        x = tr.x
-        if x is None or tr.quaternion is None:
+        rows = tr.rows
+        if rows is None or tr.quaternion is None:
             return None
         age = max(0.0, now - tr.received_s)
         h = min(age, MAX_EXTRAPOLATION_S)
+        # On floats, each product and sum as numpy's element-wise `x[0] + h * x[1] + (0.5 * h
+        # * h) * x[2]` and `x[1] + h * x[2]` do them (IEEE: the same numbers), without their
+        # eight small-array operations per body.
+        (p0, p1, p2), (v0, v1, v2) = rows[0], rows[1]
         if self._k == 3:
-            p = x[0] + h * x[1] + (0.5 * h * h) * x[2]
-            v = x[1] + h * x[2]
+            a0, a1, a2 = rows[2]
+            hh = 0.5 * h * h
+            p = np.array((p0 + h * v0 + hh * a0, p1 + h * v1 + hh * a1, p2 + h * v2 + hh * a2))
+            v = np.array((v0 + h * a0, v1 + h * a1, v2 + h * a2))
         else:
-            p = x[0] + h * x[1]
-            v = x[1].copy()
+            p = np.array((p0 + h * v0, p1 + h * v1, p2 + h * v2))
+            v = np.array((v0, v1, v2))
         trusted = tr.updates >= 3 and age <= self.cfg.trusted_age_s
         return BodyState(p, v, tr.quaternion.copy(), age, trusted)
 
