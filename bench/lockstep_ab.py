@@ -82,6 +82,8 @@ def main() -> None:
                 r = fly(trees[side], args.scenario, args.seed, backend, log)
                 cpu[key][side].append(r["cpu"])
                 sim[key] = r["sim"]
+                if not args.json:  # as it goes: a long run under load is read before its end
+                    print(f"round {k + 1} {key:<18} {side:<6} {r['cpu']:7.3f} CPU s", flush=True)
     if args.json:
         print(json.dumps({"cpu": cpu, "sim": sim}))
         return

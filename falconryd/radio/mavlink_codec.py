@@ -25,6 +25,7 @@ from __future__ import annotations
 import functools
 import hashlib
 import hmac
+import operator
 import struct
 import time
 from collections import Counter
@@ -40,7 +41,7 @@ from falconryd.errors import BackendError
 _MCRF4XX: Callable[[bytes, int], int] | None = getattr(mavlink2, "mcrf4xx", None)
 _HEADER2 = struct.Struct("<BBBBBBBHB")  # magic, len, incompat, compat, seq, sys, comp, id
 _CRC = struct.Struct("<H")
-Layout = tuple[int, int, struct.Struct, tuple[tuple[str, int], ...]]
+Layout = tuple[int, bytes, struct.Struct, Callable[[Any], tuple[Any, ...]], tuple[int, ...] | None]
 
 # Signing timestamps count 10 µs units since 2015-01-01 00:00:00 UTC.
 SIGNING_EPOCH_UNIX_S = 1420070400.0
@@ -153,14 +154,16 @@ class MavCodec:
 
     def _pack_unsigned(self, msg: Any, layout: Layout) -> bytes:
         """pymavlink's MAVLink 2 `pack` + `send` of an unsigned packet, without its objects."""
-        msg_id, crc_extra, payload_struct, fields = layout
-        values: list[Any] = []
-        for name, n in fields:
-            v = getattr(msg, name)
-            if n:
-                values += [v[i] for i in range(n)]
-            else:
-                values.append(v)
+        msg_id, crc_extra, payload_struct, fields, lengths = layout
+        if lengths is None:  # no array fields: the ordered fields are the struct's values
+            values = fields(msg)
+        else:
+            values = []
+            for v, n in zip(fields(msg), lengths, strict=True):
+                if n:
+                    values.extend(v[:n])
+                else:
+                    values.append(v)
         payload = payload_struct.pack(*values)
         plen = len(payload)
         while plen > 1 and payload[plen - 1] == 0:  # MAVLink 2 trims trailing zeros
@@ -171,10 +174,10 @@ class MavCodec:
         )
         buf = head + payload[:plen]
         if _MCRF4XX is not None:
-            crc = _MCRF4XX(buf[1:] + bytes((crc_extra,)), 0xFFFF)
+            crc = _MCRF4XX(buf[1:] + crc_extra, 0xFFFF)
         else:
             x = mavlink2.x25crc(buf[1:])
-            x.accumulate(bytes((crc_extra,)))
+            x.accumulate(crc_extra)
             crc = x.crc
         data = buf + _CRC.pack(crc)
         mav.seq = (mav.seq + 1) % 256
@@ -210,13 +213,17 @@ class MavCodec:
 
 @functools.cache
 def _layout(cls: type) -> Layout | None:
-    """(id, CRC extra, payload struct, (field, array length)…) of a message class whose
-    generated `pack` is its struct of the ordered fields; None for string fields (and for
-    anything but a generated message class)."""
+    """(id, CRC extra byte, payload struct, ordered fields getter, array lengths or None) of a
+    message class whose generated `pack` is its struct of the ordered fields; None for string
+    fields (and for anything but a generated message class)."""
     if "pack" not in vars(cls) or "char" in getattr(cls, "fieldtypes", ("char",)):
         return None
-    fields = tuple(zip(cls.ordered_fieldnames, cls.array_lengths, strict=True))  # type: ignore[attr-defined]
-    return (cls.id, cls.crc_extra, cls.unpacker, fields)  # type: ignore[attr-defined]
+    names = cls.ordered_fieldnames  # type: ignore[attr-defined]
+    lengths = tuple(cls.array_lengths)  # type: ignore[attr-defined]
+    get = operator.attrgetter(*names)
+    fields = get if len(names) > 1 else lambda m: (get(m),)  # one name: the value, not a tuple
+    arrays = lengths if any(lengths) else None
+    return (cls.id, bytes((cls.crc_extra,)), cls.unpacker, fields, arrays)  # type: ignore[attr-defined]
 
 
 def command_name(command: int) -> str:
