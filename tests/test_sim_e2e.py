@@ -36,8 +36,11 @@ def test_sim_lands_on_the_palm(backend: str, tmp_path: Path) -> None:
         ],
         capture_output=True, text=True, timeout=150,
     )  # fmt: skip
-    assert r.returncode == 0, r.stderr[-3000:] + (out / "daemon.log").read_text()[-3000:]
+    # The verdict first (stdout: which checks failed, whether the world lagged), then the logs.
+    why = r.stdout[-2000:] + r.stderr[-3000:] + (out / "daemon.log").read_text()[-3000:]
+    assert r.returncode == 0, why
     m = json.loads(r.stdout.strip().splitlines()[-1])
+    assert m["not_ready_at_start"] is None, why
     assert m["landed"] is True
     assert m["landing_error_m"] < 0.05
     assert m["daemon_exit"] == 0

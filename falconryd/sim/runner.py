@@ -150,6 +150,21 @@ def run_lockstep_cli(args: argparse.Namespace, sc: Scenario) -> int:
     return _finish(args, result.metrics, log, plots, extra)
 
 
+def _is_ready(st: dict[str, Any]) -> bool:
+    """The daemon's own word (`status` → `daemon.ready`): connected, startable, checks pass."""
+    return bool((st.get("daemon") or {}).get("ready"))
+
+
+def _not_ready_reason(st: dict[str, Any]) -> str:
+    """Why a daemon's status is not `ready`, in the checklist's own words."""
+    if not st:
+        return "no status from the daemon"
+    checks = (st.get("preflight") or {}).get("checks") or []
+    problems = [str(c["problem"]) for c in checks if c.get("problem")]
+    waiting = (st.get("daemon") or {}).get("waiting_for") or []
+    return "; ".join(dict.fromkeys(problems)) or "waiting for " + " and ".join(map(str, waiting))
+
+
 def _say(enabled: bool, text: str) -> None:
     """What the run is doing or waiting for, on stderr (the silent stretches)."""
     if enabled:
@@ -416,6 +431,7 @@ def run_realtime_cli(args: argparse.Namespace, sc: Scenario) -> int:
     ready: dict[str, Any] | None = None
     proxy: subprocess.Popen[str] | None = None
     stalls: list[dict[str, Any]] = []
+    not_ready: str | None = None  # why the daemon was not ready when the scenario began
     approach_t: float | None = None
     try:
         ready = read_ready(world, READY_TIMEOUT_S)
@@ -449,10 +465,18 @@ def run_realtime_cli(args: argparse.Namespace, sc: Scenario) -> int:
         # The daemon is up: let it become ready (mocap, radio) on the world at rest, then
         # start the scenario's time, so its script meets a daemon that is there.
         ready_by = time.monotonic() + DAEMON_READY_TIMEOUT_S
-        while not status_body(daemon_status(sock)).get("ready") and time.monotonic() < ready_by:
+        st0 = status_body(daemon_status(sock))
+        while not _is_ready(st0) and time.monotonic() < ready_by:
             if daemon.poll() is not None:
                 break
             time.sleep(0.2)
+            st0 = status_body(daemon_status(sock))
+        # Never ready: say why (the pre-flight checks that failed last), then fly the scenario
+        # anyway — its `start` is refused for as long as they fail, and the verdict says so.
+        not_ready = None if _is_ready(st0) else _not_ready_reason(st0)
+        if not_ready:
+            print(f"warning: the daemon was not ready after {DAEMON_READY_TIMEOUT_S:.0f} s: "
+                  f"{not_ready}", file=sys.stderr)  # fmt: skip
         world.send_signal(signal.SIGUSR1)
         t0 = float(read_ready(world, READY_TIMEOUT_S, key="started")["t0_monotonic"])
         if live:
@@ -544,6 +568,7 @@ def run_realtime_cli(args: argparse.Namespace, sc: Scenario) -> int:
         "motor_cuts_in_air": (report or {}).get("motor_cuts_in_air"),
         "touchdowns": (report or {}).get("touchdowns"),
         "stalls": stalls,
+        "not_ready_at_start": not_ready,
         "radio_proxy": proxy_counters,
         "checks": v.checks,
         "failed": v.failed,
