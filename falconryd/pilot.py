@@ -51,7 +51,7 @@ from falconryd.geometry import (
 )
 from falconryd.planner.domains import Domain, Geometry, Mode, PlanInput
 from falconryd.planner.paper import PaperPlanner
-from falconryd.planner.smooth import SmoothPlanner
+from falconryd.planner.smooth import PALM_FAST_MPS, SmoothPlanner
 from falconryd.safety.monitor import Action, Assessment, SafetyMonitor
 from falconryd.scene import Scene, finite_or_none
 from falconryd.setpoint import ActionKind, RadioAction, Setpoint, SetpointKind, Telemetry
@@ -518,13 +518,14 @@ class Pilot:
                 goal = np.array([*self._takeoff_point[:2], float(d.position[2])])
             else:
                 mode = Mode.STAY
-        chest_vel = None
-        if mode in (Mode.APPROACH, Mode.BRAKE) and scene.chest is not None:
-            vc = scene.chest.velocity
-            chest_vel = vc if vc is not None and is_finite(vc) else None
+        chest_vel = palm_vel = None
+        if mode in (Mode.APPROACH, Mode.BRAKE, Mode.FINAL):
+            chest_vel = _vel(scene.chest)
+            palm_vel = _vel(scene.palm)
         inp = PlanInput(
-            mode, d.position, d.velocity, chest, palm, facing_v, goal, chest_vel=chest_vel
-        )
+            mode, d.position, d.velocity, chest, palm, facing_v, goal,
+            chest_vel=chest_vel, palm_vel=palm_vel,
+        )  # fmt: skip
         self.planner.tick(inp, now)
 
     # --- predicates ---------------------------------------------------------------
@@ -559,6 +560,11 @@ class Pilot:
         if self.geo.domain(d.position, chest.position, palm.position) is Domain.HOLD:
             return False
         hover = self.geo.hover_point(chest.position, palm.position)
+        # The smooth planner: not onto a palm moving faster than the corridor lets it follow.
+        pv = palm.velocity
+        fast = pv is not None and is_finite(pv) and math.hypot(pv[0], pv[1]) > PALM_FAST_MPS
+        if fast and isinstance(self.planner, SmoothPlanner):
+            return False
         return (
             self.geo.aligned(d.position, palm.position)
             and abs(float(d.position[2]) - float(hover[2])) <= ALIGN_HEIGHT_M
@@ -615,6 +621,11 @@ class Pilot:
 
 def _pos(b: Any) -> Vec | None:
     return b.position if b is not None and is_finite(b.position) else None
+
+
+def _vel(b: Any) -> Vec | None:
+    v = b.velocity if b is not None else None
+    return v if v is not None and is_finite(v) else None
 
 
 def chest_facing(scene: Scene, forward_axis: tuple[float, float, float]) -> Vec | None:

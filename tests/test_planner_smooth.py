@@ -419,3 +419,78 @@ def test_a_bend_is_caught_between_ticks_at_the_setpoint_rate():
     bending = Scene(0.04, body_at(CHEST), body_at(PALM, palm_v), body_at(pl.p))
     pl.setpoint(pl.p.copy(), 0.04, scene=bending)
     assert pl.mode is Mode.BRAKE and pl.early_brakes == 1
+
+
+def test_a_user_walking_at_the_drone_pushes_it_back_in_their_frame():
+    """Speed and separation with a walking user: the reference is planned in the user's frame
+    (it moves with the chest's velocity) and keeps the separation a walking user needs, so a
+    user walking at the drone pushes it back instead of into the keep-out."""
+    from falconryd.planner import smooth
+
+    walk = np.array([0.6, 0.0, 0.0])  # toward the drone, which waits 1.3 m in front
+    pl = planner_at(at(1.3, 0.0))
+    chest, t = CHEST.copy(), 0.0
+    gaps, speeds, prev_v = [], [], None
+    for k in range(int(4.0 / DT)):
+        t = k * DT
+        chest = CHEST + walk * t
+        palm = chest + (PALM - CHEST)
+        if k % 5 == 0:
+            inp = PlanInput(
+                Mode.APPROACH, pl.p.copy(), pl.v.copy(), chest, palm, FACING,
+                chest_vel=walk, palm_vel=walk,
+            )  # fmt: skip
+            pl.tick(inp, t)
+        pl.setpoint(pl.p.copy(), t)
+        ref = pl.reference()
+        assert ref is not None
+        gaps.append(horizontal_distance(ref[0], chest))
+        if prev_v is not None:
+            speeds.append(norm(ref[1] - prev_v) / DT)
+        prev_v = ref[1]
+    need = CFG.safety.keep_out_radius_m + smooth.SEPARATION_MARGIN_M
+    assert min(gaps) >= need + smooth.WALK_SEPARATION_S * 0.6 - 0.05  # never nearer than that
+    assert gaps[-1] >= gaps[0] - 0.25  # pushed back with the user (not run over)
+    assert pl.reference()[1][0] > 0.4  # moving with the user, away from them
+    # frame and reference together stay inside the monitor's acceleration cap
+    assert max(speeds) <= CFG.safety.a_max_mps2 + 1e-6
+
+
+def test_a_user_turning_away_is_caught_by_the_turn_rate_of_their_facing():
+    """The facing is led by its own turn rate: a user turning away at 120 °/s is seen as
+    'not seeing the drone' a tick or two before the measured facing says so."""
+    from falconryd.planner import smooth
+
+    def unseen_at(lead: float) -> float:
+        old = smooth.FACING_LEAD_S
+        smooth.FACING_LEAD_S = lead
+        try:
+            pl = planner_at(at(1.1, 0.0), v=(-0.4, 0.0, 0.0))
+            for k in range(40):
+                t = 0.1 * k
+                yaw = math.radians(min(120.0 * t, 180.0))  # turning away from the drone
+                facing = np.array([math.cos(yaw), math.sin(yaw), 0.0])
+                pl.tick(PlanInput(Mode.APPROACH, pl.p.copy(), pl.v.copy(), CHEST, PALM, facing), t)
+                if pl._unseen or pl.domain is Domain.AROUND:
+                    return math.degrees(yaw)
+        finally:
+            smooth.FACING_LEAD_S = old
+        return math.inf
+
+    led, measured = unseen_at(0.15), unseen_at(0.0)
+    assert measured > 70.0  # without the lead: only once the facing is past ~75°
+    assert led <= measured - 12.0  # 0.15 s × 120 °/s sooner (a tick's worth, at least)
+
+
+def test_a_fast_moving_palm_is_followed_outside_the_landing_corridor():
+    from falconryd.planner import smooth
+
+    pl = planner_at(at(1.0, 0.0))
+    turn = np.array([0.0, 0.4, 0.0])  # the palm sweeps sideways at 0.4 m/s
+    pl.tick(
+        PlanInput(Mode.APPROACH, pl.p.copy(), np.zeros(3), CHEST, PALM, FACING, palm_vel=turn), 0.0
+    )
+    off = horizontal_distance(pl._target, PALM)
+    assert off >= CFG.safety.corridor_radius_m + smooth.STANDOFF_EXTRA_M - 1e-6
+    pl.tick(PlanInput(Mode.APPROACH, pl.p.copy(), np.zeros(3), CHEST, PALM, FACING), 0.1)
+    assert horizontal_distance(pl._target, PALM) < 1e-6  # a still palm: the hover point again

@@ -42,8 +42,9 @@ from ruckig import (
 
 from falconryd.config import Config
 from falconryd.fsm.gesture import bend_predicted
-from falconryd.geometry import Vec, horizontal_distance, is_finite, norm
+from falconryd.geometry import Vec, horizontal, horizontal_distance, is_finite, norm
 from falconryd.planner.domains import (
+    AROUND_MARGIN_M,
     Domain,
     Geometry,
     Mode,
@@ -52,7 +53,7 @@ from falconryd.planner.domains import (
     facing_cos,
     final_target,
 )
-from falconryd.safety.monitor import SafetyMonitor, allowed_closing_speed
+from falconryd.safety.monitor import RESPONSE_S, SafetyMonitor, allowed_closing_speed
 from falconryd.scene import Scene
 from falconryd.setpoint import Setpoint, SetpointKind
 
@@ -62,6 +63,8 @@ _AXIS_FLOOR = 0.08
 _AXIS_FLOOR_ACCEL = 0.5
 # Below this speed and acceleration the reference counts as at rest.
 _REST_V, _REST_A = 1e-3, 1e-2
+# A speed limit below this (m/s) toward the target: brake instead of planning a move.
+_MIN_PLAN_MPS = 0.01
 # Cap of the yaw-rate feed-forward (rad/s).
 YAW_RATE_MAX = 1.5
 # PC-side integral gain on (p_ref − p) (1/s²) and its bound (m/s): the firmware's
@@ -82,12 +85,17 @@ FINAL_NEAR_M, FINAL_NEAR_TOL = 0.12, 0.4
 # the speed relative to them, which the separation rule bounds).
 WEBER_CAP_FACTOR = 1.0
 # Toward the chest, fly at most this share of the closing speed the safety monitor's
-# separation rule allows, with the keep-out grown by a margin for data age (m).
-SEPARATION_SHARE, SEPARATION_MARGIN_M = 0.7, 0.06
+# separation rule allows, with the keep-out grown by a margin (m) for the data's age and
+# for the noise of the drone's measured velocity: the monitor's radius grows with it × 0.6 s,
+# and ±0.2 m/s of tracker noise in hover turbulence moved it 0.1 m in one setpoint step.
+SEPARATION_SHARE, SEPARATION_MARGIN_M = 0.7, 0.08
 # Entering the landing corridor, the safety monitor caps the speed at its corridor speed:
 # the reference arrives at this share of it, braking at a_max on the way (a speed limit
 # that falls as sqrt(v_c² + 2·a·s) with the horizontal distance s to the corridor's edge).
 CORRIDOR_ARRIVAL_SHARE = 0.85
+# The separation limit gives way to the corridor's this far inside its edge (m): the drone
+# trails its reference by a centimetre or two, and the gate judges the drone.
+CORRIDOR_INSIDE_M = 0.03
 # FINAL: the descent onto the palm at this share of the corridor speed (the paper's
 # descent speed, `planner.descent_speed_mps`, if that is faster): the jerk-limited
 # reference tracked with feed-forward touches down gently at it.
@@ -104,6 +112,33 @@ BRAKE_ACCEL_MPS2, BRAKE_JERK_MPS3 = 2.0, 12.0
 # paper's side line it goes around (domains.AROUND).
 SEEN_COS = 0.26
 USER_STILL_MPS = 0.15
+# The user's frame (issue 11: speed and separation with a walking user). Near the user the
+# reference is planned relative to them: it moves with a frame velocity v_f (horizontal) and
+# ruckig plans the motion relative to it, so a user walking at the drone pushes the drone
+# back instead of into the monitor's keep-out. v_f is the chest's velocity within
+# r_v + FRAME_NEAR_M (fading out over FRAME_FADE_M beyond). It changes at most
+# FRAME_ACCEL_MPS2 (with the reference's own a_max inside the monitor's a_max) and is at most
+# FRAME_MAX_MPS; a soft dead band (FRAME_DEADBAND_MPS) keeps the tracker's noise and the
+# body's sway out of a standing user's frame. STAY, a bend and domain 4 brake in the room.
+# Not the palm's velocity: its tremor and noise (~0.1 m/s) shook the final descent, and a
+# user who turns to face the drone moves a palm held beside the line they face, which a drone
+# following it would chase round them.
+FRAME_NEAR_M, FRAME_FADE_M = 0.25, 0.5
+FRAME_ACCEL_MPS2, FRAME_MAX_MPS, FRAME_DEADBAND_MPS = 1.5, 0.9, 0.06
+# A palm moving faster than this (m/s; back below PALM_SLOW_MPS) cannot be followed inside the
+# landing corridor (the monitor caps the speed there at its corridor speed): the reference
+# keeps station outside it, the corridor's radius + STANDOFF_EXTRA_M further out from the
+# chest than the palm (and the Pilot does not start FINAL).
+PALM_FAST_MPS, PALM_SLOW_MPS, STANDOFF_EXTRA_M = 0.22, 0.12, 0.1
+# While the user walks (faster than USER_STILL_MPS) the reference keeps this many seconds of
+# their speed beyond the keep-out (and SEPARATION_MARGIN_M) from the chest: the monitor's
+# separation radius grows by the closing speed × (T + RESPONSE_S) = 0.9 s, and a walking user
+# who turns a corner at the drone closes at their full speed before any command can respond.
+WALK_SEPARATION_S = 0.9
+# The facing direction is led by its own turn rate over this time (s) when that makes the
+# drone less visible: the tick's phase and the tracker's filter made a user turning away at
+# 90–180 °/s see the drone keep closing for 0.4 s (turn-away).
+FACING_LEAD_S = 0.15
 # Tracking error beyond which the reference is re-anchored at the drone (m).
 RESYNC_M = 0.15
 # More than this many missed steps at once (a stalled loop): jump, do not replay.
@@ -114,6 +149,9 @@ _MAX_CATCHUP_STEPS = 50
 # separation rule allows; margin inside the fence and the ceiling (m).
 ENV_SPEED_SHARE, ENV_ACCEL_SHARE = 0.96, 0.95
 ENV_KEEP_OUT_M, ENV_CLOSING_SHARE, ENV_FENCE_M = 0.06, 0.75, 0.05
+# Toward the landing corridor the speed cap falls to the corridor's as a braking curve at this
+# deceleration to its edge (m/s²), inside the change of command the envelope allows.
+ENV_CORRIDOR_DECEL = 2.0
 
 
 class SmoothPlanner:
@@ -177,6 +215,14 @@ class SmoothPlanner:
         self.shaped = 0  # commands the envelope changed by more than 1 cm/s (for status)
         self._gesture = cfg.gesture
         self.early_brakes = 0  # bends caught between ticks (at the setpoint rate)
+        self._vf = np.zeros(3)  # the user's frame: velocity of the frame the reference moves in
+        self._vf_goal = np.zeros(3)
+        self._carry_target = False  # the target moves with the frame between ticks
+        self._standoff = False  # the palm moves too fast to follow in the corridor
+        self._unseen = False  # inside r_v out of the user's sight (brakes at BRAKE limits)
+        self._walk = 0.0  # the user's walking speed (m/s) when above USER_STILL_MPS, else 0
+        self._facing_prev: Vec | None = None
+        self._t_facing: float | None = None
 
     # --- lifecycle -----------------------------------------------------------
 
@@ -194,6 +240,9 @@ class SmoothPlanner:
         self._limit = 0.0
         self._last_cmd = None
         self._t_cmd = None
+        self._vf = np.zeros(3)
+        self._vf_goal = np.zeros(3)
+        self._unseen = self._standoff = False
         self._otg.reset()
 
     # --- the 10 Hz tick: move the target -----------------------------------
@@ -209,7 +258,8 @@ class SmoothPlanner:
             # user walking into it, a gust): re-anchor at the drone, or the reference would
             # run on alone and the trim would yank the drone back along a stale path.
             self.p = np.array(inp.drone, dtype=float)
-            self.v = np.where(np.isfinite(inp.drone_vel), np.asarray(inp.drone_vel, float), 0.0)
+            v = np.where(np.isfinite(inp.drone_vel), np.asarray(inp.drone_vel, float), 0.0)
+            self.v = v - self._vf  # relative to the frame, which keeps its velocity
             self.a = np.zeros(3)
             self._i = np.zeros(3)
             self._otg.reset()
@@ -219,7 +269,12 @@ class SmoothPlanner:
         self._chest = None if inp.chest is None else np.array(inp.chest, dtype=float)
         self._palm = None if inp.palm is None else np.array(inp.palm, dtype=float)
         self._weber = self._lateral = False
+        self._carry_target = self._unseen = False
         self.domain = None
+        walk = 0.0 if inp.chest_vel is None else math.hypot(*inp.chest_vel[:2])
+        self._walk = min(walk, 1.5) if walk > USER_STILL_MPS and math.isfinite(walk) else 0.0
+        facing = self._led_facing(inp, now)
+        rest_in_frame = False
         if inp.mode is Mode.GOTO:
             assert inp.goal is not None
             self._target, self._limit = np.asarray(inp.goal, dtype=float), self.geo.far_speed
@@ -239,24 +294,28 @@ class SmoothPlanner:
             if not self._descend:
                 target[2] = max(float(inp.drone[2]), float(self.p[2]))  # hold where it is
             self._target, self._limit = target, self.final_lateral
-            self._lateral = True
+            self._lateral = self._carry_target = True
         elif inp.mode is Mode.APPROACH:
             assert inp.chest is not None and inp.palm is not None
             # Plan from where the reference is, so the geometry sees the commanded path.
-            aim = self.geo.aim(self.p, inp.chest, inp.palm, inp.facing, self._around)
+            aim = self.geo.aim(self.p, inp.chest, inp.palm, facing, self._around)
             self._around = aim.domain is Domain.AROUND
             self.domain = aim.domain
+            # Out of sight inside r_v — or just outside it, where braking would end inside.
+            near = horizontal_distance(self.p, inp.chest) <= self.geo.r_v + AROUND_MARGIN_M
             unseen = (
-                aim.domain in (Domain.WEBER, Domain.CIRCLE)
-                and facing_cos(self.p, inp.chest, inp.facing) < SEEN_COS
-            )
+                aim.domain in (Domain.WEBER, Domain.CIRCLE) or (aim.domain is Domain.FAR and near)
+            ) and facing_cos(self.p, inp.chest, facing) < SEEN_COS
+            self._unseen = unseen
             walking = inp.chest_vel is not None and math.hypot(*inp.chest_vel[:2]) > USER_STILL_MPS
             if unseen and not walking:  # at the side of a user who stands: sideways into sight
-                aim = self.geo.into_view(self.p, inp.chest, inp.palm, inp.facing)
+                aim = self.geo.into_view(self.p, inp.chest, inp.palm, facing)
             if aim.domain is Domain.HOLD or (unseen and walking):
                 self.mode = Mode.BRAKE  # domain 4, or unseen by a walking user: rest and wait
+                rest_in_frame = unseen  # at rest relative to the walking user
             else:
-                self._target = aim.target
+                self._target = self._standoff_target(aim.target, aim.hover, inp)
+                self._carry_target = True
                 self._limit = aim.speed_limit
                 walk = 0.0 if inp.chest_vel is None else math.hypot(*inp.chest_vel[:2])
                 self._cap = min(
@@ -264,6 +323,82 @@ class SmoothPlanner:
                 )
                 # Weber speed law tracks the reference's own distance on every step.
                 self._weber = aim.domain in (Domain.WEBER, Domain.CIRCLE)
+        self._vf_goal = self._frame_goal(inp, rest_in_frame)
+        if not np.any(self._vf_goal) and self.mode in (Mode.STAY, Mode.BRAKE, Mode.GOTO, None):
+            # Braking in the room: the frame's velocity becomes the reference's own, which
+            # brakes it at the braking limits (continuous: no jump in the command).
+            self.v = self.v + self._vf
+            self._vf = np.zeros(3)
+
+    def _frame_goal(self, inp: PlanInput, rest_in_frame: bool) -> Vec:
+        """The frame velocity to head for (see FRAME_NEAR_M): the user's, near the user."""
+        zero = np.zeros(3)
+        if self.p is None or inp.chest is None or inp.chest_vel is None:
+            return zero
+        if not (self.mode in (Mode.APPROACH, Mode.FINAL) or rest_in_frame):
+            return zero  # STAY, a bend, domain 4, the return leg: brake in the room
+        r = horizontal_distance(self.p, inp.chest)
+        w_c = min(max((self.geo.r_v + FRAME_NEAR_M + FRAME_FADE_M - r) / FRAME_FADE_M, 0.0), 1.0)
+        vc = horizontal(np.asarray(inp.chest_vel, dtype=float))
+        goal = w_c * vc
+        s = norm(goal)
+        if not math.isfinite(s) or s <= FRAME_DEADBAND_MPS:
+            return zero
+        # Soft: nothing up to the dead band, the full velocity from twice it.
+        fade = min((s - FRAME_DEADBAND_MPS) / FRAME_DEADBAND_MPS, 1.0)
+        scaled: Vec = goal * (fade * min(s, FRAME_MAX_MPS) / s)
+        return scaled
+
+    def _standoff_target(self, target: Vec, hover: Vec, inp: PlanInput) -> Vec:
+        """Keep station further out while the user moves: never nearer the chest
+        (horizontally) than the separation a walking user needs (WALK_SEPARATION_S × their
+        speed beyond the keep-out and its margin), and outside the landing corridor while the
+        palm moves faster than the corridor lets the drone follow (hysteresis on both)."""
+        if inp.chest is None or inp.palm is None:
+            self._standoff = False
+            return target
+        chest = np.asarray(inp.chest, dtype=float)
+        radius = 0.0
+        if self._walk > 0.0:
+            radius = self.keep_out + SEPARATION_MARGIN_M + WALK_SEPARATION_S * self._walk
+        palm_speed = 0.0 if inp.palm_vel is None else math.hypot(*inp.palm_vel[:2])
+        if palm_speed > PALM_FAST_MPS:
+            self._standoff = True
+        elif palm_speed < PALM_SLOW_MPS:
+            self._standoff = False
+        if self._standoff:
+            arm = horizontal_distance(inp.palm, chest)
+            radius = max(radius, arm + self.corridor_r + STANDOFF_EXTRA_M)
+        out = horizontal(target - chest)
+        n = norm(out)
+        if n >= radius:
+            return target
+        if n < 1e-6:
+            out, n = horizontal(np.asarray(inp.palm, dtype=float) - chest), 1.0
+            n = max(norm(out), 1e-6)
+        pushed: Vec = target + out / n * (radius - norm(horizontal(target - chest)))
+        return pushed
+
+    def _led_facing(self, inp: PlanInput, now: float) -> Vec | None:
+        """The facing direction, led by its turn rate (FACING_LEAD_S) when that hides the
+        drone more (from the reference): never less careful than the measured facing."""
+        if inp.facing is None:
+            self._facing_prev = self._t_facing = None
+            return None
+        f = np.asarray(inp.facing, dtype=float)
+        prev, t_prev = self._facing_prev, self._t_facing
+        self._facing_prev, self._t_facing = f, now
+        if prev is None or t_prev is None or not (0.0 < now - t_prev <= 0.3) or self.p is None:
+            return inp.facing
+        turn = math.atan2(float(prev[0] * f[1] - prev[1] * f[0]), float(np.dot(prev[:2], f[:2])))
+        rate = max(-math.pi, min(math.pi, turn / (now - t_prev)))
+        th = math.atan2(float(f[1]), float(f[0])) + rate * FACING_LEAD_S
+        led = np.array([math.cos(th), math.sin(th), 0.0])
+        if inp.chest is not None and facing_cos(self.p, inp.chest, led) < facing_cos(
+            self.p, inp.chest, f
+        ):
+            return led
+        return inp.facing
 
     # --- sampling -------------------------------------------------------------
 
@@ -279,7 +414,23 @@ class SmoothPlanner:
             n = _MAX_CATCHUP_STEPS
         for _ in range(n):
             self._step()
+            self._move_frame()
             self.t += self.step_s
+
+    def _move_frame(self) -> None:
+        """The frame's own step: its velocity slews toward the goal; the reference (and the
+        target, which belongs to the user) move with it."""
+        assert self.p is not None
+        dt = self.step_s
+        dv = self._vf_goal - self._vf
+        lim = FRAME_ACCEL_MPS2 * dt
+        n = norm(dv)
+        self._vf = self._vf_goal.copy() if n <= lim else self._vf + dv * (lim / n)
+        if not np.any(self._vf):
+            return
+        self.p = self.p + self._vf * dt
+        if self._carry_target:
+            self._target = self._target + self._vf * dt
 
     def _step(self) -> None:
         assert self.p is not None
@@ -287,7 +438,21 @@ class SmoothPlanner:
         inp.current_position = self.p.tolist()
         inp.current_velocity = self.v.tolist()
         inp.current_acceleration = self.a.tolist()
-        if self.mode in (None, Mode.STAY, Mode.BRAKE):
+        braking = self.mode in (None, Mode.STAY, Mode.BRAKE)
+        delta = self._target - self.p
+        limit = 0.0
+        if not braking:
+            limit = self._limit
+            if self._weber:
+                # Inside r_v the Weber law is a limit that never exceeds the speed the
+                # drone arrived with (§IV-A: slow down near a person, never speed up).
+                limit = min(self.geo.weber_speed(norm(delta)), self._cap)
+            limit = max(min(limit, self.geo.v_max), 0.0)
+            limit = min(limit, self._separation_limit(delta), self._corridor_limit())
+            # No speed left toward the target (a walking user's separation): stop, relative to
+            # the user, at the braking limits — a position move at ~0 m/s has no solution.
+            braking = limit < _MIN_PLAN_MPS and not self._lateral
+        if braking:
             if norm(self.v) < _REST_V and norm(self.a) < _REST_A:
                 self.v[:] = 0.0
                 self.a[:] = 0.0
@@ -300,20 +465,15 @@ class SmoothPlanner:
             inp.max_acceleration = (BRAKE_ACCEL_MPS2 * share).tolist()
             inp.max_jerk = (BRAKE_JERK_MPS3 * share).tolist()
         else:
-            delta = self._target - self.p
-            limit = self._limit
-            if self._weber:
-                # Inside r_v the Weber law is a limit that never exceeds the speed the
-                # drone arrived with (§IV-A: slow down near a person, never speed up).
-                limit = min(self.geo.weber_speed(norm(delta)), self._cap)
-            limit = max(min(limit, self.geo.v_max), 0.0)
-            limit = min(limit, self._separation_limit(delta), self._corridor_limit())
             inp.control_interface = ControlInterface.Position
             inp.target_position = self._target.tolist()
             inp.target_velocity = [0.0, 0.0, 0.0]
             inp.target_acceleration = [0.0, 0.0, 0.0]
             if self._lateral:
-                vmax = np.array([limit, limit, self.descent_speed])
+                # The descent and the frame's motion (a walking user's) share the corridor's cap.
+                room = (0.9 * self.corridor_speed) ** 2 - float(self._vf @ self._vf)
+                descent = min(self.descent_speed, math.sqrt(max(room, 0.0)))
+                vmax = np.array([limit, limit, descent])
                 share = np.ones(3)
             else:
                 vmax = limit * _shares(delta)
@@ -324,8 +484,8 @@ class SmoothPlanner:
             inp.max_velocity = np.maximum(vmax, 1e-4).tolist()
             a, j = self.a_max, self.j_max
             closing = self._chest is not None and float(np.dot(self.v, self._chest - self.p)) > 0
-            if self._around and closing:
-                a, j = BRAKE_ACCEL_MPS2, BRAKE_JERK_MPS3  # behind the user: stop closing now
+            if (self._around or self._unseen) and closing:
+                a, j = BRAKE_ACCEL_MPS2, BRAKE_JERK_MPS3  # unseen by the user: stop closing now
             inp.max_acceleration = (a * share).tolist()
             inp.max_jerk = (j * share).tolist()
         res = self._update(inp)
@@ -355,6 +515,13 @@ class SmoothPlanner:
         safety monitor's speed-and-separation rule (with a margin)."""
         if self._chest is None or self.p is None or self._lateral:
             return math.inf
+        palm = self._palm
+        if (
+            palm is not None
+            and horizontal_distance(self.p, palm) < self.corridor_r - CORRIDOR_INSIDE_M
+            and float(self.p[2]) >= float(palm[2])
+        ):
+            return math.inf  # in the landing corridor: its own speed cap governs, as in the gate
         rel = self.p - self._chest
         dist, n_d = norm(rel), norm(delta)
         if dist < 1e-6 or n_d < 1e-9:
@@ -362,7 +529,12 @@ class SmoothPlanner:
         share = -float(np.dot(delta, rel)) / (n_d * dist)  # cos of heading toward the chest
         if share <= 0.05:
             return math.inf
-        allowed = allowed_closing_speed(dist, self.keep_out + SEPARATION_MARGIN_M, self.reaction)
+        # The command flies g·v_ref (the adapted feed-forward gain), and the monitor's rule
+        # judges the command's closing speed over T: slower by (T + R)/(g·T + R), extra = (g − 1)·T.
+        reaction = self.reaction * max(self.ff_gain, 1.0) - self.reaction
+        radius = self.keep_out + SEPARATION_MARGIN_M + WALK_SEPARATION_S * self._walk
+        allowed = allowed_closing_speed(dist, radius, self.reaction)
+        allowed *= (self.reaction + RESPONSE_S) / (self.reaction + RESPONSE_S + reaction)
         return SEPARATION_SHARE * allowed / share
 
     def _update(self, inp: InputParameter) -> Result:
@@ -371,7 +543,7 @@ class SmoothPlanner:
             inp.synchronization = sync
             try:
                 return self._otg.update(inp, self._out)
-            except RuckigError:
+            except (RuckigError, ValueError):  # ValueError: a result code the binding lacks
                 self._otg.reset()
         return Result.Error
 
@@ -409,27 +581,28 @@ class SmoothPlanner:
             self.early_brakes += 1
         self.advance(now)
         err = self.p - drone
+        v_ref = self.v + self._vf  # in the room
         if self._t_sp is not None and 0.0 < now - self._t_sp <= 0.2:
             dt = now - self._t_sp
-            speed = math.hypot(self.v[0], self.v[1])
+            speed = math.hypot(v_ref[0], v_ref[1])
             if speed > FF_MOVING_MPS:  # horizontal motion only: the drag deficit is horizontal
-                along = float(err[0] * self.v[0] + err[1] * self.v[1]) / speed
+                along = float(err[0] * v_ref[0] + err[1] * v_ref[1]) / speed
                 g = self.ff_gain + FF_ADAPT_RATE * along * dt
                 self.ff_gain = min(max(g, FF_GAIN_MIN), FF_GAIN_MAX)
             # Conditional integration. Vertically always: the offset there is the firmware's
             # velocity-mode thrust offset, present at any speed. Horizontally only while the
             # reference is nearly still, so the lag of a moving reference cannot wind it up.
-            still = np.array([math.hypot(self.v[0], self.v[1]) < I_STILL_MPS] * 2 + [True])
+            still = np.array([math.hypot(v_ref[0], v_ref[1]) < I_STILL_MPS] * 2 + [True])
             di = np.where(still, KI_TRACK * err * dt, 0.0)
             self._i = np.clip(self._i + di, -I_MAX_MPS, I_MAX_MPS)
         self._t_sp = now
-        ff = self.v * np.array([self.ff_gain, self.ff_gain, 1.0])
+        ff = v_ref * np.array([self.ff_gain, self.ff_gain, 1.0])
         v_cmd = ff + self.ka * self.a + self.kp * err + self._i
         if self.mode in (None, Mode.STAY, Mode.BRAKE):
             hold = np.zeros(3)
             hold[:2] = (self.kp_hold - self.kp) * err[:2]
             if drone_vel is not None and is_finite(drone_vel):
-                hold[:2] += self.kd_hold * (self.v[:2] - np.asarray(drone_vel, dtype=float)[:2])
+                hold[:2] += self.kd_hold * (v_ref[:2] - np.asarray(drone_vel, dtype=float)[:2])
             v_cmd = v_cmd + hold
         # Stay inside what the safety monitor allows, so it has nothing to clamp in normal
         # flight: the corridor's speed over the palm, v_max elsewhere.
@@ -447,7 +620,7 @@ class SmoothPlanner:
             d = self._chest - drone
             r2 = float(d[0] ** 2 + d[1] ** 2)
             if r2 > 0.01:
-                rate = float(-d[0] * self.v[1] + d[1] * self.v[0]) / r2
+                rate = float(-d[0] * v_ref[1] + d[1] * v_ref[0]) / r2
                 rate = max(-YAW_RATE_MAX, min(YAW_RATE_MAX, rate))
         return Setpoint(
             SetpointKind.VELOCITY,
@@ -475,7 +648,15 @@ class SmoothPlanner:
         )
         corridor = near and g.in_corridor(scene, p)
         cap = ENV_SPEED_SHARE * (g.s.corridor_speed_mps if corridor else self._v_cap)
-        # Within a step of the corridor, the corridor's cap already applies.
+        if near and not corridor and scene.palm is not None:
+            # Toward the corridor the cap falls to the corridor's with the distance to its edge
+            # (ENV_CORRIDOR_RAMP): a cap that dropped at the edge would be a step in the command.
+            palm = scene.palm.position
+            edge = np.array([palm[0], palm[1], p[2]], dtype=float)
+            if g.in_corridor(scene, edge):
+                gap = horizontal_distance(p, palm) - g.s.corridor_radius_m
+                v_c = ENV_SPEED_SHARE * g.s.corridor_speed_mps
+                cap = min(cap, math.sqrt(v_c**2 + 2.0 * ENV_CORRIDOR_DECEL * max(gap, 0.0)))
         v = _cap_norm(v, cap)
         T = g.horizon
         bmin, bmax = g.box(scene, p)
@@ -516,7 +697,7 @@ class SmoothPlanner:
         """(p_ref, v_ref, a_ref) now."""
         if self.p is None:
             return None
-        return self.p.copy(), self.v.copy(), self.a.copy()
+        return self.p.copy(), self.v + self._vf, self.a.copy()
 
 
 def _cap_norm(v: Vec, cap: float) -> Vec:
