@@ -50,6 +50,7 @@ from falconryd.geometry import (
     quat_yaw,
 )
 from falconryd.planner.domains import Domain, Geometry, Mode, PlanInput
+from falconryd.planner.drift import Drift
 from falconryd.planner.paper import PaperPlanner
 from falconryd.planner.smooth import PALM_FAST_MPS, SmoothPlanner
 from falconryd.safety.monitor import Action, Assessment, SafetyMonitor
@@ -151,6 +152,10 @@ class Pilot:
         self._touch_xy = cfg.planner.final_align_m * TOUCHDOWN_XY_FACTOR
         self._contact_xy = cfg.safety.corridor_radius_m * TOUCHDOWN_CONTACT_SHARE
         self.guards = self._guards()  # the table's guards (fsm.flight.Guard), evaluated here
+        # Where the palm goes (its drift, blind to tremor), for the smooth planner's stand-off
+        # and the FINAL gate; the tracker's velocity includes the tremor.
+        self._palm_drift = Drift()
+        self._palm_v: Vec | None = None
 
     # --- public API --------------------------------------------------------------
 
@@ -167,6 +172,7 @@ class Pilot:
     def tick(self, scene: Scene, telemetry: Telemetry | None, now: float) -> list[RadioAction]:
         """The 10 Hz tick; returns the discrete actions to perform now."""
         self._scene = scene
+        self._palm_v = self._palm_drift.update(_pos(scene.palm), now)
         reading = self.gesture.update(scene, now)
         if self._reading is None or reading.gesture is not self._reading.gesture:
             self._events.append(
@@ -521,7 +527,7 @@ class Pilot:
         chest_vel = palm_vel = None
         if mode in (Mode.APPROACH, Mode.BRAKE, Mode.FINAL):
             chest_vel = _vel(scene.chest)
-            palm_vel = _vel(scene.palm)
+            palm_vel = self._palm_v
         inp = PlanInput(
             mode, d.position, d.velocity, chest, palm, facing_v, goal,
             chest_vel=chest_vel, palm_vel=palm_vel,
@@ -561,8 +567,8 @@ class Pilot:
             return False
         hover = self.geo.hover_point(chest.position, palm.position)
         # The smooth planner: not onto a palm moving faster than the corridor lets it follow.
-        pv = palm.velocity
-        fast = pv is not None and is_finite(pv) and math.hypot(pv[0], pv[1]) > PALM_FAST_MPS
+        pv = self._palm_v
+        fast = pv is not None and math.hypot(pv[0], pv[1]) > PALM_FAST_MPS
         if fast and isinstance(self.planner, SmoothPlanner):
             return False
         return (

@@ -275,7 +275,7 @@ class PlanInput:
     facing: Vec | None = None
     goal: Vec | None = None  # for GOTO
     chest_vel: Vec | None = None  # the user's own velocity (a walking user), when known
-    palm_vel: Vec | None = None  # the palm's velocity (the user walking or turning), when known
+    palm_vel: Vec | None = None  # the palm's drift (walking, turning; not tremor), when known
 
 
 # How far below the palm the final descent aims, so it presses on and touches down (m).

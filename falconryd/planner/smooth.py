@@ -128,7 +128,9 @@ FRAME_ACCEL_MPS2, FRAME_MAX_MPS, FRAME_DEADBAND_MPS = 1.5, 0.9, 0.06
 # A palm moving faster than this (m/s; back below PALM_SLOW_MPS) cannot be followed inside the
 # landing corridor (the monitor caps the speed there at its corridor speed): the reference
 # keeps station outside it, the corridor's radius + STANDOFF_EXTRA_M further out from the
-# chest than the palm (and the Pilot does not start FINAL).
+# chest than the palm (and the Pilot does not start FINAL). The palm's speed is its drift
+# (`planner/drift.py`, `PlanInput.palm_vel`), not the tracker's velocity: a tremor moves the
+# palm fast but nowhere (threshold-chatter never landed on the tracker's velocity).
 PALM_FAST_MPS, PALM_SLOW_MPS, STANDOFF_EXTRA_M = 0.22, 0.12, 0.1
 # While the user walks (faster than USER_STILL_MPS) the reference keeps this many seconds of
 # their speed beyond the keep-out (and SEPARATION_MARGIN_M) from the chest: the monitor's
