@@ -215,7 +215,10 @@ class Pilot:
             return Setpoint(SetpointKind.HOVER)
         yaw = quat_yaw(d.quaternion) if is_finite(d.quaternion) else None
         if isinstance(self.planner, SmoothPlanner):
-            return self.planner.setpoint(d.position, now, yaw, drone_vel=d.velocity, scene=scene)
+            return self.planner.setpoint(
+                d.position, now, yaw, drone_vel=d.velocity, scene=scene,
+                sent=self.safety.last_command,
+            )  # fmt: skip
         return self.planner.setpoint(d.position, now, yaw)
 
     def reference(self) -> tuple[Vec, Vec, Vec] | None:

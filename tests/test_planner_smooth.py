@@ -392,6 +392,36 @@ def test_the_command_stays_inside_the_monitors_envelope_so_it_never_intervenes()
     assert pl.shaped > 0  # it had something to shape
 
 
+def test_after_the_gate_changed_a_command_the_next_ones_start_from_the_gates():
+    """A user who steps at the drone faster than any command can follow makes the gate push
+    one command out (keep-out). The planner measures its next change from the command the
+    gate sent (`SafetyMonitor.last_command`), so the gate's acceleration rule never has to
+    clamp the commands after it; measured from its own last command, it did for a while."""
+    from falconryd.safety.monitor import SafetyMonitor
+
+    def kinds(follow_the_gate: bool) -> list[str]:
+        mon = SafetyMonitor(CFG)
+        pl = planner_at(at(1.0, 0.0), v=(-0.3, 0.0, 0.0))
+        pl.tick(PlanInput(Mode.APPROACH, pl.p.copy(), pl.v.copy(), CHEST, PALM, FACING), 0.0)
+        chest, seen = CHEST.copy(), []
+        for k in range(40):
+            t = k * DT
+            walk = np.array([0.5, 0.0, 0.0]) if 10 <= k < 12 else np.zeros(3)  # a step in
+            chest = chest + walk * DT
+            drone = pl.p.copy()
+            scene = Scene(t, body_at(chest, walk), body_at(PALM + (chest - CHEST), walk),
+                          body_at(drone, pl.v.copy()))  # fmt: skip
+            sent = mon.last_command if follow_the_gate else None
+            sp = pl.setpoint(drone, t, drone_vel=pl.v.copy(), scene=scene, sent=sent)
+            mon.filter(sp, scene, t)
+            seen += [e.intervention for e in mon.drain_events()]
+        return seen
+
+    own, followed = kinds(False), kinds(True)
+    assert followed == ["keep_out"]  # the gate had to act once: the user stepped in
+    assert own.count("accel") >= 5  # then its acceleration rule, against the planner's own
+
+
 def test_out_of_the_users_sight_inside_r_v_it_comes_into_view_never_closer():
     # 80° off the user's facing, inside r_v, the user holding the palm out in front: the
     # drone moves sideways along its circle toward the front, never closer to the chest.

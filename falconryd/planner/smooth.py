@@ -567,6 +567,7 @@ class SmoothPlanner:
         drone_yaw: float | None = None,
         drone_vel: Vec | None = None,
         scene: Scene | None = None,
+        sent: tuple[Vec | None, float | None] | None = None,
     ) -> Setpoint | None:
         """The reference at `now`, as a velocity command with feed-forward and position trim,
         kept inside the safety envelope when the `scene` is given (`_envelope`)."""
@@ -613,7 +614,7 @@ class SmoothPlanner:
         if s > cap:
             v_cmd = v_cmd * (cap / s)
         if scene is not None:
-            v_cmd = self._envelope(v_cmd, scene, np.asarray(drone, dtype=float), now)
+            v_cmd = self._envelope(v_cmd, scene, np.asarray(drone, dtype=float), now, sent)
         # Yaw toward the chest from where the drone is; the rate is the feed-forward of
         # that bearing as the reference moves (the backend closes the yaw loop on yaw_rad).
         rate = 0.0
@@ -633,7 +634,14 @@ class SmoothPlanner:
             yaw_rate_rps=rate,
         )
 
-    def _envelope(self, v: Vec, scene: Scene, p: Vec, now: float) -> Vec:
+    def _envelope(
+        self,
+        v: Vec,
+        scene: Scene,
+        p: Vec,
+        now: float,
+        sent: tuple[Vec | None, float | None] | None = None,
+    ) -> Vec:
         """The command, inside the safety monitor's envelope with margins.
 
         The same rules the gate enforces (`SafetyMonitor._filter_velocity`), each with a
@@ -641,6 +649,12 @@ class SmoothPlanner:
         the user, speed-and-separation toward the chest, and last the change of commanded
         velocity per step. The reference is planned inside these already (its speed limit
         includes the separation rule); this catches what the trim terms add.
+
+        `sent` is the gate's own last command (`SafetyMonitor.last_command`), which its
+        acceleration rule measures against: after the gate changed one command (a keep-out
+        push), a change measured from the planner's own last command ran into that rule for
+        the next 0.1–0.2 s (moving-user, tuning seed 3: 23 acceleration clamps after 4
+        keep-out pushes).
         """
         g = self._gate
         v = np.array(v, dtype=float)
@@ -649,7 +663,7 @@ class SmoothPlanner:
             g.protective_radius(scene, p) + g.v_max * g.horizon + ENV_KEEP_OUT_M
         )
         corridor = near and g.in_corridor(scene, p)
-        cap = ENV_SPEED_SHARE * (g.s.corridor_speed_mps if corridor else self._v_cap)
+        cap = gate_cap = ENV_SPEED_SHARE * (g.s.corridor_speed_mps if corridor else self._v_cap)
         if near and not corridor and scene.palm is not None:
             # Toward the corridor the cap falls to the corridor's with the distance to its edge
             # (ENV_CORRIDOR_RAMP): a cap that dropped at the edge would be a step in the command.
@@ -683,13 +697,22 @@ class SmoothPlanner:
             closing = -float(np.dot(v - g._chest_velocity(scene), n))
             if closing > cap:
                 v = v + (closing - cap) * n
-        if self._last_cmd is not None and self._t_cmd is not None:
-            dt = min(max(now - self._t_cmd, 1e-3), 0.5)
-            dv = v - self._last_cmd
+        last, t_last = self._last_cmd, self._t_cmd
+        if sent is not None and sent[0] is not None and sent[1] is not None:
+            last, t_last = np.asarray(sent[0], dtype=float), sent[1]
+        lim = math.inf
+        if last is not None and t_last is not None:
+            dt = min(max(now - t_last, 1e-3), 0.5)
             lim = ENV_ACCEL_SHARE * self._a_cmd * dt
-            if norm(dv) > lim:
-                v = self._last_cmd + dv * (lim / norm(dv))
-        v = _cap_norm(v, cap)
+            v = _step_toward(last, v, lim)
+        # Last the gate's own speed cap, not the ramp toward the corridor (a palm walking at
+        # the drone shortens the ramp faster than its deceleration: capping after the
+        # acceleration rule broke that rule by millimetres per second, and the gate clamped).
+        # Within `lim` of the gate's last command again, the speed is at most the larger of the
+        # two, inside the gate's cap either way.
+        v = _cap_norm(v, gate_cap)
+        if last is not None:
+            v = _step_toward(last, v, lim)
         if norm(v - before) > 0.01:
             self.shaped += 1
         self._last_cmd, self._t_cmd = v.copy(), now
@@ -700,6 +723,13 @@ class SmoothPlanner:
         if self.p is None:
             return None
         return self.p.copy(), self.v + self._vf, self.a.copy()
+
+
+def _step_toward(last: Vec, v: Vec, lim: float) -> Vec:
+    """v, or the point `lim` from `last` on the way to it."""
+    dv = v - last
+    n = norm(dv)
+    return last + dv * (lim / n) if n > lim else v
 
 
 def _cap_norm(v: Vec, cap: float) -> Vec:

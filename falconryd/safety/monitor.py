@@ -584,6 +584,12 @@ class SafetyMonitor:
             return v * (cap / s)
         return v
 
+    @property
+    def last_command(self) -> tuple[Vec | None, float | None]:
+        """The velocity the gate last let out and when (None: a hover, a stop, nothing yet):
+        what its acceleration rule measures the next command against."""
+        return self._last_v, self._last_t
+
     def _remember(self, v: Vec | None, now: float) -> None:
         self._last_v = None if v is None else v.copy()
         self._last_t = now
