@@ -50,8 +50,9 @@ from falconryd.geometry import (
     quat_yaw,
 )
 from falconryd.planner.domains import Domain, Geometry, Mode, PlanInput
+from falconryd.planner.drift import Drift
 from falconryd.planner.paper import PaperPlanner
-from falconryd.planner.smooth import SmoothPlanner
+from falconryd.planner.smooth import PALM_FAST_MPS, SmoothPlanner
 from falconryd.safety.land_watch import LandWatch
 from falconryd.safety.monitor import Action, Assessment, SafetyMonitor
 from falconryd.scene import Scene, finite_or_none
@@ -162,6 +163,10 @@ class Pilot:
         self._touch_xy = cfg.planner.final_align_m * TOUCHDOWN_XY_FACTOR
         self._contact_xy = cfg.safety.corridor_radius_m * TOUCHDOWN_CONTACT_SHARE
         self.guards = self._guards()  # the table's guards (fsm.flight.Guard), evaluated here
+        # Where the palm goes (its drift, blind to tremor), for the smooth planner's stand-off
+        # and the FINAL gate; the tracker's velocity includes the tremor.
+        self._palm_drift = Drift()
+        self._palm_v: Vec | None = None
 
     # --- public API --------------------------------------------------------------
 
@@ -178,6 +183,7 @@ class Pilot:
     def tick(self, scene: Scene, telemetry: Telemetry | None, now: float) -> list[RadioAction]:
         """The 10 Hz tick; returns the discrete actions to perform now."""
         self._scene = scene
+        self._palm_v = self._palm_drift.update(_pos(scene.palm), now)
         reading = self.gesture.update(scene, now)
         if self._reading is None or reading.gesture is not self._reading.gesture:
             self._events.append(
@@ -224,7 +230,10 @@ class Pilot:
             return Setpoint(SetpointKind.HOVER)
         yaw = quat_yaw(d.quaternion) if is_finite(d.quaternion) else None
         if isinstance(self.planner, SmoothPlanner):
-            return self.planner.setpoint(d.position, now, yaw, drone_vel=d.velocity, scene=scene)
+            return self.planner.setpoint(
+                d.position, now, yaw, drone_vel=d.velocity, scene=scene,
+                sent=self.safety.last_command,
+            )  # fmt: skip
         return self.planner.setpoint(d.position, now, yaw)
 
     def reference(self) -> tuple[Vec, Vec, Vec] | None:
@@ -607,13 +616,14 @@ class Pilot:
                 goal = np.array([*self._takeoff_point[:2], float(d.position[2])])
             else:
                 mode = Mode.STAY
-        chest_vel = None
-        if mode in (Mode.APPROACH, Mode.BRAKE) and scene.chest is not None:
-            vc = scene.chest.velocity
-            chest_vel = vc if vc is not None and is_finite(vc) else None
+        chest_vel = palm_vel = None
+        if mode in (Mode.APPROACH, Mode.BRAKE, Mode.FINAL):
+            chest_vel = _vel(scene.chest)
+            palm_vel = self._palm_v
         inp = PlanInput(
-            mode, d.position, d.velocity, chest, palm, facing_v, goal, chest_vel=chest_vel
-        )
+            mode, d.position, d.velocity, chest, palm, facing_v, goal,
+            chest_vel=chest_vel, palm_vel=palm_vel,
+        )  # fmt: skip
         self.planner.tick(inp, now)
 
     # --- predicates ---------------------------------------------------------------
@@ -648,6 +658,11 @@ class Pilot:
         if self.geo.domain(d.position, chest.position, palm.position) is Domain.HOLD:
             return False
         hover = self.geo.hover_point(chest.position, palm.position)
+        # The smooth planner: not onto a palm moving faster than the corridor lets it follow.
+        pv = self._palm_v
+        fast = pv is not None and math.hypot(pv[0], pv[1]) > PALM_FAST_MPS
+        if fast and isinstance(self.planner, SmoothPlanner):
+            return False
         return (
             self.geo.aligned(d.position, palm.position)
             and abs(float(d.position[2]) - float(hover[2])) <= ALIGN_HEIGHT_M
@@ -704,6 +719,11 @@ class Pilot:
 
 def _pos(b: Any) -> Vec | None:
     return b.position if b is not None and is_finite(b.position) else None
+
+
+def _vel(b: Any) -> Vec | None:
+    v = b.velocity if b is not None else None
+    return v if v is not None and is_finite(v) else None
 
 
 def chest_facing(scene: Scene, forward_axis: tuple[float, float, float]) -> Vec | None:
