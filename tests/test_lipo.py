@@ -316,3 +316,25 @@ def test_after_a_swap_the_next_flight_approaches() -> None:
         tel = Telemetry(connected=True, last_rx_s=r.t, state="flying", battery_v=8.0)
         r.p.tick(scene(r.t, drone=AIR, palm=STRETCHED), tel, r.t)
     assert r.p.state is S.APPROACH
+
+
+def _rest_volts(charge: float) -> float:
+    f = Flapper(seed=1, battery_charge=charge)
+    f.step_to(0.5)
+    return f.battery_v
+
+
+def test_the_low_battery_approach_pack_passes_the_preflight_gate_and_low_battery_does_not():
+    """`low-battery-approach` is the real-time-flyable one: its pack reads at least
+    `preflight.min_battery_v` at rest. `low-battery` (10–11.5 %) is refused `start` by the
+    gate in real time; lockstep has no gate (the daemon's, not the Station's) and flies it
+    as the test of a pack that runs low right after the take-off."""
+    from falconryd.sim.scenarios import load_scenario
+
+    gate = CFG.preflight.min_battery_v
+    for seed in range(50):
+        c = load_scenario("low-battery-approach").resolve(seed).drone.battery_charge
+        assert _rest_volts(c) >= gate + 0.01, seed
+        c = load_scenario("low-battery").resolve(seed).drone.battery_charge
+        assert _rest_volts(c) < gate - 0.2, seed
+    assert _rest_volts(0.27) < gate <= _rest_volts(0.28)  # the gate's 7.4 V is ≈ 27.5 %

@@ -145,3 +145,34 @@ def test_a_land_in_place_ends_on_the_palm_only_when_it_was_over_it() -> None:
     assert not judged((0.62, 0.01, 0.9), "palm", (0.61, 0.0))  # under the palm: not over it
     assert not judged((1.5, 0.3, 1.0), "floor", (2.3, 0.3))  # flew off before landing
     assert not judged((1.5, 0.3, 1.0), "floor", (1.5, 0.3), motors_on=True)
+
+
+def test_the_battery_rule_is_judged_by_where_the_low_found_the_drone() -> None:
+    """`lands_by_the_battery_rule` (low-battery-approach): low in FINAL → the descent onto
+    the palm finishes, no failsafe; low anywhere else in the air → a failsafe lands it in
+    place; low only once on the ground → the scenario tested nothing, a failure."""
+    from falconryd.config import Config
+    from falconryd.sim.verdict import Observer, evaluate
+
+    sc = load_scenario("low-battery-approach")
+    sc.expect = {"lands_by_the_battery_rule": True}
+    chest, facing, palm = (0.0, 0.0, 1.3), (1.0, 0.0, 0.0), (0.6, 0.0, 1.1)
+
+    def judged(states: list[str], touchdown: str, final: str, end_xy=(0.61, 0.0)) -> bool:
+        obs = Observer(Config())
+        obs.sample(0.0, "approach", "approach", (1.5, 0.0, 1.2), chest, facing, "stretched",
+                   palm=palm)  # fmt: skip
+        for k, st in enumerate(states, 1):
+            obs.sample(0.1 * k, st, "approach", (0.62, 0.01, 1.2), chest, facing, "stretched",
+                       "low", palm)  # fmt: skip
+        end = WorldEnd(False, False, (*end_xy, 1.1 if touchdown == "palm" else 0.0),
+                       touchdowns=[(3.0, touchdown)])  # fmt: skip
+        return evaluate(sc, {}, final, obs.observed, end)["lands_by_the_battery_rule"]
+
+    assert judged(["final"], "palm", "landed_on_palm")  # the descent finished on the palm
+    assert not judged(["final", "failsafe"], "palm", "idle")  # it should have finished
+    assert not judged(["final"], "floor", "idle")
+    assert judged(["failsafe"], "palm", "idle")  # over the palm when the failsafe began
+    assert judged(["failsafe"], "floor", "idle")  # the hand moved away: the floor
+    assert not judged(["failsafe"], "floor", "idle", end_xy=(1.5, 0.5))  # not in place
+    assert not judged(["landed_on_palm"], "palm", "landed_on_palm")  # low only after landing

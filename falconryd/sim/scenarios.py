@@ -348,7 +348,7 @@ EXPECT_KEYS = (
     "final_states", "max_rmse_m", "max_lag_s", "stays_in_fence", "never_from_behind",
     "no_approach_while_bent", "lands_in_place", "lands_in_place_or_on_palm",
     "lands_after_sigterm", "max_gesture_changes",
-    "no_lock", "failsafe_taken", "lands_on_low_battery", "notes",
+    "no_lock", "failsafe_taken", "lands_on_low_battery", "lands_by_the_battery_rule", "notes",
 )  # fmt: skip
 
 

@@ -53,6 +53,7 @@ class Observed:
     fault_position: tuple[float, float] | None = None  # drone (x, y) when a failsafe began
     fault_over_palm: bool | None = None  # the drone above the palm then (None: palm unknown)
     battery_t: float | None = None  # when the daemon first found the battery low or critical
+    battery_state: str | None = None  # the daemon's state at that tick
     approach_after_battery: bool = False  # an APPROACH tick after that
     _gesture: str | None = None
     _bent_since: float | None = None
@@ -109,6 +110,7 @@ class Observer:
         ob = self.observed
         if battery_level in ("low", "critical") and ob.battery_t is None:
             ob.battery_t = now
+            ob.battery_state = state
         if ob.battery_t is not None and state == "approach":
             ob.approach_after_battery = True
         dt = 0.0 if ob._last_t is None else now - ob._last_t
@@ -252,6 +254,21 @@ def evaluate(
         last = end.touchdowns[-1][1] if end.touchdowns else None
         surface = last == "floor" or (last == "palm" and ob.fault_over_palm is True)
         checks["lands_in_place_or_on_palm"] = surface and not end.motors_on and near
+    if x.get("lands_by_the_battery_rule"):
+        # In FINAL a low battery lets the descent onto the palm finish; anywhere else in the
+        # air it is a failsafe that lands straight down (onto the palm only if over it). On
+        # the ground (landed before the battery went low) the scenario tested nothing: fails.
+        last = end.touchdowns[-1][1] if end.touchdowns else None
+        down = not end.motors_on and not end.locked
+        if ob.battery_state == "final":
+            on_palm = last == "palm" and final_state == "landed_on_palm"
+            rule = on_palm and "failsafe" not in ob.states
+        elif ob.battery_state == "failsafe":
+            on_palm = last == "palm" and ob.fault_over_palm is True
+            rule = (last == "floor" or on_palm) and near
+        else:
+            rule = False
+        checks["lands_by_the_battery_rule"] = rule and down
     if x.get("lands_on_low_battery"):
         # The daemon found the battery low, never approached after that, and the drone
         # ended down (palm or floor), motors off, not locked by its watchdog.

@@ -3,6 +3,11 @@
 # take-off. From then on the daemon starts no approach, although the user stretches the arm
 # at 8 s; once that has held 5 s it lands the drone where it is (the floor here: it never
 # went to the hand; over the palm it would land on the palm).
+# The pre-flight gate (`preflight.min_battery_v`, 7.4 V) refuses this pack's `start` in real
+# time: the gate is the daemon's (`falconryd run`), not the Station's, and lockstep has none.
+# Kept so on purpose: it tests the in-air rule for a pack that runs low right after the
+# take-off (a pack that read well at rest and cannot hold the load) in a 40 s flight.
+# `low-battery-approach` is the one that passes the gate.
 name: low-battery
 description: >
   The battery is nearly flat at the start (10–11.5 % charge). Operator starts at 2 s; under
