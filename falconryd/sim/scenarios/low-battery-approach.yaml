@@ -5,7 +5,7 @@
 # the filtered voltage falls below the low threshold (6.4 V) at ≈ 62.3 s and counts as low
 # 5 s later, ≈ 67.4 s (CRTP; MAVLink ≈ 1 s later). The user stretches at 56 s — before
 # "below low", which starts no new approach, so the approach begins — and from 58 s walks
-# sideways with the arm out (4.4 m at 0.5–0.7 m/s: stops between ≈ 64.3 and 66.8 s); the
+# sideways with the arm out (4.4 m at 0.7–1.1 m/s: stops between ≈ 62.0 and 64.3 s); the
 # drone follows the palm. Across seeds the low therefore comes while the drone still
 # follows (it lands in place: on the floor, or on the palm if it is over it), or during the
 # final descent once the user has stopped (the descent onto the palm finishes): the rule of
@@ -33,7 +33,7 @@ human:
   script:
     - {t: 56.0, action: stretch}
     - {t: 58.0, action: walk, path: [[0.0, 1.2], [0.0, -0.8], [0.0, 0.4]],
-       speed_mps: {range: [0.5, 0.7]}}
+       speed_mps: {range: [0.7, 1.1]}}
 mocap:
   noise_m: {range: [0.0003, 0.001]}
 expect:
