@@ -29,7 +29,7 @@ import operator
 import struct
 import time
 from collections import Counter
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -146,7 +146,7 @@ class MavCodec:
             s = self.mav.signing
             s.timestamp = max(s.timestamp, signing_timestamp(now + self._unix_offset_s))
         else:
-            layout = _layout(type(msg))
+            layout = _layout(msg.__class__)  # (type(msg) of an Any: mypy calls it unhashable)
             if layout is not None:
                 return self._pack_unsigned(msg, layout)
         self.mav.send(msg)
@@ -155,15 +155,17 @@ class MavCodec:
     def _pack_unsigned(self, msg: Any, layout: Layout) -> bytes:
         """pymavlink's MAVLink 2 `pack` + `send` of an unsigned packet, without its objects."""
         msg_id, crc_extra, payload_struct, fields, lengths = layout
+        values: Sequence[Any]
         if lengths is None:  # no array fields: the ordered fields are the struct's values
             values = fields(msg)
         else:
-            values = []
+            flat: list[Any] = []
             for v, n in zip(fields(msg), lengths, strict=True):
                 if n:
-                    values.extend(v[:n])
+                    flat.extend(v[:n])
                 else:
-                    values.append(v)
+                    flat.append(v)
+            values = flat
         payload = payload_struct.pack(*values)
         plen = len(payload)
         while plen > 1 and payload[plen - 1] == 0:  # MAVLink 2 trims trailing zeros

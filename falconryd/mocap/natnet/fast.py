@@ -208,6 +208,7 @@ def encode_rigid_body_frame(
     size = st.size - 4
     if size > MAX_PAYLOAD:
         raise NatNetError(f"FrameOfData payload of {size} bytes exceeds {MAX_PAYLOAD}")
+    head: tuple[int, ...]
     if sized:
         head = (MessageId.FRAMEOFDATA, size, frame_number, 0, 0, 0, 0, n, 38 * n)
         tail = (0, 0) * _AFTER_RB_SIZED + stamps + precision + (params, 0)
