@@ -370,6 +370,7 @@ class Daemon:
                 self.flightlogs.recorder, self.flightlogs.open_error
             ),
             held_faults=self.core.pilot.safety.held_faults(now),
+            battery_level=self.core.pilot.safety.battery.level,
         )
 
     async def _beat(self) -> None:

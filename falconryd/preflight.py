@@ -35,6 +35,7 @@ import numpy as np
 
 from falconryd.config import Config
 from falconryd.geometry import is_finite, norm, quat_tilt
+from falconryd.safety.battery import OK
 from falconryd.safety.monitor import Fault
 from falconryd.scene import BodyState, Scene
 from falconryd.setpoint import Telemetry
@@ -134,9 +135,11 @@ def run_checks(
     from_palm: bool = False,
     flightlog_error: str | None = None,
     held_faults: tuple[Fault, ...] = (),
+    battery_level: str = OK,
 ) -> Checklist:
     """`flightlog_error`: why no flight log is being written (None: it is); `held_faults`:
-    the monitor's faults reported from outside the scene and still held."""
+    the monitor's faults reported from outside the scene and still held; `battery_level`:
+    the battery watch's latched level (`safety.battery`: it clears only on a pack swap)."""
     pf = cfg.preflight
     checks: list[Check] = []
     # --- the radio link and the vehicle's own state
@@ -211,12 +214,20 @@ def run_checks(
                          else "the drone reports no position estimate" if dp is not None
                          else ""))  # fmt: skip
     # --- the battery
+    # A pack that went low in flight reads higher again at rest: its latched level, not
+    # its resting voltage, says whether it may fly (it clears only on a swap).
     v = tel.battery_v if tel is not None else None
-    v_ok = v is not None and math.isfinite(v) and v >= pf.min_battery_v
-    checks.append(_check("battery", "battery charged", v_ok, _fmt(v, "V"),
-                         f"≥ {pf.min_battery_v:.2f} V",
-                         f"the battery is low ({v:.2f} V)" if v is not None
-                         else "the drone reports no battery voltage"))  # fmt: skip
+    latched = battery_level != OK
+    v_ok = v is not None and math.isfinite(v) and v >= pf.min_battery_v and not latched
+    if latched:
+        why = f"the battery went {battery_level} in flight: swap the pack"
+    elif v is not None:
+        why = f"the battery is low ({v:.2f} V)"
+    else:
+        why = "the drone reports no battery voltage"
+    checks.append(_check("battery", "battery charged", v_ok,
+                         _fmt(v, "V") + (f" ({battery_level})" if latched else ""),
+                         f"≥ {pf.min_battery_v:.2f} V, not low in flight", why))  # fmt: skip
     # --- the user
     user = [b.position for b in (scene.chest, scene.palm) if b is not None]
     room = bool(user) and all(is_finite(p) and _inside(p, lo, hi, slice(0, 2)) for p in user)

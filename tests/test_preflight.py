@@ -116,3 +116,17 @@ def test_a_timing_fault_still_held_refuses_start_then_clears() -> None:
     assert monitor.held_faults(later) == ()
     assert run_checks(Config(), good_scene(), good_tel(), later,
                       held_faults=monitor.held_faults(later)).passed  # fmt: skip
+
+
+def test_a_pack_latched_low_in_flight_is_refused_though_it_reads_high_at_rest() -> None:
+    """A sagging pack went low in flight and recovers to ≥ 7.4 V at rest: its latched level
+    refuses `start` (it clears only on a swap, `safety.battery`), the voltage alone would not."""
+    from falconryd.safety.battery import CRITICAL, LOW
+
+    assert run_checks(Config(), good_scene(), good_tel(battery_v=7.6), NOW).passed
+    for level in (LOW, CRITICAL):
+        cl = run_checks(Config(), good_scene(), good_tel(battery_v=7.6), NOW,
+                        battery_level=level)  # fmt: skip
+        assert failed(cl) == {"battery"}
+        why = f"the battery went {level} in flight: swap the pack"
+        assert cl.refusal() == f"not ready to fly: {why}"
