@@ -257,6 +257,12 @@ def run_checks(
     return Checklist(tuple(checks))
 
 
+def problems(checklist: dict[str, Any]) -> list[str]:
+    """The failed checks' sentences of a checklist as the daemon sends it, each once."""
+    checks = checklist.get("checks") or []
+    return list(dict.fromkeys(str(c["problem"]) for c in checks if c.get("problem")))
+
+
 def render(checklist: dict[str, Any]) -> str:
     """A checklist (`Checklist.as_dict()`, as the daemon sends it) as the operator reads it."""
     checks = checklist.get("checks") or []
@@ -266,6 +272,6 @@ def render(checklist: dict[str, Any]) -> str:
         mark = "✓" if c.get("ok") else "✗"
         lines.append(f"{mark} {c.get('label', ''):<{width}}  {c.get('value', ''):<24}  "
                      f"limit {c.get('limit', '')}")  # fmt: skip
-    problems = list(dict.fromkeys(c.get("problem") for c in checks if c.get("problem")))
-    lines.append("ready to fly" if not problems else "not ready: " + "; ".join(map(str, problems)))
+    failed = problems(checklist)
+    lines.append("ready to fly" if not failed else "not ready: " + "; ".join(failed))
     return "\n".join(lines)

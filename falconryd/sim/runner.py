@@ -36,6 +36,7 @@ from falconryd.errors import FalconrydError
 from falconryd.flightlog.cli import format_metrics
 from falconryd.flightlog.metrics import compute_metrics, config_of
 from falconryd.flightlog.reader import ChannelData, FlightLog, LogError, load_log
+from falconryd.preflight import problems
 from falconryd.sim.scenarios import Scenario
 from falconryd.sim.verdict import Verdict, WorldEnd, evaluate, observe_log, verdict
 
@@ -159,10 +160,9 @@ def _not_ready_reason(st: dict[str, Any]) -> str:
     """Why a daemon's status is not `ready`, in the checklist's own words."""
     if not st:
         return "no status from the daemon"
-    checks = (st.get("preflight") or {}).get("checks") or []
-    problems = [str(c["problem"]) for c in checks if c.get("problem")]
     waiting = (st.get("daemon") or {}).get("waiting_for") or []
-    return "; ".join(dict.fromkeys(problems)) or "waiting for " + " and ".join(map(str, waiting))
+    failed = problems(st.get("preflight") or {})
+    return "; ".join(failed) or "waiting for " + " and ".join(map(str, waiting))
 
 
 def _say(enabled: bool, text: str) -> None:
