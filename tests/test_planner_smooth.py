@@ -457,8 +457,8 @@ def test_a_user_walking_at_the_drone_pushes_it_back_in_their_frame():
     user walking at the drone pushes it back instead of into the keep-out."""
     from falconryd.planner import smooth
 
-    walk = np.array([0.6, 0.0, 0.0])  # toward the drone, which waits 1.3 m in front
-    pl = planner_at(at(1.3, 0.0))
+    walk = np.array([0.6, 0.0, 0.0])  # toward the drone, which waits 1.6 m in front
+    pl = planner_at(at(1.6, 0.0))
     chest, t = CHEST.copy(), 0.0
     gaps, speeds, prev_v = [], [], None
     for k in range(int(4.0 / DT)):
@@ -521,6 +521,60 @@ def test_a_fast_moving_palm_is_followed_outside_the_landing_corridor():
         PlanInput(Mode.APPROACH, pl.p.copy(), np.zeros(3), CHEST, PALM, FACING, palm_vel=turn), 0.0
     )
     off = horizontal_distance(pl._target, PALM)
-    assert off >= CFG.safety.corridor_radius_m + smooth.STANDOFF_EXTRA_M - 1e-6
+    assert off >= CFG.safety.corridor_radius_m + smooth.STANDOFF_STRETCH_M - 1e-6
+    assert off < CFG.safety.corridor_radius_m + smooth.STANDOFF_EXTRA_M - 0.1  # the arm alone
     pl.tick(PlanInput(Mode.APPROACH, pl.p.copy(), np.zeros(3), CHEST, PALM, FACING), 0.1)
     assert horizontal_distance(pl._target, PALM) < 1e-6  # a still palm: the hover point again
+
+
+def test_a_palm_moved_by_a_turning_user_keeps_station_further_out():
+    """A user who turns (here at 60 °/s, as to face the drone) sweeps the palm round them and
+    often walks next: the stand-off then keeps STANDOFF_EXTRA_M beyond the corridor, so the
+    drone has room to give way; latched until the palm is slow again."""
+    from falconryd.planner import smooth
+
+    pl = planner_at(at(1.0, 0.0))
+    sweep = np.array([0.0, 0.6, 0.0])
+    for k in range(3):
+        th = math.radians(6.0 * k)  # 60 °/s at the 10 Hz tick
+        facing = np.array([math.cos(th), math.sin(th), 0.0])
+        inp = PlanInput(
+            Mode.APPROACH, pl.p.copy(), np.zeros(3), CHEST, PALM, facing, palm_vel=sweep
+        )
+        pl.tick(inp, 0.1 * k)
+    off = horizontal_distance(pl._target, PALM)
+    assert off >= CFG.safety.corridor_radius_m + smooth.STANDOFF_EXTRA_M - 1e-6
+    # the turn ends, the palm still drifts: still the far station (latched)
+    inp = PlanInput(Mode.APPROACH, pl.p.copy(), np.zeros(3), CHEST, PALM, facing, palm_vel=sweep)
+    pl.tick(inp, 0.3)
+    off = horizontal_distance(pl._target, PALM)
+    assert off >= CFG.safety.corridor_radius_m + smooth.STANDOFF_EXTRA_M - 1e-6
+
+
+def test_a_palm_sweeping_at_the_drone_does_not_take_it_into_the_landing_corridor():
+    """A user turning sweeps the palm sideways at the drone faster than the corridor's speed cap
+    (0.3 m/s) lets it follow. Inside the corridor the gate would cap the command at that speed
+    and, with the keep-out, find no legal velocity (`conflict`): the planner's own command keeps
+    out of the corridor, against the palm's drift. Without that rule the palm runs under it."""
+
+    def closest(avoid: bool) -> float:
+        pl = planner_at((0.6, 0.3, 1.3))
+        if not avoid:
+            pl._avoid_corridor = lambda: False  # type: ignore[method-assign]
+        drift = np.array([0.0, 0.5, 0.0])  # the palm sweeps toward the drone
+        p, v, nearest = pl.p.copy(), np.zeros(3), math.inf
+        for k in range(60):
+            t = k * DT
+            palm = PALM + drift * t
+            if k % 5 == 0:
+                inp = PlanInput(Mode.APPROACH, p.copy(), v, CHEST, palm, FACING, palm_vel=drift)
+                pl.tick(inp, t)
+            scene = Scene(t, body_at(CHEST), body_at(palm, drift), body_at(p, v))
+            v = pl.setpoint(p, t, drone_vel=v, scene=scene).velocity
+            p = p + v * DT  # the drone flies its command
+            nearest = min(nearest, horizontal_distance(p, palm))
+        return nearest
+
+    r_c = CFG.safety.corridor_radius_m
+    assert closest(avoid=True) > r_c + 0.05
+    assert closest(avoid=False) < r_c  # the rule is what keeps it out

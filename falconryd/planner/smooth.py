@@ -130,17 +130,30 @@ FRAME_ACCEL_MPS2, FRAME_MAX_MPS, FRAME_DEADBAND_MPS = 1.5, 0.9, 0.06
 # keeps station outside it, the corridor's radius + STANDOFF_EXTRA_M further out from the
 # chest than the palm (and the Pilot does not start FINAL). The palm's speed is its drift
 # (`planner/drift.py`, `PlanInput.palm_vel`), not the tracker's velocity: a tremor moves the
-# palm fast but nowhere (threshold-chatter never landed on the tracker's velocity).
-PALM_FAST_MPS, PALM_SLOW_MPS, STANDOFF_EXTRA_M = 0.22, 0.12, 0.1
+# palm fast but nowhere (threshold-chatter never landed on the tracker's velocity). A palm
+# that moves while the user stands (turning to face the drone) often starts a walk: 0.7 m out
+# the drone has the room to give way once they walk at it (0.1 m: tuning seeds 0–29 of
+# moving-user, 163 interventions, 45 of them `conflict`; 0.7 m with WALK_SEPARATION_S 1.3 s:
+# 47 and 11). That while the user walks or turns (faster than TURN_SWEEP_RPS) in the stand-off;
+# a palm moved by the arm alone (a stretch, which ends where the drone lands) keeps the near
+# station, STANDOFF_STRETCH_M (0.7 m there: stay-approach path error 0.24 → 0.29 m, stop
+# distance up to 2 cm worse, on tuning seeds 0–2).
+PALM_FAST_MPS, PALM_SLOW_MPS, STANDOFF_EXTRA_M = 0.22, 0.12, 0.7
+STANDOFF_STRETCH_M, TURN_SWEEP_RPS = 0.1, 0.35
 # While the user walks (faster than USER_STILL_MPS) the reference keeps this many seconds of
 # their speed beyond the keep-out (and SEPARATION_MARGIN_M) from the chest: the monitor's
 # separation radius grows by the closing speed × (T + RESPONSE_S) = 0.9 s, and a walking user
-# who turns a corner at the drone closes at their full speed before any command can respond.
-WALK_SEPARATION_S = 0.9
+# who turns a corner at the drone closes at their full speed before any command can respond;
+# the drone, fleeing along their old line at its top speed (~0.86 m/s against the 1.0 m/s
+# command cap), still loses ground to one faster than that, hence 0.4 s more.
+WALK_SEPARATION_S = 1.3
 # The facing direction is led by its own turn rate over this time (s) when that makes the
 # drone less visible: the tick's phase and the tracker's filter made a user turning away at
 # 90–180 °/s see the drone keep closing for 0.4 s (turn-away).
 FACING_LEAD_S = 0.15
+# While the landing corridor is no place to be (`_avoid_corridor`), the command keeps this
+# far (m) outside its cylinder, against the palm's drift.
+CORRIDOR_KEEP_M = 0.08
 # Tracking error beyond which the reference is re-anchored at the drone (m).
 RESYNC_M = 0.15
 # More than this many missed steps at once (a stalled loop): jump, do not replay.
@@ -180,6 +193,7 @@ class SmoothPlanner:
         self.corridor_r = cfg.safety.corridor_radius_m
         self.corridor_v = CORRIDOR_ARRIVAL_SHARE * cfg.safety.corridor_speed_mps
         self._palm: Vec | None = None
+        self._palm_vel = np.zeros(3)  # the palm's drift at the last tick (horizontal)
         self.final_lateral = 0.5 * cfg.safety.corridor_speed_mps
         self.corridor_speed = 0.95 * cfg.safety.corridor_speed_mps
         self.keep_out = cfg.safety.keep_out_radius_m
@@ -224,6 +238,8 @@ class SmoothPlanner:
         self._unseen = False  # inside r_v out of the user's sight (brakes at BRAKE limits)
         self._walk = 0.0  # the user's walking speed (m/s) when above USER_STILL_MPS, else 0
         self._facing_prev: Vec | None = None
+        self._turn_rate = 0.0  # the user's turn rate (rad/s) at the last tick
+        self._sweep = False  # this stand-off: the palm moves with the user or round them
         self._t_facing: float | None = None
 
     # --- lifecycle -----------------------------------------------------------
@@ -270,6 +286,12 @@ class SmoothPlanner:
         self.yaw = chest_yaw(inp.drone, inp.chest, self.yaw)
         self._chest = None if inp.chest is None else np.array(inp.chest, dtype=float)
         self._palm = None if inp.palm is None else np.array(inp.palm, dtype=float)
+        drift = inp.palm_vel
+        self._palm_vel = (
+            horizontal(np.asarray(drift, dtype=float))
+            if drift is not None and is_finite(drift)
+            else np.zeros(3)
+        )
         self._weber = self._lateral = False
         self._carry_target = self._unseen = False
         self.domain = None
@@ -370,7 +392,13 @@ class SmoothPlanner:
             self._standoff = False
         if self._standoff:
             arm = horizontal_distance(inp.palm, chest)
-            radius = max(radius, arm + self.corridor_r + STANDOFF_EXTRA_M)
+            # Latched for the stand-off: the palm moves with the user or round them, not
+            # along the arm (a stretch ends at the palm where the drone lands).
+            self._sweep |= self._walk > 0.0 or self._turn_rate > TURN_SWEEP_RPS
+            extra = STANDOFF_EXTRA_M if self._sweep else STANDOFF_STRETCH_M
+            radius = max(radius, arm + self.corridor_r + extra)
+        else:
+            self._sweep = False
         out = horizontal(target - chest)
         n = norm(out)
         if n >= radius:
@@ -384,6 +412,7 @@ class SmoothPlanner:
     def _led_facing(self, inp: PlanInput, now: float) -> Vec | None:
         """The facing direction, led by its turn rate (FACING_LEAD_S) when that hides the
         drone more (from the reference): never less careful than the measured facing."""
+        self._turn_rate = 0.0
         if inp.facing is None:
             self._facing_prev = self._t_facing = None
             return None
@@ -394,6 +423,7 @@ class SmoothPlanner:
             return inp.facing
         turn = math.atan2(float(prev[0] * f[1] - prev[1] * f[0]), float(np.dot(prev[:2], f[:2])))
         rate = max(-math.pi, min(math.pi, turn / (now - t_prev)))
+        self._turn_rate = abs(rate)
         th = math.atan2(float(f[1]), float(f[0])) + rate * FACING_LEAD_S
         led = np.array([math.cos(th), math.sin(th), 0.0])
         if inp.chest is not None and facing_cos(self.p, inp.chest, led) < facing_cos(
@@ -697,6 +727,8 @@ class SmoothPlanner:
             closing = -float(np.dot(v - g._chest_velocity(scene), n))
             if closing > cap:
                 v = v + (closing - cap) * n
+        if near and not corridor and scene.palm is not None and self._avoid_corridor():
+            v = self._outside_corridor(v, scene.palm.position, p)
         last, t_last = self._last_cmd, self._t_cmd
         if sent is not None and sent[0] is not None and sent[1] is not None:
             last, t_last = np.asarray(sent[0], dtype=float), sent[1]
@@ -716,6 +748,36 @@ class SmoothPlanner:
         if norm(v - before) > 0.01:
             self.shaped += 1
         self._last_cmd, self._t_cmd = v.copy(), now
+        return v
+
+    def _avoid_corridor(self) -> bool:
+        """The landing corridor is no place to be now: on the approach, with the palm moving
+        faster than the corridor's speed cap lets the drone follow (`_standoff`)."""
+        return self.mode in (Mode.APPROACH, Mode.BRAKE) and self._standoff
+
+    def _outside_corridor(self, v: Vec, palm: Vec, p: Vec) -> Vec:
+        """v, with its horizontal closing speed on the moving palm cut so that, flown for the
+        gate's horizon, it stays CORRIDOR_KEEP_M outside the landing corridor's cylinder.
+
+        Inside the corridor the gate caps the speed at its corridor speed (0.3 m/s): a palm
+        walked under the drone at 0.5–1 m/s left no velocity that kept out of the keep-out
+        as well, and the gate made a controlled stop (`conflict`; moving-user, tuning seeds
+        6 and 9)."""
+        T = self._gate.horizon
+        rel = horizontal(p - palm)
+        s = norm(rel)
+        if s < 1e-6:
+            return v
+        n = rel / s
+        edge = self.corridor_r + CORRIDOR_KEEP_M
+        allowed = (
+            ENV_CLOSING_SHARE * (s - edge) / T
+            if s >= edge
+            else -0.5 * min(self._v_cap, (edge - s) / T)
+        )
+        closing = -float(np.dot(v - self._palm_vel, n))
+        if closing > allowed:
+            v = v + (closing - allowed) * n
         return v
 
     def reference(self) -> tuple[Vec, Vec, Vec] | None:
