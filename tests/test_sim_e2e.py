@@ -9,8 +9,11 @@ flight must end on the palm.
 from __future__ import annotations
 
 import json
+import os
+import shutil
 import subprocess
 import sys
+import tempfile
 from pathlib import Path
 
 import pytest
@@ -29,16 +32,24 @@ def test_sim_lands_on_the_palm(backend: str, tmp_path: Path) -> None:
         key = tmp_path / "mavlink.key"
         key.write_text(bytes(range(32)).hex())
         backend, extra = "mavlink", ["--mavlink-signing-key", str(key)]
-    r = subprocess.run(
-        [
-            sys.executable, "-m", "falconryd", "sim", "--backend", backend, "--seed", "2",
-            "--out", str(out), "--json", "--no-plots", *extra,
-        ],
-        capture_output=True, text=True, timeout=150,
-    )  # fmt: skip
+    # Its own short TMPDIR (the daemon's control socket lives there: AF_UNIX paths are short),
+    # to see the run's scratch directory removed at the end.
+    scratch = Path(tempfile.mkdtemp(prefix="e2e-"))
+    try:
+        r = subprocess.run(
+            [
+                sys.executable, "-m", "falconryd", "sim", "--backend", backend, "--seed", "2",
+                "--out", str(out), "--json", "--no-plots", *extra,
+            ],
+            capture_output=True, text=True, timeout=150, env={**os.environ, "TMPDIR": str(scratch)},
+        )  # fmt: skip
+        left = sorted(p.name for p in scratch.iterdir())
+    finally:
+        shutil.rmtree(scratch, ignore_errors=True)
     # The verdict first (stdout: which checks failed, whether the world lagged), then the logs.
     why = r.stdout[-2000:] + r.stderr[-3000:] + (out / "daemon.log").read_text()[-3000:]
     assert r.returncode == 0, why
+    assert left == [], left  # nothing left behind in the temporary directory
     m = json.loads(r.stdout.strip().splitlines()[-1])
     assert m["not_ready_at_start"] is None, why
     assert m["landed"] is True
@@ -66,8 +77,6 @@ def test_sim_without_cflib_says_what_to_install(tmp_path: Path) -> None:
     (shadow / "__init__.py").write_text(
         "raise ModuleNotFoundError(\"No module named 'cflib'\", name='cflib')\n"
     )
-    import os
-
     env = {**os.environ, "PYTHONPATH": str(shadow.parent)}
     r = subprocess.run(
         [sys.executable, "-m", "falconryd", "sim", "--out", str(tmp_path / "run"), "--quiet"],

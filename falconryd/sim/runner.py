@@ -20,6 +20,7 @@ import contextlib
 import json
 import os
 import select
+import shutil
 import signal
 import socket
 import subprocess
@@ -398,12 +399,21 @@ def _world_priority() -> None:
 
 
 def run_realtime_cli(args: argparse.Namespace, sc: Scenario) -> int:
+    """Fly `sc` in real time; the daemon's config, socket and logs live in a scratch
+    directory removed at the end (its flight log is copied into the run's `--out` first)."""
+    work = Path(tempfile.mkdtemp(prefix="falconryd-sim-"))
+    try:
+        return _run_realtime(args, sc, work)
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
+
+
+def _run_realtime(args: argparse.Namespace, sc: Scenario, work: Path) -> int:
     from falconryd.control import request
 
     out = _out_dir(args, sc)
     live = not (args.quiet or args.json)
     resolved = sc.resolve(args.seed)
-    work = Path(tempfile.mkdtemp(prefix="falconryd-sim-"))
     natnet_port = free_udp_port(pair=True)
     world_cmd = [
         sys.executable, "-m", "falconryd", "world",
@@ -542,9 +552,7 @@ def run_realtime_cli(args: argparse.Namespace, sc: Scenario) -> int:
         (work / "flights").glob("idle-*.mcap")
     )
     if not logs:
-        raise FalconrydError(
-            f"the daemon wrote no flight log in {work / 'flights'}; see {out / 'daemon.log'}"
-        )
+        raise FalconrydError(f"the daemon wrote no flight log; see {out / 'daemon.log'}")
     log = out / "flight.mcap"
     log.write_bytes(logs[-1].read_bytes())
     _say(live, "reading the flight log: metrics" + ("" if args.no_plots else " and plots") + " …")
