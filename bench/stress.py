@@ -2,7 +2,14 @@
 radio battery. Long: run it once and paste the table.
 
     python3 bench/stress.py [--flights 3] [--backends crazyradio,mavlink] [--cases CASE,...]
+                            [--out DIR [--resume]] [--keep failed|all]
+    python3 bench/stress.py --table --out DIR
     python3 bench/stress.py --lockstep [--seeds 50]
+
+Each flight's row is appended to DIR/flights.jsonl as soon as it is flown (with the commit
+and the load average at its start), so a long table can be flown in parts: `--resume`
+skips the (case, backend, seed) already there. A passed flight's directory is removed
+(its row keeps the figures) unless `--keep all`.
 
 Real-time cases (`falconryd sim`, world + daemon as processes, the palm-landing scenario):
 
@@ -30,6 +37,7 @@ import argparse
 import contextlib
 import json
 import os
+import shutil
 import subprocess
 import sys
 import tempfile
@@ -181,24 +189,29 @@ def row(ms: list[dict[str, Any]]) -> dict[str, Any]:
     }
 
 
-def realtime(args: argparse.Namespace) -> None:
-    cases = list(CASES) if args.cases == "all" else args.cases.split(",")
-    backends = args.backends.split(",")
-    base = Path(args.out or tempfile.mkdtemp(prefix="falconryd-stress-"))
-    results: list[dict[str, Any]] = []
-    for case in cases:
-        for backend in backends:
-            ms = []
-            for k in range(args.flights):
-                seed = args.first_seed + k
-                m = fly(case, backend, seed, base / f"{case}-{backend}-s{seed}")
-                ms.append(m)
-                print(json.dumps({k: m.get(k) for k in (
-                    "case", "backend", "seed", "verdict", "error", "true_peak_mps",
-                    "world_lag_max_s", "view_lag_p95_s", "motor_cuts_in_air", "final_state",
-                )}), flush=True)  # fmt: skip
-            results.append({"case": case, "backend": backend, **row(ms)})
-    print()
+def commit() -> str:
+    r = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
+                       cwd=ROOT)  # fmt: skip
+    return r.stdout.strip() or "?"
+
+
+def read_rows(path: Path) -> list[dict[str, Any]]:
+    """The flights already flown (one JSON object a line; a torn last line is dropped)."""
+    rows = []
+    with contextlib.suppress(FileNotFoundError):
+        for line in path.read_text().splitlines():
+            with contextlib.suppress(json.JSONDecodeError):
+                rows.append(json.loads(line))
+    return rows
+
+
+def print_table(rows: list[dict[str, Any]]) -> None:
+    results = []
+    for case in CASES:
+        for backend in dict.fromkeys(r["backend"] for r in rows):
+            ms = [r for r in rows if r["case"] == case and r["backend"] == backend]
+            if ms:
+                results.append({"case": case, "backend": backend, **row(ms)})
     cols = "case            backend    n speed keep-out fence cuts peak m/s lag ms view ms"
     print(cols + " ends verdicts")
     for r in results:
@@ -208,7 +221,49 @@ def realtime(args: argparse.Namespace) -> None:
             f"{r['lag_max_ms'] or 0:>6.0f} {r['view_lag_ms'] or 0:>7.0f} "
             f"{r['ends']} {r['verdicts']} {r['failed'] or ''}"
         )
-    (base / "stress.json").write_text(json.dumps(results, indent=1))
+    commits = sorted({str(r.get("commit", "?")) for r in rows})
+    loads = [r["load_1min"] for r in rows if r.get("load_1min") is not None]
+    print(f"\n{len(rows)} flights, commit(s) {', '.join(commits)}"
+          + (f", load average (1 min) at their start {min(loads):.1f}–{max(loads):.1f}"
+             if loads else ""))  # fmt: skip
+
+
+def realtime(args: argparse.Namespace) -> None:
+    cases = list(CASES) if args.cases == "all" else args.cases.split(",")
+    backends = args.backends.split(",")
+    if args.resume and not args.out:
+        raise SystemExit("stress.py: --resume needs --out (the directory of the earlier run)")
+    base = Path(args.out or tempfile.mkdtemp(prefix="falconryd-stress-"))
+    base.mkdir(parents=True, exist_ok=True)
+    store = base / "flights.jsonl"
+    if store.exists() and not args.resume:
+        raise SystemExit(f"stress.py: {store} exists: --resume to go on with it, or a new --out")
+    rows = read_rows(store)
+    done = {(r["case"], r["backend"], r["seed"]) for r in rows}
+    todo = [(c, b, args.first_seed + k) for c in cases for b in backends
+            for k in range(args.flights) if (c, b, args.first_seed + k) not in done]  # fmt: skip
+    print(f"stress: {len(todo)} flights to fly ({len(done)} already in {store}), commit {commit()}",
+          flush=True)  # fmt: skip
+    here = commit()
+    with store.open("a") as f:
+        for i, (case, backend, seed) in enumerate(todo, 1):
+            flight_dir = base / f"{case}-{backend}-s{seed}"
+            load = os.getloadavg()[0]
+            m = fly(case, backend, seed, flight_dir)
+            m.update(commit=here, load_1min=round(load, 2))
+            # Every flight on disk as soon as it is flown: an interrupted run loses nothing.
+            f.write(json.dumps(m) + "\n")
+            f.flush()
+            rows.append(m)
+            if args.keep == "failed" and "error" not in m and m.get("verdict") == "passed":
+                shutil.rmtree(flight_dir, ignore_errors=True)  # the row keeps its figures
+            print(f"[{i}/{len(todo)}] " + json.dumps({k: m.get(k) for k in (
+                "case", "backend", "seed", "verdict", "error", "true_peak_mps",
+                "world_lag_max_s", "view_lag_p95_s", "motor_cuts_in_air", "final_state",
+            )}), flush=True)  # fmt: skip
+    print()
+    print_table([r for r in rows if r["case"] in cases and r["backend"] in backends])
+    (base / "stress.json").write_text(json.dumps(rows, indent=1))
     print(f"\nflights kept in {base}")
 
 
@@ -276,12 +331,24 @@ def main() -> None:
     ap.add_argument("--first-seed", type=int, default=0)
     ap.add_argument("--backends", default="crazyradio,mavlink")
     ap.add_argument("--cases", default="all", help=f"comma-separated, of: {', '.join(CASES)}")
-    ap.add_argument("--out", help="where to keep the flights")
+    ap.add_argument("--out", help="where to keep the flights (flights.jsonl: one row a flight)")
+    ap.add_argument("--resume", action="store_true", help="go on with --out's flights.jsonl")
+    ap.add_argument(
+        "--keep",
+        choices=("failed", "all"),
+        default="failed",
+        help="flight directories to keep: those not passed (default), or all",
+    )
+    ap.add_argument("--table", action="store_true", help="print --out's table; fly nothing")
     ap.add_argument("--lockstep", action="store_true", help="the lockstep radio battery instead")
     ap.add_argument("--seeds", type=int, default=50, help="--lockstep: seeds per backend")
     args = ap.parse_args()
     if args.lockstep:
         lockstep(args)
+    elif args.table:
+        if not args.out:
+            ap.error("--table needs --out")
+        print_table(read_rows(Path(args.out) / "flights.jsonl"))
     else:
         unknown = [c for c in args.cases.split(",") if c not in CASES and args.cases != "all"]
         if unknown:

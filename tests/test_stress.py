@@ -39,11 +39,15 @@ class _Echo(asyncio.DatagramProtocol):
         self.t.sendto(data, addr)
 
 
-async def _through_proxy(up: Impairment, down: Impairment, n: int) -> list[tuple[int, float]]:
-    """Send n numbered datagrams through the proxy to an echo server; (number, round trip)."""
+async def _through_proxy(
+    up: Impairment, down: Impairment, n: int, impair_at: int | None = None
+) -> list[tuple[int, float]]:
+    """Send n numbered datagrams through the proxy to an echo server; (number, round trip).
+    With `impair_at`, the proxy forwards untouched until that many were sent."""
     loop = asyncio.get_running_loop()
     echo, _ = await loop.create_datagram_endpoint(_Echo, local_addr=("127.0.0.1", 0))
-    proxy = UdpProxy(echo.get_extra_info("sockname")[:2], up, down)
+    target = echo.get_extra_info("sockname")[:2]
+    proxy = UdpProxy(target, up, down, impairing=impair_at is None)
     await proxy.start()
     got: list[tuple[int, float]] = []
     sent: dict[int, float] = {}
@@ -55,6 +59,8 @@ async def _through_proxy(up: Impairment, down: Impairment, n: int) -> list[tuple
 
     client, _ = await loop.create_datagram_endpoint(Client, remote_addr=proxy.address)
     for k in range(n):
+        if k == impair_at:
+            proxy.impair()
         sent[k] = time.monotonic()
         client.sendto(str(k).encode())
         await asyncio.sleep(0.002)
@@ -76,6 +82,12 @@ def test_proxy_loses_delays_and_reorders_real_datagrams() -> None:
     got = asyncio.run(_through_proxy(Impairment(0.0, 0.0, 0.06, seed=3), Impairment(), 100))
     order = [k for k, _ in got]
     assert sorted(order) == list(range(100)) and order != sorted(order)  # overtaken, none lost
+
+
+def test_a_held_proxy_forwards_untouched_until_told_to_impair() -> None:
+    """`falconryd sim` connects through a clean link, then degrades it (udp_proxy --hold)."""
+    got = asyncio.run(_through_proxy(Impairment(1.0), Impairment(), 60, impair_at=40))
+    assert sorted(k for k, _ in got) == list(range(40))  # all before, none after
 
 
 def test_stall_process_stops_and_resumes() -> None:

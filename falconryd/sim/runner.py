@@ -358,6 +358,7 @@ def start_proxy(dcfg: dict[str, Any], args: argparse.Namespace, out: Path) -> su
         sys.executable, "-m", "falconryd.sim.udp_proxy", "--target", hostport,
         "--loss", str(args_f(args, "radio_loss")), "--delay", str(args_f(args, "radio_delay")),
         "--reorder", str(args_f(args, "radio_reorder")), "--seed", str(args.seed),
+        "--hold",  # clean through the connect; degraded from the scenario's start (below)
     ]  # fmt: skip
     log = (out / "proxy.log").open("w")
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=log, text=True)
@@ -488,6 +489,8 @@ def _run_realtime(args: argparse.Namespace, sc: Scenario, work: Path) -> int:
             print(f"warning: the daemon was not ready after {DAEMON_READY_TIMEOUT_S:.0f} s: "
                   f"{not_ready}", file=sys.stderr)  # fmt: skip
         world.send_signal(signal.SIGUSR1)
+        if proxy is not None:
+            proxy.send_signal(signal.SIGUSR1)  # the radio degrades from now on
         t0 = float(read_ready(world, READY_TIMEOUT_S, key="started")["t0_monotonic"])
         if live:
             print(f"world and daemon up ({args.backend} backend, {args.planner} planner)",

@@ -10,7 +10,11 @@ the delivery times themselves are on the wall clock.
     python -m falconryd.sim.udp_proxy --target 127.0.0.1:19850 --loss 0.3 --delay 0.1
 
 prints one JSON line `{"ready": true, "listen": [host, port], ...}` and runs
-until SIGTERM/SIGINT, after a closing line with its counters.
+until SIGTERM/SIGINT, after a closing line with its counters. With `--hold` it forwards
+untouched until SIGUSR1: `falconryd sim` connects the daemon over a clean link, as at
+the bench, and degrades it when the scenario starts (cflib's connect fetches a few hundred
+TOC entries with a 0.2 s resend each; a real Crazyradio retries lost packets in the link
+layer, which a UDP proxy does not, so a lossy connect here is harsher than the room).
 """
 
 from __future__ import annotations
@@ -62,10 +66,13 @@ class UdpProxy:
         up: Impairment,
         down: Impairment,
         listen: Addr = ("127.0.0.1", 0),
+        impairing: bool = True,
     ) -> None:
         self.target = target
         self.listen = listen
         self.up, self.down = up, down
+        # False: forward untouched until `impair()` (a link that degrades in flight).
+        self.impairing = impairing
         self.client: Addr | None = None
         self._front: asyncio.DatagramTransport | None = None
         self._back: asyncio.DatagramTransport | None = None
@@ -95,8 +102,12 @@ class UdpProxy:
         self._front, _ = await loop.create_datagram_endpoint(Front, local_addr=self.listen)
         self._back, _ = await loop.create_datagram_endpoint(Back, remote_addr=self.target)
 
+    def impair(self) -> None:
+        """From now on, lose, delay and reorder."""
+        self.impairing = True
+
     def _forward(self, data: bytes, imp: Impairment, send: Any) -> None:
-        delay = imp.plan()
+        delay = imp.plan() if self.impairing else 0.0
         if delay is None:
             return
 
@@ -130,12 +141,13 @@ def _addr(text: str) -> Addr:
 async def _main(args: argparse.Namespace) -> int:
     up = Impairment(args.loss, args.delay, args.reorder, seed=args.seed)
     down = Impairment(args.loss, args.delay, args.reorder, seed=args.seed + 1)
-    proxy = UdpProxy(args.target, up, down, listen=(args.host, args.port))
+    proxy = UdpProxy(args.target, up, down, listen=(args.host, args.port), impairing=not args.hold)
     await proxy.start()
     stop = asyncio.Event()
     loop = asyncio.get_running_loop()
     for sig in (signal.SIGTERM, signal.SIGINT):
         loop.add_signal_handler(sig, stop.set)
+    loop.add_signal_handler(signal.SIGUSR1, proxy.impair)
     print(json.dumps({"ready": True, "listen": list(proxy.address)}), flush=True)
     await stop.wait()
     proxy.close()
@@ -152,6 +164,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--delay", type=float, default=0.0, help="added one-way delay, s")
     ap.add_argument("--reorder", type=float, default=0.0, help="extra U(0, this) delay, s")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--hold", action="store_true",
+                    help="forward untouched until SIGUSR1, then impair (a link that degrades "
+                         "after the connect)")  # fmt: skip
     args = ap.parse_args(argv)
     if not 0.0 <= args.loss <= 1.0 or args.delay < 0 or args.reorder < 0:
         ap.error("--loss in [0, 1]; --delay and --reorder ≥ 0")
