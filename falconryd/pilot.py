@@ -97,7 +97,8 @@ MAX_RETRIES = 5
 # A land the vehicle did not follow (`safety.land_watch`: a late streamed setpoint won on board)
 # is sent again at once, this many times (each an event); then the fault `land_not_taken`: the
 # daemon streams the descent itself (the stream is what wins on board). This close above the
-# ground a land that does not take stops the motors instead (a drop the Flapper survives).
+# ground a land that does not take stops the motors instead (a drop the Flapper survives),
+# unless the drone is climbing (it would be higher when the stop arrives).
 MAX_LAND_TRIES = 2
 LAND_CUT_HEIGHT_M = 0.15
 # After the motors were stopped (a touchdown, a landing, a halt) the vehicle must stop flying.
@@ -408,7 +409,9 @@ class Pilot:
         if reason is None:
             return
         self.safety.interventions += 1
-        if near_floor:
+        # A drone that climbs away (a takeoff the vehicle still flies) would fall from higher
+        # than it was seen by the time the stop arrives: it gets the LAND again, as higher up.
+        if near_floor and not self._land_watch.rising:
             self._cut_motors(now, f"the land did not take ({reason})", above)
             return
         if self._land_tries < MAX_LAND_TRIES:

@@ -113,6 +113,23 @@ def test_flies_takeoff_offboard_setpoints_and_landing() -> None:
     assert ls.proto.tel.state == "disarmed"
 
 
+def test_a_repeated_takeoff_during_the_takeoff_is_accepted_and_does_not_restart_it() -> None:
+    """A client's retry after a lost COMMAND_ACK (PX4: the mode stays AUTO_TAKEOFF)."""
+    ls = Lockstep()
+    ls.run(0.3)
+    ls.act(ActionKind.ARM)
+    codec = MavCodec(system_id=255, component_id=190)
+    ls.send([gcs_command(codec, M.MAV_CMD_NAV_TAKEOFF, *[math.nan] * 6, 1.0, now=ls.t)])
+    ls.run(ls.t + 1.0)
+    z = float(ls.flapper.position[2])
+    assert ls.vehicle.mode_name == "AUTO.TAKEOFF" and z > 0.05
+    ls.replies.clear()
+    ls.send([gcs_command(codec, M.MAV_CMD_NAV_TAKEOFF, *[math.nan] * 6, 1.0, now=ls.t)])
+    assert acks(codec, ls.replies) == [(M.MAV_CMD_NAV_TAKEOFF, M.MAV_RESULT_ACCEPTED)]
+    ls.run(ls.t + 3.0)
+    assert ls.vehicle.mode_name == "AUTO.LOITER" and abs(ls.flapper.position[2] - 1.0) < 0.1
+
+
 def test_velocity_feed_forward_reaches_the_firmware_velocity_loop() -> None:
     ls = Lockstep()
     ls.takeoff()

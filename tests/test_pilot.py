@@ -525,6 +525,23 @@ def test_near_the_floor_a_land_that_does_not_take_stops_the_motors():
     r.until(S.HALTED, drone=GROUND, palm=BENT)
 
 
+def test_near_the_floor_a_drone_that_climbs_during_the_land_gets_it_again_not_a_cut():
+    # A LAND sent 0.1 m up during the take-off's climb (the vehicle still flies its takeoff,
+    # e.g. a retried command it accepted late): stopping the motors would drop it from higher.
+    r = Run()
+    r.airborne()
+    z = 0.03
+    r.tick(drone=np.array([AIR[0], AIR[1], z]), palm=BENT)
+    r.p.command("land", r.t)
+    acts = []
+    for _ in range(5):
+        z += 0.03  # climbing at 0.3 m/s: judged "climbs" at 0.15 m, within the cut height
+        acts += r.tick(drone=np.array([AIR[0], AIR[1], z]), palm=BENT)
+    assert ActionKind.STOP_MOTORS not in kinds(acts)
+    assert kinds(acts) == [ActionKind.LAND, ActionKind.LAND]  # the land, then sent again
+    assert "climbs" in land_events(r)[0].reason
+
+
 def test_a_land_that_ends_on_the_palm_is_not_judged():
     # A failsafe land over the stretched palm stops on it: above the floor, on purpose.
     r = Run()

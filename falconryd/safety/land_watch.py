@@ -54,6 +54,7 @@ class LandWatch:
     duration_s: float = 0.0
     _z_min: float = math.inf
     _since: float | None = None  # the current verdict holds since then
+    rising: bool = False  # the last verdict was "climbs" (not "not descending")
 
     def begin(self, now: float, height: float | None, ground: float, duration: float) -> None:
         """A LAND was sent at `now` from `height` (None: no pose; the first one counts)."""
@@ -83,7 +84,8 @@ class LandWatch:
         reason = None
         expected = self.expected_drop(now)
         drop = self.z0 - height
-        if height - self._z_min > RISE_M:
+        self.rising = height - self._z_min > RISE_M
+        if self.rising:
             reason = f"the drone climbs {height - self._z_min:.2f} m during the land"
         elif expected >= JUDGE_DROP_M and drop < DROP_SHARE * expected:
             reason = (f"the drone descended {max(drop, 0.0):.2f} m in {now - self.t0:.1f} s "

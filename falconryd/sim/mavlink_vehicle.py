@@ -451,6 +451,10 @@ class MavlinkVehicle:
         if cmd == M.MAV_CMD_NAV_TAKEOFF:
             if not self.armed:
                 return denied
+            if self.mode == MODE_TAKEOFF:
+                # PX4's Commander accepts a takeoff while already in AUTO_TAKEOFF (the mode
+                # does not change): a client's retry after a lost ack must not fail it.
+                return ok
             est = self._estimate()
             alt = p[6]
             target = (
