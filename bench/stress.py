@@ -147,11 +147,18 @@ def true_peak(out: Path) -> float | None:
     return round(float(v[air].max()), 2) if air.any() else 0.0
 
 
+CUT_DROP_M = 0.05  # a palm touchdown stops the motors 1–2 cm up, on purpose: not a fall
+
+
+def falls(m: dict[str, Any]) -> list[list[float]]:
+    """The motor cuts that dropped the drone more than CUT_DROP_M ([t, height, drop])."""
+    return [c for c in m.get("motor_cuts_in_air") or [] if len(c) < 3 or c[2] > CUT_DROP_M]
+
+
 def ending(m: dict[str, Any]) -> str:
     if m.get("landed"):
         return "palm"
-    cuts = m.get("motor_cuts_in_air") or []
-    if cuts:
+    if falls(m):
         return "cut"
     return "down" if m.get("final_state") in ("idle", "landed", "failsafe", "estop") else "?"
 
@@ -179,7 +186,7 @@ def row(ms: list[dict[str, Any]]) -> dict[str, Any]:
         "speed": count("speed"),
         "keep_out": count("keep_out"),
         "fence": count("fence"),
-        "cuts_in_air": sum(bool(m.get("motor_cuts_in_air")) for m in ok),
+        "cuts_in_air": sum(bool(falls(m)) for m in ok),
         "peak_speed": max((m.get("true_peak_mps") or 0 for m in ok), default=None),
         "ends": ends,
         "verdicts": {k: v for k, v in verdicts.items() if v},

@@ -209,6 +209,11 @@ class Flapper:
 
     # ----------------------------------------------------------------- world hooks
 
+    def drop_height(self) -> float:
+        """How far above what it would come down on (palm, floor) the drone is now (m)."""
+        h = self._support(self.px, self.py)
+        return self.pz - (0.0 if h is None else h)
+
     def set_support(self, fn: SupportFn) -> None:
         """fn(x, y) → height of what the drone can rest on there (floor, palm), or None."""
         self._support = fn

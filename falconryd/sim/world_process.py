@@ -120,7 +120,9 @@ class WorldProcess:
         self.held = options.hold
         self.offset = 0.0  # the endpoints' clock when the scenario's time began (SIGUSR1)
         self._lag_warned = -math.inf
-        self.motor_cuts: list[list[float]] = []  # [t, height]: motors stopped in the air
+        # [t, height, drop]: motors stopped in the air, `drop` above what it falls onto (the
+        # palm touchdown stops them a centimetre or two above the palm, on purpose)
+        self.motor_cuts: list[list[float]] = []
 
     def clock(self) -> float:
         """World time (s since t0)."""
@@ -170,7 +172,7 @@ class WorldProcess:
             self.world.step_to(tk)
             self._k = k
             if was_on and not f.motors_on and f.flying:
-                self.motor_cuts.append([round(tk, 3), round(float(f.pz), 3)])
+                self.motor_cuts.append([round(tk, 3), round(f.pz, 3), round(f.drop_height(), 3)])
             if self.recorder is not None and k % self._truth_every == 0:
                 self.recorder.write("/truth", tk, self.world.truth(tk))
 
