@@ -175,6 +175,8 @@ radio:  # radio backend
   link_timeout_s: 0.5
   # the link also counts as lost when the vehicle has answered none of our requests for this long (the uplink: CRTP supervisor replies, MAVLink TIMESYNC and command acks) [s]; default 1.0
   ack_timeout_s: 1.0
+  # a slower link (the probes' round trip, 90th percentile of the last 10) refuses the take-off and lands a flight in place: poses and setpoints reach the drone too late (a Crazyradio answers in a few ms) [s]; default 0.15
+  link_rtt_max_s: 0.15
   # Crazyflie: read-write cache of the log/param TOCs (cflib); null: download every time; default /var/lib/falconryd/toc-cache
   toc_cache_dir: /var/lib/falconryd/toc-cache
   crazyflie:  # Crazyflie parameters set on connect

@@ -536,6 +536,15 @@ class RadioSettings:
         lo=0.2,
         hi=5,
     )
+    link_rtt_max_s: float = opt(
+        0.15,
+        "a slower link (the probes' round trip, 90th percentile of the last 10) refuses the "
+        "take-off and lands a flight in place: poses and setpoints reach the drone too late "
+        "(a Crazyradio answers in a few ms)",
+        unit="s",
+        lo=0.01,
+        hi=5,
+    )
     toc_cache_dir: str | None = opt(
         "/var/lib/falconryd/toc-cache",
         "Crazyflie: read-write cache of the log/param TOCs (cflib); null: download every time",

@@ -129,9 +129,12 @@ def render(
         link = st.get("link") or {}
         health = "healthy" if link.get("healthy") else "LOST" if link.get("connected") else "DOWN"
         q = link.get("quality")
+        rtt = link.get("rtt_s")
         lines.append(
             f"LINK       {health:<8} quality {_num(q, '', '.0f') if q is not None else '—'}   "
-            f"age {_num(link.get('age_s'), 's')}   battery {_num(link.get('battery_v'), 'V')}"
+            f"age {_num(link.get('age_s'), 's')}   "
+            f"round trip {_num(rtt * 1000 if rtt is not None else None, 'ms', '.0f')}   "
+            f"battery {_num(link.get('battery_v'), 'V')}"
         )
         bodies = st.get("bodies") or {}
         parts = []

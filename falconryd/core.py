@@ -308,6 +308,7 @@ class Core:
                 "healthy": bool(tel.connected and age <= link_timeout),
                 "age_s": finite_or_none(round(age, 4)),
                 "quality": tel.link_quality,
+                "rtt_s": finite_or_none(tel.rtt_s),
                 "battery_v": tel.battery_v,
                 "vehicle": tel.state,
                 "last_error": tel.last_error,

@@ -156,6 +156,15 @@ def run_checks(
     checks.append(_check("link", "radio link up", link_ok,
                          "not connected" if tel is None else f"heard {_fmt(age, 's')} ago",
                          f"≤ {timeout:.2f} s", why))  # fmt: skip
+    # A link that answers, but late: the drone would fly on poses that old (radio.round_trip).
+    rtt = tel.rtt_s if tel is not None else None
+    rtt_max = cfg.radio.link_rtt_max_s
+    checks.append(_check("link_fast", "radio link fast", rtt is None or rtt <= rtt_max,
+                         "not measured" if rtt is None else f"round trip {rtt * 1000:.0f} ms",
+                         f"≤ {rtt_max * 1000:.0f} ms",
+                         f"the radio link is slow (round trip {(rtt or 0) * 1000:.0f} ms, at most "
+                         f"{rtt_max * 1000:.0f} ms): the drone would fly on late poses; move "
+                         "the radio closer or away from interference"))  # fmt: skip
     state = tel.state if tel is not None else "unknown"
     locked = state in LOCKED_STATES
     checks.append(_check("vehicle_unlocked", "drone not locked", not locked, state,

@@ -74,6 +74,7 @@ class Telemetry:
     # the uplink's health, which incoming telemetry alone cannot show.
     last_ack_s: float | None = None
     ack_quality: float | None = None  # 0..1, share of our probes answered (recent)
+    rtt_s: float | None = None  # the link's probe round trip, high percentile (radio.round_trip)
     battery_v: float | None = None
     state: str = "disconnected"  # backend-specific words: "disarmed", "armed", "flying", "locked"
     position: Vec | None = None  # the vehicle's own position estimate, world frame

@@ -56,6 +56,7 @@ def test_all_pass_on_a_good_scene() -> None:
         ({}, {"last_rx_s": NOW - 3.0}, "link", "radio link is down"),
         ({}, {"connected": False, "last_rx_s": None}, "link", "nothing heard"),
         ({}, {"state": "locked"}, "vehicle_unlocked", "power-cycle"),
+        ({}, {"rtt_s": 0.21}, "link_fast", "radio link is slow (round trip 210 ms"),
         ({"drone": None}, {}, "drone_tracked", "drone is not seen"),
         ({"drone": body((2.5, 0, 0.02), age=0.5)}, {}, "drone_tracked", "stale"),
         ({"palm": body((0.3, 0.2, 1.1), trusted=False)}, {}, "palm_tracked", "palm"),

@@ -23,6 +23,7 @@ import numpy as np
 from falconryd.errors import BackendError
 from falconryd.events import VehicleRefused
 from falconryd.geometry import Quat, Vec, is_finite, quat_yaw, wrap_angle
+from falconryd.radio.round_trip import RoundTrips
 from falconryd.setpoint import ActionKind, RadioAction, Setpoint, SetpointKind, Telemetry
 from falconryd.ticker import Decimator
 
@@ -41,6 +42,7 @@ PORT_SETPOINT_HL = 0x8
 PORT_SUPERVISOR = 0x9
 PORT_PLATFORM = 0xD
 PORT_LINKCTRL = 0xF
+LINKCTRL_CH_ECHO = 0
 
 MAX_PAYLOAD = 30
 
@@ -95,6 +97,13 @@ WATCHDOG_COPIES = 2
 # acknowledgement of what we send (udp:// has no link-layer acks). 20 Hz: with 30 % loss each
 # way a request is answered half the time, so `ack_timeout_s` (1 s) sees ~16 tries.
 BITFIELD_PERIOD_S = 0.05
+# The round-trip probe (`radio.round_trip`): an echo on the link-control port (the firmware
+# echoes channel 0 as it is) carrying our send time, with every RTT_PROBE_EVERY-th state
+# request (10 Hz, no poll of its own). cflib's own latency ping uses the same channel with
+# header 0 and a wall-clock time; ours has its own header, and the same 9-byte shape, so
+# each side ignores the other's answers.
+RTT_PROBE_EVERY = 2
+RTT_PROBE_HEADER = 0xFA
 # Vehicle lock bits (supervisor.h): locked or crashed stay so until a reboot.
 SUP_LOCK_BITS = SUP_BIT_LOCKED | SUP_BIT_CRASHED
 # Yaw hold for velocity setpoints: the firmware's velocity mode takes a yaw *rate*.
@@ -340,6 +349,7 @@ class CrtpProtocol:
             probes_sent=0,
             probes_acked=0,
             arm_replies=0,
+            rtt_probes_sent=0,
         )
         self._yaw_est: float | None = None
         self._pose_p: Vec | None = None
@@ -349,6 +359,7 @@ class CrtpProtocol:
         self._bitfield: int | None = None
         self._link_lost = False
         self._ack_ratio: float | None = None  # EWMA of answered probes, for link quality
+        self._rtt = RoundTrips()
         self.arm_reply: tuple[float, bool, bool] | None = None  # (when, success, armed)
         self._refusals: list[VehicleRefused] = []
 
@@ -476,6 +487,11 @@ class CrtpProtocol:
             self._ack_ratio = 0.95 * (1.0 if self._ack_ratio is None else self._ack_ratio)
             # on a grid (not "now + period"): polled at 50 Hz, that would be 16.7 Hz
             self._bitfield_next_s = _next_on_grid(self._bitfield_next_s, BITFIELD_PERIOD_S, now)
+            if self.tel.counters["probes_sent"] % RTT_PROBE_EVERY == 1:
+                probe = struct.pack("<Bd", RTT_PROBE_HEADER, now)
+                out.append(packet(PORT_LINKCTRL, LINKCTRL_CH_ECHO, probe))
+                self.tel.counters["rtt_probes_sent"] += 1
+        self.tel.rtt_s = self._rtt.value(now)
         self.check_link(now)
         return out
 
@@ -547,6 +563,14 @@ class CrtpProtocol:
                 x, y, z, vbat = struct.unpack_from("<4f", payload, 4)
                 self.tel.position = np.array([x, y, z])
                 self.tel.battery_v = vbat
+            elif (
+                port == PORT_LINKCTRL
+                and channel == LINKCTRL_CH_ECHO
+                and len(payload) == 9
+                and payload[0] == RTT_PROBE_HEADER
+            ):
+                (sent,) = struct.unpack_from("<d", payload, 1)
+                self._rtt.add(now - sent, now)
         except (struct.error, IndexError):
             self.tel.counters["rx_bad"] += 1
         if self._uplink_ok(now):

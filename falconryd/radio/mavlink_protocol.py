@@ -52,6 +52,7 @@ from falconryd.geometry import (
 )
 from falconryd.radio import mavlink_codec as mc
 from falconryd.radio.mavlink_codec import MavCodec, OnCommandResult
+from falconryd.radio.round_trip import RoundTrips
 from falconryd.setpoint import ActionKind, RadioAction, Setpoint, SetpointKind, Telemetry
 from falconryd.ticker import Decimator
 
@@ -203,6 +204,7 @@ class MavlinkProtocol:
         self._refusals: deque[VehicleRefused] = deque(maxlen=MAX_REFUSALS)
         self._next_probe = -math.inf
         self._probes: dict[int, float] = {}  # ts1 → when sent (recent ones only)
+        self._rtt = RoundTrips()  # their answers' round trips
         self._ack_ratio = 0.95
 
     # ------------------------------------------------------------------ helpers
@@ -504,7 +506,9 @@ class MavlinkProtocol:
                 self.terminated = msg.system_status == M.MAV_STATE_FLIGHT_TERMINATION
                 self.counters["heartbeats_rx"] += 1
             elif t == "TIMESYNC":
-                if msg.tc1 != 0 and self._probes.pop(int(msg.ts1), None) is not None:
+                sent = self._probes.pop(int(msg.ts1), None) if msg.tc1 != 0 else None
+                if sent is not None:
+                    self._rtt.add(now - sent, now)
                     self._acked(now)
             elif t == "COMMAND_ACK":
                 self._acked(now)
@@ -629,6 +633,7 @@ class MavlinkProtocol:
     def update_state(self, now: float) -> None:
         """Link health and the `telemetry.state` word, as of `now`."""
         tel = self.tel
+        tel.rtt_s = self._rtt.value(now)
         heard = tel.age(now) < self.link_timeout_s
         connected = heard and self._uplink_ok(now)
         if self._was_connected and not connected:

@@ -17,6 +17,9 @@ Two jobs, both pure:
                                                                     reconnects; the
                                                                     firmware watchdog
                                                                     acts on board)
+  link_slow             the link's probe round trip (90th           LAND (in place:
+                        percentile) > radio.link_rtt_max_s          the drone flies on
+                                                                    late poses)
   user_stale            chest or palm missing/untrusted/stale       STAY
   outside_fence         the drone's pose outside the fence (+ 5 cm) LAND (whatever
                                                                     the planner says)
@@ -170,6 +173,7 @@ class SafetyMonitor:
         self.pos_gain = max(gain, 1e-3)
         # One link timeout for the whole daemon: the backend's (radio.link_timeout_s).
         self.link_timeout_s = cfg.radio.link_timeout_s
+        self.link_rtt_max_s = cfg.radio.link_rtt_max_s
         self.r_s = cfg.planner.r_s_m
         self.fmin = np.array(s.fence.min_m, dtype=float)
         self.fmax = np.array(s.fence.max_m, dtype=float)
@@ -220,6 +224,9 @@ class SafetyMonitor:
                 # heard, but the vehicle no longer answers what we send (the backend's verdict)
                 ack = telemetry.ack_age(now)
                 faults.append(Fault("link_lost", Action.HOLD, "the drone does not answer", ack))
+            rtt = telemetry.rtt_s
+            if rtt is not None and rtt > self.link_rtt_max_s:
+                faults.append(Fault("link_slow", Action.LAND, "radio link slow", rtt))
         for role in ("chest", "palm"):
             b = getattr(scene, role)
             if b is None:
