@@ -160,6 +160,8 @@ def ending(m: dict[str, Any]) -> str:
         return "palm"
     if falls(m):
         return "cut"
+    if m.get("start_refused"):
+        return "refused"  # never took off: the daemon named why (`start_refused`)
     return "down" if m.get("final_state") in ("idle", "landed", "failsafe", "estop") else "?"
 
 
@@ -267,6 +269,7 @@ def realtime(args: argparse.Namespace) -> None:
             print(f"[{i}/{len(todo)}] " + json.dumps({k: m.get(k) for k in (
                 "case", "backend", "seed", "verdict", "error", "true_peak_mps",
                 "world_lag_max_s", "view_lag_p95_s", "motor_cuts_in_air", "final_state",
+                "start_refused",
             )}), flush=True)  # fmt: skip
     print()
     print_table([r for r in rows if r["case"] in cases and r["backend"] in backends])

@@ -51,7 +51,7 @@ def test_sim_lands_on_the_palm(backend: str, tmp_path: Path) -> None:
     assert r.returncode == 0, why
     assert left == [], left  # nothing left behind in the temporary directory
     m = json.loads(r.stdout.strip().splitlines()[-1])
-    assert m["not_ready_at_start"] is None, why
+    assert m["not_ready_at_start"] is None and m["start_refused"] is None, why
     assert m["landed"] is True
     assert m["landing_error_m"] < 0.05
     assert m["daemon_exit"] == 0

@@ -443,6 +443,7 @@ def _run_realtime(args: argparse.Namespace, sc: Scenario, work: Path) -> int:
     proxy: subprocess.Popen[str] | None = None
     stalls: list[dict[str, Any]] = []
     not_ready: str | None = None  # why the daemon was not ready when the scenario began
+    start_refused: str | None = None  # the last refusal of `start`, while it never flew
     approach_t: float | None = None
     try:
         ready = read_ready(world, READY_TIMEOUT_S)
@@ -506,7 +507,9 @@ def _run_realtime(args: argparse.Namespace, sc: Scenario, work: Path) -> int:
                 break
             if not started and t >= resolved.operator.start_s:
                 # Refused while the daemon is not ready yet (no mocap, no link): ask again.
-                started = bool(request(sock, "start", timeout_s=5.0).get("ok"))
+                reply = request(sock, "start", timeout_s=5.0)
+                started = bool(reply.get("ok"))
+                start_refused = None if started else str(reply.get("error") or "refused")
             if sigterm_t is not None and not sent_sigterm and t >= sigterm_t:
                 daemon.send_signal(signal.SIGTERM)
                 sent_sigterm = True
@@ -580,6 +583,7 @@ def _run_realtime(args: argparse.Namespace, sc: Scenario, work: Path) -> int:
         "touchdowns": (report or {}).get("touchdowns"),
         "stalls": stalls,
         "not_ready_at_start": not_ready,
+        "start_refused": start_refused,
         "radio_proxy": proxy_counters,
         "checks": v.checks,
         "failed": v.failed,
