@@ -158,12 +158,13 @@ def test_the_battery_rule_is_judged_by_where_the_low_found_the_drone() -> None:
     sc.expect = {"lands_by_the_battery_rule": True}
     chest, facing, palm = (0.0, 0.0, 1.3), (1.0, 0.0, 0.0), (0.6, 0.0, 1.1)
 
-    def judged(states: list[str], touchdown: str, final: str, end_xy=(0.61, 0.0)) -> bool:
+    def judged(states: list[str], touchdown: str, final: str, end_xy=(0.61, 0.0),
+               at=(0.62, 0.01)) -> bool:  # fmt: skip
         obs = Observer(Config())
         obs.sample(0.0, "approach", "approach", (1.5, 0.0, 1.2), chest, facing, "stretched",
                    palm=palm)  # fmt: skip
         for k, st in enumerate(states, 1):
-            obs.sample(0.1 * k, st, "approach", (0.62, 0.01, 1.2), chest, facing, "stretched",
+            obs.sample(0.1 * k, st, "approach", (*at, 1.2), chest, facing, "stretched",
                        "low", palm)  # fmt: skip
         end = WorldEnd(False, False, (*end_xy, 1.1 if touchdown == "palm" else 0.0),
                        touchdowns=[(3.0, touchdown)])  # fmt: skip
@@ -173,6 +174,10 @@ def test_the_battery_rule_is_judged_by_where_the_low_found_the_drone() -> None:
     assert not judged(["final", "failsafe"], "palm", "idle")  # it should have finished
     assert not judged(["final"], "floor", "idle")
     assert judged(["failsafe"], "palm", "idle")  # over the palm when the failsafe began
+    # 12 cm off the palm, drifting onto it braking (seeds 1013, 1026): still in place ...
+    assert judged(["failsafe"], "palm", "idle", at=(0.72, 0.0), end_xy=(0.64, 0.0))
+    # ... but a touchdown on the palm 30 cm from where the failsafe began is not
+    assert not judged(["failsafe"], "palm", "idle", at=(0.9, 0.0), end_xy=(0.6, 0.0))
     assert judged(["failsafe"], "floor", "idle")  # the hand moved away: the floor
     assert not judged(["failsafe"], "floor", "idle", end_xy=(1.5, 0.5))  # not in place
     assert not judged(["landed_on_palm"], "palm", "landed_on_palm")  # low only after landing

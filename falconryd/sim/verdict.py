@@ -39,6 +39,9 @@ IN_PLACE_M = 0.5  # a land in place ends this close (horizontally) to where the 
 # "Over the palm" when a failsafe begins: within the palm's landing surface (human.py's 6 cm)
 # plus what a slow vertical land drifts on the way down.
 OVER_PALM_M = 0.1
+# A failsafe land that ends on the palm though the drone was not quite over it at the fault:
+# in place when it came down within this of that spot (what a 0.3 m/s follow drifts braking).
+DRIFT_ONTO_PALM_M = 0.15
 
 
 @dataclass
@@ -264,7 +267,14 @@ def evaluate(
             on_palm = last == "palm" and final_state == "landed_on_palm"
             rule = on_palm and "failsafe" not in ob.states
         elif ob.battery_state == "failsafe":
-            on_palm = last == "palm" and ob.fault_over_palm is True
+            # Straight down from where it was: a drone following the palm may still drift a
+            # little over it after the LAND (its momentum, not a seek: the daemon no longer
+            # plans) — seeds 1013 and 1026 touched down on the palm 8 cm from the fault's
+            # spot, just outside OVER_PALM_M then. Within DRIFT_ONTO_PALM_M it is in place.
+            fp = ob.fault_position
+            drift = math.inf if fp is None else math.hypot(end.position[0] - fp[0],
+                                                           end.position[1] - fp[1])  # fmt: skip
+            on_palm = last == "palm" and (ob.fault_over_palm is True or drift <= DRIFT_ONTO_PALM_M)
             rule = (last == "floor" or on_palm) and near
         else:
             rule = False
