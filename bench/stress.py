@@ -89,12 +89,18 @@ def fly(case: str, backend: str, seed: int, out: Path) -> dict[str, Any]:
     ]  # fmt: skip
     with burners(n_burners(case)):
         t0 = time.monotonic()
-        r = subprocess.run(cmd, capture_output=True, text=True, timeout=400, cwd=ROOT)
+        p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                             cwd=ROOT)  # fmt: skip
+        try:
+            stdout, stderr = p.communicate(timeout=400)
+        except subprocess.TimeoutExpired:
+            p.terminate()  # SIGTERM: the run stops its world and daemon first (SIGKILL would not)
+            stdout, stderr = p.communicate(timeout=60)
         wall = time.monotonic() - t0
     try:
-        m = json.loads(r.stdout.strip().splitlines()[-1])
+        m = json.loads(stdout.strip().splitlines()[-1])
     except (IndexError, json.JSONDecodeError):
-        err = (r.stderr.strip().splitlines() or ["no output"])[-1]
+        err = (stderr.strip().splitlines() or ["no output"])[-1]
         return {"case": case, "backend": backend, "seed": seed, "error": err[:160]}
     m["view_lag_p95_s"] = view_lag(out)
     m["true_peak_mps"] = true_peak(out)

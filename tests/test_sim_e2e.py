@@ -85,3 +85,49 @@ def test_sim_without_cflib_says_what_to_install(tmp_path: Path) -> None:
     assert r.returncode != 0
     assert "needs cflib" in r.stderr and "falconryd[crazyradio]" in r.stderr, r.stderr[-2000:]
     assert "Traceback" not in r.stderr
+
+
+def _children(pid: int) -> list[int]:
+    try:
+        text = Path(f"/proc/{pid}/task/{pid}/children").read_text()
+    except OSError:
+        return []
+    return [int(c) for c in text.split()]
+
+
+def _alive(pid: int) -> bool:
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except OSError:
+        return False
+    return state != "Z"
+
+
+def test_sigterm_stops_the_world_and_the_daemon(tmp_path: Path) -> None:
+    """A harness (bench/stress.py, a CI timeout) that stops `falconryd sim` must not leave its
+    world and daemon running: SIGTERM unwinds the run as Ctrl-C does (Linux: reads /proc,
+    as the systemd unit this project ships needs Linux anyway)."""
+    import signal
+    import time
+
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "falconryd", "sim", "--out", str(tmp_path / "run"), "--no-plots"],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    try:
+        deadline = time.monotonic() + 90  # generous: a loaded host starts both slowly
+        kids: list[int] = []
+        while len(kids) < 2 and time.monotonic() < deadline and proc.poll() is None:
+            time.sleep(0.2)
+            kids = _children(proc.pid)
+        assert len(kids) >= 2, (kids, proc.poll())  # the world and the daemon
+        proc.send_signal(signal.SIGTERM)
+        proc.wait(60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode != 0
+    alive = [k for k in kids if _alive(k)]
+    for k in alive:  # never leave them behind, even when the test fails
+        os.kill(k, signal.SIGKILL)
+    assert alive == []

@@ -402,11 +402,19 @@ def _world_priority() -> None:
 def run_realtime_cli(args: argparse.Namespace, sc: Scenario) -> int:
     """Fly `sc` in real time; the daemon's config, socket and logs live in a scratch
     directory removed at the end (its flight log is copied into the run's `--out` first)."""
+    # SIGTERM (a harness stopping the run, systemd) unwinds like Ctrl-C: the `finally`s stop
+    # the daemon (it lands first) and the world — Python's default would leave both running.
+    previous = signal.signal(signal.SIGTERM, _exit_on_sigterm)
     work = Path(tempfile.mkdtemp(prefix="falconryd-sim-"))
     try:
         return _run_realtime(args, sc, work)
     finally:
         shutil.rmtree(work, ignore_errors=True)
+        signal.signal(signal.SIGTERM, previous)
+
+
+def _exit_on_sigterm(signum: int, _frame: Any) -> None:
+    raise SystemExit(128 + signum)
 
 
 def _run_realtime(args: argparse.Namespace, sc: Scenario, work: Path) -> int:
