@@ -20,6 +20,7 @@ import contextlib
 import json
 import os
 import select
+import shutil
 import signal
 import socket
 import subprocess
@@ -357,6 +358,7 @@ def start_proxy(dcfg: dict[str, Any], args: argparse.Namespace, out: Path) -> su
         sys.executable, "-m", "falconryd.sim.udp_proxy", "--target", hostport,
         "--loss", str(args_f(args, "radio_loss")), "--delay", str(args_f(args, "radio_delay")),
         "--reorder", str(args_f(args, "radio_reorder")), "--seed", str(args.seed),
+        "--hold",  # clean through the connect; degraded from the scenario's start (below)
     ]  # fmt: skip
     log = (out / "proxy.log").open("w")
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=log, text=True)
@@ -398,12 +400,29 @@ def _world_priority() -> None:
 
 
 def run_realtime_cli(args: argparse.Namespace, sc: Scenario) -> int:
+    """Fly `sc` in real time; the daemon's config, socket and logs live in a scratch
+    directory removed at the end (its flight log is copied into the run's `--out` first)."""
+    # SIGTERM (a harness stopping the run, systemd) unwinds like Ctrl-C: the `finally`s stop
+    # the daemon (it lands first) and the world — Python's default would leave both running.
+    previous = signal.signal(signal.SIGTERM, _exit_on_sigterm)
+    work = Path(tempfile.mkdtemp(prefix="falconryd-sim-"))
+    try:
+        return _run_realtime(args, sc, work)
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
+        signal.signal(signal.SIGTERM, previous)
+
+
+def _exit_on_sigterm(signum: int, _frame: Any) -> None:
+    raise SystemExit(128 + signum)
+
+
+def _run_realtime(args: argparse.Namespace, sc: Scenario, work: Path) -> int:
     from falconryd.control import request
 
     out = _out_dir(args, sc)
     live = not (args.quiet or args.json)
     resolved = sc.resolve(args.seed)
-    work = Path(tempfile.mkdtemp(prefix="falconryd-sim-"))
     natnet_port = free_udp_port(pair=True)
     world_cmd = [
         sys.executable, "-m", "falconryd", "world",
@@ -432,6 +451,7 @@ def run_realtime_cli(args: argparse.Namespace, sc: Scenario) -> int:
     proxy: subprocess.Popen[str] | None = None
     stalls: list[dict[str, Any]] = []
     not_ready: str | None = None  # why the daemon was not ready when the scenario began
+    start_refused: str | None = None  # the last refusal of `start`, while it never flew
     approach_t: float | None = None
     try:
         ready = read_ready(world, READY_TIMEOUT_S)
@@ -478,6 +498,8 @@ def run_realtime_cli(args: argparse.Namespace, sc: Scenario) -> int:
             print(f"warning: the daemon was not ready after {DAEMON_READY_TIMEOUT_S:.0f} s: "
                   f"{not_ready}", file=sys.stderr)  # fmt: skip
         world.send_signal(signal.SIGUSR1)
+        if proxy is not None:
+            proxy.send_signal(signal.SIGUSR1)  # the radio degrades from now on
         t0 = float(read_ready(world, READY_TIMEOUT_S, key="started")["t0_monotonic"])
         if live:
             print(f"world and daemon up ({args.backend} backend, {args.planner} planner)",
@@ -493,7 +515,9 @@ def run_realtime_cli(args: argparse.Namespace, sc: Scenario) -> int:
                 break
             if not started and t >= resolved.operator.start_s:
                 # Refused while the daemon is not ready yet (no mocap, no link): ask again.
-                started = bool(request(sock, "start", timeout_s=5.0).get("ok"))
+                reply = request(sock, "start", timeout_s=5.0)
+                started = bool(reply.get("ok"))
+                start_refused = None if started else str(reply.get("error") or "refused")
             if sigterm_t is not None and not sent_sigterm and t >= sigterm_t:
                 daemon.send_signal(signal.SIGTERM)
                 sent_sigterm = True
@@ -542,9 +566,7 @@ def run_realtime_cli(args: argparse.Namespace, sc: Scenario) -> int:
         (work / "flights").glob("idle-*.mcap")
     )
     if not logs:
-        raise FalconrydError(
-            f"the daemon wrote no flight log in {work / 'flights'}; see {out / 'daemon.log'}"
-        )
+        raise FalconrydError(f"the daemon wrote no flight log; see {out / 'daemon.log'}")
     log = out / "flight.mcap"
     log.write_bytes(logs[-1].read_bytes())
     _say(live, "reading the flight log: metrics" + ("" if args.no_plots else " and plots") + " …")
@@ -569,6 +591,7 @@ def run_realtime_cli(args: argparse.Namespace, sc: Scenario) -> int:
         "touchdowns": (report or {}).get("touchdowns"),
         "stalls": stalls,
         "not_ready_at_start": not_ready,
+        "start_refused": start_refused,
         "radio_proxy": proxy_counters,
         "checks": v.checks,
         "failed": v.failed,
