@@ -84,10 +84,8 @@ TOUCHDOWN_XY_FACTOR = 0.45
 # bad landing (the metrics call > 3 cm off the centre a miss); not wider: the motors stop
 # only over the palm, never beside it.
 TOUCHDOWN_CONTACT_SHARE = 0.5
-# FINAL: aligned when the altitude is within this of the hover point (m); the smooth planner's
-# drone also from lower, down to this height above the palm (m).
+# FINAL: aligned when the altitude is within this of the hover point (m).
 ALIGN_HEIGHT_M = 0.08
-LOW_ALIGN_M = 0.06
 # Takeoff: airborne only when the vehicle says it flies and the mocap sees it this far up the
 # climb; not confirmed this long after the takeoff should have ended: a fault (land).
 TAKEOFF_CONFIRM_FRACTION = 0.5
@@ -668,15 +666,10 @@ class Pilot:
         fast = pv is not None and math.hypot(pv[0], pv[1]) > PALM_FAST_MPS
         if fast and isinstance(self.planner, SmoothPlanner):
             return False
-        z, z_hover = float(d.position[2]), float(hover[2])
-        if isinstance(self.planner, SmoothPlanner):
-            # Over the palm below the hover point (a bend aborted a descent and the drone
-            # stopped low): descend from there. Climbing back into the band first cost
-            # 1–2 s (stay-approach); FINAL centres it before the last centimetres.
-            height_ok = float(palm.position[2]) + LOW_ALIGN_M <= z <= z_hover + ALIGN_HEIGHT_M
-        else:
-            height_ok = abs(z - z_hover) <= ALIGN_HEIGHT_M
-        return self.geo.aligned(d.position, palm.position) and height_ok
+        return (
+            self.geo.aligned(d.position, palm.position)
+            and abs(float(d.position[2]) - float(hover[2])) <= ALIGN_HEIGHT_M
+        )
 
     def _misaligned(self, scene: Scene) -> bool:
         """Off the palm: out of the corridor, or down at palm level but not over it."""

@@ -551,21 +551,3 @@ def test_a_land_that_ends_on_the_palm_is_not_judged():
     for _ in range(60):
         assert ActionKind.LAND not in kinds(r.tick(drone=ON_PALM, palm=STRETCHED))
     assert land_events(r) == []
-
-
-@pytest.mark.parametrize("kind", ["smooth", "paper"])
-def test_final_starts_over_the_palm_below_the_hover_point_only_for_the_smooth_planner(kind):
-    """A bend that aborted a descent leaves the drone low over the palm: the smooth planner's
-    descent starts from there (climbing back into the hover point's band first cost 1–2 s);
-    never from closer than LOW_ALIGN_M above the palm. The paper planner keeps the band."""
-    from falconryd.pilot import ALIGN_HEIGHT_M, LOW_ALIGN_M
-
-    p = Pilot(replace(CFG, **{"planner.kind": kind}))
-    hover_z = p.geo.hover_point(CHEST, STRETCHED)[2]
-    low = STRETCHED + np.array([0.0, 0.0, 0.10])  # 10 cm over the palm, well below the band
-    assert float(low[2]) < hover_z - ALIGN_HEIGHT_M
-    assert p._aligned(scene(0.0, drone=low)) is (kind == "smooth")
-    too_low = STRETCHED + np.array([0.0, 0.0, LOW_ALIGN_M - 0.02])
-    assert not p._aligned(scene(0.0, drone=too_low))
-    at_hover = np.array([STRETCHED[0], STRETCHED[1], hover_z])
-    assert p._aligned(scene(0.0, drone=at_hover))
