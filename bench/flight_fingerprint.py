@@ -11,8 +11,9 @@ seed, same code path → same line; ~40 s for the default six flights.
 
 `--messages`: a stronger print, also a hash of every message the flight logged
 (kept in memory, every mocap frame as the full log has it; the derived Foxglove
-channels aside, since they carry wall-clock stamps) and the message count: one
-bit changed anywhere in the flight changes the line.
+channels aside, since they carry wall-clock stamps), the simulated end time and the
+world's end state, and the message count: one bit changed anywhere in the flight
+changes the line.
 """
 
 from __future__ import annotations
@@ -24,7 +25,7 @@ import tempfile
 from pathlib import Path
 
 from falconryd.radio.base import BackendName
-from falconryd.sim.lockstep import Lockstep, run_scenario
+from falconryd.sim.lockstep import Lockstep, run_scenario, world_end
 
 RUNS: tuple[tuple[str, int, BackendName], ...] = (
     ("palm-landing", 3, "crazyradio"),
@@ -58,7 +59,10 @@ def message_print(name: str, seed: int, backend: BackendName) -> str:
         for t_ns, data in kept[channel]:
             h.update(f"{channel} {t_ns} ".encode() + data)
             n += 1
-    blob = json.dumps([r.metrics, r.final_state, r.events], sort_keys=True, default=str)
+    end = world_end(run.world)
+    blob = json.dumps(
+        [r.metrics, r.final_state, r.events, r.sim_time_s, repr(end)], sort_keys=True, default=str
+    )
     h.update(blob.encode())
     return f"{name} {seed} {backend} {r.final_state} {r.passed} {h.hexdigest()[:16]} messages={n}"
 

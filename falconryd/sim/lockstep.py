@@ -231,7 +231,11 @@ class Lockstep:
         self.events: list[dict[str, Any]] = []
         self.observed = Observed()
         self._observer = Observer(self.cfg, self.observed)
+        # The Station's one timer is kept beside the heap, not in it (see `_arm`).
         self._station_due = math.inf
+        self._station_key = 0  # its heap sequence number: the order among events at one time
+        self._superseded: dict[float, int] = {}  # due time → sequence of a timer re-armed earlier
+        self._running: tuple[float, int] = (0.0, -1)  # (time, sequence) of the event running
         self._ticks_observed = 0
         self.radio_fault: RadioFault | None = None  # a test's hook on the uplink, after the link
 
@@ -277,15 +281,38 @@ class Lockstep:
         self._arm(now)
 
     def _arm(self, now: float) -> None:
+        """Re-arm the Station's timer if its deadline came earlier.
+
+        The timer runs in the same place among the events as a heap entry pushed here would,
+        and as one pushed when it was first armed for that time and later superseded (a frame
+        made the Station due at once): the older entry at a time runs first. Those superseded
+        entries are not kept as events (120 a second that would do nothing), only their
+        sequence numbers, for the timer re-armed at their time, and their times, for the end
+        time of the run (`_end`): the same order and the same `now` as firing them.
+        """
         t = max(self.station.next_deadline(), now)
-        if t < self._station_due:
-            self._station_due = t
-            self._at(t, self._station_timer)
+        due = self._station_due
+        if t < due:
+            if due != math.inf:
+                self._superseded[due] = self._station_key
+            key = next(self._seq)
+            older = self._superseded.pop(t, None)
+            if older is not None and (t, older) > self._running:  # not yet passed: it runs
+                key = older
+            self._station_due, self._station_key = t, key
+
+    def _end(self) -> bool:
+        """The run is over: `now` as if the superseded timers had fired (they set it)."""
+        stop, now = self._stop_at, self.now
+        late = [t for t in self._superseded if now < t <= stop]
+        if late:
+            self.now = max(late)
+        return False
 
     def _station_timer(self, now: float) -> None:
-        if now != self._station_due:
-            return  # superseded by an earlier deadline that already ran
         self._station_due = math.inf
+        if len(self._superseded) > 64:  # the ones passed no longer matter
+            self._superseded = {t: k for t, k in self._superseded.items() if t >= now}
         self.world.step_to(now)
         self._apply(self.station.handle_deadline(now), now)  # re-arms: due = max(deadline, now)
         self._after_station(now)
@@ -426,12 +453,22 @@ class Lockstep:
 
     def step(self) -> bool:
         """Run the next event; False when the run is over."""
-        if not self._heap:
-            return False
-        t, _, fn = heapq.heappop(self._heap)
+        heap = self._heap
+        due = self._station_due
+        if heap:
+            t, seq, fn = heap[0]
+            if due < t or (due == t and self._station_key < seq):
+                t, seq, fn = due, self._station_key, self._station_timer
+            else:
+                heapq.heappop(heap)
+        elif due != math.inf:
+            t, seq, fn = due, self._station_key, self._station_timer
+        else:
+            return self._end()
         if t > self._stop_at:
-            return False
+            return self._end()
         self.now = t
+        self._running = (t, seq)
         fn(t)
         return True
 
