@@ -225,6 +225,34 @@ def test_log_of_a_killed_writer_reads_back(tmp_path: Path) -> None:
     assert scene.vec("drone")[:, 0] == pytest.approx(scene.t)
 
 
+@pytest.mark.parametrize("compression", ["zstd", "none"])
+def test_fast_message_path_writes_the_libraries_bytes(tmp_path: Path, compression: str) -> None:
+    """The recorder's one-pack Message append and mcap's own `add_message` write the same file,
+    byte for byte: several chunks, interleaved channels, times out of order, a flush mid-way."""
+    files = []
+    for fast in (True, False):
+        path = tmp_path / f"{'fast' if fast else 'mcap'}.mcap"
+        rec = Recorder(path, chunk_size=4096, compression=compression, epoch_offset_ns=EPOCH_NS)
+        assert rec._append is not None  # this mcap version has the state it keeps
+        if not fast:
+            rec._append = None
+        for i in range(900):
+            t = i / 120 + (0.003 if i % 7 == 0 else 0.0)  # a few late stamps: min/max times
+            rec.write("/mocap/bodies", t, {"frame": i, "bodies": [{"id": 1, "p": [t, 0.5, 1]}]})
+            if i % 3 == 0:
+                rec.write("/truth", t - 0.001, {"t": t, "drone": [i * 1e-3, 0.0, 0.2]})
+            if i == 450:
+                rec.flush()
+        rec.close()
+        files.append(path.read_bytes())
+    assert files[0] == files[1]
+    with open(tmp_path / "fast.mcap", "rb") as f:
+        summary = make_reader(f).get_summary()
+    assert summary is not None and summary.statistics is not None
+    assert summary.statistics.message_count == 900 + 300
+    assert len(summary.chunk_indexes) > 3
+
+
 @pytest.mark.parametrize("background", [False, True], ids=["sync", "background"])
 def test_write_is_cheap(tmp_path: Path, background: bool) -> None:
     import time
@@ -381,21 +409,27 @@ def test_background_write_encodes_at_once_so_later_mutation_is_not_logged(tmp_pa
 
 @pytest.fixture
 def stalled_writer(monkeypatch: pytest.MonkeyPatch):
-    """The MCAP writer blocks in add_message until released (a disk that stopped)."""
+    """The MCAP writer blocks adding a message until released (a disk that stopped): mcap's
+    add_message and the recorder's own append of a message to the chunk."""
     import threading
 
     from mcap.writer import Writer
 
+    from falconryd.flightlog.recorder import _ChunkAppender
+
     release = threading.Event()
     entered = threading.Event()
-    real = Writer.add_message
 
-    def stalled(self, *args, **kwargs):
-        entered.set()
-        release.wait(30)
-        return real(self, *args, **kwargs)
+    def stalling(real):
+        def stalled(self, *args, **kwargs):
+            entered.set()
+            release.wait(30)
+            return real(self, *args, **kwargs)
 
-    monkeypatch.setattr(Writer, "add_message", stalled)
+        return stalled
+
+    monkeypatch.setattr(Writer, "add_message", stalling(Writer.add_message))
+    monkeypatch.setattr(_ChunkAppender, "add", stalling(_ChunkAppender.add))
     yield entered, release
     release.set()
 

@@ -37,6 +37,7 @@ import logging
 import math
 import os
 import queue
+import struct
 import threading
 import time
 from collections.abc import Mapping
@@ -46,7 +47,8 @@ from typing import IO, Any
 import numpy as np
 import orjson
 from mcap.data_stream import RecordBuilder
-from mcap.records import DataEnd, Footer
+from mcap.opcode import Opcode
+from mcap.records import DataEnd, Footer, MessageIndex
 from mcap.well_known import MessageEncoding, SchemaEncoding
 from mcap.writer import MCAP0_MAGIC, CompressionType, Writer
 
@@ -71,6 +73,75 @@ def _closing_tail() -> bytes:
 
 
 CLOSING_TAIL = _closing_tail()
+
+
+# A Message record's head: opcode, record length, channel id, sequence, log and publish time.
+_MESSAGE_HEAD = struct.Struct("<BQHIQQ")
+_MESSAGE_FIELDS = 22  # the head after opcode and length: 2 + 4 + 8 + 8 bytes
+
+
+class _ChunkAppender:
+    """`Writer.add_message` of a chunking mcap Writer in one struct pack: the same bytes, the
+    same chunk and summary indexes and statistics, without the library's dozen Python calls a
+    message (a Message record, a write per field, a seek back for the length).
+
+    It keeps the Writer's own state, which mcap holds in name-mangled attributes; `of(writer)`
+    is None when this mcap version lays them out otherwise, and the public call is used.
+    `tests/test_flightlog_fast.py` writes one flight both ways and compares the files byte
+    for byte.
+    """
+
+    def __init__(self, stats: Any, chunks: Any, maybe_finalize: Any) -> None:
+        self._stats = stats
+        self._chunks = chunks
+        self._maybe_finalize = maybe_finalize
+
+    @classmethod
+    def of(cls, writer: Writer) -> _ChunkAppender | None:
+        stats = getattr(writer, "_Writer__statistics", None)
+        chunks = getattr(writer, "_Writer__chunk_builder", None)
+        maybe = getattr(writer, "_Writer__maybe_finalize_chunk", None)
+        fields = ("message_count", "message_start_time", "message_end_time")
+        if (
+            stats is None
+            or chunks is None
+            or maybe is None
+            or not all(hasattr(stats, f) for f in (*fields, "channel_message_counts"))
+            or not all(
+                hasattr(chunks, f) for f in ("num_messages", "message_indices", "record_writer")
+            )
+            or not hasattr(chunks.record_writer, "_buffer")
+        ):
+            return None
+        return cls(stats, chunks, maybe)
+
+    def add(self, channel_id: int, ns: int, data: bytes, seq: int) -> None:
+        """`writer.add_message(channel_id, ns, data, ns, seq)`, line for line."""
+        st = self._stats
+        if st.message_count == 0:
+            st.message_start_time = ns
+        else:
+            st.message_start_time = min(ns, st.message_start_time)
+        st.message_end_time = max(ns, st.message_end_time)
+        st.channel_message_counts[channel_id] += 1
+        st.message_count += 1
+        cb = self._chunks
+        if cb.num_messages == 0:
+            cb.message_start_time = ns
+        else:
+            cb.message_start_time = min(cb.message_start_time, ns)
+        cb.message_end_time = max(cb.message_end_time, ns)
+        index = cb.message_indices.get(channel_id)
+        if not index:
+            index = cb.message_indices[channel_id] = MessageIndex(channel_id=channel_id, records=[])
+        buf = cb.record_writer._buffer  # a new BytesIO after each chunk
+        index.records.append((ns, buf.tell()))
+        cb.num_messages += 1
+        buf.write(
+            _MESSAGE_HEAD.pack(Opcode.MESSAGE, _MESSAGE_FIELDS + len(data), channel_id, seq, ns, ns)
+        )
+        buf.write(data)
+        self._maybe_finalize()
 
 
 class _TailedFile:
@@ -446,6 +517,7 @@ class Recorder:
             compression=comp[compression],
         )
         self._writer.start(profile="", library=f"falconryd {__version__}")
+        self._append = _ChunkAppender.of(self._writer)
         # Writer side (the thread in background mode): topic → MCAP channel id.
         self._channel_ids: dict[str, int] = {}
         self._last_flush_t: float | None = None
@@ -505,13 +577,16 @@ class Recorder:
         )
 
     def _add(self, channel: str, ns: int, t: float, data: bytes, seq: int) -> None:
-        self._writer.add_message(
-            channel_id=self._channel_ids[channel],
-            log_time=ns,
-            data=data,
-            publish_time=ns,
-            sequence=seq,
-        )
+        if self._append is not None:
+            self._append.add(self._channel_ids[channel], ns, data, seq)
+        else:
+            self._writer.add_message(
+                channel_id=self._channel_ids[channel],
+                log_time=ns,
+                data=data,
+                publish_time=ns,
+                sequence=seq,
+            )
         if self._last_flush_t is None:
             self._last_flush_t = t
         elif t - self._last_flush_t >= self.flush_period_s:
