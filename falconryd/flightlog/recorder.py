@@ -87,7 +87,7 @@ class _ChunkAppender:
 
     It keeps the Writer's own state, which mcap holds in name-mangled attributes; `of(writer)`
     is None when this mcap version lays them out otherwise, and the public call is used.
-    `tests/test_flightlog_fast.py` writes one flight both ways and compares the files byte
+    `tests/test_recorder.py` writes a log both ways and compares the files byte
     for byte.
     """
 
