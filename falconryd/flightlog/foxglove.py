@@ -180,8 +180,9 @@ class FoxgloveScene:
     def __init__(self, cfg: Config, epoch_offset_ns: int) -> None:
         self.epoch_offset_ns = int(epoch_offset_ns)
         self._set_config(cfg)
-        self.bodies: dict[str, list[float] | None] = dict.fromkeys(BODIES)
-        self.drone_q: list[float] | None = None
+        self._bodies: dict[str, list[float] | None] = dict.fromkeys(BODIES)
+        self._drone_q: list[float] | None = None
+        self._scene_msg: Mapping[str, Any] | None = None  # the newest /scene, not yet read
         self.state: str | None = None
         self.reference: deque[tuple[float, list[float]]] = deque()
         self._next_tf = -math.inf
@@ -280,12 +281,33 @@ class FoxgloveScene:
             "line": 0,
         }
 
-    def _on_scene(self, t: float, msg: Mapping[str, Any]) -> list[tuple[str, dict[str, Any]]]:
+    @property
+    def bodies(self) -> dict[str, list[float] | None]:
+        """Drone, chest and palm positions of the newest /scene (None: absent or not finite)."""
+        self._read_scene()
+        return self._bodies
+
+    @property
+    def drone_q(self) -> list[float] | None:
+        """The drone's quaternion of the newest /scene."""
+        self._read_scene()
+        return self._drone_q
+
+    def _read_scene(self) -> None:
+        # /scene comes at the mocap rate, the outputs that read it at 50 Hz at most: a message
+        # is read when one is due (or `bodies` is asked for), never one another replaced.
+        msg = self._scene_msg
+        if msg is None:
+            return
+        self._scene_msg = None
         for b in BODIES:
-            self.bodies[b] = _finite3(msg.get(b))
+            self._bodies[b] = _finite3(msg.get(b))
         q = msg.get("drone_q")
         ok_q = isinstance(q, list) and len(q) == 4 and all(isinstance(x, (int, float)) for x in q)
-        self.drone_q = [float(x) for x in q] if ok_q and q is not None else None
+        self._drone_q = [float(x) for x in q] if ok_q and q is not None else None
+
+    def _on_scene(self, t: float, msg: Mapping[str, Any]) -> list[tuple[str, dict[str, Any]]]:
+        self._scene_msg = msg
         out: list[tuple[str, dict[str, Any]]] = []
         if t >= self._next_tf:
             self._next_tf = max(self._next_tf + 1 / TF_RATE_HZ, t + 0.8 / TF_RATE_HZ)

@@ -78,6 +78,7 @@ CLOSING_TAIL = _closing_tail()
 # A Message record's head: opcode, record length, channel id, sequence, log and publish time.
 _MESSAGE_HEAD = struct.Struct("<BQHIQQ")
 _MESSAGE_FIELDS = 22  # the head after opcode and length: 2 + 4 + 8 + 8 bytes
+_MESSAGE_OP = int(Opcode.MESSAGE)
 
 
 class _ChunkAppender:
@@ -91,21 +92,24 @@ class _ChunkAppender:
     for byte.
     """
 
-    def __init__(self, stats: Any, chunks: Any, maybe_finalize: Any) -> None:
+    def __init__(self, stats: Any, chunks: Any, chunk_size: int, finalize: Any) -> None:
         self._stats = stats
         self._chunks = chunks
-        self._maybe_finalize = maybe_finalize
+        self._chunk_size = chunk_size
+        self._finalize = finalize
 
     @classmethod
     def of(cls, writer: Writer) -> _ChunkAppender | None:
         stats = getattr(writer, "_Writer__statistics", None)
         chunks = getattr(writer, "_Writer__chunk_builder", None)
-        maybe = getattr(writer, "_Writer__maybe_finalize_chunk", None)
+        chunk_size = getattr(writer, "_Writer__chunk_size", None)
+        finalize = getattr(writer, "_Writer__finalize_chunk", None)
         fields = ("message_count", "message_start_time", "message_end_time")
         if (
             stats is None
             or chunks is None
-            or maybe is None
+            or not isinstance(chunk_size, int)
+            or finalize is None
             or not all(hasattr(stats, f) for f in (*fields, "channel_message_counts"))
             or not all(
                 hasattr(chunks, f) for f in ("num_messages", "message_indices", "record_writer")
@@ -113,24 +117,22 @@ class _ChunkAppender:
             or not hasattr(chunks.record_writer, "_buffer")
         ):
             return None
-        return cls(stats, chunks, maybe)
+        return cls(stats, chunks, chunk_size, finalize)
 
     def add(self, channel_id: int, ns: int, data: bytes, seq: int) -> None:
         """`writer.add_message(channel_id, ns, data, ns, seq)`, line for line."""
-        st = self._stats
-        if st.message_count == 0:
+        st = self._stats  # min/max of ints as comparisons: the same values
+        if st.message_count == 0 or ns < st.message_start_time:
             st.message_start_time = ns
-        else:
-            st.message_start_time = min(ns, st.message_start_time)
-        st.message_end_time = max(ns, st.message_end_time)
+        if ns > st.message_end_time:
+            st.message_end_time = ns
         st.channel_message_counts[channel_id] += 1
         st.message_count += 1
         cb = self._chunks
-        if cb.num_messages == 0:
+        if cb.num_messages == 0 or ns < cb.message_start_time:
             cb.message_start_time = ns
-        else:
-            cb.message_start_time = min(cb.message_start_time, ns)
-        cb.message_end_time = max(cb.message_end_time, ns)
+        if ns > cb.message_end_time:
+            cb.message_end_time = ns
         index = cb.message_indices.get(channel_id)
         if not index:
             index = cb.message_indices[channel_id] = MessageIndex(channel_id=channel_id, records=[])
@@ -138,10 +140,11 @@ class _ChunkAppender:
         index.records.append((ns, buf.tell()))
         cb.num_messages += 1
         buf.write(
-            _MESSAGE_HEAD.pack(Opcode.MESSAGE, _MESSAGE_FIELDS + len(data), channel_id, seq, ns, ns)
+            _MESSAGE_HEAD.pack(_MESSAGE_OP, _MESSAGE_FIELDS + len(data), channel_id, seq, ns, ns)
         )
         buf.write(data)
-        self._maybe_finalize()
+        if buf.tell() > self._chunk_size:  # the Writer's __maybe_finalize_chunk
+            self._finalize()
 
 
 class _TailedFile:
