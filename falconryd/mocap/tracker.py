@@ -87,6 +87,8 @@ class Tracker:
         self._models: dict[float, tuple[np.ndarray, np.ndarray]] = {}
         self._eye = np.eye(self._k)
         self._tracks: dict[str, _Track] = {r: _Track() for r in ROLES}
+        # This frame's Kalman updates by (R, predicted P): gain column and updated P (_measure).
+        self._updates: dict[tuple[float, bytes], tuple[np.ndarray, np.ndarray]] = {}
         self._last_frame: int | None = None
         self._last_timestamp = -math.inf
         self._scene: Scene | None = None  # the last scene(), until a frame or reset changes it
@@ -139,6 +141,7 @@ class Tracker:
         self._last_frame = frame.frame_number
         self._last_timestamp = frame.timestamp_s
         self.frames += 1
+        self._updates.clear()
         for role, body_id in self.body_ids.items():
             sample = frame.body(body_id) if body_id != skip else None
             if sample is None:
@@ -184,13 +187,22 @@ class Tracker:
             return
         # filterpy's update for H = [1 0 (0)], R = r²: K = P Hᵀ / S, x += K y,
         # P = (I - K H) P (I - K H)ᵀ + K R Kᵀ (Joseph form).
-        K = P[:, 0] / S
-        Kc = K[:, None]
+        # The covariance does not depend on the measurement: bodies of one frame with the same
+        # predicted P and R (the usual case: they started together) share one gain and one
+        # updated P, computed once (the same numbers: the same operations on the same inputs).
+        shared = (r2, P.tobytes())
+        update = self._updates.get(shared)
+        if update is None:
+            K = P[:, 0] / S
+            Kc = K[:, None]
+            I_KH = self._eye.copy()
+            I_KH[:, 0] -= K
+            P1 = dot(dot(I_KH, P), I_KH.T) + r2 * (Kc * K)  # = I_KH @ P @ I_KH.T, bit for bit
+            P1.flags.writeable = False  # shared by tracks: never changed in place
+            update = self._updates[shared] = (Kc, P1)
+        Kc, tr.P = update
         tr.x = x + Kc * y  # np.outer(K, y), without its overhead
         tr.rows = tr.x.tolist()
-        I_KH = self._eye.copy()
-        I_KH[:, 0] -= K
-        tr.P = dot(dot(I_KH, P), I_KH.T) + r2 * (Kc * K)  # = I_KH @ P @ I_KH.T, bit for bit
         self._accept(tr, s, t, received_s, dt=dt)
 
     def _accept(
