@@ -20,7 +20,8 @@ from falconryd.scene import BodyState, MocapFrame, Scene
 def _v(x: Any) -> list[float] | None:
     # tolist() of a float64 array gives the same Python floats as float() of each element
     if type(x) is np.ndarray and x.ndim == 1 and x.dtype == np.float64:
-        return x.tolist()  # the hot case (every body of every /scene), without the conversions
+        out: list[float] = x.tolist()  # the hot case (every body of every /scene), no conversions
+        return out
     return None if x is None else np.asarray(x, dtype=float).ravel().tolist()
 
 
