@@ -316,11 +316,15 @@ def lockstep(args: argparse.Namespace) -> None:
             f = run.world.flapper
             tr = load_log(log).channel("/truth")
             on = np.array([bool(m["motors_on"]) for m in tr.messages])
-            z = tr.vec("drone")[:, 2]
-            palm = np.array([bool(m["on_palm"]) for m in tr.messages])
-            drops = np.nonzero(on[:-1] & ~on[1:])[0] + 1
-            in_air = [(round(float(tr.t[i]), 2), round(float(z[i]), 2)) for i in drops
-                      if z[i] > 0.05 and not palm[i]]  # fmt: skip
+            p, hand = tr.vec("drone"), tr.vec("palm")
+            z = p[:, 2]
+            # what it falls onto: the palm when over it (a touchdown stops the motors 1–2 cm
+            # above it, on purpose), else the floor
+            over = np.hypot(*(p[:, :2] - hand[:, :2]).T) <= 0.1
+            drop = np.where(over & (z >= hand[:, 2]), z - hand[:, 2], z)
+            stops = np.nonzero(on[:-1] & ~on[1:])[0] + 1
+            in_air = [(round(float(tr.t[i]), 2), round(float(z[i]), 2), round(float(drop[i]), 3))
+                      for i in stops if drop[i] > CUT_DROP_M]  # fmt: skip
             if f.locked:
                 locked.append((seed, round(float(f.pz), 2), f.events[-1:] or None))
             if in_air:
