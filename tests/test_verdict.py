@@ -52,6 +52,12 @@ def test_lagging_world_makes_the_run_invalid() -> None:
     assert v.passed and v.summary == "passed"
     v = Verdict({"landed": True, "no_violations": False})
     assert not v.passed and v.failed == ["no_violations"] and "no_violations" in v.summary
+    # A world stopped on purpose (bench/stress.py stop-world-2) lags by the stop: judged, not
+    # invalid; a starved host on top of it still is.
+    stopped = WorldEnd(False, False, (0, 0, 0), lag_max_s=2.003)
+    assert verdict({"landed": False}, stopped, stopped_s=2.0).summary == "FAILED: landed"
+    late = WorldEnd(False, False, (0, 0, 0), lag_max_s=2.2)
+    assert verdict({"landed": True}, late, stopped_s=2.0).invalid
 
 
 def test_world_steps_on_its_grid_and_measures_its_lag(tmp_path: Path) -> None:

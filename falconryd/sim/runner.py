@@ -304,9 +304,10 @@ def judge_realtime(
     report: dict[str, Any] | None,
     t_stop: float | None = None,
     t0: float | None = None,
+    world_stopped_s: float = 0.0,
 ) -> tuple[dict[str, Any], Verdict]:
     """Metrics (on the truth, with the daemon's `final_state`) and verdict of a real-time
-    flight, as lockstep judges one."""
+    flight, as lockstep judges one (`world_stopped_s`: a deliberate SIGSTOP of the world)."""
     cfg, _ = config_of(flight)
     metrics = compute_metrics(flight, t0=t0)
     states = flight.channel("/flight/state")
@@ -325,7 +326,7 @@ def judge_realtime(
     end = WorldEnd.from_report(report)
     sigterm_s = min((f.t for f in sc.faults if f.kind == "sigterm"), default=None)
     checks = evaluate(sc, metrics, final_state, observed, end, sigterm_s=sigterm_s)
-    return metrics, verdict(checks, end)
+    return metrics, verdict(checks, end, stopped_s=world_stopped_s)
 
 
 STALL_AFTER_APPROACH_S = 1.0  # a stall is injected this long into the approach
@@ -576,7 +577,8 @@ def _run_realtime(args: argparse.Namespace, sc: Scenario, work: Path) -> int:
         raise FalconrydError(f"cannot judge the flight: {exc}") from None
     # Times from the world's zero, as the live progress and the scenario count them; the
     # daemon's log cannot know the scenario or the seed: this run does.
-    metrics, v = judge_realtime(resolved, flight, report, t_stop, t0=t0)
+    stopped = sum(x["s"] for x in stalls if x["who"] == "world")
+    metrics, v = judge_realtime(resolved, flight, report, t_stop, t0=t0, world_stopped_s=stopped)
     metrics.update(scenario=sc.name, seed=args.seed)
     plots = _plots(log, out, args)
     extra = {

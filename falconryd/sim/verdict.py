@@ -321,13 +321,16 @@ class Verdict:
         return "passed" if not self.failed else "FAILED: " + ", ".join(self.failed)
 
 
-def verdict(checks: dict[str, bool], end: WorldEnd) -> Verdict:
-    """The checks, invalidated when the world fell behind the wall clock past the limit."""
+def verdict(checks: dict[str, bool], end: WorldEnd, stopped_s: float = 0.0) -> Verdict:
+    """The checks, invalidated when the world fell behind the wall clock past the limit.
+    `stopped_s`: the world was stopped on purpose this long (a stress case: Motive and the
+    drone silent); that much lag is the case's fault, not a starved host."""
     lag = end.lag_max_s
-    if lag is None or lag <= WORLD_LAG_LIMIT_S:
+    limit = WORLD_LAG_LIMIT_S + max(stopped_s, 0.0)
+    if lag is None or lag <= limit:
         return Verdict(checks)
     why = (
         f"the simulated world lagged {lag * 1000:.0f} ms behind the wall clock "
-        f"(limit {WORLD_LAG_LIMIT_S * 1000:.0f} ms): the host starved the simulator"
+        f"(limit {limit * 1000:.0f} ms): the host starved the simulator"
     )
     return Verdict(checks, why)
