@@ -349,7 +349,11 @@ class Pilot:
             self._land_tries = 0  # a new land, not one sent again
         self._hl_land_until = now + duration
         self._land_retry_at = None
-        self._land_watch.begin(now, None if drone is None else float(drone[2]), ground, duration)
+        # On a slow link the LAND reaches the drone a round trip late at most (radio.round_trip).
+        tel = self._telemetry
+        late = tel.rtt_s if tel is not None and tel.rtt_s is not None else 0.0
+        self._land_watch.begin(now, None if drone is None else float(drone[2]), ground, duration,
+                               link_lag_s=late)  # fmt: skip
 
     # --- the vehicle's word ------------------------------------------------------------
 

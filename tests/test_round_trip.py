@@ -138,5 +138,10 @@ def test_a_link_that_turns_slow_mid_approach_lands_the_drone_in_place(backend: s
     states = [e["state"] for e in ls.events if e.get("kind") == "state"]
     assert "final" not in states[states.index("failsafe") :]  # no approach on a slow link
     assert r.passed, r.checks  # no violation, no lock, inside the fence
+    # the land watch allows for the slow link: the on-board land is not judged "not taken"
+    # (+100 ms each way, the LAND reached the drone ~0.3 s late: without the allowance the
+    # MAVLink flight sent it 3 times and flew the descent itself, ending halted)
+    assert not [e for e in ls.events if e.get("intervention") == "land_not_taken"]
+    assert ls.station.state.value == "idle"
     f = ls.world.flapper
     assert not f.motors_on and f.pz < 0.02  # down, in place (the floor), motors off

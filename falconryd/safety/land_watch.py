@@ -12,7 +12,8 @@ The check, from the LAND on (height `z0`, ground `zg`, duration `D`):
 
 * *rising*: the drone more than `RISE_M` above the lowest height seen since;
 * *not descending*: the drop so far is less than `DROP_SHARE` of what the slowest
-  plausible land would have descended `LAG_S` ago, once that is at least `JUDGE_DROP_M`.
+  plausible land would have descended `LAG_S` (plus the link's measured round trip: a slow
+  link hands the LAND over late) ago, once that is at least `JUDGE_DROP_M`.
   The slowest plausible land is the high-level commander's 7th-order profile
   (zero speed at both ends) over `max(D, (z0 − zg) / landing speed)`: PX4 lands at
   its own speed, not in `D`.
@@ -52,25 +53,35 @@ class LandWatch:
     z0: float | None = None
     ground_m: float = 0.0
     duration_s: float = 0.0
+    lag_s: float = LAG_S  # how late the drone may follow the land (LAG_S + the link's delay)
     _z_min: float = math.inf
     _since: float | None = None  # the current verdict holds since then
     rising: bool = False  # the last verdict was "climbs" (not "not descending")
 
-    def begin(self, now: float, height: float | None, ground: float, duration: float) -> None:
-        """A LAND was sent at `now` from `height` (None: no pose; the first one counts)."""
+    def begin(
+        self,
+        now: float,
+        height: float | None,
+        ground: float,
+        duration: float,
+        link_lag_s: float = 0.0,
+    ) -> None:
+        """A LAND was sent at `now` from `height` (None: no pose; the first one counts);
+        `link_lag_s`: how late the link may deliver it (the measured round trip)."""
         self.ground_m = ground
         self.duration_s = duration
+        self.lag_s = LAG_S + max(0.0, min(link_lag_s, 1.0))
         self.t0, self.z0 = (now, height) if height is not None else (None, None)
         self._z_min = math.inf if height is None else height
         self._since = None
 
     def expected_drop(self, now: float) -> float:
-        """How far the slowest plausible land has descended by `now` − `LAG_S` (m)."""
+        """How far the slowest plausible land has descended by `now` − `lag_s` (m)."""
         if self.t0 is None or self.z0 is None:
             return 0.0
         span = max(self.z0 - self.ground_m, 0.0)
         dur = max(self.duration_s, span / max(self.landing_speed_mps, 1e-3), 1e-3)
-        return span * smooth_fraction((now - LAG_S - self.t0) / dur)
+        return span * smooth_fraction((now - self.lag_s - self.t0) / dur)
 
     def check(self, height: float | None, now: float, resting: bool = False) -> str | None:
         """The reason the land did not take (held `PERSIST_S`), or None."""
