@@ -80,6 +80,23 @@ def test_world_steps_on_its_grid_and_measures_its_lag(tmp_path: Path) -> None:
     assert rep["done"] and rep["world_lag_max_s"] == pytest.approx(0.256, abs=1e-3)
 
 
+def test_a_world_catching_up_runs_the_vehicles_own_logic_on_its_grid() -> None:
+    """After a stall the world steps 2 s at once; the drone's firmware would have acted
+    during them (here the emergency-stop watchdog, 1 s after its last keep-alive), not at
+    the first poll after the catch-up."""
+    from falconryd.radio import crtp
+    from falconryd.sim.crtp_vehicle import CrtpVehicle
+
+    wp = WorldProcess(load_scenario("palm-landing"), 0, WorldOptions())
+    vehicle = CrtpVehicle(wp.world.flapper)
+    wp.supervisors = [vehicle.supervise]
+    wp.advance(0.1)
+    vehicle.receive(crtp.supervisor_watchdog(), 0.1)  # the keep-alive starts, then silence
+    wp.advance(2.1)  # a 2 s stall, caught up in one call
+    stops = [t for t, e in wp.world.flapper.events if e == "emergency_stop"]
+    assert stops and stops[0] == pytest.approx(1.1 + 0.01, abs=0.011), stops
+
+
 @pytest.mark.realtime
 def test_stopped_world_reports_its_lag(tmp_path: Path) -> None:
     """SIGSTOP of the world process for 0.3 s: its closing report says it lagged ≥ 0.3 s."""

@@ -189,6 +189,17 @@ class CrtpVehicle:
 
     def poll(self, now: float) -> list[bytes]:
         """Log data due by `now`; the emergency-stop watchdog."""
+        self.supervise(now)
+        out: list[bytes] = []
+        for b in self._blocks.values():
+            if b.running and now >= b.next_s:
+                out.append(self._log_data(b, now))
+                b.next_s = max(b.next_s + b.period_s, now)
+                self.counters["log_packets"] += 1
+        return out
+
+    def supervise(self, now: float) -> None:
+        """The firmware's own logic due by `now` (the emergency-stop watchdog), no output."""
         if (
             self._watchdog_last_s is not None
             and not self._estopped_by_watchdog
@@ -198,13 +209,6 @@ class CrtpVehicle:
             self.counters["watchdog_estops"] += 1
             log.warning("crtp vehicle: emergency-stop watchdog expired: motors stopped")
             self.flapper.emergency_stop()
-        out: list[bytes] = []
-        for b in self._blocks.values():
-            if b.running and now >= b.next_s:
-                out.append(self._log_data(b, now))
-                b.next_s = max(b.next_s + b.period_s, now)
-                self.counters["log_packets"] += 1
-        return out
 
     # --- link, platform, memory -------------------------------------------------------------------
 

@@ -268,6 +268,10 @@ class MavlinkVehicle:
 
     # ------------------------------------------------------------------ vehicle logic
 
+    def supervise(self, now: float) -> None:
+        """The vehicle's own logic due by `now` (failsafes, mode changes), no telemetry."""
+        self._supervise(now)
+
     def _supervise(self, now: float) -> None:
         f = self.flapper
         if self._armed and not self.armed:  # the Flapper's supervisor stopped it (estop, lock)

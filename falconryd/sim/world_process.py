@@ -41,6 +41,7 @@ import math
 import signal
 import sys
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -123,6 +124,9 @@ class WorldProcess:
         # [t, height, drop]: motors stopped in the air, `drop` above what it falls onto (the
         # palm touchdown stops them a centimetre or two above the palm, on purpose)
         self.motor_cuts: list[list[float]] = []
+        # The vehicles' own logic (PX4's offboard-loss failsafe, the emergency-stop watchdog),
+        # run on the grid while the world catches up after a stall (endpoint time).
+        self.supervisors: list[Callable[[float], None]] = []
 
     def clock(self) -> float:
         """World time (s since t0)."""
@@ -171,6 +175,9 @@ class WorldProcess:
             was_on = f.motors_on
             self.world.step_to(tk)
             self._k = k
+            if k < k_end:  # catching up: the vehicles' logic at this instant too (the last
+                for supervise in self.supervisors:  # step is followed by their regular poll)
+                    supervise(tk + self.offset)
             if was_on and not f.motors_on and f.flying:
                 self.motor_cuts.append([round(tk, 3), round(f.pz, 3), round(f.drop_height(), 3)])
             if self.recorder is not None and k % self._truth_every == 0:
@@ -226,17 +233,17 @@ class WorldProcess:
         except OSError as exc:
             await motive.close()
             raise _listen_error(exc, "NatNet", o.host, o.natnet_port, "--natnet-port") from None
+        crtp_vehicle = CrtpVehicle(self.world.flapper)
+        mav_vehicle = MavlinkVehicle(self.world.flapper, signing_key=o.mavlink_signing_key)
+        self.supervisors = [crtp_vehicle.supervise, mav_vehicle.supervise]
         try:
-            crtp = await serve_crtp(
-                CrtpVehicle(self.world.flapper), o.host, o.crtp_port, self.clock, self.advance
-            )
+            crtp = await serve_crtp(crtp_vehicle, o.host, o.crtp_port, self.clock, self.advance)
         except OSError as exc:
             await motive.close()
             raise _listen_error(exc, "CRTP", o.host, o.crtp_port, "--crtp-port") from None
         try:
             mav = await serve_mavlink(
-                MavlinkVehicle(self.world.flapper, signing_key=o.mavlink_signing_key),
-                o.host, o.mavlink_port,
+                mav_vehicle, o.host, o.mavlink_port,
                 clock=self.clock, step=self.advance,
             )  # fmt: skip
         except OSError as exc:
