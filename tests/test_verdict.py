@@ -52,6 +52,12 @@ def test_lagging_world_makes_the_run_invalid() -> None:
     assert v.passed and v.summary == "passed"
     v = Verdict({"landed": True, "no_violations": False})
     assert not v.passed and v.failed == ["no_violations"] and "no_violations" in v.summary
+    # A world stopped on purpose (bench/stress.py stop-world-2) lags by the stop: judged, not
+    # invalid; a starved host on top of it still is.
+    stopped = WorldEnd(False, False, (0, 0, 0), lag_max_s=2.003)
+    assert verdict({"landed": False}, stopped, stopped_s=2.0).summary == "FAILED: landed"
+    late = WorldEnd(False, False, (0, 0, 0), lag_max_s=2.2)
+    assert verdict({"landed": True}, late, stopped_s=2.0).invalid
 
 
 def test_world_steps_on_its_grid_and_measures_its_lag(tmp_path: Path) -> None:
@@ -72,6 +78,23 @@ def test_world_steps_on_its_grid_and_measures_its_lag(tmp_path: Path) -> None:
     assert truth.t.tolist() == pytest.approx([0.01 * k for k in range(1, 31)])
     rep = wp.report()
     assert rep["done"] and rep["world_lag_max_s"] == pytest.approx(0.256, abs=1e-3)
+
+
+def test_a_world_catching_up_runs_the_vehicles_own_logic_on_its_grid() -> None:
+    """After a stall the world steps 2 s at once; the drone's firmware would have acted
+    during them (here the emergency-stop watchdog, 1 s after its last keep-alive), not at
+    the first poll after the catch-up."""
+    from falconryd.radio import crtp
+    from falconryd.sim.crtp_vehicle import CrtpVehicle
+
+    wp = WorldProcess(load_scenario("palm-landing"), 0, WorldOptions())
+    vehicle = CrtpVehicle(wp.world.flapper)
+    wp.supervisors = [vehicle.supervise]
+    wp.advance(0.1)
+    vehicle.receive(crtp.supervisor_watchdog(), 0.1)  # the keep-alive starts, then silence
+    wp.advance(2.1)  # a 2 s stall, caught up in one call
+    stops = [t for t, e in wp.world.flapper.events if e == "emergency_stop"]
+    assert stops and stops[0] == pytest.approx(1.1 + 0.01, abs=0.011), stops
 
 
 @pytest.mark.realtime
