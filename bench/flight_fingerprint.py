@@ -14,6 +14,10 @@ seed, same code path → same line; ~40 s for the default six flights.
 channels aside, since they carry wall-clock stamps), the simulated end time and the
 world's end state, and the message count: one bit changed anywhere in the flight
 changes the line.
+
+`--files`: the hash of each flight's full-log MCAP file itself (Foxglove channels
+and all, the wall clock pinned so the log's epoch offset is fixed): a change to
+the recorder or the Foxglove tap must leave these lines the same too.
 """
 
 from __future__ import annotations
@@ -22,11 +26,13 @@ import argparse
 import hashlib
 import json
 import tempfile
+import time
 from pathlib import Path
 
 from falconryd.radio.base import BackendName
 from falconryd.sim.lockstep import Lockstep, run_scenario, world_end
 
+PINNED_EPOCH_NS = 1_765_900_800 * 10**9  # --files: t = 0 of every log, 2025-12-16 16:00 UTC
 RUNS: tuple[tuple[str, int, BackendName], ...] = (
     ("palm-landing", 3, "crazyradio"),
     ("stay-approach", 5, "crazyradio"),
@@ -67,13 +73,27 @@ def message_print(name: str, seed: int, backend: BackendName) -> str:
     return f"{name} {seed} {backend} {r.final_state} {r.passed} {h.hexdigest()[:16]} messages={n}"
 
 
+def file_print(name: str, seed: int, backend: BackendName, log_dir: Path) -> str:
+    """The full-log MCAP file of the flight, hashed (call with the wall clock pinned)."""
+    path = log_dir / f"{name}-{seed}-{backend}.mcap"
+    r = Lockstep(name, seed=seed, backend=backend, log_path=path).run()
+    data = path.read_bytes()
+    digest = hashlib.sha256(data).hexdigest()[:16]
+    return f"{name} {seed} {backend} {r.final_state} {r.passed} file {digest} {len(data)} B"
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--messages", action="store_true", help="hash every logged message too")
+    ap.add_argument("--files", action="store_true", help="hash each full-log MCAP file")
     args = ap.parse_args()
+    if args.files:
+        time.time_ns = lambda: PINNED_EPOCH_NS  # the log's epoch offset: the only wall clock in it
     with tempfile.TemporaryDirectory() as tmp:
         for name, seed, backend in RUNS:
-            if args.messages:
+            if args.files:
+                print(file_print(name, seed, backend, Path(tmp)), flush=True)
+            elif args.messages:
                 print(message_print(name, seed, backend), flush=True)
             else:
                 print(fingerprint(name, seed, backend, Path(tmp)), flush=True)
