@@ -89,12 +89,18 @@ def fly(case: str, backend: str, seed: int, out: Path) -> dict[str, Any]:
     ]  # fmt: skip
     with burners(n_burners(case)):
         t0 = time.monotonic()
-        r = subprocess.run(cmd, capture_output=True, text=True, timeout=400, cwd=ROOT)
+        p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                             cwd=ROOT)  # fmt: skip
+        try:
+            stdout, stderr = p.communicate(timeout=400)
+        except subprocess.TimeoutExpired:
+            p.terminate()  # SIGTERM: the run stops its world and daemon first (SIGKILL would not)
+            stdout, stderr = p.communicate(timeout=60)
         wall = time.monotonic() - t0
     try:
-        m = json.loads(r.stdout.strip().splitlines()[-1])
+        m = json.loads(stdout.strip().splitlines()[-1])
     except (IndexError, json.JSONDecodeError):
-        err = (r.stderr.strip().splitlines() or ["no output"])[-1]
+        err = (stderr.strip().splitlines() or ["no output"])[-1]
         return {"case": case, "backend": backend, "seed": seed, "error": err[:160]}
     m["view_lag_p95_s"] = view_lag(out)
     m["true_peak_mps"] = true_peak(out)
@@ -160,6 +166,8 @@ def ending(m: dict[str, Any]) -> str:
         return "palm"
     if falls(m):
         return "cut"
+    if m.get("start_refused"):
+        return "refused"  # never took off: the daemon named why (`start_refused`)
     return "down" if m.get("final_state") in ("idle", "landed", "failsafe", "estop") else "?"
 
 
@@ -267,6 +275,7 @@ def realtime(args: argparse.Namespace) -> None:
             print(f"[{i}/{len(todo)}] " + json.dumps({k: m.get(k) for k in (
                 "case", "backend", "seed", "verdict", "error", "true_peak_mps",
                 "world_lag_max_s", "view_lag_p95_s", "motor_cuts_in_air", "final_state",
+                "start_refused",
             )}), flush=True)  # fmt: skip
     print()
     print_table([r for r in rows if r["case"] in cases and r["backend"] in backends])
@@ -307,11 +316,15 @@ def lockstep(args: argparse.Namespace) -> None:
             f = run.world.flapper
             tr = load_log(log).channel("/truth")
             on = np.array([bool(m["motors_on"]) for m in tr.messages])
-            z = tr.vec("drone")[:, 2]
-            palm = np.array([bool(m["on_palm"]) for m in tr.messages])
-            drops = np.nonzero(on[:-1] & ~on[1:])[0] + 1
-            in_air = [(round(float(tr.t[i]), 2), round(float(z[i]), 2)) for i in drops
-                      if z[i] > 0.05 and not palm[i]]  # fmt: skip
+            p, hand = tr.vec("drone"), tr.vec("palm")
+            z = p[:, 2]
+            # what it falls onto: the palm when over it (a touchdown stops the motors 1–2 cm
+            # above it, on purpose), else the floor
+            over = np.hypot(*(p[:, :2] - hand[:, :2]).T) <= 0.1
+            drop = np.where(over & (z >= hand[:, 2]), z - hand[:, 2], z)
+            stops = np.nonzero(on[:-1] & ~on[1:])[0] + 1
+            in_air = [(round(float(tr.t[i]), 2), round(float(z[i]), 2), round(float(drop[i]), 3))
+                      for i in stops if drop[i] > CUT_DROP_M]  # fmt: skip
             if f.locked:
                 locked.append((seed, round(float(f.pz), 2), f.events[-1:] or None))
             if in_air:

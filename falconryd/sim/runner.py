@@ -304,9 +304,10 @@ def judge_realtime(
     report: dict[str, Any] | None,
     t_stop: float | None = None,
     t0: float | None = None,
+    world_stopped_s: float = 0.0,
 ) -> tuple[dict[str, Any], Verdict]:
     """Metrics (on the truth, with the daemon's `final_state`) and verdict of a real-time
-    flight, as lockstep judges one."""
+    flight, as lockstep judges one (`world_stopped_s`: a deliberate SIGSTOP of the world)."""
     cfg, _ = config_of(flight)
     metrics = compute_metrics(flight, t0=t0)
     states = flight.channel("/flight/state")
@@ -325,7 +326,7 @@ def judge_realtime(
     end = WorldEnd.from_report(report)
     sigterm_s = min((f.t for f in sc.faults if f.kind == "sigterm"), default=None)
     checks = evaluate(sc, metrics, final_state, observed, end, sigterm_s=sigterm_s)
-    return metrics, verdict(checks, end)
+    return metrics, verdict(checks, end, stopped_s=world_stopped_s)
 
 
 STALL_AFTER_APPROACH_S = 1.0  # a stall is injected this long into the approach
@@ -402,11 +403,19 @@ def _world_priority() -> None:
 def run_realtime_cli(args: argparse.Namespace, sc: Scenario) -> int:
     """Fly `sc` in real time; the daemon's config, socket and logs live in a scratch
     directory removed at the end (its flight log is copied into the run's `--out` first)."""
+    # SIGTERM (a harness stopping the run, systemd) unwinds like Ctrl-C: the `finally`s stop
+    # the daemon (it lands first) and the world — Python's default would leave both running.
+    previous = signal.signal(signal.SIGTERM, _exit_on_sigterm)
     work = Path(tempfile.mkdtemp(prefix="falconryd-sim-"))
     try:
         return _run_realtime(args, sc, work)
     finally:
         shutil.rmtree(work, ignore_errors=True)
+        signal.signal(signal.SIGTERM, previous)
+
+
+def _exit_on_sigterm(signum: int, _frame: Any) -> None:
+    raise SystemExit(128 + signum)
 
 
 def _run_realtime(args: argparse.Namespace, sc: Scenario, work: Path) -> int:
@@ -443,6 +452,7 @@ def _run_realtime(args: argparse.Namespace, sc: Scenario, work: Path) -> int:
     proxy: subprocess.Popen[str] | None = None
     stalls: list[dict[str, Any]] = []
     not_ready: str | None = None  # why the daemon was not ready when the scenario began
+    start_refused: str | None = None  # the last refusal of `start`, while it never flew
     approach_t: float | None = None
     try:
         ready = read_ready(world, READY_TIMEOUT_S)
@@ -506,7 +516,9 @@ def _run_realtime(args: argparse.Namespace, sc: Scenario, work: Path) -> int:
                 break
             if not started and t >= resolved.operator.start_s:
                 # Refused while the daemon is not ready yet (no mocap, no link): ask again.
-                started = bool(request(sock, "start", timeout_s=5.0).get("ok"))
+                reply = request(sock, "start", timeout_s=5.0)
+                started = bool(reply.get("ok"))
+                start_refused = None if started else str(reply.get("error") or "refused")
             if sigterm_t is not None and not sent_sigterm and t >= sigterm_t:
                 daemon.send_signal(signal.SIGTERM)
                 sent_sigterm = True
@@ -565,7 +577,8 @@ def _run_realtime(args: argparse.Namespace, sc: Scenario, work: Path) -> int:
         raise FalconrydError(f"cannot judge the flight: {exc}") from None
     # Times from the world's zero, as the live progress and the scenario count them; the
     # daemon's log cannot know the scenario or the seed: this run does.
-    metrics, v = judge_realtime(resolved, flight, report, t_stop, t0=t0)
+    stopped = sum(x["s"] for x in stalls if x["who"] == "world")
+    metrics, v = judge_realtime(resolved, flight, report, t_stop, t0=t0, world_stopped_s=stopped)
     metrics.update(scenario=sc.name, seed=args.seed)
     plots = _plots(log, out, args)
     extra = {
@@ -580,6 +593,7 @@ def _run_realtime(args: argparse.Namespace, sc: Scenario, work: Path) -> int:
         "touchdowns": (report or {}).get("touchdowns"),
         "stalls": stalls,
         "not_ready_at_start": not_ready,
+        "start_refused": start_refused,
         "radio_proxy": proxy_counters,
         "checks": v.checks,
         "failed": v.failed,
