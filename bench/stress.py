@@ -38,6 +38,7 @@ import contextlib
 import json
 import os
 import shutil
+import signal
 import subprocess
 import sys
 import tempfile
@@ -96,6 +97,10 @@ def fly(case: str, backend: str, seed: int, out: Path) -> dict[str, Any]:
         except subprocess.TimeoutExpired:
             p.terminate()  # SIGTERM: the run stops its world and daemon first (SIGKILL would not)
             stdout, stderr = p.communicate(timeout=60)
+        finally:
+            if p.poll() is None:  # this harness itself stopped (SIGTERM, Ctrl-C): stop the run
+                p.terminate()
+                p.wait(60)
         wall = time.monotonic() - t0
     try:
         m = json.loads(stdout.strip().splitlines()[-1])
@@ -346,6 +351,8 @@ def lockstep(args: argparse.Namespace) -> None:
 
 
 def main() -> None:
+    # SIGTERM unwinds (the flight under way is stopped cleanly, its world and daemon with it)
+    signal.signal(signal.SIGTERM, lambda signum, _frame: sys.exit(128 + signum))
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     ap.add_argument("--flights", type=int, default=3, help="flights per case and backend")
     ap.add_argument("--first-seed", type=int, default=0)
