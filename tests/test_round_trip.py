@@ -43,10 +43,10 @@ def test_the_window_needs_a_few_answers_tolerates_one_slow_one_and_forgets_old_o
     assert w.value(10.0) is None
 
 
-def _crtp_rtt(one_way_s: float) -> float | None:
-    """CrtpProtocol's probes through the simulated Crazyflie, answered `one_way_s` × 2 late."""
-    vehicle = CrtpVehicle(Flapper(seed=1))
-    proto = CrtpProtocol(pose_rate_hz=100.0)
+def _through(proto: CrtpProtocol | MavlinkProtocol, vehicle: CrtpVehicle | MavlinkVehicle,
+             one_way_s: float) -> None:  # fmt: skip
+    """2 s of the protocol polled at 100 Hz, every datagram answered by the simulated
+    vehicle and each way delivered `one_way_s` late."""
     due: list[tuple[float, bytes]] = []
     t = 0.0
     while t < 2.0:
@@ -57,6 +57,11 @@ def _crtp_rtt(one_way_s: float) -> float | None:
         for when, r in [x for x in due if x[0] <= t]:
             proto.receive(r, when)
         due = [x for x in due if x[0] > t]
+
+
+def _crtp_rtt(one_way_s: float) -> float | None:
+    proto = CrtpProtocol(pose_rate_hz=100.0)
+    _through(proto, CrtpVehicle(Flapper(seed=1)), one_way_s)
     assert proto.tel.counters["rtt_probes_sent"] >= 19  # 10 Hz
     return proto.tel.rtt_s
 
@@ -84,19 +89,8 @@ def test_the_crtp_probe_has_the_shape_of_cflibs_ping_and_its_own_header() -> Non
 
 
 def test_mavlink_times_its_timesync_probe_through_the_vehicle() -> None:
-    vehicle = MavlinkVehicle(Flapper(seed=1), unix_offset_s=1.7e9)
     proto = MavlinkProtocol(unix_offset_s=1.7e9)
-    due: list[tuple[float, bytes]] = []
-    t = 0.0
-    while t < 2.0:
-        t = round(t + 0.01, 6)
-        for d in proto.poll(t):
-            for r in vehicle.receive(d, t + 0.09):
-                due.append((t + 0.18, r))
-        for when, r in [x for x in due if x[0] <= t]:
-            proto.receive(r, when)
-        due = [x for x in due if x[0] > t]
-        proto.update_state(t)
+    _through(proto, MavlinkVehicle(Flapper(seed=1), unix_offset_s=1.7e9), 0.09)
     assert proto.tel.rtt_s == pytest.approx(0.18, abs=0.011)
 
 
