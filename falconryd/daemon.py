@@ -36,7 +36,7 @@ import signal
 import sys
 import time
 from collections.abc import Awaitable, Callable
-from typing import Any
+from typing import Any, NoReturn
 
 from falconryd import __version__
 from falconryd.aio import wait_event
@@ -119,6 +119,7 @@ class Daemon:
         self.ready = False
         self.exit_code = 0
         self.stop_reason: str | None = None
+        self._start_refused: str | None = None  # the last refusal of `start` that was logged
         self.failed: list[str] = []
         self._stop = asyncio.Event()
         self._force = asyncio.Event()
@@ -267,7 +268,7 @@ class Daemon:
 
     def _flight_command(self, name: str) -> dict[str, Any]:
         if name == "start" and self.stop_reason is None and not self.ready:
-            raise CommandError(
+            self._refuse_start(
                 "refusing 'start': not ready (waiting for "
                 + " and ".join(self._waiting_for())
                 + ")"
@@ -276,7 +277,9 @@ class Daemon:
         if name == "start" and self.stop_reason is None and self.station.state in startable:
             checklist = self.preflight()  # the flight log's own check is one of them
             if not checklist.passed:
-                raise CommandError(checklist.refusal())
+                self._refuse_start(checklist.refusal())
+        if name == "start":
+            self._start_refused = None
         out = self.station.command(name, self.clock())
         self._apply(out)
         reply = out.reply or {}
@@ -289,6 +292,14 @@ class Daemon:
             raise CommandError(str(reply.get("error")))
         log.info("operator: %s (%s → %s)", name, reply["prev"], reply["state"])
         return reply
+
+    def _refuse_start(self, why: str) -> NoReturn:
+        # In the log once per reason: a client asking again (falconryd sim, a script) does not
+        # flood the journal, and whoever reads it later still sees why nothing flew.
+        if why != self._start_refused:
+            self._start_refused = why
+            log.warning("operator: start refused: %s", why)
+        raise CommandError(why)
 
     def _user_set(self, req: dict[str, Any]) -> dict[str, Any]:
         """`falconryd user set`: a new participant's arm length and height, refused in flight."""

@@ -355,9 +355,12 @@ def test_no_radio_peer_not_ready_then_exit_1_with_one_clear_line(daemon_factory)
     assert set(st["daemon"]["waiting_for"]) == {"mocap", "radio"}
     refused = d.call("start")
     assert refused["ok"] is False and "not ready" in refused["error"]
+    assert d.call("start")["error"] == refused["error"]  # asked again: the same refusal
     rc = d.proc.wait(60)
     log = d.log()
     assert rc == 1
+    # ... in the journal too, once (a client that keeps asking does not flood it)
+    assert log.count("operator: start refused: refusing 'start': not ready (waiting for") == 1
     assert "task 'radio' failed: radio.uri 'udp://127.0.0.1:" in log
     assert "Traceback" not in log.split("task 'radio' failed")[1].split("\n")[1]
     assert d.notify.times("READY=1") == []
