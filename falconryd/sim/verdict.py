@@ -243,9 +243,9 @@ def evaluate(
     if x.get("failsafe_taken"):
         checks["failsafe_taken"] = "failsafe" in ob.states
     fp = ob.fault_position
-    near = fp is not None and (
-        math.hypot(end.position[0] - fp[0], end.position[1] - fp[1]) < IN_PLACE_M
-    )
+    # How far (horizontally) from where the failsafe began the drone ended (inf: no failsafe).
+    drift = math.inf if fp is None else math.hypot(end.position[0] - fp[0], end.position[1] - fp[1])
+    near = drift < IN_PLACE_M
     if x.get("lands_in_place"):
         # Down on the floor, motors off, not far from where the failsafe began.
         floor = [t for t, where in end.touchdowns if where == "floor"]
@@ -271,9 +271,6 @@ def evaluate(
             # little over it after the LAND (its momentum, not a seek: the daemon no longer
             # plans) — seeds 1013 and 1026 touched down on the palm 8 cm from the fault's
             # spot, just outside OVER_PALM_M then. Within DRIFT_ONTO_PALM_M it is in place.
-            fp = ob.fault_position
-            drift = math.inf if fp is None else math.hypot(end.position[0] - fp[0],
-                                                           end.position[1] - fp[1])  # fmt: skip
             on_palm = last == "palm" and (ob.fault_over_palm is True or drift <= DRIFT_ONTO_PALM_M)
             rule = (last == "floor" or on_palm) and near
         else:
