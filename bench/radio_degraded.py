@@ -1,13 +1,12 @@
 """Lockstep flights through a degraded radio: is the drone ever locked or cut in the air?
 
     python3 bench/radio_degraded.py [--seeds 50] [--backend crazyradio] [--loss 0.3]
-                                    [--latency 0.04] [--jitter 0.0] [--old-keepalive]
+                                    [--latency 0.04] [--jitter 0.0]
 
 palm-landing with the radio link losing `--loss` of its datagrams (both ways), `--latency`
 extra delay and `--jitter` (reordering) from t = 9 s for 10 s, through the approach. Counts
-the seeds whose vehicle was locked while airborne (its emergency-stop watchdog, or any
-lock), with the height it happened at, and the final states. `--old-keepalive` flies the
-keep-alive as it was before issue 10 (every 0.25 s, one copy) for the before/after.
+the seeds whose vehicle was locked while airborne (a firmware watchdog, or any lock), with
+the height it happened at, and the final states.
 """
 
 from __future__ import annotations
@@ -20,7 +19,6 @@ from pathlib import Path
 
 import yaml
 
-from falconryd.radio import crtp
 from falconryd.sim.lockstep import Lockstep
 from falconryd.sim.scenarios import _builtin_dir, load_scenario
 
@@ -67,20 +65,16 @@ def main() -> None:
     ap.add_argument("--loss", type=float, default=0.3)
     ap.add_argument("--latency", type=float, default=0.04)
     ap.add_argument("--jitter", type=float, default=0.0)
-    ap.add_argument("--old-keepalive", action="store_true")
     args = ap.parse_args()
-    if args.old_keepalive:
-        crtp.WATCHDOG_PERIOD_S, crtp.WATCHDOG_COPIES = 0.25, 1
     t0 = time.monotonic()
     with tempfile.TemporaryDirectory() as tmp:
         path = scenario_file(Path(tmp), args.loss, args.latency, args.jitter)
         rows = [fly(path, s, args.backend) for s in range(args.seeds)]
     in_air = [r for r in rows if r["lock"] and r["lock"]["flying"]]
     finals = collections.Counter(r["final"] for r in rows)
-    keep = "old (0.25 s × 1)" if args.old_keepalive else "new (0.1 s × 2)"
     took = time.monotonic() - t0
     print(f"{len(rows)} flights in {took:.0f} s: {args.backend}, loss {args.loss}, "
-          f"latency {args.latency} s, jitter {args.jitter} s, keep-alive {keep}")  # fmt: skip
+          f"latency {args.latency} s, jitter {args.jitter} s")  # fmt: skip
     print(f"locked in the air: {len(in_air)}/{len(rows)}"
           + "".join(f"\n  seed {r['seed']}: t {r['lock']['t']:.2f} s at {r['lock']['z']:.2f} m"
                     for r in in_air))  # fmt: skip

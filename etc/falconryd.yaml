@@ -141,9 +141,9 @@ safety:  # safety monitor (the last gate)
   # time constant of the battery voltage low-pass (rejects the sag of a thrust burst) [s]; default 1.0
   battery_filter_s: 1.0
 flight:  # takeoff and landing
-  # high-level takeoff height [m]; default 1.0; paper authors' code: 1.0 m
+  # takeoff height (absolute) [m]; default 1.0; paper authors' code: 1.0 m
   takeoff_height_m: 1.0
-  # high-level takeoff duration [s]; default 3.0; paper authors' code: 3 s
+  # takeoff duration (Crazyflie: a streamed climb; PX4: sets the climb rate) [s]; default 3.0; paper authors' code: 3 s
   takeoff_duration_s: 3.0
   # high-level landing duration [s]; default 3.0; paper authors' code: 3 s
   landing_duration_s: 3.0

@@ -454,11 +454,13 @@ class SafetySettings:
 @dataclass(frozen=True)
 class FlightSettings:
     takeoff_height_m: float = opt(
-        1.0, "high-level takeoff height", unit="m", lo=0.2, hi=2.5, paper="authors' code: 1.0 m"
+        1.0, "takeoff height (absolute)", unit="m", lo=0.2, hi=2.5, paper="authors' code: 1.0 m"
     )
     takeoff_duration_s: float = opt(
-        3.0, "high-level takeoff duration", unit="s", lo=0.5, hi=20, paper="authors' code: 3 s"
-    )
+        3.0,
+        "takeoff duration (Crazyflie: a streamed climb; PX4: sets the climb rate)",
+        unit="s", lo=0.5, hi=20, paper="authors' code: 3 s",
+    )  # fmt: skip
     landing_duration_s: float = opt(
         3.0, "high-level landing duration", unit="s", lo=0.5, hi=20, paper="authors' code: 3 s"
     )

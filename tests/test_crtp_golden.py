@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import math
 import struct
 
@@ -119,23 +120,60 @@ def test_param_set_by_name_matches_cflib(cf: FakeCrazyflie) -> None:
     assert crtp.param_set_by_name("stabilizer.estimator", "uint8_t", 2) == _one(cf)
 
 
-def test_protocol_actions_hand_over_to_high_level(cf: FakeCrazyflie) -> None:
+def _climb_z(data: bytes) -> tuple[float, float, float, float]:
+    """(x, y, z, yaw°) of a generic-commander position setpoint."""
+    port, _, payload = crtp.split(data)
+    assert port == crtp.PORT_COMMANDER_GENERIC and payload[0] == crtp.TYPE_POSITION
+    return struct.unpack("<ffff", payload[1:17])
+
+
+def test_protocol_takeoff_is_streamed_and_never_arms_the_emergency_stop_watchdog() -> None:
+    """TAKEOFF is a streamed climb (cflib's position setpoints at 50 Hz) from where the drone
+    stands, on a smooth profile to the height, then a hold; nothing arms the 1 s emergency-stop
+    watchdog, so the commander's own 0.5 s / 2 s watchdog covers every airborne phase."""
     proto = CrtpProtocol()
-    out = proto.action(RadioAction(ActionKind.TAKEOFF, height_m=1.0, duration_s=3.0), 0.0)
-    c, hl, sup = Commander(cf), HighLevelCommander(cf), Supervisor(cf)
-    c.send_notify_setpoint_stop(0)
-    hl.takeoff(1.0, 3.0, yaw=0.0)
-    sup.send_emergency_stop_watchdog()
-    sup.send_emergency_stop_watchdog()  # each keep-alive goes out twice (loss)
-    assert out == cf.sent
-    # watchdog keep-alive then runs on poll, at 10 Hz, two copies each: 40 in 2 s
-    sent = [d for k in range(103) for d in proto.poll(k * 0.02)]  # 0 .. 2.04 s
-    assert sent.count(crtp.supervisor_watchdog()) == 40
-    # and the supervisor state request (the uplink probe) at 20 Hz
-    assert 40 <= sent.count(crtp.supervisor_bitfield_request()) <= 42
-    assert proto.action(RadioAction(ActionKind.EMERGENCY_STOP), 2.0) == [
+    proto.pose(np.array([0.3, -0.2, 0.04]), np.array([1.0, 0.0, 0.0, 0.0]), 0.0, 0.0)
+    out = proto.action(RadioAction(ActionKind.TAKEOFF, height_m=1.0, duration_s=2.0), 0.0)
+    assert len(out) == 1 and _climb_z(out[0]) == pytest.approx((0.3, -0.2, 0.04, 0.0), abs=1e-6)
+    assert proto.climbing and not [d for d in proto.poll(0.0) if d[0] >> 4 == 7]
+    assert proto.next_deadline() == pytest.approx(0.02)  # the climb's next setpoint
+    sent = [d for k in range(1, 151) for d in proto.poll(k * 0.02)]  # to 3.0 s
+    assert crtp.supervisor_watchdog() not in sent
+    zs = [_climb_z(d)[2] for d in sent if crtp.split(d)[0] == crtp.PORT_COMMANDER_GENERIC]
+    assert len(zs) == 150  # one per 20 ms, on the grid
+    assert all(b >= a for a, b in itertools.pairwise(zs))  # straight up, never back
+    assert zs[49] == pytest.approx(0.52, abs=1e-6)  # half way at half time (t = 1.0 s)
+    assert zs[99:] == pytest.approx([1.0] * 51, abs=1e-6)  # at the top from 2.0 s: a hold
+    # no faster than the profile's peak: 35/16 · Δz / T
+    assert max(b - a for a, b in itertools.pairwise(zs)) / 0.02 <= 35 / 16 * 0.96 / 2.0
+    # the flight's own setpoint takes over; the climb streams nothing more
+    proto.setpoint(Setpoint(SetpointKind.POSITION, position=np.array([0.3, -0.2, 1.0])), 3.0)
+    assert not proto.climbing
+    late = [d for k in range(151, 200) for d in proto.poll(k * 0.02)]
+    assert not [d for d in late if crtp.split(d)[0] == crtp.PORT_COMMANDER_GENERIC]
+    assert proto.action(RadioAction(ActionKind.EMERGENCY_STOP), 4.0) == [
         crtp.supervisor_emergency_stop()
     ]
+
+
+def test_protocol_land_hands_over_to_high_level(cf: FakeCrazyflie) -> None:
+    """LAND yields the stream's priority, then the on-board land (cflib's bytes); a land ends
+    a streamed take-off under way; the supervisor state request runs at 20 Hz."""
+    proto = CrtpProtocol()
+    proto.pose(np.array([0.0, 0.0, 0.0]), np.array([1.0, 0.0, 0.0, 0.0]), 0.0, 0.0)
+    proto.action(RadioAction(ActionKind.TAKEOFF, height_m=1.0, duration_s=3.0), 0.0)
+    out = proto.action(RadioAction(ActionKind.LAND, height_m=0.0, duration_s=2.0), 0.5)
+    Commander(cf).send_notify_setpoint_stop(0)
+    HighLevelCommander(cf).land(0.0, 2.0, yaw=0.0)
+    assert out == cf.sent and not proto.climbing
+    sent = [d for k in range(26, 129) for d in proto.poll(k * 0.02)]  # 0.52 .. 2.56 s
+    assert not [d for d in sent if crtp.split(d)[0] == crtp.PORT_COMMANDER_GENERIC]
+    assert 40 <= sent.count(crtp.supervisor_bitfield_request()) <= 42
+
+
+def test_takeoff_without_a_position_is_refused() -> None:
+    with pytest.raises(CrtpError, match="position is unknown"):
+        CrtpProtocol().action(RadioAction(ActionKind.TAKEOFF, height_m=1.0, duration_s=2.0), 0.0)
 
 
 def test_velocity_yaw_hold_turns_toward_the_requested_yaw() -> None:

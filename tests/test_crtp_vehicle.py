@@ -27,7 +27,8 @@ class Link:
         self.vehicle = CrtpVehicle(self.flapper)
         self.proto = CrtpProtocol(pose_rate_hz=100.0)
         self.t = 0.0
-        self.keepalive = True
+        self.polling = True  # False: the PC goes quiet (nothing from `poll`)
+        self.keepalive = False  # True: feed the supervisor's emergency-stop watchdog
 
     def send(self, packets: list[bytes]) -> None:
         for d in packets:
@@ -42,8 +43,10 @@ class Link:
             self.send(self.proto.pose(f.position, f.quaternion, self.t, self.t))
             if each is not None:
                 each(self)
-            if self.keepalive:
+            if self.polling:
                 self.send(self.proto.poll(self.t))
+                if self.keepalive:
+                    self.send([crtp.supervisor_watchdog()])
             for r in self.vehicle.poll(self.t):
                 self.proto.receive(r, self.t)
 
@@ -60,6 +63,7 @@ def link() -> Link:
         )
     )
     lk.send(lk.proto.start_telemetry(lk.vehicle.log_ids(), 0.0, period_ms=100))
+    lk.send(lk.proto.pose(lk.flapper.position, lk.flapper.quaternion, 0.0, 0.0))
     lk.act(ActionKind.ARM)
     return lk
 
@@ -112,14 +116,36 @@ def test_takeoff_setpoints_land(link: Link) -> None:
 
 
 def test_emergency_stop_watchdog_fires_without_keepalive(link: Link) -> None:
+    """The simulated firmware: once fed, the supervisor's watchdog cuts 1 s after the last
+    keep-alive (falconryd never feeds it; cflib's `send_emergency_stop_watchdog` would)."""
+    link.keepalive = True
     link.act(ActionKind.TAKEOFF, height_m=1.0, duration_s=2.0)
     link.run(3.0)  # keep-alives flowing: still flying
     assert link.flapper.flying and not link.flapper.locked
-    link.keepalive = False  # the PC goes quiet during a high-level phase
+    link.keepalive = False
     link.run(3.9)
     assert not link.flapper.locked
     link.run(4.2)
     assert link.flapper.locked and link.vehicle.counters["watchdog_estops"] == 1
+
+
+def test_a_pc_silent_in_the_climb_is_ridden_out_then_stopped_at_2_s(link: Link) -> None:
+    """The streamed take-off leaves the drone under the commander's watchdog: 1.5 s of
+    silence mid-climb is ridden out level (no lock), the climb then goes on; a PC that
+    stays silent stops the motors 2 s after its last setpoint, never a hover forever."""
+    link.act(ActionKind.TAKEOFF, height_m=1.0, duration_s=2.0)
+    link.run(1.0)
+    link.polling = False  # frozen mid-climb
+    link.run(2.5)
+    assert link.flapper.flying and not link.flapper.locked
+    link.polling = True
+    link.run(5.0)
+    assert link.flapper.position[2] == pytest.approx(1.0, abs=0.1) and not link.flapper.locked
+    link.polling = False  # the PC dies at the top
+    link.run(6.9)
+    assert link.flapper.flying and not link.flapper.locked
+    link.run(7.2)
+    assert link.flapper.locked and link.vehicle.counters["watchdog_estops"] == 0
 
 
 def test_setpoint_watchdog_locks_after_2_s(link: Link) -> None:

@@ -37,7 +37,6 @@ from falconryd.radio.crtp import (
     CrtpError,
     CrtpProtocol,
     crazyflie_params,
-    supervisor_watchdog,
 )
 from falconryd.setpoint import ActionKind, RadioAction, Setpoint, Telemetry
 
@@ -51,7 +50,6 @@ POLL_MAX_WAIT_S = 0.05  # re-read the protocol's deadline at least this often
 # (a udp:// peer that went away without an error, a drone out of range).
 RECONNECT_BACKOFF_S = (0.5, 5.0)
 RECONNECT_SILENCE_S = 2.0
-KEEPALIVE = supervisor_watchdog()
 ARM_REPLY_TIMEOUT_S = 0.3
 ARM_TRIES = 4
 _drivers_ready = False
@@ -429,7 +427,7 @@ class CrazyradioBackend(Backend):
 
     async def _poll_loop(self) -> None:
         while True:
-            # When the protocol next needs to run (keep-alive, state request, link check).
+            # When the protocol next needs to run (a take-off setpoint, state request, link check).
             wait = min(self.proto.next_deadline() - self.clock(), POLL_MAX_WAIT_S)
             await asyncio.sleep(max(0.0, wait))
             for data in self.proto.poll(self.clock()):
@@ -514,8 +512,8 @@ class CrazyradioBackend(Backend):
         sender = self._sender
         if sender is None or self._closed:
             return  # not connected (yet, or any more): dropped, as on a lost link
-        if lane is Lane.URGENT or data == KEEPALIVE:
-            sender.urgent(data)  # the emergency-stop keep-alive goes ahead of everything
+        if lane is Lane.URGENT:
+            sender.urgent(data)  # the emergency stop goes ahead of everything
         elif lane is Lane.ACTION:
             sender.queue(data, supersede="setpoint")
         elif lane is Lane.ORDERED:

@@ -24,6 +24,7 @@ from falconryd.errors import BackendError
 from falconryd.events import VehicleRefused
 from falconryd.geometry import Quat, Vec, is_finite, quat_yaw, wrap_angle
 from falconryd.radio.round_trip import RoundTrips
+from falconryd.radio.streamed_takeoff import StreamedTakeoff
 from falconryd.setpoint import ActionKind, RadioAction, Setpoint, SetpointKind, Telemetry
 from falconryd.ticker import Decimator
 
@@ -88,11 +89,11 @@ PARAM_MISC_SETBYNAME = 0
 TELEMETRY_BLOCK_ID = 0x7A
 TELEMETRY_VARS = ("stateEstimate.x", "stateEstimate.y", "stateEstimate.z", "pm.vbat")
 
-# Supervisor's emergency-stop watchdog fires after 1 s without a keep-alive. We send one every
-# 0.1 s, each twice: at 30 % loss, 100 ms delay and reordering, all 20 of a 1 s window are lost
-# with probability 0.3**20 ≈ 3e-11; the backend sends them ahead of every other packet.
-WATCHDOG_PERIOD_S = 0.1
-WATCHDOG_COPIES = 2
+# No emergency-stop watchdog keep-alive is ever sent (`supervisor_watchdog` exists for the
+# simulated firmware and its tests): once armed, that 1 s compile-time watchdog stays armed for
+# the session, and a host frozen for 1 s would cut the motors in the air. The take-off is
+# streamed instead (`radio.streamed_takeoff`), so the commander's own watchdog (level out at
+# 0.5 s, motors off at 2 s) is the dead-man in every airborne phase.
 # The supervisor state request doubles as the uplink probe: its reply is the vehicle's
 # acknowledgement of what we send (udp:// has no link-layer acks). 20 Hz: with 30 % loss each
 # way a request is answered half the time, so `ack_timeout_s` (1 s) sees ~16 tries.
@@ -314,13 +315,12 @@ class CrtpProtocol:
       HOVER is a position setpoint at the point latched when the hover began).
     * `pose(p, q, t, now)`: one extpose packet, decimated to `pose_rate_hz`
       (the only pose decimator on the way to the drone).
-    * `action(a, now)`: supervisor / high-level packets; a high-level phase is
-      preceded by notify-setpoint-stop and starts the emergency-stop watchdog
-      keep-alive, which then runs for the rest of the session (once armed, the
-      firmware's watchdog cannot be disarmed, and the streamed-setpoint
-      watchdog does not run while the high-level commander flies).
-    * `poll(now)`: watchdog keep-alives, supervisor state requests and link
-      health, due by `now`; `next_deadline()` says when that is.
+    * `action(a, now)`: supervisor / high-level packets. TAKEOFF is streamed
+      (`radio.streamed_takeoff`: position setpoints from `poll`, until the
+      flight's own setpoints or another action take over); LAND is the
+      on-board land, preceded by notify-setpoint-stop.
+    * `poll(now)`: the streamed take-off's setpoints, supervisor state requests
+      and link health, due by `now`; `next_deadline()` says when that is.
     * `receive(datagram, now)`: supervisor replies, the telemetry log block,
       anything heard at all (link health).
     """
@@ -344,7 +344,6 @@ class CrtpProtocol:
             actions_sent=0,
             rx=0,
             rx_bad=0,
-            watchdog_sent=0,
             link_losses=0,
             probes_sent=0,
             probes_acked=0,
@@ -354,7 +353,7 @@ class CrtpProtocol:
         self._yaw_est: float | None = None
         self._pose_p: Vec | None = None
         self._hover: tuple[Vec, float] | None = None  # latched hold point and yaw
-        self._watchdog_next_s: float | None = None  # None: keep-alive not started
+        self._climb: StreamedTakeoff | None = None  # the streamed take-off under way
         self._bitfield_next_s = -math.inf
         self._bitfield: int | None = None
         self._link_lost = False
@@ -370,6 +369,7 @@ class CrtpProtocol:
         if not is_finite(sp.position, sp.velocity, sp.yaw_rad, sp.yaw_rate_rps):
             raise CrtpError(f"setpoint {sp.kind.value}: non-finite value")
         p, v = sp.position, sp.velocity
+        self._climb = None  # the flight's own setpoints take over from the streamed take-off
         if sp.kind is SetpointKind.POSITION:
             out = position_setpoint(p[0], p[1], p[2], math.degrees(sp.yaw_rad))
         elif sp.kind is SetpointKind.VELOCITY:
@@ -411,6 +411,8 @@ class CrtpProtocol:
         """The packets for one discrete action."""
         k = a.kind
         out: list[bytes]
+        if k is not ActionKind.ARM:
+            self._climb = None  # any other command ends a streamed take-off
         if k is ActionKind.ARM:
             out = [supervisor_arm(True)]
         elif k is ActionKind.DISARM:
@@ -419,13 +421,13 @@ class CrtpProtocol:
             out = [supervisor_emergency_stop()]
         elif k is ActionKind.STOP_MOTORS:
             out = [hl_stop(), stop_setpoint()]
+        elif k is ActionKind.TAKEOFF:
+            out = self._start_climb(a, now)
         else:
             # Hand over to the on-board high-level commander: the streamed setpoints must
-            # yield priority first, and from now on the emergency-stop watchdog is fed.
+            # yield priority first.
             out = [notify_setpoint_stop(0)]
-            if k is ActionKind.TAKEOFF:
-                out.append(hl_takeoff(a.height_m, a.duration_s, a.yaw_rad))
-            elif k is ActionKind.LAND:
+            if k is ActionKind.LAND:
                 out.append(hl_land(a.height_m, a.duration_s, a.yaw_rad))
             elif k is ActionKind.GOTO:
                 if a.position is None:
@@ -434,12 +436,32 @@ class CrtpProtocol:
                 out.append(hl_go_to(x, y, z, a.yaw_rad, a.duration_s))
             else:  # pragma: no cover - enum exhausted
                 raise CrtpError(f"unknown action {k}")
-            if self._watchdog_next_s is None:
-                out += [supervisor_watchdog()] * WATCHDOG_COPIES
-                self.tel.counters["watchdog_sent"] += WATCHDOG_COPIES
-                self._watchdog_next_s = now + WATCHDOG_PERIOD_S
         self.tel.counters["actions_sent"] += 1
         return out
+
+    def _start_climb(self, a: RadioAction, now: float) -> list[bytes]:
+        """TAKEOFF: a streamed climb from where the drone stands (its estimate, else the pose
+        last forwarded), heading held; the first setpoint goes out now."""
+        start = self.tel.position if self.tel.position is not None else self._pose_p
+        if start is None or not is_finite(start, a.height_m, a.duration_s):
+            raise CrtpError("takeoff: the drone's position is unknown (no estimate, no pose)")
+        yaw = self._yaw_est if self._yaw_est is not None else a.yaw_rad
+        self._climb = StreamedTakeoff(start, a.height_m, a.duration_s, yaw, now)
+        return self._climb_setpoint(now)
+
+    def _climb_setpoint(self, now: float) -> list[bytes]:
+        """The streamed take-off's setpoint if one is due at `now`."""
+        climb = self._climb
+        if climb is None or not climb.due(now):
+            return []
+        x, y, z = (float(c) for c in climb.point(now))
+        self.tel.counters["setpoints_sent"] += 1
+        return [position_setpoint(x, y, z, math.degrees(climb.yaw_rad))]
+
+    @property
+    def climbing(self) -> bool:
+        """True while the protocol streams a take-off of its own."""
+        return self._climb is not None
 
     @classmethod
     def from_settings(cls, settings: RadioSettings) -> CrtpProtocol:
@@ -475,12 +497,8 @@ class CrtpProtocol:
         ]
 
     def poll(self, now: float) -> list[bytes]:
-        """Keep-alives and state requests due by `now`; updates link health."""
-        out: list[bytes] = []
-        if self._watchdog_next_s is not None and now >= self._watchdog_next_s:
-            out += [supervisor_watchdog()] * WATCHDOG_COPIES
-            self.tel.counters["watchdog_sent"] += WATCHDOG_COPIES
-            self._watchdog_next_s = _next_on_grid(self._watchdog_next_s, WATCHDOG_PERIOD_S, now)
+        """Take-off setpoints and state requests due by `now`; updates link health."""
+        out = self._climb_setpoint(now)
         if now >= self._bitfield_next_s:
             out.append(supervisor_bitfield_request())
             self.tel.counters["probes_sent"] += 1
@@ -495,16 +513,11 @@ class CrtpProtocol:
         self.check_link(now)
         return out
 
-    @property
-    def keepalive_started(self) -> bool:
-        """True once the emergency-stop watchdog is being fed (it then runs for the session)."""
-        return self._watchdog_next_s is not None
-
     def next_deadline(self) -> float:
-        """When `poll` must next run: a keep-alive, a state request or a link-loss check."""
+        """When `poll` must next run: a take-off setpoint, a state request or a link-loss check."""
         t = self._bitfield_next_s
-        if self._watchdog_next_s is not None:
-            t = min(t, self._watchdog_next_s)
+        if self._climb is not None:
+            t = min(t, self._climb.next_s)
         if self.tel.last_rx_s is not None and not self._link_lost:
             # Just past the timeout (check_link counts a loss strictly after it).
             t = min(t, self.tel.last_rx_s + self.link_timeout_s + 1e-6)

@@ -5,9 +5,8 @@ description: >
   500 ms of no setpoints (holding its height); the PC must see the link as lost
   (radio.link_timeout_s, 0.5 s) and hold (FAILSAFE). A flight that lost its link
   never resumes by itself: once the link is back the drone lands in place and the
-  daemon waits in `halted` for the operator's `reset`. A silence over 1 s would cut
-  the motors: the emergency-stop watchdog the backend feeds from the first
-  high-level phase on (and over 2 s the setpoint watchdog would lock the drone).
+  daemon waits in `halted` for the operator's `reset`. A silence over 2 s would
+  stop the motors: the firmware's setpoint watchdog, the drone's dead-man.
 duration_s: 40
 operator:
   start_s: 2.0
