@@ -37,6 +37,7 @@ import numpy as np
 
 from falconryd.radio import crtp
 from falconryd.radio.crtp import CrtpError
+from falconryd.sim.stamped_udp import StampedUdp
 
 log = logging.getLogger(__name__)
 
@@ -507,23 +508,14 @@ class CrtpVehicle:
 # --- asyncio UDP server ---------------------------------------------------------------------
 
 
-class _CrtpDatagram(asyncio.DatagramProtocol):
-    def __init__(self, server: CrtpServer) -> None:
-        self.server = server
-
-    def connection_made(self, transport: asyncio.BaseTransport) -> None:
-        self.server.transport = transport  # type: ignore[assignment]
-
-    def datagram_received(self, data: bytes, addr: tuple[str, int]) -> None:
-        self.server.on_datagram(data, addr)
-
-
 class CrtpServer:
     """A CrtpVehicle on a UDP socket: replies go to the sender; periodic data to the last client.
 
     `clock()` gives the vehicle's time; `advance(t)`, when given, steps the
     simulation to `t` before each datagram and poll (standalone real-time use).
-    `drop` (a callable returning True to drop) stands in for radio silence.
+    Each datagram reaches the vehicle at the time the kernel received it
+    (`sim.stamped_udp`), so a stalled world catching up hears it when it came.
+    `silent` (True: neither receive nor answer) stands in for radio silence.
     """
 
     def __init__(
@@ -537,20 +529,30 @@ class CrtpServer:
         self.clock = clock
         self.advance = advance
         self.poll_period_s = poll_period_s
-        self.transport: asyncio.DatagramTransport | None = None
+        self.udp: StampedUdp | None = None
         self.client: tuple[str, int] | None = None
         self.silent = False  # True: neither receive nor answer (radio silence)
         self._task: asyncio.Task[None] | None = None
+        self._last_now = -math.inf  # the latest time the vehicle was given
 
     @property
     def address(self) -> tuple[str, int]:
-        assert self.transport is not None
-        return self.transport.get_extra_info("sockname")[:2]
+        assert self.udp is not None
+        return self.udp.address
 
-    def on_datagram(self, data: bytes, addr: tuple[str, int]) -> None:
+    def receive_pending(self) -> None:
+        """Hand the vehicle every datagram waiting, each at its arrival time."""
+        if self.udp is None:
+            return
+        for age, data, addr in self.udp.read():  # all read first: a delivery steps the world
+            # never behind what the vehicle was last told (a poll may have run since it came)
+            self.on_datagram(data, addr, max(self.clock() - age, self._last_now))
+
+    def on_datagram(self, data: bytes, addr: tuple[str, int], now: float | None = None) -> None:
         if self.silent:
             return
-        now = self.clock()
+        now = self.clock() if now is None else now
+        self._last_now = now
         if self.advance is not None:
             self.advance(now)
         self.client = addr
@@ -558,8 +560,8 @@ class CrtpServer:
             self._send(reply, addr)
 
     def _send(self, data: bytes, addr: tuple[str, int]) -> None:
-        if self.transport is not None and not self.silent:
-            self.transport.sendto(data, addr)
+        if self.udp is not None and not self.silent:
+            self.udp.sendto(data, addr)
 
     async def _poll_loop(self) -> None:
         due = time.monotonic()
@@ -568,15 +570,16 @@ class CrtpServer:
             await asyncio.sleep(max(0.0, due - time.monotonic()))
             now = self.clock()
             if self.advance is not None:
-                self.advance(now)
+                self.advance(now)  # delivers what waited, at its arrival times, first
+            self._last_now = now
             out = self.vehicle.poll(now)
             if self.client is not None:
                 for d in out:
                     self._send(d, self.client)
 
     async def start(self, host: str = "127.0.0.1", port: int = 0) -> CrtpServer:
-        loop = asyncio.get_running_loop()
-        await loop.create_datagram_endpoint(lambda: _CrtpDatagram(self), local_addr=(host, port))
+        self.udp = StampedUdp(host, port)
+        asyncio.get_running_loop().add_reader(self.udp.fileno(), self.receive_pending)
         self._task = asyncio.create_task(self._poll_loop(), name="crtp-vehicle-poll")
         return self
 
@@ -585,8 +588,10 @@ class CrtpServer:
             self._task.cancel()
             with contextlib.suppress(asyncio.CancelledError):
                 await self._task
-        if self.transport is not None:
-            self.transport.close()
+        if self.udp is not None:
+            asyncio.get_running_loop().remove_reader(self.udp.fileno())
+            self.udp.close()
+            self.udp = None
 
     async def __aenter__(self) -> CrtpServer:
         return self

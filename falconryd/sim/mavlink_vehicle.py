@@ -64,6 +64,7 @@ from falconryd.geometry import (
 )
 from falconryd.radio import mavlink_codec as mc
 from falconryd.radio.mavlink_codec import MavCodec, mavlink2
+from falconryd.sim.stamped_udp import StampedUdp
 from falconryd.ticker import Schedule
 
 M = mavlink2
@@ -667,22 +668,11 @@ class MavlinkVehicle:
 # --------------------------------------------------------------------------- asyncio UDP server
 
 
-class _VehicleUdp(asyncio.DatagramProtocol):
-    def __init__(self, server: MavlinkServer) -> None:
-        self.server = server
-
-    def connection_made(self, transport: asyncio.BaseTransport) -> None:
-        self.server.transport = transport  # type: ignore[assignment]
-
-    def datagram_received(self, data: bytes, addr: tuple[str, int]) -> None:
-        self.server.on_datagram(data, addr)
-
-    def error_received(self, exc: Exception) -> None:
-        self.server.vehicle.stats[f"udp error {type(exc).__name__}"] += 1
-
-
 class MavlinkServer:
-    """A `MavlinkVehicle` on a UDP socket: replies to senders, streams telemetry to every peer."""
+    """A `MavlinkVehicle` on a UDP socket: replies to senders, streams telemetry to every peer.
+
+    Each datagram reaches the vehicle at the time the kernel received it (`sim.stamped_udp`).
+    """
 
     def __init__(
         self,
@@ -700,19 +690,29 @@ class MavlinkServer:
         self.peers: dict[tuple[str, int], float] = {}
         if remote is not None:
             self.peers[remote] = clock()
-        self.transport: asyncio.DatagramTransport | None = None
+        self.udp: StampedUdp | None = None
         self._task: asyncio.Task[None] | None = None
+        self._last_now = -math.inf  # the latest time the vehicle was given
         self.paused = False  # tests: simulate a dead vehicle (drop all traffic both ways)
 
     @property
     def address(self) -> tuple[str, int]:
-        assert self.transport is not None
-        return self.transport.get_extra_info("sockname")[:2]
+        assert self.udp is not None
+        return self.udp.address
 
-    def on_datagram(self, data: bytes, addr: tuple[str, int]) -> None:
+    def receive_pending(self) -> None:
+        """Hand the vehicle every datagram waiting, each at its arrival time."""
+        if self.udp is None:
+            return
+        for age, data, addr in self.udp.read():  # all read first: a delivery steps the world
+            # never behind what the vehicle was last told (a poll may have run since it came)
+            self.on_datagram(data, addr, max(self.clock() - age, self._last_now))
+
+    def on_datagram(self, data: bytes, addr: tuple[str, int], now: float | None = None) -> None:
         if self.paused:
             return
-        now = self.clock()
+        now = self.clock() if now is None else now
+        self._last_now = now
         if self.step is not None:
             self.step(now)
         self.peers[addr] = now
@@ -720,8 +720,8 @@ class MavlinkServer:
             self._send(reply, addr)
 
     def _send(self, data: bytes, addr: tuple[str, int]) -> None:
-        if self.transport is not None and not self.transport.is_closing():
-            self.transport.sendto(data, addr)
+        if self.udp is not None:
+            self.udp.sendto(data, addr)
 
     async def _run(self) -> None:
         sched = Schedule(1.0 / self.poll_hz, self.clock())
@@ -731,7 +731,8 @@ class MavlinkServer:
             if sched.due(now) is None or self.paused:
                 continue
             if self.step is not None:
-                self.step(now)
+                self.step(now)  # delivers what waited, at its arrival times, first
+            self._last_now = now
             for data in self.vehicle.poll(now):
                 for addr in list(self.peers):
                     self._send(data, addr)
@@ -745,8 +746,10 @@ class MavlinkServer:
             with contextlib.suppress(asyncio.CancelledError):
                 await self._task
             self._task = None
-        if self.transport is not None:
-            self.transport.close()
+        if self.udp is not None:
+            asyncio.get_running_loop().remove_reader(self.udp.fileno())
+            self.udp.close()
+            self.udp = None
 
 
 async def serve_mavlink(
@@ -767,7 +770,7 @@ async def serve_mavlink(
     has written (PX4 SITL streams to 14540 this way).
     """
     server = MavlinkServer(vehicle, clock=clock, step=step, poll_hz=poll_hz, remote=remote)
-    loop = asyncio.get_running_loop()
-    await loop.create_datagram_endpoint(lambda: _VehicleUdp(server), local_addr=(host, port))
+    server.udp = StampedUdp(host, port)
+    asyncio.get_running_loop().add_reader(server.udp.fileno(), server.receive_pending)
     server.start()
     return server

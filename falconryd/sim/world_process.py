@@ -127,6 +127,11 @@ class WorldProcess:
         # The vehicles' own logic (PX4's offboard-loss failsafe, the emergency-stop watchdog),
         # run on the grid while the world catches up after a stall (endpoint time).
         self.supervisors: list[Callable[[float], None]] = []
+        # The endpoints' `receive_pending`: before the world steps, what waits in their sockets
+        # reaches the vehicles at its arrival time (a stall is the simulator's, not a radio
+        # silence: the radio did not stop because this process did).
+        self.inbound: list[Callable[[], None]] = []
+        self._taking = False
 
     def clock(self) -> float:
         """World time (s since t0)."""
@@ -148,12 +153,25 @@ class WorldProcess:
 
     def advance(self, t: float) -> None:
         """Step the world on its grid up to endpoint time t (scenario time t − offset),
-        recording truth every 10 ms; measure the lag."""
+        recording truth every 10 ms; measure the lag. Datagrams waiting in the endpoints'
+        sockets are delivered first, each after the world stepped to its arrival time."""
         if self.held:
             return  # the drone rests, the user waits: nothing moves before the scenario starts
-        t = t - self.offset
-        k_end = math.floor(t / PHYSICS_PERIOD_S + 1e-9)
-        if k_end <= self._k:
+        if self._taking:  # an endpoint delivering a datagram steps the world to its arrival
+            self._step_to(t - self.offset)
+            return
+        self._measure_lag(t - self.offset)
+        self._taking = True
+        try:
+            for receive_pending in self.inbound:
+                receive_pending()
+        finally:
+            self._taking = False
+        self._step_to(t - self.offset)
+
+    def _measure_lag(self, t: float) -> None:
+        """How late the host let the world run, before it catches up (scenario time t)."""
+        if math.floor(t / PHYSICS_PERIOD_S + 1e-9) <= self._k:
             return
         # Due at (k+1)·P, stepped now at t: how late the host let the world run (counted
         # from the ready line on: opening the endpoints is not the world running late).
@@ -167,6 +185,11 @@ class WorldProcess:
                 log.warning(
                     "world: %.0f ms behind the wall clock at t=%.2f s (host starved)", lag * 1e3, t
                 )
+
+    def _step_to(self, t: float) -> None:
+        """Step on the grid up to scenario time t, truth every 10 ms, the vehicles' own logic
+        at each stop of a catch-up."""
+        k_end = math.floor(t / PHYSICS_PERIOD_S + 1e-9)
         f = self.world.flapper
         while self._k < k_end:
             # Next stop: the next truth sample or the end, whichever comes first (fixed steps).
@@ -250,6 +273,7 @@ class WorldProcess:
             await motive.close()
             await crtp.close()
             raise _listen_error(exc, "MAVLink", o.host, o.mavlink_port, "--mavlink-port") from None
+        self.inbound = [crtp.receive_pending, mav.receive_pending]
         duration = o.run_for_s(sc.duration_s)
         ready = {
             "ready": True,

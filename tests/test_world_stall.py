@@ -1,0 +1,64 @@
+"""A stalled world hears the radio when it spoke: datagrams reach the drone at their arrival time.
+
+The world process is stalled here by blocking its event loop (what SIGSTOP or a
+starved host does to it); a real UDP socket keeps receiving meanwhile. On
+wake-up the world catches up on its grid and hands each waiting datagram to
+the vehicle at the kernel's receive time, so the drone's firmware sees no
+radio silence the radio never had — and the world still reports its lag.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import socket
+import time
+
+import pytest
+
+from falconryd.radio import crtp
+from falconryd.sim.crtp_vehicle import CrtpVehicle, serve_crtp
+from falconryd.sim.scenarios import load_scenario
+from falconryd.sim.world_process import WorldOptions, WorldProcess
+
+pytestmark = pytest.mark.wallclock
+
+STALL_S = 0.6
+
+
+async def test_datagrams_sent_during_a_stall_arrive_at_their_time() -> None:
+    wp = WorldProcess(load_scenario("palm-landing"), 0, WorldOptions())
+    vehicle = CrtpVehicle(wp.world.flapper)
+    server = await serve_crtp(vehicle, "127.0.0.1", 0, wp.clock, wp.advance)
+    wp.supervisors = [vehicle.supervise]
+    wp.inbound = [server.receive_pending]
+    wp.measuring = True
+    client = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        wp.advance(wp.clock())
+        await asyncio.sleep(0.05)
+        commander = wp.world.flapper.commander
+        sent_at = []
+        # The loop is blocked (the world stalled): three setpoints go out 0.2 s apart.
+        for k in range(3):
+            sent_at.append(wp.clock())
+            client.sendto(crtp.position_setpoint(0.0, 0.0, 0.5 + k, 0.0), server.address)
+            time.sleep(STALL_S / 3)
+        woke = wp.clock()
+        seen: list[tuple[float, float]] = []
+        real_set = commander.set_streamed
+
+        def spy(sp, now):  # what the firmware was told, and when
+            seen.append((sp.z, now))
+            real_set(sp, now)
+
+        commander.set_streamed = spy
+        await asyncio.sleep(0.05)  # the loop runs again: the world catches up
+    finally:
+        client.close()
+        await server.close()
+    assert [z for z, _ in seen] == [0.5, 1.5, 2.5]
+    for (_, now), t in zip(seen, sent_at, strict=True):
+        assert now == pytest.approx(t, abs=0.02), "delivered at its arrival, not at wake-up"
+    assert woke - sent_at[0] >= STALL_S * 0.9  # it really was stalled that long
+    # the stall is still the simulator's to report
+    assert wp.lag_max_s >= STALL_S * 0.9
