@@ -5,15 +5,14 @@
 # the filtered voltage falls below the low threshold (6.4 V) at ≈ 62.3 s and counts as low
 # 5 s later, ≈ 67.4 s (CRTP; MAVLink ≈ 1 s later). The user stretches at 56 s — before
 # "below low", which starts no new approach, so the approach begins — and from 58 s walks
-# sideways with the arm out (4.4 m at 0.5–0.7 m/s: stops between ≈ 64.3 and 66.8 s); the
-# drone follows the palm. Across seeds the low therefore comes while the drone still
-# follows (it lands in place: on the floor, or on the palm if it is over it), or during the
-# final descent once the user has stopped (the descent onto the palm finishes): the rule of
-# docs/interaction.md in each case (`lands_by_the_battery_rule`). At these walking speeds
-# every seed flown so far was still following at the low (in place, on the floor); at
-# 0.7–1.1 m/s some seeds landed on the palm just before the low (seeds 0 and 1000, CRTP:
-# the scenario then tests nothing and fails), so the final-descent branch is not yet
-# exercised reliably here (tests/test_lipo.py covers it sans-IO).
+# sideways with the arm out, back and forth (6.0 m at 0.45–0.6 m/s: stops between ≈ 68.0
+# and 71.3 s); the drone follows the palm. The walk outlasts the low on both backends, so
+# the low comes while the drone still follows (it lands in place: on the floor, or on the
+# palm if it is over it), or — for the fastest walkers — during the last approach or the
+# final descent (the descent onto the palm finishes): the rule of docs/interaction.md in
+# each case (`lands_by_the_battery_rule`). A shorter walk (4.4 m at 0.5–0.7 m/s, before
+# issue 10's sixth session) let some MAVLink seeds land on the palm before the low, and the
+# scenario then tested nothing. tests/test_lipo.py covers the final-descent branch sans-IO.
 name: low-battery-approach
 description: >
   A pack just above the pre-flight threshold (29 % charge, 7.42 V at rest). The user
@@ -36,8 +35,8 @@ human:
   gesture: bent
   script:
     - {t: 56.0, action: stretch}
-    - {t: 58.0, action: walk, path: [[0.0, 1.2], [0.0, -0.8], [0.0, 0.4]],
-       speed_mps: {range: [0.5, 0.7]}}
+    - {t: 58.0, action: walk, path: [[0.0, 1.2], [0.0, -0.8], [0.0, 1.0], [0.0, 0.0]],
+       speed_mps: {range: [0.45, 0.6]}}
 mocap:
   noise_m: {range: [0.0003, 0.001]}
 expect:
