@@ -127,12 +127,22 @@ def _climb_z(data: bytes) -> tuple[float, float, float, float]:
     return struct.unpack("<ffff", payload[1:17])
 
 
+def _state_reply(bits: int) -> bytes:
+    """The supervisor's answer to a state request (what the firmware sends)."""
+    payload = bytes((0x80 | crtp.SUP_GET_STATE_BITFIELD,)) + bits.to_bytes(2, "little")
+    return crtp.packet(crtp.PORT_SUPERVISOR, 0, payload)
+
+
+ARMED = _state_reply(crtp.SUP_BIT_ARMED | crtp.SUP_BIT_CAN_FLY)
+
+
 def test_protocol_takeoff_is_streamed_and_never_arms_the_emergency_stop_watchdog() -> None:
     """TAKEOFF is a streamed climb (cflib's position setpoints at 50 Hz) from where the drone
     stands, on a smooth profile to the height, then a hold; nothing arms the 1 s emergency-stop
     watchdog, so the commander's own 0.5 s / 2 s watchdog covers every airborne phase."""
     proto = CrtpProtocol()
     proto.pose(np.array([0.3, -0.2, 0.04]), np.array([1.0, 0.0, 0.0, 0.0]), 0.0, 0.0)
+    proto.receive(ARMED, 0.0)
     out = proto.action(RadioAction(ActionKind.TAKEOFF, height_m=1.0, duration_s=2.0), 0.0)
     assert len(out) == 1 and _climb_z(out[0]) == pytest.approx((0.3, -0.2, 0.04, 0.0), abs=1e-6)
     assert proto.climbing and not [d for d in proto.poll(0.0) if d[0] >> 4 == 7]
@@ -169,6 +179,38 @@ def test_protocol_land_hands_over_to_high_level(cf: FakeCrazyflie) -> None:
     sent = [d for k in range(26, 129) for d in proto.poll(k * 0.02)]  # 0.52 .. 2.56 s
     assert not [d for d in sent if crtp.split(d)[0] == crtp.PORT_COMMANDER_GENERIC]
     assert 40 <= sent.count(crtp.supervisor_bitfield_request()) <= 42
+
+
+def test_an_arm_lost_on_the_way_is_asked_again_and_the_climb_waits_for_it() -> None:
+    """30 % loss: the arm request (or its answer) may be lost. Until the supervisor's state
+    says armed, the request goes again every 0.2 s and the streamed climb holds its start
+    (a disarmed drone ignores setpoints); once armed, the climb starts from there."""
+    proto = CrtpProtocol()
+    proto.pose(np.array([0.0, 0.0, 0.0]), np.array([1.0, 0.0, 0.0, 0.0]), 0.0, 0.0)
+    proto.receive(_state_reply(crtp.SUP_BIT_CAN_FLY), 0.0)  # on the floor, disarmed
+    arm = proto.action(RadioAction(ActionKind.ARM), 0.0)
+    proto.action(RadioAction(ActionKind.TAKEOFF, height_m=1.0, duration_s=2.0), 0.0)
+    sent = [d for k in range(1, 50) for d in proto.poll(k * 0.02)]  # nothing answers: ~1 s
+    assert sent.count(arm[0]) == 4  # at 0.2, 0.4, 0.6, 0.8 s
+    zs = [_climb_z(d)[2] for d in sent if crtp.split(d)[0] == crtp.PORT_COMMANDER_GENERIC]
+    assert zs and max(zs) == pytest.approx(0.0)  # held at the start
+    proto.receive(ARMED, 1.0)  # it took
+    later = [d for k in range(50, 150) for d in proto.poll(k * 0.02)]
+    assert arm[0] not in later
+    zs = [_climb_z(d)[2] for d in later if crtp.split(d)[0] == crtp.PORT_COMMANDER_GENERIC]
+    assert zs[0] < 0.01 and zs[-1] == pytest.approx(1.0, abs=0.01)  # from the start, no step
+    assert max(b - a for a, b in itertools.pairwise(zs)) / 0.02 <= 35 / 16 * 1.0 / 2.0
+    assert not proto.take_refusals()
+
+
+def test_an_arm_never_confirmed_is_a_refusal_after_2_s() -> None:
+    proto = CrtpProtocol()
+    proto.pose(np.array([0.0, 0.0, 0.0]), np.array([1.0, 0.0, 0.0, 0.0]), 0.0, 0.0)
+    proto.action(RadioAction(ActionKind.ARM), 0.0)
+    for k in range(1, 110):
+        proto.poll(k * 0.02)
+    (refusal,) = proto.take_refusals()
+    assert refusal.action is ActionKind.ARM and "did not confirm arming" in refusal.reason
 
 
 def test_takeoff_without_a_position_is_refused() -> None:

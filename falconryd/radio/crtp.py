@@ -105,6 +105,11 @@ BITFIELD_PERIOD_S = 0.05
 # each side ignores the other's answers.
 RTT_PROBE_EVERY = 2
 RTT_PROBE_HEADER = 0xFA
+# ARM on a lossy link: the supervisor's state (20 Hz) says whether it took; until it does, the
+# arm request goes again every ARM_RESEND_PERIOD_S, for ARM_RESEND_S in all (the supervisor
+# answers a repeated arm request again, arming once). Unconfirmed by then: a refusal.
+ARM_RESEND_PERIOD_S = 0.2
+ARM_RESEND_S = 2.0
 # Vehicle lock bits (supervisor.h): locked or crashed stay so until a reboot.
 SUP_LOCK_BITS = SUP_BIT_LOCKED | SUP_BIT_CRASHED
 # Yaw hold for velocity setpoints: the firmware's velocity mode takes a yaw *rate*.
@@ -349,11 +354,14 @@ class CrtpProtocol:
             probes_acked=0,
             arm_replies=0,
             rtt_probes_sent=0,
+            arm_resent=0,
         )
         self._yaw_est: float | None = None
         self._pose_p: Vec | None = None
         self._hover: tuple[Vec, float] | None = None  # latched hold point and yaw
         self._climb: StreamedTakeoff | None = None  # the streamed take-off under way
+        self._arm_until: float | None = None  # an ARM not yet confirmed: re-sent until then
+        self._arm_next_s = math.inf
         self._bitfield_next_s = -math.inf
         self._bitfield: int | None = None
         self._link_lost = False
@@ -413,8 +421,12 @@ class CrtpProtocol:
         out: list[bytes]
         if k is not ActionKind.ARM:
             self._climb = None  # any other command ends a streamed take-off
+            if k is not ActionKind.TAKEOFF:
+                self._arm_until = None  # ... and a pending ARM
         if k is ActionKind.ARM:
             out = [supervisor_arm(True)]
+            self._arm_until = now + ARM_RESEND_S
+            self._arm_next_s = now + ARM_RESEND_PERIOD_S
         elif k is ActionKind.DISARM:
             out = [supervisor_arm(False)]
         elif k is ActionKind.EMERGENCY_STOP:
@@ -450,13 +462,45 @@ class CrtpProtocol:
         return self._climb_setpoint(now)
 
     def _climb_setpoint(self, now: float) -> list[bytes]:
-        """The streamed take-off's setpoint if one is due at `now`."""
+        """The streamed take-off's setpoint if one is due at `now`. Until the drone is known
+        armed the climb waits at its start (a disarmed drone ignores setpoints: a climb that
+        ran on meanwhile would be a step when the arm lands)."""
         climb = self._climb
-        if climb is None or not climb.due(now):
+        if climb is None or not climb.is_due(now):
             return []
+        if not self._armed():
+            climb.restart(now)
+        climb.due(now)  # the next one, on the climb's grid
         x, y, z = (float(c) for c in climb.point(now))
         self.tel.counters["setpoints_sent"] += 1
         return [position_setpoint(x, y, z, math.degrees(climb.yaw_rad))]
+
+    def _armed(self) -> bool:
+        """The supervisor said so: its state, or its answer to our arm request."""
+        b = self._bitfield
+        return b is not None and bool(b & SUP_BIT_ARMED)
+
+    def _arm_resend(self, now: float) -> list[bytes]:
+        """A pending ARM: done once the drone says armed; asked again meanwhile; a refusal
+        when it stays unconfirmed for ARM_RESEND_S."""
+        until = self._arm_until
+        if until is None:
+            return []
+        if self._armed():
+            self._arm_until = None
+            return []
+        if now >= until:
+            self._arm_until = None
+            self._refusals.append(VehicleRefused(
+                now, "SUPERVISOR_ARM", ActionKind.ARM, None,
+                f"the drone did not confirm arming within {ARM_RESEND_S:g} s (a lossy link?)",
+            ))  # fmt: skip
+            return []
+        if now < self._arm_next_s:
+            return []
+        self._arm_next_s = _next_on_grid(self._arm_next_s, ARM_RESEND_PERIOD_S, now)
+        self.tel.counters["arm_resent"] += 1
+        return [supervisor_arm(True)]
 
     @property
     def climbing(self) -> bool:
@@ -498,7 +542,7 @@ class CrtpProtocol:
 
     def poll(self, now: float) -> list[bytes]:
         """Take-off setpoints and state requests due by `now`; updates link health."""
-        out = self._climb_setpoint(now)
+        out = self._arm_resend(now) + self._climb_setpoint(now)
         if now >= self._bitfield_next_s:
             out.append(supervisor_bitfield_request())
             self.tel.counters["probes_sent"] += 1
@@ -518,6 +562,8 @@ class CrtpProtocol:
         t = self._bitfield_next_s
         if self._climb is not None:
             t = min(t, self._climb.next_s)
+        if self._arm_until is not None:
+            t = min(t, self._arm_next_s, self._arm_until)
         if self.tel.last_rx_s is not None and not self._link_lost:
             # Just past the timeout (check_link counts a loss strictly after it).
             t = min(t, self.tel.last_rx_s + self.link_timeout_s + 1e-6)

@@ -59,10 +59,18 @@ class StreamedTakeoff:
         z0 = float(self.start[2])
         return np.array([self.start[0], self.start[1], z0 + (self.height_m - z0) * s])
 
+    def restart(self, now: float) -> None:
+        """Start the climb again from `now` (the drone is not yet armed: it waits there)."""
+        self.t0 = now
+
+    def is_due(self, now: float) -> bool:
+        """A setpoint is due at `now` (a microsecond early counts: float grid times)."""
+        return now >= self.next_s - 1e-6
+
     def due(self, now: float) -> bool:
         """True when a setpoint is due at `now`; then the next one is scheduled on the grid."""
-        if now < self.next_s:
+        if not self.is_due(now):
             return False
-        periods = math.floor((now - self.t0) / STREAM_PERIOD_S + 1e-9) + 1
+        periods = math.floor((now - self.t0) / STREAM_PERIOD_S + 1e-6) + 1
         self.next_s = self.t0 + periods * STREAM_PERIOD_S
         return True
