@@ -468,7 +468,8 @@ class Pilot:
         """What the vehicle itself reports: a lock it did not get from us is an event."""
         if tel is None or not tel.connected or tel.state not in VEHICLE_LOCKED:
             return
-        reason = f"the drone reports itself {tel.state}: its own emergency stop cut the motors"
+        reason = (f"the drone reports itself {tel.state}: its firmware stopped the motors "
+                  "(no setpoint for 2 s, an emergency stop, or a crash)")  # fmt: skip
         self._last_fault = "vehicle_locked"
         self.safety.interventions += 1
         self._events.append(SafetyIntervention(now, "vehicle_locked", reason, None))
