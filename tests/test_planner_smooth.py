@@ -581,3 +581,35 @@ def test_a_palm_sweeping_at_the_drone_does_not_take_it_into_the_landing_corridor
     r_c = CFG.safety.corridor_radius_m
     assert closest(avoid=True) > r_c + 0.05
     assert closest(avoid=False) < r_c  # the rule is what keeps it out
+
+
+def test_a_palm_stretched_over_a_drone_just_under_it_never_makes_the_gate_act():
+    """The drone holds just under the landing corridor's floor (5 cm under the palm's height,
+    a STAY after a bend), wobbling by its hover's few millimetres, as the user stretches at it
+    at 1.3 m/s: the planner backs away from the palm but, this near the corridor, within its
+    speed cap, so when the palm overtakes it the gate has nothing to clamp. Measured to the
+    corridor's side only, the drone fled at 0.5 m/s and a wobble of height took it into the
+    corridor: the gate clamped speed and acceleration (stay-approach, tuning seed 2007)."""
+    from falconryd.safety.monitor import CORRIDOR_BELOW_PALM_M, SafetyMonitor
+
+    mon = SafetyMonitor(CFG)
+    start, drift = np.array([0.15, 0.0, 1.2]), np.array([1.3, 0.0, 0.0])
+    drone = np.array([0.68, 0.0, 1.2 - CORRIDOR_BELOW_PALM_M - 0.004])
+    pl = planner_at(drone)
+    p, v, inside = drone.copy(), np.zeros(3), 0
+    for k in range(75):
+        t = k * DT
+        palm = start + drift * min(t, 0.4)
+        pv = drift if t < 0.4 else np.zeros(3)
+        if k % 5 == 0:
+            inp = PlanInput(Mode.APPROACH, p.copy(), v, CHEST, palm, FACING, palm_vel=pv)
+            pl.tick(inp, t)
+        at_p = p + np.array([0.0, 0.0, 0.006 * math.sin(2 * math.pi * 4 * t)])  # hover wobble
+        scene = Scene(t, body_at(CHEST), body_at(palm, pv), body_at(at_p, v))
+        sp = mon.filter(pl.setpoint(at_p, t, drone_vel=v, scene=scene, sent=mon.last_command),
+                        scene, t)  # fmt: skip
+        assert [e.intervention for e in mon.drain_events()] == [], t
+        inside += mon.in_corridor(scene, at_p)
+        v = sp.velocity
+        p = p + v * DT  # the drone flies its command
+    assert inside > 0  # the palm did overtake it: the corridor's cap was what mattered

@@ -53,7 +53,12 @@ from falconryd.planner.domains import (
     facing_cos,
     final_target,
 )
-from falconryd.safety.monitor import RESPONSE_S, SafetyMonitor, allowed_closing_speed
+from falconryd.safety.monitor import (
+    CORRIDOR_BELOW_PALM_M,
+    RESPONSE_S,
+    SafetyMonitor,
+    allowed_closing_speed,
+)
 from falconryd.scene import Scene
 from falconryd.setpoint import Setpoint, SetpointKind
 
@@ -694,15 +699,30 @@ class SmoothPlanner:
         )
         corridor = near and g.in_corridor(scene, p)
         cap = gate_cap = ENV_SPEED_SHARE * (g.s.corridor_speed_mps if corridor else self._v_cap)
+        stretch = self._walk == 0.0  # the palm moves by the arm alone (or not at all)
         if near and not corridor and scene.palm is not None:
-            # Toward the corridor the cap falls to the corridor's with the distance to its edge
-            # (ENV_CORRIDOR_RAMP): a cap that dropped at the edge would be a step in the command.
+            # Toward the corridor the cap falls to the corridor's with the distance to it
+            # (ENV_CORRIDOR_DECEL): a cap that dropped at its edge would be a step in the
+            # command. The distance to the corridor's cylinder, its floor included, and closed
+            # by the palm's own drift toward the drone too: a drone held just under the palm
+            # fled a 1.3 m/s stretch at 0.45 m/s and slipped into the corridor by a centimetre
+            # of height (stay-approach, tuning seed 2007: the gate's speed and acceleration
+            # clamps). The cap then falls at ENV_CORRIDOR_DECEL whatever closes the gap — for
+            # a user who stands: one who walks at the drone (the palm leading) must be fled at
+            # full speed for the keep-out (moving-user, tuning seed 2009: 4 → 8 keep-out pushes).
             palm = scene.palm.position
-            edge = np.array([palm[0], palm[1], p[2]], dtype=float)
+            floor = float(palm[2]) - CORRIDOR_BELOW_PALM_M
+            edge = np.array([palm[0], palm[1], max(float(p[2]), floor)], dtype=float)
             if g.in_corridor(scene, edge):
-                gap = horizontal_distance(p, palm) - g.s.corridor_radius_m
+                gap_h = max(horizontal_distance(p, palm) - g.s.corridor_radius_m, 0.0)
+                gap = math.hypot(gap_h, max(floor - float(p[2]), 0.0))
                 v_c = ENV_SPEED_SHARE * g.s.corridor_speed_mps
-                cap = min(cap, math.sqrt(v_c**2 + 2.0 * ENV_CORRIDOR_DECEL * max(gap, 0.0)))
+                cap = min(cap, math.sqrt(v_c**2 + 2.0 * ENV_CORRIDOR_DECEL * gap))
+                away = horizontal(p - palm)
+                n_away = norm(away)
+                u = float(self._palm_vel @ away) / n_away if n_away > 1e-6 else 0.0
+                if u > 1e-3 and stretch:  # the palm closes the gap at u: be at v_c by then
+                    cap = min(cap, v_c + ENV_CORRIDOR_DECEL * gap / u)
         v = _cap_norm(v, cap)
         T = g.horizon
         bmin, bmax = g.box(scene, p)
@@ -728,7 +748,13 @@ class SmoothPlanner:
             if closing > cap:
                 v = v + (closing - cap) * n
         if near and not corridor and scene.palm is not None and self._avoid_corridor():
+            # Away from a palm swept at the drone; from a stretching arm within the cap toward
+            # the corridor: it catches the drone anyway, and inside the corridor the gate allows
+            # only its corridor speed (stay-approach, tuning seed 2007: a 1.3 m/s stretch
+            # overtook the drone fleeing at 0.5 m/s).
             v = self._outside_corridor(v, scene.palm.position, p)
+            if stretch:
+                v = _cap_norm(v, cap)
         last, t_last = self._last_cmd, self._t_cmd
         if sent is not None and sent[0] is not None and sent[1] is not None:
             last, t_last = np.asarray(sent[0], dtype=float), sent[1]

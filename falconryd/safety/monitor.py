@@ -118,6 +118,8 @@ _EPS = 1e-6
 # The drone this far outside the fence is a fault whatever the planner says (m): mocap noise
 # and a drone resting on the fence's edge stay below it.
 FENCE_FAULT_MARGIN_M = 0.05
+# The landing corridor reaches this far below the palm (m): a drone just under the palm is in it.
+CORRIDOR_BELOW_PALM_M = 0.05
 # Any setpoint number beyond this is hostile; it is bounded before any geometry.
 _BIG = 1e4
 
@@ -365,7 +367,7 @@ class SafetyMonitor:
             return False
         return (
             horizontal_distance(p, palm.position) <= self.s.corridor_radius_m
-            and float(p[2]) >= float(palm.position[2]) - 0.05
+            and float(p[2]) >= float(palm.position[2]) - CORRIDOR_BELOW_PALM_M
         )
 
     def box(self, scene: Scene, p: Vec) -> tuple[Vec, Vec]:
