@@ -92,9 +92,9 @@ planner:  # approach planning, paper §IV
   kp_track: 4.0
   # acceleration feed-forward k_a in v_ref + k_a·a_ref [s]; default 0.25
   k_accel_ff: 0.25
-  # smooth planner, STAY/brake: horizontal position gain on (p_ref − p) while braking and holding the rest point [1/s]; default 6.0
+  # smooth planner, STAY/brake and the final descent: horizontal position gain on (p_ref − p) while braking, holding the rest point and over the palm [1/s]; default 6.0
   kp_hold: 6.0
-  # smooth planner, STAY/brake: horizontal velocity damping on (v_ref − v_drone), stiffens the hold against hover turbulence; default 1.0
+  # smooth planner, STAY/brake and the final descent: horizontal velocity damping on (v_ref − v_drone), stiffens the hold against hover turbulence; default 1.0
   kd_hold: 1.0
   # setpoint streaming rate (sampled from the 10 Hz plan) [Hz]; default 50.0
   setpoint_rate_hz: 50.0

@@ -315,16 +315,16 @@ class PlannerSettings:
     )
     kp_hold: float = opt(
         6.0,
-        "smooth planner, STAY/brake: horizontal position gain on (p_ref − p) while braking and "
-        "holding the rest point",
+        "smooth planner, STAY/brake and the final descent: horizontal position gain on "
+        "(p_ref − p) while braking, holding the rest point and over the palm",
         unit="1/s",
         lo=0,
         hi=10,
     )
     kd_hold: float = opt(
         1.0,
-        "smooth planner, STAY/brake: horizontal velocity damping on (v_ref − v_drone), "
-        "stiffens the hold against hover turbulence",
+        "smooth planner, STAY/brake and the final descent: horizontal velocity damping on "
+        "(v_ref − v_drone), stiffens the hold against hover turbulence",
         lo=0,
         hi=3,
     )

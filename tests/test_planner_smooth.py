@@ -131,7 +131,7 @@ def test_output_is_velocity_feed_forward_plus_position_trim():
     assert sp.yaw_rad == pytest.approx(yaw_towards(drone, CHEST), abs=0.05)
 
 
-def test_hold_adds_stiffness_and_damping_only_in_stay_and_brake():
+def test_hold_adds_stiffness_and_damping_only_in_stay_brake_and_final():
     # Approach: the drone's measured velocity does not enter the command.
     pl = planner_at(at(2.0, 0))
     pl.tick(PlanInput(Mode.APPROACH, pl.p, pl.v, CHEST, PALM, FACING), 0.0)
@@ -148,6 +148,15 @@ def test_hold_adds_stiffness_and_damping_only_in_stay_and_brake():
     want = np.array([*(P.kp_hold * err[:2] - P.kd_hold * vel[:2]), P.kp_track * err[2]])
     assert sp.velocity == pytest.approx(want)
     assert P.kd_hold > 0 and P.kp_hold > P.kp_track  # the defaults do stiffen the hold
+    # FINAL: the same horizontal hold over the palm centre; the descent keeps kp_track.
+    pl = planner_at(PALM + np.array([0.0, 0.0, 0.25]))
+    pl.tick(PlanInput(Mode.FINAL, pl.p, pl.v, CHEST, PALM, FACING), 0.0)
+    p_ref, v_ref, a_ref = pl.reference()
+    sp = pl.setpoint(p_ref - err, 0.0, drone_vel=vel)
+    trim = P.kp_track * err + P.k_accel_ff * a_ref + v_ref
+    hold = (P.kp_hold - P.kp_track) * err[:2] + P.kd_hold * (v_ref[:2] - vel[:2])
+    want = np.array([*(trim[:2] + hold), trim[2]])
+    assert sp.velocity == pytest.approx(want)
 
 
 def test_lockstep_stay_stops_short_on_known_bad_seeds(tmp_path):

@@ -22,7 +22,8 @@ within the jerk limit, and the rest point is then held — no overshoot,
 because the reference never reverses. Braking and holding use stiffer
 horizontal gains (`planner.kp_hold`, and `kd_hold` on the drone's measured
 velocity) so the drone neither runs past the braking reference nor wanders
-off the rest point in hover turbulence.
+off the rest point in hover turbulence; so does the final descent, which
+holds the drone over the palm's centre.
 """
 
 from __future__ import annotations
@@ -191,7 +192,11 @@ class SmoothPlanner:
         # loop alone is soft (≈ 2.6 and 1.7 1/s on x and y with the Flapper gains), so the drone
         # ran past the braking reference and hover turbulence walked it a couple of cm off the
         # rest point. Damping on the measured velocity stiffens that loop; the higher gain on
-        # the position error is then still well damped. Not used while moving toward the palm.
+        # the position error is then still well damped. Also in FINAL: with the plain gain the
+        # drone descended 1.5–2 cm off the palm centre (the firmware's loop is that soft), and a
+        # palm that moved as the motors stopped made that a miss (tuning seeds 2000–2014 of
+        # stay-approach and palm-landing: landing error mean 1.41 → 1.00 cm). Not used while
+        # moving toward the palm.
         self.kp_hold = p.kp_hold
         self.kd_hold = p.kd_hold
         self.descent_speed = max(p.descent_speed_mps, DESCENT_SHARE * cfg.safety.corridor_speed_mps)
@@ -636,7 +641,7 @@ class SmoothPlanner:
         self._t_sp = now
         ff = v_ref * np.array([self.ff_gain, self.ff_gain, 1.0])
         v_cmd = ff + self.ka * self.a + self.kp * err + self._i
-        if self.mode in (None, Mode.STAY, Mode.BRAKE):
+        if self.mode in (None, Mode.STAY, Mode.BRAKE, Mode.FINAL):
             hold = np.zeros(3)
             hold[:2] = (self.kp_hold - self.kp) * err[:2]
             if drone_vel is not None and is_finite(drone_vel):
