@@ -62,3 +62,32 @@ async def test_datagrams_sent_during_a_stall_arrive_at_their_time() -> None:
     assert woke - sent_at[0] >= STALL_S * 0.9  # it really was stalled that long
     # the stall is still the simulator's to report
     assert wp.lag_max_s >= STALL_S * 0.9
+
+
+async def test_the_mavlink_endpoint_also_delivers_at_arrival() -> None:
+    """The same on the MAVLink endpoint: each peer is heard at the time it spoke."""
+    from falconryd.sim.mavlink_vehicle import MavlinkVehicle, serve_mavlink
+
+    wp = WorldProcess(load_scenario("palm-landing"), 0, WorldOptions())
+    vehicle = MavlinkVehicle(wp.world.flapper)
+    server = await serve_mavlink(vehicle, "127.0.0.1", 0, clock=wp.clock, step=wp.advance)
+    wp.inbound = [server.receive_pending]
+    wp.measuring = True
+    clients = [socket.socket(socket.AF_INET, socket.SOCK_DGRAM) for _ in range(3)]
+    try:
+        wp.advance(wp.clock())
+        await asyncio.sleep(0.05)
+        sent_at = []
+        for c in clients:  # the loop is blocked: the world stalls while they speak
+            sent_at.append(wp.clock())
+            c.sendto(b"\xfe\x00", server.address)  # not MAVLink: heard all the same
+            time.sleep(STALL_S / 3)
+        await asyncio.sleep(0.05)
+        heard = [server.peers.get(("127.0.0.1", c.getsockname()[1])) for c in clients]
+    finally:
+        for c in clients:
+            c.close()
+        await server.close()
+    for h, t in zip(heard, sent_at, strict=True):
+        assert h is not None and h == pytest.approx(t, abs=0.02)
+    assert wp.lag_max_s >= STALL_S * 0.9
