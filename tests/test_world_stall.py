@@ -91,3 +91,23 @@ async def test_the_mavlink_endpoint_also_delivers_at_arrival() -> None:
     for h, t in zip(heard, sent_at, strict=True):
         assert h is not None and h == pytest.approx(t, abs=0.02)
     assert wp.lag_max_s >= STALL_S * 0.9
+
+
+async def test_a_stall_is_measured_when_a_datagram_wakes_the_world_first() -> None:
+    """The endpoint's reader may run before the world's own timer after a stall: delivering
+    the first datagram at its (early) arrival must still count the lag up to now."""
+    wp = WorldProcess(load_scenario("palm-landing"), 0, WorldOptions())
+    vehicle = CrtpVehicle(wp.world.flapper)
+    server = await serve_crtp(vehicle, "127.0.0.1", 0, wp.clock, wp.advance)
+    wp.inbound = [server.receive_pending]
+    wp.measuring = True
+    client = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        wp.advance(wp.clock())
+        client.sendto(crtp.position_setpoint(0.0, 0.0, 0.5, 0.0), server.address)
+        time.sleep(STALL_S)  # the world stalls after it came
+        server.receive_pending()  # the reader runs first
+    finally:
+        client.close()
+        await server.close()
+    assert wp.lag_max_s >= STALL_S * 0.9

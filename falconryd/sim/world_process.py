@@ -160,7 +160,9 @@ class WorldProcess:
         if self._taking:  # an endpoint delivering a datagram steps the world to its arrival
             self._step_to(t - self.offset)
             return
-        self._measure_lag(t - self.offset)
+        # Against the wall clock too: a datagram's arrival (t) may be well before now, and a
+        # world catching up from a stall must not look on time because of it.
+        self._measure_lag(max(t, self.clock()) - self.offset)
         self._taking = True
         try:
             for receive_pending in self.inbound:
