@@ -6,6 +6,7 @@ backend's `MavlinkProtocol` packs, the vehicle parses, and back.
 
 from __future__ import annotations
 
+import itertools
 import math
 
 import numpy as np
@@ -17,6 +18,7 @@ from falconryd.geometry import quat_from_euler
 from falconryd.radio.mavlink_codec import MavCodec, mavlink2
 from falconryd.radio.mavlink_protocol import MavlinkProtocol
 from falconryd.setpoint import ActionKind, RadioAction, Setpoint, SetpointKind
+from falconryd.sim import mavlink_vehicle
 from falconryd.sim.flapper import Flapper
 from falconryd.sim.mavlink_vehicle import MavlinkVehicle
 
@@ -128,6 +130,41 @@ def test_a_repeated_takeoff_during_the_takeoff_is_accepted_and_does_not_restart_
     assert acks(codec, ls.replies) == [(M.MAV_CMD_NAV_TAKEOFF, M.MAV_RESULT_ACCEPTED)]
     ls.run(ls.t + 3.0)
     assert ls.vehicle.mode_name == "AUTO.LOITER" and abs(ls.flapper.position[2] - 1.0) < 0.1
+
+
+@pytest.mark.parametrize("how", ["nav_land", "set_mode"])
+def test_a_repeated_land_during_the_land_is_accepted_and_does_not_restart_it(how: str) -> None:
+    """A retry after a lost COMMAND_ACK, or the daemon's land sent again: PX4's Commander
+    accepts the mode it is in, and its Navigator starts the land (from where the drone is,
+    at rest) only on the change into AUTO.LAND. Restarting it mid-descent brakes the drone
+    and bounces it back up (the lockstep loss battery's "climbs during the land")."""
+    ls = Lockstep()
+    ls.takeoff(1.0, 2.0)
+    codec = MavCodec(system_id=255, component_id=190)
+
+    def land() -> None:
+        if how == "nav_land":
+            ls.send([gcs_command(codec, M.MAV_CMD_NAV_LAND, *[math.nan] * 6, 0.0, now=ls.t)])
+        else:
+            main, sub = mavlink_vehicle.MODE_LAND
+            mode = float(M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED)
+            ls.send([gcs_command(codec, M.MAV_CMD_DO_SET_MODE, mode, main, sub, now=ls.t)])
+
+    land()
+    ls.run(ls.t + 1.5)
+    descending = float(ls.flapper.velocity[2])
+    assert ls.vehicle.mode_name == "AUTO.LAND" and descending < -0.1
+    heights = []
+    ls.replies.clear()
+    land()
+    assert acks(codec, ls.replies)[-1][1] == M.MAV_RESULT_ACCEPTED
+    for _ in range(40):
+        ls.run(ls.t + 0.02)
+        heights.append(float(ls.flapper.position[2]))
+    assert all(b < a for a, b in itertools.pairwise(heights)), heights  # no bounce
+    assert [e for _, e in ls.vehicle.events].count("AUTO.LAND (NAV_LAND)") <= 1
+    ls.run(ls.t + 5.0)
+    assert not ls.flapper.flying and ls.flapper.position[2] < 0.02
 
 
 def test_velocity_feed_forward_reaches_the_firmware_velocity_loop() -> None:

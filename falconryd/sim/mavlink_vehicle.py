@@ -13,6 +13,11 @@ What it does, as PX4 does it:
   estimate" preflight check, unless forced with 21196) and disarm (refused
   in the air unless forced: the kill); NAV_TAKEOFF; NAV_LAND; DO_SET_MODE;
   DO_FLIGHTTERMINATION; a small PARAM table;
+- a NAV_TAKEOFF in AUTO.TAKEOFF, or a NAV_LAND (or DO_SET_MODE AUTO.LAND) in
+  AUTO.LAND, is accepted and changes nothing, as in PX4: Commander accepts the
+  mode it is already in, and the Navigator starts a mode (`on_activation`:
+  the land's descent from where the drone is) only when the mode changes, so a
+  client's retry after a lost COMMAND_ACK never restarts the descent;
 - OFFBOARD only while setpoints stream faster than 2 Hz, and the
   offboard-loss failsafe: no setpoint for COM_OF_LOSS_T (1 s) → hold
   (AUTO.LOITER), COM_FAIL_ACT_T (5 s) later → land;
@@ -478,7 +483,8 @@ class MavlinkVehicle:
         if cmd == M.MAV_CMD_NAV_LAND:
             if not self.armed:
                 return denied
-            self._start_land(now, p[6], "NAV_LAND")
+            if self.mode != MODE_LAND:  # PX4: a NAV_LAND in AUTO.LAND leaves the land alone
+                self._start_land(now, p[6], "NAV_LAND")
             return ok
         if cmd == M.MAV_CMD_DO_SET_MODE:
             return self._command_set_mode(int(p[1]), int(p[2]), now)
@@ -527,7 +533,8 @@ class MavlinkVehicle:
         if (main, sub) == MODE_LAND:
             if not self.armed:
                 return M.MAV_RESULT_DENIED
-            self._start_land(now, None, "DO_SET_MODE")
+            if self.mode != MODE_LAND:
+                self._start_land(now, None, "DO_SET_MODE")
             return M.MAV_RESULT_ACCEPTED
         if (main, sub) == MODE_READY:
             return M.MAV_RESULT_ACCEPTED
