@@ -173,7 +173,8 @@ def ending(m: dict[str, Any]) -> str:
         return "cut"
     if m.get("start_refused"):
         return "refused"  # never took off: the daemon named why (`start_refused`)
-    return "down" if m.get("final_state") in ("idle", "landed", "failsafe", "estop", "halted") else "?"
+    down = ("idle", "landed", "failsafe", "estop", "halted")
+    return "down" if m.get("final_state") in down else "?"
 
 
 def row(ms: list[dict[str, Any]]) -> dict[str, Any]:

@@ -96,11 +96,18 @@ LAND_RETRY_S = 1.0
 MAX_RETRIES = 5
 # A land the vehicle did not follow (`safety.land_watch`: a late streamed setpoint won on board)
 # is sent again at once, this many times (each an event); then the fault `land_not_taken`: the
-# daemon streams the descent itself (the stream is what wins on board). This close above the
-# ground a land that does not take stops the motors instead (a drop the Flapper survives),
-# unless the drone is climbing (it would be higher when the stop arrives).
+# daemon streams the descent itself (the stream is what wins on board) — at once when the land
+# fails this close above the ground, unless the drone climbs (a takeoff the vehicle still
+# flies: the LAND again). The streamed descent slows to DESCENT_SLOW_MPS through the last
+# LAND_SLOW_HEIGHT_M and ends as a landing does: the motors stop once the drone is down (within
+# DESCENT_DOWN_M of the ground and still: GROUND_SPEED_MPS; without a fresh pose, the vehicle's
+# word), never in the air. Still not down DESCENT_FLOOR_TIMEOUT_S after passing below
+# LAND_SLOW_HEIGHT_M, it rests on something higher than the ground: the motors stop then.
 MAX_LAND_TRIES = 2
-LAND_CUT_HEIGHT_M = 0.15
+LAND_SLOW_HEIGHT_M = 0.15
+DESCENT_SLOW_MPS = 0.15
+DESCENT_DOWN_M = 0.03
+DESCENT_FLOOR_TIMEOUT_S = 3.0
 # After the motors were stopped (a touchdown, a landing, a halt) the vehicle must stop flying.
 # A setpoint that overtook the stop on the link, or a stop that was lost, starts them again:
 # once the vehicle still says it flies this long after the stop (its state reports come at
@@ -155,7 +162,8 @@ class Pilot:
         self._land_watch = LandWatch(cfg.flight.landing_speed_mps)
         self._land_tries = 0  # LANDs sent again because the last one did not take
         self._descent = False  # `land_not_taken`: the PC streams the descent
-        self._motors_cut = False  # ... and stopped the motors near the floor
+        self._descent_low_since: float | None = None  # ... below LAND_SLOW_HEIGHT_M since then
+        self._motors_cut = False  # ... and stopped the motors on the floor
         self._retry: list[RadioAction] = []  # STOP_MOTORS / DISARM to send again
         self._retries = 0
         self._motors_off_retry_at = 0.0  # the next "motors still on" stop, at the earliest
@@ -294,6 +302,7 @@ class Pilot:
             self._land_retry_at = None
             self._land_tries = 0
             self._descent = self._motors_cut = False
+            self._descent_low_since = None
         if prev not in row.quiet_after:
             self._actions += [self._entry_action(kind, prev, drone) for kind in row.on_entry]
         if st is S.TAKEOFF and prev is not S.LANDED_ON_PALM and drone is not None:
@@ -404,19 +413,23 @@ class Pilot:
         )
         z = float(d.position[2]) if fresh and d is not None else None
         above = None if z is None else z - self._land_watch.ground_m
-        near_floor = above is not None and above <= LAND_CUT_HEIGHT_M
+        near_floor = above is not None and above <= LAND_SLOW_HEIGHT_M
         if self._descent:
-            if near_floor and not self._motors_cut:
-                self._cut_motors(now, "the daemon's own descent reached the floor", above)
+            if not self._motors_cut:
+                self._check_descent(d.speed if fresh and d is not None else None, above, now)
+            return
+        tel = self._telemetry
+        if tel is not None and tel.land_unconfirmed:
+            self._land_watch.wait(now, z)  # its clock starts when the vehicle has it
             return
         reason = self._land_watch.check(z, now, resting=self._resting_on_palm(scene))
         if reason is None:
             return
         self.safety.interventions += 1
-        # A drone that climbs away (a takeoff the vehicle still flies) would fall from higher
-        # than it was seen by the time the stop arrives: it gets the LAND again, as higher up.
+        # Near the floor the daemon's slow descent is the shortest way down; but a drone that
+        # climbs away (a takeoff the vehicle still flies) gets the LAND again, as higher up.
         if near_floor and not self._land_watch.rising:
-            self._cut_motors(now, f"the land did not take ({reason})", above)
+            self._stream_descent(now, f"the land did not take near the floor ({reason})", above)
             return
         if self._land_tries < MAX_LAND_TRIES:
             self._land_tries += 1
@@ -426,32 +439,59 @@ class Pilot:
                                                    above))  # fmt: skip
             return
         # The vehicle keeps following something else: fly the descent from here, streamed.
+        self._stream_descent(now, f"{reason} after {MAX_LAND_TRIES + 1} LANDs", above)
+
+    def _stream_descent(self, now: float, why: str, above: float | None) -> None:
+        """The fault `land_not_taken`: the daemon streams the descent to the floor itself."""
         self._last_fault = "land_not_taken"
         self._needs_reset = self._needs_reset or "a land did not take"
         self._descent = True
         self._events.append(SafetyIntervention(
-            now, "land_not_taken",
-            f"{reason} after {MAX_LAND_TRIES + 1} LANDs: the daemon streams the descent", above,
+            now, "land_not_taken", f"{why}: the daemon streams the descent", above,
         ))  # fmt: skip
 
+    def _check_descent(self, speed: float | None, above: float | None, now: float) -> None:
+        """The streamed descent ends on the floor: the motors stop once the drone is down
+        (`speed`, `above`: the fresh pose's, None without one)."""
+        if above is not None and above <= LAND_SLOW_HEIGHT_M and self._descent_low_since is None:
+            self._descent_low_since = now
+        if above is not None and speed is not None:
+            if above <= DESCENT_DOWN_M and speed <= GROUND_SPEED_MPS:
+                self._cut_motors(now, "the daemon's own descent reached the floor", above)
+                return
+        elif self._vehicle_down():  # no fresh pose: the vehicle says it rests
+            self._cut_motors(now, "the daemon's own descent ended (the drone says it rests)", above)
+            return
+        low = self._descent_low_since
+        if low is not None and now - low >= DESCENT_FLOOR_TIMEOUT_S:
+            self._cut_motors(now, f"the daemon's own descent stopped short of the floor for "
+                                  f"{now - low:.1f} s (resting on something)", above)  # fmt: skip
+
     def _cut_motors(self, now: float, why: str, above: float | None) -> None:
-        """Near the floor, a land that does not take ends with the motors stopped."""
+        """The streamed descent is down: the motors stop (stream nothing more after)."""
         self._motors_cut = True
         self._descent = True  # stream nothing more (the stop is a streamed setpoint on CRTP)
         self._last_fault = "land_not_taken"
         self._needs_reset = self._needs_reset or "a land did not take"
+        where = "" if above is None else f" {above:.2f} m above the floor"
         self._events.append(SafetyIntervention(
-            now, "land_not_taken", f"{why}: motors stopped {above or 0.0:.2f} m above the floor",
-            above,
+            now, "land_not_taken", f"{why}: motors stopped{where}", above,
         ))  # fmt: skip
         self._actions.append(RadioAction(ActionKind.STOP_MOTORS))
 
     def _descent_setpoint(self, scene: Scene) -> Setpoint:
-        """`land_not_taken`: straight down at the failsafe landing speed, heading held."""
+        """`land_not_taken`: straight down at the failsafe landing speed, slowing through the
+        last LAND_SLOW_HEIGHT_M (no pose: slowly), heading held."""
         d = scene.drone
         yaw = quat_yaw(d.quaternion) if d is not None and is_finite(d.quaternion) else 0.0
-        v = np.array([0.0, 0.0, -self.cfg.flight.landing_speed_mps])
-        return Setpoint(SetpointKind.VELOCITY, velocity=v, yaw_rad=yaw)
+        high = (
+            d is not None
+            and is_finite(d.position)
+            and float(d.position[2]) - self._land_watch.ground_m > LAND_SLOW_HEIGHT_M
+        )
+        speed = self.cfg.flight.landing_speed_mps
+        speed = speed if high else min(speed, DESCENT_SLOW_MPS)
+        return Setpoint(SetpointKind.VELOCITY, velocity=np.array([0.0, 0.0, -speed]), yaw_rad=yaw)
 
     def _resting_on_palm(self, scene: Scene) -> bool:
         """Down on the palm (a land may end there): it stopped above the ground on purpose."""

@@ -75,6 +75,9 @@ class Telemetry:
     last_ack_s: float | None = None
     ack_quality: float | None = None  # 0..1, share of our probes answered (recent)
     rtt_s: float | None = None  # the link's probe round trip, high percentile (radio.round_trip)
+    # A LAND sent and not yet acknowledged by the vehicle (MAVLink: its COMMAND_ACK); always
+    # False where the backend has no such answer (CRTP). The land's clock starts once it is.
+    land_unconfirmed: bool = False
     battery_v: float | None = None
     state: str = "disconnected"  # backend-specific words: "disarmed", "armed", "flying", "locked"
     position: Vec | None = None  # the vehicle's own position estimate, world frame

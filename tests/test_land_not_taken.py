@@ -4,8 +4,9 @@ The reordering radio of the stress harness (real time, udp://) can hand the dron
 setpoint streamed just before the LAND after it; the simulated firmware, like commander.c,
 lets it win and forgets the on-board land. Here the lockstep radio replays that setpoint
 (real CRTP bytes) 30 ms after the LAND, and the daemon must see the drone not descend,
-send the land again, and in the end fly the descent itself — never leave it to the
-firmware's watchdog to cut the motors in the air.
+send the land again, and in the end fly the descent itself, slowly through the last 15 cm,
+to the floor — never leave it to the firmware's watchdog to cut the motors in the air, and
+never stop them above the floor.
 """
 
 from __future__ import annotations
@@ -101,14 +102,16 @@ def test_without_the_late_setpoint_the_drone_locks_in_the_air():
     assert ls.world.flapper.locked and max(cut) > 0.5
 
 
-def test_a_land_that_never_takes_is_a_fault_the_daemon_flies_the_descent_and_cuts_low():
+def test_a_land_that_never_takes_is_a_fault_the_daemon_flies_the_descent_to_the_floor():
     ls, fault, cut = fly(times=10)
     assert len(fault.replayed) == 3  # the LAND and the two sent again
     ev = not_taken(ls)
     assert "the daemon streams the descent" in ev[2]["reason"]
-    assert "motors stopped" in ev[-1]["reason"]
+    assert "reached the floor: motors stopped" in ev[-1]["reason"]
     f = ls.world.flapper
-    assert not f.locked and cut and max(cut) <= 0.16  # cut only near the floor
+    # the slow streamed descent ends on the floor (bench/stress.py's CUT_DROP_M: 5 cm), not
+    # with a cut 15 cm up (a 12 cm fall at 1.6 m/s before)
+    assert not f.locked and cut and max(cut) < 0.04
     assert f.pz < 0.01
     st = ls.station.status(ls.now)
     assert ls.station.state.value == "halted" and st["last_fault"] == "land_not_taken"

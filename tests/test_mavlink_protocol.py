@@ -149,6 +149,29 @@ def test_ack_stops_the_retries() -> None:
     assert "MAV_RESULT_DENIED" in proto.tel.last_error
 
 
+def test_a_land_is_unconfirmed_until_the_vehicle_acknowledges_it() -> None:
+    # What the land watch waits for: the LAND queued behind its MPC_LAND_SPEED write, then
+    # in flight, is not the vehicle's yet; its COMMAND_ACK (or giving up on it) ends that.
+    proto = MavlinkProtocol()
+    lpn = M.MAVLink_local_position_ned_message(0, 0.0, 0.0, -1.0, 0, 0, 0)
+    proto.receive(vehicle_packet(lpn), 0.0)
+    assert not proto.tel.land_unconfirmed
+    (param,) = decode(proto.action(RadioAction(ActionKind.LAND, height_m=0.0, duration_s=3.0), 0.1))
+    assert param.get_type() == "PARAM_SET" and proto.tel.land_unconfirmed
+    echo = M.MAVLink_param_value_message(b"MPC_LAND_SPEED", param.param_value, 9, 1, 0)
+    proto.receive(vehicle_packet(echo), 0.2)
+    assert proto.tel.land_unconfirmed  # the parameter is in, the LAND not yet
+    (land,) = [m for m in decode(proto.poll(0.2)) if m.get_type() == "COMMAND_LONG"]
+    assert land.command == M.MAV_CMD_NAV_LAND and proto.tel.land_unconfirmed
+    ack = M.MAVLink_command_ack_message(M.MAV_CMD_NAV_LAND, M.MAV_RESULT_ACCEPTED)
+    proto.receive(vehicle_packet(ack), 0.3)
+    assert not proto.tel.land_unconfirmed
+    proto.action(RadioAction(ActionKind.LAND, height_m=0.0, duration_s=3.0), 1.0)
+    for k in range(1, 300):  # never acknowledged: unconfirmed until the protocol gives up
+        proto.poll(1.0 + k * 0.01)
+    assert not proto.tel.land_unconfirmed and proto.pending() == []
+
+
 def test_refusals_are_typed_records_commands_and_parameters() -> None:
     """A DENIED land, an ARM never acknowledged and a PARAM_SET never echoed: each one typed
     record (what was asked, the action it carried, the vehicle's answer or None)."""

@@ -9,7 +9,14 @@ import pytest
 
 from falconryd.config import Config, replace
 from falconryd.fsm.flight import FlightError, FlightState
-from falconryd.pilot import HOVER_SETTLE_S, MAX_LAND_TRIES, TAKEOFF_SETTLE_S, Pilot
+from falconryd.pilot import (
+    DESCENT_FLOOR_TIMEOUT_S,
+    DESCENT_SLOW_MPS,
+    HOVER_SETTLE_S,
+    MAX_LAND_TRIES,
+    TAKEOFF_SETTLE_S,
+    Pilot,
+)
 from falconryd.planner.domains import Mode
 from falconryd.safety.land_watch import smooth_fraction
 from falconryd.scene import BodyState, Scene
@@ -494,12 +501,37 @@ def test_a_land_the_drone_does_not_follow_is_sent_again_then_the_daemon_flies_th
     sp = r.p.setpoint(scene(r.t, palm=BENT), r.t)
     assert sp is not None and sp.kind is SetpointKind.VELOCITY
     assert sp.velocity[2] == -CFG.flight.landing_speed_mps and sp.velocity[:2].tolist() == [0, 0]
-    # Down to the floor on its own stream, then the motors stop; the flight ends HALTED.
-    low = np.array([AIR[0], AIR[1], 0.12])
-    assert kinds(r.tick(drone=low, palm=BENT)) == [ActionKind.STOP_MOTORS]
-    assert r.p.setpoint(scene(r.t, drone=low, palm=BENT), r.t) is None
+    # Through the last 15 cm slowly, the motors still on: no cut in the air.
+    down = np.array([0.0, 0.0, -DESCENT_SLOW_MPS])
+    for z in (0.14, 0.1, 0.06, 0.04):
+        low = np.array([AIR[0], AIR[1], z])
+        assert kinds(r.tick(drone=low, palm=BENT, drone_v=down)) == []
+        sp = r.p.setpoint(scene(r.t, drone=low, palm=BENT, drone_v=down), r.t)
+        assert sp is not None and sp.velocity[2] == -DESCENT_SLOW_MPS
+    # On the floor and still: the motors stop, the stream ends; the flight ends HALTED.
+    floor = np.array([AIR[0], AIR[1], 0.005])
+    assert kinds(r.tick(drone=floor, palm=BENT, vehicle="flying")) == [ActionKind.STOP_MOTORS]
+    assert "reached the floor: motors stopped 0.01 m above the floor" in land_events(r)[-1].reason
+    assert r.p.setpoint(scene(r.t, drone=floor, palm=BENT), r.t) is None
     r.until(S.HALTED, drone=GROUND, palm=BENT)
     assert r.p.status()["needs_reset"] == "a land did not take"
+
+
+def test_the_streamed_descent_stops_short_of_a_higher_floor_after_a_while():
+    # Resting on something above the ground it expected (a mat, a box): still, 8 cm up.
+    r = Run()
+    t0, _ = landing(r)
+    while r.p.setpoint(scene(r.t, palm=BENT), r.t) is None:  # until it streams the descent
+        assert r.t < t0 + 6.0
+        r.tick(palm=BENT)
+    mat = np.array([AIR[0], AIR[1], 0.08])
+    acts = []
+    t_low = r.t + 0.1
+    while r.t < t_low + DESCENT_FLOOR_TIMEOUT_S + 0.5:
+        acts += [(r.t - t_low, k) for k in kinds(r.tick(drone=mat, palm=BENT))]
+    assert [k for _, k in acts] == [ActionKind.STOP_MOTORS]
+    assert acts[0][0] == pytest.approx(DESCENT_FLOOR_TIMEOUT_S, abs=0.11)
+    assert "stopped short of the floor" in land_events(r)[-1].reason
 
 
 def test_a_drone_that_climbs_during_the_land_gets_it_again_at_once():
@@ -511,18 +543,45 @@ def test_a_drone_that_climbs_during_the_land_gets_it_again_at_once():
     assert "climbs" in land_events(r)[0].reason
 
 
-def test_near_the_floor_a_land_that_does_not_take_stops_the_motors():
+def test_near_the_floor_a_land_that_does_not_take_is_streamed_down_slowly_not_cut():
     r = Run()
     r.airborne()
     low = np.array([AIR[0], AIR[1], 0.14])
     r.tick(drone=low, palm=BENT)
     r.p.command("land", r.t)
     acts = []
-    for _ in range(40):
+    for _ in range(20):
         acts += r.tick(drone=low, palm=BENT)
-    assert kinds(acts) == [ActionKind.LAND, ActionKind.STOP_MOTORS]
-    assert "motors stopped 0.14 m above the floor" in land_events(r)[0].reason
+    assert kinds(acts) == [ActionKind.LAND]  # no cut 14 cm up, and no LAND again
+    ev = land_events(r)
+    assert len(ev) == 1 and "near the floor" in ev[0].reason
+    assert ev[0].reason.endswith("the daemon streams the descent")
+    sp = r.p.setpoint(scene(r.t, drone=low, palm=BENT), r.t)
+    assert sp is not None and sp.velocity[2] == -DESCENT_SLOW_MPS
+    assert kinds(r.tick(drone=GROUND, palm=BENT, vehicle="flying")) == [ActionKind.STOP_MOTORS]
     r.until(S.HALTED, drone=GROUND, palm=BENT)
+
+
+def test_a_land_the_vehicle_has_not_acknowledged_is_not_judged_yet():
+    # MAVLink under loss: the LAND waits behind its speed parameter and is resent; the drone
+    # holds until the vehicle has it. Its clock starts at the acknowledgement.
+    r = Run()
+    r.airborne()
+    r.p.command("land", r.t)
+    t0 = r.t
+    pending = Telemetry(connected=True, last_rx_s=0.0, state="flying", land_unconfirmed=True)
+    acts = []
+    while r.t < t0 + 3.0:  # the hold would be judged "not descending" after ~1.1 s
+        r.t = round(r.t + 0.1, 6)
+        pending.last_rx_s = r.t
+        acts += r.p.tick(scene(r.t, palm=BENT), pending, r.t)
+    assert kinds(acts) == [ActionKind.LAND] and land_events(r) == []
+    t1 = r.t  # acknowledged now: from here the drone must descend, or the LAND goes again
+    acts = []
+    while r.t < t1 + 2.0:
+        acts += r.tick(palm=BENT)
+    assert ActionKind.LAND in kinds(acts)
+    assert "descended 0.00 m in 1." in land_events(r)[0].reason
 
 
 def test_near_the_floor_a_drone_that_climbs_during_the_land_gets_it_again_not_a_cut():

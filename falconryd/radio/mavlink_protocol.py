@@ -418,6 +418,7 @@ class MavlinkProtocol:
                 speed = max(0.05, (float(self.tel.position[2]) - a.height_m) / a.duration_s)
                 out += self._param_set(now, "MPC_LAND_SPEED", speed)
             out += self._command(now, M.MAV_CMD_NAV_LAND, 0, 0, 0, NAN, NAN, NAN, a.height_m)
+            self.tel.land_unconfirmed = True
             return out
         if k is ActionKind.GOTO:
             if a.position is None:
@@ -634,6 +635,7 @@ class MavlinkProtocol:
         """Link health and the `telemetry.state` word, as of `now`."""
         tel = self.tel
         tel.rtt_s = self._rtt.value(now)
+        tel.land_unconfirmed = self._waiting_for(_Command(M.MAV_CMD_NAV_LAND))
         heard = tel.age(now) < self.link_timeout_s
         connected = heard and self._uplink_ok(now)
         if self._was_connected and not connected:

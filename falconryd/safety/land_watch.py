@@ -23,7 +23,13 @@ A drone resting on the palm is not judged (it stopped above the ground on purpos
 For 1 m above the floor the verdict comes ≈ 1.1 s after the LAND, before the
 firmware's 2 s watchdog.
 
-Sans-IO: `begin(...)`, then `check(height, now, resting)` on every tick.
+A backend whose vehicle acknowledges the LAND (MAVLink's COMMAND_ACK; `Telemetry.land_unconfirmed`
+until then) starts the land's clock at the acknowledgement (`wait` on every tick before it): under
+loss the LAND, queued behind its speed parameter and resent, may reach the drone a second late,
+and the descent judged from the send time looked "not taken" (the lockstep loss battery's seed 31).
+
+Sans-IO: `begin(...)`, then `check(height, now, resting)` on every tick (`wait` instead while
+the vehicle has not confirmed the land).
 """
 
 from __future__ import annotations
@@ -74,6 +80,16 @@ class LandWatch:
         self.t0, self.z0 = (now, height) if height is not None else (None, None)
         self._z_min = math.inf if height is None else height
         self._since = None
+
+    def wait(self, now: float, height: float | None) -> None:
+        """The vehicle has not confirmed the land yet (its acknowledgement is on the way): the
+        land's clock starts later, from where the drone is then; nothing is judged meanwhile."""
+        if height is None or not math.isfinite(height):
+            self.t0 = self.z0 = None
+        else:
+            self.t0, self.z0, self._z_min = now, height, height
+        self._since = None
+        self.rising = False
 
     def expected_drop(self, now: float) -> float:
         """How far the slowest plausible land has descended by `now` − `lag_s` (m)."""
