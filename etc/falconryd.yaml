@@ -177,6 +177,8 @@ radio:  # radio backend
   ack_timeout_s: 1.0
   # a slower link (the probes' round trip, 90th percentile of the last 10) refuses the take-off and lands a flight in place: poses and setpoints reach the drone too late (a Crazyradio answers in a few ms) [s]; default 0.15
   link_rtt_max_s: 0.15
+  # take-off is refused while the vehicle answers a smaller share of our requests (its recent probe answers): a link this lossy drops commands and keep-alives; 30 % loss each way answers about half; default 0.3
+  link_min_answered: 0.3
   # Crazyflie: read-write cache of the log/param TOCs (cflib); null: download every time; default /var/lib/falconryd/toc-cache
   toc_cache_dir: /var/lib/falconryd/toc-cache
   crazyflie:  # Crazyflie parameters set on connect

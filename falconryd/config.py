@@ -545,6 +545,14 @@ class RadioSettings:
         lo=0.01,
         hi=5,
     )
+    link_min_answered: float = opt(
+        0.3,
+        "take-off is refused while the vehicle answers a smaller share of our requests (its "
+        "recent probe answers): a link this lossy drops commands and keep-alives; 30 % loss "
+        "each way answers about half",
+        lo=0,
+        hi=1,
+    )
     toc_cache_dir: str | None = opt(
         "/var/lib/falconryd/toc-cache",
         "Crazyflie: read-write cache of the log/param TOCs (cflib); null: download every time",

@@ -9,7 +9,9 @@ refused unless every check passes; `falconryd preflight` prints the list;
 
 Checks, in the order the operator fixes them:
 
-* the radio link is up and the vehicle was heard within `radio.link_timeout_s`;
+* the radio link is up and the vehicle was heard within `radio.link_timeout_s`, answers
+  fast enough (`radio.link_rtt_max_s`) and often enough (`radio.link_min_answered` of our
+  probes: a link lossier than that is refused, not flown);
 * the vehicle is not locked (an emergency stop or its watchdog fired: only a
   power cycle of the drone clears it, the firmware's rule);
 * drone, palm and chest are tracked and fresh;
@@ -165,6 +167,18 @@ def run_checks(
                          f"the radio link is slow (round trip {(rtt or 0) * 1000:.0f} ms, at most "
                          f"{rtt_max * 1000:.0f} ms): the drone would fly on late poses; move "
                          "the radio closer or away from interference"))  # fmt: skip
+    # A link that answers, but loses much of what we send: commands would need many tries
+    # and the keep-alives could lapse (the share of our probes answered, `ack_quality`).
+    answered = tel.ack_quality if tel is not None else None
+    least = cfg.radio.link_min_answered
+    checks.append(_check("link_clean", "radio link not too lossy",
+                         answered is None or answered >= least,
+                         "not measured" if answered is None
+                         else f"{answered * 100:.0f} % of requests answered",
+                         f"≥ {least * 100:.0f} %",
+                         f"the radio link loses too much ({(answered or 0) * 100:.0f} % of our "
+                         f"requests answered, at least {least * 100:.0f} %): move the radio "
+                         "closer or away from interference"))  # fmt: skip
     state = tel.state if tel is not None else "unknown"
     locked = state in LOCKED_STATES
     checks.append(_check("vehicle_unlocked", "drone not locked", not locked, state,

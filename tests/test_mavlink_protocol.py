@@ -121,6 +121,52 @@ def test_command_retries_then_times_out_with_a_named_error() -> None:
     assert proto.pending() == []
 
 
+def _retries_until_given_up(proto: MavlinkProtocol, send, lossy: bool) -> list:
+    """`send(now)` at 0, then poll at 100 Hz for 4 s with a vehicle that never acknowledges
+    it but, when `lossy`, is heard and answers half of the probes (30 % loss each way)."""
+    if isinstance(send, RadioAction):
+        action = send
+        send = lambda now: proto.action(action, now)  # noqa: E731
+    sent = decode(send(0.0))
+    vehicle = MavCodec(1, 1)
+    for k in range(1, 400):
+        now = k * 0.01
+        out = decode(proto.poll(now))
+        sent += [m for m in out if m.get_type() == "COMMAND_LONG"]
+        if lossy:
+            hb = M.MAVLink_heartbeat_message(M.MAV_TYPE_QUADROTOR, M.MAV_AUTOPILOT_PX4, 0, 0, 3, 3)
+            proto.receive(vehicle.pack(hb, now), now)
+            for m in out:
+                if m.get_type() == "TIMESYNC" and k % 20 < 10:  # every other second answered
+                    proto.receive(vehicle.pack(M.MAVLink_timesync_message(1, m.ts1), now), now)
+    return [m for m in sent if m.get_type() == "COMMAND_LONG"]
+
+
+def test_on_a_lossy_link_a_flight_command_is_resent_within_its_budget() -> None:
+    results: list = []
+    proto = MavlinkProtocol(on_command_result=lambda c, r: results.append((c, r)))
+    arms = _retries_until_given_up(proto, RadioAction(ActionKind.ARM), lossy=True)
+    assert proto.lossy(3.99) and 0.3 < (proto.tel.ack_quality or 0) < 0.9
+    # every 0.25 s until 2.5 s after the first send: 10 sends, then one named refusal
+    assert len(arms) == round(mp.COMMAND_BUDGET_S / mp.COMMAND_TIMEOUT_S)
+    assert [m.confirmation for m in arms] == list(range(len(arms)))
+    assert results == [(M.MAV_CMD_COMPONENT_ARM_DISARM, None)]
+    (refusal,) = proto.take_refusals()
+    assert refusal.action is ActionKind.ARM and "after 10 tries in 2.5 s" in refusal.reason
+
+
+def test_a_silent_vehicle_or_a_mode_request_gets_four_tries_only() -> None:
+    # A vehicle not heard at all is no lossy link: four tries (1 s), as before.
+    arms = _retries_until_given_up(MavlinkProtocol(), RadioAction(ActionKind.ARM), lossy=False)
+    assert len(arms) == mp.COMMAND_RETRIES
+    # Nor is a command that carries no flight action resent beyond four on a lossy link (it
+    # would hold the queue, and a LAND behind it, longer).
+    proto = MavlinkProtocol()
+    mode = lambda now: proto._command(now, M.MAV_CMD_DO_SET_MODE, 1.0, 6.0)  # noqa: E731
+    sent = _retries_until_given_up(proto, mode, lossy=True)
+    assert proto.lossy(3.99) and len(sent) == mp.COMMAND_RETRIES
+
+
 @pytest.mark.parametrize("sent_at", [15.9, 0.1, 1.7, 3.3, 7.05])
 def test_polled_at_its_own_deadline_the_protocol_moves_it(sent_at: float) -> None:
     # 15.9 + 0.25 is 16.15 exactly, while 16.15 − 15.9 < 0.25 in floating point: the retry

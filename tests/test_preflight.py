@@ -57,6 +57,8 @@ def test_all_pass_on_a_good_scene() -> None:
         ({}, {"connected": False, "last_rx_s": None}, "link", "nothing heard"),
         ({}, {"state": "locked"}, "vehicle_unlocked", "power-cycle"),
         ({}, {"rtt_s": 0.21}, "link_fast", "radio link is slow (round trip 210 ms"),
+        ({}, {"ack_quality": 0.22}, "link_clean", "loses too much (22 % of our requests "
+         "answered, at least 30 %)"),
         ({"drone": None}, {}, "drone_tracked", "drone is not seen"),
         ({"drone": body((2.5, 0, 0.02), age=0.5)}, {}, "drone_tracked", "stale"),
         ({"palm": body((0.3, 0.2, 1.1), trusted=False)}, {}, "palm_tracked", "palm"),
@@ -80,6 +82,14 @@ def test_each_failure_is_named_in_operator_words(scene_over, tel_over, key, word
         assert cl.as_dict()["failed"] == [key], line
     else:  # what depends on the drone's pose fails too, without repeating the cause
         assert line.count(";") == 0 and "the drone" in line, line
+
+
+def test_a_link_at_30_percent_loss_each_way_may_fly() -> None:
+    # bench/stress.py's `loss` case answers about half of the probes: flown (the commands are
+    # resent within their budget), not refused; a link at half that is refused.
+    assert run_checks(Config(), good_scene(), good_tel(ack_quality=0.49), NOW).passed
+    assert "link_clean" in failed(run_checks(Config(), good_scene(), good_tel(ack_quality=0.25),
+                                             NOW))  # fmt: skip
 
 
 def test_several_failures_all_named_in_one_line() -> None:

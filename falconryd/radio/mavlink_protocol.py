@@ -18,7 +18,9 @@ asyncio backend (`radio/mavlink.py`) and the lockstep simulation share it.
   stamped with the capture time, decimated to `mavlink_pose_rate_hz` by
   `ticker.Decimator` (the only pose decimator on the way to the vehicle).
 - Commands: COMMAND_LONG with retries (`confirmation` counts them) until
-  COMMAND_ACK or `COMMAND_RETRIES` timeouts; each outcome goes to
+  COMMAND_ACK or `COMMAND_RETRIES` timeouts — a flight action's command on a
+  lossy link (the vehicle heard, our probes answered < 90 %) until
+  `COMMAND_BUDGET_S` after its first send; each outcome goes to
   `on_command_result(command, result | None)` (None: no ACK). A refused or
   unacknowledged command, and a PARAM_SET never echoed, is a typed
   `events.VehicleRefused` record (`take_refusals`).
@@ -65,6 +67,19 @@ NAN = float("nan")
 
 COMMAND_TIMEOUT_S = 0.25  # resend a COMMAND_LONG not acknowledged within this
 COMMAND_RETRIES = 4  # sends in all before giving up
+# A flight action's command (ARM/DISARM, NAV_TAKEOFF, NAV_LAND, flight termination) on a lossy
+# link — the vehicle still heard, but answering fewer than LOSSY_ANSWER_SHARE of our probes or
+# with packets missing — keeps being resent, every COMMAND_TIMEOUT_S, until this long after its
+# first send: at 30 % loss each way one send in two is answered, and four tries missed one
+# take-off in sixteen (bench/stress.py `loss`: "ARM: no acknowledgement after 4 tries").
+# PX4 answers a repeated one without doing it twice (Commander: ARM when armed, NAV_TAKEOFF in
+# AUTO.TAKEOFF and NAV_LAND in AUTO.LAND are ACCEPTED and change nothing).
+COMMAND_BUDGET_S = 2.5
+LOSSY_ANSWER_SHARE = 0.9
+_PERSISTENT = frozenset({
+    M.MAV_CMD_COMPONENT_ARM_DISARM, M.MAV_CMD_NAV_TAKEOFF, M.MAV_CMD_NAV_LAND,
+    M.MAV_CMD_DO_FLIGHTTERMINATION,
+})  # fmt: skip
 PARAM_TIMEOUT_S = 0.25
 OFFBOARD_MIN_SETPOINTS = 5
 OFFBOARD_MIN_STREAM_S = 0.2
@@ -127,6 +142,7 @@ class _Pending:
     timeout_s: float
     params: tuple[float, ...] = ()
     urgent: bool = False  # sent at once, ahead of the queue (emergency stop)
+    first_s: float = math.nan  # its first send (the retry budget counts from it)
 
 
 class MavlinkProtocol:
@@ -221,7 +237,7 @@ class MavlinkProtocol:
         if busy and not entry.urgent:
             self._queue.append(entry)
             return []
-        entry.sent_s = now
+        entry.sent_s = entry.first_s = now
         self._pending[entry.key] = entry
         if isinstance(entry.key, _Command):
             self.counters["commands_sent"] += 1
@@ -590,7 +606,11 @@ class MavlinkProtocol:
             kind = _ACTION_OF.get(p.key.command)
             if p.key.command == M.MAV_CMD_COMPONENT_ARM_DISARM:
                 kind = ActionKind.ARM if p.params and p.params[0] >= 0.5 else ActionKind.DISARM
-        why = result if result is not None else f"no acknowledgement after {p.attempts} tries"
+        why = (
+            result
+            if result is not None
+            else f"no acknowledgement after {p.attempts} tries in {now - p.first_s:.1f} s"
+        )
         reason = f"{p.key.wire_name}: {why}"
         refusal = VehicleRefused(now, p.key.wire_name, kind, result, reason)
         self._refusals.append(refusal)
@@ -608,6 +628,24 @@ class MavlinkProtocol:
         self.counters["probes_acked"] += 1
         self._ack_ratio = min(1.0, self._ack_ratio + 0.05)
         self.tel.ack_quality = round(self._ack_ratio, 3)
+
+    def lossy(self, now: float) -> bool:
+        """The vehicle is heard, but the link loses packets: fewer of our probes answered than
+        LOSSY_ANSWER_SHARE, or its own packets missing (their sequence numbers)."""
+        tel = self.tel
+        if tel.age(now) >= self.link_timeout_s:
+            return False  # silent: not a lossy link but none
+        return any(q is not None and q < LOSSY_ANSWER_SHARE
+                   for q in (tel.ack_quality, tel.link_quality))  # fmt: skip
+
+    def _keep_trying(self, p: _Pending, now: float) -> bool:
+        """A flight action's command goes on being resent on a lossy link, within the budget."""
+        return (
+            isinstance(p.key, _Command)
+            and p.key.command in _PERSISTENT
+            and now - p.first_s + p.timeout_s <= COMMAND_BUDGET_S + 1e-9
+            and self.lossy(now)
+        )
 
     def _uplink_ok(self, now: float) -> bool:
         """The vehicle answers what we send. One that never answered a probe (no TIMESYNC
@@ -697,7 +735,7 @@ class MavlinkProtocol:
         for key, p in list(self._pending.items()):
             if now < p.sent_s + p.timeout_s:  # the same sum as next_deadline's: at that
                 continue  # instant it is due (now − sent < timeout can round the other way)
-            if p.attempts >= COMMAND_RETRIES:
+            if p.attempts >= COMMAND_RETRIES and not self._keep_trying(p, now):
                 del self._pending[key]
                 self.tel.last_error = self._refused(p, None, now).reason
                 self.counters["commands_timed_out"] += 1
