@@ -28,7 +28,8 @@ drone pose ran (p95): a starved daemon shows there, a starved world in `lag ms`.
 
 `--lockstep`: palm-landing with 30 % radio loss and +40 ms latency for 10 s from 9 s
 (mid-approach), on simulated time, per backend: drones locked or with motors cut in the
-air, and the other failed checks.
+air (a drop over CUT_DROP_M), lands judged not taken (`land_not_taken` events: a LAND sent
+again, the daemon's own descent), and the other failed checks.
 """
 
 from __future__ import annotations
@@ -314,7 +315,7 @@ def lockstep(args: argparse.Namespace) -> None:
     sc = degraded_scenario()
     log = Path(tempfile.mkdtemp(prefix="falconryd-stress-")) / "f.mcap"
     for backend in args.backends.split(","):
-        locked, cut, bad, floor_approach = [], [], {}, []
+        locked, cut, bad, floor_approach, not_taken = [], [], {}, [], []
         t0 = time.monotonic()
         for seed in range(args.seeds):
             run = Lockstep(sc, seed=seed, backend=backend, log_path=log)  # type: ignore[arg-type]
@@ -337,6 +338,9 @@ def lockstep(args: argparse.Namespace) -> None:
                 cut.append((seed, in_air))
             if r.final_state == "approach" and not f.flying:
                 floor_approach.append(seed)
+            judged = [e for e in run.events if e.get("intervention") == "land_not_taken"]
+            if judged:  # a land judged not taken: sent again, or the daemon's own descent
+                not_taken.append((seed, len(judged)))
             for k, ok in r.checks.items():
                 if not ok:
                     bad.setdefault(k, []).append(seed)
@@ -346,6 +350,7 @@ def lockstep(args: argparse.Namespace) -> None:
             f"({wall:.0f} s wall)\n  locked: {len(locked)} {locked}\n"
             f"  motors cut in the air: {len(cut)} {cut}\n"
             f"  daemon in approach with the drone down: {floor_approach}\n"
+            f"  lands judged not taken (seed, events): {not_taken}\n"
             f"  failed checks: {bad or 'none'}",
             flush=True,
         )
