@@ -416,7 +416,8 @@ class Pilot:
         near_floor = above is not None and above <= LAND_SLOW_HEIGHT_M
         if self._descent:
             if not self._motors_cut:
-                self._check_descent(d.speed if fresh and d is not None else None, above, now)
+                speed = d.speed if fresh and d is not None else None
+                self._check_descent(speed, above, now, on_palm=self._resting_on_palm(scene))
             return
         tel = self._telemetry
         if tel is not None and tel.land_unconfirmed:
@@ -450,14 +451,19 @@ class Pilot:
             now, "land_not_taken", f"{why}: the daemon streams the descent", above,
         ))  # fmt: skip
 
-    def _check_descent(self, speed: float | None, above: float | None, now: float) -> None:
-        """The streamed descent ends on the floor: the motors stop once the drone is down
-        (`speed`, `above`: the fresh pose's, None without one)."""
+    def _check_descent(
+        self, speed: float | None, above: float | None, now: float, *, on_palm: bool = False
+    ) -> None:
+        """The streamed descent ends on the floor (or the palm it came down on): the motors
+        stop once the drone is down (`speed`, `above`: the fresh pose's, None without one)."""
         if above is not None and above <= LAND_SLOW_HEIGHT_M and self._descent_low_since is None:
             self._descent_low_since = now
         if above is not None and speed is not None:
-            if above <= DESCENT_DOWN_M and speed <= GROUND_SPEED_MPS:
+            if speed <= GROUND_SPEED_MPS and above <= DESCENT_DOWN_M:
                 self._cut_motors(now, "the daemon's own descent reached the floor", above)
+                return
+            if speed <= GROUND_SPEED_MPS and on_palm:  # no more pushing down onto the hand
+                self._cut_motors(now, "the daemon's own descent came down on the palm", above)
                 return
         elif self._vehicle_down():  # no fresh pose: the vehicle says it rests
             self._cut_motors(now, "the daemon's own descent ended (the drone says it rests)", above)

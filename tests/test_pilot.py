@@ -610,3 +610,15 @@ def test_a_land_that_ends_on_the_palm_is_not_judged():
     for _ in range(60):
         assert ActionKind.LAND not in kinds(r.tick(drone=ON_PALM, palm=STRETCHED))
     assert land_events(r) == []
+
+
+def test_the_streamed_descent_that_comes_down_on_the_palm_stops_there():
+    # Straight down over a hand held out under it: no more pushing down onto the palm.
+    r = Run()
+    t0, _ = landing(r)
+    while r.p.setpoint(scene(r.t, palm=BENT), r.t) is None:  # until it streams the descent
+        assert r.t < t0 + 6.0
+        r.tick(palm=BENT)
+    acts = kinds(r.tick(drone=ON_PALM, palm=STRETCHED, vehicle="flying"))
+    assert acts == [ActionKind.STOP_MOTORS]
+    assert "came down on the palm" in land_events(r)[-1].reason
