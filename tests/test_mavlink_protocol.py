@@ -167,6 +167,30 @@ def test_a_silent_vehicle_or_a_mode_request_gets_four_tries_only() -> None:
     assert proto.lossy(3.99) and len(sent) == mp.COMMAND_RETRIES
 
 
+@pytest.mark.parametrize("answer", [None, M.MAV_RESULT_DENIED])
+def test_a_takeoff_never_goes_out_after_its_arm_failed(answer) -> None:
+    # Seen in lockstep at 30 % loss: five ARMs reached PX4 (armed), no ACK came back; the
+    # daemon gave the flight up and landed it, and then the queued NAV_TAKEOFF went out and
+    # PX4 climbed — until the daemon's kill 0.5 s later.
+    results: list = []
+    proto = MavlinkProtocol(on_command_result=lambda c, r: results.append((c, r)))
+    lpn = M.MAVLink_local_position_ned_message(0, 0.0, 0.0, 0.0, 0, 0, 0)
+    proto.receive(vehicle_packet(lpn), 0.0)
+    sent = decode(proto.action(RadioAction(ActionKind.ARM), 0.0))
+    sent += decode(proto.action(RadioAction(ActionKind.TAKEOFF, height_m=1.0, duration_s=3.0), 0.0))
+    assert [m.get_type() for m in sent] == ["COMMAND_LONG"]  # the take-off waits behind it
+    if answer is not None:
+        ack = M.MAVLink_command_ack_message(M.MAV_CMD_COMPONENT_ARM_DISARM, answer)
+        proto.receive(vehicle_packet(ack), 0.1)
+    sent += [m for k in range(1, 300) for m in decode(proto.poll(k * 0.01))]
+    assert [m.command for m in sent if m.get_type() == "COMMAND_LONG"] == [
+        M.MAV_CMD_COMPONENT_ARM_DISARM
+    ] * (1 if answer is not None else mp.COMMAND_RETRIES)
+    assert not [m for m in sent if m.get_type() == "PARAM_SET"]
+    assert results == [(M.MAV_CMD_COMPONENT_ARM_DISARM, answer), (M.MAV_CMD_NAV_TAKEOFF, None)]
+    assert proto.pending() == [] and proto.counters["commands_cancelled"] == 2
+
+
 @pytest.mark.parametrize("sent_at", [15.9, 0.1, 1.7, 3.3, 7.05])
 def test_polled_at_its_own_deadline_the_protocol_moves_it(sent_at: float) -> None:
     # 15.9 + 0.25 is 16.15 exactly, while 16.15 − 15.9 < 0.25 in floating point: the retry

@@ -598,6 +598,8 @@ class MavlinkProtocol:
                 self.counters["offboard_refused"] += 1
         if self.on_command_result is not None:
             self.on_command_result(command, result)
+        if result != M.MAV_RESULT_ACCEPTED:
+            self._drop_dependents(sent)
 
     def _refused(self, p: _Pending, result: str | None, now: float) -> VehicleRefused:
         """Record a refusal (`result`: the vehicle's answer) or the silence (None) of `p`."""
@@ -628,6 +630,25 @@ class MavlinkProtocol:
         self.counters["probes_acked"] += 1
         self._ack_ratio = min(1.0, self._ack_ratio + 0.05)
         self.tel.ack_quality = round(self._ack_ratio, 3)
+
+    def _drop_dependents(self, failed: _Pending) -> None:
+        """A failed ARM takes the take-off queued behind it along: it must never go out (a
+        vehicle that did arm, its ACK lost, would climb while the daemon lands the flight)."""
+        arm = isinstance(failed.key, _Command) and failed.key.command == (
+            M.MAV_CMD_COMPONENT_ARM_DISARM
+        )
+        if not arm or not failed.params or failed.params[0] < 0.5:
+            return
+        takeoff = (_Command(M.MAV_CMD_NAV_TAKEOFF), _ParamSet("MPC_TKO_SPEED"))
+        kept: deque[_Pending] = deque()
+        for e in self._queue:
+            if e.key not in takeoff:
+                kept.append(e)
+                continue
+            self.counters["commands_cancelled"] += 1
+            if isinstance(e.key, _Command) and self.on_command_result is not None:
+                self.on_command_result(e.key.command, None)
+        self._queue = kept
 
     def lossy(self, now: float) -> bool:
         """The vehicle is heard, but the link loses packets: fewer of our probes answered than
@@ -743,6 +764,7 @@ class MavlinkProtocol:
                     self.results[key.command] = None
                     if self.on_command_result is not None:
                         self.on_command_result(key.command, None)
+                self._drop_dependents(p)
                 continue
             p.attempts += 1
             p.sent_s = now
