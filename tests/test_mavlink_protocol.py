@@ -191,6 +191,31 @@ def test_a_takeoff_never_goes_out_after_its_arm_failed(answer) -> None:
     assert proto.pending() == [] and proto.counters["commands_cancelled"] == 2
 
 
+def test_an_arm_whose_acks_were_lost_is_confirmed_by_the_heartbeat() -> None:
+    results: list = []
+    proto = MavlinkProtocol(on_command_result=lambda c, r: results.append((c, r)))
+    proto.action(RadioAction(ActionKind.ARM), 0.0)
+    proto.action(RadioAction(ActionKind.LAND, height_m=0.0, duration_s=3.0), 0.0)
+    armed = M.MAVLink_heartbeat_message(
+        M.MAV_TYPE_QUADROTOR, M.MAV_AUTOPILOT_PX4, M.MAV_MODE_FLAG_SAFETY_ARMED, 0, 4, 3
+    )
+    proto.receive(vehicle_packet(armed), 0.3)  # no COMMAND_ACK ever came
+    assert results == [(M.MAV_CMD_COMPONENT_ARM_DISARM, M.MAV_RESULT_ACCEPTED)]
+    assert proto.counters["acks_from_heartbeat"] == 1 and proto.pending() == ["MAV_CMD_NAV_LAND"]
+    # the LAND behind it goes out; a HEARTBEAT that shows AUTO.LAND confirms it too
+    assert [m.command for m in decode(proto.poll(0.3)) if m.get_type() == "COMMAND_LONG"] == [
+        M.MAV_CMD_NAV_LAND
+    ]
+    main, sub = mavlink_codec.PX4_MAIN_AUTO, mavlink_codec.PX4_SUB_AUTO_LAND
+    landing = M.MAVLink_heartbeat_message(
+        M.MAV_TYPE_QUADROTOR, M.MAV_AUTOPILOT_PX4, M.MAV_MODE_FLAG_SAFETY_ARMED,
+        mavlink_codec.px4_custom_mode(main, sub), 4, 3,
+    )  # fmt: skip
+    proto.receive(vehicle_packet(landing), 0.5)
+    assert results[-1] == (M.MAV_CMD_NAV_LAND, M.MAV_RESULT_ACCEPTED)
+    assert proto.pending() == [] and not proto.tel.land_unconfirmed
+
+
 @pytest.mark.parametrize("sent_at", [15.9, 0.1, 1.7, 3.3, 7.05])
 def test_polled_at_its_own_deadline_the_protocol_moves_it(sent_at: float) -> None:
     # 15.9 + 0.25 is 16.15 exactly, while 16.15 − 15.9 < 0.25 in floating point: the retry

@@ -20,7 +20,10 @@ asyncio backend (`radio/mavlink.py`) and the lockstep simulation share it.
 - Commands: COMMAND_LONG with retries (`confirmation` counts them) until
   COMMAND_ACK or `COMMAND_RETRIES` timeouts — a flight action's command on a
   lossy link (the vehicle heard, our probes answered < 90 %) until
-  `COMMAND_BUDGET_S` after its first send; each outcome goes to
+  `COMMAND_BUDGET_S` after its first send; an ARM/DISARM, NAV_TAKEOFF or
+  NAV_LAND whose effect the vehicle's HEARTBEAT shows counts as accepted (its
+  ACKs may all be lost); a failed ARM drops the take-off queued behind it;
+  each outcome goes to
   `on_command_result(command, result | None)` (None: no ACK). A refused or
   unacknowledged command, and a PARAM_SET never echoed, is a typed
   `events.VehicleRefused` record (`take_refusals`).
@@ -522,6 +525,7 @@ class MavlinkProtocol:
                 self.mode = mc.px4_mode_name(msg.custom_mode)
                 self.terminated = msg.system_status == M.MAV_STATE_FLIGHT_TERMINATION
                 self.counters["heartbeats_rx"] += 1
+                self._confirmed_by_heartbeat(now)
             elif t == "TIMESYNC":
                 sent = self._probes.pop(int(msg.ts1), None) if msg.tc1 != 0 else None
                 if sent is not None:
@@ -630,6 +634,23 @@ class MavlinkProtocol:
         self.counters["probes_acked"] += 1
         self._ack_ratio = min(1.0, self._ack_ratio + 0.05)
         self.tel.ack_quality = round(self._ack_ratio, 3)
+
+    def _confirmed_by_heartbeat(self, now: float) -> None:
+        """A command whose ACKs were all lost, while the vehicle's HEARTBEAT shows it took
+        (armed, disarmed, in AUTO.TAKEOFF or AUTO.LAND): accepted, as its ACK would have said
+        — the vehicle's word, on another packet (at 30 % loss each way five ARMs can reach
+        PX4 and every ACK be lost)."""
+        for key, p in list(self._pending.items()):
+            if not isinstance(key, _Command):
+                continue
+            c = key.command
+            if c == M.MAV_CMD_COMPONENT_ARM_DISARM:
+                took = self.armed == (bool(p.params) and p.params[0] >= 0.5)
+            else:
+                took = _MODE_AFTER.get(c) == self.mode
+            if took:  # already so before it was sent: PX4 accepts it too, changing nothing
+                self.counters["acks_from_heartbeat"] += 1
+                self._on_ack(c, M.MAV_RESULT_ACCEPTED, now)
 
     def _drop_dependents(self, failed: _Pending) -> None:
         """A failed ARM takes the take-off queued behind it along: it must never go out (a
