@@ -191,6 +191,28 @@ def test_a_takeoff_never_goes_out_after_its_arm_failed(answer) -> None:
     assert proto.pending() == [] and proto.counters["commands_cancelled"] == 2
 
 
+@pytest.mark.parametrize(("answered", "hz"), [(1.0, 10), (0.5, 20)])
+def test_the_uplink_probe_doubles_on_a_lossy_link(answered: float, hz: int) -> None:
+    # Ten unanswered probes in a row (1 s) count the uplink lost: at one in two answered
+    # that came once a minute at 10 Hz; at 20 Hz twenty in a row are needed.
+    proto = MavlinkProtocol()
+    vehicle = MavCodec(1, 1)
+    counts = []
+    k_probe = 0
+    for k in range(1, 401):
+        now = k * 0.01
+        probes = [m for m in decode(proto.poll(now)) if m.get_type() == "TIMESYNC"]
+        hb = M.MAVLink_heartbeat_message(M.MAV_TYPE_QUADROTOR, M.MAV_AUTOPILOT_PX4, 0, 0, 3, 3)
+        proto.receive(vehicle.pack(hb, now), now)
+        for m in probes:
+            k_probe += 1
+            if answered == 1.0 or k_probe % 2:
+                proto.receive(vehicle.pack(M.MAVLink_timesync_message(1, m.ts1), now), now)
+        counts.append(len(probes))
+    assert sum(counts[-100:]) == hz  # the last second
+    assert proto.lossy(4.0) is (answered < 1.0) and proto.tel.connected
+
+
 def test_an_arm_whose_acks_were_lost_is_confirmed_by_the_heartbeat() -> None:
     results: list = []
     proto = MavlinkProtocol(on_command_result=lambda c, r: results.append((c, r)))

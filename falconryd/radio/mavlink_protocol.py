@@ -94,6 +94,11 @@ HEARTBEAT_PERIOD_S = 1.0
 # The uplink probe: a TIMESYNC request the vehicle answers (PX4 does), at 10 Hz; its answers,
 # and the COMMAND_ACKs and PARAM_VALUEs of what we asked, show the vehicle hears us.
 PROBE_PERIOD_S = 0.1
+# ... at 20 Hz on a lossy link (`lossy`): at 30 % loss each way one probe in two is answered,
+# and ten in a row unanswered — the uplink counted lost after radio.ack_timeout_s — came about
+# once a minute of flight (lockstep take-offs through loss: 1 of 40 halted so); with twenty a
+# second that is once in days, and a dead uplink is still found lost after the same 1 s.
+LOSSY_PROBE_PERIOD_S = 0.05
 # The vehicle's horizontal position gain (MPC_XY_P, 1/s) the setpoint gate assumes: what
 # falconryd's simulated vehicle and the lab's PX4 configuration set (the Crazyflie's
 # posCtlPid.xKp, so both backends fly the same loop); PX4's default 0.95 is within 5 %.
@@ -696,11 +701,12 @@ class MavlinkProtocol:
         return last is None or now - last <= self.ack_timeout_s
 
     def _probe(self, now: float) -> list[bytes]:
-        """A TIMESYNC request when one is due (10 Hz, on a grid)."""
+        """A TIMESYNC request when one is due (10 Hz, 20 Hz on a lossy link; on a grid)."""
         if now < self._next_probe:
             return []
-        nxt = self._next_probe + PROBE_PERIOD_S
-        self._next_probe = nxt if nxt > now else now + PROBE_PERIOD_S
+        period = LOSSY_PROBE_PERIOD_S if self.lossy(now) else PROBE_PERIOD_S
+        nxt = self._next_probe + period
+        self._next_probe = nxt if nxt > now else now + period
         ts1 = int(now * 1e9) or 1
         self._probes[ts1] = now
         if len(self._probes) > 64:  # answers older than that are no news
