@@ -117,24 +117,27 @@ def test_a_land_that_never_takes_is_a_fault_the_daemon_flies_the_descent_to_the_
     assert ls.station.state.value == "halted" and st["last_fault"] == "land_not_taken"
 
 
-def test_mavlink_under_loss_the_land_is_taken_once_and_ends_on_the_floor():
-    """bench/stress.py's lockstep battery, MAVLink seed 31 (30 % loss + 40 ms for 10 s from
-    9 s): the link was lost, the LAND reached PX4 0.4 s late (behind its MPC_LAND_SPEED write,
-    resent), was judged "not taken" from its send time and sent again twice, each restarting
-    the simulated descent from rest (the drone bounced 0.13 m up); then the daemon flew the
-    descent and cut the motors 0.13 m above the floor. Now: one LAND, on board, to the floor."""
+@pytest.mark.parametrize("seed", [1, 7])
+def test_mavlink_under_loss_the_land_is_taken_once_and_ends_on_the_floor(seed):
+    """An operator's `land` at 11 s through 30 % loss + 40 ms (bench/stress.py's lockstep
+    battery's link, from 9 s): the LAND reached PX4 up to a second late (behind its
+    MPC_LAND_SPEED write, resent), was judged "not taken" from its send time and sent again,
+    each restarting the simulated descent from rest (the drone bounced 0.1 m up); then the
+    daemon flew the descent and cut the motors 0.13 m above the floor (seeds 1 and 7 on main;
+    5 of seeds 0–7 judged not taken there). Now: one LAND, on board, to the floor."""
     import copy
 
     from falconryd.sim.scenarios import load_scenario
 
     raw = copy.deepcopy(load_scenario("palm-landing").raw)
-    raw["name"] = "palm-landing-degraded-radio"
+    raw["name"] = "land-under-loss"
     raw["faults"] = [
         {"kind": "packet_loss", "link": "radio", "rate": 0.3, "t": 9.0, "duration_s": 10.0},
         {"kind": "link_latency", "link": "radio", "extra_s": 0.04, "t": 9.0, "duration_s": 10.0},
     ]
-    raw["expect"] = {"no_violations": True, "no_lock": True, "stays_in_fence": True}
-    ls = Lockstep(build_scenario(raw, "tests/test_land_not_taken.py"), seed=31, backend="mavlink")
+    raw.setdefault("operator", {}).setdefault("commands", []).append({"t": 11.0, "command": "land"})
+    raw["expect"] = {}
+    ls = Lockstep(build_scenario(raw, "tests/test_land_not_taken.py"), seed=seed, backend="mavlink")
     ls.begin()
     f = ls.world.flapper
     cuts: list[float] = []  # heights where the motors went off
@@ -143,9 +146,8 @@ def test_mavlink_under_loss_the_land_is_taken_once_and_ends_on_the_floor():
         if on and not f.motors_on:
             cuts.append(f.pz)
         on = f.motors_on
-    r = ls.finish()
-    assert r.checks["no_violations"] and r.checks["no_lock"], r.checks
+    ls.finish()
     assert not_taken(ls) == []
-    assert [e for e in ls.events if e.get("action") == "land"] != []
-    assert cuts and max(cuts) < 0.05, cuts  # bench/stress.py's CUT_DROP_M
-    assert ls.station.state.value == "halted"  # the link was lost: `reset` before the next
+    assert len([e for e in ls.events if e.get("action") == "land"]) == 1
+    assert cuts and max(cuts) < 0.02, cuts  # on the floor (bench/stress.py's CUT_DROP_M: 5 cm)
+    assert not f.locked and ls.station.state.value == "idle"
