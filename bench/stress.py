@@ -160,6 +160,7 @@ def true_peak(out: Path) -> float | None:
 
 
 CUT_DROP_M = 0.05  # a palm touchdown stops the motors 1–2 cm up, on purpose: not a fall
+PALM_REST_TOL_M = 0.02  # --lockstep: this far below the palm marker, a drone still rests on it
 
 
 def falls(m: dict[str, Any]) -> list[list[float]]:
@@ -327,8 +328,11 @@ def lockstep(args: argparse.Namespace) -> None:
             z = p[:, 2]
             # what it falls onto: the palm when over it (a touchdown stops the motors 1–2 cm
             # above it, on purpose), else the floor
+            # (resting on a palm that moves, the drone's origin can sit a few mm below the
+            # palm marker's height: still on it, no fall)
             over = np.hypot(*(p[:, :2] - hand[:, :2]).T) <= 0.1
-            drop = np.where(over & (z >= hand[:, 2]), z - hand[:, 2], z)
+            on_or_over = over & (z >= hand[:, 2] - PALM_REST_TOL_M)
+            drop = np.where(on_or_over, np.maximum(z - hand[:, 2], 0.0), z)
             stops = np.nonzero(on[:-1] & ~on[1:])[0] + 1
             in_air = [(round(float(tr.t[i]), 2), round(float(z[i]), 2), round(float(drop[i]), 3))
                       for i in stops if drop[i] > CUT_DROP_M]  # fmt: skip

@@ -529,3 +529,19 @@ def test_the_codecs_own_packing_is_pymavlinks_byte_for_byte() -> None:
             fast += 1
     assert fast > 300 and codec.mav.seq == reference.seq
     assert decode([codec.pack(M.MAVLink_heartbeat_message(2, 12, 0, 0, 3, 3), 0.0)])
+
+
+def test_the_stop_goes_out_at_once_and_twice_on_a_lossy_link() -> None:
+    proto = MavlinkProtocol()
+    stop = RadioAction(ActionKind.STOP_MOTORS)
+    (one,) = decode(proto.action(stop, 0.0))  # a clean link: once
+    assert (one.command, one.param1, one.param2) == (M.MAV_CMD_COMPONENT_ARM_DISARM, 0.0, 21196)
+    lossy = MavlinkProtocol()
+    _retries_until_given_up(
+        lossy, lambda now: lossy._command(now, M.MAV_CMD_DO_SET_MODE, 1, 6), True
+    )
+    assert lossy.lossy(3.99)
+    lossy._command(3.99, M.MAV_CMD_DO_SET_MODE, 1.0, 6.0)  # in flight: the stop does not wait
+    sent = decode(lossy.action(stop, 3.99))
+    assert [m.command for m in sent] == [M.MAV_CMD_COMPONENT_ARM_DISARM] * 2
+    assert lossy.counters["stops_doubled"] == 1

@@ -450,8 +450,16 @@ class MavlinkProtocol:
             sp = Setpoint(SetpointKind.POSITION, position=a.position, yaw_rad=a.yaw_rad)
             return self.setpoint(sp, now)
         if k is ActionKind.STOP_MOTORS:
+            # The touchdown's stop: at once, ahead of any queued command, and twice on a lossy
+            # link (a lost one waited 0.25 s for its retry, the drone still flying over the palm:
+            # lockstep at 30 % loss stopped it 5.6 cm up). PX4 acknowledges the second as well.
             self._end_stream()
-            return self._command(now, M.MAV_CMD_COMPONENT_ARM_DISARM, 0.0, FORCE_MAGIC)
+            key = _Command(M.MAV_CMD_COMPONENT_ARM_DISARM)
+            out = self._command(now, key.command, 0.0, FORCE_MAGIC, urgent=True)
+            if out and self.lossy(now):
+                self.counters["stops_doubled"] += 1
+                out.append(self._pack(self._pending[key].build(0), now))
+            return out
         if k is ActionKind.EMERGENCY_STOP:
             return self.emergency_stop(now)
         raise BackendError(f"MAVLink backend: unsupported action {k}")
