@@ -159,6 +159,26 @@ async def test_emergency_stop_goes_first(sim: Sim, tmp_path: Path) -> None:
         mocap.cancel()
 
 
+async def test_closing_the_link_never_stops_a_flying_drone(sim: Sim, tmp_path: Path) -> None:
+    """cflib's close_link sends a zero-thrust setpoint first (motors off, in the air). The
+    backend closes links while the drone flies (a reconnect, an exit after an on-board land
+    in place): the drone must go on flying, its firmware's watchdog being the dead-man."""
+    settings = sim.settings(tmp_path)
+    f = sim.flapper
+    async with open_backend(settings.uri, settings) as b:
+        mocap = asyncio.create_task(_mocap(b, f))
+        await asyncio.sleep(0.3)
+        await b.perform(RadioAction(ActionKind.ARM))
+        await b.perform(RadioAction(ActionKind.TAKEOFF, height_m=0.8, duration_s=1.0))
+        end = time.monotonic() + 10.0
+        while f.position[2] < 0.5 and time.monotonic() < end:
+            await asyncio.sleep(0.05)
+        assert f.position[2] >= 0.5, "the streamed take-off never climbed"
+        mocap.cancel()
+    await asyncio.sleep(0.3)  # under the firmware's 0.5 s level-out
+    assert f.motors_on and f.position[2] > 0.4, (f.motors_on, f.position)
+
+
 async def test_lost_link_noticed_within_1_s(sim: Sim, tmp_path: Path) -> None:
     settings = sim.settings(tmp_path)
     async with open_backend(settings.uri, settings) as b:

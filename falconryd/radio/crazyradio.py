@@ -56,6 +56,10 @@ _drivers_ready = False
 _drivers_lock = threading.Lock()
 
 
+def _no_zero_thrust(*_args: object, **_kw: object) -> None:
+    """Stands in for cflib's `Commander.send_setpoint` while a link closes (`_close_cf`)."""
+
+
 def _settle(fut: asyncio.Future[Any], value: Any) -> None:
     if not fut.done():
         fut.set_result(value)
@@ -265,6 +269,12 @@ class CrazyradioBackend(Backend):
         return cf
 
     async def _close_cf(self, cf: Any) -> None:
+        # cflib's close_link first sends a zero-thrust setpoint: to a Crazyflie in the air that
+        # stops the motors. We close links while it flies — a reconnect after 2 s of silence
+        # (the link may be back by then), an exit after an on-board land in place — and its
+        # own watchdog is the dead-man for a PC that is gone, so that packet never goes out.
+        with contextlib.suppress(AttributeError):
+            cf.commander.send_setpoint = _no_zero_thrust
         # A wedged driver must not hang shutdown: give cflib a few seconds, then walk away.
         loop = asyncio.get_running_loop()
         try:
