@@ -58,6 +58,13 @@ def test_lagging_world_makes_the_run_invalid() -> None:
     assert verdict({"landed": False}, stopped, stopped_s=2.0).summary == "FAILED: landed"
     late = WorldEnd(False, False, (0, 0, 0), lag_max_s=2.2)
     assert verdict({"landed": True}, late, stopped_s=2.0).invalid
+    # ... and so is a second episode of lag beside the stop, however short the stop's limit
+    # makes it look (stress, stop-world-2 seed 1: 2.0 s, then 526 ms while the host was busy)
+    two = WorldEnd(False, False, (0, 0, 0), lag_max_s=2.001, lag_episodes_s=[2.001, 0.526])
+    v = verdict({"landed": True}, two, stopped_s=2.0)
+    assert v.invalid and "beside the 2 s stop" in v.summary and "526 ms" in v.summary
+    one = WorldEnd(False, False, (0, 0, 0), lag_max_s=2.001, lag_episodes_s=[2.001, 0.04])
+    assert verdict({"landed": True}, one, stopped_s=2.0).passed
 
 
 def test_world_steps_on_its_grid_and_measures_its_lag(tmp_path: Path) -> None:
@@ -73,11 +80,15 @@ def test_world_steps_on_its_grid_and_measures_its_lag(tmp_path: Path) -> None:
     assert wp.lag_max_s < 0.04 and wp.world.t == pytest.approx(0.042)
     wp.advance(0.3)  # 256 ms late
     assert wp.lag_max_s == pytest.approx(0.3 - 0.044, abs=1e-9) and wp.lag_events == 1
+    wp.advance(0.301)  # on time again: the episode ended
+    wp.advance(0.4)  # 98 ms late: a second episode
+    assert wp.lag_episodes == pytest.approx([0.256, 0.098], abs=1e-9)
     wp.recorder.close()
     truth = load_log(tmp_path / "truth.mcap").channel("/truth")
-    assert truth.t.tolist() == pytest.approx([0.01 * k for k in range(1, 31)])
+    assert truth.t.tolist()[:30] == pytest.approx([0.01 * k for k in range(1, 31)])
     rep = wp.report()
     assert rep["done"] and rep["world_lag_max_s"] == pytest.approx(0.256, abs=1e-3)
+    assert rep["world_lag_episodes_s"] == pytest.approx([0.256, 0.098], abs=1e-3)
 
 
 def test_a_world_catching_up_runs_the_vehicles_own_logic_on_its_grid() -> None:

@@ -73,6 +73,7 @@ class WorldEnd:
     position: tuple[float, float, float]
     touchdowns: list[tuple[float, str]] = field(default_factory=list)  # (t, "palm" | "floor")
     lag_max_s: float | None = None
+    lag_episodes_s: list[float] = field(default_factory=list)  # worst first, each over 50 ms
 
     @classmethod
     def from_report(cls, report: Mapping[str, Any]) -> WorldEnd:
@@ -84,6 +85,7 @@ class WorldEnd:
             position=(float(pos[0]), float(pos[1]), float(pos[2])),
             touchdowns=[(float(t), str(w)) for t, w in report.get("touchdowns") or []],
             lag_max_s=report.get("world_lag_max_s"),
+            lag_episodes_s=[float(x) for x in report.get("world_lag_episodes_s") or []],
         )
 
 
@@ -321,13 +323,20 @@ class Verdict:
 def verdict(checks: dict[str, bool], end: WorldEnd, stopped_s: float = 0.0) -> Verdict:
     """The checks, invalidated when the world fell behind the wall clock past the limit.
     `stopped_s`: the world was stopped on purpose this long (a stress case: Motive and the
-    drone silent); that much lag is the case's fault, not a starved host."""
+    drone silent); that much lag, once, is the case's fault — any other episode of lag over
+    the limit is a starved host, as in a run without a stop."""
     lag = end.lag_max_s
     limit = WORLD_LAG_LIMIT_S + max(stopped_s, 0.0)
-    if lag is None or lag <= limit:
-        return Verdict(checks)
-    why = (
-        f"the simulated world lagged {lag * 1000:.0f} ms behind the wall clock "
-        f"(limit {limit * 1000:.0f} ms): the host starved the simulator"
-    )
-    return Verdict(checks, why)
+    if lag is not None and lag > limit:
+        return Verdict(checks, (
+            f"the simulated world lagged {lag * 1000:.0f} ms behind the wall clock "
+            f"(limit {limit * 1000:.0f} ms): the host starved the simulator"
+        ))  # fmt: skip
+    others = end.lag_episodes_s[1:] if stopped_s > 0 else []
+    if others and others[0] > WORLD_LAG_LIMIT_S:
+        return Verdict(checks, (
+            f"beside the {stopped_s:g} s stop, the simulated world lagged {others[0] * 1000:.0f}"
+            f" ms behind the wall clock (limit {WORLD_LAG_LIMIT_S * 1000:.0f} ms): the host"
+            " starved the simulator"
+        ))  # fmt: skip
+    return Verdict(checks)

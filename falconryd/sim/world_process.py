@@ -117,6 +117,10 @@ class WorldProcess:
         self._truth_every = round(TRUTH_PERIOD_S / PHYSICS_PERIOD_S)
         self.lag_max_s = 0.0
         self.lag_events = 0  # wake-ups later than LAG_WARN_S
+        # The worst lag of each episode of wake-ups later than LAG_WARN_S in a row: a
+        # deliberate stall is one episode, and a starved host beside it is another.
+        self.lag_episodes: list[float] = []
+        self._in_episode = False
         self.measuring = False  # set once the endpoints listen (the ready line)
         self.held = options.hold
         self.offset = 0.0  # the endpoints' clock when the scenario's time began (SIGUSR1)
@@ -174,12 +178,20 @@ class WorldProcess:
     def _measure_lag(self, t: float) -> None:
         """How late the host let the world run, before it catches up (scenario time t)."""
         if math.floor(t / PHYSICS_PERIOD_S + 1e-9) <= self._k:
+            self._in_episode = False  # on time
             return
         # Due at (k+1)·P, stepped now at t: how late the host let the world run (counted
         # from the ready line on: opening the endpoints is not the world running late).
         lag = t - (self._k + 1) * PHYSICS_PERIOD_S
         if self.measuring:
             self.lag_max_s = max(self.lag_max_s, lag)
+        if self.measuring:
+            late = lag > LAG_WARN_S
+            if late and self._in_episode:
+                self.lag_episodes[-1] = max(self.lag_episodes[-1], lag)
+            elif late:
+                self.lag_episodes.append(lag)
+            self._in_episode = late
         if self.measuring and lag > LAG_WARN_S:
             self.lag_events += 1
             if t - self._lag_warned >= 1.0:
@@ -217,6 +229,7 @@ class WorldProcess:
             "t0_monotonic": self.t0 + self.offset,
             "world_lag_max_s": round(self.lag_max_s, 4),
             "world_lag_events": self.lag_events,
+            "world_lag_episodes_s": sorted(map(self._ms, self.lag_episodes), reverse=True)[:5],
             "motors_on": f.motors_on,
             "locked": f.locked,
             "position": [f.px, f.py, f.pz],
@@ -224,6 +237,10 @@ class WorldProcess:
             "flapper_events": [[round(t, 3), e] for t, e in f.events],
             "motor_cuts_in_air": self.motor_cuts,
         }
+
+    @staticmethod
+    def _ms(x: float) -> float:
+        return round(x, 4)
 
     def _samples(self, t: float) -> list[Any]:
         self.advance(t)
