@@ -18,7 +18,7 @@ import pytest
 from falconryd.radio import crtp
 from falconryd.sim.crtp_vehicle import CrtpVehicle, serve_crtp
 from falconryd.sim.scenarios import load_scenario
-from falconryd.sim.world_process import WorldOptions, WorldProcess
+from falconryd.sim.world_process import PHYSICS_PERIOD_S, WorldOptions, WorldProcess
 
 pytestmark = pytest.mark.wallclock
 
@@ -40,8 +40,9 @@ async def test_datagrams_sent_during_a_stall_arrive_at_their_time() -> None:
         sent_at = []
         # The loop is blocked (the world stalled): three setpoints go out 0.2 s apart.
         for k in range(3):
-            sent_at.append(wp.clock())
+            before = wp.clock()
             client.sendto(crtp.position_setpoint(0.0, 0.0, 0.5 + k, 0.0), server.address)
+            sent_at.append((before, wp.clock()))
             time.sleep(STALL_S / 3)
         woke = wp.clock()
         seen: list[tuple[float, float]] = []
@@ -57,9 +58,12 @@ async def test_datagrams_sent_during_a_stall_arrive_at_their_time() -> None:
         client.close()
         await server.close()
     assert [z for z, _ in seen] == [0.5, 1.5, 2.5]
-    for (_, now), t in zip(seen, sent_at, strict=True):
-        assert now == pytest.approx(t, abs=0.02), "delivered at its arrival, not at wake-up"
-    assert woke - sent_at[0] >= STALL_S * 0.9  # it really was stalled that long
+    # at its arrival (on the world's 2 ms grid: a step either side; the kernel's stamp is on
+    # the wall clock, turned into ours: a millisecond more), not at wake-up, 0.2-0.6 s later
+    slack = PHYSICS_PERIOD_S + 1e-3
+    for (_, now), (before, after) in zip(seen, sent_at, strict=True):
+        assert before - slack <= now <= after + slack, (before, now, after)
+    assert woke - sent_at[0][1] >= STALL_S * 0.6  # it really was stalled
     # the stall is still the simulator's to report
     assert wp.lag_max_s >= STALL_S * 0.9
 
@@ -79,8 +83,9 @@ async def test_the_mavlink_endpoint_also_delivers_at_arrival() -> None:
         await asyncio.sleep(0.05)
         sent_at = []
         for c in clients:  # the loop is blocked: the world stalls while they speak
-            sent_at.append(wp.clock())
+            before = wp.clock()
             c.sendto(b"\xfe\x00", server.address)  # not MAVLink: heard all the same
+            sent_at.append((before, wp.clock()))
             time.sleep(STALL_S / 3)
         await asyncio.sleep(0.05)
         heard = [server.peers.get(("127.0.0.1", c.getsockname()[1])) for c in clients]
@@ -88,8 +93,8 @@ async def test_the_mavlink_endpoint_also_delivers_at_arrival() -> None:
         for c in clients:
             c.close()
         await server.close()
-    for h, t in zip(heard, sent_at, strict=True):
-        assert h is not None and h == pytest.approx(t, abs=0.02)
+    for h, (before, after) in zip(heard, sent_at, strict=True):
+        assert h is not None and before - 1e-3 <= h <= after + 1e-3, (before, h, after)
     assert wp.lag_max_s >= STALL_S * 0.9
 
 
