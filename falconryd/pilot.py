@@ -38,7 +38,7 @@ from falconryd.fsm.flight import (
     FlightState,
     Guard,
 )
-from falconryd.fsm.gesture import Gesture, GestureDetector, GestureReading
+from falconryd.fsm.gesture import Gesture, GestureDetector, GestureReading, bending
 from falconryd.geometry import (
     Vec,
     horizontal,
@@ -84,6 +84,9 @@ TOUCHDOWN_XY_FACTOR = 0.45
 # bad landing (the metrics call > 3 cm off the centre a miss); not wider: the motors stop
 # only over the palm, never beside it.
 TOUCHDOWN_CONTACT_SHARE = 0.5
+# Touchdown: the palm's tremor and the tracker's noise allowed on top of
+# `planner.touchdown_speed_mps` against the tracker's palm velocity (m/s; `_touchdown`).
+TOUCHDOWN_TREMOR_MPS = 0.2
 # FINAL: aligned when the altitude is within this of the hover point (m).
 ALIGN_HEIGHT_M = 0.08
 # Takeoff: airborne only when the vehicle says it flies and the mocap sees it this far up the
@@ -685,17 +688,28 @@ class Pilot:
         return off > self.cfg.safety.corridor_radius_m or (low and off > self._touch_xy)
 
     def _touchdown(self, scene: Scene) -> bool:
-        """Resting on the palm: just above it, within the corridor, slow relative to it."""
+        """Resting on the palm: just above it, within the corridor, slow relative to it, and
+        the arm not being pulled in.
+
+        Slow relative to where the palm goes (its drift), with TOUCHDOWN_TREMOR_MPS more
+        allowed against the tracker's palm velocity: that carries 0.1–0.2 m/s of tremor and
+        noise, which took a drone descending at 0.13 m/s over `touchdown_speed_mps` and into
+        a go-around (palm-landing, tuning seed 2009: 3.3 s). The drift lags a palm that starts
+        to move by up to its window: the tracker's bound and the bend (`gesture.bending`)
+        keep the motors on over a palm pulled away (stay-approach, tuning seed 2001: stopped
+        as the scripted bend began, the drone slid off the palm)."""
         d, palm = scene.drone, scene.palm
         if d is None or palm is None:
             return False
         p = self.cfg.planner
         dz = float(d.position[2]) - float(palm.position[2])
-        rel = norm(d.velocity - palm.velocity)
+        pv = self._palm_v if self._palm_v is not None else palm.velocity
         return (
             dz <= p.touchdown_height_m
             and horizontal_distance(d.position, palm.position) <= self._contact_xy
-            and rel <= p.touchdown_speed_mps
+            and norm(d.velocity - pv) <= p.touchdown_speed_mps
+            and norm(d.velocity - palm.velocity) <= p.touchdown_speed_mps + TOUCHDOWN_TREMOR_MPS
+            and not bending(scene.hand_distance_rate)
         )
 
     def _airborne_confirmed(self, scene: Scene) -> bool:

@@ -551,3 +551,25 @@ def test_a_land_that_ends_on_the_palm_is_not_judged():
     for _ in range(60):
         assert ActionKind.LAND not in kinds(r.tick(drone=ON_PALM, palm=STRETCHED))
     assert land_events(r) == []
+
+
+def test_touchdown_judges_the_speed_against_where_the_palm_goes_not_its_tremor():
+    """Down on a palm that stays where it is but trembles (the tracker's velocity 0.3 m/s,
+    changing sign), the drone still descending at 0.13 m/s: relative to the tracker's palm
+    velocity that is over `touchdown_speed_mps`, relative to the palm's drift it is not."""
+    r = Run()
+    r.airborne()
+    r.until(S.APPROACH, palm=STRETCHED)
+    hover = STRETCHED + np.array([0.0, 0.0, 0.25])
+    r.until(S.FINAL, drone=hover)
+    low = STRETCHED + np.array([0.01, 0.0, 0.02])
+    for k in range(10):
+        r.t = round(r.t + 0.1, 6)
+        tremor = np.array([0.0, 0.3 * (-1) ** k, 0.0])
+        s = Scene(r.t, body(CHEST), body(STRETCHED, tremor), body(low, (0.0, 0.0, -0.13)))
+        acts = r.p.tick(s, tel(r.t, low), r.t)
+        if r.p.state is S.LANDED_ON_PALM:
+            break
+    assert r.p.state is S.LANDED_ON_PALM
+    assert ActionKind.STOP_MOTORS in kinds(acts)
+    assert np.linalg.norm([0.0, 0.3, 0.13]) > CFG.planner.touchdown_speed_mps  # it would fail
