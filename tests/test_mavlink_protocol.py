@@ -121,6 +121,101 @@ def test_command_retries_then_times_out_with_a_named_error() -> None:
     assert proto.pending() == []
 
 
+def _retries_until_given_up(proto: MavlinkProtocol, send, lossy: bool) -> list:
+    """`send(now)` at 0, then poll at 100 Hz for 4 s with a vehicle that never acknowledges
+    it but, when `lossy`, is heard and answers half of the probes (30 % loss each way)."""
+    if isinstance(send, RadioAction):
+        action = send
+        send = lambda now: proto.action(action, now)  # noqa: E731
+    sent = decode(send(0.0))
+    vehicle = MavCodec(1, 1)
+    for k in range(1, 400):
+        now = k * 0.01
+        out = decode(proto.poll(now))
+        sent += [m for m in out if m.get_type() == "COMMAND_LONG"]
+        if lossy:
+            hb = M.MAVLink_heartbeat_message(M.MAV_TYPE_QUADROTOR, M.MAV_AUTOPILOT_PX4, 0, 0, 3, 3)
+            proto.receive(vehicle.pack(hb, now), now)
+            for m in out:
+                if m.get_type() == "TIMESYNC" and k % 20 < 10:  # every other second answered
+                    proto.receive(vehicle.pack(M.MAVLink_timesync_message(1, m.ts1), now), now)
+    return [m for m in sent if m.get_type() == "COMMAND_LONG"]
+
+
+def test_on_a_lossy_link_a_flight_command_is_resent_within_its_budget() -> None:
+    results: list = []
+    proto = MavlinkProtocol(on_command_result=lambda c, r: results.append((c, r)))
+    arms = _retries_until_given_up(proto, RadioAction(ActionKind.ARM), lossy=True)
+    assert proto.lossy(3.99) and 0.3 < (proto.tel.ack_quality or 0) < 0.9
+    # every 0.25 s until 2.5 s after the first send: 10 sends, then one named refusal
+    assert len(arms) == round(mp.COMMAND_BUDGET_S / mp.COMMAND_TIMEOUT_S)
+    assert [m.confirmation for m in arms] == list(range(len(arms)))
+    assert results == [(M.MAV_CMD_COMPONENT_ARM_DISARM, None)]
+    (refusal,) = proto.take_refusals()
+    assert refusal.action is ActionKind.ARM and "after 10 tries in 2.5 s" in refusal.reason
+
+
+def test_a_silent_vehicle_or_a_mode_request_gets_four_tries_only() -> None:
+    # A vehicle not heard at all is no lossy link: four tries (1 s), as before.
+    arms = _retries_until_given_up(MavlinkProtocol(), RadioAction(ActionKind.ARM), lossy=False)
+    assert len(arms) == mp.COMMAND_RETRIES
+    # Nor is a command that carries no flight action resent beyond four on a lossy link (it
+    # would hold the queue, and a LAND behind it, longer).
+    proto = MavlinkProtocol()
+    mode = lambda now: proto._command(now, M.MAV_CMD_DO_SET_MODE, 1.0, 6.0)  # noqa: E731
+    sent = _retries_until_given_up(proto, mode, lossy=True)
+    assert proto.lossy(3.99) and len(sent) == mp.COMMAND_RETRIES
+
+
+@pytest.mark.parametrize("answer", [None, M.MAV_RESULT_DENIED])
+def test_a_takeoff_never_goes_out_after_its_arm_failed(answer) -> None:
+    # Seen in lockstep at 30 % loss: five ARMs reached PX4 (armed), no ACK came back; the
+    # daemon gave the flight up and landed it, and then the queued NAV_TAKEOFF went out and
+    # PX4 climbed — until the daemon's kill 0.5 s later.
+    results: list = []
+    proto = MavlinkProtocol(on_command_result=lambda c, r: results.append((c, r)))
+    lpn = M.MAVLink_local_position_ned_message(0, 0.0, 0.0, 0.0, 0, 0, 0)
+    proto.receive(vehicle_packet(lpn), 0.0)
+    sent = decode(proto.action(RadioAction(ActionKind.ARM), 0.0))
+    sent += decode(proto.action(RadioAction(ActionKind.TAKEOFF, height_m=1.0, duration_s=3.0), 0.0))
+    assert [m.get_type() for m in sent] == ["COMMAND_LONG"]  # the take-off waits behind it
+    if answer is not None:
+        ack = M.MAVLink_command_ack_message(M.MAV_CMD_COMPONENT_ARM_DISARM, answer)
+        proto.receive(vehicle_packet(ack), 0.1)
+    sent += [m for k in range(1, 300) for m in decode(proto.poll(k * 0.01))]
+    assert [m.command for m in sent if m.get_type() == "COMMAND_LONG"] == [
+        M.MAV_CMD_COMPONENT_ARM_DISARM
+    ] * (1 if answer is not None else mp.COMMAND_RETRIES)
+    assert not [m for m in sent if m.get_type() == "PARAM_SET"]
+    assert results == [(M.MAV_CMD_COMPONENT_ARM_DISARM, answer), (M.MAV_CMD_NAV_TAKEOFF, None)]
+    assert proto.pending() == [] and proto.counters["commands_cancelled"] == 2
+
+
+def test_an_arm_whose_acks_were_lost_is_confirmed_by_the_heartbeat() -> None:
+    results: list = []
+    proto = MavlinkProtocol(on_command_result=lambda c, r: results.append((c, r)))
+    proto.action(RadioAction(ActionKind.ARM), 0.0)
+    proto.action(RadioAction(ActionKind.LAND, height_m=0.0, duration_s=3.0), 0.0)
+    armed = M.MAVLink_heartbeat_message(
+        M.MAV_TYPE_QUADROTOR, M.MAV_AUTOPILOT_PX4, M.MAV_MODE_FLAG_SAFETY_ARMED, 0, 4, 3
+    )
+    proto.receive(vehicle_packet(armed), 0.3)  # no COMMAND_ACK ever came
+    assert results == [(M.MAV_CMD_COMPONENT_ARM_DISARM, M.MAV_RESULT_ACCEPTED)]
+    assert proto.counters["acks_from_heartbeat"] == 1 and proto.pending() == ["MAV_CMD_NAV_LAND"]
+    # the LAND behind it goes out; a HEARTBEAT that shows AUTO.LAND confirms it too
+    assert [m.command for m in decode(proto.poll(0.3)) if m.get_type() == "COMMAND_LONG"] == [
+        M.MAV_CMD_NAV_LAND
+    ]
+    main, sub = mavlink_codec.PX4_MAIN_AUTO, mavlink_codec.PX4_SUB_AUTO_LAND
+    landing = M.MAVLink_heartbeat_message(
+        M.MAV_TYPE_QUADROTOR, M.MAV_AUTOPILOT_PX4, M.MAV_MODE_FLAG_SAFETY_ARMED,
+        mavlink_codec.px4_custom_mode(main, sub), 4, 3,
+    )  # fmt: skip
+    proto.receive(vehicle_packet(landing), 0.5)
+    assert results[-1] == (M.MAV_CMD_NAV_LAND, M.MAV_RESULT_ACCEPTED)
+    assert proto.pending() == [] and not proto.tel.land_unconfirmed
+
+
 @pytest.mark.parametrize("sent_at", [15.9, 0.1, 1.7, 3.3, 7.05])
 def test_polled_at_its_own_deadline_the_protocol_moves_it(sent_at: float) -> None:
     # 15.9 + 0.25 is 16.15 exactly, while 16.15 − 15.9 < 0.25 in floating point: the retry
@@ -147,6 +242,29 @@ def test_ack_stops_the_retries() -> None:
     later = [m for k in range(1, 100) for m in decode(proto.poll(k * 0.01))]
     assert not any(m.get_type() == "COMMAND_LONG" for m in later)
     assert "MAV_RESULT_DENIED" in proto.tel.last_error
+
+
+def test_a_land_is_unconfirmed_until_the_vehicle_acknowledges_it() -> None:
+    # What the land watch waits for: the LAND queued behind its MPC_LAND_SPEED write, then
+    # in flight, is not the vehicle's yet; its COMMAND_ACK (or giving up on it) ends that.
+    proto = MavlinkProtocol()
+    lpn = M.MAVLink_local_position_ned_message(0, 0.0, 0.0, -1.0, 0, 0, 0)
+    proto.receive(vehicle_packet(lpn), 0.0)
+    assert not proto.tel.land_unconfirmed
+    (param,) = decode(proto.action(RadioAction(ActionKind.LAND, height_m=0.0, duration_s=3.0), 0.1))
+    assert param.get_type() == "PARAM_SET" and proto.tel.land_unconfirmed
+    echo = M.MAVLink_param_value_message(b"MPC_LAND_SPEED", param.param_value, 9, 1, 0)
+    proto.receive(vehicle_packet(echo), 0.2)
+    assert proto.tel.land_unconfirmed  # the parameter is in, the LAND not yet
+    (land,) = [m for m in decode(proto.poll(0.2)) if m.get_type() == "COMMAND_LONG"]
+    assert land.command == M.MAV_CMD_NAV_LAND and proto.tel.land_unconfirmed
+    ack = M.MAVLink_command_ack_message(M.MAV_CMD_NAV_LAND, M.MAV_RESULT_ACCEPTED)
+    proto.receive(vehicle_packet(ack), 0.3)
+    assert not proto.tel.land_unconfirmed
+    proto.action(RadioAction(ActionKind.LAND, height_m=0.0, duration_s=3.0), 1.0)
+    for k in range(1, 300):  # never acknowledged: unconfirmed until the protocol gives up
+        proto.poll(1.0 + k * 0.01)
+    assert not proto.tel.land_unconfirmed and proto.pending() == []
 
 
 def test_refusals_are_typed_records_commands_and_parameters() -> None:

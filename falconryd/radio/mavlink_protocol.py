@@ -18,7 +18,12 @@ asyncio backend (`radio/mavlink.py`) and the lockstep simulation share it.
   stamped with the capture time, decimated to `mavlink_pose_rate_hz` by
   `ticker.Decimator` (the only pose decimator on the way to the vehicle).
 - Commands: COMMAND_LONG with retries (`confirmation` counts them) until
-  COMMAND_ACK or `COMMAND_RETRIES` timeouts; each outcome goes to
+  COMMAND_ACK or `COMMAND_RETRIES` timeouts — a flight action's command on a
+  lossy link (the vehicle heard, our probes answered < 90 %) until
+  `COMMAND_BUDGET_S` after its first send; an ARM/DISARM, NAV_TAKEOFF or
+  NAV_LAND whose effect the vehicle's HEARTBEAT shows counts as accepted (its
+  ACKs may all be lost); a failed ARM drops the take-off queued behind it;
+  each outcome goes to
   `on_command_result(command, result | None)` (None: no ACK). A refused or
   unacknowledged command, and a PARAM_SET never echoed, is a typed
   `events.VehicleRefused` record (`take_refusals`).
@@ -65,6 +70,19 @@ NAN = float("nan")
 
 COMMAND_TIMEOUT_S = 0.25  # resend a COMMAND_LONG not acknowledged within this
 COMMAND_RETRIES = 4  # sends in all before giving up
+# A flight action's command (ARM/DISARM, NAV_TAKEOFF, NAV_LAND, flight termination) on a lossy
+# link — the vehicle still heard, but answering fewer than LOSSY_ANSWER_SHARE of our probes or
+# with packets missing — keeps being resent, every COMMAND_TIMEOUT_S, until this long after its
+# first send: at 30 % loss each way one send in two is answered, and four tries missed one
+# take-off in sixteen (bench/stress.py `loss`: "ARM: no acknowledgement after 4 tries").
+# PX4 answers a repeated one without doing it twice (Commander: ARM when armed, NAV_TAKEOFF in
+# AUTO.TAKEOFF and NAV_LAND in AUTO.LAND are ACCEPTED and change nothing).
+COMMAND_BUDGET_S = 2.5
+LOSSY_ANSWER_SHARE = 0.9
+_PERSISTENT = frozenset({
+    M.MAV_CMD_COMPONENT_ARM_DISARM, M.MAV_CMD_NAV_TAKEOFF, M.MAV_CMD_NAV_LAND,
+    M.MAV_CMD_DO_FLIGHTTERMINATION,
+})  # fmt: skip
 PARAM_TIMEOUT_S = 0.25
 OFFBOARD_MIN_SETPOINTS = 5
 OFFBOARD_MIN_STREAM_S = 0.2
@@ -127,6 +145,7 @@ class _Pending:
     timeout_s: float
     params: tuple[float, ...] = ()
     urgent: bool = False  # sent at once, ahead of the queue (emergency stop)
+    first_s: float = math.nan  # its first send (the retry budget counts from it)
 
 
 class MavlinkProtocol:
@@ -221,7 +240,7 @@ class MavlinkProtocol:
         if busy and not entry.urgent:
             self._queue.append(entry)
             return []
-        entry.sent_s = now
+        entry.sent_s = entry.first_s = now
         self._pending[entry.key] = entry
         if isinstance(entry.key, _Command):
             self.counters["commands_sent"] += 1
@@ -418,6 +437,7 @@ class MavlinkProtocol:
                 speed = max(0.05, (float(self.tel.position[2]) - a.height_m) / a.duration_s)
                 out += self._param_set(now, "MPC_LAND_SPEED", speed)
             out += self._command(now, M.MAV_CMD_NAV_LAND, 0, 0, 0, NAN, NAN, NAN, a.height_m)
+            self.tel.land_unconfirmed = True
             return out
         if k is ActionKind.GOTO:
             if a.position is None:
@@ -505,6 +525,7 @@ class MavlinkProtocol:
                 self.mode = mc.px4_mode_name(msg.custom_mode)
                 self.terminated = msg.system_status == M.MAV_STATE_FLIGHT_TERMINATION
                 self.counters["heartbeats_rx"] += 1
+                self._confirmed_by_heartbeat(now)
             elif t == "TIMESYNC":
                 sent = self._probes.pop(int(msg.ts1), None) if msg.tc1 != 0 else None
                 if sent is not None:
@@ -581,6 +602,8 @@ class MavlinkProtocol:
                 self.counters["offboard_refused"] += 1
         if self.on_command_result is not None:
             self.on_command_result(command, result)
+        if result != M.MAV_RESULT_ACCEPTED:
+            self._drop_dependents(sent)
 
     def _refused(self, p: _Pending, result: str | None, now: float) -> VehicleRefused:
         """Record a refusal (`result`: the vehicle's answer) or the silence (None) of `p`."""
@@ -589,7 +612,11 @@ class MavlinkProtocol:
             kind = _ACTION_OF.get(p.key.command)
             if p.key.command == M.MAV_CMD_COMPONENT_ARM_DISARM:
                 kind = ActionKind.ARM if p.params and p.params[0] >= 0.5 else ActionKind.DISARM
-        why = result if result is not None else f"no acknowledgement after {p.attempts} tries"
+        why = (
+            result
+            if result is not None
+            else f"no acknowledgement after {p.attempts} tries in {now - p.first_s:.1f} s"
+        )
         reason = f"{p.key.wire_name}: {why}"
         refusal = VehicleRefused(now, p.key.wire_name, kind, result, reason)
         self._refusals.append(refusal)
@@ -607,6 +634,60 @@ class MavlinkProtocol:
         self.counters["probes_acked"] += 1
         self._ack_ratio = min(1.0, self._ack_ratio + 0.05)
         self.tel.ack_quality = round(self._ack_ratio, 3)
+
+    def _confirmed_by_heartbeat(self, now: float) -> None:
+        """A command whose ACKs were all lost, while the vehicle's HEARTBEAT shows it took
+        (armed, disarmed, in AUTO.TAKEOFF or AUTO.LAND): accepted, as its ACK would have said
+        — the vehicle's word, on another packet (at 30 % loss each way five ARMs can reach
+        PX4 and every ACK be lost)."""
+        for key, p in list(self._pending.items()):
+            if not isinstance(key, _Command):
+                continue
+            c = key.command
+            if c == M.MAV_CMD_COMPONENT_ARM_DISARM:
+                took = self.armed == (bool(p.params) and p.params[0] >= 0.5)
+            else:
+                took = _MODE_AFTER.get(c) == self.mode
+            if took:  # already so before it was sent: PX4 accepts it too, changing nothing
+                self.counters["acks_from_heartbeat"] += 1
+                self._on_ack(c, M.MAV_RESULT_ACCEPTED, now)
+
+    def _drop_dependents(self, failed: _Pending) -> None:
+        """A failed ARM takes the take-off queued behind it along: it must never go out (a
+        vehicle that did arm, its ACK lost, would climb while the daemon lands the flight)."""
+        arm = isinstance(failed.key, _Command) and failed.key.command == (
+            M.MAV_CMD_COMPONENT_ARM_DISARM
+        )
+        if not arm or not failed.params or failed.params[0] < 0.5:
+            return
+        takeoff = (_Command(M.MAV_CMD_NAV_TAKEOFF), _ParamSet("MPC_TKO_SPEED"))
+        kept: deque[_Pending] = deque()
+        for e in self._queue:
+            if e.key not in takeoff:
+                kept.append(e)
+                continue
+            self.counters["commands_cancelled"] += 1
+            if isinstance(e.key, _Command) and self.on_command_result is not None:
+                self.on_command_result(e.key.command, None)
+        self._queue = kept
+
+    def lossy(self, now: float) -> bool:
+        """The vehicle is heard, but the link loses packets: fewer of our probes answered than
+        LOSSY_ANSWER_SHARE, or its own packets missing (their sequence numbers)."""
+        tel = self.tel
+        if tel.age(now) >= self.link_timeout_s:
+            return False  # silent: not a lossy link but none
+        return any(q is not None and q < LOSSY_ANSWER_SHARE
+                   for q in (tel.ack_quality, tel.link_quality))  # fmt: skip
+
+    def _keep_trying(self, p: _Pending, now: float) -> bool:
+        """A flight action's command goes on being resent on a lossy link, within the budget."""
+        return (
+            isinstance(p.key, _Command)
+            and p.key.command in _PERSISTENT
+            and now - p.first_s + p.timeout_s <= COMMAND_BUDGET_S + 1e-9
+            and self.lossy(now)
+        )
 
     def _uplink_ok(self, now: float) -> bool:
         """The vehicle answers what we send. One that never answered a probe (no TIMESYNC
@@ -634,6 +715,7 @@ class MavlinkProtocol:
         """Link health and the `telemetry.state` word, as of `now`."""
         tel = self.tel
         tel.rtt_s = self._rtt.value(now)
+        tel.land_unconfirmed = self._waiting_for(_Command(M.MAV_CMD_NAV_LAND))
         heard = tel.age(now) < self.link_timeout_s
         connected = heard and self._uplink_ok(now)
         if self._was_connected and not connected:
@@ -695,7 +777,7 @@ class MavlinkProtocol:
         for key, p in list(self._pending.items()):
             if now < p.sent_s + p.timeout_s:  # the same sum as next_deadline's: at that
                 continue  # instant it is due (now − sent < timeout can round the other way)
-            if p.attempts >= COMMAND_RETRIES:
+            if p.attempts >= COMMAND_RETRIES and not self._keep_trying(p, now):
                 del self._pending[key]
                 self.tel.last_error = self._refused(p, None, now).reason
                 self.counters["commands_timed_out"] += 1
@@ -703,6 +785,7 @@ class MavlinkProtocol:
                     self.results[key.command] = None
                     if self.on_command_result is not None:
                         self.on_command_result(key.command, None)
+                self._drop_dependents(p)
                 continue
             p.attempts += 1
             p.sent_s = now
