@@ -213,6 +213,27 @@ def test_an_arm_never_confirmed_is_a_refusal_after_2_s() -> None:
     assert refusal.action is ActionKind.ARM and "did not confirm arming" in refusal.reason
 
 
+def test_a_motor_stop_goes_again_until_the_drone_no_longer_flies() -> None:
+    """A lost stop on a lossy link lets the drone fly on over a palm that moves away: the
+    stop setpoint goes again every 50 ms until the supervisor's state says it stopped."""
+    proto = CrtpProtocol()
+    proto.receive(_state_reply(crtp.SUP_BIT_ARMED | crtp.SUP_BIT_FLYING), 0.0)
+    assert proto.action(RadioAction(ActionKind.STOP_MOTORS), 0.0) == [
+        crtp.hl_stop(),
+        crtp.stop_setpoint(),
+    ]
+    sent = [d for k in range(1, 11) for d in proto.poll(k * 0.02)]  # 0.02 .. 0.2 s
+    assert sent.count(crtp.stop_setpoint()) == 4  # at 0.05, 0.10, 0.15, 0.20 s
+    proto.receive(_state_reply(crtp.SUP_BIT_ARMED), 0.21)  # it stopped
+    later = [d for k in range(11, 60) for d in proto.poll(k * 0.02)]
+    assert crtp.stop_setpoint() not in later
+    # a relaunch from the palm cancels a stop still being sent
+    proto.receive(_state_reply(crtp.SUP_BIT_ARMED | crtp.SUP_BIT_FLYING), 1.2)
+    proto.action(RadioAction(ActionKind.STOP_MOTORS), 1.2)
+    proto.action(RadioAction(ActionKind.ARM), 1.25)
+    assert crtp.stop_setpoint() not in [d for k in range(63, 80) for d in proto.poll(k * 0.02)]
+
+
 def test_takeoff_without_a_position_is_refused() -> None:
     with pytest.raises(CrtpError, match="position is unknown"):
         CrtpProtocol().action(RadioAction(ActionKind.TAKEOFF, height_m=1.0, duration_s=2.0), 0.0)

@@ -110,6 +110,12 @@ RTT_PROBE_HEADER = 0xFA
 # answers a repeated arm request again, arming once). Unconfirmed by then: a refusal.
 ARM_RESEND_PERIOD_S = 0.2
 ARM_RESEND_S = 2.0
+# STOP_MOTORS on a lossy link (a touchdown on the palm): until the supervisor's state says it
+# no longer flies, the stop setpoint goes again every STOP_RESEND_PERIOD_S, for STOP_RESEND_S at
+# most. One lost stop let the drone fly on over a palm that moved away: an 8 cm drop when the
+# Pilot's own resend came (lockstep, 30 % loss, seed 13).
+STOP_RESEND_PERIOD_S = 0.05
+STOP_RESEND_S = 1.0
 # Vehicle lock bits (supervisor.h): locked or crashed stay so until a reboot.
 SUP_LOCK_BITS = SUP_BIT_LOCKED | SUP_BIT_CRASHED
 # Yaw hold for velocity setpoints: the firmware's velocity mode takes a yaw *rate*.
@@ -355,6 +361,7 @@ class CrtpProtocol:
             arm_replies=0,
             rtt_probes_sent=0,
             arm_resent=0,
+            stop_resent=0,
         )
         self._yaw_est: float | None = None
         self._pose_p: Vec | None = None
@@ -362,6 +369,8 @@ class CrtpProtocol:
         self._climb: StreamedTakeoff | None = None  # the streamed take-off under way
         self._arm_until: float | None = None  # an ARM not yet confirmed: re-sent until then
         self._arm_next_s = math.inf
+        self._stop_until: float | None = None  # a motor stop not yet seen: re-sent until then
+        self._stop_next_s = math.inf
         self._bitfield_next_s = -math.inf
         self._bitfield: int | None = None
         self._link_lost = False
@@ -423,6 +432,8 @@ class CrtpProtocol:
             self._climb = None  # any other command ends a streamed take-off
             if k is not ActionKind.TAKEOFF:
                 self._arm_until = None  # ... and a pending ARM
+        if k not in (ActionKind.STOP_MOTORS, ActionKind.DISARM, ActionKind.EMERGENCY_STOP):
+            self._stop_until = None  # flying again (a relaunch, a land): no more stops
         if k is ActionKind.ARM:
             out = [supervisor_arm(True)]
             self._arm_until = now + ARM_RESEND_S
@@ -433,6 +444,8 @@ class CrtpProtocol:
             out = [supervisor_emergency_stop()]
         elif k is ActionKind.STOP_MOTORS:
             out = [hl_stop(), stop_setpoint()]
+            self._stop_until = now + STOP_RESEND_S
+            self._stop_next_s = now + STOP_RESEND_PERIOD_S
         elif k is ActionKind.TAKEOFF:
             out = self._start_climb(a, now)
         else:
@@ -502,6 +515,20 @@ class CrtpProtocol:
         self.tel.counters["arm_resent"] += 1
         return [supervisor_arm(True)]
 
+    def _stop_resend(self, now: float) -> list[bytes]:
+        """A motor stop: again until the supervisor says the drone no longer flies."""
+        if self._stop_until is None:
+            return []
+        b = self._bitfield
+        if (b is not None and not b & SUP_BIT_FLYING) or now >= self._stop_until:
+            self._stop_until = None
+            return []
+        if now < self._stop_next_s - 1e-6:
+            return []
+        self._stop_next_s = _next_on_grid(self._stop_next_s, STOP_RESEND_PERIOD_S, now)
+        self.tel.counters["stop_resent"] += 1
+        return [stop_setpoint()]
+
     @property
     def climbing(self) -> bool:
         """True while the protocol streams a take-off of its own."""
@@ -542,7 +569,7 @@ class CrtpProtocol:
 
     def poll(self, now: float) -> list[bytes]:
         """Take-off setpoints and state requests due by `now`; updates link health."""
-        out = self._arm_resend(now) + self._climb_setpoint(now)
+        out = self._arm_resend(now) + self._climb_setpoint(now) + self._stop_resend(now)
         if now >= self._bitfield_next_s:
             out.append(supervisor_bitfield_request())
             self.tel.counters["probes_sent"] += 1
@@ -564,6 +591,8 @@ class CrtpProtocol:
             t = min(t, self._climb.next_s)
         if self._arm_until is not None:
             t = min(t, self._arm_next_s, self._arm_until)
+        if self._stop_until is not None:
+            t = min(t, self._stop_next_s, self._stop_until)
         if self.tel.last_rx_s is not None and not self._link_lost:
             # Just past the timeout (check_link counts a loss strictly after it).
             t = min(t, self.tel.last_rx_s + self.link_timeout_s + 1e-6)
