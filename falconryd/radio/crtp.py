@@ -318,6 +318,39 @@ def crazyflie_params(s: CrazyflieParams) -> list[CrtpParam]:
     return [CrtpParam(name, PARAM_CTYPES[name], v) for name, v in values.items()]
 
 
+@dataclass
+class _Resend:
+    """A request sent again every `period_s` until the vehicle's state confirms it, for
+    `budget_s` at most (an ARM, a motor stop on a lossy link)."""
+
+    period_s: float
+    budget_s: float
+    until: float | None = None  # None: nothing pending
+    next_s: float = math.inf
+
+    def start(self, now: float) -> None:
+        self.until, self.next_s = now + self.budget_s, now + self.period_s
+
+    def cancel(self) -> None:
+        self.until = None
+
+    def poll(self, now: float, confirmed: bool) -> str | None:
+        """ "send" when due again, "expired" once when the budget is spent, else None."""
+        if self.until is None:
+            return None
+        if confirmed or now >= self.until:
+            expired = not confirmed
+            self.until = None
+            return "expired" if expired else None
+        if now < self.next_s - 1e-6:
+            return None
+        self.next_s = _next_on_grid(self.next_s, self.period_s, now)
+        return "send"
+
+    def deadline(self) -> float:
+        return math.inf if self.until is None else min(self.next_s, self.until)
+
+
 class CrtpProtocol:
     """Sans-IO Crazyflie link: what to send for each request, and telemetry from what comes back.
 
@@ -367,10 +400,8 @@ class CrtpProtocol:
         self._pose_p: Vec | None = None
         self._hover: tuple[Vec, float] | None = None  # latched hold point and yaw
         self._climb: StreamedTakeoff | None = None  # the streamed take-off under way
-        self._arm_until: float | None = None  # an ARM not yet confirmed: re-sent until then
-        self._arm_next_s = math.inf
-        self._stop_until: float | None = None  # a motor stop not yet seen: re-sent until then
-        self._stop_next_s = math.inf
+        self._arm = _Resend(ARM_RESEND_PERIOD_S, ARM_RESEND_S)  # until the state says armed
+        self._stop = _Resend(STOP_RESEND_PERIOD_S, STOP_RESEND_S)  # ... no longer flying
         self._bitfield_next_s = -math.inf
         self._bitfield: int | None = None
         self._link_lost = False
@@ -431,21 +462,19 @@ class CrtpProtocol:
         if k is not ActionKind.ARM:
             self._climb = None  # any other command ends a streamed take-off
             if k is not ActionKind.TAKEOFF:
-                self._arm_until = None  # ... and a pending ARM
+                self._arm.cancel()  # ... and a pending ARM
         if k not in (ActionKind.STOP_MOTORS, ActionKind.DISARM, ActionKind.EMERGENCY_STOP):
-            self._stop_until = None  # flying again (a relaunch, a land): no more stops
+            self._stop.cancel()  # flying again (a relaunch, a land): no more stops
         if k is ActionKind.ARM:
             out = [supervisor_arm(True)]
-            self._arm_until = now + ARM_RESEND_S
-            self._arm_next_s = now + ARM_RESEND_PERIOD_S
+            self._arm.start(now)
         elif k is ActionKind.DISARM:
             out = [supervisor_arm(False)]
         elif k is ActionKind.EMERGENCY_STOP:
             out = [supervisor_emergency_stop()]
         elif k is ActionKind.STOP_MOTORS:
             out = [hl_stop(), stop_setpoint()]
-            self._stop_until = now + STOP_RESEND_S
-            self._stop_next_s = now + STOP_RESEND_PERIOD_S
+            self._stop.start(now)
         elif k is ActionKind.TAKEOFF:
             out = self._start_climb(a, now)
         else:
@@ -489,45 +518,28 @@ class CrtpProtocol:
         return [position_setpoint(x, y, z, math.degrees(climb.yaw_rad))]
 
     def _armed(self) -> bool:
-        """The supervisor said so: its state, or its answer to our arm request."""
+        """The supervisor's state says so."""
         b = self._bitfield
         return b is not None and bool(b & SUP_BIT_ARMED)
 
-    def _arm_resend(self, now: float) -> list[bytes]:
-        """A pending ARM: done once the drone says armed; asked again meanwhile; a refusal
-        when it stays unconfirmed for ARM_RESEND_S."""
-        until = self._arm_until
-        if until is None:
-            return []
-        if self._armed():
-            self._arm_until = None
-            return []
-        if now >= until:
-            self._arm_until = None
+    def _resends(self, now: float) -> list[bytes]:
+        """A pending ARM or motor stop, sent again until the supervisor's state confirms it;
+        an ARM still unconfirmed after its budget is a refusal."""
+        out: list[bytes] = []
+        arm = self._arm.poll(now, self._armed())
+        if arm == "send":
+            self.tel.counters["arm_resent"] += 1
+            out.append(supervisor_arm(True))
+        elif arm == "expired":
             self._refusals.append(VehicleRefused(
                 now, "SUPERVISOR_ARM", ActionKind.ARM, None,
                 f"the drone did not confirm arming within {ARM_RESEND_S:g} s (a lossy link?)",
             ))  # fmt: skip
-            return []
-        if now < self._arm_next_s:
-            return []
-        self._arm_next_s = _next_on_grid(self._arm_next_s, ARM_RESEND_PERIOD_S, now)
-        self.tel.counters["arm_resent"] += 1
-        return [supervisor_arm(True)]
-
-    def _stop_resend(self, now: float) -> list[bytes]:
-        """A motor stop: again until the supervisor says the drone no longer flies."""
-        if self._stop_until is None:
-            return []
         b = self._bitfield
-        if (b is not None and not b & SUP_BIT_FLYING) or now >= self._stop_until:
-            self._stop_until = None
-            return []
-        if now < self._stop_next_s - 1e-6:
-            return []
-        self._stop_next_s = _next_on_grid(self._stop_next_s, STOP_RESEND_PERIOD_S, now)
-        self.tel.counters["stop_resent"] += 1
-        return [stop_setpoint()]
+        if self._stop.poll(now, b is not None and not b & SUP_BIT_FLYING) == "send":
+            self.tel.counters["stop_resent"] += 1
+            out.append(stop_setpoint())
+        return out
 
     @property
     def climbing(self) -> bool:
@@ -569,7 +581,7 @@ class CrtpProtocol:
 
     def poll(self, now: float) -> list[bytes]:
         """Take-off setpoints and state requests due by `now`; updates link health."""
-        out = self._arm_resend(now) + self._climb_setpoint(now) + self._stop_resend(now)
+        out = self._resends(now) + self._climb_setpoint(now)
         if now >= self._bitfield_next_s:
             out.append(supervisor_bitfield_request())
             self.tel.counters["probes_sent"] += 1
@@ -589,10 +601,7 @@ class CrtpProtocol:
         t = self._bitfield_next_s
         if self._climb is not None:
             t = min(t, self._climb.next_s)
-        if self._arm_until is not None:
-            t = min(t, self._arm_next_s, self._arm_until)
-        if self._stop_until is not None:
-            t = min(t, self._stop_next_s, self._stop_until)
+        t = min(t, self._arm.deadline(), self._stop.deadline())
         if self.tel.last_rx_s is not None and not self._link_lost:
             # Just past the timeout (check_link counts a loss strictly after it).
             t = min(t, self.tel.last_rx_s + self.link_timeout_s + 1e-6)
