@@ -711,11 +711,9 @@ class MavlinkServer:
         """Hand the vehicle every datagram waiting, each at its arrival time."""
         if self.udp is None:
             return
-        waiting = self.udp.read()  # all read first: a delivery steps the world
-        read_at = self.clock()  # the ages are as of now: each delivery takes time
-        for age, data, addr in waiting:
-            # never behind what the vehicle was last told (a poll may have run since it came)
-            self.on_datagram(data, addr, max(read_at - age, self._last_now))
+        # all read first: a delivery steps the world
+        for now, data, addr in self.udp.arrivals(self.clock, self._last_now):
+            self.on_datagram(data, addr, now)
 
     def on_datagram(self, data: bytes, addr: tuple[str, int], now: float | None = None) -> None:
         if self.paused:

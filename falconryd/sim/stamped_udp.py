@@ -16,10 +16,12 @@ the option is missing, datagrams are stamped when read (age 0), as before.
 
 from __future__ import annotations
 
+import math
 import socket
 import struct
 import sys
 import time
+from collections.abc import Callable
 
 # asm-generic/socket.h: SO_TIMESTAMPNS (_OLD) = 35, SCM_TIMESTAMPNS the same; Python does not
 # export it. The control message carries a struct timespec of two C longs.
@@ -74,6 +76,15 @@ class StampedUdp:
                     sec, nsec = _TIMESPEC.unpack(payload[: _TIMESPEC.size])
                     age = max(0.0, time.time() - (sec + nsec * 1e-9))
             out.append((age, data, (addr[0], addr[1])))
+
+    def arrivals(
+        self, clock: Callable[[], float], not_before: float = -math.inf
+    ) -> list[tuple[float, bytes, Addr]]:
+        """Every datagram waiting, oldest first, with its arrival on `clock` (never before
+        `not_before`: what the vehicle was last told; a poll may have run since it came)."""
+        waiting = self.read()
+        read_at = clock()  # the ages are as of now (each delivery after this takes time)
+        return [(max(read_at - age, not_before), data, addr) for age, data, addr in waiting]
 
     def sendto(self, data: bytes, addr: Addr) -> None:
         try:
