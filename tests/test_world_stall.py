@@ -116,3 +116,32 @@ async def test_a_stall_is_measured_when_a_datagram_wakes_the_world_first() -> No
         client.close()
         await server.close()
     assert wp.lag_max_s >= STALL_S * 0.9
+
+
+def test_a_delivery_that_reenters_keeps_the_order() -> None:
+    """A delivery steps the world, and the world drains its endpoints before it steps: that
+    nested drain must not hand over a datagram that came after the rest of the batch
+    (cflib's log-block create, then start: in the other order the drone never streams its
+    telemetry — `Error 2 when starting id=122`)."""
+    from falconryd.sim.stamped_udp import StampedUdp
+
+    udp = StampedUdp("127.0.0.1", 0)
+    client = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    got: list[bytes] = []
+
+    def to(data: bytes, addr, now: float) -> None:
+        got.append(data)
+        if data == b"A":  # "C" arrives while A is delivered; the world then drains again
+            client.sendto(b"C", udp.address)
+            time.sleep(0.01)
+            udp.deliver(time.monotonic, to)
+
+    try:
+        for d in (b"A", b"B"):
+            client.sendto(d, udp.address)
+        time.sleep(0.01)
+        udp.deliver(time.monotonic, to)
+    finally:
+        client.close()
+        udp.close()
+    assert got == [b"A", b"B", b"C"]

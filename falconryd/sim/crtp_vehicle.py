@@ -544,9 +544,7 @@ class CrtpServer:
         """Hand the vehicle every datagram waiting, each at its arrival time."""
         if self.udp is None:
             return
-        # all read first: a delivery steps the world
-        for now, data, addr in self.udp.arrivals(self.clock, self._last_now):
-            self.on_datagram(data, addr, now)
+        self.udp.deliver(self.clock, self.on_datagram, lambda: self._last_now)
 
     def on_datagram(self, data: bytes, addr: tuple[str, int], now: float | None = None) -> None:
         if self.silent:

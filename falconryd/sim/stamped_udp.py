@@ -37,6 +37,7 @@ class StampedUdp:
 
     def __init__(self, host: str, port: int) -> None:
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self._delivering = False
         try:
             self.sock.setblocking(False)
             self.stamped = False
@@ -85,6 +86,26 @@ class StampedUdp:
         waiting = self.read()
         read_at = clock()  # the ages are as of now (each delivery after this takes time)
         return [(max(read_at - age, not_before), data, addr) for age, data, addr in waiting]
+
+    def deliver(
+        self,
+        clock: Callable[[], float],
+        to: Callable[[bytes, Addr, float], None],
+        not_before: Callable[[], float] = lambda: -math.inf,
+    ) -> None:
+        """`to(data, sender, arrival)` for every waiting datagram, oldest first, until none
+        waits. A call from inside a delivery does nothing — a delivery steps the world, which
+        drains its endpoints first: reading again there would hand over a newer datagram
+        before the older ones of this batch."""
+        if self._delivering:
+            return
+        self._delivering = True
+        try:
+            while batch := self.arrivals(clock, not_before()):
+                for now, data, addr in batch:
+                    to(data, addr, now)
+        finally:
+            self._delivering = False
 
     def sendto(self, data: bytes, addr: Addr) -> None:
         try:
