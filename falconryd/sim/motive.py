@@ -317,6 +317,7 @@ class MotiveService:
         self.cmd_transport: asyncio.DatagramTransport = None  # type: ignore[assignment]
         self.data_sock: socket.socket | None = None
         self._task: asyncio.Task[None] | None = None
+        self._closed = False  # a frame held back by a mocap delay must not go out after close
         self.paused = False  # True: stream nothing (Motive stopped)
 
     @property
@@ -361,6 +362,8 @@ class MotiveService:
             sock.bind((iface, 0))
 
     def _send_frame(self, data: bytes) -> None:
+        if self._closed:
+            return
         for to in self.core.data_destinations(self.clock()):
             with contextlib.suppress(OSError):  # a vanished client must not stop the stream
                 if self.data_sock is not None:
@@ -391,6 +394,7 @@ class MotiveService:
                 self._send_frame(data)
 
     async def close(self) -> None:
+        self._closed = True
         if self._task is not None:
             self._task.cancel()
             with contextlib.suppress(asyncio.CancelledError):
