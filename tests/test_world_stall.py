@@ -10,10 +10,13 @@ radio silence the radio never had — and the world still reports its lag.
 from __future__ import annotations
 
 import asyncio
+import os
 import socket
 import time
+from pathlib import Path
 
 import pytest
+from _world import spawn_world
 
 from falconryd.radio import crtp
 from falconryd.sim.crtp_vehicle import CrtpVehicle, serve_crtp
@@ -145,3 +148,27 @@ def test_a_delivery_that_reenters_keeps_the_order() -> None:
         client.close()
         udp.close()
     assert got == [b"A", b"B", b"C"]
+
+
+@pytest.mark.wallclock
+def test_a_held_world_sleeps_until_released() -> None:
+    """`--hold` (the scenario waits at t = 0 for the daemon's start): the world waits, it does
+    not spin. It spun a core at the raised priority `falconryd sim` gives it, and two such
+    runs on this 2-core machine starved their daemons for minutes."""
+    proc, ready, _ports = spawn_world("--hold")
+    try:
+        assert ready["ready"] is True
+        stat = Path(f"/proc/{proc.pid}/stat")
+
+        def cpu_s() -> float:  # user + system time of the world so far
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+            return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+        before, t0 = cpu_s(), time.monotonic()
+        time.sleep(2.0)
+        used, wall = cpu_s() - before, time.monotonic() - t0
+        assert proc.poll() is None
+        assert used < 0.25 * wall, f"held world used {used:.2f} s of CPU in {wall:.2f} s"
+    finally:
+        proc.terminate()
+        proc.wait(10)

@@ -319,8 +319,12 @@ class WorldProcess:
                 silent = self.world.radio_silent(self.world_t(t))
                 crtp.silent = silent
                 mav.paused = silent
-                # Wake at the next grid point (absolute, so sleeps never drift).
+                # Wake at the next grid point (absolute, so sleeps never drift). Held, the
+                # grid does not move: wait a period, or this loop would spin a core (at the
+                # raised priority the runner gives the world, starving the daemon's start).
                 due = (self._k + 1) * PHYSICS_PERIOD_S + self.offset
+                if self.held:
+                    due = self.clock() + PHYSICS_PERIOD_S
                 await wait_event(stop, due - self.clock())
         finally:
             await motive.close()
