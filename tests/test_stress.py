@@ -5,6 +5,8 @@ long, on both backends)."""
 from __future__ import annotations
 
 import asyncio
+import dataclasses
+import json
 import os
 import subprocess
 import sys
@@ -12,8 +14,11 @@ import time
 from pathlib import Path
 
 import pytest
+import yaml
 
-from falconryd.sim.runner import stall_process
+from falconryd.flightlog.reader import load_log
+from falconryd.sim.runner import LANDED_HOLD_S, REFUSED_END_S, FlightEnd, stall_process
+from falconryd.sim.scenarios import Fault, OperatorSpec, Scenario, load_scenario
 from falconryd.sim.udp_proxy import Impairment, UdpProxy
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -136,3 +141,78 @@ def _reaped(pid: int) -> bool:
     except ProcessLookupError:
         return True
     return False
+
+
+def _scenario(commands: tuple[tuple[float, str], ...] = (), faults: tuple = ()) -> Scenario:
+    sc = load_scenario("palm-landing")
+    return dataclasses.replace(sc, operator=OperatorSpec(2.0, commands), faults=list(faults))
+
+
+def test_a_run_on_the_palm_ends_after_the_hold() -> None:
+    end = FlightEnd(_scenario())
+    assert not end.update(5.0, "approach", refused=False)
+    assert not end.update(12.0, "landed_on_palm", refused=False)
+    assert not end.update(12.0 + LANDED_HOLD_S - 0.1, "landed_on_palm", refused=False)
+    assert end.update(12.0 + LANDED_HOLD_S, "landed_on_palm", refused=False)
+    assert end.reason == "on the palm"
+
+
+def test_a_flight_down_in_a_state_only_the_operator_leaves_ends_the_run() -> None:
+    for state in ("halted", "idle", "estop"):
+        end = FlightEnd(_scenario())
+        assert not end.update(1.0, "idle", refused=False)  # before the flight: not over
+        assert not end.update(3.0 + LANDED_HOLD_S + 1, "idle", refused=False)
+        assert not end.update(10.0, "failsafe", refused=False)
+        assert not end.update(11.0, state, refused=False)
+        assert not end.update(11.5, "landing", refused=False)  # left it: the hold restarts
+        assert not end.update(12.0, state, refused=False)
+        assert end.update(12.0 + LANDED_HOLD_S, state, refused=False), state
+
+
+def test_nothing_ends_the_run_while_the_schedule_has_more_to_come() -> None:
+    # An operator `start` at 30 s, or a fault until 25 s, may still make it fly.
+    for sc in (_scenario(((30.0, "start"),)),
+               _scenario(faults=(Fault("mocap_dropout", 5.0, 20.0, body="palm"),))):  # fmt: skip
+        end = FlightEnd(sc)
+        end.update(10.0, "landing", refused=False)
+        assert not any(end.update(t, "idle", refused=False) for t in (12.0, 20.0, 24.9))
+        late = sc.operator.commands[0][0] if sc.operator.commands else 25.0
+        assert not end.update(late, "idle", refused=False)
+        assert end.update(late + LANDED_HOLD_S, "idle", refused=False)
+
+
+def test_a_start_refused_for_long_ends_the_run_one_that_flew_does_not_by_refusal() -> None:
+    end = FlightEnd(_scenario())
+    assert not end.update(2.0, "idle", refused=True)
+    assert not end.update(2.0 + REFUSED_END_S - 0.1, "idle", refused=True)
+    assert not end.update(2.0 + REFUSED_END_S, "idle", refused=False)  # accepted: not refused
+    assert not end.update(14.0, "idle", refused=True)
+    assert end.update(14.0 + REFUSED_END_S, "idle", refused=True)
+    assert end.reason == "start refused"
+
+
+@pytest.mark.realtime
+@pytest.mark.wallclock
+def test_sim_sends_the_scenarios_operator_commands_and_ends_once_down(tmp_path: Path) -> None:
+    """A scenario's operator `land` mid-approach reaches the daemon in real time (as lockstep
+    sends it); the drone lands in place, and the run ends there, not at its 45 s."""
+    raw = yaml.safe_load((ROOT / "falconryd/sim/scenarios/palm-landing.yaml").read_text())
+    raw["operator"]["commands"] = [{"t": 10.0, "command": "land"}]
+    raw["expect"] = {"stays_in_fence": True, "no_violations": True, "final_states": ["idle"]}
+    path = tmp_path / "land-in-flight.yaml"
+    path.write_text(yaml.safe_dump(raw))
+    out = tmp_path / "run"
+    r = subprocess.run(
+        [sys.executable, "-m", "falconryd", "sim", "--scenario-file", str(path), "--seed", "1",
+         "--out", str(out), "--json", "--no-plots", "--quiet"],
+        capture_output=True, text=True, timeout=150, cwd=ROOT,
+    )  # fmt: skip
+    why = r.stdout[-2000:] + r.stderr[-3000:]
+    m = json.loads(r.stdout.strip().splitlines()[-1])
+    assert m["operator_commands"] == [{"t": m["operator_commands"][0]["t"], "command": "land",
+                                       "ok": True, "error": None}], why  # fmt: skip
+    assert 10.0 <= m["operator_commands"][0]["t"] < 11.0
+    assert m["final_state"] == "idle" and m["passed"] is True and r.returncode == 0, why
+    assert m["touchdown_s"] is None  # not on the palm: the land was the operator's
+    truth = load_log(out / "truth.mcap").channel("/truth")
+    assert truth.t[-1] - truth.t[0] < 40.0  # over once down, not at the scenario's 45 s

@@ -18,6 +18,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import json
+import math
 import os
 import select
 import shutil
@@ -44,6 +45,52 @@ from falconryd.sim.verdict import Verdict, WorldEnd, evaluate, observe_log, verd
 READY_TIMEOUT_S = 30.0
 DAEMON_READY_TIMEOUT_S = 90.0  # a loaded host (the stress bench) slows the daemon's start a lot
 LANDED_HOLD_S = 2.0
+REFUSED_END_S = 10.0  # `start` refused this long, nothing left scheduled: it will not fly
+# States no flight leaves without the operator: after a flight, the run is over in them.
+AT_REST = frozenset({"idle", "halted", "estop"})
+
+
+class FlightEnd:
+    """When a real-time run is over before its scenario's duration (sans-IO: `update(t, …)`).
+
+    Over when the drone rests on the palm for LANDED_HOLD_S; or, once nothing is left in the
+    scenario's schedule (operator commands, faults), when a flight that began has sat for
+    LANDED_HOLD_S in a state only the operator leaves (landed in place, halted, e-stopped),
+    or when `start` has been refused for REFUSED_END_S. Waiting out the full duration then
+    would only record a drone on the floor (a stress table flies hundreds of these).
+    """
+
+    def __init__(self, sc: Scenario) -> None:
+        ends = [c[0] for c in sc.operator.commands]
+        ends += [f.t + (0.0 if math.isinf(f.duration_s) else f.duration_s) for f in sc.faults]
+        self.quiet_after = max([sc.operator.start_s, *ends])
+        self.flew = False
+        self._since: tuple[str, float] | None = None  # (what, since when)
+        self.reason: str | None = None
+
+    def update(self, t: float, state: str | None, refused: bool) -> bool:
+        """True when the run is over; `state` the daemon's, `refused` the last `start`'s."""
+        if state is not None and state not in AT_REST:
+            self.flew = True
+        if state == "landed_on_palm":
+            what, hold = "on the palm", LANDED_HOLD_S
+        elif t < self.quiet_after:
+            what, hold = "", math.inf
+        elif self.flew and state in AT_REST:
+            what, hold = f"down and {state}", LANDED_HOLD_S
+        elif refused and not self.flew:
+            what, hold = "start refused", REFUSED_END_S
+        else:
+            what, hold = "", math.inf
+        if not what:
+            self._since = None
+            return False
+        if self._since is None or self._since[0] != what:
+            self._since = (what, t)
+        if t - self._since[1] >= hold:
+            self.reason = what
+            return True
+        return False
 
 
 def _out_dir(args: argparse.Namespace, sc: Scenario) -> Path:
@@ -454,6 +501,7 @@ def _run_realtime(args: argparse.Namespace, sc: Scenario, work: Path) -> int:
     not_ready: str | None = None  # why the daemon was not ready when the scenario began
     start_refused: str | None = None  # the last refusal of `start`, while it never flew
     approach_t: float | None = None
+    operator_log: list[dict[str, Any]] = []  # the scenario's further operator commands, as sent
     try:
         ready = read_ready(world, READY_TIMEOUT_S)
         t0 = float(ready["t0_monotonic"])
@@ -506,7 +554,8 @@ def _run_realtime(args: argparse.Namespace, sc: Scenario, work: Path) -> int:
             print(f"world and daemon up ({args.backend} backend, {args.planner} planner)",
                   file=sys.stderr)  # fmt: skip
         started = False
-        landed_since: float | None = None
+        end = FlightEnd(resolved)
+        commands = sorted(resolved.operator.commands)  # the operator's further commands, due
         sigterm_t = min((f.t for f in resolved.faults if f.kind == "sigterm"), default=None)
         sent_sigterm = False
         last_print = -1.0
@@ -519,6 +568,16 @@ def _run_realtime(args: argparse.Namespace, sc: Scenario, work: Path) -> int:
                 reply = request(sock, "start", timeout_s=5.0)
                 started = bool(reply.get("ok"))
                 start_refused = None if started else str(reply.get("error") or "refused")
+            while commands and t >= commands[0][0]:
+                _t_cmd, name = commands.pop(0)
+                try:
+                    reply = request(sock, name, timeout_s=5.0)
+                except FalconrydError as exc:  # the daemon did not answer: said, not fatal
+                    reply = {"ok": False, "error": str(exc)}
+                operator_log.append({"t": round(t, 2), "command": name, "ok": bool(reply.get("ok")),
+                                     "error": reply.get("error")})  # fmt: skip
+                said = "ok" if reply.get("ok") else str(reply.get("error") or "refused")
+                _say(live, f"operator: {name}: {said}")
             if sigterm_t is not None and not sent_sigterm and t >= sigterm_t:
                 daemon.send_signal(signal.SIGTERM)
                 sent_sigterm = True
@@ -535,10 +594,9 @@ def _run_realtime(args: argparse.Namespace, sc: Scenario, work: Path) -> int:
             if live and t - last_print >= 0.5 and st:
                 print(_progress_line(t, st), file=sys.stderr, flush=True)
                 last_print = t
-            if st.get("state") == "landed_on_palm":
-                landed_since = landed_since if landed_since is not None else t
-                if t - landed_since >= LANDED_HOLD_S:
-                    break
+            if end.update(t, st.get("state"), refused=start_refused is not None):
+                _say(live, f"flight over at {t:.1f} s: {end.reason}")
+                break
             time.sleep(0.1)
         t_stop = time.monotonic()
         _say(live, "flight over: stopping the daemon (SIGTERM: it lands if flying, then exits) …")
@@ -594,6 +652,7 @@ def _run_realtime(args: argparse.Namespace, sc: Scenario, work: Path) -> int:
         "stalls": stalls,
         "not_ready_at_start": not_ready,
         "start_refused": start_refused,
+        "operator_commands": operator_log,
         "radio_proxy": proxy_counters,
         "checks": v.checks,
         "failed": v.failed,
