@@ -263,8 +263,9 @@ def realtime(args: argparse.Namespace) -> None:
         raise SystemExit(f"stress.py: {store} exists: --resume to go on with it, or a new --out")
     rows = read_rows(store)
     done = {(r["case"], r["backend"], r["seed"]) for r in rows}
-    todo = [(c, b, args.first_seed + k) for c in cases for b in backends
-            for k in range(args.flights) if (c, b, args.first_seed + k) not in done]  # fmt: skip
+    # Seed by seed across every case and backend: a run cut short leaves a balanced table.
+    todo = [(c, b, args.first_seed + k) for k in range(args.flights) for c in cases
+            for b in backends if (c, b, args.first_seed + k) not in done]  # fmt: skip
     print(f"stress: {len(todo)} flights to fly ({len(done)} already in {store}), commit {commit()}",
           flush=True)  # fmt: skip
     here = commit()
