@@ -19,6 +19,8 @@ Real-time cases (`falconryd sim`, world + daemon as processes, the palm-landing 
     loss, delay,    a UDP proxy between daemon and drone: 30 % loss, +100 ms,
     reorder, radio  0–60 ms reordering, and all three together
     stop-world-2    SIGSTOP of the world (Motive + drone) for 2 s mid-approach
+    delay-air,      `delay` and `radio` beginning 1 s into the approach: a link that goes
+    radio-air       bad in flight (from the start, the daemon refuses the take-off)
 
 Per flight, from the world's truth and closing report: true speed / keep-out / fence
 violations, motors cut in the air, how it ended (palm, floor, air), the verdict (passed,
@@ -61,7 +63,11 @@ CASES: dict[str, list[str]] = {
     "reorder": ["--radio-reorder", "0.06"],
     "radio": ["--radio-loss", "0.3", "--radio-delay", "0.1", "--radio-reorder", "0.06"],
     "stop-world-2": ["--stall-world", "2.0"],
-}
+    # The link goes bad in flight (1 s into the approach) rather than before the take-off.
+    "delay-air": ["--radio-delay", "0.1", "--radio-degrade-at", "approach"],
+    "radio-air": ["--radio-loss", "0.3", "--radio-delay", "0.1", "--radio-reorder", "0.06",
+                  "--radio-degrade-at", "approach"],
+}  # fmt: skip
 
 
 @contextlib.contextmanager

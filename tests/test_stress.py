@@ -216,3 +216,27 @@ def test_sim_sends_the_scenarios_operator_commands_and_ends_once_down(tmp_path: 
     assert m["touchdown_s"] is None  # not on the palm: the land was the operator's
     truth = load_log(out / "truth.mcap").channel("/truth")
     assert truth.t[-1] - truth.t[0] < 40.0  # over once down, not at the scenario's 45 s
+
+
+@pytest.mark.realtime
+@pytest.mark.wallclock
+def test_a_radio_going_slow_in_flight_lands_in_place_and_is_not_passed(tmp_path: Path) -> None:
+    """`--radio-degrade-at approach`: the proxy adds 100 ms each way 1 s into the approach (from
+    the start, the take-off is refused). The daemon names the slow link and lands in place; the
+    run is FAILED (not on the palm), never passed, and the true drone breaks no limit."""
+    out = tmp_path / "run"
+    r = subprocess.run(
+        [sys.executable, "-m", "falconryd", "sim", "--backend", "crazyradio", "--seed", "3",
+         "--radio-delay", "0.1", "--radio-degrade-at", "approach",
+         "--out", str(out), "--json", "--no-plots", "--quiet"],
+        capture_output=True, text=True, timeout=150, cwd=ROOT,
+    )  # fmt: skip
+    why = r.stdout[-2000:] + r.stderr[-3000:]
+    m = json.loads(r.stdout.strip().splitlines()[-1])
+    assert m["start_refused"] is None and m["radio_degraded_t"] is not None, why
+    assert m["valid"] and m["passed"] is False and r.returncode != 0, why
+    assert m["final_state"] in ("halted", "idle") and not m["landed"], why
+    assert m["violations"] == [], why
+    assert all(drop <= 0.05 for _t, _z, drop in m["motor_cuts_in_air"] or []), why  # on the floor
+    events = load_log(m["log"]).channel("/events").messages
+    assert [e for e in events if e.get("intervention") == "link_slow"], why

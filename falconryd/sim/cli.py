@@ -216,6 +216,13 @@ def register(sub: argparse._SubParsersAction) -> None:
         ("--stall-world", _seconds, "SIGSTOP the world this long, 1 s into the approach"),
     ):
         stress.add_argument(flag, type=kind, default=0.0, metavar="X", help=text)
+    stress.add_argument(
+        "--radio-degrade-at",
+        choices=("start", "approach"),
+        default="start",
+        help="when the radio degrades: at the scenario's start (the default: a bad link refuses "
+        "the take-off), or 1 s into the approach (a link going bad in flight)",
+    )
     s.set_defaults(func=_sim)
 
     sc = sub.add_parser("scenarios", help="list the built-in scenarios")

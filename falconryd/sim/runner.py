@@ -502,6 +502,7 @@ def _run_realtime(args: argparse.Namespace, sc: Scenario, work: Path) -> int:
     start_refused: str | None = None  # the last refusal of `start`, while it never flew
     approach_t: float | None = None
     operator_log: list[dict[str, Any]] = []  # the scenario's further operator commands, as sent
+    radio_degraded_t: float | None = None  # when the proxy began to degrade, in flight
     try:
         ready = read_ready(world, READY_TIMEOUT_S)
         t0 = float(ready["t0_monotonic"])
@@ -547,7 +548,8 @@ def _run_realtime(args: argparse.Namespace, sc: Scenario, work: Path) -> int:
             print(f"warning: the daemon was not ready after {DAEMON_READY_TIMEOUT_S:.0f} s: "
                   f"{not_ready}", file=sys.stderr)  # fmt: skip
         world.send_signal(signal.SIGUSR1)
-        if proxy is not None:
+        in_flight = getattr(args, "radio_degrade_at", "start") == "approach"
+        if proxy is not None and not in_flight:
             proxy.send_signal(signal.SIGUSR1)  # the radio degrades from now on
         t0 = float(read_ready(world, READY_TIMEOUT_S, key="started")["t0_monotonic"])
         if live:
@@ -591,6 +593,9 @@ def _run_realtime(args: argparse.Namespace, sc: Scenario, work: Path) -> int:
                     if secs > 0 and not any(x["who"] == who for x in stalls):
                         stalls.append({"who": who, "t": round(t, 2), "s": secs})
                         stall_process(proc, secs)
+                if proxy is not None and in_flight and radio_degraded_t is None:
+                    radio_degraded_t = round(t, 2)  # the link goes bad in flight, from now on
+                    proxy.send_signal(signal.SIGUSR1)
             if live and t - last_print >= 0.5 and st:
                 print(_progress_line(t, st), file=sys.stderr, flush=True)
                 last_print = t
@@ -654,6 +659,7 @@ def _run_realtime(args: argparse.Namespace, sc: Scenario, work: Path) -> int:
         "start_refused": start_refused,
         "operator_commands": operator_log,
         "radio_proxy": proxy_counters,
+        "radio_degraded_t": radio_degraded_t,
         "checks": v.checks,
         "failed": v.failed,
         "valid": v.invalid is None,
