@@ -177,8 +177,29 @@ def test_protocol_land_hands_over_to_high_level(cf: FakeCrazyflie) -> None:
     HighLevelCommander(cf).land(0.0, 2.0, yaw=0.0)
     assert out == cf.sent and not proto.climbing
     sent = [d for k in range(26, 129) for d in proto.poll(k * 0.02)]  # 0.52 .. 2.56 s
-    assert not [d for d in sent if crtp.split(d)[0] == crtp.PORT_COMMANDER_GENERIC]
+    # The hand-over again, 4 times in its 0.5 s (a lost one left the drone to its watchdog),
+    # and nothing else on the commander ports: no streamed setpoint retakes the priority.
+    commander = [d for d in sent if crtp.split(d)[0] in (crtp.PORT_COMMANDER_GENERIC,
+                                                          crtp.PORT_SETPOINT_HL)]  # fmt: skip
+    assert commander == out * 4
     assert 40 <= sent.count(crtp.supervisor_bitfield_request()) <= 42
+
+
+def test_a_land_repeats_stop_when_the_flight_streams_again() -> None:
+    """A setpoint (a relaunch) or another command ends the land's repeats at once."""
+    for then in ("setpoint", "stop"):
+        proto = CrtpProtocol()
+        proto.pose(np.array([0.0, 0.0, 1.0]), np.array([1.0, 0.0, 0.0, 0.0]), 0.0, 0.0)
+        land = proto.action(RadioAction(ActionKind.LAND, height_m=0.0, duration_s=2.0), 0.0)
+        assert land[1] in proto.poll(0.1)  # repeated
+        if then == "setpoint":
+            proto.setpoint(
+                Setpoint(SetpointKind.POSITION, position=np.array([0.0, 0.0, 1.0])), 0.15
+            )
+        else:
+            proto.action(RadioAction(ActionKind.STOP_MOTORS), 0.15)
+        later = [d for k in range(8, 40) for d in proto.poll(k * 0.025)]
+        assert land[1] not in later, then
 
 
 def test_an_arm_lost_on_the_way_is_asked_again_and_the_climb_waits_for_it() -> None:

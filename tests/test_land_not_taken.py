@@ -3,7 +3,7 @@
 The reordering radio of the stress harness (real time, udp://) can hand the drone the
 setpoint streamed just before the LAND after it; the simulated firmware, like commander.c,
 lets it win and forgets the on-board land. Here the lockstep radio replays that setpoint
-(real CRTP bytes) 30 ms after the LAND, and the daemon must see the drone not descend,
+(real CRTP bytes) after the LAND's hand-over burst, and the daemon must see the drone not descend,
 send the land again, and in the end fly the descent itself, slowly through the last 15 cm,
 to the floor — never leave it to the firmware's watchdog to cut the motors in the air, and
 never stop them above the floor.
@@ -35,8 +35,12 @@ def scenario() -> dict:
 
 
 class LateSetpoint:
-    """The uplink fault: the last streamed setpoint delivered again 30 ms after each of the
-    first `times` LANDs (CRTP high-level LAND_2)."""
+    """The uplink fault: the last streamed setpoint delivered again after each of the first
+    `times` LANDs (CRTP high-level LAND_2). One LAND is one hand-over burst (the protocol
+    repeats it for `crtp.LAND_RESEND_S`, which itself undoes a setpoint late by less); the
+    setpoint comes LATE_S after its burst began, once the burst is over."""
+
+    LATE_S = crtp.LAND_RESEND_S + 0.1
 
     def __init__(self, times: int) -> None:
         self.times = times
@@ -53,9 +57,11 @@ class LateSetpoint:
         is_land = port == crtp.PORT_SETPOINT_HL and payload[:1] == bytes([crtp.HL_LAND_2])
         if not is_land or self._last is None or len(self.replayed) >= self.times:
             return deliveries
+        if self.replayed and now - self.replayed[-1] < self.LATE_S:
+            return deliveries  # a repeat of the same burst
         self.replayed.append(now)
         t = max((t for t, _ in deliveries), default=now)
-        return [*deliveries, (t + 0.03, self._last)]
+        return [*deliveries, (t + self.LATE_S, self._last)]
 
 
 def fly(times: int, seed: int = 3) -> tuple[Lockstep, LateSetpoint, list[float]]:
@@ -151,3 +157,36 @@ def test_mavlink_under_loss_the_land_is_taken_once_and_ends_on_the_floor(seed):
     assert len([e for e in ls.events if e.get("action") == "land"]) == 1
     assert cuts and max(cuts) < 0.02, cuts  # on the floor (bench/stress.py's CUT_DROP_M: 5 cm)
     assert not f.locked and ls.station.state.value == "idle"
+
+
+def test_a_land_handed_over_through_a_bad_link_is_taken_never_left_to_the_watchdog():
+    """The link goes bad 1 s into the approach (30 % loss, +100 ms, 0–60 ms jitter: the stress
+    case radio-air): the daemon lands in place (`link_slow`). The LAND's hand-over
+    (notify-setpoint-stop, then the on-board land) was sent once: lost, it left the drone to
+    its 2 s setpoint watchdog, which cut the motors 1.29 m up (seed 1, a 4.7 m/s fall). It
+    goes again for 0.5 s now: the drone lands, the motors stop at the floor. (Still open: the
+    on-board estimate runs ~0.2 m behind on poses that late, and the descent overshoots the
+    floor: it bounces, and the motors stop 6 cm up.)"""
+    import copy
+
+    from falconryd.sim.scenarios import load_scenario
+
+    raw = copy.deepcopy(load_scenario("palm-landing").raw)
+    raw["name"] = "radio-air"
+    raw["faults"] = [
+        {"kind": "packet_loss", "link": "radio", "rate": 0.3, "t": 10.0},
+        {"kind": "link_latency", "link": "radio", "extra_s": 0.1, "jitter_s": 0.06, "t": 10.0},
+    ]
+    raw["expect"] = {}
+    ls = Lockstep(build_scenario(raw, "tests/test_land_not_taken.py"), seed=1)
+    ls.begin()
+    f = ls.world.flapper
+    cut_at: list[float] = []  # the drone's height whenever its motors were off in flight
+    while ls.step():
+        if ls.now > 10.0 and not f.motors_on and not cut_at:
+            cut_at.append(f.pz)
+    ls.finish()
+    assert any(e.get("intervention") == "link_slow" for e in ls.events)
+    assert not f.locked
+    assert cut_at and cut_at[0] < 0.1, cut_at  # at the floor (1.29 m up before)
+    assert ls.station.state.value in ("idle", "halted")

@@ -116,6 +116,14 @@ ARM_RESEND_S = 2.0
 # Pilot's own resend came (lockstep, 30 % loss, seed 13).
 STOP_RESEND_PERIOD_S = 0.05
 STOP_RESEND_S = 1.0
+# LAND on a lossy link: the hand-over (notify-setpoint-stop, then the on-board land) goes
+# again every LAND_RESEND_PERIOD_S for LAND_RESEND_S. The stream stops at the LAND, so a lost
+# hand-over left the drone to its 2 s setpoint watchdog: motors off at 1.29 m (lockstep, 30 %
+# loss + 100 ms, seed 1). Nothing on board says the land took before it visibly descends; a
+# repeat is harmless (planner.c: plan_land is ignored while landing; a repeated notify only
+# relaxes a priority the planner takes again).
+LAND_RESEND_PERIOD_S = 0.1
+LAND_RESEND_S = 0.5
 # Vehicle lock bits (supervisor.h): locked or crashed stay so until a reboot.
 SUP_LOCK_BITS = SUP_BIT_LOCKED | SUP_BIT_CRASHED
 # Yaw hold for velocity setpoints: the firmware's velocity mode takes a yaw *rate*.
@@ -395,6 +403,7 @@ class CrtpProtocol:
             rtt_probes_sent=0,
             arm_resent=0,
             stop_resent=0,
+            land_resent=0,
         )
         self._yaw_est: float | None = None
         self._pose_p: Vec | None = None
@@ -402,6 +411,8 @@ class CrtpProtocol:
         self._climb: StreamedTakeoff | None = None  # the streamed take-off under way
         self._arm = _Resend(ARM_RESEND_PERIOD_S, ARM_RESEND_S)  # until the state says armed
         self._stop = _Resend(STOP_RESEND_PERIOD_S, STOP_RESEND_S)  # ... no longer flying
+        self._land = _Resend(LAND_RESEND_PERIOD_S, LAND_RESEND_S)  # a burst, not confirmed
+        self._handover: list[bytes] = []  # the LAND's packets, for its repeats
         self._bitfield_next_s = -math.inf
         self._bitfield: int | None = None
         self._link_lost = False
@@ -418,6 +429,7 @@ class CrtpProtocol:
             raise CrtpError(f"setpoint {sp.kind.value}: non-finite value")
         p, v = sp.position, sp.velocity
         self._climb = None  # the flight's own setpoints take over from the streamed take-off
+        self._land.cancel()  # ... and from a land's repeats (they would hand over again)
         if sp.kind is SetpointKind.POSITION:
             out = position_setpoint(p[0], p[1], p[2], math.degrees(sp.yaw_rad))
         elif sp.kind is SetpointKind.VELOCITY:
@@ -465,6 +477,7 @@ class CrtpProtocol:
                 self._arm.cancel()  # ... and a pending ARM
         if k not in (ActionKind.STOP_MOTORS, ActionKind.DISARM, ActionKind.EMERGENCY_STOP):
             self._stop.cancel()  # flying again (a relaunch, a land): no more stops
+        self._land.cancel()  # any command ends a land's repeats (a LAND starts its own)
         if k is ActionKind.ARM:
             out = [supervisor_arm(True)]
             self._arm.start(now)
@@ -483,6 +496,8 @@ class CrtpProtocol:
             out = [notify_setpoint_stop(0)]
             if k is ActionKind.LAND:
                 out.append(hl_land(a.height_m, a.duration_s, a.yaw_rad))
+                self._handover = list(out)
+                self._land.start(now)
             elif k is ActionKind.GOTO:
                 if a.position is None:
                     raise CrtpError("GOTO action without a position")
@@ -523,8 +538,8 @@ class CrtpProtocol:
         return b is not None and bool(b & SUP_BIT_ARMED)
 
     def _resends(self, now: float) -> list[bytes]:
-        """A pending ARM or motor stop, sent again until the supervisor's state confirms it;
-        an ARM still unconfirmed after its budget is a refusal."""
+        """A pending ARM or motor stop, sent again until the supervisor's state confirms it
+        (an ARM still unconfirmed after its budget is a refusal); a LAND's hand-over repeats."""
         out: list[bytes] = []
         arm = self._arm.poll(now, self._armed())
         if arm == "send":
@@ -539,6 +554,9 @@ class CrtpProtocol:
         if self._stop.poll(now, b is not None and not b & SUP_BIT_FLYING) == "send":
             self.tel.counters["stop_resent"] += 1
             out.append(stop_setpoint())
+        if self._land.poll(now, False) == "send":
+            self.tel.counters["land_resent"] += 1
+            out += self._handover
         return out
 
     @property
@@ -601,7 +619,7 @@ class CrtpProtocol:
         t = self._bitfield_next_s
         if self._climb is not None:
             t = min(t, self._climb.next_s)
-        t = min(t, self._arm.deadline(), self._stop.deadline())
+        t = min(t, self._arm.deadline(), self._stop.deadline(), self._land.deadline())
         if self.tel.last_rx_s is not None and not self._link_lost:
             # Just past the timeout (check_link counts a loss strictly after it).
             t = min(t, self.tel.last_rx_s + self.link_timeout_s + 1e-6)

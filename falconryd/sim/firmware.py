@@ -409,7 +409,10 @@ class HighLevelPlanner:
         yaw: float | None,
         now: float,
     ) -> bool:
-        """plan_land: from the current goal if flying, else from the estimate."""
+        """plan_land: from the current goal if flying, else from the estimate; ignored while
+        landing (planner.c returns at once: a repeated LAND does not restart the descent)."""
+        if self.state == "landing":
+            return False
         if self.state == "flying":
             p, v, a, cyaw = self.evaluate(now)
             start = (*p, cyaw, *v, *a)
