@@ -622,3 +622,26 @@ def test_a_palm_stretched_over_a_drone_just_under_it_never_makes_the_gate_act():
         v = sp.velocity
         p = p + v * DT  # the drone flies its command
     assert inside > 0  # the palm did overtake it: the corridor's cap was what mattered
+
+
+def test_a_user_faster_than_the_drone_is_given_way(tmp_path):
+    """Lockstep, moving-user on tuning seed 2009: the second walk (18 s) at 0.98 m/s, faster
+    than the drone flies at the 1.0 m/s command cap (~0.86 m/s), turns two corners at a drone
+    resting beside the user in their frame. Resting at the 0.8–1.0 m the walk began at, the
+    drone was walked at: the gate pushed it (`keep_out`) and stopped it (`conflict`), 4 times.
+    Giving way, it moves out to the separation their speed needs, off their walking line, and
+    the monitor never acts."""
+    from falconryd.flightlog.reader import load_log
+    from falconryd.sim.lockstep import Lockstep
+
+    r = Lockstep("moving-user", seed=2009, planner="smooth", log_path=tmp_path / "f.mcap",
+                 log_detail="battery").run()  # fmt: skip
+    assert r.passed, r.checks
+    assert r.metrics["interventions"] == 0, r.metrics["interventions_by_kind"]
+    truth = load_log(tmp_path / "f.mcap").channel("/truth")
+    t, drone, chest = truth.t, truth.vec("drone"), truth.vec("chest")
+    speed = np.hypot(*np.gradient(chest[:, :2], t, axis=0).T)
+    fast = (t > 18.0) & (speed > 0.8)
+    assert fast.sum() > 100  # the walk is as fast as that (1 s of it at the truth's 100 Hz)
+    gap = np.hypot(*(drone[fast, :2] - chest[fast, :2]).T)
+    assert gap.min() > 1.0, gap.min()  # out of their way: not the 0.77 m it was walked at

@@ -153,6 +153,22 @@ STANDOFF_STRETCH_M, TURN_SWEEP_RPS = 0.1, 0.35
 # the drone, fleeing along their old line at its top speed (~0.86 m/s against the 1.0 m/s
 # command cap), still loses ground to one faster than that, hence 0.4 s more.
 WALK_SEPARATION_S = 1.3
+# Giving way to a walking user (`_give_way`): while the chest moves faster than
+# GIVE_WAY_MIN_MPS and the reference is nearer it than keep-out + SEPARATION_MARGIN_M +
+# GIVE_WAY_S × their speed (the monitor's T + RESPONSE_S: what its separation radius needs
+# when a corner turns them straight at the drone), the reference moves out to that
+# (GIVE_WAY_BAND_M beyond), in the user's frame, at up to v_max relative to them, seen or not
+# (moving away is never closing in). Resting in the frame at whatever distance the walk
+# began left the drone 0.8–1.0 m beside a user walking at 0.7–1.0 m/s, and a corner turned
+# them at it faster than the drone can fly (moving-user, tuning seeds 2000–2009: all 20
+# interventions, none from walks slower than 0.6 m/s). A drone in their walking line (within
+# GIVE_WAY_AHEAD_COS of their heading) moves out along a circle toward the side of the line it
+# is on (the side with more room inside the fence when it is on the line), GIVE_WAY_STEP_RAD
+# at a time: a user faster than the drone is passed beside, not fled ahead of. Tuning seeds
+# 2000–2009: 1.3 s of their speed and from 0.15 m/s, path error 0.636 → 0.826 m (paper 0.876);
+# from 0.6 m/s, 0.752 m; and 0.9 s, 0.691 m; 0.7 s, 0.652 m but 3 interventions.
+GIVE_WAY_BAND_M, GIVE_WAY_AHEAD_COS, GIVE_WAY_STEP_RAD = 0.1, 0.5, 0.5
+GIVE_WAY_MIN_MPS, GIVE_WAY_S = 0.6, 0.9
 # The facing direction is led by its own turn rate over this time (s) when that makes the
 # drone less visible: the tick's phase and the tracker's filter made a user turning away at
 # 90–180 °/s see the drone keep closing for 0.4 s (turn-away).
@@ -241,6 +257,7 @@ class SmoothPlanner:
         self.shaped = 0  # commands the envelope changed by more than 1 cm/s (for status)
         self._gesture = cfg.gesture
         self.early_brakes = 0  # bends caught between ticks (at the setpoint rate)
+        self.gave_way = 0  # ticks spent moving out of a walking user's way
         self._vf = np.zeros(3)  # the user's frame: velocity of the frame the reference moves in
         self._vf_goal = np.zeros(3)
         self._carry_target = False  # the target moves with the frame between ticks
@@ -344,7 +361,15 @@ class SmoothPlanner:
             walking = inp.chest_vel is not None and math.hypot(*inp.chest_vel[:2]) > USER_STILL_MPS
             if unseen and not walking:  # at the side of a user who stands: sideways into sight
                 aim = self.geo.into_view(self.p, inp.chest, inp.palm, facing)
-            if aim.domain is Domain.HOLD or (unseen and walking):
+            wait = aim.domain is Domain.HOLD or (unseen and walking)
+            give_way = self._give_way(inp, float(aim.target[2]))
+            if give_way is not None:  # a walking user: out of their way first
+                if not wait:
+                    self._standoff_target(aim.target, aim.hover, inp)  # its latches, as on the way
+                self._target, self._limit = give_way, self.geo.v_max
+                self._carry_target = True
+                self.gave_way += 1
+            elif wait:
                 self.mode = Mode.BRAKE  # domain 4, or unseen by a walking user: rest and wait
                 rest_in_frame = unseen  # at rest relative to the walking user
             else:
@@ -382,6 +407,45 @@ class SmoothPlanner:
         fade = min((s - FRAME_DEADBAND_MPS) / FRAME_DEADBAND_MPS, 1.0)
         scaled: Vec = goal * (fade * min(s, FRAME_MAX_MPS) / s)
         return scaled
+
+    def _give_way(self, inp: PlanInput, z: float) -> Vec | None:
+        """Where to move out of a walking user's way (see GIVE_WAY_BAND_M), or None when the
+        user stands or the reference is already as far out as their speed needs."""
+        if self._walk <= GIVE_WAY_MIN_MPS or inp.chest is None or inp.chest_vel is None:
+            return None
+        if self.p is None:
+            return None
+        chest = np.asarray(inp.chest, dtype=float)
+        need = self.keep_out + SEPARATION_MARGIN_M + GIVE_WAY_S * self._walk
+        rel = horizontal(self.p - chest)
+        r = norm(rel)
+        if r >= need:
+            return None
+        w = horizontal(np.asarray(inp.chest_vel, dtype=float))
+        w = w / max(norm(w), 1e-9)
+        e = rel / r if r > 1e-6 else -w
+        th = math.atan2(float(e[1]), float(e[0]))
+        if float(e @ w) > GIVE_WAY_AHEAD_COS:
+            # In their walking line: round toward the side it is on, or with more room.
+            side = float(w[0] * e[1] - w[1] * e[0])
+            if abs(side) < 0.1:
+                side = self._roomier_side(chest, w, need)
+            th += math.copysign(GIVE_WAY_STEP_RAD, side)
+        radius = need + GIVE_WAY_BAND_M
+        target = np.array([chest[0] + radius * math.cos(th), chest[1] + radius * math.sin(th), z])
+        lo, hi = self._gate.fmin + ENV_FENCE_M, self._gate.fmax - ENV_FENCE_M
+        clipped: Vec = np.clip(target, lo, hi)
+        return clipped
+
+    def _roomier_side(self, chest: Vec, w: Vec, radius: float) -> float:
+        """+1 for the left of the heading `w` (counter-clockwise), −1 for the right: the side
+        whose point `radius` out of the walking line is further inside the fence."""
+        room = []
+        for sign in (1.0, -1.0):
+            q = chest + radius * sign * np.array([-w[1], w[0], 0.0])
+            lo, hi = self._gate.fmin, self._gate.fmax
+            room.append(float(min(np.min(q[:2] - lo[:2]), np.min(hi[:2] - q[:2]))))
+        return 1.0 if room[0] >= room[1] else -1.0
 
     def _standoff_target(self, target: Vec, hover: Vec, inp: PlanInput) -> Vec:
         """Keep station further out while the user moves: never nearer the chest
