@@ -4,7 +4,7 @@ radio battery. Long: run it once and paste the table.
     python3 bench/stress.py [--flights 3] [--backends crazyradio,mavlink] [--cases CASE,...]
                             [--out DIR [--resume]] [--keep failed|all]
     python3 bench/stress.py --table --out DIR
-    python3 bench/stress.py --lockstep [--seeds 50]
+    python3 bench/stress.py --lockstep [--seeds 50] [--link loss|radio-air]
 
 Each flight's row is appended to DIR/flights.jsonl as soon as it is flown (with the commit
 and the load average at its start), so a long table can be flown in parts: `--resume`
@@ -298,18 +298,29 @@ def realtime(args: argparse.Namespace) -> None:
     print(f"\nflights kept in {base}")
 
 
-def degraded_scenario() -> Any:
-    """palm-landing + 30 % radio loss and +40 ms radio latency for 10 s from 9 s."""
+# --lockstep links: (what, faults). "loss": the issue's battery; "radio-air": the real-time
+# case radio-air on simulated time (the link goes bad 1 s into the approach, for good).
+LOCKSTEP_LINKS: dict[str, tuple[str, list[dict[str, Any]]]] = {
+    "loss": ("30 % loss + 40 ms for 10 s mid-approach", [
+        {"kind": "packet_loss", "link": "radio", "rate": 0.3, "t": 9.0, "duration_s": 10.0},
+        {"kind": "link_latency", "link": "radio", "extra_s": 0.04, "t": 9.0, "duration_s": 10.0},
+    ]),
+    "radio-air": ("30 % loss + 100 ms + 0–60 ms jitter from 10 s on", [
+        {"kind": "packet_loss", "link": "radio", "rate": 0.3, "t": 10.0},
+        {"kind": "link_latency", "link": "radio", "extra_s": 0.1, "jitter_s": 0.06, "t": 10.0},
+    ]),
+}  # fmt: skip
+
+
+def degraded_scenario(link: str = "loss") -> Any:
+    """palm-landing with one of LOCKSTEP_LINKS' degraded radios."""
     import copy
 
     from falconryd.sim.scenarios import build_scenario, load_scenario
 
     raw = copy.deepcopy(load_scenario("palm-landing").raw)
-    raw["name"] = "palm-landing-degraded-radio"
-    raw["faults"] = [
-        {"kind": "packet_loss", "link": "radio", "rate": 0.3, "t": 9.0, "duration_s": 10.0},
-        {"kind": "link_latency", "link": "radio", "extra_s": 0.04, "t": 9.0, "duration_s": 10.0},
-    ]
+    raw["name"] = f"palm-landing-degraded-radio-{link}"
+    raw["faults"] = copy.deepcopy(LOCKSTEP_LINKS[link][1])
     raw["expect"] = {"no_violations": True, "no_lock": True, "stays_in_fence": True}
     return build_scenario(raw, "bench/stress.py")
 
@@ -320,10 +331,11 @@ def lockstep(args: argparse.Namespace) -> None:
     from falconryd.flightlog.reader import load_log
     from falconryd.sim.lockstep import Lockstep
 
-    sc = degraded_scenario()
+    sc = degraded_scenario(args.link)
     log = Path(tempfile.mkdtemp(prefix="falconryd-stress-")) / "f.mcap"
     for backend in args.backends.split(","):
         locked, cut, bad, floor_approach, not_taken = [], [], {}, [], []
+        peaks: list[float] = []  # each flight's true peak speed in the air
         t0 = time.monotonic()
         for seed in range(args.seeds):
             run = Lockstep(sc, seed=seed, backend=backend, log_path=log)  # type: ignore[arg-type]
@@ -341,6 +353,9 @@ def lockstep(args: argparse.Namespace) -> None:
             on_or_over = over & (z >= hand[:, 2] - PALM_REST_TOL_M)
             drop = np.where(on_or_over, np.maximum(z - hand[:, 2], 0.0), z)
             stops = np.nonzero(on[:-1] & ~on[1:])[0] + 1
+            airborne = z > 0.05
+            speed = np.linalg.norm(tr.vec("drone_vel"), axis=1)
+            peaks.append(float(speed[airborne].max()) if airborne.any() else 0.0)
             in_air = [(round(float(tr.t[i]), 2), round(float(z[i]), 2), round(float(drop[i]), 3))
                       for i in stops if drop[i] > CUT_DROP_M]  # fmt: skip
             if f.locked:
@@ -357,11 +372,13 @@ def lockstep(args: argparse.Namespace) -> None:
                     bad.setdefault(k, []).append(seed)
         wall = time.monotonic() - t0
         print(
-            f"{backend}: {args.seeds} seeds, 30 % loss + 40 ms for 10 s mid-approach "
+            f"{backend}: {args.seeds} seeds, {LOCKSTEP_LINKS[args.link][0]} "
             f"({wall:.0f} s wall)\n  locked: {len(locked)} {locked}\n"
             f"  motors cut in the air: {len(cut)} {cut}\n"
             f"  daemon in approach with the drone down: {floor_approach}\n"
             f"  lands judged not taken (seed, events): {not_taken}\n"
+            f"  true peak speed in the air: median {np.median(peaks):.2f}, worst "
+            f"{max(peaks):.2f} m/s (seed {int(np.argmax(peaks))})\n"
             f"  failed checks: {bad or 'none'}",
             flush=True,
         )
@@ -386,6 +403,8 @@ def main() -> None:
     ap.add_argument("--table", action="store_true", help="print --out's table; fly nothing")
     ap.add_argument("--lockstep", action="store_true", help="the lockstep radio battery instead")
     ap.add_argument("--seeds", type=int, default=50, help="--lockstep: seeds per backend")
+    ap.add_argument("--link", choices=sorted(LOCKSTEP_LINKS), default="loss",
+                    help="--lockstep: the degraded radio (loss: the issue's battery)")  # fmt: skip
     args = ap.parse_args()
     if args.lockstep:
         lockstep(args)
