@@ -645,3 +645,41 @@ def test_a_user_faster_than_the_drone_is_given_way(tmp_path):
     assert fast.sum() > 100  # the walk is as fast as that (1 s of it at the truth's 100 Hz)
     gap = np.hypot(*(drone[fast, :2] - chest[fast, :2]).T)
     assert gap.min() > 1.0, gap.min()  # out of their way: not the 0.77 m it was walked at
+
+
+WALK_PAST_AND_AT_THE_DRONE = """
+name: walk-past-and-at-the-drone
+duration_s: 30
+operator: {start_s: 2.0}
+drone: {position: [2.5, 0.0, 0.0], yaw_deg: 180}
+human:
+  height_m: 1.75
+  arm_length_m: 0.65
+  position: [0.0, 0.0]
+  facing_deg: 0
+  gesture: bent
+  script:
+    - {t: 8.0, action: stretch}
+    - {t: 10.5, action: walk, path: [[0.0, 1.0], [1.3, 1.1]], speed_mps: 1.0}
+expect:
+  landed: true
+  no_violations: true
+  final_states: [landed_on_palm]
+"""
+
+
+def test_a_fast_user_turning_a_corner_at_the_drone_beside_them_is_given_way(tmp_path):
+    """Lockstep: the user walks past the approaching drone at 1.0 m/s (faster than it flies),
+    1.4 m beside it, then turns 90° straight at it. Giving way only 0.9 s of their speed, it
+    was still walked at (2 `keep_out` pushes, and `conflict`: as on main); beside a walking
+    user, where a corner turns them at it, it keeps 0.4 s more, and the monitor never acts."""
+    import yaml
+
+    from falconryd.sim.lockstep import Lockstep
+    from falconryd.sim.scenarios import build_scenario
+
+    sc = build_scenario(yaml.safe_load(WALK_PAST_AND_AT_THE_DRONE))
+    r = Lockstep(sc, seed=0, planner="smooth", log_path=tmp_path / "f.mcap",
+                 log_detail="battery").run()  # fmt: skip
+    assert r.passed, r.checks
+    assert r.metrics["interventions"] == 0, r.metrics["interventions_by_kind"]

@@ -169,6 +169,14 @@ WALK_SEPARATION_S = 1.3
 # from 0.6 m/s, 0.752 m; and 0.9 s, 0.691 m; 0.7 s, 0.652 m but 3 interventions.
 GIVE_WAY_BAND_M, GIVE_WAY_AHEAD_COS, GIVE_WAY_STEP_RAD = 0.1, 0.5, 0.5
 GIVE_WAY_MIN_MPS, GIVE_WAY_S = 0.6, 0.9
+# ... and GIVE_WAY_FRONT_S more of their speed while the drone is not behind them (bearing
+# within 90° of their heading, fading out by 120°): there a corner of up to 90° turns them
+# straight at it, and fleeing at ~0.86 m/s it loses ~0.4 s × their speed before it is up to
+# speed. A user walking past the drone at 1.0 m/s and turning 63° or 90° at it from 1.4 m:
+# 2 keep-out pushes each without (main too), none with 0.4 s; moving-user tuning seeds
+# 2000–2009: 0 interventions either way, path error 0.691 → 0.750 m (paper 0.876); 0.2 s:
+# 0.719 m, 1 intervention, and both corners still pushed.
+GIVE_WAY_FRONT_S = 0.4
 # The facing direction is led by its own turn rate over this time (s) when that makes the
 # drone less visible: the tick's phase and the tracker's filter made a user turning away at
 # 90–180 °/s see the drone keep closing for 0.4 s (turn-away).
@@ -416,14 +424,16 @@ class SmoothPlanner:
         if self.p is None:
             return None
         chest = np.asarray(inp.chest, dtype=float)
-        need = self.keep_out + SEPARATION_MARGIN_M + GIVE_WAY_S * self._walk
         rel = horizontal(self.p - chest)
         r = norm(rel)
-        if r >= need:
-            return None
         w = horizontal(np.asarray(inp.chest_vel, dtype=float))
         w = w / max(norm(w), 1e-9)
         e = rel / r if r > 1e-6 else -w
+        front = min(max((float(e @ w) + 0.5) / 0.5, 0.0), 1.0)  # a corner can turn them at it
+        need = self.keep_out + SEPARATION_MARGIN_M
+        need += (GIVE_WAY_S + GIVE_WAY_FRONT_S * front) * self._walk
+        if r >= need:
+            return None
         th = math.atan2(float(e[1]), float(e[0]))
         if float(e @ w) > GIVE_WAY_AHEAD_COS:
             # In their walking line: round toward the side it is on, or with more room.
