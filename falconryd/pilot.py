@@ -372,11 +372,18 @@ class Pilot:
     def action_failed(self, action: RadioAction, error: str, now: float) -> None:
         """The vehicle refused or never confirmed `action`: a fault, never a success."""
         kind = action.kind
+        st = self.state
+        tel = self._telemetry
+        down = tel is not None and tel.state == "disarmed" and not ROWS[st].airborne
+        if kind is ActionKind.LAND and down:
+            # A land sent again (the land watch, a lossy link's resends) that reached a drone
+            # already down and disarmed: PX4 denies it, and nothing failed. The refusal itself
+            # is on record (the Station's `vehicle_refused`); it is not a fault.
+            return
         self._last_fault = "command_failed"
         self._events.append(
             SafetyIntervention(now, "command_failed", f"{kind.value} failed: {error}", None)
         )
-        st = self.state
         if st in (S.IDLE, S.ESTOP, S.HALTED, S.LANDED_ON_PALM) and kind in (
             ActionKind.STOP_MOTORS,
             ActionKind.DISARM,

@@ -190,3 +190,27 @@ def test_a_land_handed_over_through_a_bad_link_is_taken_never_left_to_the_watchd
     assert not f.locked
     assert cut_at and cut_at[0] < 0.1, cut_at  # at the floor (1.29 m up before)
     assert ls.station.state.value in ("idle", "halted")
+
+
+def test_a_land_denied_by_a_drone_already_down_is_not_a_fault():
+    """The same bad link on MAVLink (seed 1): the land watch's LAND, resent through the loss,
+    reached PX4 after it had landed and disarmed itself; PX4 denies a land on the ground. That
+    is on record (`vehicle_refused`), not a failed command: the flight ended down, `idle`."""
+    import copy
+
+    from falconryd.sim.scenarios import load_scenario
+
+    raw = copy.deepcopy(load_scenario("palm-landing").raw)
+    raw["name"] = "radio-air"
+    raw["faults"] = [
+        {"kind": "packet_loss", "link": "radio", "rate": 0.3, "t": 10.0},
+        {"kind": "link_latency", "link": "radio", "extra_s": 0.1, "jitter_s": 0.06, "t": 10.0},
+    ]
+    raw["expect"] = {}
+    ls = Lockstep(build_scenario(raw, "tests/test_land_not_taken.py"), seed=1, backend="mavlink")
+    ls.run()
+    denied = [e for e in ls.events if e.get("kind") == "vehicle_refused"
+              and e.get("action") == "land" and e.get("result") == "MAV_RESULT_DENIED"]  # fmt: skip
+    assert denied, "the case needs a LAND that reached a drone already down"
+    assert not [e for e in ls.events if e.get("intervention") == "command_failed"]
+    assert ls.station.state.value == "idle"
