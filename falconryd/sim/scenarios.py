@@ -27,6 +27,7 @@ FAULT_KINDS = (
     "mocap_dropout",  # a body's frames are missing from the stream
     "occlusion",  # a body is streamed with tracking-valid off
     "mocap_latency",  # extra delay (+ jitter) on the mocap stream
+    "mocap_bunched",  # frames held and released in bursts every `period_s` (a starved receiver)
     "mocap_freeze",  # Motive repeats the last frame
     "mocap_offset",  # a body streamed displaced by `offset` (bad solve, swapped body, forgery)
     "packet_loss",  # datagrams dropped on a link (radio | mocap)
@@ -59,6 +60,7 @@ class Fault:
     jitter_s: float = 0.0
     volts: float = 0.0
     offset: tuple[float, float, float] = (0.0, 0.0, 0.0)  # mocap_offset: added to the pose [m]
+    period_s: float = 0.0  # mocap_bunched: frames are released together every period_s
 
     def active(self, t: float) -> bool:
         return self.t <= t < self.t + self.duration_s
@@ -305,7 +307,7 @@ def _faults(ctx: _Ctx, items: Any) -> list[Fault]:
         raise ctx.fail("faults", "expected a list")
     keys = (
         "kind", "t", "duration_s", "body", "link", "rate", "extra_s", "jitter_s", "volts",
-        "offset",
+        "offset", "period_s",
     )  # fmt: skip
     out = []
     for i, it in enumerate(items):
@@ -322,6 +324,9 @@ def _faults(ctx: _Ctx, items: Any) -> list[Fault]:
         link = ctx.value(m.get("link"), f"{p}.link")
         if kind in ("packet_loss", "duplication", "link_latency") and link not in LINKS:
             raise ctx.fail(f"{p}.link", f"expected one of {', '.join(LINKS)}, got {quote(link)}")
+        period = ctx.num(m, "period_s", p, 0.0, lo=0, hi=5)
+        if kind == "mocap_bunched" and not period > 0:
+            raise ctx.fail(f"{p}.period_s", "mocap_bunched needs a burst period > 0 s")
         out.append(
             Fault(
                 kind=kind,
@@ -334,6 +339,7 @@ def _faults(ctx: _Ctx, items: Any) -> list[Fault]:
                 jitter_s=ctx.num(m, "jitter_s", p, 0.0, lo=0, hi=1),
                 volts=ctx.num(m, "volts", p, 0.0, lo=0, hi=5),
                 offset=ctx.vec(m, "offset", p, (3,), (0.0, 0.0, 0.0)),  # type: ignore[arg-type]
+                period_s=period,
             )
         )
     return out

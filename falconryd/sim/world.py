@@ -155,7 +155,20 @@ class World:
                 if x.kind == "mocap_latency" or x.link == link:
                     base += x.extra_s
                     jit = math.hypot(jit, x.jitter_s)
-        return max(0.0, base + (rng.gauss(0.0, jit) if jit > 0 else 0.0))
+        delay = max(0.0, base + (rng.gauss(0.0, jit) if jit > 0 else 0.0))
+        if link == "mocap":
+            delay = self._bunched(t, delay)
+        return delay
+
+    def _bunched(self, t: float, delay: float) -> float:
+        """`mocap_bunched`: a receiver starved of CPU reads its socket only every `period_s`,
+        so the frames that arrived meanwhile are delivered together at the next read (each
+        fresh on arrival but the newest, the stream as a whole late)."""
+        for x in self._active("mocap_bunched", t):
+            arrive = t + delay
+            k = math.ceil((arrive - x.t) / x.period_s - 1e-9)
+            delay = max(delay, x.t + k * x.period_s - t)
+        return delay
 
     def mocap_frame_lost(self, t: float) -> bool:
         """A whole mocap frame lost at random (scenario `mocap.drop_rate`)."""
