@@ -53,6 +53,10 @@ log = logging.getLogger("falconryd.core")
 ROLES = ("drone", "palm", "chest")
 SCENE_LOG_RATE_HZ = 250.0  # metrics want ≥ 100 Hz: every frame of a 120 Hz stream
 RECENT_EVENTS = 20
+# A drone pose older than this when read is late: the vehicle, which fuses it on arrival,
+# gets it moved on by the tracked velocity × its age (the Station). Below it (the link's
+# jitter) it goes as it is: a few millimetres at the drone's speed.
+LATE_POSE_S = 0.02
 
 Pose = tuple[Vec, Quat, float]  # position, quaternion, capture time
 
@@ -65,6 +69,7 @@ class CoreOutput:
     actions: list[RadioAction] = field(default_factory=list)
     setpoint: Setpoint | None = None
     pose: Pose | None = None
+    pose_velocity: Vec | None = None  # the tracked drone's velocity, for a late pose
     records: list[Record] = field(default_factory=list)
 
 
@@ -147,8 +152,9 @@ class Core:
         drone_id = self.role_ids.get("drone")
         sample = frame.body(drone_id) if drone_id is not None else None
         refused = False
+        age = frame.age_s  # Motive's latency + the wait beyond the link's: old when read
         if sample is not None and sample.tracking_valid:
-            verdict = self.pose_gate.check(sample.position, t=t, latency_s=frame.latency_s)
+            verdict = self.pose_gate.check(sample.position, t=t, latency_s=age)
             refused = not verdict.accepted
         # A refused pose reaches neither the tracker nor the drone: it ages as in a dropout.
         self.tracker.ingest(frame, skip=drone_id if refused else None)
@@ -163,7 +169,12 @@ class Core:
         if not _finite(sample.position, sample.quaternion):
             return out
         self.counters["poses"] += 1
-        out.pose = (sample.position, sample.quaternion, t)
+        # Its capture time, not the time it was read: a late pose is forwarded as what it is.
+        out.pose = (sample.position, sample.quaternion, t - age)
+        if age > LATE_POSE_S:
+            drone = self.tracker.scene(t).drone
+            if drone is not None and drone.trusted and _finite(drone.velocity):
+                out.pose_velocity = drone.velocity
         return out
 
     def _mocap_faults(self, now: float) -> tuple[Fault, ...]:
@@ -179,7 +190,8 @@ class Core:
             )
         gate = self.pose_gate.fault
         if gate is not None:
-            faults.append(Fault("mocap_implausible", Action.BRAKE, gate, None))
+            kind = "mocap_late" if self.pose_gate.late else "mocap_implausible"
+            faults.append(Fault(kind, Action.BRAKE, gate, None))
         if self.mocap_fault is not None:
             faults.append(Fault("mocap_corrupt", Action.BRAKE, self.mocap_fault, None))
         return tuple(faults)

@@ -34,7 +34,9 @@ class MocapFrame:
 
     `timestamp_s` is the server's own frame time (NatNet `fTimestamp`) and
     drives the filters' dt; `received_s` is the local monotonic time the
-    datagram arrived, for ages and latency.
+    datagram arrived, for ages and latency. `latency_s` is Motive's own
+    (exposure → send), `wait_s` how much later than the link's usual latency the
+    datagram was read (`mocap.staleness`): together, the frame's age when read.
     """
 
     frame_number: int
@@ -42,6 +44,12 @@ class MocapFrame:
     received_s: float
     bodies: tuple[RigidBodySample, ...]
     latency_s: float | None = None
+    wait_s: float = 0.0
+
+    @property
+    def age_s(self) -> float:
+        """How old the frame was when read: Motive's latency plus the extra wait (s)."""
+        return (self.latency_s or 0.0) + self.wait_s
 
     def body(self, body_id: int) -> RigidBodySample | None:
         """The sample of body `body_id`, if this frame has it."""

@@ -179,6 +179,12 @@ class Station:
         out.records += co.records
         if co.pose is not None:
             p, q, t = co.pose
+            if co.pose_velocity is not None:
+                # A late pose: both vehicles' estimators fuse it on arrival as current (CRTP
+                # extpos has no time stamp; PX4 maps time_usec only once its own TIMESYNC
+                # exchanges converged, which we do not answer), so it goes where the tracked
+                # velocity has taken the drone since its capture, stamped now.
+                p, t = p + co.pose_velocity * (now - t), now
             self._radio(out, "pose", lambda: self.protocol.pose(p, q, t, now), Lane.POSE, now)
         if self._frame_trigger and self._frame_setpoints.due(now):
             self._setpoint(out, now)

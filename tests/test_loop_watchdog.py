@@ -117,8 +117,9 @@ def test_frames_queued_during_a_stall_are_dropped_fresh_ones_pass() -> None:
 
 def test_a_restarted_sender_clock_is_followed_not_dropped_forever() -> None:
     f = LateFilter()
-    for k in range(60):
+    for k in range(240):
         assert not f.late(k / 120, 10.0 + k / 120)
-    # the sender restarts its clock at 0 while ours runs on: everything looks 10 s "late"
-    results = [f.late(k / 120, 10.5 + k / 120) for k in range(120)]
+    # the sender restarts its clock at 0 while ours runs on: everything looks 2 s "late" (a
+    # jump over RESYNC_JUMP_S; less is a stream late as a whole, test_stale_poses)
+    results = [f.late(k / 120, 12.0 + k / 120) for k in range(120)]
     assert results[0] and not any(results[80:])  # dropped for ≤ resync_s, then followed

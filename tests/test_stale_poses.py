@@ -9,11 +9,17 @@ latency from the middle of the flight on made the on-board loops unstable — tr
 
 from __future__ import annotations
 
+import logging
+import math
 from typing import Any
 
 import numpy as np
 import pytest
 
+from falconryd.config import Config
+from falconryd.mocap.staleness import LateFilter
+from falconryd.safety.pose_gate import LATE_FAULT, GateLimits, PoseGate
+from falconryd.sim.lockstep import Lockstep
 from falconryd.sim.scenarios import Scenario, ScenarioError, build_scenario, load_scenario
 from falconryd.sim.world import World
 
@@ -40,3 +46,79 @@ def test_bunched_mocap_releases_frames_together_every_period() -> None:
 def test_bunched_needs_a_period() -> None:
     with pytest.raises(ScenarioError, match=r"faults\[0\]\.period_s"):
         _scenario([{"kind": "mocap_bunched", "t": 1.0}])
+
+
+def test_a_stream_late_as_a_whole_stays_late_and_its_wait_is_measured() -> None:
+    f = LateFilter()
+    for k in range(120):  # 1 s at the link's own 4 ms
+        assert not f.late(k / 120, 100.0 + k / 120 + 0.004)
+    assert f.wait_s == pytest.approx(0.0, abs=1e-9)
+    # 80 ms later than usual: passed, with its wait (its age when read) measured
+    assert not f.late(1.0, 100.0 + 1.0 + 0.084)
+    assert f.wait_s == pytest.approx(0.08, abs=1e-3)  # less the reference's drift allowance
+    # 250 ms late for 2 s: old frames, never taken for a restarted clock (it was, after 0.3 s)
+    late = [f.late(1 + k / 120, 101.0 + k / 120 + 0.254) for k in range(1, 240)]
+    assert all(late)
+
+
+def test_the_burst_after_a_stall_is_not_a_late_stream_a_late_stream_is_refused_whole() -> None:
+    g = PoseGate(GateLimits.from_config(Config()))
+    dt, p = 1 / 120, (2.0, 0.0, 1.0)
+    for k in range(60):
+        assert g.check(p, t=k * dt, latency_s=0.004).accepted
+    # a stall: the frames that queued are read within a millisecond; the too old are refused
+    burst = [g.check(p, t=0.6 + i * 1e-4, latency_s=0.14 - i * dt) for i in range(8)]
+    assert [v.accepted for v in burst] == [False] * 5 + [True] * 3
+    assert g.check(p, t=0.61, latency_s=0.004).accepted and g.fault is None  # and it goes on
+    # 100 ms (± 20) late from t = 1 s: refused whole, the ones under 0.1 s included
+    ages = [0.1 + 0.02 * math.sin(k) for k in range(60)]
+    verdicts = [g.check(p, t=1.0 + k * dt, latency_s=a) for k, a in enumerate(ages)]
+    under = [v.accepted for v, a in zip(verdicts[20:], ages[20:], strict=True) if a <= 0.1]
+    assert under and not any(under), under  # after the first 0.1 s of them
+    assert g.fault is not None and g.fault.startswith(LATE_FAULT) and g.late
+    # fresh again: refused for late_hold_s more, then accepted
+    t = 1.0 + 60 * dt
+    fresh = [g.check(p, t=t + k * dt, latency_s=0.004).accepted for k in range(90)]
+    assert not any(fresh[:55]) and all(fresh[65:])
+
+
+def _fly(backend: str, faults: list[dict[str, Any]], seed: int = 0) -> dict[str, Any]:
+    """One lockstep palm-landing with `faults`; the truth's worst figures while airborne."""
+    ls = Lockstep(_scenario(faults), seed=seed, backend=backend, log_detail="memory")  # type: ignore[arg-type]
+    w, v_peak, z_peak = ls.world, 0.0, 0.0
+    ls.begin()
+    while ls.step():
+        f = w.flapper
+        if f.pz > 0.05:
+            v_peak = max(v_peak, float(np.linalg.norm(f.velocity)))
+            z_peak = max(z_peak, f.pz)
+    r = ls.finish()
+    fired = {e["intervention"] for e in r.events if e.get("kind") == "safety"}
+    cuts = [e for e in w.flapper.events if "locked" in e[1]]
+    gate = ls.station.core.pose_gate
+    return {"v": v_peak, "z": z_peak, "state": r.final_state, "fired": fired, "cuts": cuts,
+            "fence": r.checks.get("stays_in_fence", True), "late_refused": gate.late_refused,
+            "forwarded": ls.station.core.counters["poses"]}  # fmt: skip
+
+
+# 150 ms (± 30) of mocap latency from t = 1 s (the host turns busy before the start at 2 s,
+# once the receiver has learnt the link's own latency). Before the fix the daemon forwarded
+# those poses as current and the drone took off on estimates 150 ms behind: (CRTP, MAVLink)
+# true peak speed 1.3–2.3 / 2.0–2.2 m/s, climbs to 2.4–2.7 m against the 1.0 m target.
+LATE_STREAM = [{"kind": "mocap_latency", "t": 1.0, "extra_s": 0.15, "jitter_s": 0.03}]
+
+
+@pytest.mark.parametrize("backend", ["crazyradio", "mavlink"])
+def test_a_late_mocap_stream_is_refused_and_the_drone_lands_in_place(
+    backend: str, caplog: pytest.LogCaptureFixture
+) -> None:
+    caplog.set_level(logging.ERROR)
+    out = _fly(backend, LATE_STREAM)
+    assert out["v"] <= 1.0 + 0.3, out  # v_max + the overspeed margin
+    assert out["z"] <= 1.5, out  # the target is 1.0 m
+    assert out["fence"], out
+    assert not out["cuts"], out  # no lock, no motor cut in the air
+    assert out["late_refused"] > 100, out  # the late poses never reached the drone
+    # the pose aged: braked, then landed in place (named, logged), never a silent land
+    assert out["fired"] & {"drone_stale", "drone_lost", "mocap_late"}, out
+    assert out["state"] in ("halted", "idle"), out["state"]  # down, waiting for the operator

@@ -54,6 +54,7 @@ def to_mocap_frame(
     up_axis: Literal["y", "z"],
     received_s: float,
     latency_s: float | None = None,
+    wait_s: float = 0.0,
 ) -> MocapFrame:
     """A decoded frame (either decoder's result) as a world-frame MocapFrame."""
     if up_axis not in ("y", "z"):
@@ -64,7 +65,9 @@ def to_mocap_frame(
             _sample(rb.id, rb.position, rb.orientation, rb.mean_error, rb.tracking_valid, yup)
             for rb in frame.rigid_bodies
         )
-        return MocapFrame(frame.frame_number, frame.timestamp, received_s, bodies, latency_s)
+        return MocapFrame(
+            frame.frame_number, frame.timestamp, received_s, bodies, latency_s, wait_s
+        )
     number, timestamp, fast_bodies, _params = frame
     bodies = tuple(_sample(b[0], b[1], b[2], b[3], b[4], yup) for b in fast_bodies)
-    return MocapFrame(number, timestamp, received_s, bodies, latency_s)
+    return MocapFrame(number, timestamp, received_s, bodies, latency_s, wait_s)

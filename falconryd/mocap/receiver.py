@@ -287,7 +287,7 @@ class NatNetClient:
         self.counters["frames"] += 1
         if self.server_info is not None:
             self.latency_s = frame_latency_s(dec.stamps, self.server_info.clock_frequency_hz)
-        frame = to_mocap_frame(fast, self.settings.up_axis, now, self.latency_s)
+        frame = to_mocap_frame(fast, self.settings.up_axis, now, self.latency_s, self._late.wait_s)
         for b in frame.bodies:
             st = self._bodies.setdefault(b.body_id, _BodyStat())
             if b.tracking_valid:

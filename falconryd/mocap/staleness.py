@@ -8,8 +8,14 @@ sender's own frame time (NatNet `fTimestamp`) tells them apart: the smallest
 than that by more than `max_delay_s` waited in the buffer and is dropped.
 
 The reference follows slow clock drift (`drift` s/s) and a restarted sender
-(frames late for longer than `resync_s` of our own time are the new normal,
-not a burst: a burst after a stall is read within milliseconds).
+(frames late by more than `RESYNC_JUMP_S` for longer than `resync_s` of our own
+time are a new clock, not a burst: a burst after a stall is read within
+milliseconds). A stream late as a whole by less than that — a starved receiver,
+a slow network — is never taken for the new normal: its frames stay late.
+
+`wait_s` is how long the last frame accepted waited beyond the link's own
+latency: with Motive's latency, its age when read (`Core` forwards its capture
+time, and the pose gate refuses a pose too old to steer the drone).
 """
 
 from __future__ import annotations
@@ -19,6 +25,9 @@ import math
 MAX_DELAY_S = 0.15  # as long as a loop stall (loop_watchdog.STALL_THRESHOLD_S)
 DRIFT = 1e-3  # the reference may rise this fast (s per s): 1000 ppm, far above real clocks
 RESYNC_S = 0.3
+# Late by more than this, for resync_s: the sender's clock jumped (a restart counts from 0).
+# Below it the lateness is real (the frames are old), and followed it would hide their age.
+RESYNC_JUMP_S = 1.0
 
 
 class LateFilter:
@@ -31,9 +40,11 @@ class LateFilter:
         self._offset_at: float = 0.0
         self._late_since: float | None = None
         self.dropped = 0
+        self.wait_s = 0.0  # the last accepted frame's wait beyond the link's latency, s
 
     def late(self, sent_s: float, received_s: float) -> bool:
         if not (math.isfinite(sent_s) and math.isfinite(received_s)):
+            self.wait_s = 0.0
             return False
         d = received_s - sent_s
         ref = self.offset
@@ -44,8 +55,11 @@ class LateFilter:
             return False
         if d - ref <= self.max_delay_s:
             self._late_since = None
+            self.wait_s = d - ref
             return False
-        if self._late_since is None:
+        if d - ref <= RESYNC_JUMP_S:
+            self._late_since = None  # old frames, not a new clock: dropped while they are
+        elif self._late_since is None:
             self._late_since = received_s
         elif received_s - self._late_since >= self.resync_s:
             self._reference(d, received_s)  # the sender's clock jumped: start over
@@ -54,6 +68,7 @@ class LateFilter:
         return True
 
     def _reference(self, d: float, now: float) -> None:
+        self.wait_s = 0.0
         self.offset = d
         self._offset_at = now
         self._late_since = None

@@ -5,7 +5,14 @@ body or a forged datagram must not steer the on-board estimator. A pose is
 accepted only if
 
 * it is tracked (Motive's tracking-valid flag) and finite;
-* it is fresh (Motive's own latency of the frame ≤ `max_age_s`);
+* it is fresh: the frame's age when read (Motive's own latency plus how much
+  later than the link's usual latency it was read, `MocapFrame.age_s`) ≤
+  `max_age_s`; and the stream is not late as a whole: once poses too old
+  have kept coming for `late_span_s` (a starved receiver, frames in bursts;
+  not the one burst read at once after a stall), every pose is refused until
+  none has been too old for `late_hold_s` — the few that slip under the limit
+  would reach the drone's estimator as a sparse, jerky stream, and the track
+  they make would carry a late pose on by a wrong velocity;
 * it lies inside the room fence grown by `fence_margin_m`;
 * it is reachable from the last accepted pose: within `jitter_m` plus what a
   Flapper can fly in the elapsed time — at most `v_max_mps` from the last pose,
@@ -14,7 +21,8 @@ accepted only if
 A rejected pose is neither forwarded nor given to the tracker, so the drone's
 track ages exactly as in a mocap dropout: the monitor brakes on the on-board
 estimate, then lands in place. A run of `fault_after` rejections is the named
-fault "mocap pose implausible" (`fault`), shown in status and the log.
+fault "mocap pose implausible" (`fault`), or "mocap stream late" when they were
+too old, shown in status and the log.
 
 Sans-IO: `check(...)` takes the pose and its times as values.
 """
@@ -32,6 +40,7 @@ from falconryd.geometry import Vec
 FLAPPER_MAX_SPEED_MPS = 4.0
 FLAPPER_MAX_ACCEL_MPS2 = 10.0
 FAULT = "mocap pose implausible"
+LATE_FAULT = "mocap stream late"
 
 
 @dataclass(frozen=True)
@@ -45,6 +54,8 @@ class GateLimits:
     a_max_mps2: float = FLAPPER_MAX_ACCEL_MPS2
     jitter_m: float = 0.05  # marker noise and Motive re-solves
     max_age_s: float = 0.1
+    late_span_s: float = 0.1  # poses too old for this long: the stream is late (s)
+    late_hold_s: float = 0.5  # ... and refused until none was too old for this long (s)
     fault_after: int = 6  # ≈ 50 ms of rejections at 120 Hz
 
     @classmethod
@@ -81,13 +92,28 @@ class PoseGate:
         self.accepted = 0
         self.rejected = 0
         self.last_reason: str | None = None
+        self._stale_first = self._stale_last = -math.inf  # an episode of poses too old (s)
+        self.late_refused = 0
+
+    def stream_late(self, t: float) -> bool:
+        """Poses too old have kept coming for `late_span_s`, the last under `late_hold_s` ago."""
+        lim = self.limits
+        return (
+            t - self._stale_last <= lim.late_hold_s
+            and self._stale_last - self._stale_first >= lim.late_span_s
+        )
+
+    @property
+    def late(self) -> bool:
+        """The last rejection was for age: the stream is late (its own fault name)."""
+        return self.rejects_in_row > 0 and (self.last_reason or "").startswith(("stale", "stream"))
 
     @property
     def fault(self) -> str | None:
         """The named fault while a run of rejections lasts, with the last reason."""
         if self.rejects_in_row < self.limits.fault_after:
             return None
-        return f"{FAULT}: {self.last_reason}"
+        return f"{LATE_FAULT if self.late else FAULT}: {self.last_reason}"
 
     def check(
         self,
@@ -108,7 +134,16 @@ class PoseGate:
         if not (math.isfinite(p[0] + p[1] + p[2]) and math.isfinite(t)):
             return self._reject("not finite")
         if latency_s is not None and not latency_s <= lim.max_age_s:
+            if t - self._stale_last > lim.late_hold_s:
+                self._stale_first = t  # a new episode
+            self._stale_last = t
+            self.late_refused += 1
             return self._reject(f"stale: {latency_s:.3f} s old")
+        if self.stream_late(t):
+            self.late_refused += 1
+            return self._reject(
+                f"stream late: a pose over {lim.max_age_s:g} s old within {lim.late_hold_s:g} s"
+            )
         lo, hi = self._lo, self._hi
         if not (lo[0] <= p[0] <= hi[0] and lo[1] <= p[1] <= hi[1] and lo[2] <= p[2] <= hi[2]):
             i = next(i for i in range(3) if not lo[i] <= p[i] <= hi[i])
@@ -156,6 +191,7 @@ class PoseGate:
             "accepted": self.accepted,
             "rejected": self.rejected,
             "rejects_in_row": self.rejects_in_row,
+            "late_refused": self.late_refused,
             "last_reason": self.last_reason,
             "fault": self.fault,
         }
