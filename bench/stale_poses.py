@@ -6,8 +6,12 @@ together every period_s, a starved receiver) — and measures from the world's t
 every event of the run: the peak true speed, the peak height, how far outside the fence,
 the closest the drone came to the chest, and which of the monitor's faults fired.
 
-    nice -n 19 python bench/stale_poses.py --seeds 0-3
+    nice -n 19 python bench/stale_poses.py --seeds 0-3                # the fault from 1 s on
+    nice -n 19 python bench/stale_poses.py --seeds 0-4 --fault-t 10   # from mid-approach on
     nice -n 19 python bench/stale_poses.py --seeds 0-19 --cases lat250,bunch200 --backends mavlink
+
+From `--fault-t 0` the latency is the link's from its first frame on: the daemon cannot
+tell it from the link's own (NatNet shares no clock with it), so nothing is compensated.
 
 Lockstep: simulated time, deterministic for a seed; the CPU it takes is all it costs
 (≈ 3 s a flight on this 2-core machine under load). Run it before and after a change

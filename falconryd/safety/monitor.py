@@ -25,6 +25,9 @@ Two jobs, both pure:
                                                                     the planner says)
   mocap_implausible     a run of drone poses the pose gate refused  BRAKE (then the
                                                                     pose ages: LAND)
+  mocap_late            the mocap stream late as a whole: poses     BRAKE (the gate
+                        older than drone_stale_brake_s for 0.1 s    refuses them all:
+                        (a starved receiver, bunched frames)        the pose ages, LAND)
   mocap_corrupt         a burst of malformed NatNet datagrams       BRAKE
   estimate_disagrees    mocap and the drone's own estimate > 0.3 m  LAND (in place)
                         apart (+ speed × telemetry age) for 0.5 s
