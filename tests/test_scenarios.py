@@ -95,7 +95,7 @@ def test_documented_schema_example_loads() -> None:
     text = (Path(__file__).resolve().parents[1] / "docs" / "scenarios.md").read_text()
     block = text.split("```yaml\n")[2].split("```")[0]
     sc = build_scenario(parse_yaml(block), "docs/scenarios.md")
-    assert sc.name == "palm-landing" and len(sc.faults) == 10
+    assert sc.name == "palm-landing" and len(sc.faults) == 11
     assert [s.action for s in sc.human.script] == [
         "stretch", "bend", "reach", "walk", "walk", "turn", "face_drone", "stand",
     ]  # fmt: skip
