@@ -57,6 +57,10 @@ RECENT_EVENTS = 20
 # gets it moved on by the tracked velocity × its age (the Station). Below it (the link's
 # jitter) it goes as it is: a few millimetres at the drone's speed.
 LATE_POSE_S = 0.02
+# ... and only along an unbroken track: the drone's previous pose at most this long before (s).
+LATE_POSE_HOLE_S = 0.05
+# The mocap stream late as a whole for this long (s): no longer a pause to hover through, LAND.
+LATE_STREAM_LAND_S = 3.0
 
 Pose = tuple[Vec, Quat, float]  # position, quaternion, capture time
 
@@ -101,7 +105,16 @@ class Core:
         self.telemetry: Telemetry | None = None
         self.recent_events: deque[FlightEvent] = deque(maxlen=RECENT_EVENTS)
         self.counters = dict.fromkeys(
-            ("frames", "poses", "poses_refused", "ticks", "setpoints", "commands"), 0
+            (
+                "frames",
+                "poses",
+                "poses_refused",
+                "poses_late_held",
+                "ticks",
+                "setpoints",
+                "commands",
+            ),
+            0,
         )
         # Every drone pose passes the gate before the tracker and the drone's estimator.
         self.pose_gate = PoseGate(GateLimits.from_config(cfg))
@@ -153,6 +166,7 @@ class Core:
         sample = frame.body(drone_id) if drone_id is not None else None
         refused = False
         age = frame.age_s  # Motive's latency + the wait beyond the link's: old when read
+        hole = t - self.pose_gate.last_accepted_s  # since the drone's previous pose
         if sample is not None and sample.tracking_valid:
             verdict = self.pose_gate.check(sample.position, t=t, latency_s=age)
             refused = not verdict.accepted
@@ -168,13 +182,22 @@ class Core:
             return out  # never forward an implausible one either
         if not _finite(sample.position, sample.quaternion):
             return out
-        self.counters["poses"] += 1
         # Its capture time, not the time it was read: a late pose is forwarded as what it is.
-        out.pose = (sample.position, sample.quaternion, t - age)
         if age > LATE_POSE_S:
             drone = self.tracker.scene(t).drone
-            if drone is not None and drone.trusted and _finite(drone.velocity):
-                out.pose_velocity = drone.velocity
+            if (
+                hole > LATE_POSE_HOLE_S
+                or drone is None
+                or not drone.trusted
+                or not _finite(drone.velocity)
+            ):
+                # No unbroken track to move it on by (a stray pose after a hole): fused as
+                # current it would kick the on-board velocity by its error × the gain.
+                self.counters["poses_late_held"] += 1
+                return out
+            out.pose_velocity = drone.velocity
+        self.counters["poses"] += 1
+        out.pose = (sample.position, sample.quaternion, t - age)
         return out
 
     def _mocap_faults(self, now: float) -> tuple[Fault, ...]:
@@ -190,8 +213,12 @@ class Core:
             )
         gate = self.pose_gate.fault
         if gate is not None:
-            kind = "mocap_late" if self.pose_gate.late else "mocap_implausible"
-            faults.append(Fault(kind, Action.BRAKE, gate, None))
+            faults.append(Fault("mocap_implausible", Action.BRAKE, gate, None))
+        late = self.pose_gate.late_fault(now)
+        if late is not None:
+            # Brake and hover while it may pass; a stream that stays late lands in place.
+            long = (self.pose_gate.late_for(now) or 0.0) >= LATE_STREAM_LAND_S
+            faults.append(Fault("mocap_late", Action.LAND if long else Action.BRAKE, late, None))
         if self.mocap_fault is not None:
             faults.append(Fault("mocap_corrupt", Action.BRAKE, self.mocap_fault, None))
         return tuple(faults)

@@ -61,25 +61,31 @@ def test_a_stream_late_as_a_whole_stays_late_and_its_wait_is_measured() -> None:
     assert all(late)
 
 
-def test_the_burst_after_a_stall_is_not_a_late_stream_a_late_stream_is_refused_whole() -> None:
+def test_the_burst_after_a_stall_is_not_a_late_stream_a_late_or_bunched_one_is() -> None:
     g = PoseGate(GateLimits.from_config(Config()))
     dt, p = 1 / 120, (2.0, 0.0, 1.0)
     for k in range(60):
         assert g.check(p, t=k * dt, latency_s=0.004).accepted
-    # a stall: the frames that queued are read within a millisecond; the too old are refused
+    # a stall: the frames that queued are read within a millisecond; old, but one burst
     burst = [g.check(p, t=0.6 + i * 1e-4, latency_s=0.14 - i * dt) for i in range(8)]
-    assert [v.accepted for v in burst] == [False] * 5 + [True] * 3
-    assert g.check(p, t=0.61, latency_s=0.004).accepted and g.fault is None  # and it goes on
-    # 100 ms (± 20) late from t = 1 s: refused whole, the ones under 0.1 s included
-    ages = [0.1 + 0.02 * math.sin(k) for k in range(60)]
-    verdicts = [g.check(p, t=1.0 + k * dt, latency_s=a) for k, a in enumerate(ages)]
-    under = [v.accepted for v, a in zip(verdicts[20:], ages[20:], strict=True) if a <= 0.1]
-    assert under and not any(under), under  # after the first 0.1 s of them
-    assert g.fault is not None and g.fault.startswith(LATE_FAULT) and g.late
-    # fresh again: refused for late_hold_s more, then accepted
-    t = 1.0 + 60 * dt
-    fresh = [g.check(p, t=t + k * dt, latency_s=0.004).accepted for k in range(90)]
-    assert not any(fresh[:55]) and all(fresh[65:])
+    assert all(v.accepted for v in burst) and g.late_fault(0.61) is None
+    assert not g.check(p, t=0.602, latency_s=0.2).accepted  # older than the receiver's limit
+    # 100 ms (± 20) late from t = 1.2 s: accepted (the Station moves them on), and the fault
+    for k in range(60):
+        assert g.check(p, t=1.2 + k * dt, latency_s=0.1 + 0.02 * math.sin(k)).accepted
+    fault = g.late_fault(1.7)
+    assert fault is not None and fault.startswith(LATE_FAULT), fault
+    assert g.late_for(1.7) == pytest.approx(0.5, abs=0.05)
+    # fresh again: the fault holds late_hold_s more, then clears
+    t = 1.2 + 60 * dt
+    for k in range(90):
+        g.check(p, t=t + k * dt, latency_s=0.004)
+    assert g.late_fault(t + 0.3) is not None and g.late_fault(t + 0.75) is None
+    # bunched: fresh poses, but 0.2 s apart — the holes make the stream late
+    t0 = t + 1.0
+    for k in range(4):
+        assert g.check(p, t=t0 + 0.2 * k, latency_s=0.004).accepted
+    assert g.late_fault(t0 + 0.6) is not None
 
 
 def _fly(backend: str, faults: list[dict[str, Any]], seed: int = 0) -> dict[str, Any]:
@@ -97,7 +103,8 @@ def _fly(backend: str, faults: list[dict[str, Any]], seed: int = 0) -> dict[str,
     cuts = [e for e in w.flapper.events if "locked" in e[1]]
     gate = ls.station.core.pose_gate
     return {"v": v_peak, "z": z_peak, "state": r.final_state, "fired": fired, "cuts": cuts,
-            "fence": r.checks.get("stays_in_fence", True), "late_refused": gate.late_refused,
+            "fence": r.checks.get("stays_in_fence", True),
+            "late_poses": getattr(gate, "late_poses", 0),
             "forwarded": ls.station.core.counters["poses"]}  # fmt: skip
 
 
@@ -109,7 +116,7 @@ LATE_STREAM = [{"kind": "mocap_latency", "t": 1.0, "extra_s": 0.15, "jitter_s": 
 
 
 @pytest.mark.parametrize("backend", ["crazyradio", "mavlink"])
-def test_a_late_mocap_stream_is_refused_and_the_drone_lands_in_place(
+def test_a_late_mocap_stream_brakes_and_lands_in_place_not_flown_as_current(
     backend: str, caplog: pytest.LogCaptureFixture
 ) -> None:
     caplog.set_level(logging.ERROR)
@@ -118,7 +125,6 @@ def test_a_late_mocap_stream_is_refused_and_the_drone_lands_in_place(
     assert out["z"] <= 1.5, out  # the target is 1.0 m
     assert out["fence"], out
     assert not out["cuts"], out  # no lock, no motor cut in the air
-    assert out["late_refused"] > 100, out  # the late poses never reached the drone
-    # the pose aged: braked, then landed in place (named, logged), never a silent land
-    assert out["fired"] & {"drone_stale", "drone_lost", "mocap_late"}, out
+    assert out["late_poses"] > 100, out
+    assert "mocap_late" in out["fired"], out  # braked on the late stream, named and logged
     assert out["state"] in ("halted", "idle"), out["state"]  # down, waiting for the operator

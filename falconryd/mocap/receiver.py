@@ -171,8 +171,11 @@ class NatNetClient:
         s = self.settings
         out: list[bytes] = []
         if self.state == "streaming":
-            since = now - max(self._last_frame_s, self._streaming_since)
-            if since >= s.silence_timeout_s:
+            last = max(self._last_frame_s, self._streaming_since)
+            since = now - last
+            # The deadline's own sum: `now - last >= timeout` can miss it by one ulp when `now`
+            # is that deadline, and the timer would spin at it (lockstep: "did not advance").
+            if now >= last + s.silence_timeout_s:
                 self._warn.warn(
                     "silent", now, "mocap: no frame from %s for %.1f s; reconnecting",
                     s.server_address, since,
@@ -245,7 +248,10 @@ class NatNetClient:
         self._decoder = natnet.FastFrameDecoder(version)
         self._last_frame_number = None  # a (re)started Motive numbers its frames afresh
         self.guard.restart_numbering()
-        self._late = LateFilter()  # and restarts its clock
+        # Its clock is not forgotten: a reconnect after frames stopped coming — all of them
+        # too late, say — would learn their lateness as the link's own, and forward poses
+        # that old as fresh. A restarted Motive's clock jumps back by its uptime, which the
+        # filter follows by itself (`staleness.RESYNC_JUMP_S`).
         if restarted:
             log.info("mocap: Motive announced itself again (restart?); re-reading models")
         if self.state in ("connecting", "streaming"):

@@ -5,14 +5,11 @@ body or a forged datagram must not steer the on-board estimator. A pose is
 accepted only if
 
 * it is tracked (Motive's tracking-valid flag) and finite;
-* it is fresh: the frame's age when read (Motive's own latency plus how much
-  later than the link's usual latency it was read, `MocapFrame.age_s`) ≤
-  `max_age_s`; and the stream is not late as a whole: once poses too old
-  have kept coming for `late_span_s` (a starved receiver, frames in bursts;
-  not the one burst read at once after a stall), every pose is refused until
-  none has been too old for `late_hold_s` — the few that slip under the limit
-  would reach the drone's estimator as a sparse, jerky stream, and the track
-  they make would carry a late pose on by a wrong velocity;
+* it is fresh enough: the frame's age when read (Motive's own latency plus
+  how much later than the link's usual latency it was read,
+  `MocapFrame.age_s`) ≤ `refuse_age_s` — the receiver's own limit for a
+  frame that waited (`mocap.staleness`), for which a pose moved on by the
+  tracked velocity (the Station) is still within centimetres;
 * it lies inside the room fence grown by `fence_margin_m`;
 * it is reachable from the last accepted pose: within `jitter_m` plus what a
   Flapper can fly in the elapsed time — at most `v_max_mps` from the last pose,
@@ -21,8 +18,18 @@ accepted only if
 A rejected pose is neither forwarded nor given to the tracker, so the drone's
 track ages exactly as in a mocap dropout: the monitor brakes on the on-board
 estimate, then lands in place. A run of `fault_after` rejections is the named
-fault "mocap pose implausible" (`fault`), or "mocap stream late" when they were
-too old, shown in status and the log.
+fault "mocap pose implausible" (`fault`), shown in status and the log.
+
+A stream late as a whole — poses older than `max_age_s` (the monitor's
+`drone_stale_brake_s`), or holes longer than `refuse_age_s` between them, kept coming
+for `late_span_s`: a starved receiver, frames in bursts (of which the Station
+takes the newest, fresh, every burst), not the one burst read at once after a
+stall nor one dropout — is the fault
+"mocap stream late" (`late_fault`) until none was that old for `late_hold_s`:
+the monitor brakes and hovers on the on-board estimate, which the poses,
+moved on to the present, keep feeding. Refusing them instead left the drone
+on dead reckoning, and a stream that flickers across the limit made the
+estimate jump at each return (a landing at 2.5 m/s in lockstep).
 
 Sans-IO: `check(...)` takes the pose and its times as values.
 """
@@ -34,6 +41,7 @@ from dataclasses import dataclass
 
 from falconryd.config import Config
 from falconryd.geometry import Vec
+from falconryd.mocap.staleness import MAX_DELAY_S
 
 # A Flapper Nimble+ flies ≲ 3 m/s and its thrust/drag bound its acceleration well below
 # 10 m/s²; the gate uses these physical bounds, not the (lower) configured flight caps.
@@ -53,9 +61,10 @@ class GateLimits:
     v_max_mps: float = FLAPPER_MAX_SPEED_MPS
     a_max_mps2: float = FLAPPER_MAX_ACCEL_MPS2
     jitter_m: float = 0.05  # marker noise and Motive re-solves
-    max_age_s: float = 0.1
-    late_span_s: float = 0.1  # poses too old for this long: the stream is late (s)
-    late_hold_s: float = 0.5  # ... and refused until none was too old for this long (s)
+    max_age_s: float = 0.1  # older: a late pose (the stream late as a whole, if it lasts)
+    refuse_age_s: float = MAX_DELAY_S  # older: refused
+    late_span_s: float = 0.1  # late poses for this long: the stream is late (s)
+    late_hold_s: float = 0.5  # ... until none was late for this long (s)
     fault_after: int = 6  # ≈ 50 ms of rejections at 120 Hz
 
     @classmethod
@@ -92,28 +101,36 @@ class PoseGate:
         self.accepted = 0
         self.rejected = 0
         self.last_reason: str | None = None
-        self._stale_first = self._stale_last = -math.inf  # an episode of poses too old (s)
-        self.late_refused = 0
-
-    def stream_late(self, t: float) -> bool:
-        """Poses too old have kept coming for `late_span_s`, the last under `late_hold_s` ago."""
-        lim = self.limits
-        return (
-            t - self._stale_last <= lim.late_hold_s
-            and self._stale_last - self._stale_first >= lim.late_span_s
-        )
+        self._late_first = self._late_last = -math.inf  # an episode of late poses (s)
+        self._late_worst = 0.0
+        self.late_poses = 0
 
     @property
-    def late(self) -> bool:
-        """The last rejection was for age: the stream is late (its own fault name)."""
-        return self.rejects_in_row > 0 and (self.last_reason or "").startswith(("stale", "stream"))
+    def last_accepted_s(self) -> float:
+        """When the last pose was accepted (-inf before any)."""
+        return self._t if self._p is not None else -math.inf
+
+    def late_for(self, now: float) -> float | None:
+        """How long the stream has been late as a whole (s), None while it is not."""
+        lim = self.limits
+        span = self._late_last - self._late_first
+        if now - self._late_last > lim.late_hold_s or span < lim.late_span_s:
+            return None
+        return span
+
+    def late_fault(self, now: float) -> str | None:
+        """ "mocap stream late: …" while the stream is late as a whole (see the module doc)."""
+        span = self.late_for(now)
+        if span is None:
+            return None
+        return f"{LATE_FAULT}: poses up to {self._late_worst:.3f} s old for {span:.1f} s"
 
     @property
     def fault(self) -> str | None:
         """The named fault while a run of rejections lasts, with the last reason."""
         if self.rejects_in_row < self.limits.fault_after:
             return None
-        return f"{LATE_FAULT if self.late else FAULT}: {self.last_reason}"
+        return f"{FAULT}: {self.last_reason}"
 
     def check(
         self,
@@ -133,17 +150,12 @@ class PoseGate:
             return self._reject("tracking not valid")
         if not (math.isfinite(p[0] + p[1] + p[2]) and math.isfinite(t)):
             return self._reject("not finite")
+        if self._p is not None and t - self._t > lim.refuse_age_s:
+            self._late(t, t - self._t)  # a hole: the last pose was that old when this came
         if latency_s is not None and not latency_s <= lim.max_age_s:
-            if t - self._stale_last > lim.late_hold_s:
-                self._stale_first = t  # a new episode
-            self._stale_last = t
-            self.late_refused += 1
-            return self._reject(f"stale: {latency_s:.3f} s old")
-        if self.stream_late(t):
-            self.late_refused += 1
-            return self._reject(
-                f"stream late: a pose over {lim.max_age_s:g} s old within {lim.late_hold_s:g} s"
-            )
+            self._late(t, latency_s)
+            if not latency_s <= lim.refuse_age_s:
+                return self._reject(f"stale: {latency_s:.3f} s old")
         lo, hi = self._lo, self._hi
         if not (lo[0] <= p[0] <= hi[0] and lo[1] <= p[1] <= hi[1] and lo[2] <= p[2] <= hi[2]):
             i = next(i for i in range(3) if not lo[i] <= p[i] <= hi[i])
@@ -163,6 +175,14 @@ class PoseGate:
                 return self._reject(f"off its course by {_short(off)} m in {dt:.3f} s")
         self._accept(p, t)
         return ACCEPT
+
+    def _late(self, t: float, age: float) -> None:
+        """A pose this old when read, or a hole that long before it: part of a late episode."""
+        if t - self._late_last > self.limits.late_hold_s:
+            self._late_first, self._late_worst = t, 0.0  # a new episode
+        self._late_last = t
+        self._late_worst = max(self._late_worst, age)
+        self.late_poses += 1
 
     def _accept(self, p: tuple[float, float, float], t: float) -> None:
         if self._p is not None and t > self._t:
@@ -191,7 +211,7 @@ class PoseGate:
             "accepted": self.accepted,
             "rejected": self.rejected,
             "rejects_in_row": self.rejects_in_row,
-            "late_refused": self.late_refused,
+            "late_poses": self.late_poses,
             "last_reason": self.last_reason,
             "fault": self.fault,
         }
