@@ -25,9 +25,10 @@ Two jobs, both pure:
                                                                     the planner says)
   mocap_implausible     a run of drone poses the pose gate refused  BRAKE (then the
                                                                     pose ages: LAND)
-  mocap_late            the mocap stream late as a whole: poses     BRAKE (the gate
-                        older than drone_stale_brake_s for 0.1 s    refuses them all:
-                        (a starved receiver, bunched frames)        the pose ages, LAND)
+  mocap_late            the mocap stream late as a whole: poses     BRAKE (the poses,
+                        older than drone_stale_brake_s, or holes    moved on to now,
+                        over 0.15 s, for 0.1 s (a starved receiver, still feed the
+                        bunched frames)                             estimate); 3 s: LAND
   mocap_corrupt         a burst of malformed NatNet datagrams       BRAKE
   estimate_disagrees    mocap and the drone's own estimate > 0.3 m  LAND (in place)
                         apart (+ speed × telemetry age) for 0.5 s
