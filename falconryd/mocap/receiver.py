@@ -120,6 +120,7 @@ class NatNetClient:
         )
         self._decoder: natnet.FastFrameDecoder | None = None
         self._last_frame_number: int | None = None
+        self._number_before: int | None = None  # the last frame's number before a re-handshake
         self._late = LateFilter()  # frames that waited in the socket buffer (a stall)
         self._last_frame_s = -math.inf
         self._streaming_since = -math.inf
@@ -246,12 +247,15 @@ class NatNetClient:
             out.append(self._encode(natnet.Request(f"Bitstream,{version[0]}.{version[1]}")))
         self.version = version
         self._decoder = natnet.FastFrameDecoder(version)
+        if self._last_frame_number is not None:
+            self._number_before = self._last_frame_number
         self._last_frame_number = None  # a (re)started Motive numbers its frames afresh
         self.guard.restart_numbering()
         # Its clock is not forgotten: a reconnect after frames stopped coming — all of them
         # too late, say — would learn their lateness as the link's own, and forward poses
         # that old as fresh. A restarted Motive's clock jumps back by its uptime, which the
-        # filter follows by itself (`staleness.RESYNC_JUMP_S`).
+        # filter follows by itself when that is long (`staleness.RESYNC_JUMP_S`); a restart
+        # also numbers its frames from 1 again, which `_frame` takes for a new clock.
         if restarted:
             log.info("mocap: Motive announced itself again (restart?); re-reading models")
         if self.state in ("connecting", "streaming"):
@@ -285,6 +289,11 @@ class NatNetClient:
             # a duplicate, reordered, or a wild number held until the next frame confirms it
             self.counters["duplicates"] = self.guard.counters["duplicates"]
             return [], None
+        before, self._number_before = self._number_before, None
+        if before is not None and fast.frame_number <= before:
+            # The first frame after a re-handshake numbered at or below the last one before
+            # it: a new Motive (the same one's late stream goes on counting up), a new clock.
+            self._late = LateFilter()
         if self._late.late(fast.timestamp_s, now):
             self.counters["late_dropped"] += 1  # queued during a stall: never replayed
             return [], None
