@@ -159,14 +159,9 @@ def test_mavlink_under_loss_the_land_is_taken_once_and_ends_on_the_floor(seed):
     assert not f.locked and ls.station.state.value == "idle"
 
 
-def test_a_land_handed_over_through_a_bad_link_is_taken_never_left_to_the_watchdog():
-    """The link goes bad 1 s into the approach (30 % loss, +100 ms, 0–60 ms jitter: the stress
-    case radio-air): the daemon lands in place (`link_slow`). The LAND's hand-over
-    (notify-setpoint-stop, then the on-board land) was sent once: lost, it left the drone to
-    its 2 s setpoint watchdog, which cut the motors 1.29 m up (seed 1, a 4.7 m/s fall). It
-    goes again for 0.5 s now: the drone lands, the motors stop at the floor. (Still open: the
-    on-board estimate runs ~0.2 m behind on poses that late, and the descent overshoots the
-    floor: it bounces, and the motors stop 6 cm up.)"""
+def radio_air(seed: int, backend: str = "crazyradio") -> Lockstep:
+    """palm-landing with the stress case radio-air's link (bench/stress.py): 30 % loss, +100 ms
+    and 0–60 ms jitter from 10 s (1 s into the approach) to the end."""
     import copy
 
     from falconryd.sim.scenarios import load_scenario
@@ -178,7 +173,18 @@ def test_a_land_handed_over_through_a_bad_link_is_taken_never_left_to_the_watchd
         {"kind": "link_latency", "link": "radio", "extra_s": 0.1, "jitter_s": 0.06, "t": 10.0},
     ]
     raw["expect"] = {}
-    ls = Lockstep(build_scenario(raw, "tests/test_land_not_taken.py"), seed=1)
+    return Lockstep(build_scenario(raw, "tests/test_land_not_taken.py"), seed=seed, backend=backend)
+
+
+def test_a_land_handed_over_through_a_bad_link_is_taken_never_left_to_the_watchdog():
+    """The link goes bad 1 s into the approach (30 % loss, +100 ms, 0–60 ms jitter: the stress
+    case radio-air): the daemon lands in place (`link_slow`). The LAND's hand-over
+    (notify-setpoint-stop, then the on-board land) was sent once: lost, it left the drone to
+    its 2 s setpoint watchdog, which cut the motors 1.29 m up (seed 1, a 4.7 m/s fall). It
+    goes again for 0.5 s now: the drone lands, the motors stop at the floor. (Still open: the
+    on-board estimate runs ~0.2 m behind on poses that late, and the descent overshoots the
+    floor: it bounces, and the motors stop 6 cm up.)"""
+    ls = radio_air(seed=1)
     ls.begin()
     f = ls.world.flapper
     cut_at: list[float] = []  # the drone's height whenever its motors were off in flight
@@ -196,18 +202,7 @@ def test_a_land_denied_by_a_drone_already_down_is_not_a_fault():
     """The same bad link on MAVLink (seed 1): the land watch's LAND, resent through the loss,
     reached PX4 after it had landed and disarmed itself; PX4 denies a land on the ground. That
     is on record (`vehicle_refused`), not a failed command: the flight ended down, `idle`."""
-    import copy
-
-    from falconryd.sim.scenarios import load_scenario
-
-    raw = copy.deepcopy(load_scenario("palm-landing").raw)
-    raw["name"] = "radio-air"
-    raw["faults"] = [
-        {"kind": "packet_loss", "link": "radio", "rate": 0.3, "t": 10.0},
-        {"kind": "link_latency", "link": "radio", "extra_s": 0.1, "jitter_s": 0.06, "t": 10.0},
-    ]
-    raw["expect"] = {}
-    ls = Lockstep(build_scenario(raw, "tests/test_land_not_taken.py"), seed=1, backend="mavlink")
+    ls = radio_air(seed=1, backend="mavlink")
     ls.run()
     denied = [e for e in ls.events if e.get("kind") == "vehicle_refused"
               and e.get("action") == "land" and e.get("result") == "MAV_RESULT_DENIED"]  # fmt: skip
