@@ -25,7 +25,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from falconryd.planner import smooth
 from falconryd.safety import monitor
-from falconryd.sim.compare import EVAL_FIRST_SEED, EVAL_SEEDS
+from falconryd.sim.compare import is_evaluation_seed
 from falconryd.sim.lockstep import Lockstep
 
 
@@ -34,7 +34,7 @@ def main(argv: list[str]) -> int:
         print(__doc__)
         return 2
     scenario, seed = argv[0], int(argv[1])
-    if EVAL_FIRST_SEED <= seed < EVAL_FIRST_SEED + EVAL_SEEDS:
+    if is_evaluation_seed(seed):
         raise SystemExit(f"seed {seed} is an evaluation seed: profile on others")
     for item in argv[2:]:
         name, _, value = item.partition("=")

@@ -30,7 +30,7 @@ from falconryd.flightlog import metrics as fm
 from falconryd.flightlog.reader import load_log
 from falconryd.planner import smooth
 from falconryd.planner.domains import facing_cos
-from falconryd.sim.compare import EVAL_FIRST_SEED, EVAL_SEEDS
+from falconryd.sim.compare import is_evaluation_seed
 from falconryd.sim.lockstep import run_scenario
 
 
@@ -80,7 +80,7 @@ def main(argv: list[str]) -> int:
         print(__doc__)
         return 2
     scenario, seed = argv[0], int(argv[1])
-    if EVAL_FIRST_SEED <= seed < EVAL_FIRST_SEED + EVAL_SEEDS:
+    if is_evaluation_seed(seed):
         raise SystemExit(f"seed {seed} is an evaluation seed: profile on others")
     every = 0.5
     rest = argv[2:]

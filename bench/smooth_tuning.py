@@ -21,7 +21,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from falconryd.config import Config, replace
 from falconryd.planner import smooth
-from falconryd.sim.compare import EVAL_FIRST_SEED, EVAL_SEEDS
+from falconryd.sim.compare import is_evaluation_seed
 from falconryd.sim.lockstep import run_scenario
 
 SHOW = (
@@ -36,7 +36,7 @@ def seeds_of(text: str) -> list[int]:
     for part in text.split(","):
         lo, _, hi = part.partition("-")
         out += list(range(int(lo), int(hi or lo) + 1))
-    bad = [s for s in out if EVAL_FIRST_SEED <= s < EVAL_FIRST_SEED + EVAL_SEEDS]
+    bad = [s for s in out if is_evaluation_seed(s)]
     if bad:
         raise SystemExit(f"seeds {bad} are evaluation seeds: tune on others")
     return out

@@ -62,6 +62,11 @@ def eval_seeds(n: int = EVAL_SEEDS, first: int = EVAL_FIRST_SEED) -> list[int]:
     return list(range(first, first + n))
 
 
+def is_evaluation_seed(seed: int) -> bool:
+    """One of the seeds the results report (1000–1049): never tune or profile on it."""
+    return EVAL_FIRST_SEED <= seed < EVAL_FIRST_SEED + EVAL_SEEDS
+
+
 def seeds_label(seeds: list[int]) -> str:
     """'1000–1049 (evaluation seeds)' or '0–9 (tuning seeds: not for reporting)'."""
     if not seeds:
